@@ -1,0 +1,5 @@
+//! The `furrow` command-line tool.
+
+fn main() {
+    println!("furrow");
+}
