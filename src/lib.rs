@@ -1,4 +1,25 @@
 //! furrow: a tensor and reverse-mode autodiff engine with gradients of any order, built for
 //! meta-learning, with the CropFollow++ keypoint network and MetaCropFollow learners on top.
+//!
+//! ```
+//! use furrow::{grad, GradOptions, Tensor};
+//! let x = Tensor::<f64>::from_vec(vec![1.0, 2.0], &[2]).unwrap().requires_grad_();
+//! let y = x.powf(3.0).unwrap().sum_all().unwrap();
+//! // dy/dx = 3x^2, and the gradient is itself differentiable: d2y/dx2 = 6x.
+//! let g = grad(&[y], &[x.clone()], GradOptions::create_graph()).unwrap()[0].clone().unwrap();
+//! let h = grad(&[g.sum_all().unwrap()], &[x], GradOptions::default()).unwrap()[0].clone().unwrap();
+//! assert_eq!(g.to_vec(), vec![3.0, 12.0]);
+//! assert_eq!(h.to_vec(), vec![6.0, 12.0]);
+//! ```
 
+pub mod autograd;
+pub mod check;
 pub mod data;
+pub mod error;
+pub mod ops;
+pub mod tensor;
+
+pub use autograd::{grad, grad_or_zeros, is_grad_enabled, no_grad, set_grad_enabled, GradOptions};
+pub use error::{Error, Result};
+pub use furrow_kernels::{DType, Float};
+pub use tensor::{live_buffers, Tensor};

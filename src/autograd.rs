@@ -1,0 +1,256 @@
+//! Define-by-run reverse-mode autodiff with gradients of any order.
+//!
+//! Every op records a [`Node`]: its parents and a backward rule. A backward rule is written in
+//! terms of other tensor ops, so when [`grad`] runs with `create_graph`, the gradient it
+//! returns is itself recorded and can be differentiated again, to any order. Without
+//! `create_graph` the rules run in no-grad mode and the results are constants.
+
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+use furrow_kernels::Float;
+use std::cell::Cell;
+use std::collections::{HashMap, HashSet};
+
+/// A backward rule: given the gradient of the output, the op's parents and its output,
+/// the gradient for each parent (`None` where the parent gets none).
+pub trait BackwardFn<T: Float>:
+    Fn(&Tensor<T>, &[Tensor<T>], &Tensor<T>) -> Result<Vec<Option<Tensor<T>>>> + Send + Sync
+{
+}
+
+impl<T: Float, F> BackwardFn<T> for F where
+    F: Fn(&Tensor<T>, &[Tensor<T>], &Tensor<T>) -> Result<Vec<Option<Tensor<T>>>> + Send + Sync
+{
+}
+
+/// The record of the op that made a tensor.
+pub(crate) struct Node<T: Float> {
+    pub(crate) op: &'static str,
+    pub(crate) parents: Vec<Tensor<T>>,
+    pub(crate) backward: Box<dyn BackwardFn<T>>,
+}
+
+thread_local! {
+    static GRAD_ENABLED: Cell<bool> = const { Cell::new(true) };
+}
+
+/// True when ops record their history (the default); false inside [`no_grad`].
+pub fn is_grad_enabled() -> bool {
+    GRAD_ENABLED.with(|g| g.get())
+}
+
+/// Restores the previous grad mode when dropped.
+pub struct GradModeGuard {
+    prev: bool,
+}
+
+impl Drop for GradModeGuard {
+    fn drop(&mut self) {
+        GRAD_ENABLED.with(|g| g.set(self.prev));
+    }
+}
+
+/// Sets grad mode on this thread until the guard is dropped.
+pub fn set_grad_enabled(enabled: bool) -> GradModeGuard {
+    let prev = GRAD_ENABLED.with(|g| g.replace(enabled));
+    GradModeGuard { prev }
+}
+
+/// Runs `f` with history recording off: results are constants and no graph is kept.
+pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
+    let _g = set_grad_enabled(false);
+    f()
+}
+
+/// Options of [`grad`].
+pub struct GradOptions<T: Float = f32> {
+    /// Record the backward pass so the gradients can be differentiated again.
+    pub create_graph: bool,
+    /// Return `None` for an input the outputs do not depend on, instead of an error.
+    pub allow_unused: bool,
+    /// The gradient of each output (a vector-Jacobian product); `None` means ones for a scalar output.
+    pub grad_outputs: Option<Vec<Tensor<T>>>,
+}
+
+impl<T: Float> Default for GradOptions<T> {
+    fn default() -> Self {
+        GradOptions { create_graph: false, allow_unused: false, grad_outputs: None }
+    }
+}
+
+impl<T: Float> GradOptions<T> {
+    /// Options with `create_graph` set (for higher-order gradients).
+    pub fn create_graph() -> Self {
+        GradOptions { create_graph: true, ..Default::default() }
+    }
+}
+
+/// Gradients of the sum of `outputs` with respect to each of `inputs`.
+///
+/// Like `torch.autograd.grad`: inputs may be leaves or intermediate tensors; gradients that
+/// reach a tensor along several paths are summed. With `create_graph` the results are
+/// differentiable. An entry is `None` only for an unused input with `allow_unused`.
+pub fn grad<T: Float>(
+    outputs: &[Tensor<T>],
+    inputs: &[Tensor<T>],
+    opts: GradOptions<T>,
+) -> Result<Vec<Option<Tensor<T>>>> {
+    for (i, x) in inputs.iter().enumerate() {
+        if !x.requires_grad() {
+            return Err(Error::Autograd(format!(
+                "input {i} (shape {:?}) does not require gradients; mark it with requires_grad_()",
+                x.shape()
+            )));
+        }
+    }
+    let seeds: Vec<Tensor<T>> = match opts.grad_outputs {
+        Some(g) => {
+            if g.len() != outputs.len() {
+                return Err(Error::Autograd(format!(
+                    "{} grad_outputs given for {} outputs",
+                    g.len(),
+                    outputs.len()
+                )));
+            }
+            for (o, go) in outputs.iter().zip(&g) {
+                if o.shape() != go.shape() {
+                    return Err(Error::shape(
+                        "grad",
+                        format!("grad_output of shape {:?} for an output of shape {:?}", go.shape(), o.shape()),
+                    ));
+                }
+            }
+            g
+        }
+        None => outputs
+            .iter()
+            .map(|o| {
+                if o.numel() != 1 {
+                    Err(Error::Autograd(format!(
+                        "grad of a non-scalar output (shape {:?}) needs grad_outputs",
+                        o.shape()
+                    )))
+                } else {
+                    Ok(Tensor::ones(o.shape()))
+                }
+            })
+            .collect::<Result<_>>()?,
+    };
+
+    // Topological order (parents before children) of everything that requires grad.
+    let order = topo_order(outputs);
+    let input_ids: HashSet<usize> = inputs.iter().map(|t| t.id()).collect();
+    // A node matters only if some input is at or above it.
+    let mut leads: HashSet<usize> = HashSet::new();
+    for t in &order {
+        let up = input_ids.contains(&t.id())
+            || t.0.node.as_ref().is_some_and(|n| n.parents.iter().any(|p| leads.contains(&p.id())));
+        if up {
+            leads.insert(t.id());
+        }
+    }
+
+    let _mode = crate::autograd::set_grad_enabled(opts.create_graph);
+    let mut grads: HashMap<usize, Tensor<T>> = HashMap::new();
+    for (o, s) in outputs.iter().zip(seeds) {
+        if leads.contains(&o.id()) {
+            accumulate(&mut grads, o.id(), s)?;
+        }
+    }
+    for t in order.iter().rev() {
+        let Some(node) = t.0.node.as_ref() else { continue };
+        if !leads.contains(&t.id()) {
+            continue;
+        }
+        let g = if input_ids.contains(&t.id()) {
+            grads.get(&t.id()).cloned()
+        } else {
+            grads.remove(&t.id())
+        };
+        let Some(g) = g else { continue };
+        let pg = (node.backward)(&g, &node.parents, t)?;
+        debug_assert_eq!(pg.len(), node.parents.len(), "backward of {} returned wrong arity", node.op);
+        for (p, gp) in node.parents.iter().zip(pg) {
+            let Some(gp) = gp else { continue };
+            if !leads.contains(&p.id()) {
+                continue;
+            }
+            if gp.shape() != p.shape() {
+                return Err(Error::Autograd(format!(
+                    "backward of {} gave a gradient of shape {:?} for a parent of shape {:?}",
+                    node.op,
+                    gp.shape(),
+                    p.shape()
+                )));
+            }
+            accumulate(&mut grads, p.id(), gp)?;
+        }
+    }
+    inputs
+        .iter()
+        .enumerate()
+        .map(|(i, x)| match grads.get(&x.id()) {
+            Some(g) => Ok(Some(g.clone())),
+            None if opts.allow_unused => Ok(None),
+            None => Err(Error::Autograd(format!(
+                "input {i} (shape {:?}) was not used to compute the outputs; pass allow_unused",
+                x.shape()
+            ))),
+        })
+        .collect()
+}
+
+/// Like [`grad`] with `allow_unused`, giving zeros for unused inputs.
+pub fn grad_or_zeros<T: Float>(
+    outputs: &[Tensor<T>],
+    inputs: &[Tensor<T>],
+    create_graph: bool,
+) -> Result<Vec<Tensor<T>>> {
+    let g = grad(
+        outputs,
+        inputs,
+        GradOptions { create_graph, allow_unused: true, grad_outputs: None },
+    )?;
+    Ok(g.into_iter()
+        .zip(inputs)
+        .map(|(g, x)| g.unwrap_or_else(|| x.zeros_like()))
+        .collect())
+}
+
+fn accumulate<T: Float>(grads: &mut HashMap<usize, Tensor<T>>, id: usize, g: Tensor<T>) -> Result<()> {
+    let v = match grads.remove(&id) {
+        Some(prev) => prev.add(&g)?,
+        None => g,
+    };
+    grads.insert(id, v);
+    Ok(())
+}
+
+fn topo_order<T: Float>(outputs: &[Tensor<T>]) -> Vec<Tensor<T>> {
+    let mut order = Vec::new();
+    let mut seen: HashSet<usize> = HashSet::new();
+    // Iterative post-order DFS: (tensor, parents already pushed?)
+    let mut stack: Vec<(Tensor<T>, bool)> = outputs
+        .iter()
+        .filter(|o| o.requires_grad())
+        .map(|o| (o.clone(), false))
+        .collect();
+    while let Some((t, expanded)) = stack.pop() {
+        if expanded {
+            order.push(t);
+            continue;
+        }
+        if !seen.insert(t.id()) {
+            continue;
+        }
+        stack.push((t.clone(), true));
+        if let Some(n) = t.0.node.as_ref() {
+            for p in &n.parents {
+                if p.requires_grad() && !seen.contains(&p.id()) {
+                    stack.push((p.clone(), false));
+                }
+            }
+        }
+    }
+    order
+}

@@ -1,0 +1,249 @@
+//! Elementwise ops: arithmetic with NumPy broadcasting, scalar ops and unary functions.
+
+use super::{map1, map2};
+use crate::error::Result;
+use crate::tensor::shape::{broadcast_shapes, broadcast_strides, numel};
+use crate::tensor::Tensor;
+use furrow_kernels::Float;
+
+/// Applies `f` to `a` and `b` broadcast together; returns the values and the result shape.
+fn broadcast_map<T: Float>(
+    op: &'static str,
+    a: &Tensor<T>,
+    b: &Tensor<T>,
+    f: impl Fn(T, T) -> T + Sync + Send,
+) -> Result<(Vec<T>, Vec<usize>)> {
+    if a.shape() == b.shape() {
+        return Ok((map2(a.data(), b.data(), f), a.shape().to_vec()));
+    }
+    let out = broadcast_shapes(op, a.shape(), b.shape())?;
+    if b.numel() == 1 && out == a.shape() {
+        let bv = b.data()[0];
+        return Ok((map1(a.data(), |x| f(x, bv)), out));
+    }
+    if a.numel() == 1 && out == b.shape() {
+        let av = a.data()[0];
+        return Ok((map1(b.data(), |y| f(av, y)), out));
+    }
+    let sa = broadcast_strides(a.shape(), &out);
+    let sb = broadcast_strides(b.shape(), &out);
+    let (da, db) = (a.data(), b.data());
+    let mut v = Vec::with_capacity(numel(&out));
+    for_each_offset2(&out, &sa, &sb, |oa, ob| v.push(f(da[oa], db[ob])));
+    Ok((v, out))
+}
+
+/// Calls `f(offset_a, offset_b)` for each element of `shape` in row-major order.
+pub(crate) fn for_each_offset2(shape: &[usize], sa: &[usize], sb: &[usize], mut f: impl FnMut(usize, usize)) {
+    let n = numel(shape);
+    if n == 0 {
+        return;
+    }
+    let rank = shape.len();
+    let last = shape[rank - 1];
+    let (la, lb) = (sa[rank - 1], sb[rank - 1]);
+    let mut idx = vec![0usize; rank];
+    let (mut ba, mut bb) = (0usize, 0usize);
+    let mut done = 0usize;
+    loop {
+        for j in 0..last {
+            f(ba + j * la, bb + j * lb);
+        }
+        done += last;
+        if done >= n {
+            return;
+        }
+        let mut ax = rank - 1;
+        loop {
+            ax -= 1;
+            idx[ax] += 1;
+            ba += sa[ax];
+            bb += sb[ax];
+            if idx[ax] < shape[ax] {
+                break;
+            }
+            ba -= sa[ax] * shape[ax];
+            bb -= sb[ax] * shape[ax];
+            idx[ax] = 0;
+        }
+    }
+}
+
+/// Gradient for parent `i` only if it requires one.
+fn want<T: Float>(ps: &[Tensor<T>], i: usize, f: impl FnOnce() -> Result<Tensor<T>>) -> Result<Option<Tensor<T>>> {
+    if ps[i].requires_grad() {
+        f().map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
+impl<T: Float> Tensor<T> {
+    /// `self + other`, broadcasting.
+    pub fn add(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
+        let (v, s) = broadcast_map("add", self, other, |x, y| x + y)?;
+        Ok(Tensor::from_op(v, s, "add", &[self, other], |g, ps, _| {
+            Ok(vec![
+                want(ps, 0, || g.sum_to(ps[0].shape()))?,
+                want(ps, 1, || g.sum_to(ps[1].shape()))?,
+            ])
+        }))
+    }
+
+    /// `self - other`, broadcasting.
+    pub fn sub(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
+        let (v, s) = broadcast_map("sub", self, other, |x, y| x - y)?;
+        Ok(Tensor::from_op(v, s, "sub", &[self, other], |g, ps, _| {
+            Ok(vec![
+                want(ps, 0, || g.sum_to(ps[0].shape()))?,
+                want(ps, 1, || g.neg()?.sum_to(ps[1].shape()))?,
+            ])
+        }))
+    }
+
+    /// `self * other` elementwise, broadcasting.
+    pub fn mul(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
+        let (v, s) = broadcast_map("mul", self, other, |x, y| x * y)?;
+        Ok(Tensor::from_op(v, s, "mul", &[self, other], |g, ps, _| {
+            Ok(vec![
+                want(ps, 0, || g.mul(&ps[1])?.sum_to(ps[0].shape()))?,
+                want(ps, 1, || g.mul(&ps[0])?.sum_to(ps[1].shape()))?,
+            ])
+        }))
+    }
+
+    /// `self / other` elementwise, broadcasting.
+    pub fn div(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
+        let (v, s) = broadcast_map("div", self, other, |x, y| x / y)?;
+        Ok(Tensor::from_op(v, s, "div", &[self, other], |g, ps, out| {
+            Ok(vec![
+                // d(a/b)/da = 1/b ; d(a/b)/db = -a/b^2 = -out/b
+                want(ps, 0, || g.div(&ps[1])?.sum_to(ps[0].shape()))?,
+                want(ps, 1, || g.mul(out)?.div(&ps[1])?.neg()?.sum_to(ps[1].shape()))?,
+            ])
+        }))
+    }
+
+    /// `-self`.
+    pub fn neg(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| -x);
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "neg", &[self], |g, _, _| {
+            Ok(vec![Some(g.neg()?)])
+        }))
+    }
+
+    /// `self + c` for a scalar `c`.
+    pub fn add_scalar(&self, c: T) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x + c);
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "add_scalar", &[self], |g, _, _| {
+            Ok(vec![Some(g.clone())])
+        }))
+    }
+
+    /// `self * c` for a scalar `c`.
+    pub fn mul_scalar(&self, c: T) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x * c);
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "mul_scalar", &[self], move |g, _, _| {
+            Ok(vec![Some(g.mul_scalar(c)?)])
+        }))
+    }
+
+    /// `e^self`.
+    pub fn exp(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x.exp());
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "exp", &[self], |g, _, out| {
+            Ok(vec![Some(g.mul(out)?)])
+        }))
+    }
+
+    /// Natural logarithm.
+    pub fn log(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x.ln());
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "log", &[self], |g, ps, _| {
+            Ok(vec![Some(g.div(&ps[0])?)])
+        }))
+    }
+
+    /// Square root.
+    pub fn sqrt(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x.sqrt());
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "sqrt", &[self], |g, _, out| {
+            Ok(vec![Some(g.div(out)?.mul_scalar(T::from_f64(0.5))?)])
+        }))
+    }
+
+    /// `self^p` for a real exponent `p`.
+    pub fn powf(&self, p: T) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x.powf(p));
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "powf", &[self], move |g, ps, _| {
+            Ok(vec![Some(g.mul(&ps[0].powf(p - T::ONE)?)?.mul_scalar(p)?)])
+        }))
+    }
+
+    /// `self * self`.
+    pub fn square(&self) -> Result<Tensor<T>> {
+        self.mul(self)
+    }
+
+    /// Absolute value (its derivative at 0 is taken as 0).
+    pub fn abs(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| x.abs());
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "abs", &[self], |g, ps, _| {
+            Ok(vec![Some(g.mul(&ps[0].sign())?)])
+        }))
+    }
+
+    /// max(self, 0).
+    pub fn relu(&self) -> Result<Tensor<T>> {
+        let v = map1(self.data(), |x| if x > T::ZERO { x } else { T::ZERO });
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "relu", &[self], |g, ps, _| {
+            Ok(vec![Some(g.mul(&ps[0].gt_scalar(T::ZERO))?)])
+        }))
+    }
+
+    /// -1, 0 or 1 by sign, as a constant.
+    pub fn sign(&self) -> Tensor<T> {
+        let v = map1(self.data(), |x| {
+            if x > T::ZERO {
+                T::ONE
+            } else if x < T::ZERO {
+                -T::ONE
+            } else {
+                T::ZERO
+            }
+        });
+        Tensor::raw(v, self.shape().to_vec())
+    }
+
+    /// A constant mask: 1 where `self > c`, else 0.
+    pub fn gt_scalar(&self, c: T) -> Tensor<T> {
+        Tensor::raw(
+            map1(self.data(), |x| if x > c { T::ONE } else { T::ZERO }),
+            self.shape().to_vec(),
+        )
+    }
+
+    /// Picks `a` where `cond` is non-zero and `b` elsewhere, broadcasting all three.
+    ///
+    /// `cond` is a constant mask (no gradient flows to it).
+    pub fn where_cond(cond: &Tensor<T>, a: &Tensor<T>, b: &Tensor<T>) -> Result<Tensor<T>> {
+        let s = broadcast_shapes("where", cond.shape(), a.shape())?;
+        let s = broadcast_shapes("where", &s, b.shape())?;
+        let c = cond.detach().expand(&s)?;
+        let (a, b) = (a.expand(&s)?, b.expand(&s)?);
+        let v: Vec<T> = c
+            .data()
+            .iter()
+            .zip(a.data().iter().zip(b.data()))
+            .map(|(&c, (&x, &y))| if c != T::ZERO { x } else { y })
+            .collect();
+        Ok(Tensor::from_op(v, s, "where", &[&c, &a, &b], |g, ps, _| {
+            let z = g.zeros_like();
+            Ok(vec![
+                None,
+                want(ps, 1, || Tensor::where_cond(&ps[0], g, &z))?,
+                want(ps, 2, || Tensor::where_cond(&ps[0], &z, g))?,
+            ])
+        }))
+    }
+}

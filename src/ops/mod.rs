@@ -1,0 +1,40 @@
+//! Differentiable ops on [`Tensor`](crate::Tensor), one file per family.
+//!
+//! Each op's forward sits next to its backward rule, and every backward rule is a short
+//! formula in other differentiable ops (as in PyTorch's `derivatives.yaml`), which is what
+//! makes gradients of gradients work with no extra code per op.
+
+pub mod elementwise;
+pub mod matmul;
+pub mod reduce;
+pub mod shape_ops;
+pub mod softmax;
+
+use furrow_kernels::Float;
+use rayon::prelude::*;
+
+/// Below this many elements, elementwise work stays on one thread.
+const PAR_MIN: usize = 1 << 15;
+
+/// `f` applied to each element, in parallel for large inputs.
+pub(crate) fn map1<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync + Send) -> Vec<T> {
+    if x.len() >= PAR_MIN {
+        x.par_iter().with_min_len(PAR_MIN / 4).map(|&v| f(v)).collect()
+    } else {
+        x.iter().map(|&v| f(v)).collect()
+    }
+}
+
+/// `f` applied pairwise to two equal-length slices, in parallel for large inputs.
+pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Send) -> Vec<T> {
+    debug_assert_eq!(a.len(), b.len());
+    if a.len() >= PAR_MIN {
+        a.par_iter()
+            .zip(b.par_iter())
+            .with_min_len(PAR_MIN / 4)
+            .map(|(&x, &y)| f(x, y))
+            .collect()
+    } else {
+        a.iter().zip(b).map(|(&x, &y)| f(x, y)).collect()
+    }
+}

@@ -1,0 +1,63 @@
+//! softmax and log_softmax over one axis.
+
+use crate::error::Result;
+use crate::tensor::shape::norm_axis;
+use crate::tensor::Tensor;
+use furrow_kernels::Float;
+
+/// (outer, len, inner) of a tensor around `axis`.
+fn lanes(shape: &[usize], a: usize) -> (usize, usize, usize) {
+    (shape[..a].iter().product(), shape[a], shape[a + 1..].iter().product())
+}
+
+/// Numerically stable (log-)softmax of every lane along the axis.
+fn softmax_lanes<T: Float>(d: &[T], outer: usize, len: usize, inner: usize, log: bool) -> Vec<T> {
+    let mut out = vec![T::ZERO; d.len()];
+    for o in 0..outer {
+        for i in 0..inner {
+            let at = |k: usize| (o * len + k) * inner + i;
+            let mut mx = T::neg_infinity();
+            for k in 0..len {
+                mx = mx.max(d[at(k)]);
+            }
+            let mut s = T::ZERO;
+            for k in 0..len {
+                s += (d[at(k)] - mx).exp();
+            }
+            let ls = s.ln();
+            for k in 0..len {
+                let z = d[at(k)] - mx;
+                out[at(k)] = if log { z - ls } else { (z - ls).exp() };
+            }
+        }
+    }
+    out
+}
+
+impl<T: Float> Tensor<T> {
+    /// softmax along `axis`: exp(x) / sum(exp(x)).
+    pub fn softmax(&self, axis: isize) -> Result<Tensor<T>> {
+        let a = norm_axis("softmax", axis, self.rank())?;
+        let (o, l, i) = lanes(self.shape(), a);
+        let v = softmax_lanes(self.data(), o, l, i, false);
+        let ax = a as isize;
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "softmax", &[self], move |g, _, y| {
+            // dx = y * (g - sum(g * y))
+            let s = g.mul(y)?.sum(&[ax], true)?;
+            Ok(vec![Some(y.mul(&g.sub(&s)?)?)])
+        }))
+    }
+
+    /// log(softmax(x)) along `axis`, computed stably.
+    pub fn log_softmax(&self, axis: isize) -> Result<Tensor<T>> {
+        let a = norm_axis("log_softmax", axis, self.rank())?;
+        let (o, l, i) = lanes(self.shape(), a);
+        let v = softmax_lanes(self.data(), o, l, i, true);
+        let ax = a as isize;
+        Ok(Tensor::from_op(v, self.shape().to_vec(), "log_softmax", &[self], move |g, _, y| {
+            // dx = g - softmax(x) * sum(g)
+            let s = g.sum(&[ax], true)?;
+            Ok(vec![Some(g.sub(&y.exp()?.mul(&s)?)?)])
+        }))
+    }
+}
