@@ -74,14 +74,21 @@ pub struct GradOptions<T: Float = f32> {
 
 impl<T: Float> Default for GradOptions<T> {
     fn default() -> Self {
-        GradOptions { create_graph: false, allow_unused: false, grad_outputs: None }
+        GradOptions {
+            create_graph: false,
+            allow_unused: false,
+            grad_outputs: None,
+        }
     }
 }
 
 impl<T: Float> GradOptions<T> {
     /// Options with `create_graph` set (for higher-order gradients).
     pub fn create_graph() -> Self {
-        GradOptions { create_graph: true, ..Default::default() }
+        GradOptions {
+            create_graph: true,
+            ..Default::default()
+        }
     }
 }
 
@@ -116,7 +123,11 @@ pub fn grad<T: Float>(
                 if o.shape() != go.shape() {
                     return Err(Error::shape(
                         "grad",
-                        format!("grad_output of shape {:?} for an output of shape {:?}", go.shape(), o.shape()),
+                        format!(
+                            "grad_output of shape {:?} for an output of shape {:?}",
+                            go.shape(),
+                            o.shape()
+                        ),
                     ));
                 }
             }
@@ -144,7 +155,10 @@ pub fn grad<T: Float>(
     let mut leads: HashSet<usize> = HashSet::new();
     for t in &order {
         let up = input_ids.contains(&t.id())
-            || t.0.node.as_ref().is_some_and(|n| n.parents.iter().any(|p| leads.contains(&p.id())));
+            || t.0
+                .node
+                .as_ref()
+                .is_some_and(|n| n.parents.iter().any(|p| leads.contains(&p.id())));
         if up {
             leads.insert(t.id());
         }
@@ -158,7 +172,9 @@ pub fn grad<T: Float>(
         }
     }
     for t in order.iter().rev() {
-        let Some(node) = t.0.node.as_ref() else { continue };
+        let Some(node) = t.0.node.as_ref() else {
+            continue;
+        };
         if !leads.contains(&t.id()) {
             continue;
         }
@@ -169,7 +185,12 @@ pub fn grad<T: Float>(
         };
         let Some(g) = g else { continue };
         let pg = (node.backward)(&g, &node.parents, t)?;
-        debug_assert_eq!(pg.len(), node.parents.len(), "backward of {} returned wrong arity", node.op);
+        debug_assert_eq!(
+            pg.len(),
+            node.parents.len(),
+            "backward of {} returned wrong arity",
+            node.op
+        );
         for (p, gp) in node.parents.iter().zip(pg) {
             let Some(gp) = gp else { continue };
             if !leads.contains(&p.id()) {
@@ -209,7 +230,11 @@ pub fn grad_or_zeros<T: Float>(
     let g = grad(
         outputs,
         inputs,
-        GradOptions { create_graph, allow_unused: true, grad_outputs: None },
+        GradOptions {
+            create_graph,
+            allow_unused: true,
+            grad_outputs: None,
+        },
     )?;
     Ok(g.into_iter()
         .zip(inputs)
@@ -217,7 +242,11 @@ pub fn grad_or_zeros<T: Float>(
         .collect())
 }
 
-fn accumulate<T: Float>(grads: &mut HashMap<usize, Tensor<T>>, id: usize, g: Tensor<T>) -> Result<()> {
+fn accumulate<T: Float>(
+    grads: &mut HashMap<usize, Tensor<T>>,
+    id: usize,
+    g: Tensor<T>,
+) -> Result<()> {
     let v = match grads.remove(&id) {
         Some(prev) => prev.add(&g)?,
         None => g,

@@ -33,7 +33,12 @@ pub struct CheckOptions {
 
 impl Default for CheckOptions {
     fn default() -> Self {
-        CheckOptions { eps: 1e-6, atol: 1e-5, rtol: 1e-3, seed: 0 }
+        CheckOptions {
+            eps: 1e-6,
+            atol: 1e-5,
+            rtol: 1e-3,
+            seed: 0,
+        }
     }
 }
 
@@ -107,7 +112,12 @@ where
 }
 
 /// Checks derivatives of order `order` (1 = gradcheck, 2 = gradgradcheck, 3, ...).
-pub fn gradcheck_order<F>(f: F, inputs: &[Tensor<f64>], order: usize, opts: &CheckOptions) -> Result<(), CheckError>
+pub fn gradcheck_order<F>(
+    f: F,
+    inputs: &[Tensor<f64>],
+    order: usize,
+    opts: &CheckOptions,
+) -> Result<(), CheckError>
 where
     F: Fn(&[Tensor<f64>]) -> crate::Result<Tensor<f64>>,
 {
@@ -116,7 +126,8 @@ where
     let mut xs: Vec<Tensor<f64>> = inputs.to_vec();
     for level in 1..order {
         let out = func(&xs)?;
-        let v = Tensor::<f64>::randn(out.shape(), 0.0, 1.0, opts.seed.wrapping_add(level as u64)).requires_grad_();
+        let v = Tensor::<f64>::randn(out.shape(), 0.0, 1.0, opts.seed.wrapping_add(level as u64))
+            .requires_grad_();
         let n = xs.len();
         xs.push(v);
         func = Box::new(vjp_fn(func, n));
@@ -125,7 +136,10 @@ where
 }
 
 /// Wraps `f` into `(x..., v) -> concat(flatten(d<v, f(x)>/dx_i))`, with the graph kept.
-fn vjp_fn<'a>(f: CheckFn<'a>, n: usize) -> impl Fn(&[Tensor<f64>]) -> crate::Result<Tensor<f64>> + 'a {
+fn vjp_fn<'a>(
+    f: CheckFn<'a>,
+    n: usize,
+) -> impl Fn(&[Tensor<f64>]) -> crate::Result<Tensor<f64>> + 'a {
     move |xs: &[Tensor<f64>]| {
         let (x, v) = (&xs[..n], &xs[n]);
         let out = f(x)?;
@@ -134,7 +148,11 @@ fn vjp_fn<'a>(f: CheckFn<'a>, n: usize) -> impl Fn(&[Tensor<f64>]) -> crate::Res
             grad(
                 &[out],
                 &req,
-                GradOptions { create_graph: true, allow_unused: true, grad_outputs: Some(vec![v.clone()]) },
+                GradOptions {
+                    create_graph: true,
+                    allow_unused: true,
+                    grad_outputs: Some(vec![v.clone()]),
+                },
             )?
         } else {
             vec![None; req.len()]
@@ -151,17 +169,24 @@ fn vjp_fn<'a>(f: CheckFn<'a>, n: usize) -> impl Fn(&[Tensor<f64>]) -> crate::Res
     }
 }
 
+/// A borrowed function under test.
+type CheckFnRef<'a> = &'a dyn Fn(&[Tensor<f64>]) -> crate::Result<Tensor<f64>>;
+
 fn check_jacobian(
-    f: &dyn Fn(&[Tensor<f64>]) -> crate::Result<Tensor<f64>>,
+    f: CheckFnRef<'_>,
     inputs: &[Tensor<f64>],
     opts: &CheckOptions,
     order: usize,
 ) -> Result<(), CheckError> {
     let out = f(inputs)?;
     let n_out = out.numel();
-    let checked: Vec<usize> = (0..inputs.len()).filter(|&i| inputs[i].requires_grad()).collect();
+    let checked: Vec<usize> = (0..inputs.len())
+        .filter(|&i| inputs[i].requires_grad())
+        .collect();
     if checked.is_empty() {
-        return Err(CheckError::Eval(crate::Error::Autograd("no input requires gradients".into())));
+        return Err(CheckError::Eval(crate::Error::Autograd(
+            "no input requires gradients".into(),
+        )));
     }
     // Analytical Jacobian, one row per output element, by vector-Jacobian products.
     let req: Vec<Tensor<f64>> = checked.iter().map(|&i| inputs[i].clone()).collect();
@@ -173,13 +198,20 @@ fn check_jacobian(
             grad(
                 std::slice::from_ref(&out),
                 &req,
-                GradOptions { create_graph: false, allow_unused: true, grad_outputs: Some(vec![Tensor::from_vec(e, out.shape())?]) },
+                GradOptions {
+                    create_graph: false,
+                    allow_unused: true,
+                    grad_outputs: Some(vec![Tensor::from_vec(e, out.shape())?]),
+                },
             )?
         } else {
             vec![None; req.len()]
         };
         for (k, r) in rows.into_iter().enumerate() {
-            analytical[k].push(r.map(|t| t.to_vec()).unwrap_or_else(|| vec![0.0; req[k].numel()]));
+            analytical[k].push(
+                r.map(|t| t.to_vec())
+                    .unwrap_or_else(|| vec![0.0; req[k].numel()]),
+            );
         }
     }
     // Numerical Jacobian, one column per input element, by central differences.
@@ -228,7 +260,12 @@ fn check_jacobian(
     match worst {
         None => Ok(()),
         Some((_, mut e)) => {
-            if let CheckError::Mismatch { failures: fl, compared: c, .. } = &mut e {
+            if let CheckError::Mismatch {
+                failures: fl,
+                compared: c,
+                ..
+            } = &mut e
+            {
                 *fl = failures;
                 *c = compared;
             }

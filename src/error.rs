@@ -41,7 +41,10 @@ pub type Result<T> = std::result::Result<T, Error>;
 impl Error {
     /// A shape error for `op`.
     pub fn shape(op: &'static str, msg: impl Into<String>) -> Self {
-        Error::Shape { op, msg: msg.into() }
+        Error::Shape {
+            op,
+            msg: msg.into(),
+        }
     }
 }
 

@@ -1,5 +1,30 @@
 //! The `furrow` command-line tool.
 
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+/// furrow: crop-row keypoint meta-learning on the CPU.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// MAML on sine-wave regression: second- against first-order meta-gradients.
+    Demo(cli::demo::DemoArgs),
+}
+
 fn main() {
-    println!("furrow");
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Demo(a) => cli::demo::run(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
 }

@@ -59,7 +59,10 @@ fn add_sub_mul_broadcasting() {
 #[test]
 fn div_broadcasting() {
     for (i, (a, b)) in BIN_SHAPES.iter().enumerate() {
-        both(|t| t[0].div(&t[1]), &[rnd(a, i as u64), positive(b, 50 + i as u64)]);
+        both(
+            |t| t[0].div(&t[1]),
+            &[rnd(a, i as u64), positive(b, 50 + i as u64)],
+        );
     }
 }
 
@@ -82,7 +85,10 @@ fn unary_ops() {
         both(|t| t[0].powf(-1.5), &[positive(s, sd + 5)]);
         both(|t| t[0].abs(), &[away(s, sd + 6)]);
         both(|t| t[0].relu(), &[away(s, sd + 7)]);
-        both(|t| t[0].add_scalar(3.0)?.mul_scalar(-0.5), &[rnd(s, sd + 8)]);
+        both(
+            |t| t[0].add_scalar(3.0)?.mul_scalar(-0.5),
+            &[rnd(s, sd + 8)],
+        );
         both(|t| t[0].square(), &[rnd(s, sd + 9)]);
     }
 }
@@ -116,17 +122,35 @@ fn sum_mean_max() {
 fn shape_ops() {
     let x = rnd(&[2, 3, 4], 8);
     both(|t| t[0].reshape(&[4, 6])?.square(), &[x.clone()]);
-    both(|t| t[0].permute(&[2, 0, 1])?.mul(&t[0].permute(&[2, 0, 1])?.exp()?), &[x.clone()]);
+    both(
+        |t| {
+            t[0].permute(&[2, 0, 1])?
+                .mul(&t[0].permute(&[2, 0, 1])?.exp()?)
+        },
+        &[x.clone()],
+    );
     both(|t| t[0].transpose(0, -1)?.square(), &[x.clone()]);
     both(|t| t[0].narrow(1, 1, 2)?.square(), &[x.clone()]);
     both(|t| t[0].narrow(-1, 0, 1)?.exp(), &[x.clone()]);
-    both(|t| t[0].unsqueeze(1)?.expand(&[2, 5, 3, 4])?.square(), &[x.clone()]);
+    both(
+        |t| t[0].unsqueeze(1)?.expand(&[2, 5, 3, 4])?.square(),
+        &[x.clone()],
+    );
     both(|t| t[0].expand(&[3, 2, 3, 4])?.square(), &[x.clone()]);
     let y = rnd(&[2, 1, 4], 9);
-    both(|t| T::concat(&[t[0].clone(), t[1].clone()], 1)?.square(), &[x.clone(), y.clone()]);
+    both(
+        |t| T::concat(&[t[0].clone(), t[1].clone()], 1)?.square(),
+        &[x.clone(), y.clone()],
+    );
     let z = rnd(&[2, 3, 4], 10);
-    both(|t| T::stack(&[t[0].clone(), t[1].clone()], 0)?.square(), &[x.clone(), z.clone()]);
-    both(|t| T::stack(&[t[0].clone(), t[1].clone()], 3)?.exp(), &[x, z]);
+    both(
+        |t| T::stack(&[t[0].clone(), t[1].clone()], 0)?.square(),
+        &[x.clone(), z.clone()],
+    );
+    both(
+        |t| T::stack(&[t[0].clone(), t[1].clone()], 3)?.exp(),
+        &[x, z],
+    );
     both(|t| t[0].sum_to(&[1, 4])?.square(), &[rnd(&[3, 2, 4], 11)]);
 }
 
@@ -140,21 +164,33 @@ fn matmul_2d_and_batched() {
         (&[3, 1, 2, 3], &[4, 3, 2]),
     ];
     for (i, (a, b)) in cases.iter().enumerate() {
-        both(|t| t[0].matmul(&t[1]), &[rnd(a, 20 + i as u64), rnd(b, 30 + i as u64)]);
+        both(
+            |t| t[0].matmul(&t[1]),
+            &[rnd(a, 20 + i as u64), rnd(b, 30 + i as u64)],
+        );
     }
     // Non-linear use so the second derivative is not trivially zero.
-    both(|t| t[0].matmul(&t[0].transpose(0, 1)?)?.square(), &[rnd(&[3, 2], 40)]);
+    both(
+        |t| t[0].matmul(&t[0].transpose(0, 1)?)?.square(),
+        &[rnd(&[3, 2], 40)],
+    );
 }
 
 #[test]
 fn softmax_and_log_softmax() {
-    for (i, s) in [&[5usize][..], &[2, 3], &[2, 3, 4], &[3, 1]].iter().enumerate() {
+    for (i, s) in [&[5usize][..], &[2, 3], &[2, 3, 4], &[3, 1]]
+        .iter()
+        .enumerate()
+    {
         for axis in 0..s.len() as isize {
             let x = rnd(s, 60 + i as u64);
             // Weighted so the check is not of a constant (softmax sums to one).
             let w = T::randn(s, 0.0, 1.0, 70 + i as u64);
             both(|t| t[0].softmax(axis)?.mul(&t[1]), &[x.clone(), w.clone()]);
-            both(|t| t[0].log_softmax(axis)?.mul(&t[1]), &[x.clone(), w.clone()]);
+            both(
+                |t| t[0].log_softmax(axis)?.mul(&t[1]),
+                &[x.clone(), w.clone()],
+            );
         }
     }
 }
@@ -162,7 +198,10 @@ fn softmax_and_log_softmax() {
 #[test]
 fn where_selects_and_routes_gradients() {
     let c = T::from_vec(vec![1.0, 0.0, 0.0, 1.0, 1.0, 0.0], &[2, 3]).unwrap();
-    both(|t| T::where_cond(&t[0], &t[1], &t[2])?.square(), &[c.clone(), rnd(&[2, 3], 80), rnd(&[3], 81)]);
+    both(
+        |t| T::where_cond(&t[0], &t[1], &t[2])?.square(),
+        &[c.clone(), rnd(&[2, 3], 80), rnd(&[3], 81)],
+    );
     both(|t| t[1].mul(&t[0])?.exp(), &[c, rnd(&[2, 3], 82)]);
 }
 
@@ -179,8 +218,20 @@ fn third_order_for_exp_polynomial_softmax() {
     )
     .unwrap();
     let w = T::randn(&[2, 3], 0.0, 1.0, 92);
-    gradcheck_order(|t: &[T]| t[0].softmax(1)?.mul(&t[1]), &[rnd(&[2, 3], 93), w], 3, &o).unwrap();
-    gradcheck_order(|t: &[T]| t[0].log_softmax(0)?.sum_all(), &[rnd(&[4], 94)], 3, &o).unwrap();
+    gradcheck_order(
+        |t: &[T]| t[0].softmax(1)?.mul(&t[1]),
+        &[rnd(&[2, 3], 93), w],
+        3,
+        &o,
+    )
+    .unwrap();
+    gradcheck_order(
+        |t: &[T]| t[0].log_softmax(0)?.sum_all(),
+        &[rnd(&[4], 94)],
+        3,
+        &o,
+    )
+    .unwrap();
 }
 
 #[test]
@@ -196,7 +247,12 @@ fn checker_catches_a_wrong_derivative() {
     };
     let err = gradcheck(wrong, &[x], &CheckOptions::default()).unwrap_err();
     match &err {
-        CheckError::Mismatch { analytical, numerical, failures, .. } => {
+        CheckError::Mismatch {
+            analytical,
+            numerical,
+            failures,
+            ..
+        } => {
             assert!((analytical - numerical).abs() > 0.1, "{err}");
             assert_eq!(*failures, 3, "{err}");
         }
@@ -209,11 +265,19 @@ fn checker_catches_a_wrong_derivative() {
     let y = positive(&[2], 96);
     let wrong2 = |t: &[T]| -> Result<T> {
         let d = t[0].detach();
-        d.powf(2.0)?.mul_scalar(3.0)?.mul(&t[0])?.add(&d.powf(3.0)?.mul_scalar(-2.0)?)
+        d.powf(2.0)?
+            .mul_scalar(3.0)?
+            .mul(&t[0])?
+            .add(&d.powf(3.0)?.mul_scalar(-2.0)?)
     };
     gradcheck(wrong2, &[y.clone()], &CheckOptions::default()).unwrap();
     match gradgradcheck(wrong2, &[y], &CheckOptions::default()) {
-        Err(CheckError::Mismatch { order: 2, analytical, numerical, .. }) => {
+        Err(CheckError::Mismatch {
+            order: 2,
+            analytical,
+            numerical,
+            ..
+        }) => {
             assert!((analytical - numerical).abs() > 0.1)
         }
         other => panic!("expected an order-2 mismatch, got {other:?}"),
@@ -225,7 +289,10 @@ fn shape_errors_name_op_and_shapes() {
     let a = T::zeros(&[2, 3]);
     let b = T::zeros(&[4]);
     let e = a.add(&b).unwrap_err().to_string();
-    assert!(e.contains("add") && e.contains("[2, 3]") && e.contains("[4]"), "{e}");
+    assert!(
+        e.contains("add") && e.contains("[2, 3]") && e.contains("[4]"),
+        "{e}"
+    );
     let e = a.matmul(&T::zeros(&[2, 3])).unwrap_err().to_string();
     assert!(e.contains("matmul") && e.contains("[2, 3]"), "{e}");
     let e = a.reshape(&[7]).unwrap_err().to_string();

@@ -34,7 +34,12 @@ fn broadcast_map<T: Float>(
 }
 
 /// Calls `f(offset_a, offset_b)` for each element of `shape` in row-major order.
-pub(crate) fn for_each_offset2(shape: &[usize], sa: &[usize], sb: &[usize], mut f: impl FnMut(usize, usize)) {
+pub(crate) fn for_each_offset2(
+    shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+    mut f: impl FnMut(usize, usize),
+) {
     let n = numel(shape);
     if n == 0 {
         return;
@@ -70,7 +75,11 @@ pub(crate) fn for_each_offset2(shape: &[usize], sa: &[usize], sb: &[usize], mut 
 }
 
 /// Gradient for parent `i` only if it requires one.
-fn want<T: Float>(ps: &[Tensor<T>], i: usize, f: impl FnOnce() -> Result<Tensor<T>>) -> Result<Option<Tensor<T>>> {
+fn want<T: Float>(
+    ps: &[Tensor<T>],
+    i: usize,
+    f: impl FnOnce() -> Result<Tensor<T>>,
+) -> Result<Option<Tensor<T>>> {
     if ps[i].requires_grad() {
         f().map(Some)
     } else {
@@ -115,69 +124,105 @@ impl<T: Float> Tensor<T> {
     /// `self / other` elementwise, broadcasting.
     pub fn div(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
         let (v, s) = broadcast_map("div", self, other, |x, y| x / y)?;
-        Ok(Tensor::from_op(v, s, "div", &[self, other], |g, ps, out| {
-            Ok(vec![
-                // d(a/b)/da = 1/b ; d(a/b)/db = -a/b^2 = -out/b
-                want(ps, 0, || g.div(&ps[1])?.sum_to(ps[0].shape()))?,
-                want(ps, 1, || g.mul(out)?.div(&ps[1])?.neg()?.sum_to(ps[1].shape()))?,
-            ])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            s,
+            "div",
+            &[self, other],
+            |g, ps, out| {
+                Ok(vec![
+                    // d(a/b)/da = 1/b ; d(a/b)/db = -a/b^2 = -out/b
+                    want(ps, 0, || g.div(&ps[1])?.sum_to(ps[0].shape()))?,
+                    want(ps, 1, || {
+                        g.mul(out)?.div(&ps[1])?.neg()?.sum_to(ps[1].shape())
+                    })?,
+                ])
+            },
+        ))
     }
 
     /// `-self`.
     pub fn neg(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| -x);
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "neg", &[self], |g, _, _| {
-            Ok(vec![Some(g.neg()?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "neg",
+            &[self],
+            |g, _, _| Ok(vec![Some(g.neg()?)]),
+        ))
     }
 
     /// `self + c` for a scalar `c`.
     pub fn add_scalar(&self, c: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x + c);
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "add_scalar", &[self], |g, _, _| {
-            Ok(vec![Some(g.clone())])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "add_scalar",
+            &[self],
+            |g, _, _| Ok(vec![Some(g.clone())]),
+        ))
     }
 
     /// `self * c` for a scalar `c`.
     pub fn mul_scalar(&self, c: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x * c);
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "mul_scalar", &[self], move |g, _, _| {
-            Ok(vec![Some(g.mul_scalar(c)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "mul_scalar",
+            &[self],
+            move |g, _, _| Ok(vec![Some(g.mul_scalar(c)?)]),
+        ))
     }
 
     /// `e^self`.
     pub fn exp(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.exp());
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "exp", &[self], |g, _, out| {
-            Ok(vec![Some(g.mul(out)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "exp",
+            &[self],
+            |g, _, out| Ok(vec![Some(g.mul(out)?)]),
+        ))
     }
 
     /// Natural logarithm.
     pub fn log(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.ln());
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "log", &[self], |g, ps, _| {
-            Ok(vec![Some(g.div(&ps[0])?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "log",
+            &[self],
+            |g, ps, _| Ok(vec![Some(g.div(&ps[0])?)]),
+        ))
     }
 
     /// Square root.
     pub fn sqrt(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.sqrt());
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "sqrt", &[self], |g, _, out| {
-            Ok(vec![Some(g.div(out)?.mul_scalar(T::from_f64(0.5))?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "sqrt",
+            &[self],
+            |g, _, out| Ok(vec![Some(g.div(out)?.mul_scalar(T::from_f64(0.5))?)]),
+        ))
     }
 
     /// `self^p` for a real exponent `p`.
     pub fn powf(&self, p: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.powf(p));
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "powf", &[self], move |g, ps, _| {
-            Ok(vec![Some(g.mul(&ps[0].powf(p - T::ONE)?)?.mul_scalar(p)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "powf",
+            &[self],
+            move |g, ps, _| Ok(vec![Some(g.mul(&ps[0].powf(p - T::ONE)?)?.mul_scalar(p)?)]),
+        ))
     }
 
     /// `self * self`.
@@ -188,17 +233,25 @@ impl<T: Float> Tensor<T> {
     /// Absolute value (its derivative at 0 is taken as 0).
     pub fn abs(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.abs());
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "abs", &[self], |g, ps, _| {
-            Ok(vec![Some(g.mul(&ps[0].sign())?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "abs",
+            &[self],
+            |g, ps, _| Ok(vec![Some(g.mul(&ps[0].sign())?)]),
+        ))
     }
 
     /// max(self, 0).
     pub fn relu(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| if x > T::ZERO { x } else { T::ZERO });
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "relu", &[self], |g, ps, _| {
-            Ok(vec![Some(g.mul(&ps[0].gt_scalar(T::ZERO))?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "relu",
+            &[self],
+            |g, ps, _| Ok(vec![Some(g.mul(&ps[0].gt_scalar(T::ZERO))?)]),
+        ))
     }
 
     /// -1, 0 or 1 by sign, as a constant.

@@ -15,7 +15,11 @@ impl<T: Float> Tensor<T> {
         if a.rank() < 2 || b.rank() < 2 {
             return Err(Error::shape(
                 "matmul",
-                format!("operands need rank >= 2, got {:?} and {:?}", a.shape(), b.shape()),
+                format!(
+                    "operands need rank >= 2, got {:?} and {:?}",
+                    a.shape(),
+                    b.shape()
+                ),
             ));
         }
         let (ra, rb) = (a.rank(), b.rank());
@@ -24,7 +28,11 @@ impl<T: Float> Tensor<T> {
         if k != k2 {
             return Err(Error::shape(
                 "matmul",
-                format!("inner sizes differ: {:?} x {:?} ({k} vs {k2})", a.shape(), b.shape()),
+                format!(
+                    "inner sizes differ: {:?} x {:?} ({k} vs {k2})",
+                    a.shape(),
+                    b.shape()
+                ),
             ));
         }
         let batch = broadcast_shapes("matmul", &a.shape()[..ra - 2], &b.shape()[..rb - 2])?;
@@ -36,7 +44,18 @@ impl<T: Float> Tensor<T> {
         let mut bi = 0;
         let mut run = |oa: usize, ob: usize| {
             let c = &mut out[bi * m * n..(bi + 1) * m * n];
-            gemm(m, k, n, T::ONE, &da[oa * m * k..(oa + 1) * m * k], false, &db[ob * k * n..(ob + 1) * k * n], false, T::ZERO, c);
+            gemm(
+                m,
+                k,
+                n,
+                T::ONE,
+                &da[oa * m * k..(oa + 1) * m * k],
+                false,
+                &db[ob * k * n..(ob + 1) * k * n],
+                false,
+                T::ZERO,
+                c,
+            );
             bi += 1;
         };
         if batch.is_empty() {
@@ -46,18 +65,24 @@ impl<T: Float> Tensor<T> {
         }
         let mut shape = batch;
         shape.extend([m, n]);
-        Ok(Tensor::from_op(out, shape, "matmul", &[a, b], |g, ps, _| {
-            let ga = if ps[0].requires_grad() {
-                Some(g.matmul(&ps[1].transpose(-1, -2)?)?.sum_to(ps[0].shape())?)
-            } else {
-                None
-            };
-            let gb = if ps[1].requires_grad() {
-                Some(ps[0].transpose(-1, -2)?.matmul(g)?.sum_to(ps[1].shape())?)
-            } else {
-                None
-            };
-            Ok(vec![ga, gb])
-        }))
+        Ok(Tensor::from_op(
+            out,
+            shape,
+            "matmul",
+            &[a, b],
+            |g, ps, _| {
+                let ga = if ps[0].requires_grad() {
+                    Some(g.matmul(&ps[1].transpose(-1, -2)?)?.sum_to(ps[0].shape())?)
+                } else {
+                    None
+                };
+                let gb = if ps[1].requires_grad() {
+                    Some(ps[0].transpose(-1, -2)?.matmul(g)?.sum_to(ps[1].shape())?)
+                } else {
+                    None
+                };
+                Ok(vec![ga, gb])
+            },
+        ))
     }
 }

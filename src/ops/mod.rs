@@ -19,7 +19,10 @@ const PAR_MIN: usize = 1 << 15;
 /// `f` applied to each element, in parallel for large inputs.
 pub(crate) fn map1<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync + Send) -> Vec<T> {
     if x.len() >= PAR_MIN {
-        x.par_iter().with_min_len(PAR_MIN / 4).map(|&v| f(v)).collect()
+        x.par_iter()
+            .with_min_len(PAR_MIN / 4)
+            .map(|&v| f(v))
+            .collect()
     } else {
         x.iter().map(|&v| f(v)).collect()
     }

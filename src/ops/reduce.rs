@@ -52,10 +52,18 @@ impl<T: Float> Tensor<T> {
             let os = broadcast_strides(&ks, self.shape());
             for_each_offset(self.shape(), &os, |i, o| acc[o] += d[i]);
         }
-        let out_shape = if keepdim { ks.clone() } else { drop_shape(self.shape(), &ax) };
-        Ok(Tensor::from_op(acc, out_shape, "sum", &[self], move |g, ps, _| {
-            Ok(vec![Some(g.reshape(&ks)?.expand(ps[0].shape())?)])
-        }))
+        let out_shape = if keepdim {
+            ks.clone()
+        } else {
+            drop_shape(self.shape(), &ax)
+        };
+        Ok(Tensor::from_op(
+            acc,
+            out_shape,
+            "sum",
+            &[self],
+            move |g, ps, _| Ok(vec![Some(g.reshape(&ks)?.expand(ps[0].shape())?)]),
+        ))
     }
 
     /// Sum of every element, as a scalar.
@@ -68,27 +76,44 @@ impl<T: Float> Tensor<T> {
     pub fn mean(&self, axes: &[isize], keepdim: bool) -> Result<Tensor<T>> {
         let ax = norm_axes("mean", axes, self.rank())?;
         let n: usize = ax.iter().map(|&a| self.shape()[a]).product();
-        self.sum(axes, keepdim)?.mul_scalar(T::ONE / T::from_usize(n.max(1)))
+        self.sum(axes, keepdim)?
+            .mul_scalar(T::ONE / T::from_usize(n.max(1)))
     }
 
     /// Mean of every element, as a scalar.
     pub fn mean_all(&self) -> Result<Tensor<T>> {
-        self.sum_all()?.mul_scalar(T::ONE / T::from_usize(self.numel().max(1)))
+        self.sum_all()?
+            .mul_scalar(T::ONE / T::from_usize(self.numel().max(1)))
     }
 
     /// Maximum over one axis; the gradient goes to the first maximal element.
     pub fn max(&self, axis: isize, keepdim: bool) -> Result<Tensor<T>> {
         let a = norm_axis("max", axis, self.rank())?;
         if self.shape()[a] == 0 {
-            return Err(Error::shape("max", format!("cannot take max over empty axis {a} of {:?}", self.shape())));
+            return Err(Error::shape(
+                "max",
+                format!("cannot take max over empty axis {a} of {:?}", self.shape()),
+            ));
         }
         let (vals, _) = self.max_with_index(a);
         let ks = keep_shape(self.shape(), &[a]);
-        let out_shape = if keepdim { ks.clone() } else { drop_shape(self.shape(), &[a]) };
-        Ok(Tensor::from_op(vals, out_shape, "max", &[self], move |g, ps, _| {
-            let mask = ps[0].argmax_mask(a);
-            Ok(vec![Some(g.reshape(&ks)?.expand(ps[0].shape())?.mul(&mask)?)])
-        }))
+        let out_shape = if keepdim {
+            ks.clone()
+        } else {
+            drop_shape(self.shape(), &[a])
+        };
+        Ok(Tensor::from_op(
+            vals,
+            out_shape,
+            "max",
+            &[self],
+            move |g, ps, _| {
+                let mask = ps[0].argmax_mask(a);
+                Ok(vec![Some(
+                    g.reshape(&ks)?.expand(ps[0].shape())?.mul(&mask)?,
+                )])
+            },
+        ))
     }
 
     /// Values and flat indices along the axis of the (first) maximum of each lane.
@@ -134,7 +159,10 @@ impl<T: Float> Tensor<T> {
     pub fn argmax(&self, axis: isize) -> Result<ndarray::ArrayD<usize>> {
         let a = norm_axis("argmax", axis, self.rank())?;
         if self.shape()[a] == 0 {
-            return Err(Error::shape("argmax", format!("empty axis {a} of {:?}", self.shape())));
+            return Err(Error::shape(
+                "argmax",
+                format!("empty axis {a} of {:?}", self.shape()),
+            ));
         }
         let (_, idx) = self.max_with_index(a);
         let s = drop_shape(self.shape(), &[a]);
@@ -163,9 +191,13 @@ impl<T: Float> Tensor<T> {
         let d = self.data();
         let mut v = Vec::with_capacity(numel(shape));
         for_each_offset(shape, &st, |_, o| v.push(d[o]));
-        Ok(Tensor::from_op(v, shape.to_vec(), "expand", &[self], |g, ps, _| {
-            Ok(vec![Some(g.sum_to(ps[0].shape())?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            shape.to_vec(),
+            "expand",
+            &[self],
+            |g, ps, _| Ok(vec![Some(g.sum_to(ps[0].shape())?)]),
+        ))
     }
 
     /// Sums broadcast axes away so the result has `shape` (the adjoint of [`expand`](Self::expand)).
@@ -175,21 +207,28 @@ impl<T: Float> Tensor<T> {
         }
         let r = self.rank();
         if shape.len() > r {
-            return Err(Error::shape("sum_to", format!("cannot reduce {:?} to {shape:?}", self.shape())));
+            return Err(Error::shape(
+                "sum_to",
+                format!("cannot reduce {:?} to {shape:?}", self.shape()),
+            ));
         }
         let off = r - shape.len();
         let mut axes = Vec::new();
         for i in 0..r {
-            if i < off {
-                axes.push(i as isize);
-            } else if shape[i - off] == 1 && self.shape()[i] != 1 {
+            if i < off || (shape[i - off] == 1 && self.shape()[i] != 1) {
                 axes.push(i as isize);
             } else if shape[i - off] != self.shape()[i] {
-                return Err(Error::shape("sum_to", format!("cannot reduce {:?} to {shape:?}", self.shape())));
+                return Err(Error::shape(
+                    "sum_to",
+                    format!("cannot reduce {:?} to {shape:?}", self.shape()),
+                ));
             }
         }
-        let s = if axes.is_empty() { self.clone() } else { self.sum(&axes, true)? };
+        let s = if axes.is_empty() {
+            self.clone()
+        } else {
+            self.sum(&axes, true)?
+        };
         s.reshape(shape)
     }
 }
-

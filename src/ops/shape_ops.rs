@@ -11,7 +11,11 @@ impl<T: Float> Tensor<T> {
         if numel(shape) != self.numel() {
             return Err(Error::shape(
                 "reshape",
-                format!("cannot reshape {:?} ({} elements) to {shape:?}", self.shape(), self.numel()),
+                format!(
+                    "cannot reshape {:?} ({} elements) to {shape:?}",
+                    self.shape(),
+                    self.numel()
+                ),
             ));
         }
         if shape == self.shape() {
@@ -34,7 +38,10 @@ impl<T: Float> Tensor<T> {
     /// Inserts a size-1 axis at `axis`.
     pub fn unsqueeze(&self, axis: usize) -> Result<Tensor<T>> {
         if axis > self.rank() {
-            return Err(Error::shape("unsqueeze", format!("axis {axis} for shape {:?}", self.shape())));
+            return Err(Error::shape(
+                "unsqueeze",
+                format!("axis {axis} for shape {:?}", self.shape()),
+            ));
         }
         let mut s = self.shape().to_vec();
         s.insert(axis, 1);
@@ -45,10 +52,17 @@ impl<T: Float> Tensor<T> {
     pub fn permute(&self, dims: &[usize]) -> Result<Tensor<T>> {
         let r = self.rank();
         let mut seen = vec![false; r];
-        if dims.len() != r || dims.iter().any(|&d| d >= r || std::mem::replace(&mut seen[d], true)) {
+        if dims.len() != r
+            || dims
+                .iter()
+                .any(|&d| d >= r || std::mem::replace(&mut seen[d], true))
+        {
             return Err(Error::shape(
                 "permute",
-                format!("{dims:?} is not a permutation of the axes of {:?}", self.shape()),
+                format!(
+                    "{dims:?} is not a permutation of the axes of {:?}",
+                    self.shape()
+                ),
             ));
         }
         if dims.iter().enumerate().all(|(i, &d)| i == d) {
@@ -64,14 +78,21 @@ impl<T: Float> Tensor<T> {
         for (i, &dd) in dims.iter().enumerate() {
             inv[dd] = i;
         }
-        Ok(Tensor::from_op(v, out_shape, "permute", &[self], move |g, _, _| {
-            Ok(vec![Some(g.permute(&inv)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            out_shape,
+            "permute",
+            &[self],
+            move |g, _, _| Ok(vec![Some(g.permute(&inv)?)]),
+        ))
     }
 
     /// Swaps two axes (negative counts from the end).
     pub fn transpose(&self, a: isize, b: isize) -> Result<Tensor<T>> {
-        let (a, b) = (norm_axis("transpose", a, self.rank())?, norm_axis("transpose", b, self.rank())?);
+        let (a, b) = (
+            norm_axis("transpose", a, self.rank())?,
+            norm_axis("transpose", b, self.rank())?,
+        );
         let mut dims: Vec<usize> = (0..self.rank()).collect();
         dims.swap(a, b);
         self.permute(&dims)
@@ -84,7 +105,11 @@ impl<T: Float> Tensor<T> {
         if start + len > full {
             return Err(Error::shape(
                 "narrow",
-                format!("range {start}..{} is outside axis {a} (size {full}) of {:?}", start + len, self.shape()),
+                format!(
+                    "range {start}..{} is outside axis {a} (size {full}) of {:?}",
+                    start + len,
+                    self.shape()
+                ),
             ));
         }
         if start == 0 && len == full {
@@ -107,9 +132,14 @@ impl<T: Float> Tensor<T> {
 
     /// Places `self` at `start` along `axis` in zeros of size `full` (the adjoint of narrow).
     pub fn pad_axis(&self, axis: usize, start: usize, full: usize) -> Result<Tensor<T>> {
-        let len = *self.shape().get(axis).ok_or_else(|| Error::shape("pad_axis", format!("axis {axis} for {:?}", self.shape())))?;
+        let len = *self.shape().get(axis).ok_or_else(|| {
+            Error::shape("pad_axis", format!("axis {axis} for {:?}", self.shape()))
+        })?;
         if start + len > full {
-            return Err(Error::shape("pad_axis", format!("{len} elements at {start} do not fit in {full}")));
+            return Err(Error::shape(
+                "pad_axis",
+                format!("{len} elements at {start} do not fit in {full}"),
+            ));
         }
         let outer: usize = self.shape()[..axis].iter().product();
         let inner: usize = self.shape()[axis + 1..].iter().product();
@@ -121,22 +151,36 @@ impl<T: Float> Tensor<T> {
         }
         let mut s = self.shape().to_vec();
         s[axis] = full;
-        Ok(Tensor::from_op(v, s, "pad_axis", &[self], move |g, _, _| {
-            Ok(vec![Some(g.narrow(axis as isize, start, len)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            s,
+            "pad_axis",
+            &[self],
+            move |g, _, _| Ok(vec![Some(g.narrow(axis as isize, start, len)?)]),
+        ))
     }
 
     /// Joins tensors along an existing axis; all other axes must match.
     pub fn concat(ts: &[Tensor<T>], axis: isize) -> Result<Tensor<T>> {
-        let first = ts.first().ok_or_else(|| Error::shape("concat", "no tensors given"))?;
+        let first = ts
+            .first()
+            .ok_or_else(|| Error::shape("concat", "no tensors given"))?;
         let a = norm_axis("concat", axis, first.rank())?;
         for t in ts {
             let ok = t.rank() == first.rank()
-                && t.shape().iter().zip(first.shape()).enumerate().all(|(i, (x, y))| i == a || x == y);
+                && t.shape()
+                    .iter()
+                    .zip(first.shape())
+                    .enumerate()
+                    .all(|(i, (x, y))| i == a || x == y);
             if !ok {
                 return Err(Error::shape(
                     "concat",
-                    format!("shapes {:?} and {:?} differ off axis {a}", first.shape(), t.shape()),
+                    format!(
+                        "shapes {:?} and {:?} differ off axis {a}",
+                        first.shape(),
+                        t.shape()
+                    ),
                 ));
             }
         }
@@ -157,7 +201,11 @@ impl<T: Float> Tensor<T> {
             let mut start = 0;
             let mut out = Vec::with_capacity(lens.len());
             for (p, &l) in ps.iter().zip(&lens) {
-                out.push(if p.requires_grad() { Some(g.narrow(a as isize, start, l)?) } else { None });
+                out.push(if p.requires_grad() {
+                    Some(g.narrow(a as isize, start, l)?)
+                } else {
+                    None
+                });
                 start += l;
             }
             Ok(out)
@@ -166,7 +214,10 @@ impl<T: Float> Tensor<T> {
 
     /// Stacks equal-shaped tensors along a new axis.
     pub fn stack(ts: &[Tensor<T>], axis: usize) -> Result<Tensor<T>> {
-        let us = ts.iter().map(|t| t.unsqueeze(axis)).collect::<Result<Vec<_>>>()?;
+        let us = ts
+            .iter()
+            .map(|t| t.unsqueeze(axis))
+            .collect::<Result<Vec<_>>>()?;
         Tensor::concat(&us, axis as isize)
     }
 }

@@ -7,7 +7,11 @@ use furrow_kernels::Float;
 
 /// (outer, len, inner) of a tensor around `axis`.
 fn lanes(shape: &[usize], a: usize) -> (usize, usize, usize) {
-    (shape[..a].iter().product(), shape[a], shape[a + 1..].iter().product())
+    (
+        shape[..a].iter().product(),
+        shape[a],
+        shape[a + 1..].iter().product(),
+    )
 }
 
 /// Numerically stable (log-)softmax of every lane along the axis.
@@ -41,11 +45,17 @@ impl<T: Float> Tensor<T> {
         let (o, l, i) = lanes(self.shape(), a);
         let v = softmax_lanes(self.data(), o, l, i, false);
         let ax = a as isize;
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "softmax", &[self], move |g, _, y| {
-            // dx = y * (g - sum(g * y))
-            let s = g.mul(y)?.sum(&[ax], true)?;
-            Ok(vec![Some(y.mul(&g.sub(&s)?)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "softmax",
+            &[self],
+            move |g, _, y| {
+                // dx = y * (g - sum(g * y))
+                let s = g.mul(y)?.sum(&[ax], true)?;
+                Ok(vec![Some(y.mul(&g.sub(&s)?)?)])
+            },
+        ))
     }
 
     /// log(softmax(x)) along `axis`, computed stably.
@@ -54,10 +64,16 @@ impl<T: Float> Tensor<T> {
         let (o, l, i) = lanes(self.shape(), a);
         let v = softmax_lanes(self.data(), o, l, i, true);
         let ax = a as isize;
-        Ok(Tensor::from_op(v, self.shape().to_vec(), "log_softmax", &[self], move |g, _, y| {
-            // dx = g - softmax(x) * sum(g)
-            let s = g.sum(&[ax], true)?;
-            Ok(vec![Some(g.sub(&y.exp()?.mul(&s)?)?)])
-        }))
+        Ok(Tensor::from_op(
+            v,
+            self.shape().to_vec(),
+            "log_softmax",
+            &[self],
+            move |g, _, y| {
+                // dx = g - softmax(x) * sum(g)
+                let s = g.sum(&[ax], true)?;
+                Ok(vec![Some(g.sub(&y.exp()?.mul(&s)?)?)])
+            },
+        ))
     }
 }

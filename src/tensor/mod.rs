@@ -53,7 +53,12 @@ impl<T: Float> Drop for Inner<T> {
 }
 
 impl<T: Float> Tensor<T> {
-    fn build(storage: Arc<Storage<T>>, shape: Vec<usize>, requires_grad: bool, node: Option<Node<T>>) -> Self {
+    fn build(
+        storage: Arc<Storage<T>>,
+        shape: Vec<usize>,
+        requires_grad: bool,
+        node: Option<Node<T>>,
+    ) -> Self {
         debug_assert_eq!(storage.as_slice().len(), shape::numel(&shape));
         Tensor(Arc::new(Inner {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
@@ -72,7 +77,12 @@ impl<T: Float> Tensor<T> {
                 format!("{} elements cannot have shape {shape:?}", data.len()),
             ));
         }
-        Ok(Self::build(Arc::new(Storage::new(data)), shape.to_vec(), false, None))
+        Ok(Self::build(
+            Arc::new(Storage::new(data)),
+            shape.to_vec(),
+            false,
+            None,
+        ))
     }
 
     /// A constant made by an op's forward, with no graph (crate use: sizes already known).
@@ -146,7 +156,9 @@ impl<T: Float> Tensor<T> {
     /// Uniform samples in `[lo, hi)` from the caller's generator.
     pub fn rand_uniform_with(shape: &[usize], lo: f64, hi: f64, rng: &mut impl Rng) -> Self {
         let n = shape::numel(shape);
-        let data = (0..n).map(|_| T::from_f64(rng.random_range(lo..hi))).collect();
+        let data = (0..n)
+            .map(|_| T::from_f64(rng.random_range(lo..hi)))
+            .collect();
         Self::raw(data, shape.to_vec())
     }
 
@@ -251,7 +263,10 @@ impl<T: Float> Tensor<T> {
         if self.numel() != 1 {
             return Err(Error::shape(
                 "item",
-                format!("item() needs one element, the tensor has shape {:?}", self.shape()),
+                format!(
+                    "item() needs one element, the tensor has shape {:?}",
+                    self.shape()
+                ),
             ));
         }
         Ok(self.data()[0])
@@ -277,7 +292,10 @@ impl<T: Float> Tensor<T> {
     /// The same values converted to another element type (no gradient flows across).
     pub fn cast<U: Float>(&self) -> Tensor<U> {
         Tensor::raw(
-            self.data().iter().map(|v| U::from_f64(v.to_f64())).collect(),
+            self.data()
+                .iter()
+                .map(|v| U::from_f64(v.to_f64()))
+                .collect(),
             self.shape().to_vec(),
         )
     }

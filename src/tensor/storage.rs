@@ -25,7 +25,10 @@ impl<T> Storage<T> {
     /// Wraps a vector, counting it as live.
     pub fn new(data: Vec<T>) -> Self {
         LIVE_BUFFERS.fetch_add(1, Ordering::SeqCst);
-        LIVE_BYTES.fetch_add((data.len() * std::mem::size_of::<T>()) as i64, Ordering::SeqCst);
+        LIVE_BYTES.fetch_add(
+            (data.len() * std::mem::size_of::<T>()) as i64,
+            Ordering::SeqCst,
+        );
         Storage { data }
     }
 

@@ -1,0 +1,3 @@
+//! Subcommands of the `furrow` tool.
+
+pub mod demo;
