@@ -6,7 +6,11 @@
 //! Parallelism uses the global rayon pool only (honouring `RAYON_NUM_THREADS`); the gemm
 //! calls into `matrixmultiply` are single-threaded so the two never oversubscribe the cores.
 
+pub mod conv;
 pub mod float;
 pub mod gemm;
+pub mod norm;
+pub mod pool;
+pub mod resize;
 
 pub use float::{DType, Float};

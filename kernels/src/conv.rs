@@ -1,0 +1,673 @@
+//! 2-D convolution over NCHW tensors: forward and both backward directions, via im2col + gemm.
+//!
+//! Images are processed in groups: a group's im2col matrix `[c_in*kh*kw, nb*oh*ow]` is kept
+//! under [`COLS_BUDGET`] elements, so scratch stays bounded at large resolutions while small
+//! feature maps (deep layers) still get one wide matrix product for the whole batch.
+//! 1x1 stride-1 unpadded convolutions skip im2col and multiply the input planes directly.
+
+use crate::gemm::gemm;
+use crate::Float;
+use rayon::prelude::*;
+
+/// Upper bound on the im2col scratch of one image group, in elements.
+pub const COLS_BUDGET: usize = 1 << 22;
+
+/// Shape of a 2-D convolution: input `[n, c_in, h, w]`, weight `[c_out, c_in, kh, kw]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dGeom {
+    /// Batch size.
+    pub n: usize,
+    /// Input channels.
+    pub c_in: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Stride (both directions).
+    pub stride: usize,
+    /// Zero padding (both sides, both directions).
+    pub pad: usize,
+}
+
+impl Conv2dGeom {
+    /// Output height `(h + 2 pad - kh) / stride + 1` (0 if the kernel does not fit).
+    pub fn out_h(&self) -> usize {
+        out_len(self.h, self.kh, self.stride, self.pad)
+    }
+    /// Output width `(w + 2 pad - kw) / stride + 1` (0 if the kernel does not fit).
+    pub fn out_w(&self) -> usize {
+        out_len(self.w, self.kw, self.stride, self.pad)
+    }
+    /// Multiply-add count times two: `2 n c_out oh ow c_in kh kw`.
+    pub fn flops(&self) -> f64 {
+        2.0 * (self.n * self.c_out * self.out_h() * self.out_w()) as f64
+            * (self.c_in * self.kh * self.kw) as f64
+    }
+    /// Number of input elements `n c_in h w`.
+    pub fn x_len(&self) -> usize {
+        self.n * self.c_in * self.h * self.w
+    }
+    /// Number of weight elements `c_out c_in kh kw`.
+    pub fn w_len(&self) -> usize {
+        self.c_out * self.c_in * self.kh * self.kw
+    }
+    /// Number of output elements `n c_out oh ow`.
+    pub fn y_len(&self) -> usize {
+        self.n * self.c_out * self.out_h() * self.out_w()
+    }
+    /// Rows of the im2col matrix, `c_in kh kw`.
+    fn k_len(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+    /// True when the convolution is a plain matrix product per image.
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+    /// Images per im2col group.
+    fn group(&self) -> usize {
+        if self.is_pointwise() {
+            return 1;
+        }
+        let per = (self.k_len() * self.out_h() * self.out_w()).max(1);
+        (COLS_BUDGET / per).clamp(1, self.n.max(1))
+    }
+    fn check(&self, kernel: &str) {
+        assert!(
+            self.stride > 0,
+            "{kernel}: stride must be positive, got {self:?}"
+        );
+        assert!(
+            self.h + 2 * self.pad >= self.kh && self.w + 2 * self.pad >= self.kw,
+            "{kernel}: kernel {}x{} larger than padded input {}x{} (pad {})",
+            self.kh,
+            self.kw,
+            self.h,
+            self.w,
+            self.pad
+        );
+    }
+}
+
+fn out_len(len: usize, k: usize, stride: usize, pad: usize) -> usize {
+    if len + 2 * pad < k || stride == 0 {
+        0
+    } else {
+        (len + 2 * pad - k) / stride + 1
+    }
+}
+
+/// Output positions `o` in `0..out` whose input index `o*stride + koff - pad` lies in `0..len`.
+#[inline]
+fn valid_range(out: usize, len: usize, stride: usize, koff: usize, pad: usize) -> (usize, usize) {
+    // o*stride + koff >= pad  <=>  o >= ceil((pad - koff) / stride)
+    let lo = if koff >= pad {
+        0
+    } else {
+        (pad - koff).div_ceil(stride)
+    };
+    // o*stride + koff - pad <= len - 1  <=>  o <= (len - 1 + pad - koff) / stride
+    let hi = if len + pad > koff {
+        ((len - 1 + pad - koff) / stride + 1).min(out)
+    } else {
+        0
+    };
+    (lo.min(hi), hi)
+}
+
+/// Fills `cols` `[c_in*kh*kw, nb*oh*ow]` from the `nb` images of `x` (`[nb, c_in, h, w]`).
+fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T]) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw) = (oh * ow, g.h * g.w);
+    let row_len = nb * l;
+    if row_len == 0 {
+        return;
+    }
+    cols.par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let kj = r % g.kw;
+            let ki = (r / g.kw) % g.kh;
+            let ci = r / (g.kw * g.kh);
+            let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
+            let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
+            for b in 0..nb {
+                let plane = &x[(b * g.c_in + ci) * hw..][..hw];
+                let out = &mut row[b * l..][..l];
+                out[..y0 * ow].fill(T::ZERO);
+                out[y1 * ow..].fill(T::ZERO);
+                for oy in y0..y1 {
+                    let iy = oy * g.stride + ki - g.pad;
+                    let src = &plane[iy * g.w..][..g.w];
+                    let dst = &mut out[oy * ow..][..ow];
+                    dst[..x0].fill(T::ZERO);
+                    dst[x1..].fill(T::ZERO);
+                    if x0 < x1 {
+                        let ix0 = x0 * g.stride + kj - g.pad;
+                        if g.stride == 1 {
+                            dst[x0..x1].copy_from_slice(&src[ix0..ix0 + (x1 - x0)]);
+                        } else {
+                            for (d, s) in dst[x0..x1]
+                                .iter_mut()
+                                .zip(src[ix0..].iter().step_by(g.stride))
+                            {
+                                *d = *s;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Accumulates `cols` `[c_in*kh*kw, nb*oh*ow]` into `gx` (`[nb, c_in, h, w]`, overwritten).
+fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw) = (oh * ow, g.h * g.w);
+    let row_len = nb * l;
+    let kk = g.kh * g.kw;
+    if hw == 0 {
+        return;
+    }
+    gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
+        let (b, ci) = (p / g.c_in, p % g.c_in);
+        plane.fill(T::ZERO);
+        for ki in 0..g.kh {
+            let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
+            for kj in 0..g.kw {
+                let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
+                if x0 >= x1 {
+                    continue;
+                }
+                let r = ci * kk + ki * g.kw + kj;
+                let src = &cols[r * row_len + b * l..][..l];
+                let ix0 = x0 * g.stride + kj - g.pad;
+                for oy in y0..y1 {
+                    let iy = oy * g.stride + ki - g.pad;
+                    let dst = &mut plane[iy * g.w..][..g.w];
+                    let s = &src[oy * ow + x0..oy * ow + x1];
+                    if g.stride == 1 {
+                        for (d, v) in dst[ix0..ix0 + s.len()].iter_mut().zip(s) {
+                            *d += *v;
+                        }
+                    } else {
+                        for (d, v) in dst[ix0..].iter_mut().step_by(g.stride).zip(s) {
+                            *d += *v;
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// Copies `[c, nb*l]` (channel-major group matrix) into `[nb, c, l]` (batch-major).
+fn unpack_group<T: Float>(src: &[T], nb: usize, c: usize, l: usize, dst: &mut [T]) {
+    if l == 0 {
+        return;
+    }
+    dst.par_chunks_mut(l).enumerate().for_each(|(p, d)| {
+        let (b, ch) = (p / c, p % c);
+        d.copy_from_slice(&src[ch * nb * l + b * l..][..l]);
+    });
+}
+
+/// Copies `[nb, c, l]` (batch-major) into `[c, nb*l]` (channel-major group matrix).
+fn pack_group<T: Float>(src: &[T], nb: usize, c: usize, l: usize, dst: &mut [T]) {
+    if l == 0 {
+        return;
+    }
+    dst.par_chunks_mut(nb * l).enumerate().for_each(|(ch, d)| {
+        for b in 0..nb {
+            d[b * l..][..l].copy_from_slice(&src[(b * c + ch) * l..][..l]);
+        }
+    });
+}
+
+/// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
+pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2dGeom, y: &mut [T]) {
+    g.check("conv2d_forward");
+    assert_eq!(
+        x.len(),
+        g.x_len(),
+        "conv2d_forward: x has {} elements, geometry {g:?}",
+        x.len()
+    );
+    assert_eq!(
+        w.len(),
+        g.w_len(),
+        "conv2d_forward: w has {} elements, geometry {g:?}",
+        w.len()
+    );
+    assert_eq!(
+        y.len(),
+        g.y_len(),
+        "conv2d_forward: y has {} elements, geometry {g:?}",
+        y.len()
+    );
+    if let Some(b) = bias {
+        assert_eq!(
+            b.len(),
+            g.c_out,
+            "conv2d_forward: bias has {} elements, c_out {}",
+            b.len(),
+            g.c_out
+        );
+    }
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    if y.is_empty() {
+        return;
+    }
+    let init = |m: &mut [T], row: usize| match bias {
+        Some(b) => m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v)),
+        None => m.fill(T::ZERO),
+    };
+    let nbmax = g.group();
+    let mut cols = if g.is_pointwise() {
+        Vec::new()
+    } else {
+        vec![T::ZERO; k * nbmax * l]
+    };
+    let mut tmp = if nbmax > 1 {
+        vec![T::ZERO; g.c_out * nbmax * l]
+    } else {
+        Vec::new()
+    };
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let xs = &x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
+        let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
+        let cols_ref: &[T] = if g.is_pointwise() {
+            xs
+        } else {
+            im2col(xs, nb, g, &mut cols[..k * nb * l]);
+            &cols[..k * nb * l]
+        };
+        if nb == 1 {
+            init(ys, l);
+            gemm(g.c_out, k, l, T::ONE, w, false, cols_ref, false, T::ONE, ys);
+        } else {
+            let t = &mut tmp[..g.c_out * nb * l];
+            init(t, nb * l);
+            gemm(
+                g.c_out,
+                k,
+                nb * l,
+                T::ONE,
+                w,
+                false,
+                cols_ref,
+                false,
+                T::ONE,
+                t,
+            );
+            unpack_group(t, nb, g.c_out, l, ys);
+        }
+        b0 += nb;
+    }
+}
+
+/// gx = d<gy, conv(x,w)>/dx (a transposed convolution); overwrites gx [n,c_in,h,w].
+pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
+    g.check("conv2d_backward_input");
+    assert_eq!(
+        gy.len(),
+        g.y_len(),
+        "conv2d_backward_input: gy has {} elements, geometry {g:?}",
+        gy.len()
+    );
+    assert_eq!(
+        w.len(),
+        g.w_len(),
+        "conv2d_backward_input: w has {} elements, geometry {g:?}",
+        w.len()
+    );
+    assert_eq!(
+        gx.len(),
+        g.x_len(),
+        "conv2d_backward_input: gx has {} elements, geometry {g:?}",
+        gx.len()
+    );
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    if gx.is_empty() {
+        return;
+    }
+    if l == 0 || g.c_out == 0 {
+        gx.fill(T::ZERO);
+        return;
+    }
+    let nbmax = g.group();
+    let mut cols = if g.is_pointwise() {
+        Vec::new()
+    } else {
+        vec![T::ZERO; k * nbmax * l]
+    };
+    let mut tmp = if nbmax > 1 {
+        vec![T::ZERO; g.c_out * nbmax * l]
+    } else {
+        Vec::new()
+    };
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let gys = &gy[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
+        let gxs = &mut gx[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
+        let a: &[T] = if nb == 1 {
+            gys
+        } else {
+            pack_group(gys, nb, g.c_out, l, &mut tmp[..g.c_out * nb * l]);
+            &tmp[..g.c_out * nb * l]
+        };
+        if g.is_pointwise() {
+            gemm(k, g.c_out, l, T::ONE, w, true, a, false, T::ZERO, gxs);
+        } else {
+            let c = &mut cols[..k * nb * l];
+            gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
+            col2im(c, nb, g, gxs);
+        }
+        b0 += nb;
+    }
+}
+
+/// gw = d<gy, conv(x,w)>/dw; overwrites gw [c_out,c_in,kh,kw] (summed over the batch).
+pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+    g.check("conv2d_backward_weight");
+    assert_eq!(
+        x.len(),
+        g.x_len(),
+        "conv2d_backward_weight: x has {} elements, geometry {g:?}",
+        x.len()
+    );
+    assert_eq!(
+        gy.len(),
+        g.y_len(),
+        "conv2d_backward_weight: gy has {} elements, geometry {g:?}",
+        gy.len()
+    );
+    assert_eq!(
+        gw.len(),
+        g.w_len(),
+        "conv2d_backward_weight: gw has {} elements, geometry {g:?}",
+        gw.len()
+    );
+    gw.fill(T::ZERO);
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    if gw.is_empty() || l == 0 {
+        return;
+    }
+    let nbmax = g.group();
+    let mut cols = if g.is_pointwise() {
+        Vec::new()
+    } else {
+        vec![T::ZERO; k * nbmax * l]
+    };
+    let mut tmp = if nbmax > 1 {
+        vec![T::ZERO; g.c_out * nbmax * l]
+    } else {
+        Vec::new()
+    };
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let xs = &x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
+        let gys = &gy[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
+        let a: &[T] = if nb == 1 {
+            gys
+        } else {
+            pack_group(gys, nb, g.c_out, l, &mut tmp[..g.c_out * nb * l]);
+            &tmp[..g.c_out * nb * l]
+        };
+        let cols_ref: &[T] = if g.is_pointwise() {
+            xs
+        } else {
+            im2col(xs, nb, g, &mut cols[..k * nb * l]);
+            &cols[..k * nb * l]
+        };
+        gemm(
+            g.c_out,
+            nb * l,
+            k,
+            T::ONE,
+            a,
+            false,
+            cols_ref,
+            true,
+            T::ONE,
+            gw,
+        );
+        b0 += nb;
+    }
+}
+
+/// Direct (7-loop) reference convolution, for tests and checks only.
+pub fn conv2d_forward_naive<T: Float>(
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+    g: &Conv2dGeom,
+    y: &mut [T],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    for b in 0..g.n {
+        for co in 0..g.c_out {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = bias.map_or(T::ZERO, |b| b[co]);
+                    for ci in 0..g.c_in {
+                        for ki in 0..g.kh {
+                            for kj in 0..g.kw {
+                                let iy = (oy * g.stride + ki) as isize - g.pad as isize;
+                                let ix = (ox * g.stride + kj) as isize - g.pad as isize;
+                                if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                                    continue;
+                                }
+                                let xv =
+                                    x[((b * g.c_in + ci) * g.h + iy as usize) * g.w + ix as usize];
+                                let wv = w[((co * g.c_in + ci) * g.kh + ki) * g.kw + kj];
+                                acc += xv * wv;
+                            }
+                        }
+                    }
+                    y[((b * g.c_out + co) * oh + oy) * ow + ox] = acc;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rnd(len: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..len)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        a.iter().zip(b).map(|(x, y)| x * y).sum()
+    }
+
+    fn geoms() -> Vec<Conv2dGeom> {
+        let g = |n, c_in, h, w, c_out, kh, kw, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh,
+            kw,
+            stride,
+            pad,
+        };
+        vec![
+            g(1, 1, 5, 5, 1, 3, 3, 1, 1),
+            g(2, 3, 7, 9, 4, 3, 3, 1, 1),
+            g(2, 3, 7, 9, 4, 3, 3, 2, 1),
+            g(1, 2, 11, 8, 3, 7, 7, 2, 3),
+            g(3, 4, 6, 5, 5, 1, 1, 1, 0),
+            g(2, 4, 9, 7, 6, 1, 1, 2, 0),
+            g(2, 3, 5, 6, 2, 3, 3, 1, 0),
+            g(1, 5, 4, 13, 3, 3, 1, 1, 1),
+            g(2, 2, 8, 8, 3, 2, 3, 2, 1),
+            g(5, 8, 3, 4, 16, 3, 3, 1, 1),
+            g(1, 3, 2, 2, 2, 3, 3, 2, 1),
+            g(3, 2, 9, 9, 2, 3, 3, 3, 2),
+        ]
+    }
+
+    #[test]
+    fn forward_matches_naive() {
+        for g in geoms() {
+            let x = rnd(g.x_len(), 1);
+            let w = rnd(g.w_len(), 2);
+            let bias = rnd(g.c_out, 3);
+            for bo in [None, Some(&bias[..])] {
+                let mut y = vec![7.0; g.y_len()];
+                let mut yr = vec![0.0; g.y_len()];
+                conv2d_forward(&x, &w, bo, &g, &mut y);
+                conv2d_forward_naive(&x, &w, bo, &g, &mut yr);
+                for (a, b) in y.iter().zip(&yr) {
+                    assert!((a - b).abs() < 1e-12, "{g:?}: {a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn backward_adjoint_identities() {
+        for g in geoms() {
+            let x = rnd(g.x_len(), 4);
+            let w = rnd(g.w_len(), 5);
+            let gy = rnd(g.y_len(), 6);
+            let mut y = vec![0.0; g.y_len()];
+            conv2d_forward(&x, &w, None, &g, &mut y);
+            let mut gx = vec![3.0; g.x_len()];
+            conv2d_backward_input(&gy, &w, &g, &mut gx);
+            let mut gw = vec![3.0; g.w_len()];
+            conv2d_backward_weight(&x, &gy, &g, &mut gw);
+            let (a, b, c) = (dot(&gy, &y), dot(&gx, &x), dot(&gw, &w));
+            let scale = a.abs().max(1e-3);
+            assert!(
+                (a - b).abs() / scale < 1e-10,
+                "{g:?}: input adjoint {a} vs {b}"
+            );
+            assert!(
+                (a - c).abs() / scale < 1e-10,
+                "{g:?}: weight adjoint {a} vs {c}"
+            );
+        }
+    }
+
+    /// Backward results against the naive forward applied to basis directions (finite, exact).
+    #[test]
+    fn backward_matches_naive_elementwise() {
+        let g = Conv2dGeom {
+            n: 2,
+            c_in: 2,
+            h: 5,
+            w: 4,
+            c_out: 3,
+            kh: 3,
+            kw: 3,
+            stride: 2,
+            pad: 1,
+        };
+        let x = rnd(g.x_len(), 7);
+        let w = rnd(g.w_len(), 8);
+        let gy = rnd(g.y_len(), 9);
+        let mut gx = vec![0.0; g.x_len()];
+        conv2d_backward_input(&gy, &w, &g, &mut gx);
+        let mut gw = vec![0.0; g.w_len()];
+        conv2d_backward_weight(&x, &gy, &g, &mut gw);
+        let mut y = vec![0.0; g.y_len()];
+        for i in 0..g.x_len() {
+            let mut e = vec![0.0; g.x_len()];
+            e[i] = 1.0;
+            conv2d_forward_naive(&e, &w, None, &g, &mut y);
+            assert!((dot(&y, &gy) - gx[i]).abs() < 1e-12);
+        }
+        for i in 0..g.w_len() {
+            let mut e = vec![0.0; g.w_len()];
+            e[i] = 1.0;
+            conv2d_forward_naive(&x, &e, None, &g, &mut y);
+            assert!((dot(&y, &gy) - gw[i]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn grouped_batches_match_single_images() {
+        // Large enough that group() > 1 and < n is exercised via a tiny budget is not possible
+        // (const), so check a deep-layer-like shape where the whole batch forms one group.
+        let g = Conv2dGeom {
+            n: 5,
+            c_in: 16,
+            h: 7,
+            w: 10,
+            c_out: 8,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        };
+        assert!(g.group() == 5);
+        let x = rnd(g.x_len(), 10);
+        let w = rnd(g.w_len(), 11);
+        let mut y = vec![0.0; g.y_len()];
+        let mut yr = vec![0.0; g.y_len()];
+        conv2d_forward(&x, &w, None, &g, &mut y);
+        conv2d_forward_naive(&x, &w, None, &g, &mut yr);
+        for (a, b) in y.iter().zip(&yr) {
+            assert!((a - b).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn f32_matches_f64() {
+        for g in geoms() {
+            let x = rnd(g.x_len(), 12);
+            let w = rnd(g.w_len(), 13);
+            let gy = rnd(g.y_len(), 14);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let (x32, w32, gy32) = (f(&x), f(&w), f(&gy));
+            let mut y = vec![0.0; g.y_len()];
+            let mut y32 = vec![0.0f32; g.y_len()];
+            conv2d_forward_naive(&x, &w, None, &g, &mut y);
+            conv2d_forward(&x32, &w32, None, &g, &mut y32);
+            let mut gx = vec![0.0; g.x_len()];
+            let mut gx32 = vec![0.0f32; g.x_len()];
+            conv2d_backward_input(&gy, &w, &g, &mut gx);
+            conv2d_backward_input(&gy32, &w32, &g, &mut gx32);
+            let mut gw = vec![0.0; g.w_len()];
+            let mut gw32 = vec![0.0f32; g.w_len()];
+            conv2d_backward_weight(&x, &gy, &g, &mut gw);
+            conv2d_backward_weight(&x32, &gy32, &g, &mut gw32);
+            for (a, b) in y
+                .iter()
+                .chain(&gx)
+                .chain(&gw)
+                .zip(y32.iter().chain(&gx32).chain(&gw32))
+            {
+                assert!((a - *b as f64).abs() < 1e-4, "{g:?}: {a} vs {b}");
+            }
+        }
+    }
+}

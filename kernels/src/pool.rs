@@ -1,0 +1,331 @@
+//! 2-D max pooling over NCHW tensors, with argmax indices for the backward pass.
+
+use crate::Float;
+use rayon::prelude::*;
+
+/// Shape of a square max pooling: input `[n, c, h, w]`, window `k x k`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Pool2dGeom {
+    /// Batch size.
+    pub n: usize,
+    /// Channels.
+    pub c: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Window size (both directions).
+    pub k: usize,
+    /// Stride (both directions).
+    pub stride: usize,
+    /// Implicit `-inf` padding (both sides, both directions).
+    pub pad: usize,
+}
+
+impl Pool2dGeom {
+    /// Output height, PyTorch floor mode: `(h + 2 pad - k) / stride + 1` (0 if it does not fit).
+    pub fn out_h(&self) -> usize {
+        out_len(self.h, self.k, self.stride, self.pad)
+    }
+    /// Output width, PyTorch floor mode: `(w + 2 pad - k) / stride + 1` (0 if it does not fit).
+    pub fn out_w(&self) -> usize {
+        out_len(self.w, self.k, self.stride, self.pad)
+    }
+    /// Number of input elements `n c h w`.
+    pub fn x_len(&self) -> usize {
+        self.n * self.c * self.h * self.w
+    }
+    /// Number of output elements `n c oh ow`.
+    pub fn y_len(&self) -> usize {
+        self.n * self.c * self.out_h() * self.out_w()
+    }
+    fn check(&self, kernel: &str) {
+        assert!(
+            self.stride > 0 && self.k > 0,
+            "{kernel}: window and stride must be positive, got {self:?}"
+        );
+        assert!(
+            2 * self.pad <= self.k,
+            "{kernel}: pad must be at most half the window, got {self:?}"
+        );
+        assert!(
+            self.h + 2 * self.pad >= self.k && self.w + 2 * self.pad >= self.k,
+            "{kernel}: window {} larger than padded input {}x{} (pad {})",
+            self.k,
+            self.h,
+            self.w,
+            self.pad
+        );
+        assert!(
+            self.h * self.w <= u32::MAX as usize,
+            "{kernel}: plane too large for u32 indices, {self:?}"
+        );
+    }
+}
+
+fn out_len(len: usize, k: usize, stride: usize, pad: usize) -> usize {
+    if len + 2 * pad < k || stride == 0 {
+        0
+    } else {
+        (len + 2 * pad - k) / stride + 1
+    }
+}
+
+/// Clamped input window `[start, end)` of output position `o`.
+#[inline]
+fn window(o: usize, len: usize, k: usize, stride: usize, pad: usize) -> (usize, usize) {
+    let s = (o * stride) as isize - pad as isize;
+    let e = (s + k as isize).min(len as isize);
+    (s.max(0) as usize, e.max(0) as usize)
+}
+
+/// Max pooling; writes y and, per output cell, the flat index (within its own h*w input plane) of the max (first max on ties, like PyTorch).
+///
+/// A NaN in the window wins (as in PyTorch); an all-`-inf` window reports its first cell.
+pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indices: &mut [u32]) {
+    g.check("max_pool2d_forward");
+    assert_eq!(
+        x.len(),
+        g.x_len(),
+        "max_pool2d_forward: x has {} elements, geometry {g:?}",
+        x.len()
+    );
+    assert_eq!(
+        y.len(),
+        g.y_len(),
+        "max_pool2d_forward: y has {} elements, geometry {g:?}",
+        y.len()
+    );
+    assert_eq!(
+        indices.len(),
+        g.y_len(),
+        "max_pool2d_forward: indices has {} elements, geometry {g:?}",
+        indices.len()
+    );
+    let (oh, ow, hw) = (g.out_h(), g.out_w(), g.h * g.w);
+    let ohw = oh * ow;
+    if ohw == 0 {
+        return;
+    }
+    y.par_chunks_mut(ohw)
+        .zip(indices.par_chunks_mut(ohw))
+        .enumerate()
+        .for_each(|(p, (yp, ip))| {
+            let xp = &x[p * hw..][..hw];
+            for oy in 0..oh {
+                let (y0, y1) = window(oy, g.h, g.k, g.stride, g.pad);
+                for ox in 0..ow {
+                    let (x0, x1) = window(ox, g.w, g.k, g.stride, g.pad);
+                    let mut best = T::neg_infinity();
+                    let mut bi = y0 * g.w + x0;
+                    'scan: for iy in y0..y1 {
+                        for ix in x0..x1 {
+                            let v = xp[iy * g.w + ix];
+                            #[allow(clippy::eq_op)]
+                            let nan = v != v;
+                            if v > best || nan {
+                                best = v;
+                                bi = iy * g.w + ix;
+                                if nan {
+                                    break 'scan;
+                                }
+                            }
+                        }
+                    }
+                    yp[oy * ow + ox] = best;
+                    ip[oy * ow + ox] = bi as u32;
+                }
+            }
+        });
+}
+
+/// Adjoint of gathering by indices: gx (zeroed first, [n,c,h,w]) += gy at indices. Linear in gy.
+pub fn max_pool2d_scatter<T: Float>(gy: &[T], indices: &[u32], g: &Pool2dGeom, gx: &mut [T]) {
+    g.check("max_pool2d_scatter");
+    assert_eq!(
+        gy.len(),
+        g.y_len(),
+        "max_pool2d_scatter: gy has {} elements, geometry {g:?}",
+        gy.len()
+    );
+    assert_eq!(
+        indices.len(),
+        g.y_len(),
+        "max_pool2d_scatter: indices has {} elements, geometry {g:?}",
+        indices.len()
+    );
+    assert_eq!(
+        gx.len(),
+        g.x_len(),
+        "max_pool2d_scatter: gx has {} elements, geometry {g:?}",
+        gx.len()
+    );
+    let (ohw, hw) = (g.out_h() * g.out_w(), g.h * g.w);
+    if hw == 0 {
+        return;
+    }
+    gx.par_chunks_mut(hw).enumerate().for_each(|(p, gp)| {
+        gp.fill(T::ZERO);
+        let (gyp, ip) = (&gy[p * ohw..][..ohw], &indices[p * ohw..][..ohw]);
+        for (&v, &i) in gyp.iter().zip(ip) {
+            assert!(
+                (i as usize) < hw,
+                "max_pool2d_scatter: index {i} outside plane of {hw}"
+            );
+            gp[i as usize] += v;
+        }
+    });
+}
+
+/// out[n,c,i] = src[n,c,indices[n,c,i]] (src is input-shaped, out is output-shaped): the scatter's adjoint.
+pub fn max_pool2d_gather<T: Float>(src: &[T], indices: &[u32], g: &Pool2dGeom, out: &mut [T]) {
+    g.check("max_pool2d_gather");
+    assert_eq!(
+        src.len(),
+        g.x_len(),
+        "max_pool2d_gather: src has {} elements, geometry {g:?}",
+        src.len()
+    );
+    assert_eq!(
+        indices.len(),
+        g.y_len(),
+        "max_pool2d_gather: indices has {} elements, geometry {g:?}",
+        indices.len()
+    );
+    assert_eq!(
+        out.len(),
+        g.y_len(),
+        "max_pool2d_gather: out has {} elements, geometry {g:?}",
+        out.len()
+    );
+    let (ohw, hw) = (g.out_h() * g.out_w(), g.h * g.w);
+    if ohw == 0 {
+        return;
+    }
+    out.par_chunks_mut(ohw)
+        .zip(indices.par_chunks(ohw))
+        .enumerate()
+        .for_each(|(p, (op, ip))| {
+            let sp = &src[p * hw..][..hw];
+            for (o, &i) in op.iter_mut().zip(ip) {
+                *o = sp[i as usize];
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(x: &[f64], g: &Pool2dGeom) -> (Vec<f64>, Vec<u32>) {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let mut y = vec![0.0; g.y_len()];
+        let mut id = vec![0; g.y_len()];
+        for p in 0..g.n * g.c {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut best = f64::NEG_INFINITY;
+                    let mut bi = usize::MAX;
+                    for dy in 0..g.k {
+                        for dx in 0..g.k {
+                            let iy = (oy * g.stride + dy) as isize - g.pad as isize;
+                            let ix = (ox * g.stride + dx) as isize - g.pad as isize;
+                            if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                                continue;
+                            }
+                            let i = iy as usize * g.w + ix as usize;
+                            let v = x[p * g.h * g.w + i];
+                            if bi == usize::MAX || v > best {
+                                best = v;
+                                bi = i;
+                            }
+                        }
+                    }
+                    y[(p * oh + oy) * ow + ox] = best;
+                    id[(p * oh + oy) * ow + ox] = bi as u32;
+                }
+            }
+        }
+        (y, id)
+    }
+
+    fn geoms() -> Vec<Pool2dGeom> {
+        let g = |n, c, h, w, k, stride, pad| Pool2dGeom {
+            n,
+            c,
+            h,
+            w,
+            k,
+            stride,
+            pad,
+        };
+        vec![
+            g(1, 1, 4, 4, 2, 2, 0),
+            g(2, 3, 7, 9, 3, 2, 1),
+            g(1, 2, 8, 5, 3, 1, 1),
+            g(2, 1, 5, 5, 2, 1, 0),
+            g(1, 2, 10, 11, 5, 3, 2),
+            g(1, 1, 1, 1, 1, 1, 0),
+        ]
+    }
+
+    #[test]
+    fn forward_matches_naive_with_ties() {
+        for g in geoms() {
+            // Few distinct values: lots of ties.
+            let x: Vec<f64> = (0..g.x_len()).map(|i| ((i * 7 + 3) % 5) as f64).collect();
+            let mut y = vec![0.0; g.y_len()];
+            let mut id = vec![0; g.y_len()];
+            max_pool2d_forward(&x, &g, &mut y, &mut id);
+            let (yr, idr) = naive(&x, &g);
+            assert_eq!(y, yr, "{g:?}");
+            assert_eq!(id, idr, "{g:?}");
+            // All equal: first cell of each clamped window.
+            let ones = vec![1.0; g.x_len()];
+            max_pool2d_forward(&ones, &g, &mut y, &mut id);
+            assert_eq!(id, naive(&ones, &g).1, "{g:?}");
+        }
+    }
+
+    #[test]
+    fn nan_wins() {
+        let g = Pool2dGeom {
+            n: 1,
+            c: 1,
+            h: 2,
+            w: 2,
+            k: 2,
+            stride: 2,
+            pad: 0,
+        };
+        let x = [1.0f32, f32::NAN, 5.0, 2.0];
+        let (mut y, mut id) = ([0.0f32], [0u32]);
+        max_pool2d_forward(&x, &g, &mut y, &mut id);
+        assert!(y[0].is_nan() && id[0] == 1);
+    }
+
+    #[test]
+    fn scatter_gather_adjoint() {
+        for g in geoms() {
+            let x: Vec<f64> = (0..g.x_len()).map(|i| ((i * 13 + 1) % 17) as f64).collect();
+            let mut y = vec![0.0; g.y_len()];
+            let mut id = vec![0; g.y_len()];
+            max_pool2d_forward(&x, &g, &mut y, &mut id);
+            let gy: Vec<f64> = (0..g.y_len()).map(|i| (i as f64 * 0.37).sin()).collect();
+            let src: Vec<f64> = (0..g.x_len()).map(|i| (i as f64 * 0.11).cos()).collect();
+            let mut gx = vec![5.0; g.x_len()];
+            max_pool2d_scatter(&gy, &id, &g, &mut gx);
+            let mut out = vec![0.0; g.y_len()];
+            max_pool2d_gather(&src, &id, &g, &mut out);
+            let a: f64 = gx.iter().zip(&src).map(|(a, b)| a * b).sum();
+            let b: f64 = gy.iter().zip(&out).map(|(a, b)| a * b).sum();
+            assert!(
+                (a - b).abs() <= 1e-10 * a.abs().max(1.0),
+                "{g:?}: {a} vs {b}"
+            );
+            // gather of x itself reproduces y
+            max_pool2d_gather(&x, &id, &g, &mut out);
+            assert_eq!(out, y);
+        }
+    }
+}
