@@ -9,9 +9,82 @@ const PARALLEL_MIN_FLOPS: usize = 1 << 18;
 /// `c[m,n] = alpha * op(a)[m,k] * op(b)[k,n] + beta * c`, all row-major and contiguous.
 ///
 /// `trans_a` means `a` is stored as `[k, m]`; `trans_b` means `b` is stored as `[n, k]`.
-/// Work is split over row blocks of `c` on the rayon pool.
+/// Work is split over row or column blocks of `c` on the rayon pool. f32 on CPUs with
+/// AVX-512 uses this crate's own micro-kernel; everything else goes to [`gemm_portable`].
 #[allow(clippy::too_many_arguments)]
 pub fn gemm<T: Float>(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: T,
+    a: &[T],
+    trans_a: bool,
+    b: &[T],
+    trans_b: bool,
+    beta: T,
+    c: &mut [T],
+) {
+    use std::any::TypeId;
+    if TypeId::of::<T>() == TypeId::of::<f32>()
+        && k > 0
+        && m > 0
+        && n > 0
+        && crate::gemm_avx512::available()
+    {
+        assert_eq!(
+            a.len(),
+            m * k,
+            "gemm: a has {} elements, expected {m}x{k}",
+            a.len()
+        );
+        assert_eq!(
+            b.len(),
+            k * n,
+            "gemm: b has {} elements, expected {k}x{n}",
+            b.len()
+        );
+        assert_eq!(
+            c.len(),
+            m * n,
+            "gemm: c has {} elements, expected {m}x{n}",
+            c.len()
+        );
+        let (rsa, csa) = if trans_a {
+            (1, m as isize)
+        } else {
+            (k as isize, 1)
+        };
+        let (rsb, csb) = if trans_b {
+            (1, k as isize)
+        } else {
+            (n as isize, 1)
+        };
+        // SAFETY: T is f32 (checked by TypeId), so the casts are identities; sizes were checked;
+        // AVX-512 availability was detected at run time.
+        unsafe {
+            crate::gemm_avx512::sgemm(
+                m,
+                k,
+                n,
+                alpha.to_f64() as f32,
+                a.as_ptr() as *const f32,
+                rsa,
+                csa,
+                b.as_ptr() as *const f32,
+                rsb,
+                csb,
+                beta.to_f64() as f32,
+                c.as_mut_ptr() as *mut f32,
+            )
+        };
+        return;
+    }
+    gemm_portable(m, k, n, alpha, a, trans_a, b, trans_b, beta, c)
+}
+
+/// [`gemm`] through `matrixmultiply` only (the portable path, and the reference for the SIMD one).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_portable<T: Float>(
     m: usize,
     k: usize,
     n: usize,
@@ -78,6 +151,40 @@ pub fn gemm<T: Float>(
         };
         return;
     }
+    if n >= 2 * m {
+        // Wide products (convolutions over large feature maps): split the columns, so each
+        // thread packs only its own part of `b` and shares the small `a`.
+        let cols = n.div_ceil(threads).next_multiple_of(16).min(n);
+        let (ap, bp, cp) = (
+            a.as_ptr() as usize,
+            b.as_ptr() as usize,
+            c.as_mut_ptr() as usize,
+        );
+        (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
+            let j0 = bi * cols;
+            let nc = cols.min(n - j0);
+            // SAFETY: columns j0..j0+nc of op(b) and c exist; threads write disjoint columns of c.
+            unsafe {
+                T::gemm_raw(
+                    m,
+                    k,
+                    nc,
+                    alpha,
+                    ap as *const T,
+                    rsa,
+                    csa,
+                    (bp as *const T).offset(j0 as isize * csb),
+                    rsb,
+                    csb,
+                    beta,
+                    (cp as *mut T).add(j0),
+                    n as isize,
+                    1,
+                )
+            };
+        });
+        return;
+    }
     // Row blocks that are multiples of 8 keep the microkernel's tiles whole.
     let rows = m.div_ceil(threads).next_multiple_of(8).min(m);
     c.par_chunks_mut(rows * n).enumerate().for_each(|(bi, cb)| {
@@ -121,6 +228,56 @@ mod tests {
             }
         }
         c
+    }
+
+    #[test]
+    fn f32_simd_path_matches_portable() {
+        let shapes = [
+            (1, 1, 1),
+            (3, 5, 2),
+            (8, 48, 48),
+            (9, 300, 49),
+            (67, 33, 129),
+            (200, 64, 300),
+            (64, 576, 700),
+            (700, 70, 64),
+            (13, 257, 1200),
+            (130, 513, 17),
+        ];
+        for &(m, k, n) in &shapes {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 7 % 13) as f32) * 0.25 - 1.5)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5 % 11) as f32) * 0.125 - 0.5)
+                .collect();
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    for (alpha, beta) in [(1.0, 0.0), (0.5, 1.0), (-2.0, 0.25)] {
+                        let c0: Vec<f32> = (0..m * n).map(|i| (i % 3) as f32).collect();
+                        let (mut c1, mut c2) = (c0.clone(), c0.clone());
+                        gemm(m, k, n, alpha, &a, ta, &b, tb, beta, &mut c1);
+                        gemm_portable(m, k, n, alpha, &a, ta, &b, tb, beta, &mut c2);
+                        for (x, y) in c1.iter().zip(&c2) {
+                            assert!(
+                                (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                                "m{m} k{k} n{n} ta{ta} tb{tb}: {x} vs {y}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn f32_beta_zero_ignores_nan_in_c() {
+        let (m, k, n) = (20, 30, 50);
+        let a = vec![1.0f32; m * k];
+        let b = vec![1.0f32; k * n];
+        let mut c = vec![f32::NAN; m * n];
+        gemm(m, k, n, 1.0, &a, false, &b, false, 0.0, &mut c);
+        assert!(c.iter().all(|&v| v == 30.0));
     }
 
     #[test]

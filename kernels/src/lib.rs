@@ -9,6 +9,7 @@
 pub mod conv;
 pub mod float;
 pub mod gemm;
+mod gemm_avx512;
 pub mod norm;
 pub mod pool;
 pub mod resize;

@@ -1,0 +1,82 @@
+//! Conv2d throughput on the network's real shapes (f32): `cargo run --release -p furrow-kernels --example conv_bench [filter]`.
+
+use furrow_kernels::conv::{
+    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+};
+use std::time::Instant;
+
+fn time<F: FnMut()>(mut f: F, flops: f64) -> f64 {
+    f();
+    let mut best = f64::INFINITY;
+    let mut total = 0.0;
+    let mut reps = 0;
+    while total < 0.6 || reps < 3 {
+        let t = Instant::now();
+        f();
+        let e = t.elapsed().as_secs_f64();
+        best = best.min(e);
+        total += e;
+        reps += 1;
+    }
+    flops / best / 1e9
+}
+
+fn main() {
+    let filter = std::env::args().nth(1).unwrap_or_default();
+    let g = |name: &'static str, c_in, h, w, c_out, k, stride, pad| {
+        (
+            name,
+            Conv2dGeom {
+                n: 5,
+                c_in,
+                h,
+                w,
+                c_out,
+                kh: k,
+                kw: k,
+                stride,
+                pad,
+            },
+        )
+    };
+    let shapes = [
+        g("stem7x7s2 3->64 224x320", 3, 224, 320, 64, 7, 2, 3),
+        g("l1 3x3 64->64 56x80", 64, 56, 80, 64, 3, 1, 1),
+        g("l2 3x3s2 64->128 56x80", 64, 56, 80, 128, 3, 2, 1),
+        g("l2 3x3 128->128 28x40", 128, 28, 40, 128, 3, 1, 1),
+        g("l3 3x3 256->256 14x20", 256, 14, 20, 256, 3, 1, 1),
+        g("l4 3x3 512->512 7x10", 512, 7, 10, 512, 3, 1, 1),
+        g("ds 1x1s2 64->128 56x80", 64, 56, 80, 128, 1, 2, 0),
+        g("dec 3x3 768->256 14x20", 768, 14, 20, 256, 3, 1, 1),
+        g("dec 3x3 384->128 28x40", 384, 28, 40, 128, 3, 1, 1),
+        g("dec 3x3 192->64 56x80", 192, 56, 80, 64, 3, 1, 1),
+        g("head 1x1 64->3 56x80", 64, 56, 80, 3, 1, 1, 0),
+    ];
+    println!("threads {}", rayon::current_num_threads());
+    println!(
+        "{:<28} {:>9} {:>9} {:>9}  (GFLOP/s, f32, best of reps)",
+        "shape", "fwd", "bwd_in", "bwd_w"
+    );
+    for (name, g) in shapes {
+        if !name.contains(&filter) {
+            continue;
+        }
+        let x: Vec<f32> = (0..g.x_len())
+            .map(|i| ((i % 17) as f32) * 0.1 - 0.8)
+            .collect();
+        let w: Vec<f32> = (0..g.w_len())
+            .map(|i| ((i % 13) as f32) * 0.01 - 0.06)
+            .collect();
+        let gy: Vec<f32> = (0..g.y_len())
+            .map(|i| ((i % 11) as f32) * 0.1 - 0.5)
+            .collect();
+        let mut y = vec![0.0f32; g.y_len()];
+        let mut gx = vec![0.0f32; g.x_len()];
+        let mut gw = vec![0.0f32; g.w_len()];
+        let f = g.flops();
+        let a = time(|| conv2d_forward(&x, &w, None, &g, &mut y), f);
+        let b = time(|| conv2d_backward_input(&gy, &w, &g, &mut gx), f);
+        let c = time(|| conv2d_backward_weight(&x, &gy, &g, &mut gw), f);
+        println!("{name:<28} {a:>9.1} {b:>9.1} {c:>9.1}");
+    }
+}
