@@ -104,7 +104,13 @@ fn out_len(len: usize, k: usize, stride: usize, pad: usize) -> usize {
 
 /// Output positions `o` in `0..out` whose input index `o*stride + koff - pad` lies in `0..len`.
 #[inline]
-fn valid_range(out: usize, len: usize, stride: usize, koff: usize, pad: usize) -> (usize, usize) {
+pub(crate) fn valid_range(
+    out: usize,
+    len: usize,
+    stride: usize,
+    koff: usize,
+    pad: usize,
+) -> (usize, usize) {
     // o*stride + koff >= pad  <=>  o >= ceil((pad - koff) / stride)
     let lo = if koff >= pad {
         0
@@ -229,6 +235,44 @@ fn pack_group<T: Float>(src: &[T], nb: usize, c: usize, l: usize, dst: &mut [T])
     });
 }
 
+/// True when `T` is f32 and the AVX-512 implicit-im2col path can run.
+fn fast_f32<T: Float>() -> bool {
+    std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
+}
+
+/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit.
+///
+/// # Safety
+/// `T` must be f32 and AVX-512 available ([`fast_f32`]); `x` holds `nb` whole images of `g`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn implicit_gemm<T: Float>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[T],
+    x: &[T],
+    g: &Conv2dGeom,
+    transposed: bool,
+    c: &mut [T],
+) {
+    use crate::gemm_avx512::{sgemm_src, BSrc, ConvView};
+    assert!(
+        a.len() == m * k && c.len() == m * n,
+        "implicit_gemm: operand sizes for {m}x{k}x{n}"
+    );
+    let v = ConvView {
+        x: x.as_ptr() as *const f32,
+        g: *g,
+    };
+    let b = if transposed {
+        BSrc::ColsT(v)
+    } else {
+        BSrc::Cols(v)
+    };
+    let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
+    sgemm_src(m, k, n, 1.0, ap, k as isize, 1, &b, 1.0, cp);
+}
+
 /// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
 pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2dGeom, y: &mut [T]) {
     g.check("conv2d_forward");
@@ -269,7 +313,8 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
         None => m.fill(T::ZERO),
     };
     let nbmax = g.group();
-    let mut cols = if g.is_pointwise() {
+    let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    let mut cols = if g.is_pointwise() || implicit {
         Vec::new()
     } else {
         vec![T::ZERO; k * nbmax * l]
@@ -284,6 +329,21 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
         let nb = nbmax.min(g.n - b0);
         let xs = &x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
         let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
+        if implicit {
+            let t = if nb == 1 {
+                &mut *ys
+            } else {
+                &mut tmp[..g.c_out * nb * l]
+            };
+            init(t, nb * l);
+            // SAFETY: fast_f32 checked; xs holds nb whole images.
+            unsafe { implicit_gemm(g.c_out, k, nb * l, w, xs, g, false, t) };
+            if nb > 1 {
+                unpack_group(&tmp[..g.c_out * nb * l], nb, g.c_out, l, ys);
+            }
+            b0 += nb;
+            continue;
+        }
         let cols_ref: &[T] = if g.is_pointwise() {
             xs
         } else {
@@ -342,6 +402,36 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
     if l == 0 || g.c_out == 0 {
         gx.fill(T::ZERO);
+        return;
+    }
+    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise() {
+        // Stride 1: the transposed convolution is a forward convolution of gy with the
+        // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
+        let (kh, kw) = (g.kh, g.kw);
+        let mut wt = vec![T::ZERO; w.len()];
+        for co in 0..g.c_out {
+            for ci in 0..g.c_in {
+                for ki in 0..kh {
+                    for kj in 0..kw {
+                        wt[((ci * g.c_out + co) * kh + kh - 1 - ki) * kw + kw - 1 - kj] =
+                            w[((co * g.c_in + ci) * kh + ki) * kw + kj];
+                    }
+                }
+            }
+        }
+        let gt = Conv2dGeom {
+            n: g.n,
+            c_in: g.c_out,
+            h: g.out_h(),
+            w: g.out_w(),
+            c_out: g.c_in,
+            kh,
+            kw,
+            stride: 1,
+            pad: kh - 1 - g.pad,
+        };
+        debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+        conv2d_forward(gy, &wt, None, &gt, gx);
         return;
     }
     let nbmax = g.group();
@@ -405,7 +495,8 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         return;
     }
     let nbmax = g.group();
-    let mut cols = if g.is_pointwise() {
+    let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    let mut cols = if g.is_pointwise() || implicit {
         Vec::new()
     } else {
         vec![T::ZERO; k * nbmax * l]
@@ -426,6 +517,12 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
             pack_group(gys, nb, g.c_out, l, &mut tmp[..g.c_out * nb * l]);
             &tmp[..g.c_out * nb * l]
         };
+        if implicit {
+            // SAFETY: fast_f32 checked; xs holds nb whole images.
+            unsafe { implicit_gemm(g.c_out, nb * l, k, a, xs, g, true, gw) };
+            b0 += nb;
+            continue;
+        }
         let cols_ref: &[T] = if g.is_pointwise() {
             xs
         } else {
@@ -667,6 +764,57 @@ mod tests {
                 .zip(y32.iter().chain(&gx32).chain(&gw32))
             {
                 assert!((a - *b as f64).abs() < 1e-4, "{g:?}: {a} vs {b}");
+            }
+        }
+    }
+
+    /// The f32 implicit-im2col (AVX-512) path against the generic f64 path, at shapes that
+    /// cross the packing block sizes (depth > 256, several 48-column panels, > 192 rows).
+    #[test]
+    fn f32_fast_path_matches_f64_generic_at_larger_shapes() {
+        let g = |n, c_in, h, w, c_out, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for g in [
+            g(2, 40, 12, 17, 20, 3, 1, 1),
+            g(2, 33, 13, 11, 200, 3, 2, 1),
+            g(1, 3, 30, 22, 16, 7, 2, 3),
+            g(5, 64, 7, 10, 24, 3, 1, 1),
+            g(1, 20, 9, 9, 8, 3, 1, 0),
+        ] {
+            let x = rnd(g.x_len(), 21);
+            let w = rnd(g.w_len(), 22);
+            let gy = rnd(g.y_len(), 23);
+            let bias = rnd(g.c_out, 24);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let mut y = vec![0.0; g.y_len()];
+            let mut y32 = vec![0.0f32; g.y_len()];
+            conv2d_forward(&x, &w, Some(&bias), &g, &mut y);
+            conv2d_forward(&f(&x), &f(&w), Some(&f(&bias)), &g, &mut y32);
+            let mut gx = vec![0.0; g.x_len()];
+            let mut gx32 = vec![0.0f32; g.x_len()];
+            conv2d_backward_input(&gy, &w, &g, &mut gx);
+            conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
+            let mut gw = vec![0.0; g.w_len()];
+            let mut gw32 = vec![0.0f32; g.w_len()];
+            conv2d_backward_weight(&x, &gy, &g, &mut gw);
+            conv2d_backward_weight(&f(&x), &f(&gy), &g, &mut gw32);
+            for (name, a, b) in [("y", &y, &y32), ("gx", &gx, &gx32), ("gw", &gw, &gw32)] {
+                let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                for (p, q) in a.iter().zip(b.iter()) {
+                    assert!(
+                        (p - *q as f64).abs() <= 1e-5 * scale,
+                        "{g:?} {name}: {p} vs {q}"
+                    );
+                }
             }
         }
     }

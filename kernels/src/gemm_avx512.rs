@@ -64,32 +64,129 @@ unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, rsa: isize, csa: isize, ou
     }
 }
 
-/// Packs depth `0..kc` and columns `0..nc` of `b` into `NR`-column panels, zero padded.
-unsafe fn pack_b(kc: usize, nc: usize, b: *const f32, rsb: isize, csb: isize, out: &mut [f32]) {
+/// An im2col matrix seen without materialising it: row `r = (ci, ki, kj)`, column
+/// `col = (b, oy, ox)` over `nb` images of `x` (`[nb, c_in, h, w]`).
+#[derive(Clone, Copy)]
+pub(crate) struct ConvView {
+    /// Start of the images.
+    pub x: *const f32,
+    /// Convolution geometry (its `n` is ignored; columns may span several images).
+    pub g: crate::conv::Conv2dGeom,
+}
+
+impl ConvView {
+    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
+    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+        let g = &self.g;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let l = oh * ow;
+        let (kj, ki, ci) = (r % g.kw, (r / g.kw) % g.kh, r / (g.kw * g.kh));
+        let (x0, x1) = crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad);
+        let (y0, y1) = crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad);
+        let (mut t, mut col) = (0, col0);
+        while t < len {
+            let (b, rem) = (col / l, col % l);
+            let (oy, ox) = (rem / ow, rem % ow);
+            let run = (ow - ox).min(len - t);
+            let d = dst.add(t * ds);
+            if oy < y0 || oy >= y1 {
+                for q in 0..run {
+                    *d.add(q * ds) = 0.0;
+                }
+            } else {
+                let iy = oy * g.stride + ki - g.pad;
+                let row = self.x.add(((b * g.c_in + ci) * g.h + iy) * g.w);
+                let lo = x0.clamp(ox, ox + run);
+                let hi = x1.clamp(lo, ox + run);
+                for q in 0..lo - ox {
+                    *d.add(q * ds) = 0.0;
+                }
+                let src = row.add(lo * g.stride + kj - g.pad);
+                if ds == 1 && g.stride == 1 {
+                    std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                } else {
+                    for q in 0..hi - lo {
+                        *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                    }
+                }
+                for q in hi - ox..run {
+                    *d.add(q * ds) = 0.0;
+                }
+            }
+            t += run;
+            col += run;
+        }
+    }
+}
+
+/// Where the `b` operand of a product comes from.
+#[derive(Clone, Copy)]
+pub(crate) enum BSrc {
+    /// A strided matrix `b[p, j] = ptr[p * rs + j * cs]`.
+    Mat {
+        ptr: *const f32,
+        rs: isize,
+        cs: isize,
+    },
+    /// `b = cols` (`[c_in kh kw, nb oh ow]`), the forward convolution's right operand.
+    Cols(ConvView),
+    /// `b = cols^T` (`[nb oh ow, c_in kh kw]`), the weight gradient's right operand.
+    ColsT(ConvView),
+}
+
+// SAFETY: the pointers are only read, and callers keep the data alive for the call.
+unsafe impl Send for BSrc {}
+unsafe impl Sync for BSrc {}
+
+/// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
+unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
     for (pj, panel) in out
         .chunks_exact_mut(kc * NR)
         .take(nc.div_ceil(NR))
         .enumerate()
     {
-        let j0 = pj * NR;
-        let cols = NR.min(nc - j0);
-        if csb == 1 {
-            for p in 0..kc {
-                let src = b.offset(p as isize * rsb + j0 as isize);
-                let dst = &mut panel[p * NR..p * NR + NR];
-                dst[..cols].copy_from_slice(std::slice::from_raw_parts(src, cols));
-                dst[cols..].fill(0.0);
-            }
-        } else {
-            for j in 0..NR {
-                if j < cols {
-                    let src = b.offset((j0 + j) as isize * csb);
+        let j0 = jc + pj * NR;
+        let cols = NR.min(jc + nc - j0);
+        match *src {
+            BSrc::Mat { ptr, rs, cs } => {
+                let b = ptr.offset(pc as isize * rs + j0 as isize * cs);
+                if cs == 1 {
                     for p in 0..kc {
-                        panel[p * NR + j] = *src.offset(p as isize * rsb);
+                        let s = b.offset(p as isize * rs);
+                        let dst = &mut panel[p * NR..p * NR + NR];
+                        dst[..cols].copy_from_slice(std::slice::from_raw_parts(s, cols));
+                        dst[cols..].fill(0.0);
                     }
                 } else {
-                    for p in 0..kc {
-                        panel[p * NR + j] = 0.0;
+                    for j in 0..NR {
+                        if j < cols {
+                            let s = b.offset(j as isize * cs);
+                            for p in 0..kc {
+                                panel[p * NR + j] = *s.offset(p as isize * rs);
+                            }
+                        } else {
+                            for p in 0..kc {
+                                panel[p * NR + j] = 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+            BSrc::Cols(v) => {
+                for p in 0..kc {
+                    let dst = &mut panel[p * NR..p * NR + NR];
+                    v.fill(pc + p, j0, cols, dst.as_mut_ptr(), 1);
+                    dst[cols..].fill(0.0);
+                }
+            }
+            BSrc::ColsT(v) => {
+                for j in 0..NR {
+                    if j < cols {
+                        v.fill(j0 + j, pc, kc, panel.as_mut_ptr().add(j), NR);
+                    } else {
+                        for p in 0..kc {
+                            panel[p * NR + j] = 0.0;
+                        }
                     }
                 }
             }
@@ -163,33 +260,25 @@ unsafe fn kernel(
 unsafe fn sgemm_st(
     m: usize,
     k: usize,
-    n: usize,
+    n: (usize, usize),
     alpha: f32,
     a: *const f32,
     rsa: isize,
     csa: isize,
-    b: *const f32,
-    rsb: isize,
-    csb: isize,
+    b: &BSrc,
     beta: f32,
     c: *mut f32,
     rsc: usize,
 ) {
+    let (j_begin, j_end) = n;
     let mut pa = vec![0.0f32; MC * KC];
     let mut pb = vec![0.0f32; KC * NC];
-    for jc in (0..n).step_by(NC) {
-        let nc = NC.min(n - jc);
+    for jc in (j_begin..j_end).step_by(NC) {
+        let nc = NC.min(j_end - jc);
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
             let beta_eff = if pc == 0 { beta } else { 1.0 };
-            pack_b(
-                kc,
-                nc,
-                b.offset(pc as isize * rsb + jc as isize * csb),
-                rsb,
-                csb,
-                &mut pb,
-            );
+            pack_b(b, pc, kc, jc, nc, &mut pb);
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
                 pack_a(
@@ -243,32 +332,65 @@ pub(crate) unsafe fn sgemm(
     beta: f32,
     c: *mut f32,
 ) {
+    sgemm_src(
+        m,
+        k,
+        n,
+        alpha,
+        a,
+        rsa,
+        csa,
+        &BSrc::Mat {
+            ptr: b,
+            rs: rsb,
+            cs: csb,
+        },
+        beta,
+        c,
+    )
+}
+
+/// [`sgemm`] with the `b` operand given by a [`BSrc`] (a matrix or an implicit im2col view).
+///
+/// # Safety
+/// As [`sgemm`]; a [`ConvView`] must point at `nb` whole images whose columns cover `0..n`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm_src(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: &BSrc,
+    beta: f32,
+    c: *mut f32,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         let threads = rayon::current_num_threads();
         let work = m * n * k;
-        let (ap, bp, cp) = (a as usize, b as usize, c as usize);
+        let (ap, cp) = (a as usize, c as usize);
         if threads <= 1 || work < (1 << 18) {
-            sgemm_st(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, n);
+            sgemm_st(m, k, (0, n), alpha, a, rsa, csa, b, beta, c, n);
         } else if n >= 2 * m || m < 2 * MR {
-            let cols = n.div_ceil(threads).next_multiple_of(16).min(n);
+            let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
             (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
                 let j0 = bi * cols;
-                let nc = cols.min(n - j0);
-                // SAFETY: disjoint column ranges of c; b offset by its column stride.
+                let j1 = (j0 + cols).min(n);
+                // SAFETY: disjoint column ranges of c.
                 sgemm_st(
                     m,
                     k,
-                    nc,
+                    (j0, j1),
                     alpha,
                     ap as *const f32,
                     rsa,
                     csa,
-                    (bp as *const f32).offset(j0 as isize * csb),
-                    rsb,
-                    csb,
+                    b,
                     beta,
-                    (cp as *mut f32).add(j0),
+                    cp as *mut f32,
                     n,
                 )
             });
@@ -281,14 +403,12 @@ pub(crate) unsafe fn sgemm(
                 sgemm_st(
                     mr,
                     k,
-                    n,
+                    (0, n),
                     alpha,
                     (ap as *const f32).offset(i0 as isize * rsa),
                     rsa,
                     csa,
-                    bp as *const f32,
-                    rsb,
-                    csb,
+                    b,
                     beta,
                     (cp as *mut f32).add(i0 * n),
                     n,
@@ -298,7 +418,7 @@ pub(crate) unsafe fn sgemm(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c);
+        let _ = (m, k, n, alpha, a, rsa, csa, b, beta, c);
         unreachable!("sgemm_avx512 called without AVX-512");
     }
 }
