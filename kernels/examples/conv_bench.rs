@@ -5,20 +5,39 @@ use furrow_kernels::conv::{
 };
 use std::time::Instant;
 
-fn time<F: FnMut()>(mut f: F, flops: f64) -> f64 {
+#[repr(C)]
+struct Timespec {
+    sec: i64,
+    nsec: i64,
+}
+
+extern "C" {
+    fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+}
+
+/// CPU seconds used by the whole process (all threads).
+fn cpu_time() -> f64 {
+    let mut ts = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: CLOCK_PROCESS_CPUTIME_ID = 2 on Linux; ts is a valid out-pointer.
+    unsafe { clock_gettime(2, &mut ts) };
+    ts.sec as f64 + ts.nsec as f64 * 1e-9
+}
+
+/// (wall GFLOP/s, CPU-time GFLOP/s scaled to the thread count): best of the repetitions.
+fn time<F: FnMut()>(mut f: F, flops: f64) -> (f64, f64) {
     f();
-    let mut best = f64::INFINITY;
-    let mut total = 0.0;
-    let mut reps = 0;
-    while total < 0.6 || reps < 3 {
-        let t = Instant::now();
+    let (mut best, mut best_cpu, mut total, mut reps) = (f64::INFINITY, f64::INFINITY, 0.0, 0);
+    let threads = rayon::current_num_threads() as f64;
+    while total < 1.0 || reps < 5 {
+        let (t, c) = (Instant::now(), cpu_time());
         f();
         let e = t.elapsed().as_secs_f64();
+        best_cpu = best_cpu.min((cpu_time() - c) / threads);
         best = best.min(e);
         total += e;
         reps += 1;
     }
-    flops / best / 1e9
+    (flops / best / 1e9, flops / best_cpu / 1e9)
 }
 
 fn main() {
@@ -54,7 +73,7 @@ fn main() {
     ];
     println!("threads {}", rayon::current_num_threads());
     println!(
-        "{:<28} {:>9} {:>9} {:>9}  (GFLOP/s, f32, best of reps)",
+        "{:<28} {:>13} {:>13} {:>13}  (GFLOP/s f32, wall / per-thread CPU time, best of reps)",
         "shape", "fwd", "bwd_in", "bwd_w"
     );
     for (name, g) in shapes {
@@ -77,6 +96,9 @@ fn main() {
         let a = time(|| conv2d_forward(&x, &w, None, &g, &mut y), f);
         let b = time(|| conv2d_backward_input(&gy, &w, &g, &mut gx), f);
         let c = time(|| conv2d_backward_weight(&x, &gy, &g, &mut gw), f);
-        println!("{name:<28} {a:>9.1} {b:>9.1} {c:>9.1}");
+        println!(
+            "{name:<28} {:>6.1}/{:<6.1} {:>6.1}/{:<6.1} {:>6.1}/{:<6.1}",
+            a.0, a.1, b.0, b.1, c.0, c.1
+        );
     }
 }
