@@ -127,7 +127,7 @@ pub(crate) fn valid_range(
 }
 
 /// Fills `cols` `[c_in*kh*kw, nb*oh*ow]` from the `nb` images of `x` (`[nb, c_in, h, w]`).
-fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T]) {
+pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T]) {
     let (oh, ow) = (g.out_h(), g.out_w());
     let (l, hw) = (oh * ow, g.h * g.w);
     let row_len = nb * l;

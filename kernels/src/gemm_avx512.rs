@@ -101,12 +101,15 @@ impl ConvView {
                 for q in 0..lo - ox {
                     *d.add(q * ds) = 0.0;
                 }
-                let src = row.add(lo * g.stride + kj - g.pad);
-                if ds == 1 && g.stride == 1 {
-                    std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
-                } else {
-                    for q in 0..hi - lo {
-                        *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                if hi > lo {
+                    // lo >= x0 here, so the input column is in range.
+                    let src = row.add(lo * g.stride + kj - g.pad);
+                    if ds == 1 && g.stride == 1 {
+                        std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                    } else {
+                        for q in 0..hi - lo {
+                            *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                        }
                     }
                 }
                 for q in hi - ox..run {
@@ -420,5 +423,56 @@ pub(crate) unsafe fn sgemm_src(
     {
         let _ = (m, k, n, alpha, a, rsa, csa, b, beta, c);
         unreachable!("sgemm_avx512 called without AVX-512");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::Conv2dGeom;
+
+    /// The implicit im2col view, read at arbitrary offsets and strides, equals explicit im2col.
+    #[test]
+    fn conv_view_fill_matches_im2col() {
+        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out: 1,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for g in [
+            g(2, 3, 7, 9, 3, 1, 1),
+            g(3, 2, 9, 6, 3, 2, 1),
+            g(1, 2, 11, 8, 7, 2, 3),
+            g(2, 1, 5, 5, 3, 3, 0),
+        ] {
+            let x: Vec<f32> = (0..g.x_len()).map(|i| i as f32 + 1.0).collect();
+            let (k, cols_n) = (g.c_in * g.kh * g.kw, g.n * g.out_h() * g.out_w());
+            let mut cols = vec![0.0f32; k * cols_n];
+            crate::conv::im2col(&x, g.n, &g, &mut cols);
+            let v = ConvView { x: x.as_ptr(), g };
+            for r in 0..k {
+                for col0 in [0, 1, cols_n / 3, cols_n - 1] {
+                    for ds in [1, 3] {
+                        let len = cols_n - col0;
+                        let mut d = vec![-1.0f32; len * ds];
+                        // SAFETY: d holds len*ds elements; x holds g.n whole images.
+                        unsafe { v.fill(r, col0, len, d.as_mut_ptr(), ds) };
+                        for t in 0..len {
+                            assert_eq!(
+                                d[t * ds],
+                                cols[r * cols_n + col0 + t],
+                                "{g:?} r{r} col0{col0} t{t}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 }
