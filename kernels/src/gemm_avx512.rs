@@ -1,0 +1,478 @@
+//! An AVX-512 f32 gemm: packed panels and an 8x48 register-blocked micro-kernel.
+//!
+//! matrixmultiply's AVX-512 sgemm kernel is 16x16 (one vector load and sixteen broadcasts per
+//! sixteen FMAs), which is load-bound; 8x48 issues eleven loads per twenty-four FMAs. Only
+//! reached behind runtime `avx512f` detection; tested against matrixmultiply.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use rayon::prelude::*;
+
+const MR: usize = 8;
+const NR: usize = 48;
+const KC: usize = 256;
+const MC: usize = 192;
+const NC: usize = NR * 12;
+
+/// True when the AVX-512 path can run on this CPU.
+pub(crate) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Packs rows `0..mc` and depth `0..kc` of `a` into `MR`-row panels, zero padded.
+unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, rsa: isize, csa: isize, out: &mut [f32]) {
+    for (pi, panel) in out
+        .chunks_exact_mut(kc * MR)
+        .take(mc.div_ceil(MR))
+        .enumerate()
+    {
+        let r0 = pi * MR;
+        let rows = MR.min(mc - r0);
+        if csa == 1 {
+            for r in 0..MR {
+                if r < rows {
+                    let src = a.offset((r0 + r) as isize * rsa);
+                    for p in 0..kc {
+                        panel[p * MR + r] = *src.add(p);
+                    }
+                } else {
+                    for p in 0..kc {
+                        panel[p * MR + r] = 0.0;
+                    }
+                }
+            }
+        } else {
+            for p in 0..kc {
+                let src = a.offset(p as isize * csa + r0 as isize * rsa);
+                for r in 0..MR {
+                    panel[p * MR + r] = if r < rows {
+                        *src.offset(r as isize * rsa)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// An im2col matrix seen without materialising it: row `r = (ci, ki, kj)`, column
+/// `col = (b, oy, ox)` over `nb` images of `x` (`[nb, c_in, h, w]`).
+#[derive(Clone, Copy)]
+pub(crate) struct ConvView {
+    /// Start of the images.
+    pub x: *const f32,
+    /// Convolution geometry (its `n` is ignored; columns may span several images).
+    pub g: crate::conv::Conv2dGeom,
+}
+
+impl ConvView {
+    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
+    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+        let g = &self.g;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let l = oh * ow;
+        let (kj, ki, ci) = (r % g.kw, (r / g.kw) % g.kh, r / (g.kw * g.kh));
+        let (x0, x1) = crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad);
+        let (y0, y1) = crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad);
+        let (mut t, mut col) = (0, col0);
+        while t < len {
+            let (b, rem) = (col / l, col % l);
+            let (oy, ox) = (rem / ow, rem % ow);
+            let run = (ow - ox).min(len - t);
+            let d = dst.add(t * ds);
+            if oy < y0 || oy >= y1 {
+                for q in 0..run {
+                    *d.add(q * ds) = 0.0;
+                }
+            } else {
+                let iy = oy * g.stride + ki - g.pad;
+                let row = self.x.add(((b * g.c_in + ci) * g.h + iy) * g.w);
+                let lo = x0.clamp(ox, ox + run);
+                let hi = x1.clamp(lo, ox + run);
+                for q in 0..lo - ox {
+                    *d.add(q * ds) = 0.0;
+                }
+                if hi > lo {
+                    // lo >= x0 here, so the input column is in range.
+                    let src = row.add(lo * g.stride + kj - g.pad);
+                    if ds == 1 && g.stride == 1 {
+                        std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                    } else {
+                        for q in 0..hi - lo {
+                            *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                        }
+                    }
+                }
+                for q in hi - ox..run {
+                    *d.add(q * ds) = 0.0;
+                }
+            }
+            t += run;
+            col += run;
+        }
+    }
+}
+
+/// Where the `b` operand of a product comes from.
+#[derive(Clone, Copy)]
+pub(crate) enum BSrc {
+    /// A strided matrix `b[p, j] = ptr[p * rs + j * cs]`.
+    Mat {
+        ptr: *const f32,
+        rs: isize,
+        cs: isize,
+    },
+    /// `b = cols` (`[c_in kh kw, nb oh ow]`), the forward convolution's right operand.
+    Cols(ConvView),
+    /// `b = cols^T` (`[nb oh ow, c_in kh kw]`), the weight gradient's right operand.
+    ColsT(ConvView),
+}
+
+// SAFETY: the pointers are only read, and callers keep the data alive for the call.
+unsafe impl Send for BSrc {}
+unsafe impl Sync for BSrc {}
+
+/// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
+unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
+    for (pj, panel) in out
+        .chunks_exact_mut(kc * NR)
+        .take(nc.div_ceil(NR))
+        .enumerate()
+    {
+        let j0 = jc + pj * NR;
+        let cols = NR.min(jc + nc - j0);
+        match *src {
+            BSrc::Mat { ptr, rs, cs } => {
+                let b = ptr.offset(pc as isize * rs + j0 as isize * cs);
+                if cs == 1 {
+                    for p in 0..kc {
+                        let s = b.offset(p as isize * rs);
+                        let dst = &mut panel[p * NR..p * NR + NR];
+                        dst[..cols].copy_from_slice(std::slice::from_raw_parts(s, cols));
+                        dst[cols..].fill(0.0);
+                    }
+                } else {
+                    for j in 0..NR {
+                        if j < cols {
+                            let s = b.offset(j as isize * cs);
+                            for p in 0..kc {
+                                panel[p * NR + j] = *s.offset(p as isize * rs);
+                            }
+                        } else {
+                            for p in 0..kc {
+                                panel[p * NR + j] = 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+            BSrc::Cols(v) => {
+                for p in 0..kc {
+                    let dst = &mut panel[p * NR..p * NR + NR];
+                    v.fill(pc + p, j0, cols, dst.as_mut_ptr(), 1);
+                    dst[cols..].fill(0.0);
+                }
+            }
+            BSrc::ColsT(v) => {
+                for j in 0..NR {
+                    if j < cols {
+                        v.fill(j0 + j, pc, kc, panel.as_mut_ptr().add(j), NR);
+                    } else {
+                        for p in 0..kc {
+                            panel[p * NR + j] = 0.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `c[0..mr, 0..nr] = alpha * a_panel b_panel + (if accumulate { c } else { beta * c })`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    mr: usize,
+    nr: usize,
+    alpha: f32,
+    beta: f32,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+    let (mut a, mut b) = (a, b);
+    for _ in 0..kc {
+        let b0 = _mm512_loadu_ps(b);
+        let b1 = _mm512_loadu_ps(b.add(16));
+        let b2 = _mm512_loadu_ps(b.add(32));
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_ps(*a.add(i));
+            row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+            row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+            row[2] = _mm512_fmadd_ps(av, b2, row[2]);
+        }
+        a = a.add(MR);
+        b = b.add(NR);
+    }
+    let alphav = _mm512_set1_ps(alpha);
+    let betav = _mm512_set1_ps(beta);
+    let mask = |v: usize| -> __mmask16 {
+        let w = nr.saturating_sub(16 * v).min(16);
+        if w == 16 {
+            0xffff
+        } else {
+            ((1u32 << w) - 1) as __mmask16
+        }
+    };
+    let masks = [mask(0), mask(1), mask(2)];
+    for (i, row) in acc.iter().enumerate().take(mr) {
+        let cr = c.add(i * rsc);
+        for v in 0..3 {
+            let m = masks[v];
+            if m == 0 {
+                continue;
+            }
+            let p = cr.add(16 * v);
+            let r = if beta == 0.0 {
+                _mm512_mul_ps(alphav, row[v])
+            } else {
+                let old = _mm512_maskz_loadu_ps(m, p);
+                _mm512_fmadd_ps(alphav, row[v], _mm512_mul_ps(betav, old))
+            };
+            _mm512_mask_storeu_ps(p, m, r);
+        }
+    }
+}
+
+/// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn sgemm_st(
+    m: usize,
+    k: usize,
+    n: (usize, usize),
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: &BSrc,
+    beta: f32,
+    c: *mut f32,
+    rsc: usize,
+) {
+    let (j_begin, j_end) = n;
+    let mut pa = vec![0.0f32; MC * KC];
+    let mut pb = vec![0.0f32; KC * NC];
+    for jc in (j_begin..j_end).step_by(NC) {
+        let nc = NC.min(j_end - jc);
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            let beta_eff = if pc == 0 { beta } else { 1.0 };
+            pack_b(b, pc, kc, jc, nc, &mut pb);
+            for ic in (0..m).step_by(MC) {
+                let mc = MC.min(m - ic);
+                pack_a(
+                    mc,
+                    kc,
+                    a.offset(ic as isize * rsa + pc as isize * csa),
+                    rsa,
+                    csa,
+                    &mut pa,
+                );
+                for ir in (0..mc).step_by(MR) {
+                    let ap = pa.as_ptr().add((ir / MR) * kc * MR);
+                    for jr in (0..nc).step_by(NR) {
+                        let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                        let cp = c.add((ic + ir) * rsc + jc + jr);
+                        kernel(
+                            kc,
+                            ap,
+                            bp,
+                            cp,
+                            rsc,
+                            MR.min(mc - ir),
+                            NR.min(nc - jr),
+                            alpha,
+                            beta_eff,
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Parallel `c[m,n] = alpha op(a) op(b) + beta c` (strided `a`, `b`; row-major contiguous `c`).
+///
+/// # Safety
+/// Requires `available()`. The pointers and strides must describe valid matrices; `c` must be
+/// `m * n` elements not aliasing `a` or `b`. `k` must be positive.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: *mut f32,
+) {
+    sgemm_src(
+        m,
+        k,
+        n,
+        alpha,
+        a,
+        rsa,
+        csa,
+        &BSrc::Mat {
+            ptr: b,
+            rs: rsb,
+            cs: csb,
+        },
+        beta,
+        c,
+    )
+}
+
+/// [`sgemm`] with the `b` operand given by a [`BSrc`] (a matrix or an implicit im2col view).
+///
+/// # Safety
+/// As [`sgemm`]; a [`ConvView`] must point at `nb` whole images whose columns cover `0..n`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm_src(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: &BSrc,
+    beta: f32,
+    c: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let threads = rayon::current_num_threads();
+        let work = m * n * k;
+        let (ap, cp) = (a as usize, c as usize);
+        if threads <= 1 || work < (1 << 18) {
+            sgemm_st(m, k, (0, n), alpha, a, rsa, csa, b, beta, c, n);
+        } else if n >= 2 * m || m < 2 * MR {
+            let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+            (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
+                let j0 = bi * cols;
+                let j1 = (j0 + cols).min(n);
+                // SAFETY: disjoint column ranges of c.
+                sgemm_st(
+                    m,
+                    k,
+                    (j0, j1),
+                    alpha,
+                    ap as *const f32,
+                    rsa,
+                    csa,
+                    b,
+                    beta,
+                    cp as *mut f32,
+                    n,
+                )
+            });
+        } else {
+            let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
+            (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
+                let i0 = bi * rows;
+                let mr = rows.min(m - i0);
+                // SAFETY: disjoint row ranges of c; a offset by its row stride.
+                sgemm_st(
+                    mr,
+                    k,
+                    (0, n),
+                    alpha,
+                    (ap as *const f32).offset(i0 as isize * rsa),
+                    rsa,
+                    csa,
+                    b,
+                    beta,
+                    (cp as *mut f32).add(i0 * n),
+                    n,
+                )
+            });
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, n, alpha, a, rsa, csa, b, beta, c);
+        unreachable!("sgemm_avx512 called without AVX-512");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::Conv2dGeom;
+
+    /// The implicit im2col view, read at arbitrary offsets and strides, equals explicit im2col.
+    #[test]
+    fn conv_view_fill_matches_im2col() {
+        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out: 1,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for g in [
+            g(2, 3, 7, 9, 3, 1, 1),
+            g(3, 2, 9, 6, 3, 2, 1),
+            g(1, 2, 11, 8, 7, 2, 3),
+            g(2, 1, 5, 5, 3, 3, 0),
+        ] {
+            let x: Vec<f32> = (0..g.x_len()).map(|i| i as f32 + 1.0).collect();
+            let (k, cols_n) = (g.c_in * g.kh * g.kw, g.n * g.out_h() * g.out_w());
+            let mut cols = vec![0.0f32; k * cols_n];
+            crate::conv::im2col(&x, g.n, &g, &mut cols);
+            let v = ConvView { x: x.as_ptr(), g };
+            for r in 0..k {
+                for col0 in [0, 1, cols_n / 3, cols_n - 1] {
+                    for ds in [1, 3] {
+                        let len = cols_n - col0;
+                        let mut d = vec![-1.0f32; len * ds];
+                        // SAFETY: d holds len*ds elements; x holds g.n whole images.
+                        unsafe { v.fill(r, col0, len, d.as_mut_ptr(), ds) };
+                        for t in 0..len {
+                            assert_eq!(
+                                d[t * ds],
+                                cols[r * cols_n + col0 + t],
+                                "{g:?} r{r} col0{col0} t{t}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
