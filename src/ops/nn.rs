@@ -1,0 +1,573 @@
+//! Neural-network ops on NCHW tensors: conv2d, batch norm, max-pool and bilinear upsampling.
+//!
+//! The forward passes call `furrow-kernels`. Each backward is again made of ops from this file
+//! or the engine, so every op here is differentiable twice and more:
+//! - conv2d's input gradient and weight gradient are ops ([`Tensor::conv2d_input_grad`],
+//!   [`Tensor::conv2d_weight_grad`]) whose own derivatives are convolutions;
+//! - batch norm's backward is a formula in engine ops (with a kernel fast path when no graph is
+//!   being recorded);
+//! - max-pool's backward scatters by the saved argmax indices, and that scatter's adjoint is a
+//!   gather by the same indices (both linear in their input);
+//! - the bilinear upsample's adjoint is an op whose derivative is the upsample.
+
+use crate::autograd::is_grad_enabled;
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+use furrow_kernels::conv::{
+    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+};
+use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward_sums, batch_norm_stats};
+use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_gather, max_pool2d_scatter, Pool2dGeom};
+use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
+use furrow_kernels::Float;
+use std::sync::Arc;
+
+/// `[n, c, h, w]` of a rank-4 tensor, or an error naming the op.
+fn nchw<T: Float>(op: &'static str, x: &Tensor<T>) -> Result<[usize; 4]> {
+    match *x.shape() {
+        [n, c, h, w] => Ok([n, c, h, w]),
+        _ => Err(Error::shape(
+            op,
+            format!(
+                "expected an NCHW tensor of rank 4, got shape {:?}",
+                x.shape()
+            ),
+        )),
+    }
+}
+
+/// Reshapes a per-channel vector `[c]` to `[1, c, 1, 1]` for broadcasting over NCHW.
+fn per_channel<T: Float>(v: &Tensor<T>) -> Result<Tensor<T>> {
+    v.reshape(&[1, v.numel(), 1, 1])
+}
+
+/// Batch statistics from a training-mode batch norm, for the caller's running-statistics update.
+#[derive(Clone, Debug)]
+pub struct BatchStats<T: Float> {
+    /// Per-channel batch mean.
+    pub mean: Vec<T>,
+    /// Per-channel biased batch variance (the one used to normalise).
+    pub var: Vec<T>,
+    /// Elements per channel (n h w), to turn `var` into the unbiased variance.
+    pub count: usize,
+}
+
+impl<T: Float> Tensor<T> {
+    /// 2-D convolution: `x [n, c_in, h, w]`, `weight [c_out, c_in, kh, kw]`, optional `bias [c_out]`,
+    /// square stride and zero padding (groups 1, dilation 1).
+    pub fn conv2d(
+        &self,
+        weight: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Tensor<T>> {
+        let [n, c, h, w] = nchw("conv2d", self)?;
+        let [co, ci, kh, kw] = match *weight.shape() {
+            [a, b, c, d] => [a, b, c, d],
+            _ => {
+                return Err(Error::shape(
+                    "conv2d",
+                    format!(
+                        "weight must be [c_out, c_in, kh, kw], got {:?}",
+                        weight.shape()
+                    ),
+                ))
+            }
+        };
+        if ci != c {
+            return Err(Error::shape(
+                "conv2d",
+                format!(
+                    "input {:?} has {c} channels but weight {:?} expects {ci}",
+                    self.shape(),
+                    weight.shape()
+                ),
+            ));
+        }
+        if stride == 0 {
+            return Err(Error::Invalid("conv2d: stride must be positive".into()));
+        }
+        if let Some(b) = bias {
+            if b.shape() != [co] {
+                return Err(Error::shape(
+                    "conv2d",
+                    format!("bias {:?} does not match {co} output channels", b.shape()),
+                ));
+            }
+        }
+        let g = Conv2dGeom {
+            n,
+            c_in: c,
+            h,
+            w,
+            c_out: co,
+            kh,
+            kw,
+            stride,
+            pad,
+        };
+        if g.out_h() == 0 || g.out_w() == 0 {
+            return Err(Error::shape(
+                "conv2d",
+                format!(
+                    "kernel {kh}x{kw} (stride {stride}, pad {pad}) does not fit input {:?}",
+                    self.shape()
+                ),
+            ));
+        }
+        let mut y = vec![T::ZERO; g.y_len()];
+        conv2d_forward(
+            self.data(),
+            weight.data(),
+            bias.map(|b| b.data()),
+            &g,
+            &mut y,
+        );
+        let shape = vec![n, co, g.out_h(), g.out_w()];
+        let mut parents = vec![self, weight];
+        if let Some(b) = bias {
+            parents.push(b);
+        }
+        Ok(Tensor::from_op(
+            y,
+            shape,
+            "conv2d",
+            &parents,
+            move |gy, ps, _| {
+                let gx = if ps[0].requires_grad() {
+                    Some(gy.conv2d_input_grad(&ps[1], &g)?)
+                } else {
+                    None
+                };
+                let gw = if ps[1].requires_grad() {
+                    Some(ps[0].conv2d_weight_grad(gy, &g)?)
+                } else {
+                    None
+                };
+                let mut out = vec![gx, gw];
+                if ps.len() == 3 {
+                    out.push(if ps[2].requires_grad() {
+                        Some(gy.sum(&[0, 2, 3], false)?)
+                    } else {
+                        None
+                    });
+                }
+                Ok(out)
+            },
+        ))
+    }
+
+    /// The input gradient of a convolution (a transposed convolution of `self` = dL/dy by `weight`).
+    pub fn conv2d_input_grad(&self, weight: &Tensor<T>, g: &Conv2dGeom) -> Result<Tensor<T>> {
+        let want = [g.n, g.c_out, g.out_h(), g.out_w()];
+        if self.shape() != want || weight.numel() != g.w_len() {
+            return Err(Error::shape(
+                "conv2d_input_grad",
+                format!(
+                    "gy {:?} / weight {:?} do not match {g:?}",
+                    self.shape(),
+                    weight.shape()
+                ),
+            ));
+        }
+        let mut gx = vec![T::ZERO; g.x_len()];
+        conv2d_backward_input(self.data(), weight.data(), g, &mut gx);
+        let g = *g;
+        Ok(Tensor::from_op(
+            gx,
+            vec![g.n, g.c_in, g.h, g.w],
+            "conv2d_input_grad",
+            &[self, weight],
+            move |gg, ps, _| {
+                // gx = C_w^T(gy): d/dgy = C_w(gg), d/dw = weight_grad(input gg, output grad gy).
+                let dgy = if ps[0].requires_grad() {
+                    Some(gg.conv2d(&ps[1], None, g.stride, g.pad)?)
+                } else {
+                    None
+                };
+                let dw = if ps[1].requires_grad() {
+                    Some(gg.conv2d_weight_grad(&ps[0], &g)?)
+                } else {
+                    None
+                };
+                Ok(vec![dgy, dw])
+            },
+        ))
+    }
+
+    /// The weight gradient of a convolution, from its input `self` and output gradient `gy`.
+    pub fn conv2d_weight_grad(&self, gy: &Tensor<T>, g: &Conv2dGeom) -> Result<Tensor<T>> {
+        let want_y = [g.n, g.c_out, g.out_h(), g.out_w()];
+        if self.shape() != [g.n, g.c_in, g.h, g.w] || gy.shape() != want_y {
+            return Err(Error::shape(
+                "conv2d_weight_grad",
+                format!(
+                    "x {:?} / gy {:?} do not match {g:?}",
+                    self.shape(),
+                    gy.shape()
+                ),
+            ));
+        }
+        let mut gw = vec![T::ZERO; g.w_len()];
+        conv2d_backward_weight(self.data(), gy.data(), g, &mut gw);
+        let g = *g;
+        Ok(Tensor::from_op(
+            gw,
+            vec![g.c_out, g.c_in, g.kh, g.kw],
+            "conv2d_weight_grad",
+            &[self, gy],
+            move |gg, ps, _| {
+                // gw = <gy, C(x, .)>: d/dx = C_gg^T(gy), d/dgy = C(x, gg).
+                let dx = if ps[0].requires_grad() {
+                    Some(ps[1].conv2d_input_grad(gg, &g)?)
+                } else {
+                    None
+                };
+                let dgy = if ps[1].requires_grad() {
+                    Some(ps[0].conv2d(gg, None, g.stride, g.pad)?)
+                } else {
+                    None
+                };
+                Ok(vec![dx, dgy])
+            },
+        ))
+    }
+
+    /// Training-mode batch norm over NCHW: normalise with the batch mean and biased variance,
+    /// then scale by `gamma` and shift by `beta` (both `[c]`). Returns the batch statistics too,
+    /// so the caller can update its own running statistics (see [`BatchStats`]).
+    pub fn batch_norm_train(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+    ) -> Result<(Tensor<T>, BatchStats<T>)> {
+        let [n, c, h, w] = nchw("batch_norm", self)?;
+        check_affine("batch_norm", c, gamma, beta)?;
+        if n * h * w < 2 {
+            return Err(Error::shape(
+                "batch_norm",
+                format!(
+                    "training mode needs more than one value per channel, got input {:?}",
+                    self.shape()
+                ),
+            ));
+        }
+        let hw = h * w;
+        let (mean, var) = batch_norm_stats(self.data(), n, c, hw);
+        let e = T::from_f64(eps);
+        let invstd: Vec<T> = var.iter().map(|&v| T::ONE / (v + e).sqrt()).collect();
+        let mut y = vec![T::ZERO; self.numel()];
+        batch_norm_apply(
+            self.data(),
+            n,
+            c,
+            hw,
+            &mean,
+            &invstd,
+            gamma.data(),
+            beta.data(),
+            false,
+            &mut y,
+        );
+        let saved = Arc::new((mean.clone(), invstd));
+        let out = Tensor::from_op(
+            y,
+            self.shape().to_vec(),
+            "batch_norm_train",
+            &[self, gamma, beta],
+            move |gy, ps, _| {
+                let (x, gamma) = (&ps[0], &ps[1]);
+                if !is_grad_enabled() {
+                    // No graph is being recorded: the fused kernel path.
+                    return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1, eps));
+                }
+                // dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy * xhat)), with xhat recomputed
+                // from x in engine ops so that this gradient is itself differentiable.
+                let axes = [0isize, 2, 3];
+                let mu = x.mean(&axes, true)?;
+                let xc = x.sub(&mu)?;
+                let var = xc.square()?.mean(&axes, true)?;
+                let inv = var.add_scalar(T::from_f64(eps))?.powf(T::from_f64(-0.5))?;
+                let xhat = xc.mul(&inv)?;
+                let gx = if x.requires_grad() {
+                    let t = gy
+                        .sub(&gy.mean(&axes, true)?)?
+                        .sub(&xhat.mul(&gy.mul(&xhat)?.mean(&axes, true)?)?)?;
+                    Some(t.mul(&inv.mul(&per_channel(gamma)?)?)?)
+                } else {
+                    None
+                };
+                let gg = if gamma.requires_grad() {
+                    Some(gy.mul(&xhat)?.sum(&axes, false)?)
+                } else {
+                    None
+                };
+                let gb = if ps[2].requires_grad() {
+                    Some(gy.sum(&axes, false)?)
+                } else {
+                    None
+                };
+                Ok(vec![gx, gg, gb])
+            },
+        );
+        Ok((
+            out,
+            BatchStats {
+                mean,
+                var,
+                count: n * hw,
+            },
+        ))
+    }
+
+    /// Eval-mode batch norm: normalise with given statistics (`mean`, `var`, `[c]`, constants).
+    pub fn batch_norm_eval(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        mean: &[T],
+        var: &[T],
+        eps: f64,
+    ) -> Result<Tensor<T>> {
+        let [n, c, h, w] = nchw("batch_norm_eval", self)?;
+        check_affine("batch_norm_eval", c, gamma, beta)?;
+        if mean.len() != c || var.len() != c {
+            return Err(Error::shape(
+                "batch_norm_eval",
+                format!(
+                    "running statistics have {} / {} entries for {c} channels",
+                    mean.len(),
+                    var.len()
+                ),
+            ));
+        }
+        let e = T::from_f64(eps);
+        let invstd: Vec<T> = var.iter().map(|&v| T::ONE / (v + e).sqrt()).collect();
+        let mut y = vec![T::ZERO; self.numel()];
+        batch_norm_apply(
+            self.data(),
+            n,
+            c,
+            h * w,
+            mean,
+            &invstd,
+            gamma.data(),
+            beta.data(),
+            false,
+            &mut y,
+        );
+        let m = Tensor::raw(mean.to_vec(), vec![1, c, 1, 1]);
+        let s = Tensor::raw(invstd, vec![1, c, 1, 1]);
+        Ok(Tensor::from_op(
+            y,
+            self.shape().to_vec(),
+            "batch_norm_eval",
+            &[self, gamma, beta],
+            move |gy, ps, _| {
+                let axes = [0isize, 2, 3];
+                let gx = if ps[0].requires_grad() {
+                    Some(gy.mul(&s.mul(&per_channel(&ps[1])?)?)?)
+                } else {
+                    None
+                };
+                let gg = if ps[1].requires_grad() {
+                    Some(gy.mul(&ps[0].sub(&m)?.mul(&s)?)?.sum(&axes, false)?)
+                } else {
+                    None
+                };
+                let gb = if ps[2].requires_grad() {
+                    Some(gy.sum(&axes, false)?)
+                } else {
+                    None
+                };
+                Ok(vec![gx, gg, gb])
+            },
+        ))
+    }
+
+    /// Max pooling with a square window; padding counts as -infinity (PyTorch semantics).
+    pub fn max_pool2d(&self, k: usize, stride: usize, pad: usize) -> Result<Tensor<T>> {
+        let [n, c, h, w] = nchw("max_pool2d", self)?;
+        let g = Pool2dGeom {
+            n,
+            c,
+            h,
+            w,
+            k,
+            stride,
+            pad,
+        };
+        if k == 0 || stride == 0 || pad * 2 > k || g.out_h() == 0 || g.out_w() == 0 {
+            return Err(Error::shape(
+                "max_pool2d",
+                format!("window {k} stride {stride} pad {pad} does not fit input {:?} (pad must be at most k/2)", self.shape()),
+            ));
+        }
+        let mut y = vec![T::ZERO; g.y_len()];
+        let mut idx = vec![0u32; g.y_len()];
+        max_pool2d_forward(self.data(), &g, &mut y, &mut idx);
+        let idx = Arc::new(idx);
+        Ok(Tensor::from_op(
+            y,
+            vec![n, c, g.out_h(), g.out_w()],
+            "max_pool2d",
+            &[self],
+            move |gy, _, _| Ok(vec![Some(gy.max_pool2d_scatter(&idx, &g)?)]),
+        ))
+    }
+
+    /// Scatters `self` (pool-output shaped) into zeros of the input's shape at the argmax indices.
+    pub fn max_pool2d_scatter(&self, indices: &Arc<Vec<u32>>, g: &Pool2dGeom) -> Result<Tensor<T>> {
+        if self.numel() != g.y_len() || indices.len() != g.y_len() {
+            return Err(Error::shape(
+                "max_pool2d_scatter",
+                format!("{:?} does not match {g:?}", self.shape()),
+            ));
+        }
+        let mut gx = vec![T::ZERO; g.x_len()];
+        max_pool2d_scatter(self.data(), indices, g, &mut gx);
+        let (idx, g) = (indices.clone(), *g);
+        Ok(Tensor::from_op(
+            gx,
+            vec![g.n, g.c, g.h, g.w],
+            "max_pool2d_scatter",
+            &[self],
+            move |gg, _, _| Ok(vec![Some(gg.max_pool2d_gather(&idx, &g)?)]),
+        ))
+    }
+
+    /// Gathers `self` (input shaped) at the argmax indices into the pool output's shape.
+    pub fn max_pool2d_gather(&self, indices: &Arc<Vec<u32>>, g: &Pool2dGeom) -> Result<Tensor<T>> {
+        if self.numel() != g.x_len() || indices.len() != g.y_len() {
+            return Err(Error::shape(
+                "max_pool2d_gather",
+                format!("{:?} does not match {g:?}", self.shape()),
+            ));
+        }
+        let mut y = vec![T::ZERO; g.y_len()];
+        max_pool2d_gather(self.data(), indices, g, &mut y);
+        let (idx, g) = (indices.clone(), *g);
+        Ok(Tensor::from_op(
+            y,
+            vec![g.n, g.c, g.out_h(), g.out_w()],
+            "max_pool2d_gather",
+            &[self],
+            move |gg, _, _| Ok(vec![Some(gg.max_pool2d_scatter(&idx, &g)?)]),
+        ))
+    }
+
+    /// Bilinear resize of NCHW maps to `oh x ow` (PyTorch `interpolate(mode="bilinear")`).
+    pub fn upsample_bilinear2d(
+        &self,
+        oh: usize,
+        ow: usize,
+        align_corners: bool,
+    ) -> Result<Tensor<T>> {
+        let [n, c, h, w] = nchw("upsample_bilinear2d", self)?;
+        if h == 0 || w == 0 || oh == 0 || ow == 0 {
+            return Err(Error::shape(
+                "upsample_bilinear2d",
+                format!("cannot resize {:?} to {oh}x{ow}", self.shape()),
+            ));
+        }
+        let mut y = vec![T::ZERO; n * c * oh * ow];
+        upsample_bilinear2d(self.data(), n * c, h, w, oh, ow, align_corners, &mut y);
+        Ok(Tensor::from_op(
+            y,
+            vec![n, c, oh, ow],
+            "upsample_bilinear2d",
+            &[self],
+            move |gy, _, _| {
+                Ok(vec![Some(gy.upsample_bilinear2d_adjoint(
+                    h,
+                    w,
+                    align_corners,
+                )?)])
+            },
+        ))
+    }
+
+    /// The adjoint of [`upsample_bilinear2d`](Self::upsample_bilinear2d): `self` is `[n, c, oh, ow]`.
+    pub fn upsample_bilinear2d_adjoint(
+        &self,
+        h: usize,
+        w: usize,
+        align_corners: bool,
+    ) -> Result<Tensor<T>> {
+        let [n, c, oh, ow] = nchw("upsample_bilinear2d_adjoint", self)?;
+        if h == 0 || w == 0 {
+            return Err(Error::shape(
+                "upsample_bilinear2d_adjoint",
+                format!("target size {h}x{w}"),
+            ));
+        }
+        let mut gx = vec![T::ZERO; n * c * h * w];
+        upsample_bilinear2d_adjoint(self.data(), n * c, h, w, oh, ow, align_corners, &mut gx);
+        Ok(Tensor::from_op(
+            gx,
+            vec![n, c, h, w],
+            "upsample_bilinear2d_adjoint",
+            &[self],
+            move |gg, _, _| Ok(vec![Some(gg.upsample_bilinear2d(oh, ow, align_corners)?)]),
+        ))
+    }
+}
+
+fn check_affine<T: Float>(
+    op: &'static str,
+    c: usize,
+    gamma: &Tensor<T>,
+    beta: &Tensor<T>,
+) -> Result<()> {
+    if gamma.shape() != [c] || beta.shape() != [c] {
+        return Err(Error::shape(
+            op,
+            format!(
+                "weight {:?} and bias {:?} must both be [{c}]",
+                gamma.shape(),
+                beta.shape()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Training-mode batch-norm backward with the fused reduction kernel (no graph recorded).
+fn bn_train_backward_fast<T: Float>(
+    gy: &Tensor<T>,
+    ps: &[Tensor<T>],
+    mean: &[T],
+    invstd: &[T],
+    _eps: f64,
+) -> Vec<Option<Tensor<T>>> {
+    let x = &ps[0];
+    let [n, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
+    let hw = h * w;
+    let (sum_g, sum_gx) = batch_norm_backward_sums(x.data(), gy.data(), n, c, hw, mean, invstd);
+    let cnt = T::from_usize(n * hw);
+    let gx = ps[0].requires_grad().then(|| {
+        let (xd, gd, gamma) = (x.data(), gy.data(), ps[1].data());
+        let mut out = vec![T::ZERO; x.numel()];
+        for b in 0..n {
+            for ch in 0..c {
+                let k = gamma[ch] * invstd[ch];
+                let (mg, mgx) = (sum_g[ch] / cnt, sum_gx[ch] / cnt);
+                let base = (b * c + ch) * hw;
+                for i in base..base + hw {
+                    let xh = (xd[i] - mean[ch]) * invstd[ch];
+                    out[i] = k * (gd[i] - mg - xh * mgx);
+                }
+            }
+        }
+        Tensor::raw(out, x.shape().to_vec())
+    });
+    let gg = ps[1]
+        .requires_grad()
+        .then(|| Tensor::raw(sum_gx.clone(), vec![c]));
+    let gb = ps[2]
+        .requires_grad()
+        .then(|| Tensor::raw(sum_g.clone(), vec![c]));
+    vec![gx, gg, gb]
+}
