@@ -16,8 +16,12 @@ pub mod autograd;
 pub mod check;
 pub mod data;
 pub mod error;
+pub mod io;
+pub mod learn;
+pub mod model;
 pub mod ops;
 pub mod tensor;
+pub mod verify;
 
 pub use autograd::{grad, grad_or_zeros, is_grad_enabled, no_grad, set_grad_enabled, GradOptions};
 pub use error::{Error, Result};
