@@ -16,12 +16,15 @@ struct Cli {
 enum Command {
     /// MAML on sine-wave regression: second- against first-order meta-gradients.
     Demo(cli::demo::DemoArgs),
+    /// Check the keypoint net, loss and (meta-)gradients against a PyTorch reference file.
+    Verify(cli::verify::VerifyArgs),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Demo(a) => cli::demo::run(a),
+        Command::Verify(a) => cli::verify::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

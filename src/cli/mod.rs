@@ -1,3 +1,4 @@
 //! Subcommands of the `furrow` tool.
 
 pub mod demo;
+pub mod verify;
