@@ -13,6 +13,7 @@
 //! ```
 
 pub mod autograd;
+pub mod bench;
 pub mod check;
 pub mod data;
 pub mod error;

@@ -1,4 +1,5 @@
 //! Subcommands of the `furrow` tool.
 
+pub mod bench;
 pub mod demo;
 pub mod verify;

@@ -1,0 +1,310 @@
+//! Benchmarks behind `furrow bench`: every kernel of the keypoint net at its real shapes, and
+//! the full forward pass. Each result is one JSON-ready [`BenchRecord`].
+
+use crate::tensor::Tensor;
+use furrow_kernels::conv::{
+    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+};
+use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward_sums, batch_norm_stats};
+use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_scatter, Pool2dGeom};
+use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
+use std::time::Instant;
+
+/// One measured op.
+#[derive(Clone, Debug)]
+pub struct BenchRecord {
+    /// Kernel, size and direction, e.g. `conv3x3_s1_bwd_input`.
+    pub op: String,
+    /// Input shape (`5x64x56x80->64` for convs: N x C_in x H x W -> C_out).
+    pub shape: String,
+    /// Median seconds per call.
+    pub median_s: f64,
+    /// Fastest call.
+    pub min_s: f64,
+    /// Calls timed.
+    pub reps: usize,
+    /// Billions of floating-point operations per second (convs only).
+    pub gflops: Option<f64>,
+    /// Peak resident memory in MiB where measured.
+    pub peak_rss_mib: Option<f64>,
+}
+
+/// Times `f`: `warm` untimed calls, then at least `min_reps` and at least `min_time` seconds.
+pub fn time_it(
+    mut f: impl FnMut(),
+    warm: usize,
+    min_reps: usize,
+    min_time: f64,
+) -> (f64, f64, usize) {
+    for _ in 0..warm {
+        f();
+    }
+    let mut t = Vec::new();
+    let start = Instant::now();
+    while t.len() < min_reps || (start.elapsed().as_secs_f64() < min_time && t.len() < 1000) {
+        let s = Instant::now();
+        f();
+        t.push(s.elapsed().as_secs_f64());
+    }
+    t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    (t[t.len() / 2], t[0], t.len())
+}
+
+/// Peak resident set size of this process so far, in MiB (Linux `VmHWM`).
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// A layer of the net as the kernel bench sees it.
+#[derive(Clone, Debug, PartialEq)]
+enum Case {
+    Conv { g: Conv2dGeom, bias: bool },
+    MaxPool([usize; 4]),
+    BatchNorm([usize; 4]),
+    Upsample([usize; 4]),
+}
+
+/// Every conv / pool / upsample / BN of the forward at `n x 3 x h x w`, base width `c`, in
+/// order, de-duplicated (the same list as `scripts/torch_kernels_bench.py`).
+fn net_cases(n: usize, h: usize, w: usize, c: usize) -> Vec<Case> {
+    let mut v = Vec::new();
+    let conv = |v: &mut Vec<Case>, cin, hh, ww, cout, k: usize, s, bias| {
+        v.push(Case::Conv {
+            g: Conv2dGeom {
+                n,
+                c_in: cin,
+                h: hh,
+                w: ww,
+                c_out: cout,
+                kh: k,
+                kw: k,
+                stride: s,
+                pad: k / 2,
+            },
+            bias,
+        })
+    };
+    let (h2, w2, h4, w4, h8, w8) = (h / 2, w / 2, h / 4, w / 4, h / 8, w / 8);
+    let (h16, w16, h32, w32) = (h / 16, w / 16, h / 32, w / 32);
+    conv(&mut v, 3, h, w, c, 7, 2, false);
+    v.push(Case::MaxPool([n, c, h2, w2]));
+    conv(&mut v, c, h4, w4, c, 3, 1, false);
+    v.push(Case::BatchNorm([n, c, h4, w4]));
+    for (cin, cout, hi, wi, ho, wo) in [
+        (c, 2 * c, h4, w4, h8, w8),
+        (2 * c, 4 * c, h8, w8, h16, w16),
+        (4 * c, 8 * c, h16, w16, h32, w32),
+    ] {
+        conv(&mut v, cin, hi, wi, cout, 3, 2, false);
+        conv(&mut v, cout, ho, wo, cout, 3, 1, false);
+        conv(&mut v, cin, hi, wi, cout, 1, 2, false);
+    }
+    for (cup, hi, wi, cskip, cout) in [
+        (8 * c, h32, w32, 4 * c, 4 * c),
+        (4 * c, h16, w16, 2 * c, 2 * c),
+        (2 * c, h8, w8, c, c),
+    ] {
+        v.push(Case::Upsample([n, cup, hi, wi]));
+        conv(&mut v, cup + cskip, 2 * hi, 2 * wi, cout, 3, 1, false);
+        conv(&mut v, cout, 2 * hi, 2 * wi, cout, 3, 1, false);
+    }
+    conv(&mut v, c, h4, w4, 3, 1, 1, true);
+    let mut out: Vec<Case> = Vec::new();
+    for x in v {
+        if !out.contains(&x) {
+            out.push(x);
+        }
+    }
+    out
+}
+
+fn dims(s: &[usize; 4]) -> String {
+    format!("{}x{}x{}x{}", s[0], s[1], s[2], s[3])
+}
+
+fn randv(n: usize, seed: u64) -> Vec<f32> {
+    Tensor::<f32>::randn(&[n], 0.0, 1.0, seed).to_vec()
+}
+
+/// Measures every kernel and direction of the net at `batch x 3 x h x w` for each size.
+///
+/// `filter` keeps only ops whose name contains it. `emit` receives each record as it is made.
+pub fn kernel_bench(
+    sizes: &[(usize, usize)],
+    batch: usize,
+    width: usize,
+    min_time: f64,
+    filter: Option<&str>,
+    mut emit: impl FnMut(&BenchRecord),
+) {
+    let mut seen = Vec::new();
+    for &(h, w) in sizes {
+        for case in net_cases(batch, h, w, width) {
+            if seen.contains(&case) {
+                continue;
+            }
+            seen.push(case.clone());
+            let mut run = |op: String, shape: String, flops: Option<f64>, f: &mut dyn FnMut()| {
+                if filter.is_some_and(|p| !op.contains(p)) {
+                    return;
+                }
+                let (median_s, min_s, reps) = time_it(f, 2, 5, min_time);
+                emit(&BenchRecord {
+                    op,
+                    shape,
+                    median_s,
+                    min_s,
+                    reps,
+                    gflops: flops.map(|fl| fl / median_s / 1e9),
+                    peak_rss_mib: None,
+                });
+            };
+            match case {
+                Case::Conv { g, bias } => {
+                    let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
+                    let shape = format!("{}x{}x{}x{}->{}", g.n, g.c_in, g.h, g.w, g.c_out);
+                    let (x, wt, gy) = (
+                        randv(g.x_len(), 1),
+                        randv(g.w_len(), 2),
+                        randv(g.y_len(), 3),
+                    );
+                    let b = bias.then(|| randv(g.c_out, 4));
+                    let (mut y, mut gx, mut gw) = (
+                        vec![0.0; g.y_len()],
+                        vec![0.0; g.x_len()],
+                        vec![0.0; g.w_len()],
+                    );
+                    let fl = Some(g.flops());
+                    run(format!("{base}_fwd"), shape.clone(), fl, &mut || {
+                        conv2d_forward(&x, &wt, b.as_deref(), &g, &mut y)
+                    });
+                    run(format!("{base}_bwd_input"), shape.clone(), fl, &mut || {
+                        conv2d_backward_input(&gy, &wt, &g, &mut gx)
+                    });
+                    run(format!("{base}_bwd_weight"), shape, fl, &mut || {
+                        conv2d_backward_weight(&x, &gy, &g, &mut gw)
+                    });
+                }
+                Case::MaxPool(s) => {
+                    let g = Pool2dGeom {
+                        n: s[0],
+                        c: s[1],
+                        h: s[2],
+                        w: s[3],
+                        k: 3,
+                        stride: 2,
+                        pad: 1,
+                    };
+                    let x = randv(g.x_len(), 5);
+                    let (mut y, mut idx) = (vec![0.0; g.y_len()], vec![0u32; g.y_len()]);
+                    max_pool2d_forward(&x, &g, &mut y, &mut idx);
+                    let mut gx = vec![0.0; g.x_len()];
+                    run("maxpool3x3_s2_fwd".into(), dims(&s), None, &mut || {
+                        max_pool2d_forward(&x, &g, &mut y, &mut idx)
+                    });
+                    let (gy, idx2) = (y.clone(), idx.clone());
+                    run("maxpool3x3_s2_bwd".into(), dims(&s), None, &mut || {
+                        max_pool2d_scatter(&gy, &idx2, &g, &mut gx)
+                    });
+                }
+                Case::BatchNorm(s) => {
+                    let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
+                    let x = randv(n * c * hw, 6);
+                    let gy = randv(n * c * hw, 7);
+                    let (gamma, beta) = (vec![1.0f32; c], vec![0.0f32; c]);
+                    let mut y = vec![0.0; n * c * hw];
+                    run("bn_train_fwd".into(), dims(&s), None, &mut || {
+                        let (m, v) = batch_norm_stats(&x, n, c, hw);
+                        let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+                        batch_norm_apply(&x, n, c, hw, &m, &inv, &gamma, &beta, false, &mut y);
+                    });
+                    let (m, v) = batch_norm_stats(&x, n, c, hw);
+                    let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+                    let mut gx = vec![0.0; n * c * hw];
+                    run("bn_train_bwd".into(), dims(&s), None, &mut || {
+                        let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &m, &inv);
+                        let cnt = (n * hw) as f32;
+                        // dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy xhat))
+                        let a: Vec<f32> = (0..c).map(|k| gamma[k] * inv[k]).collect();
+                        let b: Vec<f32> = (0..c).map(|k| sg[k] / cnt).collect();
+                        let d: Vec<f32> = (0..c).map(|k| sgx[k] / cnt).collect();
+                        use rayon::prelude::*;
+                        gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
+                            let k = p % c;
+                            let xs = &x[p * hw..(p + 1) * hw];
+                            let gs = &gy[p * hw..(p + 1) * hw];
+                            for i in 0..hw {
+                                let xh = (xs[i] - m[k]) * inv[k];
+                                out[i] = a[k] * (gs[i] - b[k] - xh * d[k]);
+                            }
+                        });
+                    });
+                }
+                Case::Upsample(s) => {
+                    let (planes, hh, ww) = (s[0] * s[1], s[2], s[3]);
+                    let x = randv(planes * hh * ww, 8);
+                    let gy = randv(planes * 4 * hh * ww, 9);
+                    let (mut y, mut gx) =
+                        (vec![0.0; planes * 4 * hh * ww], vec![0.0; planes * hh * ww]);
+                    run("upsample2x_fwd".into(), dims(&s), None, &mut || {
+                        upsample_bilinear2d(&x, planes, hh, ww, 2 * hh, 2 * ww, true, &mut y)
+                    });
+                    run("upsample2x_bwd".into(), dims(&s), None, &mut || {
+                        upsample_bilinear2d_adjoint(
+                            &gy,
+                            planes,
+                            hh,
+                            ww,
+                            2 * hh,
+                            2 * ww,
+                            true,
+                            &mut gx,
+                        )
+                    });
+                }
+            }
+        }
+    }
+}
+
+/// Times the eval-mode forward of a width-`width` net on `batch x 3 x h x w` (no graph kept).
+pub fn forward_bench(
+    h: usize,
+    w: usize,
+    batch: usize,
+    width: usize,
+    min_time: f64,
+) -> crate::Result<BenchRecord> {
+    use crate::model::{BnMode, KeypointNet};
+    let net = KeypointNet::new(width);
+    let (params, bn) = net.init::<f32>(0);
+    let params = params.detached();
+    let x = Tensor::<f32>::randn(&[batch, 3, h, w], 0.0, 1.0, 1);
+    net.forward(&params, &x, BnMode::Eval(&bn))?;
+    let mut err = None;
+    let (median_s, min_s, reps) = time_it(
+        || {
+            if let Err(e) = crate::no_grad(|| net.forward(&params, &x, BnMode::Eval(&bn))) {
+                err = Some(e);
+            }
+        },
+        1,
+        5,
+        min_time,
+    );
+    if let Some(e) = err {
+        return Err(e);
+    }
+    Ok(BenchRecord {
+        op: "forward_eval".into(),
+        shape: format!("{batch}x3x{h}x{w}"),
+        median_s,
+        min_s,
+        reps,
+        gflops: None,
+        peak_rss_mib: peak_rss_mib(),
+    })
+}

@@ -1,0 +1,163 @@
+//! `furrow bench kernels|forward`: JSON lines, one per measured op.
+
+use furrow::bench::{forward_bench, kernel_bench, BenchRecord};
+
+/// Arguments of `furrow bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    what: What,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum What {
+    /// Every conv / BN / pool / upsample of the keypoint net at its real shapes, each direction.
+    Kernels {
+        /// Input sizes HxW, comma separated.
+        #[arg(long, default_value = "128x160,224x320")]
+        sizes: String,
+        /// Batch size.
+        #[arg(long, default_value_t = 5)]
+        batch: usize,
+        /// Encoder base width.
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+        /// Keep repeating each op for at least this many seconds.
+        #[arg(long, default_value_t = 0.4)]
+        min_time: f64,
+        /// Only ops whose name contains this.
+        #[arg(long)]
+        filter: Option<String>,
+    },
+    /// The full net's eval-mode forward pass and its peak memory (each config in a fresh process).
+    Forward {
+        /// Input sizes HxW, comma separated.
+        #[arg(long, default_value = "128x160,224x320")]
+        sizes: String,
+        /// Batch sizes, comma separated.
+        #[arg(long, default_value = "1,5")]
+        batches: String,
+        /// Encoder base width.
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+        /// Keep repeating for at least this many seconds.
+        #[arg(long, default_value_t = 2.0)]
+        min_time: f64,
+        /// Run one configuration HxWxB in this process (used by the parent to isolate peak RSS).
+        #[arg(long, hide = true)]
+        one: Option<String>,
+    },
+}
+
+fn parse_list(s: &str) -> Result<Vec<usize>, String> {
+    s.split(',')
+        .map(|v| {
+            v.trim()
+                .parse()
+                .map_err(|_| format!("`{v}` is not a number"))
+        })
+        .collect()
+}
+
+fn parse_sizes(s: &str) -> Result<Vec<(usize, usize)>, String> {
+    s.split(',')
+        .map(|hw| {
+            let (h, w) = hw
+                .trim()
+                .split_once('x')
+                .ok_or_else(|| format!("size `{hw}` is not HxW"))?;
+            Ok((
+                h.parse().map_err(|_| format!("bad height in `{hw}`"))?,
+                w.parse().map_err(|_| format!("bad width in `{hw}`"))?,
+            ))
+        })
+        .collect()
+}
+
+fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
+    let mut m = serde_json::Map::new();
+    m.insert("op".into(), r.op.clone().into());
+    m.insert("shape".into(), r.shape.clone().into());
+    m.insert("median_s".into(), serde_json::json!(r.median_s));
+    m.insert(
+        "gflops".into(),
+        r.gflops
+            .map(|g| serde_json::json!((g * 100.0).round() / 100.0))
+            .unwrap_or(serde_json::Value::Null),
+    );
+    if let Some(p) = r.peak_rss_mib {
+        m.insert("peak_rss_mib".into(), serde_json::json!(p.round()));
+    }
+    m.insert("min_s".into(), serde_json::json!(r.min_s));
+    m.insert("reps".into(), r.reps.into());
+    m.insert("impl".into(), "furrow".into());
+    m.insert("threads".into(), rayon::current_num_threads().into());
+    for (k, v) in extra {
+        m.insert((*k).into(), v.clone());
+    }
+    serde_json::Value::Object(m).to_string()
+}
+
+/// Runs the chosen benchmark, printing JSON lines on stdout.
+pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
+    match &args.what {
+        What::Kernels {
+            sizes,
+            batch,
+            width,
+            min_time,
+            filter,
+        } => {
+            let sizes = parse_sizes(sizes)?;
+            kernel_bench(&sizes, *batch, *width, *min_time, filter.as_deref(), |r| {
+                println!("{}", json(r, &[]))
+            });
+        }
+        What::Forward {
+            sizes,
+            batches,
+            width,
+            min_time,
+            one,
+        } => {
+            if let Some(cfg) = one {
+                let v: Vec<usize> = cfg
+                    .split('x')
+                    .map(|s| s.parse())
+                    .collect::<Result<_, _>>()?;
+                let [h, w, b] = v[..] else {
+                    return Err(format!("--one wants HxWxB, got {cfg}").into());
+                };
+                let r = forward_bench(h, w, b, *width, *min_time)?;
+                println!("{}", json(&r, &[("batch", b.into())]));
+                return Ok(());
+            }
+            let exe = std::env::current_exe()?;
+            for (h, w) in parse_sizes(sizes)? {
+                for b in parse_list(batches)? {
+                    let out = std::process::Command::new(&exe)
+                        .args([
+                            "bench",
+                            "forward",
+                            "--width",
+                            &width.to_string(),
+                            "--min-time",
+                            &min_time.to_string(),
+                            "--one",
+                            &format!("{h}x{w}x{b}"),
+                        ])
+                        .output()?;
+                    if !out.status.success() {
+                        return Err(format!(
+                            "forward bench {h}x{w} batch {b} failed: {}",
+                            String::from_utf8_lossy(&out.stderr)
+                        )
+                        .into());
+                    }
+                    print!("{}", String::from_utf8_lossy(&out.stdout));
+                }
+            }
+        }
+    }
+    Ok(())
+}
