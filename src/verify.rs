@@ -117,7 +117,7 @@ impl Groups {
                 r.worst = name;
             }
         }
-        if !(r.max_rel <= self.tol) {
+        if r.max_rel.is_nan() || r.max_rel > self.tol {
             r.status = Status::Fail;
         }
         self.out.push(r);

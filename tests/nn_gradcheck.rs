@@ -24,7 +24,8 @@ fn both(f: impl Fn(&[T]) -> Result<T>, xs: &[T]) {
 #[test]
 fn conv2d_shapes() {
     // (x shape, weight shape, stride, pad, bias)
-    let cases: &[(&[usize], &[usize], usize, usize, bool)] = &[
+    type Case<'a> = (&'a [usize], &'a [usize], usize, usize, bool);
+    let cases: &[Case] = &[
         (&[1, 1, 5, 5], &[1, 1, 3, 3], 1, 1, false),
         (&[2, 3, 5, 6], &[4, 3, 3, 3], 1, 1, true),
         (&[2, 2, 7, 5], &[3, 2, 3, 3], 2, 1, false),
@@ -97,16 +98,15 @@ fn batch_norm_train_and_eval() {
         let bt = rnd(&[c], 30 + i as u64);
         let wgt = T::randn(s, 0.0, 1.0, 40 + i as u64);
         both(
-            |t| Ok(t[0].batch_norm_train(&t[1], &t[2], 1e-5)?.0.mul(&t[3])?),
+            |t| t[0].batch_norm_train(&t[1], &t[2], 1e-5)?.0.mul(&t[3]),
             &[x.clone(), gm.clone(), bt.clone(), wgt.clone()],
         );
         let mean: Vec<f64> = (0..c).map(|k| 0.1 * k as f64).collect();
         let var: Vec<f64> = (0..c).map(|k| 1.0 + 0.3 * k as f64).collect();
         both(
             |t| {
-                Ok(t[0]
-                    .batch_norm_eval(&t[1], &t[2], &mean, &var, 1e-5)?
-                    .square()?)
+                t[0].batch_norm_eval(&t[1], &t[2], &mean, &var, 1e-5)?
+                    .square()
             },
             &[x, gm, bt],
         );
