@@ -225,10 +225,11 @@ fn checkpoint_round_trip_f32_and_f64() {
 }
 
 /// A valid width-4 checkpoint's tensors, to break in different ways.
-fn good_file() -> TensorFile {
+fn good_file(tag: &str) -> TensorFile {
     let net = KeypointNet::new(4);
     let (p, bn) = net.init::<f32>(1);
-    let path = tmp("good.safetensors");
+    // One file per test: tests run in parallel.
+    let path = tmp(&format!("good-{tag}.safetensors"));
     save_checkpoint(&path, &net, &p, &bn, &BTreeMap::new(), &BTreeMap::new()).unwrap();
     TensorFile::read(&path).unwrap()
 }
@@ -245,7 +246,7 @@ fn load_err(f: &TensorFile, name: &str) -> String {
 
 #[test]
 fn bad_weights_missing_tensor() {
-    let mut f = good_file();
+    let mut f = good_file("g1");
     f.tensors.remove("layer2.0.bn1.bias");
     let e = load_err(&f, "missing.safetensors");
     assert!(
@@ -256,7 +257,7 @@ fn bad_weights_missing_tensor() {
 
 #[test]
 fn bad_weights_wrong_shape() {
-    let mut f = good_file();
+    let mut f = good_file("g2");
     f.tensors.insert(
         "head.weight".into(),
         RawTensor {
@@ -273,7 +274,7 @@ fn bad_weights_wrong_shape() {
 
 #[test]
 fn bad_weights_wrong_dtype() {
-    let mut f = good_file();
+    let mut f = good_file("g3");
     f.tensors.insert(
         "head.bias".into(),
         RawTensor {
@@ -286,7 +287,7 @@ fn bad_weights_wrong_dtype() {
         e.contains("head.bias") && e.contains("F64") && e.contains("f32"),
         "{e}"
     );
-    let mut f = good_file();
+    let mut f = good_file("g4");
     f.tensors.insert(
         "bn1.num_batches_tracked".into(),
         RawTensor {
@@ -300,7 +301,7 @@ fn bad_weights_wrong_dtype() {
 
 #[test]
 fn bad_weights_unexpected_tensor() {
-    let mut f = good_file();
+    let mut f = good_file("g5");
     f.tensors.insert(
         "layer9.0.conv1.weight".into(),
         RawTensor {
