@@ -142,7 +142,19 @@ unsafe impl Send for BSrc {}
 unsafe impl Sync for BSrc {}
 
 /// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
-unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
+///
+/// `scratch` (at least `NR * kc`) stages the rows of a transposed im2col view before the
+/// register transpose.
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_b(
+    src: &BSrc,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) {
     for (pj, panel) in out
         .chunks_exact_mut(kc * NR)
         .take(nc.div_ceil(NR))
@@ -183,18 +195,87 @@ unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &m
                 }
             }
             BSrc::ColsT(v) => {
-                for j in 0..NR {
+                let tmp = &mut scratch[..NR * kc];
+                for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
                     if j < cols {
-                        v.fill(j0 + j, pc, kc, panel.as_mut_ptr().add(j), NR);
+                        v.fill(j0 + j, pc, kc, row.as_mut_ptr(), 1);
                     } else {
-                        for p in 0..kc {
-                            panel[p * NR + j] = 0.0;
-                        }
+                        row.fill(0.0);
                     }
                 }
+                transpose_rows_into_panel(tmp, kc, panel);
             }
         }
     }
+}
+
+/// `panel[p * NR + j] = rows[j * kc + p]` for `j < NR`, `p < kc` (16x16 register transposes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_rows_into_panel(rows: &[f32], kc: usize, panel: &mut [f32]) {
+    assert!(
+        rows.len() >= NR * kc && panel.len() >= NR * kc,
+        "transpose_rows_into_panel: buffers too small for kc {kc}"
+    );
+    let (src, dst) = (rows.as_ptr(), panel.as_mut_ptr());
+    for jb in 0..NR / 16 {
+        for pb in (0..kc).step_by(16) {
+            let w = 16.min(kc - pb);
+            let m: __mmask16 = if w == 16 {
+                0xffff
+            } else {
+                ((1u32 << w) - 1) as __mmask16
+            };
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, ri) in r.iter_mut().enumerate() {
+                *ri = _mm512_maskz_loadu_ps(m, src.add((jb * 16 + i) * kc + pb));
+            }
+            let r = transpose16(r);
+            for (q, rq) in r.iter().enumerate().take(w) {
+                _mm512_storeu_ps(dst.add((pb + q) * NR + jb * 16), *rq);
+            }
+        }
+    }
+}
+
+/// Transposes a 16x16 f32 block held as 16 rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm512_setzero_ps(); 16];
+    for i in 0..4 {
+        let (a0, a1, a2, a3) = (
+            _mm512_castps_pd(t[4 * i]),
+            _mm512_castps_pd(t[4 * i + 1]),
+            _mm512_castps_pd(t[4 * i + 2]),
+            _mm512_castps_pd(t[4 * i + 3]),
+        );
+        u[4 * i] = _mm512_castpd_ps(_mm512_unpacklo_pd(a0, a2));
+        u[4 * i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a0, a2));
+        u[4 * i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(a1, a3));
+        u[4 * i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(a1, a3));
+    }
+    // u[4i + q] holds, for rows 4i..4i+4, column q of each 128-bit lane.
+    let mut v = [_mm512_setzero_ps(); 16];
+    for h in 0..2 {
+        for q in 0..4 {
+            let (a, b) = (u[8 * h + q], u[8 * h + 4 + q]);
+            v[8 * h + q] = _mm512_shuffle_f32x4::<0x88>(a, b);
+            v[8 * h + 4 + q] = _mm512_shuffle_f32x4::<0xdd>(a, b);
+        }
+    }
+    let mut o = [_mm512_setzero_ps(); 16];
+    for q in 0..8 {
+        o[q] = _mm512_shuffle_f32x4::<0x88>(v[q], v[8 + q]);
+        o[8 + q] = _mm512_shuffle_f32x4::<0xdd>(v[q], v[8 + q]);
+    }
+    o
 }
 
 /// `c[0..mr, 0..nr] = alpha * a_panel b_panel + (if accumulate { c } else { beta * c })`.
@@ -276,12 +357,17 @@ unsafe fn sgemm_st(
     let (j_begin, j_end) = n;
     let mut pa = vec![0.0f32; MC * KC];
     let mut pb = vec![0.0f32; KC * NC];
+    let mut scratch = if matches!(b, BSrc::ColsT(_)) {
+        vec![0.0f32; NR * KC]
+    } else {
+        Vec::new()
+    };
     for jc in (j_begin..j_end).step_by(NC) {
         let nc = NC.min(j_end - jc);
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
             let beta_eff = if pc == 0 { beta } else { 1.0 };
-            pack_b(b, pc, kc, jc, nc, &mut pb);
+            pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
                 pack_a(
@@ -430,6 +516,24 @@ pub(crate) unsafe fn sgemm_src(
 mod tests {
     use super::*;
     use crate::conv::Conv2dGeom;
+
+    #[test]
+    fn transpose_matches_scalar() {
+        if !available() {
+            return;
+        }
+        for kc in [1, 5, 16, 17, 40, 256] {
+            let rows: Vec<f32> = (0..NR * kc).map(|i| i as f32).collect();
+            let mut panel = vec![-1.0f32; NR * kc];
+            // SAFETY: AVX-512 checked above.
+            unsafe { transpose_rows_into_panel(&rows, kc, &mut panel) };
+            for p in 0..kc {
+                for j in 0..NR {
+                    assert_eq!(panel[p * NR + j], rows[j * kc + p], "kc{kc} p{p} j{j}");
+                }
+            }
+        }
+    }
 
     /// The implicit im2col view, read at arbitrary offsets and strides, equals explicit im2col.
     #[test]
