@@ -74,50 +74,124 @@ pub(crate) struct ConvView {
     pub g: crate::conv::Conv2dGeom,
 }
 
+/// A stretch of im2col columns within one output row: image `b`, row `oy`, columns
+/// `ox..ox+len`, landing at offset `t` of the destination.
+#[derive(Clone, Copy)]
+struct Run {
+    b: usize,
+    oy: usize,
+    ox: usize,
+    len: usize,
+    t: usize,
+}
+
+/// Valid output ranges per kernel row (`ys[ki]`) and column (`xs[kj]`).
+struct Ranges {
+    ys: Vec<(usize, usize)>,
+    xs: Vec<(usize, usize)>,
+}
+
 impl ConvView {
-    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
-    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+    /// Splits columns `col0..col0+len` into runs that stay within one output row.
+    fn runs(&self, col0: usize, len: usize, out: &mut Vec<Run>) {
+        out.clear();
+        let (oh, ow) = (self.g.out_h(), self.g.out_w());
+        let l = oh * ow;
+        let (mut b, rem) = (col0 / l, col0 % l);
+        let (mut oy, mut ox) = (rem / ow, rem % ow);
+        let mut t = 0;
+        while t < len {
+            let run = (ow - ox).min(len - t);
+            out.push(Run {
+                b,
+                oy,
+                ox,
+                len: run,
+                t,
+            });
+            t += run;
+            ox = 0;
+            oy += 1;
+            if oy == oh {
+                oy = 0;
+                b += 1;
+            }
+        }
+    }
+
+    fn ranges(&self) -> Ranges {
         let g = &self.g;
         let (oh, ow) = (g.out_h(), g.out_w());
-        let l = oh * ow;
-        let (kj, ki, ci) = (r % g.kw, (r / g.kw) % g.kh, r / (g.kw * g.kh));
-        let (x0, x1) = crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad);
-        let (y0, y1) = crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad);
-        let (mut t, mut col) = (0, col0);
-        while t < len {
-            let (b, rem) = (col / l, col % l);
-            let (oy, ox) = (rem / ow, rem % ow);
-            let run = (ow - ox).min(len - t);
-            let d = dst.add(t * ds);
-            if oy < y0 || oy >= y1 {
-                for q in 0..run {
+        Ranges {
+            ys: (0..g.kh)
+                .map(|ki| crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad))
+                .collect(),
+            xs: (0..g.kw)
+                .map(|kj| crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad))
+                .collect(),
+        }
+    }
+
+    /// Row `r` as `(ci, ki, kj)`.
+    fn decode(&self, r: usize) -> (usize, usize, usize) {
+        (
+            r / (self.g.kw * self.g.kh),
+            (r / self.g.kw) % self.g.kh,
+            r % self.g.kw,
+        )
+    }
+
+    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
+    #[cfg(test)]
+    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+        let mut runs = Vec::new();
+        self.runs(col0, len, &mut runs);
+        self.fill_runs(self.decode(r), &runs, &self.ranges(), dst, ds);
+    }
+
+    /// `dst[(run.t + q) * ds] = cols[(ci, ki, kj), column of run at q]` over all runs.
+    #[inline]
+    unsafe fn fill_runs(
+        &self,
+        (ci, ki, kj): (usize, usize, usize),
+        runs: &[Run],
+        rg: &Ranges,
+        dst: *mut f32,
+        ds: usize,
+    ) {
+        let g = &self.g;
+        let (x0, x1) = rg.xs[kj];
+        let (y0, y1) = rg.ys[ki];
+        for run in runs {
+            let d = dst.add(run.t * ds);
+            let (ox, n) = (run.ox, run.len);
+            if run.oy < y0 || run.oy >= y1 {
+                for q in 0..n {
                     *d.add(q * ds) = 0.0;
                 }
-            } else {
-                let iy = oy * g.stride + ki - g.pad;
-                let row = self.x.add(((b * g.c_in + ci) * g.h + iy) * g.w);
-                let lo = x0.clamp(ox, ox + run);
-                let hi = x1.clamp(lo, ox + run);
-                for q in 0..lo - ox {
-                    *d.add(q * ds) = 0.0;
-                }
-                if hi > lo {
-                    // lo >= x0 here, so the input column is in range.
-                    let src = row.add(lo * g.stride + kj - g.pad);
-                    if ds == 1 && g.stride == 1 {
-                        std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
-                    } else {
-                        for q in 0..hi - lo {
-                            *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
-                        }
+                continue;
+            }
+            let iy = run.oy * g.stride + ki - g.pad;
+            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+            let lo = x0.clamp(ox, ox + n);
+            let hi = x1.clamp(lo, ox + n);
+            for q in 0..lo - ox {
+                *d.add(q * ds) = 0.0;
+            }
+            if hi > lo {
+                // lo >= x0 here, so the input column is in range.
+                let src = row.add(lo * g.stride + kj - g.pad);
+                if ds == 1 && g.stride == 1 {
+                    std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                } else {
+                    for q in 0..hi - lo {
+                        *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
                     }
                 }
-                for q in hi - ox..run {
-                    *d.add(q * ds) = 0.0;
-                }
             }
-            t += run;
-            col += run;
+            for q in hi - ox..n {
+                *d.add(q * ds) = 0.0;
+            }
         }
     }
 }
@@ -140,6 +214,21 @@ pub(crate) enum BSrc {
 // SAFETY: the pointers are only read, and callers keep the data alive for the call.
 unsafe impl Send for BSrc {}
 unsafe impl Sync for BSrc {}
+
+/// The im2col row after `(ci, ki, kj)`.
+#[inline]
+fn next_row(
+    (ci, ki, kj): (usize, usize, usize),
+    g: &crate::conv::Conv2dGeom,
+) -> (usize, usize, usize) {
+    if kj + 1 < g.kw {
+        (ci, ki, kj + 1)
+    } else if ki + 1 < g.kh {
+        (ci, ki + 1, 0)
+    } else {
+        (ci + 1, 0, 0)
+    }
+}
 
 /// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
 ///
@@ -188,17 +277,27 @@ unsafe fn pack_b(
                 }
             }
             BSrc::Cols(v) => {
+                let rg = v.ranges();
+                let mut runs = Vec::with_capacity(NR);
+                v.runs(j0, cols, &mut runs);
+                let mut rd = v.decode(pc);
                 for p in 0..kc {
                     let dst = &mut panel[p * NR..p * NR + NR];
-                    v.fill(pc + p, j0, cols, dst.as_mut_ptr(), 1);
+                    v.fill_runs(rd, &runs, &rg, dst.as_mut_ptr(), 1);
                     dst[cols..].fill(0.0);
+                    rd = next_row(rd, &v.g);
                 }
             }
             BSrc::ColsT(v) => {
+                let rg = v.ranges();
+                let mut runs = Vec::new();
+                v.runs(pc, kc, &mut runs);
+                let mut rd = v.decode(j0);
                 let tmp = &mut scratch[..NR * kc];
                 for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
                     if j < cols {
-                        v.fill(j0 + j, pc, kc, row.as_mut_ptr(), 1);
+                        v.fill_runs(rd, &runs, &rg, row.as_mut_ptr(), 1);
+                        rd = next_row(rd, &v.g);
                     } else {
                         row.fill(0.0);
                     }
