@@ -442,7 +442,7 @@ unsafe fn kernel(
 #[allow(clippy::too_many_arguments)]
 unsafe fn sgemm_st(
     m: usize,
-    k: usize,
+    k: (usize, usize),
     n: (usize, usize),
     alpha: f32,
     a: *const f32,
@@ -454,6 +454,7 @@ unsafe fn sgemm_st(
     rsc: usize,
 ) {
     let (j_begin, j_end) = n;
+    let (k_begin, k_end) = k;
     let mut pa = vec![0.0f32; MC * KC];
     let mut pb = vec![0.0f32; KC * NC];
     let mut scratch = if matches!(b, BSrc::ColsT(_)) {
@@ -463,9 +464,9 @@ unsafe fn sgemm_st(
     };
     for jc in (j_begin..j_end).step_by(NC) {
         let nc = NC.min(j_end - jc);
-        for pc in (0..k).step_by(KC) {
-            let kc = KC.min(k - pc);
-            let beta_eff = if pc == 0 { beta } else { 1.0 };
+        for pc in (k_begin..k_end).step_by(KC) {
+            let kc = KC.min(k_end - pc);
+            let beta_eff = if pc == k_begin { beta } else { 1.0 };
             pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
@@ -561,7 +562,43 @@ pub(crate) unsafe fn sgemm_src(
         let work = m * n * k;
         let (ap, cp) = (a as usize, c as usize);
         if threads <= 1 || work < (1 << 18) {
-            sgemm_st(m, k, (0, n), alpha, a, rsa, csa, b, beta, c, n);
+            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n);
+        } else if k >= 4 * m.max(n) {
+            // Reduction-heavy (weight gradients): split the depth, each thread packs only its
+            // share of b; partial products are summed afterwards.
+            let kp = k.div_ceil(threads).next_multiple_of(KC.min(64)).min(k);
+            let parts = k.div_ceil(kp);
+            let mut partial = vec![0.0f32; (parts - 1) * m * n];
+            let pp = partial.as_mut_ptr() as usize;
+            (0..parts).into_par_iter().for_each(|t| {
+                let k0 = t * kp;
+                let k1 = (k0 + kp).min(k);
+                let (cc, bb) = if t == 0 {
+                    (cp as *mut f32, beta)
+                } else {
+                    ((pp as *mut f32).add((t - 1) * m * n), 0.0)
+                };
+                // SAFETY: each part writes its own output (c or its partial buffer).
+                sgemm_st(
+                    m,
+                    (k0, k1),
+                    (0, n),
+                    alpha,
+                    ap as *const f32,
+                    rsa,
+                    csa,
+                    b,
+                    bb,
+                    cc,
+                    n,
+                )
+            });
+            let cs = std::slice::from_raw_parts_mut(c, m * n);
+            for part in partial.chunks_exact(m * n) {
+                for (o, v) in cs.iter_mut().zip(part) {
+                    *o += *v;
+                }
+            }
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
             (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
@@ -570,7 +607,7 @@ pub(crate) unsafe fn sgemm_src(
                 // SAFETY: disjoint column ranges of c.
                 sgemm_st(
                     m,
-                    k,
+                    (0, k),
                     (j0, j1),
                     alpha,
                     ap as *const f32,
@@ -590,7 +627,7 @@ pub(crate) unsafe fn sgemm_src(
                 // SAFETY: disjoint row ranges of c; a offset by its row stride.
                 sgemm_st(
                     mr,
-                    k,
+                    (0, k),
                     (0, n),
                     alpha,
                     (ap as *const f32).offset(i0 as isize * rsa),
