@@ -408,17 +408,19 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // Stride 1: the transposed convolution is a forward convolution of gy with the
         // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
         let (kh, kw) = (g.kh, g.kw);
+        // wt[ci, co] is w[co, ci] with its kh*kw block reversed (both spatial flips at once).
+        let kk = kh * kw;
         let mut wt = vec![T::ZERO; w.len()];
-        for co in 0..g.c_out {
-            for ci in 0..g.c_in {
-                for ki in 0..kh {
-                    for kj in 0..kw {
-                        wt[((ci * g.c_out + co) * kh + kh - 1 - ki) * kw + kw - 1 - kj] =
-                            w[((co * g.c_in + ci) * kh + ki) * kw + kj];
+        wt.par_chunks_mut(g.c_out * kk)
+            .enumerate()
+            .for_each(|(ci, dst)| {
+                for (co, blk) in dst.chunks_exact_mut(kk).enumerate() {
+                    let src = &w[(co * g.c_in + ci) * kk..][..kk];
+                    for (d, s) in blk.iter_mut().zip(src.iter().rev()) {
+                        *d = *s;
                     }
                 }
-            }
-        }
+            });
         let gt = Conv2dGeom {
             n: g.n,
             c_in: g.c_out,
