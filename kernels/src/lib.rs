@@ -5,6 +5,14 @@
 //! [`Float`] (f32 and f64): f32 is the training type, f64 is what gradient checks run in.
 //! Parallelism uses the global rayon pool only (honouring `RAYON_NUM_THREADS`); the gemm
 //! calls into `matrixmultiply` are single-threaded so the two never oversubscribe the cores.
+//!
+//! f32 products on CPUs with AVX-512 (detected at run time) use this crate's own packed 8x48
+//! micro-kernel gemm, and f32 convolutions then pack the im2col operand straight from the
+//! input ("implicit im2col") instead of materialising it. Everything else (f64, other CPUs)
+//! takes the portable path: explicit im2col plus `matrixmultiply`. Both are tested against
+//! naive scalar references.
+
+#![warn(missing_docs)]
 
 pub mod conv;
 pub mod float;
