@@ -183,6 +183,13 @@ impl ConvView {
                 let src = row.add(lo * g.stride + kj - g.pad);
                 if ds == 1 && g.stride == 1 {
                     std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                } else if ds == 1 && g.stride == 2 {
+                    // Constant stride: the compiler turns this into vector shuffles.
+                    let out = std::slice::from_raw_parts_mut(d.add(lo - ox), hi - lo);
+                    let inp = std::slice::from_raw_parts(src, 2 * (hi - lo) - 1);
+                    for (q, o) in out.iter_mut().enumerate() {
+                        *o = inp[2 * q];
+                    }
                 } else {
                     for q in 0..hi - lo {
                         *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
@@ -455,10 +462,12 @@ unsafe fn sgemm_st(
 ) {
     let (j_begin, j_end) = n;
     let (k_begin, k_end) = k;
-    let mut pa = vec![0.0f32; MC * KC];
-    let mut pb = vec![0.0f32; KC * NC];
+    // Packing buffers sized to the problem, so small products do not pay for full blocks.
+    let kmax = KC.min(k_end - k_begin);
+    let mut pa = vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax];
+    let mut pb = vec![0.0f32; kmax * NC.min((j_end - j_begin).next_multiple_of(NR))];
     let mut scratch = if matches!(b, BSrc::ColsT(_)) {
-        vec![0.0f32; NR * KC]
+        vec![0.0f32; NR * kmax]
     } else {
         Vec::new()
     };
