@@ -81,7 +81,8 @@ fn window(o: usize, len: usize, k: usize, stride: usize, pad: usize) -> (usize, 
 
 /// Max pooling; writes y and, per output cell, the flat index (within its own h*w input plane) of the max (first max on ties, like PyTorch).
 ///
-/// A NaN in the window wins (as in PyTorch); an all-`-inf` window reports its first cell.
+/// A NaN in the window wins (the last one, as in PyTorch); an all-`-inf` window reports its
+/// first cell.
 pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indices: &mut [u32]) {
     g.check("max_pool2d_forward");
     assert_eq!(
@@ -107,33 +108,55 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
     if ohw == 0 {
         return;
     }
+    let xw: Vec<(usize, usize)> = (0..ow)
+        .map(|ox| window(ox, g.w, g.k, g.stride, g.pad))
+        .collect();
+    // Per window column dx, the outputs whose input column `ox*stride + dx - pad` is inside.
+    let xr: Vec<(usize, usize)> = (0..g.k)
+        .map(|dx| crate::conv::valid_range(ow, g.w, g.stride, dx, g.pad))
+        .collect();
     y.par_chunks_mut(ohw)
         .zip(indices.par_chunks_mut(ohw))
         .enumerate()
         .for_each(|(p, (yp, ip))| {
             let xp = &x[p * hw..][..hw];
             for oy in 0..oh {
-                let (y0, y1) = window(oy, g.h, g.k, g.stride, g.pad);
-                for ox in 0..ow {
-                    let (x0, x1) = window(ox, g.w, g.k, g.stride, g.pad);
-                    let mut best = T::neg_infinity();
-                    let mut bi = y0 * g.w + x0;
-                    'scan: for iy in y0..y1 {
-                        for ix in x0..x1 {
-                            let v = xp[iy * g.w + ix];
+                let (y0, _) = window(oy, g.h, g.k, g.stride, g.pad);
+                let best = &mut yp[oy * ow..][..ow];
+                let bi = &mut ip[oy * ow..][..ow];
+                best.fill(T::neg_infinity());
+                for (b, &(x0, _)) in bi.iter_mut().zip(&xw) {
+                    *b = (y0 * g.w + x0) as u32;
+                }
+                // Window cells in row-major order, each swept across the whole output row:
+                // independent updates per output instead of one long dependency chain.
+                for dy in 0..g.k {
+                    let iy = (oy * g.stride + dy) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue;
+                    }
+                    let base = iy as usize * g.w;
+                    let row = &xp[base..base + g.w];
+                    for (dx, &(lo, hi)) in xr.iter().enumerate() {
+                        if lo >= hi {
+                            continue;
+                        }
+                        let ix0 = lo * g.stride + dx - g.pad;
+                        let cells = row[ix0..].iter().step_by(g.stride);
+                        let it = best[lo..hi]
+                            .iter_mut()
+                            .zip(bi[lo..hi].iter_mut())
+                            .zip(cells);
+                        for (q, ((bv, bx), &v)) in it.enumerate() {
                             #[allow(clippy::eq_op)]
-                            let nan = v != v;
-                            if v > best || nan {
-                                best = v;
-                                bi = iy * g.w + ix;
-                                if nan {
-                                    break 'scan;
-                                }
-                            }
+                            let take = (v > *bv) | (v != v);
+                            // Unconditional selects, not a branch: the comparisons are
+                            // unpredictable on real data.
+                            *bv = if take { v } else { *bv };
+                            let idx = (base + ix0 + q * g.stride) as u32;
+                            *bx = if take { idx } else { *bx };
                         }
                     }
-                    yp[oy * ow + ox] = best;
-                    ip[oy * ow + ox] = bi as u32;
                 }
             }
         });
