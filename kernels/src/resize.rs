@@ -110,18 +110,51 @@ pub fn upsample_bilinear2d_adjoint<T: Float>(
     }
     let ty = taps::<T>(h, oh, align_corners);
     let tx = taps::<T>(w, ow, align_corners);
+    // Gather form of the transpose: per input index, the output taps that read it.
+    let (xo, xe) = transpose_taps(&tx, w);
+    let (yo, ye) = transpose_taps(&ty, h);
     gx.par_chunks_mut(h * w).enumerate().for_each(|(p, gp)| {
         let gyp = &gy[p * oh * ow..][..oh * ow];
-        for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-            for (&g, &(x0, x1, wx0, wx1)) in gyp[oy * ow..][..ow].iter().zip(&tx) {
-                let (a, b) = (wy0 * g, wy1 * g);
-                gp[y0 * w + x0] += a * wx0;
-                gp[y0 * w + x1] += a * wx1;
-                gp[y1 * w + x0] += b * wx0;
-                gp[y1 * w + x1] += b * wx1;
+        // Horizontal adjoint of every output row: hrow[oy, x] = sum_ox wx(ox, x) gy[oy, ox].
+        let mut hrows = vec![T::ZERO; oh * w];
+        for (hr, gr) in hrows.chunks_exact_mut(w).zip(gyp.chunks_exact(ow)) {
+            for (x, o) in hr.iter_mut().enumerate() {
+                *o = xe[xo[x]..xo[x + 1]]
+                    .iter()
+                    .map(|&(ox, wt)| wt * gr[ox])
+                    .sum();
+            }
+        }
+        // Vertical adjoint: gx[y] = sum_oy wy(oy, y) hrow[oy].
+        for (y, gr) in gp.chunks_exact_mut(w).enumerate() {
+            for &(oy, wt) in &ye[yo[y]..yo[y + 1]] {
+                for (o, &v) in gr.iter_mut().zip(&hrows[oy * w..][..w]) {
+                    *o += wt * v;
+                }
             }
         }
     });
+}
+
+/// For each input index `i`, the `(output index, weight)` pairs of `taps` that read `i` (CSR).
+#[allow(clippy::type_complexity)]
+fn transpose_taps<T: Float>(
+    taps: &[(usize, usize, T, T)],
+    inp: usize,
+) -> (Vec<usize>, Vec<(usize, T)>) {
+    let mut lists: Vec<Vec<(usize, T)>> = vec![Vec::new(); inp];
+    for (o, &(i0, i1, w0, w1)) in taps.iter().enumerate() {
+        lists[i0].push((o, w0));
+        lists[i1].push((o, w1));
+    }
+    let mut offsets = Vec::with_capacity(inp + 1);
+    offsets.push(0);
+    let mut entries = Vec::new();
+    for l in lists {
+        entries.extend(l);
+        offsets.push(entries.len());
+    }
+    (offsets, entries)
 }
 
 /// Concatenates NCHW tensors `[n, channels[i], hw]` along channels into `out` `[n, sum, hw]`.
