@@ -74,50 +74,131 @@ pub(crate) struct ConvView {
     pub g: crate::conv::Conv2dGeom,
 }
 
+/// A stretch of im2col columns within one output row: image `b`, row `oy`, columns
+/// `ox..ox+len`, landing at offset `t` of the destination.
+#[derive(Clone, Copy)]
+struct Run {
+    b: usize,
+    oy: usize,
+    ox: usize,
+    len: usize,
+    t: usize,
+}
+
+/// Valid output ranges per kernel row (`ys[ki]`) and column (`xs[kj]`).
+struct Ranges {
+    ys: Vec<(usize, usize)>,
+    xs: Vec<(usize, usize)>,
+}
+
 impl ConvView {
-    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
-    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+    /// Splits columns `col0..col0+len` into runs that stay within one output row.
+    fn runs(&self, col0: usize, len: usize, out: &mut Vec<Run>) {
+        out.clear();
+        let (oh, ow) = (self.g.out_h(), self.g.out_w());
+        let l = oh * ow;
+        let (mut b, rem) = (col0 / l, col0 % l);
+        let (mut oy, mut ox) = (rem / ow, rem % ow);
+        let mut t = 0;
+        while t < len {
+            let run = (ow - ox).min(len - t);
+            out.push(Run {
+                b,
+                oy,
+                ox,
+                len: run,
+                t,
+            });
+            t += run;
+            ox = 0;
+            oy += 1;
+            if oy == oh {
+                oy = 0;
+                b += 1;
+            }
+        }
+    }
+
+    fn ranges(&self) -> Ranges {
         let g = &self.g;
         let (oh, ow) = (g.out_h(), g.out_w());
-        let l = oh * ow;
-        let (kj, ki, ci) = (r % g.kw, (r / g.kw) % g.kh, r / (g.kw * g.kh));
-        let (x0, x1) = crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad);
-        let (y0, y1) = crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad);
-        let (mut t, mut col) = (0, col0);
-        while t < len {
-            let (b, rem) = (col / l, col % l);
-            let (oy, ox) = (rem / ow, rem % ow);
-            let run = (ow - ox).min(len - t);
-            let d = dst.add(t * ds);
-            if oy < y0 || oy >= y1 {
-                for q in 0..run {
+        Ranges {
+            ys: (0..g.kh)
+                .map(|ki| crate::conv::valid_range(oh, g.h, g.stride, ki, g.pad))
+                .collect(),
+            xs: (0..g.kw)
+                .map(|kj| crate::conv::valid_range(ow, g.w, g.stride, kj, g.pad))
+                .collect(),
+        }
+    }
+
+    /// Row `r` as `(ci, ki, kj)`.
+    fn decode(&self, r: usize) -> (usize, usize, usize) {
+        (
+            r / (self.g.kw * self.g.kh),
+            (r / self.g.kw) % self.g.kh,
+            r % self.g.kw,
+        )
+    }
+
+    /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
+    #[cfg(test)]
+    unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
+        let mut runs = Vec::new();
+        self.runs(col0, len, &mut runs);
+        self.fill_runs(self.decode(r), &runs, &self.ranges(), dst, ds);
+    }
+
+    /// `dst[(run.t + q) * ds] = cols[(ci, ki, kj), column of run at q]` over all runs.
+    #[inline]
+    unsafe fn fill_runs(
+        &self,
+        (ci, ki, kj): (usize, usize, usize),
+        runs: &[Run],
+        rg: &Ranges,
+        dst: *mut f32,
+        ds: usize,
+    ) {
+        let g = &self.g;
+        let (x0, x1) = rg.xs[kj];
+        let (y0, y1) = rg.ys[ki];
+        for run in runs {
+            let d = dst.add(run.t * ds);
+            let (ox, n) = (run.ox, run.len);
+            if run.oy < y0 || run.oy >= y1 {
+                for q in 0..n {
                     *d.add(q * ds) = 0.0;
                 }
-            } else {
-                let iy = oy * g.stride + ki - g.pad;
-                let row = self.x.add(((b * g.c_in + ci) * g.h + iy) * g.w);
-                let lo = x0.clamp(ox, ox + run);
-                let hi = x1.clamp(lo, ox + run);
-                for q in 0..lo - ox {
-                    *d.add(q * ds) = 0.0;
-                }
-                if hi > lo {
-                    // lo >= x0 here, so the input column is in range.
-                    let src = row.add(lo * g.stride + kj - g.pad);
-                    if ds == 1 && g.stride == 1 {
-                        std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
-                    } else {
-                        for q in 0..hi - lo {
-                            *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
-                        }
+                continue;
+            }
+            let iy = run.oy * g.stride + ki - g.pad;
+            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+            let lo = x0.clamp(ox, ox + n);
+            let hi = x1.clamp(lo, ox + n);
+            for q in 0..lo - ox {
+                *d.add(q * ds) = 0.0;
+            }
+            if hi > lo {
+                // lo >= x0 here, so the input column is in range.
+                let src = row.add(lo * g.stride + kj - g.pad);
+                if ds == 1 && g.stride == 1 {
+                    std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                } else if ds == 1 && g.stride == 2 {
+                    // Constant stride: the compiler turns this into vector shuffles.
+                    let out = std::slice::from_raw_parts_mut(d.add(lo - ox), hi - lo);
+                    let inp = std::slice::from_raw_parts(src, 2 * (hi - lo) - 1);
+                    for (q, o) in out.iter_mut().enumerate() {
+                        *o = inp[2 * q];
+                    }
+                } else {
+                    for q in 0..hi - lo {
+                        *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
                     }
                 }
-                for q in hi - ox..run {
-                    *d.add(q * ds) = 0.0;
-                }
             }
-            t += run;
-            col += run;
+            for q in hi - ox..n {
+                *d.add(q * ds) = 0.0;
+            }
         }
     }
 }
@@ -141,8 +222,35 @@ pub(crate) enum BSrc {
 unsafe impl Send for BSrc {}
 unsafe impl Sync for BSrc {}
 
+/// The im2col row after `(ci, ki, kj)`.
+#[inline]
+fn next_row(
+    (ci, ki, kj): (usize, usize, usize),
+    g: &crate::conv::Conv2dGeom,
+) -> (usize, usize, usize) {
+    if kj + 1 < g.kw {
+        (ci, ki, kj + 1)
+    } else if ki + 1 < g.kh {
+        (ci, ki + 1, 0)
+    } else {
+        (ci + 1, 0, 0)
+    }
+}
+
 /// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
-unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &mut [f32]) {
+///
+/// `scratch` (at least `NR * kc`) stages the rows of a transposed im2col view before the
+/// register transpose.
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_b(
+    src: &BSrc,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) {
     for (pj, panel) in out
         .chunks_exact_mut(kc * NR)
         .take(nc.div_ceil(NR))
@@ -176,25 +284,104 @@ unsafe fn pack_b(src: &BSrc, pc: usize, kc: usize, jc: usize, nc: usize, out: &m
                 }
             }
             BSrc::Cols(v) => {
+                let rg = v.ranges();
+                let mut runs = Vec::with_capacity(NR);
+                v.runs(j0, cols, &mut runs);
+                let mut rd = v.decode(pc);
                 for p in 0..kc {
                     let dst = &mut panel[p * NR..p * NR + NR];
-                    v.fill(pc + p, j0, cols, dst.as_mut_ptr(), 1);
+                    v.fill_runs(rd, &runs, &rg, dst.as_mut_ptr(), 1);
                     dst[cols..].fill(0.0);
+                    rd = next_row(rd, &v.g);
                 }
             }
             BSrc::ColsT(v) => {
-                for j in 0..NR {
+                let rg = v.ranges();
+                let mut runs = Vec::new();
+                v.runs(pc, kc, &mut runs);
+                let mut rd = v.decode(j0);
+                let tmp = &mut scratch[..NR * kc];
+                for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
                     if j < cols {
-                        v.fill(j0 + j, pc, kc, panel.as_mut_ptr().add(j), NR);
+                        v.fill_runs(rd, &runs, &rg, row.as_mut_ptr(), 1);
+                        rd = next_row(rd, &v.g);
                     } else {
-                        for p in 0..kc {
-                            panel[p * NR + j] = 0.0;
-                        }
+                        row.fill(0.0);
                     }
                 }
+                transpose_rows_into_panel(tmp, kc, panel);
             }
         }
     }
+}
+
+/// `panel[p * NR + j] = rows[j * kc + p]` for `j < NR`, `p < kc` (16x16 register transposes).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_rows_into_panel(rows: &[f32], kc: usize, panel: &mut [f32]) {
+    assert!(
+        rows.len() >= NR * kc && panel.len() >= NR * kc,
+        "transpose_rows_into_panel: buffers too small for kc {kc}"
+    );
+    let (src, dst) = (rows.as_ptr(), panel.as_mut_ptr());
+    for jb in 0..NR / 16 {
+        for pb in (0..kc).step_by(16) {
+            let w = 16.min(kc - pb);
+            let m: __mmask16 = if w == 16 {
+                0xffff
+            } else {
+                ((1u32 << w) - 1) as __mmask16
+            };
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, ri) in r.iter_mut().enumerate() {
+                *ri = _mm512_maskz_loadu_ps(m, src.add((jb * 16 + i) * kc + pb));
+            }
+            let r = transpose16(r);
+            for (q, rq) in r.iter().enumerate().take(w) {
+                _mm512_storeu_ps(dst.add((pb + q) * NR + jb * 16), *rq);
+            }
+        }
+    }
+}
+
+/// Transposes a 16x16 f32 block held as 16 rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm512_setzero_ps(); 16];
+    for i in 0..4 {
+        let (a0, a1, a2, a3) = (
+            _mm512_castps_pd(t[4 * i]),
+            _mm512_castps_pd(t[4 * i + 1]),
+            _mm512_castps_pd(t[4 * i + 2]),
+            _mm512_castps_pd(t[4 * i + 3]),
+        );
+        u[4 * i] = _mm512_castpd_ps(_mm512_unpacklo_pd(a0, a2));
+        u[4 * i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a0, a2));
+        u[4 * i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(a1, a3));
+        u[4 * i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(a1, a3));
+    }
+    // u[4i + q] holds, for rows 4i..4i+4, column q of each 128-bit lane.
+    let mut v = [_mm512_setzero_ps(); 16];
+    for h in 0..2 {
+        for q in 0..4 {
+            let (a, b) = (u[8 * h + q], u[8 * h + 4 + q]);
+            v[8 * h + q] = _mm512_shuffle_f32x4::<0x88>(a, b);
+            v[8 * h + 4 + q] = _mm512_shuffle_f32x4::<0xdd>(a, b);
+        }
+    }
+    let mut o = [_mm512_setzero_ps(); 16];
+    for q in 0..8 {
+        o[q] = _mm512_shuffle_f32x4::<0x88>(v[q], v[8 + q]);
+        o[8 + q] = _mm512_shuffle_f32x4::<0xdd>(v[q], v[8 + q]);
+    }
+    o
 }
 
 /// `c[0..mr, 0..nr] = alpha * a_panel b_panel + (if accumulate { c } else { beta * c })`.
@@ -262,7 +449,7 @@ unsafe fn kernel(
 #[allow(clippy::too_many_arguments)]
 unsafe fn sgemm_st(
     m: usize,
-    k: usize,
+    k: (usize, usize),
     n: (usize, usize),
     alpha: f32,
     a: *const f32,
@@ -274,14 +461,22 @@ unsafe fn sgemm_st(
     rsc: usize,
 ) {
     let (j_begin, j_end) = n;
-    let mut pa = vec![0.0f32; MC * KC];
-    let mut pb = vec![0.0f32; KC * NC];
+    let (k_begin, k_end) = k;
+    // Packing buffers sized to the problem, so small products do not pay for full blocks.
+    let kmax = KC.min(k_end - k_begin);
+    let mut pa = vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax];
+    let mut pb = vec![0.0f32; kmax * NC.min((j_end - j_begin).next_multiple_of(NR))];
+    let mut scratch = if matches!(b, BSrc::ColsT(_)) {
+        vec![0.0f32; NR * kmax]
+    } else {
+        Vec::new()
+    };
     for jc in (j_begin..j_end).step_by(NC) {
         let nc = NC.min(j_end - jc);
-        for pc in (0..k).step_by(KC) {
-            let kc = KC.min(k - pc);
-            let beta_eff = if pc == 0 { beta } else { 1.0 };
-            pack_b(b, pc, kc, jc, nc, &mut pb);
+        for pc in (k_begin..k_end).step_by(KC) {
+            let kc = KC.min(k_end - pc);
+            let beta_eff = if pc == k_begin { beta } else { 1.0 };
+            pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
                 pack_a(
@@ -376,7 +571,43 @@ pub(crate) unsafe fn sgemm_src(
         let work = m * n * k;
         let (ap, cp) = (a as usize, c as usize);
         if threads <= 1 || work < (1 << 18) {
-            sgemm_st(m, k, (0, n), alpha, a, rsa, csa, b, beta, c, n);
+            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n);
+        } else if k >= 4 * m.max(n) {
+            // Reduction-heavy (weight gradients): split the depth, each thread packs only its
+            // share of b; partial products are summed afterwards.
+            let kp = k.div_ceil(threads).next_multiple_of(KC.min(64)).min(k);
+            let parts = k.div_ceil(kp);
+            let mut partial = vec![0.0f32; (parts - 1) * m * n];
+            let pp = partial.as_mut_ptr() as usize;
+            (0..parts).into_par_iter().for_each(|t| {
+                let k0 = t * kp;
+                let k1 = (k0 + kp).min(k);
+                let (cc, bb) = if t == 0 {
+                    (cp as *mut f32, beta)
+                } else {
+                    ((pp as *mut f32).add((t - 1) * m * n), 0.0)
+                };
+                // SAFETY: each part writes its own output (c or its partial buffer).
+                sgemm_st(
+                    m,
+                    (k0, k1),
+                    (0, n),
+                    alpha,
+                    ap as *const f32,
+                    rsa,
+                    csa,
+                    b,
+                    bb,
+                    cc,
+                    n,
+                )
+            });
+            let cs = std::slice::from_raw_parts_mut(c, m * n);
+            for part in partial.chunks_exact(m * n) {
+                for (o, v) in cs.iter_mut().zip(part) {
+                    *o += *v;
+                }
+            }
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
             (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
@@ -385,7 +616,7 @@ pub(crate) unsafe fn sgemm_src(
                 // SAFETY: disjoint column ranges of c.
                 sgemm_st(
                     m,
-                    k,
+                    (0, k),
                     (j0, j1),
                     alpha,
                     ap as *const f32,
@@ -405,7 +636,7 @@ pub(crate) unsafe fn sgemm_src(
                 // SAFETY: disjoint row ranges of c; a offset by its row stride.
                 sgemm_st(
                     mr,
-                    k,
+                    (0, k),
                     (0, n),
                     alpha,
                     (ap as *const f32).offset(i0 as isize * rsa),
@@ -430,6 +661,24 @@ pub(crate) unsafe fn sgemm_src(
 mod tests {
     use super::*;
     use crate::conv::Conv2dGeom;
+
+    #[test]
+    fn transpose_matches_scalar() {
+        if !available() {
+            return;
+        }
+        for kc in [1, 5, 16, 17, 40, 256] {
+            let rows: Vec<f32> = (0..NR * kc).map(|i| i as f32).collect();
+            let mut panel = vec![-1.0f32; NR * kc];
+            // SAFETY: AVX-512 checked above.
+            unsafe { transpose_rows_into_panel(&rows, kc, &mut panel) };
+            for p in 0..kc {
+                for j in 0..NR {
+                    assert_eq!(panel[p * NR + j], rows[j * kc + p], "kc{kc} p{p} j{j}");
+                }
+            }
+        }
+    }
 
     /// The implicit im2col view, read at arbitrary offsets and strides, equals explicit im2col.
     #[test]
