@@ -15,8 +15,10 @@ pub mod heatmap;
 pub mod image_io;
 pub mod index;
 pub mod keypoints;
+pub mod preview;
 pub mod sampler;
 pub mod splits;
+pub mod synth;
 
 pub use cache::{load_batch, Batch, ImageCache, LoadStats};
 pub use error::DataError;

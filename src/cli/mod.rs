@@ -1,0 +1,4 @@
+//! Subcommands of the `furrow` tool.
+
+pub mod inspect;
+pub mod synth;

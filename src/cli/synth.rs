@@ -1,0 +1,72 @@
+//! `furrow synth --out DIR`: render a synthetic under-canopy dataset.
+
+use furrow::data::synth::{generate, SynthConfig};
+use furrow::data::{DatasetIndex, ReadOptions};
+use std::path::PathBuf;
+
+/// Arguments of `furrow synth`.
+#[derive(clap::Args, Debug)]
+pub struct SynthArgs {
+    /// Output directory (furrow format: dataset_info.csv + <role>/v2_annotations_<role>.csv).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Master seed: same seed, same bytes.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Images per day (default 20; 3 with --tiny).
+    #[arg(long)]
+    pub images_per_day: Option<usize>,
+    /// A tiny dataset for tests: 2/2/1 train days, 1 val and 1 test day per season, 3 images a day.
+    #[arg(long)]
+    pub tiny: bool,
+    /// Supersampling factor (default 2; 1 with --tiny).
+    #[arg(long)]
+    pub supersample: Option<u32>,
+    /// After generating, write a contact sheet of samples per season to this PNG.
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
+    /// Images per season in the preview.
+    #[arg(long, default_value_t = 6)]
+    pub preview_per_season: usize,
+}
+
+/// Runs `furrow synth`.
+pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg = if args.tiny {
+        SynthConfig::tiny()
+    } else {
+        SynthConfig::default()
+    };
+    cfg.seed = args.seed;
+    if let Some(n) = args.images_per_day {
+        cfg.images_per_day = n.max(1);
+    }
+    if let Some(s) = args.supersample {
+        cfg.supersample = s.clamp(1, 4);
+    }
+    let days = furrow::data::synth::plan_days(&cfg);
+    let total = days.len() * cfg.images_per_day;
+    let pb = indicatif::ProgressBar::new(total as u64);
+    pb.set_style(indicatif::ProgressStyle::with_template(
+        "rendering {bar:40} {pos}/{len} images {per_sec} eta {eta}",
+    )?);
+    let t = std::time::Instant::now();
+    let s = generate(&cfg, &args.out, &|_| pb.inc(1))?;
+    pb.finish_and_clear();
+    println!(
+        "wrote {} days, {} images ({}x{}) to {} in {:.1}s",
+        s.days,
+        s.images,
+        cfg.size.0,
+        cfg.size.1,
+        args.out.display(),
+        t.elapsed().as_secs_f64()
+    );
+    if let Some(p) = &args.preview {
+        let index = DatasetIndex::open(&args.out, &ReadOptions::default())?;
+        let img = furrow::data::preview::contact_sheet(&index, args.preview_per_season, 0)?;
+        img.save(p)?;
+        println!("preview: wrote {}", p.display());
+    }
+    Ok(())
+}
