@@ -5,7 +5,9 @@ use image::{Rgb, RgbImage};
 use std::path::Path;
 
 fn write(path: &str, w: u32, h: u32, seed: u32) {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("data-fixtures/data").join(path);
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data-fixtures/data")
+        .join(path);
     std::fs::create_dir_all(p.parent().unwrap()).unwrap();
     let img = RgbImage::from_fn(w, h, |x, y| {
         Rgb([

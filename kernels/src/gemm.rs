@@ -23,22 +23,57 @@ pub fn gemm<T: Float>(
     beta: T,
     c: &mut [T],
 ) {
-    assert_eq!(a.len(), m * k, "gemm: a has {} elements, expected {m}x{k}", a.len());
-    assert_eq!(b.len(), k * n, "gemm: b has {} elements, expected {k}x{n}", b.len());
-    assert_eq!(c.len(), m * n, "gemm: c has {} elements, expected {m}x{n}", c.len());
+    assert_eq!(
+        a.len(),
+        m * k,
+        "gemm: a has {} elements, expected {m}x{k}",
+        a.len()
+    );
+    assert_eq!(
+        b.len(),
+        k * n,
+        "gemm: b has {} elements, expected {k}x{n}",
+        b.len()
+    );
+    assert_eq!(
+        c.len(),
+        m * n,
+        "gemm: c has {} elements, expected {m}x{n}",
+        c.len()
+    );
     if m == 0 || n == 0 {
         return;
     }
-    let (rsa, csa) = if trans_a { (1, m as isize) } else { (k as isize, 1) };
-    let (rsb, csb) = if trans_b { (1, k as isize) } else { (n as isize, 1) };
+    let (rsa, csa) = if trans_a {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (rsb, csb) = if trans_b {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
     let threads = rayon::current_num_threads();
     let flops = m * n * k.max(1);
     if threads <= 1 || flops < PARALLEL_MIN_FLOPS || m < 2 {
         // SAFETY: sizes were checked against the slice lengths above.
         unsafe {
             T::gemm_raw(
-                m, k, n, alpha, a.as_ptr(), rsa, csa, b.as_ptr(), rsb, csb, beta,
-                c.as_mut_ptr(), n as isize, 1,
+                m,
+                k,
+                n,
+                alpha,
+                a.as_ptr(),
+                rsa,
+                csa,
+                b.as_ptr(),
+                rsb,
+                csb,
+                beta,
+                c.as_mut_ptr(),
+                n as isize,
+                1,
             )
         };
         return;
@@ -92,12 +127,18 @@ mod tests {
     fn gemm_matches_naive_all_transposes() {
         for &(m, k, n) in &[(1, 1, 1), (3, 5, 2), (67, 33, 129), (200, 64, 300)] {
             let a: Vec<f64> = (0..m * k).map(|i| ((i * 7 % 13) as f64) - 6.0).collect();
-            let b: Vec<f64> = (0..k * n).map(|i| ((i * 5 % 11) as f64) * 0.5 - 2.0).collect();
+            let b: Vec<f64> = (0..k * n)
+                .map(|i| ((i * 5 % 11) as f64) * 0.5 - 2.0)
+                .collect();
             for ta in [false, true] {
                 for tb in [false, true] {
                     let mut c = vec![1.0; m * n];
                     gemm(m, k, n, 1.0, &a, ta, &b, tb, 0.0, &mut c);
-                    assert_eq!(c, naive(m, k, n, &a, ta, &b, tb), "m{m} k{k} n{n} ta{ta} tb{tb}");
+                    assert_eq!(
+                        c,
+                        naive(m, k, n, &a, ta, &b, tb),
+                        "m{m} k{k} n{n} ta{ta} tb{tb}"
+                    );
                 }
             }
         }

@@ -92,7 +92,13 @@ fn print_index(index: &DatasetIndex, splits: &[SplitDef]) {
         .iter()
         .map(|s| (s.name.clone(), s.resolve(index).map_err(|e| e.to_string())))
         .collect();
-    let wname = index.days.iter().map(|d| d.name.len()).max().unwrap_or(3).max(3);
+    let wname = index
+        .days
+        .iter()
+        .map(|d| d.name.len())
+        .max()
+        .unwrap_or(3)
+        .max(3);
     println!(
         "\n{:wname$}  {:9}  {:5}  {:>6}  {:>9}  splits",
         "day", "season", "role", "images", "source"
@@ -117,7 +123,11 @@ fn print_index(index: &DatasetIndex, splits: &[SplitDef]) {
             d.role.as_str(),
             d.images.len(),
             size,
-            if member.is_empty() { "-".to_string() } else { member.join(", ") }
+            if member.is_empty() {
+                "-".to_string()
+            } else {
+                member.join(", ")
+            }
         );
     }
     println!("\nseason totals (train / val / test days, images):");

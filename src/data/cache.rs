@@ -63,9 +63,8 @@ fn decode_all(
     let per = (w * h * 3) as usize;
     let mut data = vec![0u8; per * refs.len()];
     let done = AtomicUsize::new(0);
-    data.par_chunks_mut(per)
-        .zip(refs.par_iter())
-        .try_for_each(|(out, r)| -> Result<(), DataError> {
+    data.par_chunks_mut(per).zip(refs.par_iter()).try_for_each(
+        |(out, r)| -> Result<(), DataError> {
             let rec = index.image(*r);
             let img = load_resized(&rec.path, index.input_size).map_err(|e| match e {
                 DataError::CorruptImage { image, msg, .. } => DataError::CorruptImage {
@@ -78,7 +77,8 @@ fn decode_all(
             out.copy_from_slice(img.as_raw());
             progress(done.fetch_add(1, Ordering::Relaxed) + 1);
             Ok(())
-        })?;
+        },
+    )?;
     Ok(data)
 }
 
@@ -164,14 +164,19 @@ impl ImageCache {
 
     /// Reads a cache written by [`ImageCache::save`] for the same images; a `Cache` error if it
     /// is stale (images changed, other input size) or malformed.
-    pub fn load(path: &Path, index: &DatasetIndex, refs: &[ImageRef]) -> Result<(Self, LoadStats), DataError> {
+    pub fn load(
+        path: &Path,
+        index: &DatasetIndex,
+        refs: &[ImageRef],
+    ) -> Result<(Self, LoadStats), DataError> {
         let t = Instant::now();
         let err = |msg: String| DataError::Cache {
             path: path.to_path_buf(),
             msg,
         };
         let buf = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&buf).map_err(|e| err(e.to_string()))?;
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&buf).map_err(|e| err(e.to_string()))?;
         let fp = meta
             .metadata()
             .as_ref()
@@ -183,8 +188,14 @@ impl ImageCache {
         let st = safetensors::SafeTensors::deserialize(&buf).map_err(|e| err(e.to_string()))?;
         let v = st.tensor("images").map_err(|e| err(e.to_string()))?;
         let (w, h) = index.input_size;
-        if v.dtype() != safetensors::Dtype::U8 || v.shape() != [refs.len(), h as usize, w as usize, 3] {
-            return Err(err(format!("unexpected tensor {:?} {:?}", v.dtype(), v.shape())));
+        if v.dtype() != safetensors::Dtype::U8
+            || v.shape() != [refs.len(), h as usize, w as usize, 3]
+        {
+            return Err(err(format!(
+                "unexpected tensor {:?} {:?}",
+                v.dtype(),
+                v.shape()
+            )));
         }
         let data = v.data().to_vec();
         let stats = LoadStats {
@@ -230,7 +241,9 @@ impl ImageCache {
     pub fn pixels(&self, r: ImageRef) -> Option<&[u8]> {
         let (w, h) = self.input_size;
         let per = (w * h * 3) as usize;
-        self.pos.get(&r).map(|&i| &self.data[i * per..(i + 1) * per])
+        self.pos
+            .get(&r)
+            .map(|&i| &self.data[i * per..(i + 1) * per])
     }
 
     /// Assembles a batch of cached images (normalised) with their targets.
@@ -277,7 +290,11 @@ impl ImageCache {
 }
 
 /// Loads a batch straight from the files (decoding in parallel), without a cache.
-pub fn load_batch(index: &DatasetIndex, refs: &[ImageRef], kind: HeatmapKind) -> Result<Batch, DataError> {
+pub fn load_batch(
+    index: &DatasetIndex,
+    refs: &[ImageRef],
+    kind: HeatmapKind,
+) -> Result<Batch, DataError> {
     let data = decode_all(index, refs, &|_| {})?;
     ImageCache::from_parts(index, refs, data).batch(refs, kind)
 }

@@ -43,13 +43,19 @@ pub fn detect(root: &Path) -> Result<Format, DataError> {
             source: std::io::Error::new(std::io::ErrorKind::NotFound, "not a directory"),
         });
     }
-    if Role::ALL.iter().any(|&r| root.join(v2_annotation_path(r)).is_file()) {
+    if Role::ALL
+        .iter()
+        .any(|&r| root.join(v2_annotation_path(r)).is_file())
+    {
         return Ok(Format::V2);
     }
     if let Ok(rd) = std::fs::read_dir(root) {
         for day in rd.flatten() {
             if let Ok(cams) = std::fs::read_dir(day.path()) {
-                if cams.flatten().any(|c| c.path().join("labels.csv").is_file()) {
+                if cams
+                    .flatten()
+                    .any(|c| c.path().join("labels.csv").is_file())
+                {
                     return Ok(Format::Bag);
                 }
             }
@@ -342,7 +348,9 @@ fn check_image(p: &Pending, check: ImageCheck) -> Result<Option<(u32, u32)>, Dat
             if r.format().is_none() {
                 return Err(corrupt("unknown image format".into()));
             }
-            r.into_dimensions().map(Some).map_err(|e| corrupt(e.to_string()))
+            r.into_dimensions()
+                .map(Some)
+                .map_err(|e| corrupt(e.to_string()))
         }
         ImageCheck::Decode => {
             let img = super::image_io::decode(&p.path).map_err(|e| match e {
@@ -508,7 +516,10 @@ pub fn read_bag(root: &Path, opts: &ReadOptions) -> Result<DatasetIndex, DataErr
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().to_string();
             let has_labels = std::fs::read_dir(e.path())
-                .map(|cams| cams.flatten().any(|c| c.path().join("labels.csv").is_file()))
+                .map(|cams| {
+                    cams.flatten()
+                        .any(|c| c.path().join("labels.csv").is_file())
+                })
                 .unwrap_or(false);
             if has_labels && !manifest.iter().any(|m| m.name == name) {
                 undeclared.push(name);
@@ -537,7 +548,11 @@ pub fn read_bag(root: &Path, opts: &ReadOptions) -> Result<DatasetIndex, DataErr
         cams.sort();
         for cam in cams {
             let file = cam.join("labels.csv");
-            let camname = cam.file_name().unwrap_or_default().to_string_lossy().to_string();
+            let camname = cam
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .to_string();
             let t = match Table::read(&file) {
                 Ok(t) => t,
                 Err(e) => {

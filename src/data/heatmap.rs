@@ -54,7 +54,13 @@ pub fn targets(kp: &Keypoints, input_size: (u32, u32), kind: HeatmapKind) -> Arr
 /// Writes the targets of one image into a [3, h, w] view.
 pub fn targets_into(kp: &Keypoints, kind: HeatmapKind, mut out: ndarray::ArrayViewMut3<f32>) {
     for (c, p) in kp.as_array().iter().enumerate() {
-        heatmap_into(p.x, p.y, SIGMA, kind, out.index_axis_mut(ndarray::Axis(0), c));
+        heatmap_into(
+            p.x,
+            p.y,
+            SIGMA,
+            kind,
+            out.index_axis_mut(ndarray::Axis(0), c),
+        );
     }
 }
 

@@ -229,7 +229,9 @@ impl DatasetIndex {
     /// All image references of a set of days, day by day.
     pub fn refs_of(&self, days: &[usize]) -> Vec<ImageRef> {
         days.iter()
-            .flat_map(|&d| (0..self.days[d].images.len()).map(move |i| ImageRef { day: d, image: i }))
+            .flat_map(|&d| {
+                (0..self.days[d].images.len()).map(move |i| ImageRef { day: d, image: i })
+            })
             .collect()
     }
 

@@ -23,7 +23,9 @@ pub mod synth;
 pub use cache::{load_batch, Batch, ImageCache, LoadStats};
 pub use error::DataError;
 pub use heatmap::{targets, HeatmapKind};
-pub use index::{DatasetIndex, Day, Format, ImageCheck, ImageRecord, ImageRef, ReadOptions, Role, Season};
+pub use index::{
+    DatasetIndex, Day, Format, ImageCheck, ImageRecord, ImageRef, ReadOptions, Role, Season,
+};
 pub use keypoints::{Keypoints, Point, RawLabel, INPUT_SIZE};
 pub use sampler::{BatchSampler, Task, TaskSampler};
 pub use splits::{builtin, builtin_splits, SplitDef};

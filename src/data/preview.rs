@@ -155,7 +155,11 @@ pub fn pick_samples(index: &DatasetIndex, season: Season, n: usize, seed: u64) -
 
 /// A contact sheet: one row per season present, `per_season` thumbnails at the index's input
 /// size, each with its triangle and day name drawn on.
-pub fn contact_sheet(index: &DatasetIndex, per_season: usize, seed: u64) -> Result<RgbImage, DataError> {
+pub fn contact_sheet(
+    index: &DatasetIndex,
+    per_season: usize,
+    seed: u64,
+) -> Result<RgbImage, DataError> {
     let (tw, th) = index.input_size;
     let pad = 6u32;
     let head = 22u32;
@@ -171,7 +175,14 @@ pub fn contact_sheet(index: &DatasetIndex, per_season: usize, seed: u64) -> Resu
     for (ri, (season, refs)) in rows.iter().enumerate() {
         let y0 = pad + ri as u32 * (head + th + pad);
         let title = format!("{} season", season.as_str());
-        draw_text(&mut sheet, pad as i32, y0 as i32 + 3, &title, 2, [240, 240, 240]);
+        draw_text(
+            &mut sheet,
+            pad as i32,
+            y0 as i32 + 3,
+            &title,
+            2,
+            [240, 240, 240],
+        );
         for (ci, r) in refs.iter().enumerate() {
             let rec = index.image(*r);
             let mut t = load_resized(&rec.path, index.input_size)?;

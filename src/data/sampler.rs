@@ -33,7 +33,12 @@ pub struct TaskSampler {
 impl TaskSampler {
     /// A sampler over `days` of `index`, with k images per set, seeded. Every day needs at
     /// least k images.
-    pub fn new(index: &DatasetIndex, days: &[usize], k: usize, seed: u64) -> Result<Self, DataError> {
+    pub fn new(
+        index: &DatasetIndex,
+        days: &[usize],
+        k: usize,
+        seed: u64,
+    ) -> Result<Self, DataError> {
         if days.is_empty() {
             return Err(DataError::Sampler {
                 msg: "no days to sample from".into(),
@@ -61,11 +66,8 @@ impl TaskSampler {
             }
             counts.push(day.images.len());
         }
-        let weights = WeightedIndex::new(counts.iter().map(|&c| c as f64)).map_err(|e| {
-            DataError::Sampler {
-                msg: e.to_string(),
-            }
-        })?;
+        let weights = WeightedIndex::new(counts.iter().map(|&c| c as f64))
+            .map_err(|e| DataError::Sampler { msg: e.to_string() })?;
         Ok(TaskSampler {
             days: days.to_vec(),
             counts,
@@ -78,7 +80,10 @@ impl TaskSampler {
     /// The probability of drawing each day (in the order given to `new`).
     pub fn day_probabilities(&self) -> Vec<f64> {
         let total: usize = self.counts.iter().sum();
-        self.counts.iter().map(|&c| c as f64 / total as f64).collect()
+        self.counts
+            .iter()
+            .map(|&c| c as f64 / total as f64)
+            .collect()
     }
 
     /// Draws the next task.
@@ -189,7 +194,9 @@ impl BatchSampler {
 
 /// Mixes two 64-bit values into one seed (splitmix64 finaliser).
 pub fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let mut z = a ^ b
+        .wrapping_add(0x9E37_79B9_7F4A_7C15)
+        .wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)

@@ -235,8 +235,11 @@ pub fn parse_split_file(text: &str, path: &Path) -> Result<Vec<SplitDef>, DataEr
             .ok_or_else(|| err(line, "expected `key = value`".into()))?;
         let (k, v) = (k.trim(), v.trim());
         if k.eq_ignore_ascii_case("days") {
-            cur.days
-                .extend(v.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()));
+            cur.days.extend(
+                v.split(',')
+                    .map(|s| s.trim().to_string())
+                    .filter(|s| !s.is_empty()),
+            );
         } else if let Some(season) = Season::parse(k) {
             let pick = parse_pick(v).ok_or_else(|| {
                 err(
@@ -251,7 +254,10 @@ pub fn parse_split_file(text: &str, path: &Path) -> Result<Vec<SplitDef>, DataEr
         } else {
             return Err(err(
                 line,
-                format!("unknown key `{}`: expected early, late, very late or days", k),
+                format!(
+                    "unknown key `{}`: expected early, late, very late or days",
+                    k
+                ),
             ));
         }
     }

@@ -192,7 +192,11 @@ fn lerp(a: f32, b: f32, t: f32) -> f32 {
 }
 
 fn lerp3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [lerp(a[0], b[0], t), lerp(a[1], b[1], t), lerp(a[2], b[2], t)]
+    [
+        lerp(a[0], b[0], t),
+        lerp(a[1], b[1], t),
+        lerp(a[2], b[2], t),
+    ]
 }
 
 fn u(rng: &mut StdRng, lo: f32, hi: f32) -> f32 {
@@ -381,8 +385,20 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 impl Camera {
     /// A camera at lateral offset `x`, height `h`, with yaw (right positive), pitch (down
     /// positive) and roll, horizontal field of view `hfov`.
-    pub fn new(x: f32, h: f32, yaw: f32, pitch: f32, roll: f32, hfov: f32, size: (u32, u32)) -> Self {
-        let f = [yaw.sin() * pitch.cos(), -pitch.sin(), yaw.cos() * pitch.cos()];
+    pub fn new(
+        x: f32,
+        h: f32,
+        yaw: f32,
+        pitch: f32,
+        roll: f32,
+        hfov: f32,
+        size: (u32, u32),
+    ) -> Self {
+        let f = [
+            yaw.sin() * pitch.cos(),
+            -pitch.sin(),
+            yaw.cos() * pitch.cos(),
+        ];
         let r0 = [yaw.cos(), 0.0, -yaw.sin()];
         // u0 = f x r0
         let u0 = [
@@ -404,7 +420,11 @@ impl Camera {
     /// Camera-space coordinates (right, up, depth) of a world point.
     pub fn to_cam(&self, p: [f32; 3]) -> [f32; 3] {
         let v = [p[0] - self.pos[0], p[1] - self.pos[1], p[2] - self.pos[2]];
-        [dot(v, self.basis[0]), dot(v, self.basis[1]), dot(v, self.basis[2])]
+        [
+            dot(v, self.basis[0]),
+            dot(v, self.basis[1]),
+            dot(v, self.basis[2]),
+        ]
     }
 
     /// Projects camera-space coordinates to continuous image coordinates (pixel i spans [i, i+1]).
@@ -427,7 +447,11 @@ impl Camera {
 
     /// The vanishing point of a world direction, in pixel-index coordinates.
     pub fn vanishing_point(&self, d: [f32; 3]) -> Point {
-        let c = [dot(d, self.basis[0]), dot(d, self.basis[1]), dot(d, self.basis[2])];
+        let c = [
+            dot(d, self.basis[0]),
+            dot(d, self.basis[1]),
+            dot(d, self.basis[2]),
+        ];
         let (x, y) = self.project_cam(c);
         Point::new(x - 0.5, y - 0.5)
     }
@@ -502,42 +526,56 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
     let fog = |c: [f32; 3], d: f32| lerp3(c, cond.fog_color, 1.0 - (-d / cond.fog_dist).exp());
 
     // Ground and background, per pixel.
-    fb.par_chunks_mut(w as usize).enumerate().for_each(|(py, row)| {
-        for (px, out) in row.iter_mut().enumerate() {
-            let a = (px as f32 + 0.5 - w as f32 / 2.0) / camss.focal;
-            let b = -(py as f32 + 0.5 - hgt as f32 / 2.0) / camss.focal;
-            let d = [0, 1, 2].map(|i| cf[i] + a * cr[i] + b * cu[i]);
-            if d[1] < -1e-4 {
-                let t = h / -d[1];
-                let (gx, gz) = (camss.pos[0] + t * d[0], t * d[2]);
-                let n = fbm(gx * 3.0, gz * 3.0, 4, nseed);
-                let fine = value_noise(gx * 40.0, gz * 40.0, nseed ^ 0x55);
-                let k = 1.0 + cond.soil_contrast * (n - 0.5) * 2.0 + 0.15 * (fine - 0.5);
-                let mut c = cond.soil_color.map(|v| v * k);
-                // Shadow of the rows: darker near the row lines and under the canopy.
-                let dx = ((gx / s - 0.5).rem_euclid(1.0) - 0.5).abs() * s;
-                let near = (1.0 - dx / (0.5 * s)).clamp(0.0, 1.0);
-                let mut light = cond.ambient * (1.0 - 0.35 * near * (0.3 + cond.canopy));
-                let dapple = fbm(gx * 2.5 + 17.0, gz * 1.2, 3, nseed ^ 0x99);
-                let open = 1.0 - cond.canopy;
-                let sun = if dapple > 0.62 - 0.4 * open { 1.0 } else { open * 0.6 };
-                light += cond.direct * sun * cond.sun.0.sin().max(0.1);
-                c = c.map(|v| v * light);
-                *out = fog(c, t);
-            } else {
-                // Background: sky, or canopy overhead with gaps.
-                let len = (d[0] * d[0] + d[2] * d[2]).sqrt();
-                let el = (d[1] / len).atan();
-                let sky = lerp3(cond.sky, [0.95, 0.96, 1.0], (1.0 - el * 2.0).clamp(0.0, 1.0));
-                let az = d[0].atan2(d[2]);
-                let holes = fbm(az * 6.0, el * 6.0, 4, nseed ^ 0x1234);
-                let cov = (cond.canopy * (0.6 + el)).clamp(0.0, 1.0);
-                let leafy = lerp3(cond.fog_color, cond.leaf_color, 0.3 + 0.4 * holes);
-                let c = if holes > cov { sky } else { leafy.map(|v| v * (0.5 + cond.ambient)) };
-                *out = lerp3(cond.fog_color, c, (el * 8.0 + 0.2).clamp(0.0, 1.0));
+    fb.par_chunks_mut(w as usize)
+        .enumerate()
+        .for_each(|(py, row)| {
+            for (px, out) in row.iter_mut().enumerate() {
+                let a = (px as f32 + 0.5 - w as f32 / 2.0) / camss.focal;
+                let b = -(py as f32 + 0.5 - hgt as f32 / 2.0) / camss.focal;
+                let d = [0, 1, 2].map(|i| cf[i] + a * cr[i] + b * cu[i]);
+                if d[1] < -1e-4 {
+                    let t = h / -d[1];
+                    let (gx, gz) = (camss.pos[0] + t * d[0], t * d[2]);
+                    let n = fbm(gx * 3.0, gz * 3.0, 4, nseed);
+                    let fine = value_noise(gx * 40.0, gz * 40.0, nseed ^ 0x55);
+                    let k = 1.0 + cond.soil_contrast * (n - 0.5) * 2.0 + 0.15 * (fine - 0.5);
+                    let mut c = cond.soil_color.map(|v| v * k);
+                    // Shadow of the rows: darker near the row lines and under the canopy.
+                    let dx = ((gx / s - 0.5).rem_euclid(1.0) - 0.5).abs() * s;
+                    let near = (1.0 - dx / (0.5 * s)).clamp(0.0, 1.0);
+                    let mut light = cond.ambient * (1.0 - 0.35 * near * (0.3 + cond.canopy));
+                    let dapple = fbm(gx * 2.5 + 17.0, gz * 1.2, 3, nseed ^ 0x99);
+                    let open = 1.0 - cond.canopy;
+                    let sun = if dapple > 0.62 - 0.4 * open {
+                        1.0
+                    } else {
+                        open * 0.6
+                    };
+                    light += cond.direct * sun * cond.sun.0.sin().max(0.1);
+                    c = c.map(|v| v * light);
+                    *out = fog(c, t);
+                } else {
+                    // Background: sky, or canopy overhead with gaps.
+                    let len = (d[0] * d[0] + d[2] * d[2]).sqrt();
+                    let el = (d[1] / len).atan();
+                    let sky = lerp3(
+                        cond.sky,
+                        [0.95, 0.96, 1.0],
+                        (1.0 - el * 2.0).clamp(0.0, 1.0),
+                    );
+                    let az = d[0].atan2(d[2]);
+                    let holes = fbm(az * 6.0, el * 6.0, 4, nseed ^ 0x1234);
+                    let cov = (cond.canopy * (0.6 + el)).clamp(0.0, 1.0);
+                    let leafy = lerp3(cond.fog_color, cond.leaf_color, 0.3 + 0.4 * holes);
+                    let c = if holes > cov {
+                        sky
+                    } else {
+                        leafy.map(|v| v * (0.5 + cond.ambient))
+                    };
+                    *out = lerp3(cond.fog_color, c, (el * 8.0 + 0.2).clamp(0.0, 1.0));
+                }
             }
-        }
-    });
+        });
 
     // Plants: six rows, along z.
     let mut elems: Vec<Elem> = Vec::new();
@@ -548,7 +586,13 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
         let occl = 1.0 - cond.canopy * 0.55 * (1.0 - (y / ph).clamp(0.0, 1.0)) - depth_in_row;
         (cond.ambient * 1.25 + cond.direct * diff) * occl.clamp(0.15, 1.0)
     };
-    let push_seg = |elems: &mut Vec<Elem>, p0: [f32; 3], p1: [f32; 3], width: f32, taper: bool, c0: [f32; 3], c1: [f32; 3]| {
+    let push_seg = |elems: &mut Vec<Elem>,
+                    p0: [f32; 3],
+                    p1: [f32; 3],
+                    width: f32,
+                    taper: bool,
+                    c0: [f32; 3],
+                    c1: [f32; 3]| {
         let (q0, q1) = (camss.to_cam(p0), camss.to_cam(p1));
         if q0[2] < 0.05 || q1[2] < 0.05 {
             return;
@@ -580,7 +624,15 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
             let ph = u(r, cond.plant_height.0, cond.plant_height.1);
             let stem_top = [base[0] + u(r, -0.05, 0.05), ph, base[2] + u(r, -0.05, 0.05)];
             let sc = cond.stem_color.map(|v| v * (cond.ambient + 0.3));
-            push_seg(&mut elems, base, stem_top, cond.stem_width, false, sc.map(|v| v * 0.7), sc);
+            push_seg(
+                &mut elems,
+                base,
+                stem_top,
+                cond.stem_width,
+                false,
+                sc.map(|v| v * 0.7),
+                sc,
+            );
             let nl = r.random_range(cond.leaves.0..=cond.leaves.1.max(cond.leaves.0));
             for li in 0..nl {
                 if r.random::<f32>() < cond.leaf_loss {
@@ -588,14 +640,30 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
                 }
                 let t = (li as f32 + u(r, 0.2, 0.8)) / nl as f32;
                 let y0 = ph * (0.08 + 0.85 * t);
-                let p0 = [lerp(base[0], stem_top[0], y0 / ph), y0, lerp(base[2], stem_top[2], y0 / ph)];
+                let p0 = [
+                    lerp(base[0], stem_top[0], y0 / ph),
+                    y0,
+                    lerp(base[2], stem_top[2], y0 / ph),
+                ];
                 let len = u(r, cond.leaf_len.0, cond.leaf_len.1) * (1.1 - 0.4 * t);
                 let az = u(r, 0.0, std::f32::consts::TAU);
                 let up = u(r, 0.2, 0.9) * (1.0 - cond.droop);
-                let dir = [az.cos() * (1.0 - up * up).sqrt(), up, az.sin() * (1.0 - up * up).sqrt()];
-                let mid = [p0[0] + dir[0] * len * 0.5, p0[1] + dir[1] * len * 0.5, p0[2] + dir[2] * len * 0.5];
+                let dir = [
+                    az.cos() * (1.0 - up * up).sqrt(),
+                    up,
+                    az.sin() * (1.0 - up * up).sqrt(),
+                ];
+                let mid = [
+                    p0[0] + dir[0] * len * 0.5,
+                    p0[1] + dir[1] * len * 0.5,
+                    p0[2] + dir[2] * len * 0.5,
+                ];
                 let drop = cond.droop * len * 0.6;
-                let tip = [p0[0] + dir[0] * len, p0[1] + dir[1] * len - drop, p0[2] + dir[2] * len];
+                let tip = [
+                    p0[0] + dir[0] * len,
+                    p0[1] + dir[1] * len - drop,
+                    p0[2] + dir[2] * len,
+                ];
                 let dry = r.random::<f32>() < cond.dry_fraction;
                 let mut c = if dry {
                     jitter3(r, [0.55, 0.42, 0.24], 0.2)
@@ -611,8 +679,24 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
                 let l2 = l * u(r, 0.75, 1.05);
                 let c0 = c.map(|v| v * l * 0.85);
                 let c1 = c.map(|v| v * l2 * 1.1);
-                push_seg(&mut elems, p0, mid, cond.leaf_width * 0.9, true, c0, lerp3(c0, c1, 0.5));
-                push_seg(&mut elems, mid, tip, cond.leaf_width, true, lerp3(c0, c1, 0.5), c1);
+                push_seg(
+                    &mut elems,
+                    p0,
+                    mid,
+                    cond.leaf_width * 0.9,
+                    true,
+                    c0,
+                    lerp3(c0, c1, 0.5),
+                );
+                push_seg(
+                    &mut elems,
+                    mid,
+                    tip,
+                    cond.leaf_width,
+                    true,
+                    lerp3(c0, c1, 0.5),
+                    c1,
+                );
             }
         }
     }
@@ -675,7 +759,13 @@ fn draw_elem(fb: &mut [[f32; 3]], w: u32, h: u32, e: &Elem) {
             let t = (px * dx + py * dy) / l2;
             let tt = t.clamp(0.0, 1.0);
             let perp = (px * dy - py * dx).abs() / len;
-            let along_out = if t < 0.0 { -t * len } else if t > 1.0 { (t - 1.0) * len } else { 0.0 };
+            let along_out = if t < 0.0 {
+                -t * len
+            } else if t > 1.0 {
+                (t - 1.0) * len
+            } else {
+                0.0
+            };
             let prof = if e.taper {
                 if !(0.0..=1.0).contains(&t) {
                     continue;
@@ -693,7 +783,11 @@ fn draw_elem(fb: &mut [[f32; 3]], w: u32, h: u32, e: &Elem) {
             }
             let q = perp / lim.max(1e-6);
             let mut c = lerp3(e.c0, e.c1, tt);
-            let k = if e.taper && q < 0.12 && e.width > 3.0 { 1.12 } else { 1.0 - 0.22 * q * q };
+            let k = if e.taper && q < 0.12 && e.width > 3.0 {
+                1.12
+            } else {
+                1.0 - 0.22 * q * q
+            };
             c = c.map(|v| v * k);
             fb[(y as u32 * w + x as u32) as usize] = c;
         }
@@ -711,7 +805,11 @@ pub struct SynthSummary {
 
 /// Renders a whole dataset into `out` in furrow's format, in parallel (the bytes do not depend on
 /// thread order), calling `progress(done)` after each image.
-pub fn generate(cfg: &SynthConfig, out: &Path, progress: &(dyn Fn(usize) + Sync)) -> Result<SynthSummary, DataError> {
+pub fn generate(
+    cfg: &SynthConfig,
+    out: &Path,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<SynthSummary, DataError> {
     let days = plan_days(cfg);
     std::fs::create_dir_all(out).map_err(|e| DataError::io(out, e))?;
     let jobs: Vec<(usize, usize)> = (0..days.len())
@@ -733,7 +831,10 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &(dyn Fn(usize) + Sync)
             let seed = mix(mix(cfg.seed, d as u64 + 1), i as u64);
             let img = render(&conds[d], seed, cfg.size, cfg.supersample);
             let name = format!("{:05}.jpg", i);
-            let path = out.join(days[d].role.as_str()).join(&days[d].name).join(&name);
+            let path = out
+                .join(days[d].role.as_str())
+                .join(&days[d].name)
+                .join(&name);
             let f = std::fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
             let mut wr = std::io::BufWriter::new(f);
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut wr, cfg.jpeg_quality)
