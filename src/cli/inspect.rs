@@ -28,7 +28,7 @@ pub struct InspectArgs {
     #[arg(long)]
     pub preview: Option<PathBuf>,
     /// Images per season in the preview.
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = 4)]
     pub preview_per_season: usize,
 }
 
@@ -57,6 +57,9 @@ pub fn run(args: &InspectArgs) -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(p) = &args.preview {
         let img = furrow::data::preview::contact_sheet(&index, args.preview_per_season, 0)?;
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
         img.save(p)?;
         println!("preview: wrote {}", p.display());
     }

@@ -19,6 +19,9 @@ pub struct SynthArgs {
     /// A tiny dataset for tests: 2/2/1 train days, 1 val and 1 test day per season, 3 images a day.
     #[arg(long)]
     pub tiny: bool,
+    /// Output image size WxH (at least 320x224 recommended; the model input is 320x224).
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(u32, u32)>,
     /// Supersampling factor (default 2; 1 with --tiny).
     #[arg(long)]
     pub supersample: Option<u32>,
@@ -26,7 +29,7 @@ pub struct SynthArgs {
     #[arg(long)]
     pub preview: Option<PathBuf>,
     /// Images per season in the preview.
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = 4)]
     pub preview_per_season: usize,
 }
 
@@ -40,6 +43,9 @@ pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
     cfg.seed = args.seed;
     if let Some(n) = args.images_per_day {
         cfg.images_per_day = n.max(1);
+    }
+    if let Some(sz) = args.size {
+        cfg.size = sz;
     }
     if let Some(s) = args.supersample {
         cfg.supersample = s.clamp(1, 4);
@@ -65,8 +71,24 @@ pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(p) = &args.preview {
         let index = DatasetIndex::open(&args.out, &ReadOptions::default())?;
         let img = furrow::data::preview::contact_sheet(&index, args.preview_per_season, 0)?;
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
         img.save(p)?;
         println!("preview: wrote {}", p.display());
     }
     Ok(())
+}
+
+/// Parses `WxH`.
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}`: expected WxH, e.g. 320x224"))?;
+    let w: u32 = w.trim().parse().map_err(|_| format!("`{s}`: bad width"))?;
+    let h: u32 = h.trim().parse().map_err(|_| format!("`{s}`: bad height"))?;
+    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+        return Err(format!("`{s}`: sides must be in 16..=8192"));
+    }
+    Ok((w, h))
 }

@@ -544,7 +544,7 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
                     let dx = ((gx / s - 0.5).rem_euclid(1.0) - 0.5).abs() * s;
                     let near = (1.0 - dx / (0.5 * s)).clamp(0.0, 1.0);
                     let mut light = cond.ambient * (1.0 - 0.35 * near * (0.3 + cond.canopy));
-                    let dapple = fbm(gx * 2.5 + 17.0, gz * 1.2, 3, nseed ^ 0x99);
+                    let dapple = fbm(gx * 6.0 + 17.0, gz * 3.0, 3, nseed ^ 0x99);
                     let open = 1.0 - cond.canopy;
                     let sun = if dapple > 0.62 - 0.4 * open {
                         1.0
