@@ -546,11 +546,9 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
                     let mut light = cond.ambient * (1.0 - 0.35 * near * (0.3 + cond.canopy));
                     let dapple = fbm(gx * 6.0 + 17.0, gz * 3.0, 3, nseed ^ 0x99);
                     let open = 1.0 - cond.canopy;
-                    let sun = if dapple > 0.62 - 0.4 * open {
-                        1.0
-                    } else {
-                        open * 0.6
-                    };
+                    let thr = 0.62 - 0.4 * open;
+                    let spot = ((dapple - thr + 0.04) / 0.08).clamp(0.0, 1.0);
+                    let sun = 0.65 * spot * spot * (3.0 - 2.0 * spot) + open * 0.6;
                     light += cond.direct * sun * cond.sun.0.sin().max(0.1);
                     c = c.map(|v| v * light);
                     *out = fog(c, t);
