@@ -149,6 +149,12 @@ fn builtin_splits_membership() {
         names("All-Season-Subset"),
         vec!["early-train-00", "late-train-00", "verylate-train-00"]
     );
+    // Smallest-n breaks ties from the other end, so it avoids the Largest-1 day.
+    let small = parse_split_file("[S]\nearly = smallest 1\n", Path::new("s.txt")).unwrap();
+    assert_eq!(
+        small[0].resolve(&idx).unwrap(),
+        vec![idx.day_by_name("early-train-01").unwrap()]
+    );
     let e = builtin("Early-Subset2").unwrap().resolve(&idx).unwrap_err();
     assert!(e.to_string().contains("needs 6 early"), "{e}");
     // Validation days by season.

@@ -15,7 +15,8 @@
 //! | Late-Subset | - | smallest 6 | - |
 //!
 //! "largest n" / "smallest n" take the n training days with the most / fewest images (ties by
-//! name), which reproduces the image counts of the paper's table in spirit (its Early-Subset1 day
+//! name: first names for largest, last names for smallest, so the two stay apart where all days
+//! have the same size, as on the synthetic dataset), which reproduces the image counts of the paper's table in spirit (its Early-Subset1 day
 //! has 1636 of the early 6089 images; its 6-day subsets have ~250 images a day). Validation and
 //! test days are never in a split: they are chosen by season (see [`SplitDef::val_days`]).
 //!
@@ -42,7 +43,8 @@ pub enum Pick {
     All,
     /// The n days with the most images (ties broken by name).
     Largest(usize),
-    /// The n days with the fewest images (ties broken by name).
+    /// The n days with the fewest images (ties broken by name, last first, so that on days of
+    /// equal size the smallest-n and largest-n selections overlap as little as possible).
     Smallest(usize),
     /// The first n days by name.
     First(usize),
@@ -127,7 +129,7 @@ impl SplitDef {
                     days.truncate(*n);
                 }
                 Pick::Smallest(n) => {
-                    days.sort_by(|&a, &b| count(a).cmp(&count(b)).then(name(a).cmp(name(b))));
+                    days.sort_by(|&a, &b| count(a).cmp(&count(b)).then(name(b).cmp(name(a))));
                     days.truncate(*n);
                 }
                 Pick::First(n) => {
