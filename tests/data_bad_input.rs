@@ -224,3 +224,52 @@ fn bad_season_in_manifest() {
     assert_eq!(e.kind(), "bad-value");
     assert!(e.to_string().contains("dataset_info.csv:4"), "{e}");
 }
+
+#[test]
+fn bag_unquoted_point_gets_a_hint() {
+    let d = fixture_copy("bag", "bag_unquoted");
+    let f = "dayA/right_cam/labels.csv";
+    edit(&d.join(f), "a_r1.jpg,\"(80, 30)\"", "a_r1.jpg,(80, 30)");
+    let e = DatasetIndex::open(&d, &ReadOptions::default()).unwrap_err();
+    assert_eq!(e.kind(), "syntax");
+    assert!(
+        e.to_string().contains(&format!("{f}:3")) && e.to_string().contains("unquoted"),
+        "{e}"
+    );
+    let (ok, out) = inspect(&d);
+    assert!(!ok && out.contains(&format!("{f}:3")), "{out}");
+}
+
+#[test]
+fn inspect_reads_user_splits() {
+    let dir = scratch("user_splits");
+    let f = dir.join("splits.txt");
+    std::fs::write(&f, "[Two-Late]\nlate = largest 2\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_furrow"))
+        .args(["inspect", "--splits"])
+        .arg(&f)
+        .arg(fixture("synth-tiny"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("Two-Late           2 days, 6 images"),
+        "{text}"
+    );
+    assert!(
+        text.contains(
+            "late-train-01      late       train       3    320x224  All-Season, Late, Two-Late"
+        ),
+        "{text}"
+    );
+    std::fs::write(&f, "[Bad]\nlate = many\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_furrow"))
+        .args(["inspect", "--splits"])
+        .arg(&f)
+        .arg(fixture("synth-tiny"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("splits.txt:2"));
+}

@@ -77,6 +77,23 @@ impl Table {
         }
     }
 
+    /// A `Syntax` error if a record has more fields than the header (an unquoted `(x, y)`
+    /// point, a stray comma).
+    pub fn check_width(&self, rec: &Record) -> Result<(), DataError> {
+        if rec.fields.len() > self.header.len() {
+            return Err(DataError::Syntax {
+                path: self.path.clone(),
+                line: rec.line,
+                msg: format!(
+                    "{} fields but the header has {} (is a \"(x, y)\" point or a name with a comma unquoted?)",
+                    rec.fields.len(),
+                    self.header.len()
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// A field parsed as a finite number, or a `BadNumber` / `MissingColumn` error.
     pub fn number(&self, rec: &Record, col: usize) -> Result<f32, DataError> {
         let s = self.field(rec, col)?;

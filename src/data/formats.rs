@@ -436,6 +436,7 @@ pub fn read_v2(root: &Path, opts: &ReadOptions) -> Result<DatasetIndex, DataErro
         search.extend((0..manifest.len()).filter(|&i| manifest[i].role != role));
         for rec in &t.rows {
             let row = (|| -> Result<Pending, DataError> {
+                t.check_width(rec)?;
                 let img = t.field(rec, c_img)?.to_string();
                 if img.is_empty() {
                     return Err(DataError::BadValue {
@@ -577,6 +578,7 @@ pub fn read_bag(root: &Path, opts: &ReadOptions) -> Result<DatasetIndex, DataErr
             };
             for rec in &t.rows {
                 let row = (|| -> Result<Pending, DataError> {
+                    t.check_width(rec)?;
                     let img = t.field(rec, c_img)?.to_string();
                     if img.is_empty() {
                         return Err(DataError::BadValue {
