@@ -722,20 +722,27 @@ pub fn render(cond: &DayConditions, image_seed: u64, size: (u32, u32), ss: u32) 
     // Camera response: exposure, white balance, vignetting, noise.
     let wb = [1.0 + cond.warmth, 1.0, 1.0 - cond.warmth];
     let nseed2 = r.random::<u32>();
-    let mut img = RgbImage::new(w, hgt);
+    let mut buf = vec![0u8; (w * hgt * 3) as usize];
     let (cx, cy) = (w as f32 / 2.0, hgt as f32 / 2.0);
-    for (i, (px, c)) in img.pixels_mut().zip(fb.iter()).enumerate() {
-        let (x, y) = ((i as u32 % w) as f32, (i as u32 / w) as f32);
-        let rr = ((x - cx) / cx).powi(2) * 0.5 + ((y - cy) / cy).powi(2) * 0.5;
-        let vig = 1.0 - 0.35 * rr;
-        let nz = (hash2(x as i32, y as i32, nseed2) - 0.5) * 2.0 * cond.noise;
-        for ch in 0..3 {
-            let v = c[ch] * cond.exposure * wb[ch] * vig;
-            // A gentle filmic curve.
-            let v = v / (1.0 + 0.25 * v) * 1.2 + nz;
-            px.0[ch] = (v.clamp(0.0, 1.0).powf(1.0 / 1.15) * 255.0).round() as u8;
-        }
-    }
+    buf.par_chunks_mut(w as usize * 3)
+        .zip(fb.par_chunks(w as usize))
+        .enumerate()
+        .for_each(|(yi, (row, frow))| {
+            let y = yi as f32;
+            for (xi, (px, c)) in row.chunks_exact_mut(3).zip(frow).enumerate() {
+                let x = xi as f32;
+                let rr = ((x - cx) / cx).powi(2) * 0.5 + ((y - cy) / cy).powi(2) * 0.5;
+                let vig = 1.0 - 0.35 * rr;
+                let nz = (hash2(x as i32, y as i32, nseed2) - 0.5) * 2.0 * cond.noise;
+                for ch in 0..3 {
+                    let v = c[ch] * cond.exposure * wb[ch] * vig;
+                    // A gentle filmic curve.
+                    let v = v / (1.0 + 0.25 * v) * 1.2 + nz;
+                    px[ch] = (v.clamp(0.0, 1.0).powf(1.0 / 1.15) * 255.0).round() as u8;
+                }
+            }
+        });
+    let img = RgbImage::from_raw(w, hgt, buf).expect("buffer has the right size");
     let image = if ss > 1 { resize_area(&img, size) } else { img };
     SynthImage { image, raw, bottom }
 }
@@ -751,8 +758,32 @@ fn draw_elem(fb: &mut [[f32; 3]], w: u32, h: u32, e: &Elem) {
     let y0 = (ay.min(by) - hw).floor().max(0.0) as i32;
     let y1 = (ay.max(by) + hw).ceil().min(h as f32 - 1.0) as i32;
     let len = l2.sqrt();
+    let (tlo, thi) = if e.taper {
+        (0.0, 1.0)
+    } else {
+        (-hw / len, 1.0 + hw / len)
+    };
     for y in y0..=y1 {
-        for x in x0..=x1 {
+        // The span of this row where both the width and the length tests can pass (one pixel
+        // of slack each side; the per-pixel tests below stay exact).
+        let py = y as f32 + 0.5 - ay;
+        let (mut lo, mut hi) = (f32::NEG_INFINITY, f32::INFINITY);
+        let mut narrow = |k: f32, c: f32, a: f32, b: f32| -> bool {
+            // Keeps px with a <= px * k + c <= b.
+            if k.abs() < 1e-6 {
+                return (a..=b).contains(&c);
+            }
+            let (u, v) = ((a - c) / k, (b - c) / k);
+            lo = lo.max(u.min(v));
+            hi = hi.min(u.max(v));
+            true
+        };
+        if !narrow(dy / len, -py * dx / len, -hw, hw) || !narrow(dx / l2, py * dy / l2, tlo, thi) {
+            continue;
+        }
+        let xs = ((lo + ax - 0.5).floor() as i32 - 1).max(x0);
+        let xe = ((hi + ax - 0.5).ceil() as i32 + 1).min(x1);
+        for x in xs..=xe {
             let (px, py) = (x as f32 + 0.5 - ax, y as f32 + 0.5 - ay);
             let t = (px * dx + py * dy) / l2;
             let tt = t.clamp(0.0, 1.0);
