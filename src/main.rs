@@ -3,10 +3,11 @@
 mod cli;
 
 use clap::{Parser, Subcommand};
+use std::process::ExitCode;
 
-/// furrow: crop-row keypoint meta-learning on the CPU.
+/// furrow: crop-row keypoint models and meta-learning on the CPU.
 #[derive(Parser)]
-#[command(version, about)]
+#[command(name = "furrow", version, about)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -16,21 +17,30 @@ struct Cli {
 enum Command {
     /// MAML on sine-wave regression: second- against first-order meta-gradients.
     Demo(cli::demo::DemoArgs),
-    /// Benchmarks: `kernels` (each op of the net at its real shapes) or `forward` (the full net).
-    Bench(cli::bench::BenchArgs),
+    /// Render a synthetic under-canopy dataset (and optionally a preview contact sheet).
+    Synth(cli::synth::SynthArgs),
+    /// Read a dataset in any supported format, print its index and every problem found.
+    Inspect(cli::inspect::InspectArgs),
     /// Check the keypoint net, loss and (meta-)gradients against a PyTorch reference file.
     Verify(cli::verify::VerifyArgs),
+    /// Benchmarks: `kernels` (each op of the net at its real shapes) or `forward` (the full net).
+    Bench(cli::bench::BenchArgs),
 }
 
-fn main() {
+fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match &cli.command {
+    let r = match &cli.command {
         Command::Demo(a) => cli::demo::run(a),
-        Command::Bench(a) => cli::bench::run(a),
+        Command::Synth(a) => cli::synth::run(a),
+        Command::Inspect(a) => cli::inspect::run(a),
         Command::Verify(a) => cli::verify::run(a),
+        Command::Bench(a) => cli::bench::run(a),
     };
-    if let Err(e) = result {
-        eprintln!("error: {e}");
-        std::process::exit(1);
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
     }
 }

@@ -2,4 +2,6 @@
 
 pub mod bench;
 pub mod demo;
+pub mod inspect;
+pub mod synth;
 pub mod verify;
