@@ -24,7 +24,6 @@ pub fn gemm<T: Float>(
     beta: T,
     c: &mut [T],
 ) {
-<<<<<<< HEAD
     use std::any::TypeId;
     if TypeId::of::<T>() == TypeId::of::<f32>()
         && k > 0
@@ -97,8 +96,6 @@ pub fn gemm_portable<T: Float>(
     beta: T,
     c: &mut [T],
 ) {
-=======
->>>>>>> data
     assert_eq!(
         a.len(),
         m * k,
