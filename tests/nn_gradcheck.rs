@@ -101,6 +101,10 @@ fn batch_norm_train_and_eval() {
             |t| t[0].batch_norm_train(&t[1], &t[2], 1e-5)?.0.mul(&t[3]),
             &[x.clone(), gm.clone(), bt.clone(), wgt.clone()],
         );
+        both(
+            |t| t[0].batch_norm_train_relu(&t[1], &t[2], 1e-5)?.0.mul(&t[3]),
+            &[x.clone(), gm.clone(), bt.clone(), wgt.clone()],
+        );
         let mean: Vec<f64> = (0..c).map(|k| 0.1 * k as f64).collect();
         let var: Vec<f64> = (0..c).map(|k| 1.0 + 0.3 * k as f64).collect();
         both(
@@ -108,7 +112,14 @@ fn batch_norm_train_and_eval() {
                 t[0].batch_norm_eval(&t[1], &t[2], &mean, &var, 1e-5)?
                     .square()
             },
-            &[x, gm, bt],
+            &[x.clone(), gm.clone(), bt.clone()],
+        );
+        both(
+            |t| {
+                t[0].batch_norm_eval_relu(&t[1], &t[2], &mean, &var, 1e-5)?
+                    .mul(&t[3])
+            },
+            &[x, gm, bt, wgt],
         );
     }
 }

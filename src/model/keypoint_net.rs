@@ -264,12 +264,17 @@ impl<T: Float> Forward<'_, '_, T> {
         x.conv2d(self.p.get(&format!("{name}.weight"))?, None, stride, pad)
     }
 
-    fn bn(&mut self, name: &str, x: &Tensor<T>) -> Result<Tensor<T>> {
+    /// Batch norm `name` on `x`, optionally fused with the ReLU that follows it.
+    fn bn_maybe_relu(&mut self, name: &str, x: &Tensor<T>, relu: bool) -> Result<Tensor<T>> {
         let gamma = self.p.get(&format!("{name}.weight"))?;
         let beta = self.p.get(&format!("{name}.bias"))?;
         match &mut self.bn {
             BnMode::Train(state) => {
-                let (y, stats) = x.batch_norm_train(gamma, beta, BN_EPS)?;
+                let (y, stats) = if relu {
+                    x.batch_norm_train_relu(gamma, beta, BN_EPS)?
+                } else {
+                    x.batch_norm_train(gamma, beta, BN_EPS)?
+                };
                 if let Some(state) = state {
                     let rs = state.layers.get_mut(name).ok_or_else(|| {
                         Error::Invalid(format!(
@@ -282,11 +287,20 @@ impl<T: Float> Forward<'_, '_, T> {
             }
             BnMode::Eval(state) => {
                 let rs = state.get(name)?;
-                x.batch_norm_eval(gamma, beta, &rs.mean, &rs.var, BN_EPS)
+                if relu {
+                    x.batch_norm_eval_relu(gamma, beta, &rs.mean, &rs.var, BN_EPS)
+                } else {
+                    x.batch_norm_eval(gamma, beta, &rs.mean, &rs.var, BN_EPS)
+                }
             }
         }
     }
 
+    fn bn(&mut self, name: &str, x: &Tensor<T>) -> Result<Tensor<T>> {
+        self.bn_maybe_relu(name, x, false)
+    }
+
+    /// conv -> BN -> ReLU (the BN and ReLU fused).
     fn conv_bn_relu(
         &mut self,
         conv: &str,
@@ -296,7 +310,7 @@ impl<T: Float> Forward<'_, '_, T> {
         pad: usize,
     ) -> Result<Tensor<T>> {
         let y = self.conv(conv, x, stride, pad)?;
-        self.bn(bn, &y)?.relu()
+        self.bn_maybe_relu(bn, &y, true)
     }
 
     /// torchvision's BasicBlock: conv3x3(stride) -> BN -> relu -> conv3x3 -> BN, + identity or

@@ -243,6 +243,26 @@ impl<T: Float> Tensor<T> {
         beta: &Tensor<T>,
         eps: f64,
     ) -> Result<(Tensor<T>, BatchStats<T>)> {
+        self.bn_train(gamma, beta, eps, false)
+    }
+
+    /// [`batch_norm_train`](Self::batch_norm_train) followed by ReLU, in one pass over memory.
+    pub fn batch_norm_train_relu(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+    ) -> Result<(Tensor<T>, BatchStats<T>)> {
+        self.bn_train(gamma, beta, eps, true)
+    }
+
+    fn bn_train(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+        relu: bool,
+    ) -> Result<(Tensor<T>, BatchStats<T>)> {
         let [n, c, h, w] = nchw("batch_norm", self)?;
         check_affine("batch_norm", c, gamma, beta)?;
         if n * h * w < 2 {
@@ -268,48 +288,34 @@ impl<T: Float> Tensor<T> {
             &invstd,
             gamma.data(),
             beta.data(),
-            false,
+            relu,
             &mut y,
         );
         let saved = Arc::new((mean.clone(), invstd));
+        let op = if relu {
+            "batch_norm_train_relu"
+        } else {
+            "batch_norm_train"
+        };
         let out = Tensor::from_op(
             y,
             self.shape().to_vec(),
-            "batch_norm_train",
+            op,
             &[self, gamma, beta],
-            move |gy, ps, _| {
-                let (x, gamma) = (&ps[0], &ps[1]);
+            move |gy, ps, out| {
+                // ReLU's derivative is a constant mask (its second derivative is zero).
+                let masked;
+                let gy = if relu {
+                    masked = gy.mul(&out.gt_scalar(T::ZERO))?;
+                    &masked
+                } else {
+                    gy
+                };
                 if !is_grad_enabled() {
                     // No graph is being recorded: the fused kernel path.
-                    return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1, eps));
+                    return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1));
                 }
-                // dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy * xhat)), with xhat recomputed
-                // from x in engine ops so that this gradient is itself differentiable.
-                let axes = [0isize, 2, 3];
-                let mu = x.mean(&axes, true)?;
-                let xc = x.sub(&mu)?;
-                let var = xc.square()?.mean(&axes, true)?;
-                let inv = var.add_scalar(T::from_f64(eps))?.powf(T::from_f64(-0.5))?;
-                let xhat = xc.mul(&inv)?;
-                let gx = if x.requires_grad() {
-                    let t = gy
-                        .sub(&gy.mean(&axes, true)?)?
-                        .sub(&xhat.mul(&gy.mul(&xhat)?.mean(&axes, true)?)?)?;
-                    Some(t.mul(&inv.mul(&per_channel(gamma)?)?)?)
-                } else {
-                    None
-                };
-                let gg = if gamma.requires_grad() {
-                    Some(gy.mul(&xhat)?.sum(&axes, false)?)
-                } else {
-                    None
-                };
-                let gb = if ps[2].requires_grad() {
-                    Some(gy.sum(&axes, false)?)
-                } else {
-                    None
-                };
-                Ok(vec![gx, gg, gb])
+                bn_train_backward(gy, ps, eps)
             },
         );
         Ok((
@@ -330,6 +336,30 @@ impl<T: Float> Tensor<T> {
         mean: &[T],
         var: &[T],
         eps: f64,
+    ) -> Result<Tensor<T>> {
+        self.bn_eval(gamma, beta, mean, var, eps, false)
+    }
+
+    /// [`batch_norm_eval`](Self::batch_norm_eval) followed by ReLU, in one pass over memory.
+    pub fn batch_norm_eval_relu(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        mean: &[T],
+        var: &[T],
+        eps: f64,
+    ) -> Result<Tensor<T>> {
+        self.bn_eval(gamma, beta, mean, var, eps, true)
+    }
+
+    fn bn_eval(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        mean: &[T],
+        var: &[T],
+        eps: f64,
+        relu: bool,
     ) -> Result<Tensor<T>> {
         let [n, c, h, w] = nchw("batch_norm_eval", self)?;
         check_affine("batch_norm_eval", c, gamma, beta)?;
@@ -355,17 +385,29 @@ impl<T: Float> Tensor<T> {
             &invstd,
             gamma.data(),
             beta.data(),
-            false,
+            relu,
             &mut y,
         );
         let m = Tensor::raw(mean.to_vec(), vec![1, c, 1, 1]);
         let s = Tensor::raw(invstd, vec![1, c, 1, 1]);
+        let op = if relu {
+            "batch_norm_eval_relu"
+        } else {
+            "batch_norm_eval"
+        };
         Ok(Tensor::from_op(
             y,
             self.shape().to_vec(),
-            "batch_norm_eval",
+            op,
             &[self, gamma, beta],
-            move |gy, ps, _| {
+            move |gy, ps, out| {
+                let masked;
+                let gy = if relu {
+                    masked = gy.mul(&out.gt_scalar(T::ZERO))?;
+                    &masked
+                } else {
+                    gy
+                };
                 let axes = [0isize, 2, 3];
                 let gx = if ps[0].requires_grad() {
                     Some(gy.mul(&s.mul(&per_channel(&ps[1])?)?)?)
@@ -534,13 +576,48 @@ fn check_affine<T: Float>(
     Ok(())
 }
 
+/// Training-mode batch-norm backward as a formula in engine ops, so it is itself differentiable:
+/// `dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy * xhat))`, `dgamma = sum(gy * xhat)`,
+/// `dbeta = sum(gy)`, with `xhat` recomputed from `x` (reductions over n, h, w).
+fn bn_train_backward<T: Float>(
+    gy: &Tensor<T>,
+    ps: &[Tensor<T>],
+    eps: f64,
+) -> Result<Vec<Option<Tensor<T>>>> {
+    let (x, gamma) = (&ps[0], &ps[1]);
+    let axes = [0isize, 2, 3];
+    let mu = x.mean(&axes, true)?;
+    let xc = x.sub(&mu)?;
+    let var = xc.square()?.mean(&axes, true)?;
+    let inv = var.add_scalar(T::from_f64(eps))?.powf(T::from_f64(-0.5))?;
+    let xhat = xc.mul(&inv)?;
+    let gx = if x.requires_grad() {
+        let t = gy
+            .sub(&gy.mean(&axes, true)?)?
+            .sub(&xhat.mul(&gy.mul(&xhat)?.mean(&axes, true)?)?)?;
+        Some(t.mul(&inv.mul(&per_channel(gamma)?)?)?)
+    } else {
+        None
+    };
+    let gg = if gamma.requires_grad() {
+        Some(gy.mul(&xhat)?.sum(&axes, false)?)
+    } else {
+        None
+    };
+    let gb = if ps[2].requires_grad() {
+        Some(gy.sum(&axes, false)?)
+    } else {
+        None
+    };
+    Ok(vec![gx, gg, gb])
+}
+
 /// Training-mode batch-norm backward with the fused reduction kernel (no graph recorded).
 fn bn_train_backward_fast<T: Float>(
     gy: &Tensor<T>,
     ps: &[Tensor<T>],
     mean: &[T],
     invstd: &[T],
-    _eps: f64,
 ) -> Vec<Option<Tensor<T>>> {
     let x = &ps[0];
     let [n, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
