@@ -129,6 +129,204 @@ fn randv(n: usize, seed: u64) -> Vec<f32> {
     Tensor::<f32>::randn(&[n], 0.0, 1.0, seed).to_vec()
 }
 
+/// One kernel call at one shape, ready to run repeatedly (its buffers allocated).
+pub struct KernelRun {
+    /// Kernel, size and direction, e.g. `conv3x3_s1_bwd_input`.
+    pub op: String,
+    /// Input shape, as in [`BenchRecord::shape`].
+    pub shape: String,
+    /// Floating-point operations per call (convs only).
+    pub flops: Option<f64>,
+    /// Runs the kernel once.
+    pub run: Box<dyn FnMut()>,
+}
+
+/// A de-duplicated layer shape of the net; [`KernelCase::build`] allocates its buffers.
+pub struct KernelCase(Case);
+
+/// Every distinct kernel shape of the net at `batch x 3 x h x w` for each size, base width `width`.
+pub fn kernel_cases(sizes: &[(usize, usize)], batch: usize, width: usize) -> Vec<KernelCase> {
+    let mut seen = Vec::new();
+    for &(h, w) in sizes {
+        for case in net_cases(batch, h, w, width) {
+            if !seen.contains(&case) {
+                seen.push(case);
+            }
+        }
+    }
+    seen.into_iter().map(KernelCase).collect()
+}
+
+impl KernelCase {
+    /// The case's calls, one per direction (fwd, bwd_input, bwd_weight / fwd, bwd).
+    pub fn build(&self) -> Vec<KernelRun> {
+        use std::sync::Arc;
+        let k = |op: &str, shape: &str, flops: Option<f64>, run: Box<dyn FnMut()>| KernelRun {
+            op: op.into(),
+            shape: shape.into(),
+            flops,
+            run,
+        };
+        match self.0 {
+            Case::Conv { g, bias } => {
+                let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
+                let shape = format!("{}x{}x{}x{}->{}", g.n, g.c_in, g.h, g.w, g.c_out);
+                let x = Arc::new(randv(g.x_len(), 1));
+                let wt = Arc::new(randv(g.w_len(), 2));
+                let gy = Arc::new(randv(g.y_len(), 3));
+                let b = bias.then(|| randv(g.c_out, 4));
+                let fl = Some(g.flops());
+                let (x1, w1, w2, x3, g2, g3) = (x.clone(), wt.clone(), wt, x, gy.clone(), gy);
+                let mut y = vec![0.0; g.y_len()];
+                let mut gx = vec![0.0; g.x_len()];
+                let mut gw = vec![0.0; g.w_len()];
+                vec![
+                    k(
+                        &format!("{base}_fwd"),
+                        &shape,
+                        fl,
+                        Box::new(move || conv2d_forward(&x1, &w1, b.as_deref(), &g, &mut y)),
+                    ),
+                    k(
+                        &format!("{base}_bwd_input"),
+                        &shape,
+                        fl,
+                        Box::new(move || conv2d_backward_input(&g2, &w2, &g, &mut gx)),
+                    ),
+                    k(
+                        &format!("{base}_bwd_weight"),
+                        &shape,
+                        fl,
+                        Box::new(move || conv2d_backward_weight(&x3, &g3, &g, &mut gw)),
+                    ),
+                ]
+            }
+            Case::MaxPool(s) => {
+                let g = Pool2dGeom {
+                    n: s[0],
+                    c: s[1],
+                    h: s[2],
+                    w: s[3],
+                    k: 3,
+                    stride: 2,
+                    pad: 1,
+                };
+                let x = randv(g.x_len(), 5);
+                let (mut y, mut idx) = (vec![0.0; g.y_len()], vec![0u32; g.y_len()]);
+                max_pool2d_forward(&x, &g, &mut y, &mut idx);
+                let (gy, idx2) = (y.clone(), idx.clone());
+                let mut gx = vec![0.0; g.x_len()];
+                vec![
+                    k(
+                        "maxpool3x3_s2_fwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || max_pool2d_forward(&x, &g, &mut y, &mut idx)),
+                    ),
+                    k(
+                        "maxpool3x3_s2_bwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || max_pool2d_scatter(&gy, &idx2, &g, &mut gx)),
+                    ),
+                ]
+            }
+            Case::BatchNorm(s) => {
+                let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
+                let x = Arc::new(randv(n * c * hw, 6));
+                let gy = randv(n * c * hw, 7);
+                let gamma = Arc::new(vec![1.0f32; c]);
+                let beta = vec![0.0f32; c];
+                let (x1, g1) = (x.clone(), gamma.clone());
+                let mut y = vec![0.0; n * c * hw];
+                let mut gx = vec![0.0; n * c * hw];
+                vec![
+                    k(
+                        "bn_train_fwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || {
+                            let (m, v) = batch_norm_stats(&x1, n, c, hw);
+                            let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+                            batch_norm_apply(&x1, n, c, hw, &m, &inv, &g1, &beta, false, &mut y);
+                        }),
+                    ),
+                    k(
+                        "bn_train_bwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || {
+                            let (m, v) = batch_norm_stats(&x, n, c, hw);
+                            let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+                            bn_backward_input(&x, &gy, n, c, hw, &m, &inv, &gamma, &mut gx);
+                        }),
+                    ),
+                ]
+            }
+            Case::Upsample(s) => {
+                let (planes, hh, ww) = (s[0] * s[1], s[2], s[3]);
+                let x = randv(planes * hh * ww, 8);
+                let gy = randv(planes * 4 * hh * ww, 9);
+                let (mut y, mut gx) =
+                    (vec![0.0; planes * 4 * hh * ww], vec![0.0; planes * hh * ww]);
+                vec![
+                    k(
+                        "upsample2x_fwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || {
+                            upsample_bilinear2d(&x, planes, hh, ww, 2 * hh, 2 * ww, true, &mut y)
+                        }),
+                    ),
+                    k(
+                        "upsample2x_bwd",
+                        &dims(&s),
+                        None,
+                        Box::new(move || {
+                            upsample_bilinear2d_adjoint(
+                                &gy,
+                                planes,
+                                hh,
+                                ww,
+                                2 * hh,
+                                2 * ww,
+                                true,
+                                &mut gx,
+                            )
+                        }),
+                    ),
+                ]
+            }
+        }
+    }
+}
+
+/// The input gradient of training-mode batch norm, as the engine's no-graph path computes it.
+#[allow(clippy::too_many_arguments)]
+fn bn_backward_input(
+    x: &[f32],
+    gy: &[f32],
+    n: usize,
+    c: usize,
+    hw: usize,
+    m: &[f32],
+    inv: &[f32],
+    gamma: &[f32],
+    gx: &mut [f32],
+) {
+    use rayon::prelude::*;
+    let (sg, sgx) = batch_norm_backward_sums(x, gy, n, c, hw, m, inv);
+    let cnt = (n * hw) as f32;
+    gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
+        let k = p % c;
+        let (xs, gs) = (&x[p * hw..(p + 1) * hw], &gy[p * hw..(p + 1) * hw]);
+        let (a, b, d) = (gamma[k] * inv[k], sg[k] / cnt, sgx[k] / cnt);
+        for i in 0..hw {
+            out[i] = a * (gs[i] - b - (xs[i] - m[k]) * inv[k] * d);
+        }
+    });
+}
+
 /// Measures every kernel and direction of the net at `batch x 3 x h x w` for each size.
 ///
 /// `filter` keeps only ops whose name contains it. `emit` receives each record as it is made.
@@ -140,132 +338,21 @@ pub fn kernel_bench(
     filter: Option<&str>,
     mut emit: impl FnMut(&BenchRecord),
 ) {
-    let mut seen = Vec::new();
-    for &(h, w) in sizes {
-        for case in net_cases(batch, h, w, width) {
-            if seen.contains(&case) {
+    for case in kernel_cases(sizes, batch, width) {
+        for mut r in case.build() {
+            if filter.is_some_and(|p| !r.op.contains(p)) {
                 continue;
             }
-            seen.push(case.clone());
-            let mut run = |op: String, shape: String, flops: Option<f64>, f: &mut dyn FnMut()| {
-                if filter.is_some_and(|p| !op.contains(p)) {
-                    return;
-                }
-                let (median_s, min_s, reps) = time_it(f, 2, 5, min_time);
-                emit(&BenchRecord {
-                    op,
-                    shape,
-                    median_s,
-                    min_s,
-                    reps,
-                    gflops: flops.map(|fl| fl / median_s / 1e9),
-                    peak_rss_mib: None,
-                });
-            };
-            match case {
-                Case::Conv { g, bias } => {
-                    let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
-                    let shape = format!("{}x{}x{}x{}->{}", g.n, g.c_in, g.h, g.w, g.c_out);
-                    let (x, wt, gy) = (
-                        randv(g.x_len(), 1),
-                        randv(g.w_len(), 2),
-                        randv(g.y_len(), 3),
-                    );
-                    let b = bias.then(|| randv(g.c_out, 4));
-                    let (mut y, mut gx, mut gw) = (
-                        vec![0.0; g.y_len()],
-                        vec![0.0; g.x_len()],
-                        vec![0.0; g.w_len()],
-                    );
-                    let fl = Some(g.flops());
-                    run(format!("{base}_fwd"), shape.clone(), fl, &mut || {
-                        conv2d_forward(&x, &wt, b.as_deref(), &g, &mut y)
-                    });
-                    run(format!("{base}_bwd_input"), shape.clone(), fl, &mut || {
-                        conv2d_backward_input(&gy, &wt, &g, &mut gx)
-                    });
-                    run(format!("{base}_bwd_weight"), shape, fl, &mut || {
-                        conv2d_backward_weight(&x, &gy, &g, &mut gw)
-                    });
-                }
-                Case::MaxPool(s) => {
-                    let g = Pool2dGeom {
-                        n: s[0],
-                        c: s[1],
-                        h: s[2],
-                        w: s[3],
-                        k: 3,
-                        stride: 2,
-                        pad: 1,
-                    };
-                    let x = randv(g.x_len(), 5);
-                    let (mut y, mut idx) = (vec![0.0; g.y_len()], vec![0u32; g.y_len()]);
-                    max_pool2d_forward(&x, &g, &mut y, &mut idx);
-                    let mut gx = vec![0.0; g.x_len()];
-                    run("maxpool3x3_s2_fwd".into(), dims(&s), None, &mut || {
-                        max_pool2d_forward(&x, &g, &mut y, &mut idx)
-                    });
-                    let (gy, idx2) = (y.clone(), idx.clone());
-                    run("maxpool3x3_s2_bwd".into(), dims(&s), None, &mut || {
-                        max_pool2d_scatter(&gy, &idx2, &g, &mut gx)
-                    });
-                }
-                Case::BatchNorm(s) => {
-                    let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
-                    let x = randv(n * c * hw, 6);
-                    let gy = randv(n * c * hw, 7);
-                    let (gamma, beta) = (vec![1.0f32; c], vec![0.0f32; c]);
-                    let mut y = vec![0.0; n * c * hw];
-                    run("bn_train_fwd".into(), dims(&s), None, &mut || {
-                        let (m, v) = batch_norm_stats(&x, n, c, hw);
-                        let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
-                        batch_norm_apply(&x, n, c, hw, &m, &inv, &gamma, &beta, false, &mut y);
-                    });
-                    let (m, v) = batch_norm_stats(&x, n, c, hw);
-                    let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
-                    let mut gx = vec![0.0; n * c * hw];
-                    run("bn_train_bwd".into(), dims(&s), None, &mut || {
-                        let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &m, &inv);
-                        let cnt = (n * hw) as f32;
-                        // dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy xhat))
-                        let a: Vec<f32> = (0..c).map(|k| gamma[k] * inv[k]).collect();
-                        let b: Vec<f32> = (0..c).map(|k| sg[k] / cnt).collect();
-                        let d: Vec<f32> = (0..c).map(|k| sgx[k] / cnt).collect();
-                        use rayon::prelude::*;
-                        gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
-                            let k = p % c;
-                            let xs = &x[p * hw..(p + 1) * hw];
-                            let gs = &gy[p * hw..(p + 1) * hw];
-                            for i in 0..hw {
-                                let xh = (xs[i] - m[k]) * inv[k];
-                                out[i] = a[k] * (gs[i] - b[k] - xh * d[k]);
-                            }
-                        });
-                    });
-                }
-                Case::Upsample(s) => {
-                    let (planes, hh, ww) = (s[0] * s[1], s[2], s[3]);
-                    let x = randv(planes * hh * ww, 8);
-                    let gy = randv(planes * 4 * hh * ww, 9);
-                    let (mut y, mut gx) =
-                        (vec![0.0; planes * 4 * hh * ww], vec![0.0; planes * hh * ww]);
-                    run("upsample2x_fwd".into(), dims(&s), None, &mut || {
-                        upsample_bilinear2d(&x, planes, hh, ww, 2 * hh, 2 * ww, true, &mut y)
-                    });
-                    run("upsample2x_bwd".into(), dims(&s), None, &mut || {
-                        upsample_bilinear2d_adjoint(
-                            &gy,
-                            planes,
-                            hh,
-                            ww,
-                            2 * hh,
-                            2 * ww,
-                            true,
-                            &mut gx,
-                        )
-                    });
-                }
-            }
+            let (median_s, min_s, reps) = time_it(&mut r.run, 2, 5, min_time);
+            emit(&BenchRecord {
+                op: r.op,
+                shape: r.shape,
+                median_s,
+                min_s,
+                reps,
+                gflops: r.flops.map(|fl| fl / median_s / 1e9),
+                peak_rss_mib: None,
+            });
         }
     }
 }
