@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// MAML on sine-wave regression: second- against first-order meta-gradients.
     Demo(cli::demo::DemoArgs),
+    /// Write a fresh keypoint-net checkpoint, optionally with a torchvision ResNet-18 encoder.
+    Init(cli::init::InitArgs),
     /// Render a synthetic under-canopy dataset (and optionally a preview contact sheet).
     Synth(cli::synth::SynthArgs),
     /// Read a dataset in any supported format, print its index and every problem found.
@@ -31,6 +33,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match &cli.command {
         Command::Demo(a) => cli::demo::run(a),
+        Command::Init(a) => cli::init::run(a),
         Command::Synth(a) => cli::synth::run(a),
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Verify(a) => cli::verify::run(a),

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod demo;
+pub mod init;
 pub mod inspect;
 pub mod synth;
 pub mod verify;
