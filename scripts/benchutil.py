@@ -46,3 +46,24 @@ def sig(x, digits=6):
 
 def loadavg1():
     return round(os.getloadavg()[0], 2)
+
+
+def keep_best(rows, prev_path):
+    """Merge freshly measured rows with an earlier JSONL file of the same bench: per (op, shape) keep
+    the row with the lower median_s, and count in `runs` how many runs have competed for it."""
+    import json
+    prev = {}
+    if prev_path and os.path.exists(prev_path):
+        with open(prev_path) as f:
+            for line in f:
+                line = line.strip()
+                if line and not line.startswith('#'):
+                    r = json.loads(line)
+                    prev[(r['op'], r.get('shape'))] = r
+    out = []
+    for r in rows:
+        p = prev.get((r['op'], r.get('shape')))
+        runs = (p.get('runs', 1) if p else 0) + 1
+        best = p if p is not None and p['median_s'] < r['median_s'] else r
+        out.append(dict(best, runs=runs))
+    return out

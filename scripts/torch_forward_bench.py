@@ -7,7 +7,8 @@ One JSON line per config (inputs 128x160 and 224x320, batch 1 and 5):
    "reps": ..., "attempts": ..., "busy_before": ..., "loadavg1": ..., "noisy": ...}
 (min_s, attempts, busy_before, loadavg1, noisy: see torch_kernels_bench.py; up to --attempts timing
 windows are taken while they come out noisy (none started after --config-budget s), and the one
-with the lowest median is kept.)
+with the lowest median is kept. --keep-best PREV.jsonl merges with an earlier run the same way
+as torch_kernels_bench.py does.)
 
 Each config runs in a fresh subprocess so `peak_rss_mib` (getrusage ru_maxrss) is that config's own
 peak. It includes the Python interpreter and the torch import: `init_rss_mib` is the peak reached
@@ -20,8 +21,9 @@ usage: ~/.cache/furrow-anchor-venv/bin/python scripts/torch_forward_bench.py [--
            [--configs 128x160:1,128x160:5,224x320:1,224x320:5] > docs/torch_forward_2threads.jsonl
 """
 import argparse, json, os, resource, subprocess, sys, time
+sys.dont_write_bytecode = True  # no __pycache__ in the repository
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from benchutil import timeit, wait_quiet, sig, loadavg1
+from benchutil import timeit, wait_quiet, sig, loadavg1, keep_best
 import torch, torch.nn as nn, torch.nn.functional as F
 
 
@@ -125,6 +127,8 @@ def main():
     ap.add_argument('--config-budget', type=float, default=20.0, help='no new timing window after this many s per config')
     ap.add_argument('--quiet-wait', type=float, default=3.0,
                     help='before timing, wait up to this many seconds for other jobs to leave the CPUs idle (0: off)')
+    ap.add_argument('--keep-best', metavar='PREV.jsonl',
+                    help='merge with an earlier output: per config keep whichever run has the lower median_s')
     ap.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--size', help=argparse.SUPPRESS)
     ap.add_argument('--batch', type=int, help=argparse.SUPPRESS)
@@ -138,7 +142,11 @@ def main():
                '--quiet-wait', str(a.quiet_wait), '--attempts', str(a.attempts),
                '--config-budget', str(a.config_budget)]
         r = subprocess.run(cmd, stdout=subprocess.PIPE, check=True, text=True)
-        sys.stdout.write(r.stdout); sys.stdout.flush()
+        rows = [json.loads(l) for l in r.stdout.splitlines() if l.strip()]
+        if a.keep_best:
+            rows = keep_best(rows, a.keep_best)
+        for row in rows:
+            print(json.dumps(row), flush=True)
 
 
 if __name__ == '__main__':

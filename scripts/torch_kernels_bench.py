@@ -18,6 +18,9 @@ busy_before > 0.2 or its median exceeds 1.5x its min; after the first pass over 
 rows are re-measured (up to --retries more times, none started after --budget seconds), keeping the
 attempt with the lowest median. median_s is thus the median of the repeats in the quietest attempt.
 Rows still flagged noisy at the end deserve little trust; compare.py marks them with `*`.
+`--keep-best PREV.jsonl` merges with an earlier run (per row the lower median wins, `runs` counts the
+runs), so quiet moments of several runs on a shared machine add up:
+    python scripts/torch_kernels_bench.py --keep-best docs/torch_kernels_2threads.jsonl > /tmp/k && mv /tmp/k docs/torch_kernels_2threads.jsonl
 
 Backward is timed through `torch.ops.aten.convolution_backward` with an `output_mask` that asks for
 only one gradient. That is the kernel autograd's ConvolutionBackward0 node calls in training (and what
@@ -32,8 +35,9 @@ usage: ~/.cache/furrow-anchor-venv/bin/python scripts/torch_kernels_bench.py [--
            [--retries 3] [--budget 150] > docs/torch_kernels_2threads.jsonl
 """
 import argparse, json, os, sys, time
+sys.dont_write_bytecode = True  # no __pycache__ in the repository
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from benchutil import timeit, wait_quiet, sig, loadavg1
+from benchutil import timeit, wait_quiet, sig, loadavg1, keep_best
 import torch
 import torch.nn.functional as F
 
@@ -92,6 +96,8 @@ def main():
     ap.add_argument('--retries', type=int, default=3, help='re-measure noisy rows up to this many more times')
     ap.add_argument('--budget', type=float, default=150.0,
                     help='seconds: no quiet waits after half of it, no retried shape starts after it')
+    ap.add_argument('--keep-best', metavar='PREV.jsonl',
+                    help='merge with an earlier output: per row keep whichever run has the lower median_s')
     ap.add_argument('--quiet-wait', type=float, default=1.0,
                     help='before each timing, wait up to this many seconds for other jobs to leave the CPUs idle (0: just sample)')
     a = ap.parse_args()
@@ -185,14 +191,19 @@ def main():
                     elif noisy(old):
                         keep = r if r['median'] < old['median'] else {x: old[x] for x in r}
                         results[k2] = dict(keep, attempts=old['attempts'] + 1, flops=flops, g=g)
+    rows = []
     for op, shape in order:
         r = results[(op, shape)]; g = r['g']; flops = r['flops']
-        print(json.dumps(dict(
+        rows.append(dict(
             op=op, shape=shape, median_s=sig(r['median']),
             gflops=round(flops / r['median'] / 1e9, 2) if flops else None, impl='torch', threads=a.threads,
             min_s=sig(r['best']), uses=len(g['layers']), layers=','.join(g['layers']), reps=r['reps'],
-            attempts=r['attempts'], busy_before=r['busy'], loadavg1=r['load'], noisy=noisy(r))))
-    n_noisy = sum(noisy(results[k]) for k in order)
+            attempts=r['attempts'], busy_before=r['busy'], loadavg1=r['load'], noisy=noisy(r)))
+    if a.keep_best:
+        rows = keep_best(rows, a.keep_best)
+    for r in rows:
+        print(json.dumps(r))
+    n_noisy = sum(bool(r['noisy']) for r in rows)
     print(f'# torch {torch.__version__}, {a.threads} threads, {len(order)} rows, {n_noisy} still noisy, '
           f'total {time.perf_counter() - t_all:.1f} s', file=sys.stderr)
 
