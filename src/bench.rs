@@ -5,7 +5,9 @@ use crate::tensor::Tensor;
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
-use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward_sums, batch_norm_stats};
+use furrow_kernels::norm::{
+    batch_norm_apply, batch_norm_backward_input, batch_norm_backward_sums, batch_norm_stats,
+};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_scatter, Pool2dGeom};
 use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
 use std::time::Instant;
@@ -240,6 +242,8 @@ impl KernelCase {
                 let (x1, g1) = (x.clone(), gamma.clone());
                 let mut y = vec![0.0; n * c * hw];
                 let mut gx = vec![0.0; n * c * hw];
+                let (m, v) = batch_norm_stats(&x, n, c, hw);
+                let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
                 vec![
                     k(
                         "bn_train_fwd",
@@ -255,10 +259,13 @@ impl KernelCase {
                         "bn_train_bwd",
                         &dims(&s),
                         None,
+                        // As the engine's no-graph backward: the forward's saved statistics, the two
+                        // per-channel sums, then the input gradient.
                         Box::new(move || {
-                            let (m, v) = batch_norm_stats(&x, n, c, hw);
-                            let inv: Vec<f32> = v.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
-                            bn_backward_input(&x, &gy, n, c, hw, &m, &inv, &gamma, &mut gx);
+                            let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &m, &inv);
+                            batch_norm_backward_input(
+                                &x, &gy, n, c, hw, &m, &inv, &gamma, &sg, &sgx, &mut gx,
+                            );
                         }),
                     ),
                 ]
@@ -299,32 +306,6 @@ impl KernelCase {
             }
         }
     }
-}
-
-/// The input gradient of training-mode batch norm, as the engine's no-graph path computes it.
-#[allow(clippy::too_many_arguments)]
-fn bn_backward_input(
-    x: &[f32],
-    gy: &[f32],
-    n: usize,
-    c: usize,
-    hw: usize,
-    m: &[f32],
-    inv: &[f32],
-    gamma: &[f32],
-    gx: &mut [f32],
-) {
-    use rayon::prelude::*;
-    let (sg, sgx) = batch_norm_backward_sums(x, gy, n, c, hw, m, inv);
-    let cnt = (n * hw) as f32;
-    gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
-        let k = p % c;
-        let (xs, gs) = (&x[p * hw..(p + 1) * hw], &gy[p * hw..(p + 1) * hw]);
-        let (a, b, d) = (gamma[k] * inv[k], sg[k] / cnt, sgx[k] / cnt);
-        for i in 0..hw {
-            out[i] = a * (gs[i] - b - (xs[i] - m[k]) * inv[k] * d);
-        }
-    });
 }
 
 /// Measures every kernel and direction of the net at `batch x 3 x h x w` for each size.

@@ -163,20 +163,87 @@ pub fn batch_norm_backward_sums<T: Float>(
     let sums: Vec<(T, T)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let (m, s) = (mean[ch].to_f64(), invstd[ch].to_f64());
+            // Per plane: 8 independent lanes in T (so the loop vectorises), then the planes
+            // are added in f64. sum(gy * xhat) = invstd * sum(gy * (x - mean)).
+            let (m, s) = (mean[ch], invstd[ch]);
             let (mut sg, mut sgx) = (0.0f64, 0.0f64);
             for b in 0..n {
                 let o = (b * c + ch) * hw;
-                for (&g, &v) in gy[o..o + hw].iter().zip(&x[o..o + hw]) {
-                    let g = g.to_f64();
-                    sg += g;
-                    sgx += g * (v.to_f64() - m) * s;
+                let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
+                let mut a = [T::ZERO; 8];
+                let mut d = [T::ZERO; 8];
+                let mut gc = g.chunks_exact(8);
+                let mut vc = v.chunks_exact(8);
+                for (gg, vv) in (&mut gc).zip(&mut vc) {
+                    for l in 0..8 {
+                        a[l] += gg[l];
+                        d[l] += gg[l] * (vv[l] - m);
+                    }
                 }
+                for (&gg, &vv) in gc.remainder().iter().zip(vc.remainder()) {
+                    a[0] += gg;
+                    d[0] += gg * (vv - m);
+                }
+                sg += a.iter().map(|v| v.to_f64()).sum::<f64>();
+                sgx += d.iter().map(|v| v.to_f64()).sum::<f64>();
             }
-            (T::from_f64(sg), T::from_f64(sgx))
+            (T::from_f64(sg), T::from_f64(sgx * s.to_f64()))
         })
         .collect();
     sums.into_iter().unzip()
+}
+
+/// The input gradient of training-mode batch norm from the two sums of
+/// [`batch_norm_backward_sums`]: `gx = gamma invstd (gy - sum_gy/m - xhat sum_gyxhat/m)` with
+/// `m = n hw` and `xhat = (x - mean) invstd`; overwrites `gx`. Parallel over planes.
+#[allow(clippy::too_many_arguments)]
+pub fn batch_norm_backward_input<T: Float>(
+    x: &[T],
+    gy: &[T],
+    n: usize,
+    c: usize,
+    hw: usize,
+    mean: &[T],
+    invstd: &[T],
+    gamma: &[T],
+    sum_gy: &[T],
+    sum_gyxhat: &[T],
+    gx: &mut [T],
+) {
+    let len = n * c * hw;
+    assert!(
+        x.len() == len && gy.len() == len && gx.len() == len,
+        "batch_norm_backward_input: x/gy/gx have {}/{}/{} elements, expected {n}x{c}x{hw}",
+        x.len(),
+        gy.len(),
+        gx.len()
+    );
+    assert!(
+        [
+            mean.len(),
+            invstd.len(),
+            gamma.len(),
+            sum_gy.len(),
+            sum_gyxhat.len()
+        ]
+        .iter()
+        .all(|&l| l == c),
+        "batch_norm_backward_input: per-channel vectors must have {c} elements"
+    );
+    if hw == 0 {
+        return;
+    }
+    let m = T::from_usize(n * hw);
+    gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
+        let ch = p % c;
+        let (xs, gs) = (&x[p * hw..(p + 1) * hw], &gy[p * hw..(p + 1) * hw]);
+        let k = gamma[ch] * invstd[ch];
+        let (mg, mgx) = (sum_gy[ch] / m, sum_gyxhat[ch] / m);
+        let (mu, s) = (mean[ch], invstd[ch]);
+        for ((o, &g), &v) in out.iter_mut().zip(gs).zip(xs) {
+            *o = k * (g - mg - (v - mu) * s * mgx);
+        }
+    });
 }
 
 #[cfg(test)]
@@ -260,6 +327,30 @@ mod tests {
                 }
             }
             assert!((sg[ch] - a).abs() < 1e-12 && (sgx[ch] - b).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn backward_input_matches_formula() {
+        let (n, c, hw) = (2, 3, 5);
+        let x = data(n * c * hw);
+        let gy: Vec<f64> = data(n * c * hw).iter().map(|v| v * 0.5 - 0.3).collect();
+        let (mean, var) = batch_norm_stats(&x, n, c, hw);
+        let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+        let gamma = vec![0.5, 1.0, 2.0];
+        let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &mean, &inv);
+        let mut gx = vec![0.0; n * c * hw];
+        batch_norm_backward_input(&x, &gy, n, c, hw, &mean, &inv, &gamma, &sg, &sgx, &mut gx);
+        let m = (n * hw) as f64;
+        for b in 0..n {
+            for ch in 0..c {
+                for i in 0..hw {
+                    let j = (b * c + ch) * hw + i;
+                    let xh = (x[j] - mean[ch]) * inv[ch];
+                    let want = gamma[ch] * inv[ch] * (gy[j] - sg[ch] / m - xh * sgx[ch] / m);
+                    assert!((gx[j] - want).abs() < 1e-12);
+                }
+            }
         }
     }
 }

@@ -33,6 +33,11 @@ pub fn run(a: &InitArgs) -> Result<(), Box<dyn std::error::Error>> {
         meta.insert("encoder".into(), enc.display().to_string());
     }
     save_checkpoint(&a.out, &net, &params, &bn, &BTreeMap::new(), &meta)?;
-    println!("wrote {} (width {}, {} parameters)", a.out.display(), a.width, params.numel());
+    println!(
+        "wrote {} (width {}, {} parameters)",
+        a.out.display(),
+        a.width,
+        params.numel()
+    );
     Ok(())
 }

@@ -16,7 +16,9 @@ use crate::tensor::Tensor;
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
-use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward_sums, batch_norm_stats};
+use furrow_kernels::norm::{
+    batch_norm_apply, batch_norm_backward_input, batch_norm_backward_sums, batch_norm_stats,
+};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_gather, max_pool2d_scatter, Pool2dGeom};
 use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
 use furrow_kernels::Float;
@@ -623,21 +625,21 @@ fn bn_train_backward_fast<T: Float>(
     let [n, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
     let hw = h * w;
     let (sum_g, sum_gx) = batch_norm_backward_sums(x.data(), gy.data(), n, c, hw, mean, invstd);
-    let cnt = T::from_usize(n * hw);
     let gx = ps[0].requires_grad().then(|| {
-        let (xd, gd, gamma) = (x.data(), gy.data(), ps[1].data());
         let mut out = vec![T::ZERO; x.numel()];
-        for b in 0..n {
-            for ch in 0..c {
-                let k = gamma[ch] * invstd[ch];
-                let (mg, mgx) = (sum_g[ch] / cnt, sum_gx[ch] / cnt);
-                let base = (b * c + ch) * hw;
-                for i in base..base + hw {
-                    let xh = (xd[i] - mean[ch]) * invstd[ch];
-                    out[i] = k * (gd[i] - mg - xh * mgx);
-                }
-            }
-        }
+        batch_norm_backward_input(
+            x.data(),
+            gy.data(),
+            n,
+            c,
+            hw,
+            mean,
+            invstd,
+            ps[1].data(),
+            &sum_g,
+            &sum_gx,
+            &mut out,
+        );
         Tensor::raw(out, x.shape().to_vec())
     });
     let gg = ps[1]
