@@ -12,6 +12,8 @@
 //! assert_eq!(h.to_vec(), vec![6.0, 12.0]);
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod autograd;
 pub mod bench;
 pub mod check;
