@@ -1,6 +1,6 @@
 //! Elementwise ops: arithmetic with NumPy broadcasting, scalar ops and unary functions.
 
-use super::{map1, map2};
+use super::{map1, map2, want};
 use crate::error::Result;
 use crate::tensor::shape::{broadcast_shapes, broadcast_strides, numel};
 use crate::tensor::Tensor;
@@ -71,19 +71,6 @@ pub(crate) fn for_each_offset2(
             bb -= sb[ax] * shape[ax];
             idx[ax] = 0;
         }
-    }
-}
-
-/// Gradient for parent `i` only if it requires one.
-fn want<T: Float>(
-    ps: &[Tensor<T>],
-    i: usize,
-    f: impl FnOnce() -> Result<Tensor<T>>,
-) -> Result<Option<Tensor<T>>> {
-    if ps[i].requires_grad() {
-        f().map(Some)
-    } else {
-        Ok(None)
     }
 }
 

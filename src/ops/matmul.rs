@@ -1,5 +1,6 @@
 //! Matrix products, 2-D and batched with broadcasting over the batch axes.
 
+use super::want;
 use crate::error::{Error, Result};
 use crate::tensor::shape::{broadcast_shapes, broadcast_strides, numel};
 use crate::tensor::Tensor;
@@ -71,16 +72,12 @@ impl<T: Float> Tensor<T> {
             "matmul",
             &[a, b],
             |g, ps, _| {
-                let ga = if ps[0].requires_grad() {
-                    Some(g.matmul(&ps[1].transpose(-1, -2)?)?.sum_to(ps[0].shape())?)
-                } else {
-                    None
-                };
-                let gb = if ps[1].requires_grad() {
-                    Some(ps[0].transpose(-1, -2)?.matmul(g)?.sum_to(ps[1].shape())?)
-                } else {
-                    None
-                };
+                let ga = want(ps, 0, || {
+                    g.matmul(&ps[1].transpose(-1, -2)?)?.sum_to(ps[0].shape())
+                })?;
+                let gb = want(ps, 1, || {
+                    ps[0].transpose(-1, -2)?.matmul(g)?.sum_to(ps[1].shape())
+                })?;
                 Ok(vec![ga, gb])
             },
         ))

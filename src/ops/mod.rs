@@ -11,6 +11,8 @@ pub mod reduce;
 pub mod shape_ops;
 pub mod softmax;
 
+use crate::error::Result;
+use crate::tensor::Tensor;
 use furrow_kernels::Float;
 use rayon::prelude::*;
 
@@ -40,5 +42,18 @@ pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Se
             .collect()
     } else {
         a.iter().zip(b).map(|(&x, &y)| f(x, y)).collect()
+    }
+}
+
+/// Gradient for parent `i` only if it requires one.
+pub(crate) fn want<T: Float>(
+    ps: &[Tensor<T>],
+    i: usize,
+    f: impl FnOnce() -> Result<Tensor<T>>,
+) -> Result<Option<Tensor<T>>> {
+    if ps[i].requires_grad() {
+        f().map(Some)
+    } else {
+        Ok(None)
     }
 }

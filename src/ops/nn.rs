@@ -10,6 +10,7 @@
 //!   gather by the same indices (both linear in their input);
 //! - the bilinear upsample's adjoint is an op whose derivative is the upsample.
 
+use super::want;
 use crate::autograd::is_grad_enabled;
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
@@ -137,23 +138,11 @@ impl<T: Float> Tensor<T> {
             "conv2d",
             &parents,
             move |gy, ps, _| {
-                let gx = if ps[0].requires_grad() {
-                    Some(gy.conv2d_input_grad(&ps[1], &g)?)
-                } else {
-                    None
-                };
-                let gw = if ps[1].requires_grad() {
-                    Some(ps[0].conv2d_weight_grad(gy, &g)?)
-                } else {
-                    None
-                };
+                let gx = want(ps, 0, || gy.conv2d_input_grad(&ps[1], &g))?;
+                let gw = want(ps, 1, || ps[0].conv2d_weight_grad(gy, &g))?;
                 let mut out = vec![gx, gw];
                 if ps.len() == 3 {
-                    out.push(if ps[2].requires_grad() {
-                        Some(gy.sum(&[0, 2, 3], false)?)
-                    } else {
-                        None
-                    });
+                    out.push(want(ps, 2, || gy.sum(&[0, 2, 3], false))?);
                 }
                 Ok(out)
             },
@@ -162,8 +151,8 @@ impl<T: Float> Tensor<T> {
 
     /// The input gradient of a convolution (a transposed convolution of `self` = dL/dy by `weight`).
     pub fn conv2d_input_grad(&self, weight: &Tensor<T>, g: &Conv2dGeom) -> Result<Tensor<T>> {
-        let want = [g.n, g.c_out, g.out_h(), g.out_w()];
-        if self.shape() != want || weight.numel() != g.w_len() {
+        let want_y = [g.n, g.c_out, g.out_h(), g.out_w()];
+        if self.shape() != want_y || weight.numel() != g.w_len() {
             return Err(Error::shape(
                 "conv2d_input_grad",
                 format!(
@@ -183,16 +172,8 @@ impl<T: Float> Tensor<T> {
             &[self, weight],
             move |gg, ps, _| {
                 // gx = C_w^T(gy): d/dgy = C_w(gg), d/dw = weight_grad(input gg, output grad gy).
-                let dgy = if ps[0].requires_grad() {
-                    Some(gg.conv2d(&ps[1], None, g.stride, g.pad)?)
-                } else {
-                    None
-                };
-                let dw = if ps[1].requires_grad() {
-                    Some(gg.conv2d_weight_grad(&ps[0], &g)?)
-                } else {
-                    None
-                };
+                let dgy = want(ps, 0, || gg.conv2d(&ps[1], None, g.stride, g.pad))?;
+                let dw = want(ps, 1, || gg.conv2d_weight_grad(&ps[0], &g))?;
                 Ok(vec![dgy, dw])
             },
         ))
@@ -221,16 +202,8 @@ impl<T: Float> Tensor<T> {
             &[self, gy],
             move |gg, ps, _| {
                 // gw = <gy, C(x, .)>: d/dx = C_gg^T(gy), d/dgy = C(x, gg).
-                let dx = if ps[0].requires_grad() {
-                    Some(ps[1].conv2d_input_grad(gg, &g)?)
-                } else {
-                    None
-                };
-                let dgy = if ps[1].requires_grad() {
-                    Some(ps[0].conv2d(gg, None, g.stride, g.pad)?)
-                } else {
-                    None
-                };
+                let dx = want(ps, 0, || ps[1].conv2d_input_grad(gg, &g))?;
+                let dgy = want(ps, 1, || ps[0].conv2d(gg, None, g.stride, g.pad))?;
                 Ok(vec![dx, dgy])
             },
         ))
@@ -411,21 +384,11 @@ impl<T: Float> Tensor<T> {
                     gy
                 };
                 let axes = [0isize, 2, 3];
-                let gx = if ps[0].requires_grad() {
-                    Some(gy.mul(&s.mul(&per_channel(&ps[1])?)?)?)
-                } else {
-                    None
-                };
-                let gg = if ps[1].requires_grad() {
-                    Some(gy.mul(&ps[0].sub(&m)?.mul(&s)?)?.sum(&axes, false)?)
-                } else {
-                    None
-                };
-                let gb = if ps[2].requires_grad() {
-                    Some(gy.sum(&axes, false)?)
-                } else {
-                    None
-                };
+                let gx = want(ps, 0, || gy.mul(&s.mul(&per_channel(&ps[1])?)?))?;
+                let gg = want(ps, 1, || {
+                    gy.mul(&ps[0].sub(&m)?.mul(&s)?)?.sum(&axes, false)
+                })?;
+                let gb = want(ps, 2, || gy.sum(&axes, false))?;
                 Ok(vec![gx, gg, gb])
             },
         ))
@@ -601,16 +564,8 @@ fn bn_train_backward<T: Float>(
     } else {
         None
     };
-    let gg = if gamma.requires_grad() {
-        Some(gy.mul(&xhat)?.sum(&axes, false)?)
-    } else {
-        None
-    };
-    let gb = if ps[2].requires_grad() {
-        Some(gy.sum(&axes, false)?)
-    } else {
-        None
-    };
+    let gg = want(ps, 1, || gy.mul(&xhat)?.sum(&axes, false))?;
+    let gb = want(ps, 2, || gy.sum(&axes, false))?;
     Ok(vec![gx, gg, gb])
 }
 
