@@ -4,27 +4,31 @@ use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
 
-/// `KLDivLoss(reduction='batchmean')` of target heatmaps against the logits' per-channel
-/// softmax over all cells: `sum(t * (log t - log_softmax(logits))) / batch`.
-///
-/// `logits` and `target` are `[b, c, h, w]`; the target is a constant (no gradient).
-pub fn kl_div_batchmean<T: Float>(logits: &Tensor<T>, target: &Tensor<T>) -> Result<Tensor<T>> {
-    if logits.shape() != target.shape() || logits.rank() != 4 {
-        return Err(Error::shape(
-            "kl_div_batchmean",
+/// `[b, c, h, w]` of two tensors that must share that shape.
+fn same_bchw<T: Float>(
+    op: &'static str,
+    logits: &Tensor<T>,
+    target: &Tensor<T>,
+) -> Result<[usize; 4]> {
+    match *logits.shape() {
+        [b, c, h, w] if logits.shape() == target.shape() => Ok([b, c, h, w]),
+        _ => Err(Error::shape(
+            op,
             format!(
                 "logits {:?} and target {:?} must be the same [b, c, h, w]",
                 logits.shape(),
                 target.shape()
             ),
-        ));
+        )),
     }
-    let [b, c, h, w] = [
-        logits.shape()[0],
-        logits.shape()[1],
-        logits.shape()[2],
-        logits.shape()[3],
-    ];
+}
+
+/// `KLDivLoss(reduction='batchmean')` of target heatmaps against the logits' per-channel
+/// softmax over all cells: `sum(t * (log t - log_softmax(logits))) / batch`.
+///
+/// `logits` and `target` are `[b, c, h, w]`; the target is a constant (no gradient).
+pub fn kl_div_batchmean<T: Float>(logits: &Tensor<T>, target: &Tensor<T>) -> Result<Tensor<T>> {
+    let [b, c, h, w] = same_bchw("kl_div_batchmean", logits, target)?;
     let lp = logits.reshape(&[b, c, h * w])?.log_softmax(-1)?;
     let t = target.detach().reshape(&[b, c, h * w])?;
     // sum t log t, with 0 log 0 = 0 (PyTorch's xlogy).
@@ -44,22 +48,7 @@ pub fn kl_div_batchmean<T: Float>(logits: &Tensor<T>, target: &Tensor<T>) -> Res
 /// Per image: the sum over keypoints of |drow| + |dcol| between the argmax cells of the
 /// predicted and the target heatmaps (the paper's test loss, in heatmap pixels).
 pub fn keypoint_l1_per_image<T: Float>(logits: &Tensor<T>, target: &Tensor<T>) -> Result<Vec<f64>> {
-    if logits.shape() != target.shape() || logits.rank() != 4 {
-        return Err(Error::shape(
-            "keypoint_l1",
-            format!(
-                "logits {:?} and target {:?} must be the same [b, c, h, w]",
-                logits.shape(),
-                target.shape()
-            ),
-        ));
-    }
-    let [b, c, h, w] = [
-        logits.shape()[0],
-        logits.shape()[1],
-        logits.shape()[2],
-        logits.shape()[3],
-    ];
+    let [b, c, h, w] = same_bchw("keypoint_l1", logits, target)?;
     let am = |t: &Tensor<T>| t.reshape(&[b, c, h * w]).and_then(|r| r.argmax(-1));
     let (p, q) = (am(logits)?, am(target)?);
     Ok((0..b)
