@@ -376,3 +376,109 @@ pub fn forward_bench(
         peak_rss_mib: peak_rss_mib(),
     })
 }
+
+/// Settings of one MAML++ meta-iteration benchmark (the work of `shared/anchors/pytorch/maml_step.py`).
+#[derive(Clone, Debug)]
+pub struct MamlBench {
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Support (and query) images per task.
+    pub k: usize,
+    /// Inner steps.
+    pub steps: usize,
+    /// Tasks per meta-batch.
+    pub tasks: usize,
+    /// Second order (create_graph through the inner steps) or first.
+    pub second_order: bool,
+    /// Adapt only the head (ANIL).
+    pub anil: bool,
+    /// Timed iterations (after one untimed).
+    pub iters: usize,
+    /// Encoder base width.
+    pub width: usize,
+}
+
+/// Times MAML++ meta-iterations (LSLR inner updates, multi-step query loss, Adam step) of the
+/// keypoint net at random init on random data, like the PyTorch anchor.
+pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
+    use crate::learn::{meta_gradient, Episode, InnerLoop};
+    use crate::model::KeypointNet;
+    use crate::optim::Adam;
+    use std::collections::BTreeMap;
+    let net = KeypointNet::new(c.width);
+    let (params, _) = net.init::<f32>(0);
+    let mut all: BTreeMap<String, Tensor<f32>> = params.tensors.clone();
+    for n in params.names() {
+        all.insert(
+            format!("lslr.{n}"),
+            Tensor::full(&[c.steps], 0.4).requires_grad_(),
+        );
+    }
+    let (oh, ow) = (c.h / 4, c.w / 4);
+    let batch = |seed: u64| -> crate::Result<(Tensor<f32>, Tensor<f32>)> {
+        let x = Tensor::randn(&[c.k, 3, c.h, c.w], 0.0, 1.0, seed);
+        let t = Tensor::randn(&[c.k, 3, oh * ow], 0.0, 1.0, seed + 1)
+            .softmax(-1)?
+            .reshape(&[c.k, 3, oh, ow])?;
+        Ok((x, t))
+    };
+    let data: Vec<_> = (0..c.tasks)
+        .map(|i| Ok((batch(10 * i as u64)?, batch(10 * i as u64 + 5)?)))
+        .collect::<crate::Result<_>>()?;
+    let msl = vec![1.0 / c.steps as f64; c.steps];
+    let mut opt = Adam::<f32>::new(1e-3);
+    let anil = c.anil;
+    let adapt = move |n: &str| !anil || n.starts_with("head");
+    let inner = InnerLoop {
+        steps: c.steps,
+        second_order: c.second_order,
+        adapt: &adapt,
+    };
+    let mut times = Vec::new();
+    for it in 0..=c.iters {
+        let t0 = Instant::now();
+        let p = crate::model::ParamMap {
+            tensors: all
+                .iter()
+                .filter(|(k, _)| !k.starts_with("lslr."))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
+        };
+        let lrs: BTreeMap<String, Tensor<f32>> = all
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("lslr.").map(|n| (n.to_string(), v.clone())))
+            .collect();
+        let eps: Vec<Episode<f32>> = data
+            .iter()
+            .map(|((xs, ts), (xq, tq))| Episode {
+                support_x: xs,
+                support_t: ts,
+                query_x: xq,
+                query_t: tq,
+            })
+            .collect();
+        let g = meta_gradient(&net, &p, &lrs, &eps, &inner, &msl, None)?;
+        let mut grads = g.params;
+        grads.extend(g.lrs.into_iter().map(|(k, v)| (format!("lslr.{k}"), v)));
+        opt.step(&mut all, &grads)?;
+        if it > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    Ok(BenchRecord {
+        op: format!(
+            "maml_step_order{}{}",
+            if c.second_order { 2 } else { 1 },
+            if c.anil { "_anil" } else { "" }
+        ),
+        shape: format!("{}x3x{}x{}", c.k, c.h, c.w),
+        median_s: times[times.len() / 2],
+        min_s: times[0],
+        reps: times.len(),
+        gflops: None,
+        peak_rss_mib: peak_rss_mib(),
+    })
+}

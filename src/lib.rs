@@ -23,6 +23,7 @@ pub mod io;
 pub mod learn;
 pub mod model;
 pub mod ops;
+pub mod optim;
 pub mod tensor;
 pub mod verify;
 

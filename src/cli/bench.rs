@@ -47,6 +47,37 @@ enum What {
         #[arg(long, hide = true)]
         one: Option<String>,
     },
+    /// One MAML++ meta-iteration of the full net (LSLR inner steps, multi-step loss, Adam), the
+    /// work of shared/anchors/pytorch/maml_step.py; peak RSS is this process's.
+    Maml {
+        /// Input height.
+        #[arg(long, default_value_t = 128)]
+        h: usize,
+        /// Input width.
+        #[arg(long, default_value_t = 160)]
+        w: usize,
+        /// Images in the support (and the query) set.
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// Inner steps.
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Tasks per meta-batch.
+        #[arg(long, default_value_t = 1)]
+        tasks: usize,
+        /// Meta-gradient order: 2 (through the inner steps) or 1.
+        #[arg(long, default_value_t = 2)]
+        order: u8,
+        /// Adapt only the head in the inner loop (ANIL).
+        #[arg(long)]
+        anil: bool,
+        /// Timed iterations (after one warm-up).
+        #[arg(long, default_value_t = 3)]
+        iters: usize,
+        /// Encoder base width.
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+    },
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>, String> {
@@ -101,6 +132,44 @@ fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
 /// Runs the chosen benchmark, printing JSON lines on stdout.
 pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     match &args.what {
+        What::Maml {
+            h,
+            w,
+            k,
+            steps,
+            tasks,
+            order,
+            anil,
+            iters,
+            width,
+        } => {
+            if *order != 1 && *order != 2 {
+                return Err(format!("--order must be 1 or 2, got {order}").into());
+            }
+            let c = furrow::bench::MamlBench {
+                h: *h,
+                w: *w,
+                k: *k,
+                steps: *steps,
+                tasks: *tasks,
+                second_order: *order == 2,
+                anil: *anil,
+                iters: (*iters).max(1),
+                width: *width,
+            };
+            let r = furrow::bench::maml_bench(&c)?;
+            println!(
+                "{}",
+                json(
+                    &r,
+                    &[
+                        ("steps", (*steps).into()),
+                        ("tasks", (*tasks).into()),
+                        ("order", (*order).into())
+                    ]
+                )
+            );
+        }
         What::Kernels {
             sizes,
             batch,

@@ -1,5 +1,7 @@
-//! Meta-learners: MAML's inner loop and what is built on it.
+//! Meta-learners: MAML's inner loop, the MAML++ meta-gradient and its schedules.
 
 pub mod inner;
+pub mod maml;
 
 pub use inner::{Adapted, Episode, InnerLoop};
+pub use maml::{cosine_lr, meta_gradient, msl_weights, second_order_at, MetaGrads};

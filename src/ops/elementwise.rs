@@ -2,7 +2,7 @@
 
 use super::{map1, map2, want};
 use crate::error::Result;
-use crate::tensor::shape::{broadcast_shapes, broadcast_strides, numel};
+use crate::tensor::shape::{broadcast_shapes, broadcast_strides, for_each_run, numel};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
 
@@ -29,49 +29,18 @@ fn broadcast_map<T: Float>(
     let sb = broadcast_strides(b.shape(), &out);
     let (da, db) = (a.data(), b.data());
     let mut v = Vec::with_capacity(numel(&out));
-    for_each_offset2(&out, &sa, &sb, |oa, ob| v.push(f(da[oa], db[ob])));
+    for_each_run(&out, &sa, &sb, |oa, ob, len, la, lb| match (la, lb) {
+        (1, 1) => v.extend(
+            da[oa..oa + len]
+                .iter()
+                .zip(&db[ob..ob + len])
+                .map(|(&x, &y)| f(x, y)),
+        ),
+        (1, 0) => v.extend(da[oa..oa + len].iter().map(|&x| f(x, db[ob]))),
+        (0, 1) => v.extend(db[ob..ob + len].iter().map(|&y| f(da[oa], y))),
+        _ => v.extend((0..len).map(|j| f(da[oa + j * la], db[ob + j * lb]))),
+    });
     Ok((v, out))
-}
-
-/// Calls `f(offset_a, offset_b)` for each element of `shape` in row-major order.
-pub(crate) fn for_each_offset2(
-    shape: &[usize],
-    sa: &[usize],
-    sb: &[usize],
-    mut f: impl FnMut(usize, usize),
-) {
-    let n = numel(shape);
-    if n == 0 {
-        return;
-    }
-    let rank = shape.len();
-    let last = shape[rank - 1];
-    let (la, lb) = (sa[rank - 1], sb[rank - 1]);
-    let mut idx = vec![0usize; rank];
-    let (mut ba, mut bb) = (0usize, 0usize);
-    let mut done = 0usize;
-    loop {
-        for j in 0..last {
-            f(ba + j * la, bb + j * lb);
-        }
-        done += last;
-        if done >= n {
-            return;
-        }
-        let mut ax = rank - 1;
-        loop {
-            ax -= 1;
-            idx[ax] += 1;
-            ba += sa[ax];
-            bb += sb[ax];
-            if idx[ax] < shape[ax] {
-                break;
-            }
-            ba -= sa[ax] * shape[ax];
-            bb -= sb[ax] * shape[ax];
-            idx[ax] = 0;
-        }
-    }
 }
 
 impl<T: Float> Tensor<T> {

@@ -62,7 +62,7 @@ impl<T: Float> Tensor<T> {
         if batch.is_empty() {
             run(0, 0);
         } else {
-            super::elementwise::for_each_offset2(&batch, &sa, &sb, &mut run);
+            crate::tensor::shape::for_each_offset2(&batch, &sa, &sb, &mut run);
         }
         let mut shape = batch;
         shape.extend([m, n]);

@@ -1,7 +1,7 @@
 //! Reductions (sum, mean, max, argmax) and their adjoints (expand, sum_to).
 
 use crate::error::{Error, Result};
-use crate::tensor::shape::{broadcast_strides, for_each_offset, norm_axis, numel};
+use crate::tensor::shape::{broadcast_strides, for_each_run, norm_axis, numel, strides};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
 
@@ -49,8 +49,22 @@ impl<T: Float> Tensor<T> {
                 *o = row.iter().copied().sum();
             }
         } else {
+            // Runs over the input: a reduced inner axis sums a slice into one output, a kept
+            // one adds a slice onto a row of outputs.
             let os = broadcast_strides(&ks, self.shape());
-            for_each_offset(self.shape(), &os, |i, o| acc[o] += d[i]);
+            for_each_run(
+                self.shape(),
+                &strides(self.shape()),
+                &os,
+                |i, o, len, li, lo| match (li, lo) {
+                    (1, 0) => acc[o] += d[i..i + len].iter().copied().sum::<T>(),
+                    (1, 1) => acc[o..o + len]
+                        .iter_mut()
+                        .zip(&d[i..i + len])
+                        .for_each(|(a, &v)| *a += v),
+                    _ => (0..len).for_each(|j| acc[o + j * lo] += d[i + j * li]),
+                },
+            );
         }
         let out_shape = if keepdim {
             ks.clone()
@@ -190,7 +204,11 @@ impl<T: Float> Tensor<T> {
         let st = broadcast_strides(self.shape(), shape);
         let d = self.data();
         let mut v = Vec::with_capacity(numel(shape));
-        for_each_offset(shape, &st, |_, o| v.push(d[o]));
+        for_each_run(shape, &strides(shape), &st, |_, o, len, _, lo| match lo {
+            0 => v.extend(std::iter::repeat_n(d[o], len)),
+            1 => v.extend_from_slice(&d[o..o + len]),
+            _ => v.extend((0..len).map(|j| d[o + j * lo])),
+        });
         Ok(Tensor::from_op(
             v,
             shape.to_vec(),

@@ -73,42 +73,99 @@ pub fn norm_axis(op: &'static str, axis: isize, rank: usize) -> Result<usize> {
     Ok(a as usize)
 }
 
-/// Calls `f(out_index, offset)` for every element of `shape` read through `strides`,
-/// in row-major order of `shape`.
-pub fn for_each_offset(shape: &[usize], strides: &[usize], mut f: impl FnMut(usize, usize)) {
-    let n = numel(shape);
-    if n == 0 {
-        return;
-    }
-    let rank = shape.len();
-    if rank == 0 {
-        f(0, 0);
-        return;
-    }
-    let last = shape[rank - 1];
-    let ls = strides[rank - 1];
-    let mut idx = vec![0usize; rank];
-    let mut base = 0usize;
-    let mut o = 0usize;
-    loop {
-        for j in 0..last {
-            f(o, base + j * ls);
-            o += 1;
+/// Drops size-1 axes and merges neighbouring axes that every stride set walks contiguously
+/// (`s[i] == s[i+1] * shape[i+1]`), so the loops over the result run as long as possible.
+/// Row-major order of the elements is unchanged.
+pub fn coalesce<const K: usize>(
+    shape: &[usize],
+    strides: [&[usize]; K],
+) -> (Vec<usize>, [Vec<usize>; K]) {
+    let mut sh: Vec<usize> = Vec::with_capacity(shape.len());
+    let mut st: [Vec<usize>; K] = std::array::from_fn(|_| Vec::with_capacity(shape.len()));
+    for (i, &d) in shape.iter().enumerate() {
+        if d == 1 {
+            continue;
         }
-        if o >= n {
+        let merge = !sh.is_empty() && (0..K).all(|k| st[k][st[k].len() - 1] == strides[k][i] * d);
+        if merge {
+            *sh.last_mut().unwrap() *= d;
+            for k in 0..K {
+                *st[k].last_mut().unwrap() = strides[k][i];
+            }
+        } else {
+            sh.push(d);
+            for k in 0..K {
+                st[k].push(strides[k][i]);
+            }
+        }
+    }
+    if sh.is_empty() {
+        sh.push(1);
+        for v in st.iter_mut() {
+            v.push(0);
+        }
+    }
+    (sh, st)
+}
+
+/// Walks `shape` in row-major order as runs along its (coalesced) last axis: calls
+/// `f(start_a, start_b, len, step_a, step_b)` once per run, for two stride sets.
+pub fn for_each_run(
+    shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+    mut f: impl FnMut(usize, usize, usize, usize, usize),
+) {
+    if numel(shape) == 0 {
+        return;
+    }
+    let (shape, [sa, sb]) = coalesce(shape, [sa, sb]);
+    let rank = shape.len();
+    let last = shape[rank - 1];
+    let (la, lb) = (sa[rank - 1], sb[rank - 1]);
+    let runs = numel(&shape) / last;
+    let mut idx = vec![0usize; rank];
+    let (mut ba, mut bb) = (0usize, 0usize);
+    for r in 0..runs {
+        f(ba, bb, last, la, lb);
+        if r + 1 == runs {
             return;
         }
-        // Advance the outer multi-index (all axes but the last).
         let mut ax = rank - 1;
         loop {
             ax -= 1;
             idx[ax] += 1;
-            base += strides[ax];
+            ba += sa[ax];
+            bb += sb[ax];
             if idx[ax] < shape[ax] {
                 break;
             }
-            base -= strides[ax] * shape[ax];
+            ba -= sa[ax] * shape[ax];
+            bb -= sb[ax] * shape[ax];
             idx[ax] = 0;
         }
     }
+}
+
+/// Calls `f(offset_a, offset_b)` for each element of `shape` in row-major order, reading two
+/// tensors through their strides (0 on broadcast axes).
+pub fn for_each_offset2(
+    shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+    mut f: impl FnMut(usize, usize),
+) {
+    for_each_run(shape, sa, sb, |ba, bb, len, la, lb| match (la, lb) {
+        (1, 1) => (0..len).for_each(|j| f(ba + j, bb + j)),
+        (1, 0) => (0..len).for_each(|j| f(ba + j, bb)),
+        (0, 1) => (0..len).for_each(|j| f(ba, bb + j)),
+        _ => (0..len).for_each(|j| f(ba + j * la, bb + j * lb)),
+    })
+}
+
+/// Calls `f(index, offset)` for every element of `shape` read through `strides`, in row-major
+/// order of `shape` (`index` counts 0, 1, 2, ...).
+pub fn for_each_offset(shape: &[usize], strides: &[usize], f: impl FnMut(usize, usize)) {
+    // The row-major index is the offset into a contiguous tensor of the same shape.
+    for_each_offset2(shape, &self::strides(shape), strides, f)
 }

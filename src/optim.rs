@@ -1,0 +1,114 @@
+//! Optimisers over named tensors: Adam (the paper's outer optimiser) and plain SGD.
+
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+use furrow_kernels::Float;
+use std::collections::BTreeMap;
+
+/// Adam (Kingma & Ba) with PyTorch's defaults (betas 0.9, 0.999; eps 1e-8; no weight decay).
+///
+/// State is kept per tensor name, so the same optimiser serves model weights and learned
+/// learning rates alike. Updated tensors are fresh leaves that require gradients.
+#[derive(Clone, Debug)]
+pub struct Adam<T: Float = f32> {
+    /// Learning rate (change it between steps for a schedule such as cosine annealing).
+    pub lr: f64,
+    /// Decay of the first moment.
+    pub beta1: f64,
+    /// Decay of the second moment.
+    pub beta2: f64,
+    /// Added to the root of the second moment.
+    pub eps: f64,
+    /// Steps taken.
+    pub t: u64,
+    m: BTreeMap<String, Vec<T>>,
+    v: BTreeMap<String, Vec<T>>,
+}
+
+impl<T: Float> Adam<T> {
+    /// Adam with learning rate `lr` and PyTorch's other defaults.
+    pub fn new(lr: f64) -> Self {
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            t: 0,
+            m: BTreeMap::new(),
+            v: BTreeMap::new(),
+        }
+    }
+
+    /// One step: every tensor in `params` with a gradient in `grads` moves; others stay.
+    pub fn step(
+        &mut self,
+        params: &mut BTreeMap<String, Tensor<T>>,
+        grads: &BTreeMap<String, Tensor<T>>,
+    ) -> Result<()> {
+        self.t += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let bc1 = 1.0 - b1.powi(self.t as i32);
+        let bc2 = 1.0 - b2.powi(self.t as i32);
+        let step = self.lr / bc1;
+        for (name, g) in grads {
+            let p = params.get(name).ok_or_else(|| {
+                Error::Invalid(format!("Adam: gradient for unknown tensor `{name}`"))
+            })?;
+            if p.shape() != g.shape() {
+                return Err(Error::shape(
+                    "Adam::step",
+                    format!(
+                        "`{name}`: parameter {:?}, gradient {:?}",
+                        p.shape(),
+                        g.shape()
+                    ),
+                ));
+            }
+            if !g.all_finite() {
+                return Err(Error::Numeric(format!(
+                    "Adam: the gradient of `{name}` is not finite"
+                )));
+            }
+            let n = p.numel();
+            let m = self
+                .m
+                .entry(name.clone())
+                .or_insert_with(|| vec![T::ZERO; n]);
+            let v = self
+                .v
+                .entry(name.clone())
+                .or_insert_with(|| vec![T::ZERO; n]);
+            let mut out = Vec::with_capacity(n);
+            for i in 0..n {
+                let gi = g.data()[i].to_f64();
+                let mi = b1 * m[i].to_f64() + (1.0 - b1) * gi;
+                let vi = b2 * v[i].to_f64() + (1.0 - b2) * gi * gi;
+                m[i] = T::from_f64(mi);
+                v[i] = T::from_f64(vi);
+                let denom = (vi / bc2).sqrt() + self.eps;
+                out.push(T::from_f64(p.data()[i].to_f64() - step * mi / denom));
+            }
+            params.insert(
+                name.clone(),
+                Tensor::from_vec(out, p.shape())?.requires_grad_(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One plain SGD step `p - lr * g` on every tensor with a gradient (fresh leaves).
+pub fn sgd_step<T: Float>(
+    params: &mut BTreeMap<String, Tensor<T>>,
+    grads: &BTreeMap<String, Tensor<T>>,
+    lr: f64,
+) -> Result<()> {
+    for (name, g) in grads {
+        let p = params
+            .get(name)
+            .ok_or_else(|| Error::Invalid(format!("SGD: gradient for unknown tensor `{name}`")))?;
+        let np = crate::no_grad(|| p.sub(&g.mul_scalar(T::from_f64(lr))?))?;
+        params.insert(name.clone(), np.requires_grad_());
+    }
+    Ok(())
+}
