@@ -4,7 +4,7 @@
 use crate::autograd::{grad, GradOptions};
 use crate::error::{Error, Result};
 use crate::io::TensorFile;
-use crate::learn::{Episode, InnerLoop};
+use crate::learn::{meta_gradient, Episode, InnerLoop};
 use crate::model::{kl_div_batchmean, BnMode, BnState, KeypointNet, ParamMap, RunningStats};
 use crate::tensor::Tensor;
 use furrow_kernels::{DType, Float};
@@ -15,8 +15,13 @@ use std::path::Path;
 pub const F64_REL_TOL: f64 = 1e-7;
 /// Tolerance on the relative error in f32.
 pub const F32_REL_TOL: f64 = 2e-3;
-/// A reference tensor whose largest magnitude is below this fraction of its group's is zero.
-pub const ZERO_REF: f64 = 1e-8;
+/// In f64, a reference tensor whose largest magnitude is below this fraction of its group's is
+/// measured against the group's largest magnitude (it is zero up to rounding).
+pub const F64_SCALE_FLOOR: f64 = 1e-8;
+/// In f32, a reference tensor smaller than this fraction of its group's largest magnitude is
+/// measured against the group's largest magnitude: f32 rounding in a shared computation leaves absolute errors
+/// of the group's scale, which a tensor 1e5 times smaller cannot be held to relatively.
+pub const F32_SCALE_FLOOR: f64 = 1e-4;
 
 /// Outcome of one tensor group.
 #[derive(Clone, Debug, PartialEq)]
@@ -46,7 +51,7 @@ pub struct GroupReport {
     pub worst: String,
     /// The tolerance applied to `max_rel`.
     pub tol: f64,
-    /// Tensors whose reference is zero up to rounding, measured against the group's scale.
+    /// Tensors whose reference is below the scale floor, measured against the floor.
     pub zero_refs: usize,
     /// Pass, fail or skipped.
     pub status: Status,
@@ -56,6 +61,7 @@ pub struct GroupReport {
 struct Groups {
     dtype: DType,
     tol: f64,
+    floor: f64,
     out: Vec<GroupReport>,
 }
 
@@ -92,19 +98,13 @@ impl Groups {
                     ),
                 ));
             }
-            // A reference that is zero up to rounding (head.bias's gradient is exactly 0, since a
+            // A reference that is (nearly) zero (head.bias's gradient is exactly 0, since a
             // per-channel shift does not change a softmax) has no magnitude of its own to be
-            // relative to: measure it against the group's largest magnitude instead.
+            // relative to: below the floor, measure it against the group's largest magnitude.
             let own = maxabs(&want);
-            let scale = if own < ZERO_REF * group_scale {
-                group_scale
-            } else {
-                own
-            }
-            .max(1e-300);
-            if own < ZERO_REF * group_scale {
-                r.zero_refs += 1;
-            }
+            let below = own < self.floor * group_scale;
+            let scale = if below { group_scale } else { own }.max(1e-300);
+            r.zero_refs += usize::from(below);
             let abs = got
                 .data()
                 .iter()
@@ -209,14 +209,14 @@ impl Reference {
 
     /// Recomputes every expected group in `T` and compares.
     pub fn check<T: Float>(&self) -> Result<Vec<GroupReport>> {
-        let tol = if T::DTYPE == DType::F64 {
-            F64_REL_TOL
-        } else {
-            F32_REL_TOL
+        let (tol, floor) = match T::DTYPE {
+            DType::F64 => (F64_REL_TOL, F64_SCALE_FLOOR),
+            DType::F32 => (F32_REL_TOL, F32_SCALE_FLOOR),
         };
         let mut g = Groups {
             dtype: T::DTYPE,
             tol,
+            floor,
             out: Vec::new(),
         };
         let net = &self.net;
@@ -326,31 +326,42 @@ impl Reference {
                 ))
             })
             .collect::<Result<_>>()?;
-        let msl = self.t::<T>("msl_weights")?;
+        let msl: Vec<f64> = self
+            .t::<T>("msl_weights")?
+            .data()
+            .iter()
+            .map(|v| v.to_f64())
+            .collect();
         let all = |_: &str| true;
         let head = |n: &str| n.starts_with("head");
-        for (tag, second, adapt) in [
-            ("2", true, &all as &dyn Fn(&str) -> bool),
-            ("1", false, &all),
-            ("anil2", true, &head),
+        for (pname, lname, second, adapt) in [
+            (
+                "meta_grad2",
+                Some("meta_grad2_lslr"),
+                true,
+                &all as &dyn Fn(&str) -> bool,
+            ),
+            ("meta_grad1", Some("meta_grad1_lslr"), false, &all),
+            ("anil_meta_grad2", None, true, &head),
         ] {
             let inner = InnerLoop {
                 steps: self.steps,
                 second_order: second,
                 adapt,
             };
-            let out = inner.run(net, &params, &lrs, &ep, None, true)?;
-            let mut meta = Tensor::<T>::zeros(&[1]);
-            for (s, q) in out.query_losses.iter().enumerate() {
-                meta = meta.add(&q.mul(&msl.narrow(0, s, 1)?)?)?;
-            }
-            if tag == "2" {
-                let ql = Tensor::concat(
-                    &out.query_losses
-                        .iter()
-                        .map(|q| q.reshape(&[1]))
-                        .collect::<Result<Vec<_>>>()?,
-                    0,
+            let mg = meta_gradient(
+                net,
+                &params,
+                &lrs,
+                std::slice::from_ref(&ep),
+                &inner,
+                &msl,
+                None,
+            )?;
+            if pname == "meta_grad2" {
+                let ql = Tensor::<T>::from_vec(
+                    mg.query_losses.iter().map(|&v| T::from_f64(v)).collect(),
+                    &[self.steps],
                 )?;
                 g.compare(
                     "query_losses",
@@ -360,57 +371,40 @@ impl Reference {
                         self.expected("expect.query_losses")?,
                     )],
                 )?;
+                let ml = Tensor::<T>::from_vec(vec![T::from_f64(mg.loss)], &[1])?;
                 g.compare(
                     "meta_loss",
                     vec![(
                         "expect.meta_loss".into(),
-                        meta.clone(),
+                        ml,
                         self.expected("expect.meta_loss")?,
                     )],
                 )?;
             }
-            let adapted: Vec<&String> = names.iter().filter(|n| adapt(n)).collect();
-            let mut wrt = leaves.clone();
-            wrt.extend(adapted.iter().map(|n| lrs[*n].clone()));
-            let gr = grad(
-                &[meta.sum_all()?],
-                &wrt,
-                GradOptions {
-                    allow_unused: true,
-                    ..Default::default()
-                },
-            )?;
-            let (pg, lg) = gr.split_at(names.len());
-            let (pname, lname) = match tag {
-                "2" => ("meta_grad2", Some("meta_grad2_lslr")),
-                "1" => ("meta_grad1", Some("meta_grad1_lslr")),
-                _ => ("anil_meta_grad2", None),
+            // An unused gradient (a parameter the loss does not reach) is zero.
+            let pick = |map: &BTreeMap<String, Tensor<T>>,
+                        group: &str,
+                        n: &String|
+             -> Result<(String, Tensor<T>, Tensor<f64>)> {
+                let want = self.expected(&format!("expect.{group}.{n}"))?;
+                Ok((
+                    n.clone(),
+                    map.get(n)
+                        .cloned()
+                        .unwrap_or_else(|| Tensor::zeros(want.shape())),
+                    want,
+                ))
             };
             let pairs = names
                 .iter()
-                .zip(pg)
-                .map(|(n, x)| {
-                    let want = self.expected(&format!("expect.{pname}.{n}"))?;
-                    Ok((
-                        n.clone(),
-                        x.clone().unwrap_or_else(|| Tensor::zeros(want.shape())),
-                        want,
-                    ))
-                })
+                .map(|n| pick(&mg.params, pname, n))
                 .collect::<Result<Vec<_>>>()?;
             g.compare(pname, pairs)?;
             if let Some(lname) = lname {
-                let pairs = adapted
+                let pairs = names
                     .iter()
-                    .zip(lg)
-                    .map(|(n, x)| {
-                        let want = self.expected(&format!("expect.{lname}.{n}"))?;
-                        Ok((
-                            (*n).clone(),
-                            x.clone().unwrap_or_else(|| Tensor::zeros(want.shape())),
-                            want,
-                        ))
-                    })
+                    .filter(|n| adapt(n))
+                    .map(|n| pick(&mg.lrs, lname, n))
                     .collect::<Result<Vec<_>>>()?;
                 g.compare(lname, pairs)?;
             }

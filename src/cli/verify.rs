@@ -22,15 +22,15 @@ fn line(g: &GroupReport) -> String {
             g.max_rel,
             g.tol,
             if g.zero_refs > 0 {
-                format!(", {} zero refs", g.zero_refs)
+                format!(", {} below floor", g.zero_refs)
             } else {
                 String::new()
             },
-            if *s == Status::Pass {
-                "ok".to_string()
-            } else {
-                format!("FAIL (worst {})", g.worst)
-            }
+            format!(
+                "{} (worst {})",
+                if *s == Status::Pass { "ok" } else { "FAIL" },
+                g.worst
+            )
         ),
     }
 }
