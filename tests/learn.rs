@@ -50,12 +50,15 @@ fn adam_first_step_moves_each_weight_by_lr_against_the_gradient_sign() {
     assert!((p["w"].to_vec()[0] - 0.3).abs() < 1e-6);
 }
 
-fn tiny() -> (
+/// A width-2 net, its weights, rates 0.1 for 2 steps, and two tasks' data.
+type Tiny = (
     KeypointNet,
     ParamMap<f64>,
     BTreeMap<String, Tensor<f64>>,
     Vec<[Tensor<f64>; 4]>,
-) {
+);
+
+fn tiny() -> Tiny {
     let net = KeypointNet::new(2);
     let (p, _) = net.init::<f64>(1);
     let lrs = p

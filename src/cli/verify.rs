@@ -14,7 +14,7 @@ fn line(g: &GroupReport) -> String {
     match &g.status {
         Status::Skipped(why) => format!("{:<16} {}  SKIPPED ({why})", g.group, g.dtype),
         s => format!(
-            "{:<16} {}  {:>3} tensors  max abs {:.3e}  max rel {:.3e}  (tol {:.0e}{})  {}",
+            "{:<16} {}  {:>3} tensors  max abs {:.3e}  max rel {:.3e}  (tol {:.0e}{})  {} (worst {})",
             g.group,
             g.dtype,
             g.tensors,
@@ -26,11 +26,8 @@ fn line(g: &GroupReport) -> String {
             } else {
                 String::new()
             },
-            format!(
-                "{} (worst {})",
-                if *s == Status::Pass { "ok" } else { "FAIL" },
-                g.worst
-            )
+            if *s == Status::Pass { "ok" } else { "FAIL" },
+            g.worst
         ),
     }
 }
