@@ -14,6 +14,24 @@ furrow=target/release/furrow
 RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.jsonl"
 "$py" scripts/torch_forward_bench.py --threads 2 > "$out/torch_forward.jsonl"
 RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.jsonl"
+# One MAML++ meta-iteration (LSLR, MSL, Adam), 128x160, k 5, 3 steps, 1 task: second and first order.
+: > "$out/torch_maml.jsonl"; : > "$out/furrow_maml.jsonl"
+for order in 2 1; do
+  "$py" /work/shared/anchors/pytorch/maml_step.py --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --threads 2 --iters 3 >> "$out/torch_maml.jsonl" || true
+  RAYON_NUM_THREADS=2 "$furrow" bench maml --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --iters 3 >> "$out/furrow_maml.jsonl"
+done
+python3 - "$out" > "$out/maml.md" <<'PY'
+import json, sys
+d = sys.argv[1]
+t = [json.loads(l) for l in open(f"{d}/torch_maml.jsonl")]
+f = [json.loads(l) for l in open(f"{d}/furrow_maml.jsonl")]
+print("| MAML++ iteration | torch median s | furrow median s | furrow/torch | torch peak RSS MiB | furrow peak RSS MiB |")
+print("|---|---:|---:|---:|---:|---:|")
+for a in t:
+    b = next((x for x in f if x["order"] == a["order"]), None)
+    if b:
+        print(f"| 5x3x{a['h']}x{a['w']}, 3 steps, order {a['order']} | {a['median_s']:.2f} | {b['median_s']:.2f} | {b['median_s']/a['median_s']:.2f} | {a['peak_rss_mib']} | {b['peak_rss_mib']:.0f} |")
+PY
 python3 scripts/compare.py "$out/torch_kernels.jsonl" "$out/furrow_kernels.jsonl" > "$out/kernels.md"
 python3 scripts/compare.py "$out/torch_forward.jsonl" "$out/furrow_forward.jsonl" > "$out/forward.md"
-cat "$out/machine.txt" "$out/kernels.md" "$out/forward.md"
+cat "$out/machine.txt" "$out/kernels.md" "$out/forward.md" "$out/maml.md"
