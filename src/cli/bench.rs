@@ -81,6 +81,14 @@ enum What {
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>, String> {
+    let v: Vec<usize> = parse_numbers(s)?;
+    if v.contains(&0) {
+        return Err(format!("`{s}`: batch sizes must be at least 1"));
+    }
+    Ok(v)
+}
+
+fn parse_numbers(s: &str) -> Result<Vec<usize>, String> {
     s.split(',')
         .map(|v| {
             v.trim()
@@ -90,7 +98,21 @@ fn parse_list(s: &str) -> Result<Vec<usize>, String> {
         .collect()
 }
 
+/// Input sizes `HxW,...`, each side a positive multiple of 32 (the net's requirement).
 fn parse_sizes(s: &str) -> Result<Vec<(usize, usize)>, String> {
+    let v = parse_sizes_any(s)?;
+    if let Some((h, w)) = v
+        .iter()
+        .find(|(h, w)| *h == 0 || *w == 0 || h % 32 != 0 || w % 32 != 0)
+    {
+        return Err(format!(
+            "size {h}x{w}: the keypoint net needs sides that are positive multiples of 32"
+        ));
+    }
+    Ok(v)
+}
+
+fn parse_sizes_any(s: &str) -> Result<Vec<(usize, usize)>, String> {
     s.split(',')
         .map(|hw| {
             let (h, w) = hw
@@ -178,6 +200,9 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             filter,
         } => {
             let sizes = parse_sizes(sizes)?;
+            if *batch == 0 || *width == 0 {
+                return Err("--batch and --width must be at least 1".into());
+            }
             kernel_bench(&sizes, *batch, *width, *min_time, filter.as_deref(), |r| {
                 println!("{}", json(r, &[]))
             });

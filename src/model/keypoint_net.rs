@@ -197,6 +197,10 @@ impl KeypointNet {
     /// Checks an input batch: `[n, 3, h, w]` with sides multiples of 32.
     pub fn check_input<T: Float>(&self, x: &Tensor<T>) -> Result<()> {
         match *x.shape() {
+            [0, ..] => Err(Error::shape(
+                "KeypointNet::forward",
+                format!("empty batch: input shape {:?}", x.shape()),
+            )),
             [_, 3, h, w] if h % 32 == 0 && w % 32 == 0 && h > 0 && w > 0 => Ok(()),
             [_, 3, h, w] => Err(Error::shape(
                 "KeypointNet::forward",
