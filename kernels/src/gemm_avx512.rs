@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 const MR: usize = 8;
 const NR: usize = 48;
-const KC: usize = 256;
+const KC: usize = 128;
 const MC: usize = 192;
 const NC: usize = NR * 12;
 
@@ -487,10 +487,10 @@ unsafe fn sgemm_st(
                     csa,
                     &mut pa,
                 );
-                for ir in (0..mc).step_by(MR) {
-                    let ap = pa.as_ptr().add((ir / MR) * kc * MR);
-                    for jr in (0..nc).step_by(NR) {
-                        let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                for jr in (0..nc).step_by(NR) {
+                    let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                    for ir in (0..mc).step_by(MR) {
+                        let ap = pa.as_ptr().add((ir / MR) * kc * MR);
                         let cp = c.add((ic + ir) * rsc + jc + jr);
                         kernel(
                             kc,
