@@ -203,6 +203,178 @@ impl ConvView {
     }
 }
 
+impl ConvView {
+    /// `dst[t] = cols[r, col0 + t]` for `t` in `0..len`, through [`Self::fill_runs_avx512`].
+    #[cfg(test)]
+    unsafe fn fill_avx512(&self, r: usize, col0: usize, len: usize, dst: *mut f32) {
+        let mut runs = Vec::new();
+        self.runs(col0, len, &mut runs);
+        self.fill_runs_avx512(self.decode(r), &runs, &self.ranges(), dst);
+    }
+
+    /// [`Self::fill_runs`] with `ds = 1`, vectorised with masked loads for strides 1 and 2
+    /// (other strides fall back to the scalar fill). Padding lanes are loaded as zero, so no
+    /// input outside the valid range is read.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn fill_runs_avx512(
+        &self,
+        (ci, ki, kj): (usize, usize, usize),
+        runs: &[Run],
+        rg: &Ranges,
+        dst: *mut f32,
+    ) {
+        let g = &self.g;
+        if g.stride > 2 {
+            return self.fill_runs((ci, ki, kj), runs, rg, dst, 1);
+        }
+        let (x0, x1) = rg.xs[kj];
+        let (y0, y1) = rg.ys[ki];
+        // Even source lanes 0, 2, .., 30 of two concatenated vectors.
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let zero = _mm512_setzero_ps();
+        // Bits lo..hi of a 16-lane mask (clipped to 0..16).
+        let bits = |lo: usize, hi: usize| -> u32 {
+            let (lo, hi) = (lo.min(16), hi.min(16));
+            if hi <= lo {
+                0
+            } else {
+                ((1u32 << hi) - 1) & !((1u32 << lo) - 1)
+            }
+        };
+        for run in runs {
+            let d = dst.add(run.t);
+            let (ox, n) = (run.ox, run.len);
+            if run.oy < y0 || run.oy >= y1 {
+                for c in (0..n).step_by(16) {
+                    _mm512_mask_storeu_ps(d.add(c), bits(0, n - c) as __mmask16, zero);
+                }
+                continue;
+            }
+            let iy = run.oy * g.stride + ki - g.pad;
+            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+            // Valid lanes q: ox + q in x0..x1.
+            let qlo = x0.saturating_sub(ox).min(n);
+            let qhi = x1.saturating_sub(ox).min(n).max(qlo);
+            // Input column of lane q is base + q * stride (may start left of the row).
+            let base = (ox * g.stride + kj) as isize - g.pad as isize;
+            for c in (0..n).step_by(16) {
+                let sm = bits(0, n - c) as __mmask16;
+                let lm = bits(qlo.saturating_sub(c), qhi.saturating_sub(c));
+                let v = if lm == 0 {
+                    zero
+                } else if g.stride == 1 {
+                    _mm512_maskz_loadu_ps(lm as __mmask16, row.wrapping_offset(base + c as isize))
+                } else {
+                    // Spread lane bits to the even source positions of 32 inputs.
+                    let mut m = lm;
+                    m = (m | (m << 8)) & 0x00ff_00ff;
+                    m = (m | (m << 4)) & 0x0f0f_0f0f;
+                    m = (m | (m << 2)) & 0x3333_3333;
+                    m = (m | (m << 1)) & 0x5555_5555;
+                    let src = row.wrapping_offset(base + 2 * c as isize);
+                    let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
+                    let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
+                    _mm512_permutex2var_ps(lo, even, hi)
+                };
+                _mm512_mask_storeu_ps(d.add(c), sm, v);
+            }
+        }
+    }
+}
+
+impl ConvView {
+    /// Pushes the cache lines of the input that im2col rows `r0..r1`, columns `c0..c1` read.
+    fn input_lines(&self, (r0, r1): (usize, usize), (c0, c1): (usize, usize), out: &mut Vec<usize>) {
+        let g = &self.g;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let l = oh * ow;
+        if r1 <= r0 || c1 <= c0 || l == 0 {
+            return;
+        }
+        let (ci0, ci1) = (self.decode(r0).0, self.decode(r1 - 1).0);
+        let (b0, b1) = (c0 / l, (c1 - 1) / l);
+        for b in b0..=b1 {
+            let oy0 = if b == b0 { (c0 % l) / ow } else { 0 };
+            let oy1 = if b == b1 { ((c1 - 1) % l) / ow } else { oh - 1 };
+            let iy0 = (oy0 * g.stride).saturating_sub(g.pad);
+            let iy1 = (oy1 * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
+            for ci in ci0..=ci1 {
+                let plane = self.x.wrapping_add((b * g.c_in + ci) * g.h * g.w) as usize;
+                let (lo, hi) = (plane + iy0 * g.w * 4, plane + iy1 * g.w * 4);
+                let mut a = lo & !63;
+                while a < hi {
+                    out.push(a);
+                    a += 64;
+                }
+            }
+        }
+    }
+}
+
+/// Software prefetches for the next packing step, spread over the micro-kernel calls of the
+/// current one (the packers gather from many short, strided streams the hardware prefetcher
+/// does not follow).
+struct Prefetch {
+    lines: Vec<usize>,
+    pos: usize,
+    per_call: usize,
+}
+
+impl Prefetch {
+    fn new() -> Self {
+        Prefetch {
+            lines: Vec::new(),
+            pos: 0,
+            per_call: 0,
+        }
+    }
+
+    /// Starts a new batch to be issued over `calls` kernel calls.
+    fn reset(&mut self, calls: usize) {
+        self.pos = 0;
+        self.per_call = self.lines.len().div_ceil(calls.max(1));
+    }
+
+    #[inline]
+    fn issue(&mut self) {
+        let end = (self.pos + self.per_call).min(self.lines.len());
+        for &a in &self.lines[self.pos..end] {
+            // SAFETY: prefetches never fault; the address is only a hint.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(a as *const i8) };
+        }
+        self.pos = end;
+    }
+}
+
+/// Pushes the cache lines of rows `r0..r1`, columns `c0..c1` of the strided matrix `p`.
+fn matrix_lines(
+    p: *const f32,
+    rs: isize,
+    cs: isize,
+    (r0, r1): (usize, usize),
+    (c0, c1): (usize, usize),
+    out: &mut Vec<usize>,
+) {
+    // Walk the unit-stride dimension as contiguous stretches.
+    let (outer, inner, so) = if cs == 1 {
+        ((r0, r1), (c0, c1), rs)
+    } else if rs == 1 {
+        ((c0, c1), (r0, r1), cs)
+    } else {
+        return;
+    };
+    for o in outer.0..outer.1 {
+        let base = p.wrapping_offset(o as isize * so) as usize;
+        let (lo, hi) = (base + inner.0 * 4, base + inner.1 * 4);
+        let mut a = lo & !63;
+        while a < hi {
+            out.push(a);
+            a += 64;
+        }
+    }
+}
+
 /// Where the `b` operand of a product comes from.
 #[derive(Clone, Copy)]
 pub(crate) enum BSrc {
@@ -241,6 +413,8 @@ fn next_row(
 ///
 /// `scratch` (at least `NR * kc`) stages the rows of a transposed im2col view before the
 /// register transpose.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn pack_b(
     src: &BSrc,
@@ -290,7 +464,7 @@ unsafe fn pack_b(
                 let mut rd = v.decode(pc);
                 for p in 0..kc {
                     let dst = &mut panel[p * NR..p * NR + NR];
-                    v.fill_runs(rd, &runs, &rg, dst.as_mut_ptr(), 1);
+                    v.fill_runs_avx512(rd, &runs, &rg, dst.as_mut_ptr());
                     dst[cols..].fill(0.0);
                     rd = next_row(rd, &v.g);
                 }
@@ -303,7 +477,7 @@ unsafe fn pack_b(
                 let tmp = &mut scratch[..NR * kc];
                 for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
                     if j < cols {
-                        v.fill_runs(rd, &runs, &rg, row.as_mut_ptr(), 1);
+                        v.fill_runs_avx512(rd, &runs, &rg, row.as_mut_ptr());
                         rd = next_row(rd, &v.g);
                     } else {
                         row.fill(0.0);
@@ -471,12 +645,34 @@ unsafe fn sgemm_st(
     } else {
         Vec::new()
     };
+    // Steps in loop order: (jc, pc, ic); each kernel phase prefetches the next step's inputs.
+    let mut pf = Prefetch::new();
+    let (mut a_lines, mut b_lines) = (Vec::new(), Vec::new());
+    let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
+        if pc + KC < k_end {
+            Some((jc, pc + KC))
+        } else if jc + NC < j_end {
+            Some((jc + NC, k_begin))
+        } else {
+            None
+        }
+    };
     for jc in (j_begin..j_end).step_by(NC) {
         let nc = NC.min(j_end - jc);
         for pc in (k_begin..k_end).step_by(KC) {
             let kc = KC.min(k_end - pc);
             let beta_eff = if pc == k_begin { beta } else { 1.0 };
             pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
+            // Input lines of the next b block (only the im2col views gather).
+            b_lines.clear();
+            if let Some((jn, pn)) = next_b(jc, pc) {
+                let (kn, nn) = (KC.min(k_end - pn), NC.min(j_end - jn));
+                match *b {
+                    BSrc::Mat { .. } => {}
+                    BSrc::Cols(v) => v.input_lines((pn, pn + kn), (jn, jn + nn), &mut b_lines),
+                    BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
+                }
+            }
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
                 pack_a(
@@ -487,11 +683,28 @@ unsafe fn sgemm_st(
                     csa,
                     &mut pa,
                 );
+                // Next a block: the next row block, else the first one of the next depth step.
+                pf.lines.clear();
+                let an = if ic + MC < m {
+                    Some((ic + MC, pc))
+                } else {
+                    next_b(jc, pc).map(|(_, pn)| (0, pn))
+                };
+                if let Some((inx, pn)) = an {
+                    let (mn, kn) = (MC.min(m - inx), KC.min(k_end - pn));
+                    matrix_lines(a, rsa, csa, (inx, inx + mn), (pn, pn + kn), &mut a_lines);
+                    pf.lines.append(&mut a_lines);
+                }
+                if ic + MC >= m {
+                    pf.lines.append(&mut b_lines);
+                }
+                pf.reset(mc.div_ceil(MR) * nc.div_ceil(NR));
                 for jr in (0..nc).step_by(NR) {
                     let bp = pb.as_ptr().add((jr / NR) * kc * NR);
                     for ir in (0..mc).step_by(MR) {
                         let ap = pa.as_ptr().add((ir / MR) * kc * MR);
                         let cp = c.add((ic + ir) * rsc + jc + jr);
+                        pf.issue();
                         kernel(
                             kc,
                             ap,
@@ -675,6 +888,66 @@ mod tests {
             for p in 0..kc {
                 for j in 0..NR {
                     assert_eq!(panel[p * NR + j], rows[j * kc + p], "kc{kc} p{p} j{j}");
+                }
+            }
+        }
+    }
+
+    /// The vectorised im2col fill equals explicit im2col, at offsets that cut rows and
+    /// images, for strides 1..3 (3 is the scalar fallback), paddings 0..3 and widths on both
+    /// sides of the 16-lane vector.
+    #[test]
+    fn conv_view_fill_avx512_matches_im2col() {
+        if !available() {
+            return;
+        }
+        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out: 1,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for g in [
+            g(2, 3, 7, 9, 3, 1, 1),
+            g(3, 2, 9, 6, 3, 2, 1),
+            g(1, 2, 11, 8, 7, 2, 3),
+            g(2, 1, 5, 5, 3, 3, 0),
+            g(2, 2, 5, 37, 3, 1, 1),
+            g(1, 2, 6, 70, 3, 2, 1),
+            g(2, 1, 9, 41, 7, 2, 3),
+            g(1, 2, 4, 33, 1, 2, 0),
+            g(1, 1, 3, 17, 3, 1, 0),
+            g(2, 1, 6, 50, 3, 1, 2),
+            g(1, 1, 7, 35, 3, 2, 0),
+        ] {
+            let x: Vec<f32> = (0..g.x_len()).map(|i| i as f32 + 1.0).collect();
+            let (k, cols_n) = (g.c_in * g.kh * g.kw, g.n * g.out_h() * g.out_w());
+            let mut cols = vec![0.0f32; k * cols_n];
+            crate::conv::im2col(&x, g.n, &g, &mut cols);
+            let v = ConvView { x: x.as_ptr(), g };
+            for r in 0..k {
+                for col0 in [0, 1, 5, cols_n / 3, cols_n - 17.min(cols_n), cols_n - 1] {
+                    if col0 >= cols_n {
+                        continue;
+                    }
+                    for len in [cols_n - col0, 48.min(cols_n - col0), 1] {
+                        let mut d = vec![-1.0f32; len + 1];
+                        // SAFETY: d holds len elements; x holds g.n whole images.
+                        unsafe { v.fill_avx512(r, col0, len, d.as_mut_ptr()) };
+                        for t in 0..len {
+                            assert_eq!(
+                                d[t],
+                                cols[r * cols_n + col0 + t],
+                                "{g:?} r{r} col0{col0} len{len} t{t}"
+                            );
+                        }
+                        assert_eq!(d[len], -1.0, "{g:?}: wrote past the end");
+                    }
                 }
             }
         }
