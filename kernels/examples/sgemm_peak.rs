@@ -4,7 +4,10 @@ use furrow_kernels::gemm::gemm;
 use std::time::Instant;
 
 fn main() {
-    let args: Vec<usize> = std::env::args().skip(1).filter_map(|s| s.parse().ok()).collect();
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|s| s.parse().ok())
+        .collect();
     let shapes: Vec<(usize, usize, usize)> = if args.len() == 3 {
         vec![(args[0], args[1], args[2])]
     } else {
@@ -33,6 +36,10 @@ fn main() {
             total += e;
             reps += 1;
         }
-        println!("m{m} k{k} n{n}: {:.1} GFLOP/s ({:.3} ms)", fl / best, best * 1e3);
+        println!(
+            "m{m} k{k} n{n}: {:.1} GFLOP/s ({:.3} ms)",
+            fl / best,
+            best * 1e3
+        );
     }
 }

@@ -240,7 +240,8 @@ fn fast_f32<T: Float>() -> bool {
     std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
 }
 
-/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit.
+/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit;
+/// `a_trans`: `a` is stored as `[k, m]`.
 ///
 /// # Safety
 /// `T` must be f32 and AVX-512 available ([`fast_f32`]); `x` holds `nb` whole images of `g`.
@@ -250,6 +251,7 @@ unsafe fn implicit_gemm<T: Float>(
     k: usize,
     n: usize,
     a: &[T],
+    a_trans: bool,
     x: &[T],
     g: &Conv2dGeom,
     transposed: bool,
@@ -270,7 +272,12 @@ unsafe fn implicit_gemm<T: Float>(
         BSrc::Cols(v)
     };
     let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
-    sgemm_src(m, k, n, 1.0, ap, k as isize, 1, &b, 1.0, cp);
+    let (rsa, csa) = if a_trans {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, 1.0, cp);
 }
 
 /// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
@@ -303,6 +310,19 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
             g.c_out
         );
     }
+    forward_impl(x, w, false, bias, g, y);
+}
+
+/// [`conv2d_forward`] with the weight matrix `[c_out, c_in kh kw]` given either as is or
+/// transposed (`w_trans`: stored as `[c_in kh kw, c_out]`). Sizes are checked by the callers.
+fn forward_impl<T: Float>(
+    x: &[T],
+    w: &[T],
+    w_trans: bool,
+    bias: Option<&[T]>,
+    g: &Conv2dGeom,
+    y: &mut [T],
+) {
     let l = g.out_h() * g.out_w();
     let (k, hw) = (g.k_len(), g.h * g.w);
     if y.is_empty() {
@@ -337,7 +357,7 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
             };
             init(t, nb * l);
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, k, nb * l, w, xs, g, false, t) };
+            unsafe { implicit_gemm(g.c_out, k, nb * l, w, w_trans, xs, g, false, t) };
             if nb > 1 {
                 unpack_group(&tmp[..g.c_out * nb * l], nb, g.c_out, l, ys);
             }
@@ -352,7 +372,18 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
         };
         if nb == 1 {
             init(ys, l);
-            gemm(g.c_out, k, l, T::ONE, w, false, cols_ref, false, T::ONE, ys);
+            gemm(
+                g.c_out,
+                k,
+                l,
+                T::ONE,
+                w,
+                w_trans,
+                cols_ref,
+                false,
+                T::ONE,
+                ys,
+            );
         } else {
             let t = &mut tmp[..g.c_out * nb * l];
             init(t, nb * l);
@@ -362,7 +393,7 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
                 nb * l,
                 T::ONE,
                 w,
-                false,
+                w_trans,
                 cols_ref,
                 false,
                 T::ONE,
@@ -408,16 +439,19 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // Stride 1: the transposed convolution is a forward convolution of gy with the
         // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
         let (kh, kw) = (g.kh, g.kw);
-        // wt[ci, co] is w[co, ci] with its kh*kw block reversed (both spatial flips at once).
+        // The forward convolution's weight matrix would be wt[ci, (co, t)] = w[co, ci, kk-1-t]
+        // (channels transposed, both spatial flips at once). Build its transpose
+        // wtt[(co, t), ci] instead: each co block is a local [c_in, kk] -> [kk, c_in] transpose
+        // of contiguous memory, and the product reads it as a transposed left operand.
         let kk = kh * kw;
-        let mut wt = vec![T::ZERO; w.len()];
-        wt.par_chunks_mut(g.c_out * kk)
+        let mut wtt = vec![T::ZERO; w.len()];
+        wtt.par_chunks_mut(kk * g.c_in)
             .enumerate()
-            .for_each(|(ci, dst)| {
-                for (co, blk) in dst.chunks_exact_mut(kk).enumerate() {
-                    let src = &w[(co * g.c_in + ci) * kk..][..kk];
-                    for (d, s) in blk.iter_mut().zip(src.iter().rev()) {
-                        *d = *s;
+            .for_each(|(co, dst)| {
+                let src = &w[co * g.c_in * kk..][..g.c_in * kk];
+                for (t, row) in dst.chunks_exact_mut(g.c_in).enumerate() {
+                    for (ci, d) in row.iter_mut().enumerate() {
+                        *d = src[ci * kk + kk - 1 - t];
                     }
                 }
             });
@@ -433,7 +467,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             pad: kh - 1 - g.pad,
         };
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
-        conv2d_forward(gy, &wt, None, &gt, gx);
+        forward_impl(gy, &wtt, true, None, &gt, gx);
         return;
     }
     let nbmax = g.group();
@@ -521,7 +555,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         };
         if implicit {
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, nb * l, k, a, xs, g, true, gw) };
+            unsafe { implicit_gemm(g.c_out, nb * l, k, a, false, xs, g, true, gw) };
             b0 += nb;
             continue;
         }

@@ -28,7 +28,127 @@ pub(crate) fn available() -> bool {
 }
 
 /// Packs rows `0..mc` and depth `0..kc` of `a` into `MR`-row panels, zero padded.
+///
+/// Row-major `a` (`csa == 1`) goes through 8x16 register transposes; column-major `a`
+/// (`rsa == 1`) copies eight contiguous rows per depth step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, rsa: isize, csa: isize, out: &mut [f32]) {
+    const { assert!(MR == 8) };
+    for (pi, panel) in out
+        .chunks_exact_mut(kc * MR)
+        .take(mc.div_ceil(MR))
+        .enumerate()
+    {
+        let r0 = pi * MR;
+        let rows = MR.min(mc - r0);
+        let dst = panel.as_mut_ptr();
+        if csa == 1 {
+            let src = |r: usize| a.offset((r0 + r) as isize * rsa);
+            let full = kc / 16 * 16;
+            for pb in (0..full).step_by(16) {
+                let mut rv = [_mm512_setzero_ps(); MR];
+                for (r, v) in rv.iter_mut().enumerate().take(rows) {
+                    *v = _mm512_loadu_ps(src(r).add(pb));
+                }
+                let w = transpose8x16(rv);
+                for (i, v) in w.iter().enumerate() {
+                    _mm512_storeu_ps(dst.add(pb * MR + 16 * i), *v);
+                }
+            }
+            for r in 0..MR {
+                for p in full..kc {
+                    *dst.add(p * MR + r) = if r < rows { *src(r).add(p) } else { 0.0 };
+                }
+            }
+        } else if rsa == 1 {
+            let m: __mmask16 = ((1u32 << rows) - 1) as __mmask16;
+            for p in 0..kc {
+                let v = _mm512_maskz_loadu_ps(m, a.offset(p as isize * csa + r0 as isize));
+                _mm512_mask_storeu_ps(dst.add(p * MR), 0xff, v);
+            }
+        } else {
+            for p in 0..kc {
+                let s = a.offset(p as isize * csa + r0 as isize * rsa);
+                for r in 0..MR {
+                    *dst.add(p * MR + r) = if r < rows {
+                        *s.offset(r as isize * rsa)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// Transposes eight rows of sixteen: output vector `i` holds column `2i` of the eight rows,
+/// then column `2i + 1`, i.e. the 128 outputs are `out[q * 8 + r] = rows[r][q]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose8x16(r: [__m512; 8]) -> [__m512; 8] {
+    let a = |i: usize, hi: bool| {
+        if hi {
+            _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1])
+        } else {
+            _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1])
+        }
+    };
+    let (a0, a1, a2, a3) = (a(0, false), a(0, true), a(1, false), a(1, true));
+    let (a4, a5, a6, a7) = (a(2, false), a(2, true), a(3, false), a(3, true));
+    let pd = |x: __m512, y: __m512, hi: bool| {
+        let (x, y) = (_mm512_castps_pd(x), _mm512_castps_pd(y));
+        _mm512_castpd_ps(if hi {
+            _mm512_unpackhi_pd(x, y)
+        } else {
+            _mm512_unpacklo_pd(x, y)
+        })
+    };
+    // b_c: column 4L + c of rows 0..4 in 128-bit lane L; e_c: the same for rows 4..8.
+    let (b0, b1, b2, b3) = (
+        pd(a0, a2, false),
+        pd(a0, a2, true),
+        pd(a1, a3, false),
+        pd(a1, a3, true),
+    );
+    let (e0, e1, e2, e3) = (
+        pd(a4, a6, false),
+        pd(a4, a6, true),
+        pd(a5, a7, false),
+        pd(a5, a7, true),
+    );
+    // W_L = [x0.L, x1.L, x2.L, x3.L] for L in 0..4 (a 4x4 transpose of 128-bit lanes).
+    let lanes = |x0: __m512, x1: __m512, x2: __m512, x3: __m512| {
+        let s0 = _mm512_shuffle_f32x4::<0x44>(x0, x1);
+        let s1 = _mm512_shuffle_f32x4::<0xee>(x0, x1);
+        let s2 = _mm512_shuffle_f32x4::<0x44>(x2, x3);
+        let s3 = _mm512_shuffle_f32x4::<0xee>(x2, x3);
+        [
+            _mm512_shuffle_f32x4::<0x88>(s0, s2),
+            _mm512_shuffle_f32x4::<0xdd>(s0, s2),
+            _mm512_shuffle_f32x4::<0x88>(s1, s3),
+            _mm512_shuffle_f32x4::<0xdd>(s1, s3),
+        ]
+    };
+    let w01 = lanes(b0, e0, b1, e1);
+    let w23 = lanes(b2, e2, b3, e3);
+    // Columns 4L, 4L+1 come from w01[L]; 4L+2, 4L+3 from w23[L].
+    [
+        w01[0], w23[0], w01[1], w23[1], w01[2], w23[2], w01[3], w23[3],
+    ]
+}
+
+/// Scalar [`pack_a`], the reference its vector paths are tested against.
+#[cfg(test)]
+unsafe fn pack_a_scalar(
+    mc: usize,
+    kc: usize,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    out: &mut [f32],
+) {
     for (pi, panel) in out
         .chunks_exact_mut(kc * MR)
         .take(mc.div_ceil(MR))
@@ -285,7 +405,12 @@ impl ConvView {
 
 impl ConvView {
     /// Pushes the cache lines of the input that im2col rows `r0..r1`, columns `c0..c1` read.
-    fn input_lines(&self, (r0, r1): (usize, usize), (c0, c1): (usize, usize), out: &mut Vec<usize>) {
+    fn input_lines(
+        &self,
+        (r0, r1): (usize, usize),
+        (c0, c1): (usize, usize),
+        out: &mut Vec<usize>,
+    ) {
         let g = &self.g;
         let (oh, ow) = (g.out_h(), g.out_w());
         let l = oh * ow;
@@ -889,6 +1014,35 @@ mod tests {
                 for j in 0..NR {
                     assert_eq!(panel[p * NR + j], rows[j * kc + p], "kc{kc} p{p} j{j}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn pack_a_matches_scalar() {
+        if !available() {
+            return;
+        }
+        let (m, k) = (37, 70);
+        let a: Vec<f32> = (0..4 * m * k).map(|i| i as f32 + 0.5).collect();
+        for (mc, kc) in [
+            (37usize, 70usize),
+            (8, 16),
+            (5, 3),
+            (16, 33),
+            (13, 48),
+            (1, 1),
+            (24, 128),
+        ] {
+            for (rsa, csa) in [(k as isize, 1), (1, m as isize), (2, 2 * m as isize)] {
+                let panels = mc.div_ceil(MR) * MR * kc;
+                let (mut p1, mut p2) = (vec![-1.0f32; panels], vec![-2.0f32; panels]);
+                // SAFETY: AVX-512 checked; rows < mc and depth < kc lie inside a.
+                unsafe {
+                    pack_a(mc, kc, a.as_ptr(), rsa, csa, &mut p1);
+                    pack_a_scalar(mc, kc, a.as_ptr(), rsa, csa, &mut p2);
+                }
+                assert_eq!(p1, p2, "mc{mc} kc{kc} rsa{rsa} csa{csa}");
             }
         }
     }
