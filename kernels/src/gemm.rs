@@ -273,6 +273,48 @@ mod tests {
         }
     }
 
+    /// Every work split of the AVX-512 path (single thread, column, row and depth splits, with
+    /// and without the shared prepacked `a`, balanced column blocks) on 1, 2 and 3 threads.
+    #[test]
+    fn f32_simd_thread_splits_match_portable() {
+        let shapes = [
+            (70, 300, 1250),  // column split, prepacked a on 1 thread / 2 threads
+            (200, 130, 1300), // column split, several column blocks per thread
+            (600, 70, 590),   // row split, one column block
+            (330, 140, 1000), // row split with prepacked a (n > NC), rows not a multiple of 8 per thread
+            (24, 3000, 50),   // depth split
+            (9, 40, 2000),    // few rows: column split
+        ];
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                for &(m, k, n) in &shapes {
+                    let a: Vec<f32> = (0..m * k)
+                        .map(|i| ((i * 7 % 13) as f32) * 0.25 - 1.5)
+                        .collect();
+                    let b: Vec<f32> = (0..k * n)
+                        .map(|i| ((i * 5 % 11) as f32) * 0.125 - 0.5)
+                        .collect();
+                    for ta in [false, true] {
+                        let c0: Vec<f32> = (0..m * n).map(|i| (i % 3) as f32).collect();
+                        let (mut c1, mut c2) = (c0.clone(), c0.clone());
+                        gemm(m, k, n, 0.5, &a, ta, &b, false, 1.0, &mut c1);
+                        gemm_portable(m, k, n, 0.5, &a, ta, &b, false, 1.0, &mut c2);
+                        for (x, y) in c1.iter().zip(&c2) {
+                            assert!(
+                                (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                                "threads{threads} m{m} k{k} n{n} ta{ta}: {x} vs {y}"
+                            );
+                        }
+                    }
+                }
+            });
+        }
+    }
+
     #[test]
     fn f32_beta_zero_ignores_nan_in_c() {
         let (m, k, n) = (20, 30, 50);

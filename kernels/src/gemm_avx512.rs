@@ -743,6 +743,53 @@ unsafe fn kernel(
     }
 }
 
+/// The whole `a` operand packed once, shared by all threads and column blocks: depth blocks
+/// of `KC` (the one at depth `pc` starts at `pc * m_pad`), each holding all `MR`-row panels.
+#[derive(Clone, Copy)]
+struct PackedA {
+    ptr: *const f32,
+    m_pad: usize,
+    /// First row (a multiple of `MR`) of the caller's rows within the packed matrix.
+    row0: usize,
+}
+
+// SAFETY: the packed buffer is only read while the product runs.
+unsafe impl Send for PackedA {}
+unsafe impl Sync for PackedA {}
+
+impl PackedA {
+    /// Panels of rows `row..` (a multiple of `MR`) in the depth block at `pc` (depth `kc`).
+    unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
+        debug_assert!(pc % KC == 0 && row % MR == 0);
+        self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
+    }
+}
+
+/// Packs all of `a` (`m x k`) in the [`PackedA`] layout, in parallel over depth blocks.
+unsafe fn prepack_a(m: usize, k: usize, a: *const f32, rsa: isize, csa: isize) -> Vec<f32> {
+    let m_pad = m.next_multiple_of(MR);
+    let mut out = vec![0.0f32; m_pad * k];
+    let ap = a as usize;
+    out.par_chunks_mut(m_pad * KC)
+        .enumerate()
+        .for_each(|(bi, blk)| {
+            let pc = bi * KC;
+            let kc = KC.min(k - pc);
+            // SAFETY: rows 0..m, depth pc..pc+kc of a exist; blk holds m_pad * kc elements.
+            unsafe {
+                pack_a(
+                    m,
+                    kc,
+                    (ap as *const f32).offset(pc as isize * csa),
+                    rsa,
+                    csa,
+                    blk,
+                )
+            }
+        });
+    out
+}
+
 /// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`).
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
@@ -758,13 +805,24 @@ unsafe fn sgemm_st(
     beta: f32,
     c: *mut f32,
     rsc: usize,
+    pre: Option<PackedA>,
 ) {
     let (j_begin, j_end) = n;
     let (k_begin, k_end) = k;
+    // Column blocks of (nearly) equal width, so no thin last block repeats the a packing.
+    let ncols = j_end - j_begin;
+    let nc_step = ncols
+        .div_ceil(ncols.div_ceil(NC))
+        .next_multiple_of(NR)
+        .min(NC);
     // Packing buffers sized to the problem, so small products do not pay for full blocks.
     let kmax = KC.min(k_end - k_begin);
-    let mut pa = vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax];
-    let mut pb = vec![0.0f32; kmax * NC.min((j_end - j_begin).next_multiple_of(NR))];
+    let mut pa = if pre.is_some() {
+        Vec::new()
+    } else {
+        vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax]
+    };
+    let mut pb = vec![0.0f32; kmax * nc_step.min(ncols.next_multiple_of(NR))];
     let mut scratch = if matches!(b, BSrc::ColsT(_)) {
         vec![0.0f32; NR * kmax]
     } else {
@@ -776,14 +834,14 @@ unsafe fn sgemm_st(
     let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
         if pc + KC < k_end {
             Some((jc, pc + KC))
-        } else if jc + NC < j_end {
-            Some((jc + NC, k_begin))
+        } else if jc + nc_step < j_end {
+            Some((jc + nc_step, k_begin))
         } else {
             None
         }
     };
-    for jc in (j_begin..j_end).step_by(NC) {
-        let nc = NC.min(j_end - jc);
+    for jc in (j_begin..j_end).step_by(nc_step) {
+        let nc = nc_step.min(j_end - jc);
         for pc in (k_begin..k_end).step_by(KC) {
             let kc = KC.min(k_end - pc);
             let beta_eff = if pc == k_begin { beta } else { 1.0 };
@@ -791,7 +849,7 @@ unsafe fn sgemm_st(
             // Input lines of the next b block (only the im2col views gather).
             b_lines.clear();
             if let Some((jn, pn)) = next_b(jc, pc) {
-                let (kn, nn) = (KC.min(k_end - pn), NC.min(j_end - jn));
+                let (kn, nn) = (KC.min(k_end - pn), nc_step.min(j_end - jn));
                 match *b {
                     BSrc::Mat { .. } => {}
                     BSrc::Cols(v) => v.input_lines((pn, pn + kn), (jn, jn + nn), &mut b_lines),
@@ -800,17 +858,26 @@ unsafe fn sgemm_st(
             }
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
-                pack_a(
-                    mc,
-                    kc,
-                    a.offset(ic as isize * rsa + pc as isize * csa),
-                    rsa,
-                    csa,
-                    &mut pa,
-                );
+                // Panels of this row block: prepacked for the whole product, or packed now.
+                let pa_blk: *const f32 = match pre {
+                    Some(pk) => pk.block(pc, kc, pk.row0 + ic),
+                    None => {
+                        pack_a(
+                            mc,
+                            kc,
+                            a.offset(ic as isize * rsa + pc as isize * csa),
+                            rsa,
+                            csa,
+                            &mut pa,
+                        );
+                        pa.as_ptr()
+                    }
+                };
                 // Next a block: the next row block, else the first one of the next depth step.
                 pf.lines.clear();
-                let an = if ic + MC < m {
+                let an = if pre.is_some() {
+                    None
+                } else if ic + MC < m {
                     Some((ic + MC, pc))
                 } else {
                     next_b(jc, pc).map(|(_, pn)| (0, pn))
@@ -827,7 +894,7 @@ unsafe fn sgemm_st(
                 for jr in (0..nc).step_by(NR) {
                     let bp = pb.as_ptr().add((jr / NR) * kc * NR);
                     for ir in (0..mc).step_by(MR) {
-                        let ap = pa.as_ptr().add((ir / MR) * kc * MR);
+                        let ap = pa_blk.add((ir / MR) * kc * MR);
                         let cp = c.add((ic + ir) * rsc + jc + jr);
                         pf.issue();
                         kernel(
@@ -908,12 +975,29 @@ pub(crate) unsafe fn sgemm_src(
         let threads = rayon::current_num_threads();
         let work = m * n * k;
         let (ap, cp) = (a as usize, c as usize);
+        // Pack a once for all threads when each of them walks several column blocks (so the
+        // per-block packing would repeat it).
+        let pre = |cols: usize, packed: &mut Vec<f32>| -> Option<PackedA> {
+            // SAFETY: a describes an m x k matrix (the caller's contract).
+            if cols > NC {
+                *packed = prepack_a(m, k, a, rsa, csa);
+                Some(PackedA {
+                    ptr: packed.as_ptr(),
+                    m_pad: m.next_multiple_of(MR),
+                    row0: 0,
+                })
+            } else {
+                None
+            }
+        };
+        let mut buf = Vec::new();
         if threads <= 1 || work < (1 << 18) {
-            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n);
+            let pk = pre(n, &mut buf);
+            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n, pk);
         } else if k >= 4 * m.max(n) {
             // Reduction-heavy (weight gradients): split the depth, each thread packs only its
             // share of b; partial products are summed afterwards.
-            let kp = k.div_ceil(threads).next_multiple_of(KC.min(64)).min(k);
+            let kp = k.div_ceil(threads).next_multiple_of(KC).min(k);
             let parts = k.div_ceil(kp);
             let mut partial = vec![0.0f32; (parts - 1) * m * n];
             let pp = partial.as_mut_ptr() as usize;
@@ -938,6 +1022,7 @@ pub(crate) unsafe fn sgemm_src(
                     bb,
                     cc,
                     n,
+                    None,
                 )
             });
             let cs = std::slice::from_raw_parts_mut(c, m * n);
@@ -948,6 +1033,7 @@ pub(crate) unsafe fn sgemm_src(
             }
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+            let pk = pre(cols, &mut buf);
             (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
                 let j0 = bi * cols;
                 let j1 = (j0 + cols).min(n);
@@ -964,10 +1050,12 @@ pub(crate) unsafe fn sgemm_src(
                     beta,
                     cp as *mut f32,
                     n,
+                    pk,
                 )
             });
         } else {
             let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
+            let pk = pre(n, &mut buf);
             (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
                 let i0 = bi * rows;
                 let mr = rows.min(m - i0);
@@ -984,6 +1072,7 @@ pub(crate) unsafe fn sgemm_src(
                     beta,
                     (cp as *mut f32).add(i0 * n),
                     n,
+                    pk.map(|p| PackedA { row0: i0, ..p }),
                 )
             });
         }
