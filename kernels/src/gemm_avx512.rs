@@ -760,7 +760,7 @@ unsafe impl Sync for PackedA {}
 impl PackedA {
     /// Panels of rows `row..` (a multiple of `MR`) in the depth block at `pc` (depth `kc`).
     unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
-        debug_assert!(pc % KC == 0 && row % MR == 0);
+        debug_assert!(pc.is_multiple_of(KC) && row.is_multiple_of(MR));
         self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
     }
 }
