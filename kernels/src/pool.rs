@@ -115,6 +115,10 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
     let xr: Vec<(usize, usize)> = (0..g.k)
         .map(|dx| crate::conv::valid_range(ow, g.w, g.stride, dx, g.pad))
         .collect();
+    // Stride-2 f32 windows (the network's 3x3/2 pool) sweep 16 outputs per AVX-512 step.
+    let simd_s2 = g.stride == 2
+        && std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()
+        && crate::gemm_avx512::available();
     y.par_chunks_mut(ohw)
         .zip(indices.par_chunks_mut(ohw))
         .enumerate()
@@ -142,6 +146,19 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
                             continue;
                         }
                         let ix0 = lo * g.stride + dx - g.pad;
+                        if simd_s2 {
+                            // SAFETY: T is f32 (checked with simd_s2); cells ix0 + 2q for q < hi - lo
+                            // lie in the row (valid_range), the output slices hold hi - lo cells.
+                            unsafe {
+                                sweep_s2_f32(
+                                    &mut *(&mut best[lo..hi] as *mut [T] as *mut [f32]),
+                                    &mut bi[lo..hi],
+                                    (row.as_ptr() as *const f32).add(ix0),
+                                    (base + ix0) as u32,
+                                )
+                            };
+                            continue;
+                        }
                         let cells = row[ix0..].iter().step_by(g.stride);
                         let it = best[lo..hi]
                             .iter_mut()
@@ -160,6 +177,49 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
                 }
             }
         });
+}
+
+/// One window cell swept over a stretch of outputs at stride 2: for each `q`, the cell
+/// `row[2q]` (flat index `idx0 + 2q`) replaces `best[q]` when larger or NaN, as in the
+/// scalar sweep of [`max_pool2d_forward`].
+///
+/// # Safety
+/// AVX-512F must be available; `row` must be readable at `0, 2, .., 2 (best.len() - 1)`, and
+/// `bi` at least as long as `best`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sweep_s2_f32(best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
+    use std::arch::x86_64::*;
+    let n = best.len();
+    assert!(bi.len() >= n, "sweep_s2_f32: index slice too short");
+    let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
+    for c in (0..n).step_by(16) {
+        let cnt = (n - c).min(16);
+        let lm = ((1u32 << cnt) - 1) & 0xffff;
+        // Spread the lane bits to the even positions of 32 inputs.
+        let mut m = lm;
+        m = (m | (m << 8)) & 0x00ff_00ff;
+        m = (m | (m << 4)) & 0x0f0f_0f0f;
+        m = (m | (m << 2)) & 0x3333_3333;
+        m = (m | (m << 1)) & 0x5555_5555;
+        let src = row.add(2 * c);
+        let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
+        let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
+        let v = _mm512_permutex2var_ps(lo, even, hi);
+        let k = lm as __mmask16;
+        let b = _mm512_maskz_loadu_ps(k, bp.add(c));
+        let take = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(k, v, b)
+            | _mm512_mask_cmp_ps_mask::<_CMP_UNORD_Q>(k, v, v);
+        _mm512_mask_storeu_ps(bp.add(c), take, v);
+        let idx = _mm512_add_epi32(_mm512_set1_epi32((idx0 + 2 * c as u32) as i32), even);
+        _mm512_mask_storeu_epi32(ip.add(c) as *mut i32, take, idx);
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn sweep_s2_f32(_: &mut [f32], _: &mut [u32], _: *const f32, _: u32) {
+    unreachable!("sweep_s2_f32 without AVX-512")
 }
 
 /// Adjoint of gathering by indices: gx (zeroed first, [n,c,h,w]) += gy at indices. Linear in gy.
@@ -307,6 +367,51 @@ mod tests {
             let ones = vec![1.0; g.x_len()];
             max_pool2d_forward(&ones, &g, &mut y, &mut id);
             assert_eq!(id, naive(&ones, &g).1, "{g:?}");
+        }
+    }
+
+    /// The f32 stride-2 vector sweep against the f64 scalar path: ties, NaNs, -inf, paddings,
+    /// widths around the 16-lane vector.
+    #[test]
+    fn f32_stride2_matches_scalar() {
+        let g = |n, c, h, w, k, pad| Pool2dGeom {
+            n,
+            c,
+            h,
+            w,
+            k,
+            stride: 2,
+            pad,
+        };
+        for g in [
+            g(2, 3, 7, 9, 3, 1),
+            g(1, 2, 12, 70, 3, 1),
+            g(1, 1, 9, 33, 3, 0),
+            g(2, 2, 8, 64, 2, 0),
+            g(1, 1, 11, 37, 5, 2),
+            g(1, 1, 6, 34, 4, 1),
+        ] {
+            for variant in 0..3 {
+                let x: Vec<f64> = (0..g.x_len())
+                    .map(|i| match (variant, i % 29) {
+                        (1, 0) => f64::NAN,
+                        (2, _) if i % 7 == 0 => f64::NEG_INFINITY,
+                        _ => ((i * 7 + 3) % 5) as f64,
+                    })
+                    .collect();
+                let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+                let (mut y, mut iy) = (vec![0.0; g.y_len()], vec![0u32; g.y_len()]);
+                let (mut y32, mut i32_) = (vec![0.0f32; g.y_len()], vec![0u32; g.y_len()]);
+                max_pool2d_forward(&x, &g, &mut y, &mut iy);
+                max_pool2d_forward(&x32, &g, &mut y32, &mut i32_);
+                assert_eq!(iy, i32_, "{g:?} variant {variant}");
+                for (a, b) in y.iter().zip(&y32) {
+                    assert!(
+                        (a.is_nan() && b.is_nan()) || *a == *b as f64,
+                        "{g:?} variant {variant}: {a} vs {b}"
+                    );
+                }
+            }
         }
     }
 
