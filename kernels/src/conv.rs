@@ -241,7 +241,7 @@ fn fast_f32<T: Float>() -> bool {
 }
 
 /// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit;
-/// `a_trans`: `a` is stored as `[k, m]`.
+/// `a_trans`: `a` is stored as `[k, m]`; `c` is scaled by `beta` first (0: overwritten).
 ///
 /// # Safety
 /// `T` must be f32 and AVX-512 available ([`fast_f32`]); `x` holds `nb` whole images of `g`.
@@ -255,6 +255,7 @@ unsafe fn implicit_gemm<T: Float>(
     x: &[T],
     g: &Conv2dGeom,
     transposed: bool,
+    beta: f32,
     c: &mut [T],
 ) {
     use crate::gemm_avx512::{sgemm_src, BSrc, ConvView};
@@ -277,7 +278,7 @@ unsafe fn implicit_gemm<T: Float>(
     } else {
         (k as isize, 1)
     };
-    sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, 1.0, cp);
+    sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
 }
 
 /// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
@@ -355,9 +356,15 @@ fn forward_impl<T: Float>(
             } else {
                 &mut tmp[..g.c_out * nb * l]
             };
-            init(t, nb * l);
+            // Without a bias the product overwrites (beta 0): no fill, no read of the output.
+            let beta = if bias.is_some() {
+                init(t, nb * l);
+                1.0
+            } else {
+                0.0
+            };
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, k, nb * l, w, w_trans, xs, g, false, t) };
+            unsafe { implicit_gemm(g.c_out, k, nb * l, w, w_trans, xs, g, false, beta, t) };
             if nb > 1 {
                 unpack_group(&tmp[..g.c_out * nb * l], nb, g.c_out, l, ys);
             }
@@ -555,7 +562,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         };
         if implicit {
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, nb * l, k, a, false, xs, g, true, gw) };
+            unsafe { implicit_gemm(g.c_out, nb * l, k, a, false, xs, g, true, 1.0, gw) };
             b0 += nb;
             continue;
         }
@@ -844,7 +851,17 @@ mod tests {
             let mut gw32 = vec![0.0f32; g.w_len()];
             conv2d_backward_weight(&x, &gy, &g, &mut gw);
             conv2d_backward_weight(&f(&x), &f(&gy), &g, &mut gw32);
-            for (name, a, b) in [("y", &y, &y32), ("gx", &gx, &gx32), ("gw", &gw, &gw32)] {
+            // Without a bias the fast path overwrites y (beta 0): stale NaNs must not leak.
+            let mut y0 = vec![0.0; g.y_len()];
+            let mut y032 = vec![f32::NAN; g.y_len()];
+            conv2d_forward(&x, &w, None, &g, &mut y0);
+            conv2d_forward(&f(&x), &f(&w), None, &g, &mut y032);
+            for (name, a, b) in [
+                ("y", &y, &y32),
+                ("y_nobias", &y0, &y032),
+                ("gx", &gx, &gx32),
+                ("gw", &gw, &gw32),
+            ] {
                 let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 for (p, q) in a.iter().zip(b.iter()) {
                     assert!(
