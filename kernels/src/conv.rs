@@ -537,8 +537,10 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     if gw.is_empty() || l == 0 {
         return;
     }
-    let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    // The implicit path accumulates image by image when images are large enough for a
+    // product each: the gradient rows then come straight from gy, with no group copy.
+    let nbmax = if implicit && l >= 1024 { 1 } else { g.group() };
     let mut cols = if g.is_pointwise() || implicit {
         Vec::new()
     } else {
