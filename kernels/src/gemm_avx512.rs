@@ -683,7 +683,10 @@ fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
     o
 }
 
-/// `c[0..mr, 0..nr] = alpha * a_panel b_panel + (if accumulate { c } else { beta * c })`.
+/// `c[0..mr, 0..nr] = alpha * a_panel b_panel + beta * c` (`beta == 0`: `c` is not read).
+///
+/// Narrow tail panels (`nr <= 32`, `nr <= 16`) run a kernel with fewer column vectors, so
+/// they do not pay for the full 48-column tile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -698,35 +701,62 @@ unsafe fn kernel(
     alpha: f32,
     beta: f32,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+    if nr > 32 {
+        kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    } else if nr > 16 {
+        kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    } else {
+        kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    }
+}
+
+/// [`kernel`] over the first `NV` 16-column vectors of the panel (`nr <= 16 NV`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_nv<const NV: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    mr: usize,
+    nr: usize,
+    alpha: f32,
+    beta: f32,
+) {
+    debug_assert!(nr <= 16 * NV && NV <= NR / 16);
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     let (mut a, mut b) = (a, b);
     for _ in 0..kc {
-        let b0 = _mm512_loadu_ps(b);
-        let b1 = _mm512_loadu_ps(b.add(16));
-        let b2 = _mm512_loadu_ps(b.add(32));
+        let mut bv = [_mm512_setzero_ps(); NV];
+        for (v, x) in bv.iter_mut().enumerate() {
+            *x = _mm512_loadu_ps(b.add(16 * v));
+        }
         for (i, row) in acc.iter_mut().enumerate() {
             let av = _mm512_set1_ps(*a.add(i));
-            row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-            row[1] = _mm512_fmadd_ps(av, b1, row[1]);
-            row[2] = _mm512_fmadd_ps(av, b2, row[2]);
+            for v in 0..NV {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
         }
         a = a.add(MR);
         b = b.add(NR);
     }
     let alphav = _mm512_set1_ps(alpha);
     let betav = _mm512_set1_ps(beta);
-    let mask = |v: usize| -> __mmask16 {
+    let mut masks = [0 as __mmask16; NV];
+    for (v, m) in masks.iter_mut().enumerate() {
         let w = nr.saturating_sub(16 * v).min(16);
-        if w == 16 {
+        *m = if w == 16 {
             0xffff
         } else {
             ((1u32 << w) - 1) as __mmask16
-        }
-    };
-    let masks = [mask(0), mask(1), mask(2)];
+        };
+    }
     for (i, row) in acc.iter().enumerate().take(mr) {
         let cr = c.add(i * rsc);
-        for v in 0..3 {
+        for v in 0..NV {
             let m = masks[v];
             if m == 0 {
                 continue;
