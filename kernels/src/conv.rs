@@ -451,17 +451,23 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // wtt[(co, t), ci] instead: each co block is a local [c_in, kk] -> [kk, c_in] transpose
         // of contiguous memory, and the product reads it as a transposed left operand.
         let kk = kh * kw;
-        let mut wtt = vec![T::ZERO; w.len()];
-        wtt.par_chunks_mut(kk * g.c_in)
+        // Every element is written below, so the buffer skips the zero fill.
+        let mut wtt: Vec<T> = Vec::with_capacity(w.len());
+        wtt.spare_capacity_mut()
+            .par_chunks_mut(kk * g.c_in)
             .enumerate()
             .for_each(|(co, dst)| {
                 let src = &w[co * g.c_in * kk..][..g.c_in * kk];
-                for (t, row) in dst.chunks_exact_mut(g.c_in).enumerate() {
-                    for (ci, d) in row.iter_mut().enumerate() {
-                        *d = src[ci * kk + kk - 1 - t];
+                // Contiguous reads, kk contiguous write streams.
+                for (ci, blk) in src.chunks_exact(kk).enumerate() {
+                    for (t, v) in blk.iter().rev().enumerate() {
+                        dst[t * g.c_in + ci].write(*v);
                     }
                 }
             });
+        // SAFETY: the chunks cover all w.len() elements (c_out blocks of kk * c_in), and each
+        // block writes every (t, ci) position exactly once.
+        unsafe { wtt.set_len(w.len()) };
         let gt = Conv2dGeom {
             n: g.n,
             c_in: g.c_out,
