@@ -412,6 +412,44 @@ fn forward_impl<T: Float>(
     }
 }
 
+/// `dst[t * c_in + ci] = src[ci * kk + kk - 1 - t]` (one output channel's flipped, transposed
+/// weights), sixteen input channels per gather.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn flip_transpose_f32(
+    src: &[f32],
+    c_in: usize,
+    kk: usize,
+    dst: &mut [std::mem::MaybeUninit<f32>],
+) {
+    use std::arch::x86_64::*;
+    assert!(
+        src.len() >= c_in * kk && dst.len() >= c_in * kk && 16 * kk <= i32::MAX as usize,
+        "flip_transpose_f32: buffers too small"
+    );
+    let lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    let step = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(kk as i32));
+    let d = dst.as_mut_ptr() as *mut f32;
+    for ci in (0..c_in).step_by(16) {
+        let cnt = (c_in - ci).min(16);
+        let m = ((1u32 << cnt) - 1) as __mmask16;
+        let base = src.as_ptr().add(ci * kk);
+        for t in 0..kk {
+            let idx = _mm512_add_epi32(step, _mm512_set1_epi32((kk - 1 - t) as i32));
+            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, base);
+            _mm512_mask_storeu_ps(d.add(t * c_in + ci), m, v);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn flip_transpose_f32(_: &[f32], _: usize, _: usize, _: &mut [std::mem::MaybeUninit<f32>]) {
+    unreachable!("flip_transpose_f32 without AVX-512")
+}
+
 /// gx = d<gy, conv(x,w)>/dx (a transposed convolution); overwrites gx [n,c_in,h,w].
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     g.check("conv2d_backward_input");
@@ -458,6 +496,20 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             .enumerate()
             .for_each(|(co, dst)| {
                 let src = &w[co * g.c_in * kk..][..g.c_in * kk];
+                if fast_f32::<T>() {
+                    // SAFETY: T is f32 (fast_f32), AVX-512 detected; src and dst hold
+                    // c_in * kk elements each.
+                    unsafe {
+                        flip_transpose_f32(
+                            &*(src as *const [T] as *const [f32]),
+                            g.c_in,
+                            kk,
+                            &mut *(dst as *mut [std::mem::MaybeUninit<T>]
+                                as *mut [std::mem::MaybeUninit<f32>]),
+                        )
+                    };
+                    return;
+                }
                 // Contiguous reads, kk contiguous write streams.
                 for (ci, blk) in src.chunks_exact(kk).enumerate() {
                     for (t, v) in blk.iter().rev().enumerate() {
@@ -680,6 +732,30 @@ mod tests {
             g(1, 3, 2, 2, 2, 3, 3, 2, 1),
             g(3, 2, 9, 9, 2, 3, 3, 3, 2),
         ]
+    }
+
+    #[test]
+    fn flip_transpose_f32_matches_scalar() {
+        if !fast_f32::<f32>() {
+            return;
+        }
+        for c_in in [1, 15, 16, 17, 40] {
+            for kk in [1, 4, 9, 49] {
+                let src: Vec<f32> = (0..c_in * kk).map(|i| i as f32).collect();
+                let mut dst = vec![std::mem::MaybeUninit::new(-1.0f32); c_in * kk + 3];
+                // SAFETY: AVX-512 checked; buffers hold c_in * kk elements.
+                unsafe { flip_transpose_f32(&src, c_in, kk, &mut dst) };
+                for t in 0..kk {
+                    for ci in 0..c_in {
+                        // SAFETY: every element was initialised above.
+                        let v = unsafe { dst[t * c_in + ci].assume_init() };
+                        assert_eq!(v, src[ci * kk + kk - 1 - t], "c_in{c_in} kk{kk}");
+                    }
+                }
+                // SAFETY: initialised above.
+                assert_eq!(unsafe { dst[c_in * kk].assume_init() }, -1.0);
+            }
+        }
     }
 
     #[test]
