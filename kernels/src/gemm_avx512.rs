@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 const MR: usize = 8;
 const NR: usize = 48;
-const KC: usize = 128;
+const KC: usize = 192;
 const MC: usize = 192;
 const NC: usize = NR * 12;
 
