@@ -240,7 +240,8 @@ fn fast_f32<T: Float>() -> bool {
     std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
 }
 
-/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit.
+/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit;
+/// `a_trans`: `a` is stored as `[k, m]`; `c` is scaled by `beta` first (0: overwritten).
 ///
 /// # Safety
 /// `T` must be f32 and AVX-512 available ([`fast_f32`]); `x` holds `nb` whole images of `g`.
@@ -250,9 +251,11 @@ unsafe fn implicit_gemm<T: Float>(
     k: usize,
     n: usize,
     a: &[T],
+    a_trans: bool,
     x: &[T],
     g: &Conv2dGeom,
     transposed: bool,
+    beta: f32,
     c: &mut [T],
 ) {
     use crate::gemm_avx512::{sgemm_src, BSrc, ConvView};
@@ -270,7 +273,12 @@ unsafe fn implicit_gemm<T: Float>(
         BSrc::Cols(v)
     };
     let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
-    sgemm_src(m, k, n, 1.0, ap, k as isize, 1, &b, 1.0, cp);
+    let (rsa, csa) = if a_trans {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
 }
 
 /// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
@@ -303,6 +311,19 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
             g.c_out
         );
     }
+    forward_impl(x, w, false, bias, g, y);
+}
+
+/// [`conv2d_forward`] with the weight matrix `[c_out, c_in kh kw]` given either as is or
+/// transposed (`w_trans`: stored as `[c_in kh kw, c_out]`). Sizes are checked by the callers.
+fn forward_impl<T: Float>(
+    x: &[T],
+    w: &[T],
+    w_trans: bool,
+    bias: Option<&[T]>,
+    g: &Conv2dGeom,
+    y: &mut [T],
+) {
     let l = g.out_h() * g.out_w();
     let (k, hw) = (g.k_len(), g.h * g.w);
     if y.is_empty() {
@@ -335,9 +356,15 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
             } else {
                 &mut tmp[..g.c_out * nb * l]
             };
-            init(t, nb * l);
+            // Without a bias the product overwrites (beta 0): no fill, no read of the output.
+            let beta = if bias.is_some() {
+                init(t, nb * l);
+                1.0
+            } else {
+                0.0
+            };
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, k, nb * l, w, xs, g, false, t) };
+            unsafe { implicit_gemm(g.c_out, k, nb * l, w, w_trans, xs, g, false, beta, t) };
             if nb > 1 {
                 unpack_group(&tmp[..g.c_out * nb * l], nb, g.c_out, l, ys);
             }
@@ -352,7 +379,18 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
         };
         if nb == 1 {
             init(ys, l);
-            gemm(g.c_out, k, l, T::ONE, w, false, cols_ref, false, T::ONE, ys);
+            gemm(
+                g.c_out,
+                k,
+                l,
+                T::ONE,
+                w,
+                w_trans,
+                cols_ref,
+                false,
+                T::ONE,
+                ys,
+            );
         } else {
             let t = &mut tmp[..g.c_out * nb * l];
             init(t, nb * l);
@@ -362,7 +400,7 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
                 nb * l,
                 T::ONE,
                 w,
-                false,
+                w_trans,
                 cols_ref,
                 false,
                 T::ONE,
@@ -372,6 +410,44 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
         }
         b0 += nb;
     }
+}
+
+/// `dst[t * c_in + ci] = src[ci * kk + kk - 1 - t]` (one output channel's flipped, transposed
+/// weights), sixteen input channels per gather.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn flip_transpose_f32(
+    src: &[f32],
+    c_in: usize,
+    kk: usize,
+    dst: &mut [std::mem::MaybeUninit<f32>],
+) {
+    use std::arch::x86_64::*;
+    assert!(
+        src.len() >= c_in * kk && dst.len() >= c_in * kk && 16 * kk <= i32::MAX as usize,
+        "flip_transpose_f32: buffers too small"
+    );
+    let lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    let step = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(kk as i32));
+    let d = dst.as_mut_ptr() as *mut f32;
+    for ci in (0..c_in).step_by(16) {
+        let cnt = (c_in - ci).min(16);
+        let m = ((1u32 << cnt) - 1) as __mmask16;
+        let base = src.as_ptr().add(ci * kk);
+        for t in 0..kk {
+            let idx = _mm512_add_epi32(step, _mm512_set1_epi32((kk - 1 - t) as i32));
+            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, base);
+            _mm512_mask_storeu_ps(d.add(t * c_in + ci), m, v);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn flip_transpose_f32(_: &[f32], _: usize, _: usize, _: &mut [std::mem::MaybeUninit<f32>]) {
+    unreachable!("flip_transpose_f32 without AVX-512")
 }
 
 /// gx = d<gy, conv(x,w)>/dx (a transposed convolution); overwrites gx [n,c_in,h,w].
@@ -408,19 +484,42 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // Stride 1: the transposed convolution is a forward convolution of gy with the
         // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
         let (kh, kw) = (g.kh, g.kw);
-        // wt[ci, co] is w[co, ci] with its kh*kw block reversed (both spatial flips at once).
+        // The forward convolution's weight matrix would be wt[ci, (co, t)] = w[co, ci, kk-1-t]
+        // (channels transposed, both spatial flips at once). Build its transpose
+        // wtt[(co, t), ci] instead: each co block is a local [c_in, kk] -> [kk, c_in] transpose
+        // of contiguous memory, and the product reads it as a transposed left operand.
         let kk = kh * kw;
-        let mut wt = vec![T::ZERO; w.len()];
-        wt.par_chunks_mut(g.c_out * kk)
+        // Every element is written below, so the buffer skips the zero fill.
+        let mut wtt: Vec<T> = Vec::with_capacity(w.len());
+        wtt.spare_capacity_mut()
+            .par_chunks_mut(kk * g.c_in)
             .enumerate()
-            .for_each(|(ci, dst)| {
-                for (co, blk) in dst.chunks_exact_mut(kk).enumerate() {
-                    let src = &w[(co * g.c_in + ci) * kk..][..kk];
-                    for (d, s) in blk.iter_mut().zip(src.iter().rev()) {
-                        *d = *s;
+            .for_each(|(co, dst)| {
+                let src = &w[co * g.c_in * kk..][..g.c_in * kk];
+                if fast_f32::<T>() {
+                    // SAFETY: T is f32 (fast_f32), AVX-512 detected; src and dst hold
+                    // c_in * kk elements each.
+                    unsafe {
+                        flip_transpose_f32(
+                            &*(src as *const [T] as *const [f32]),
+                            g.c_in,
+                            kk,
+                            &mut *(dst as *mut [std::mem::MaybeUninit<T>]
+                                as *mut [std::mem::MaybeUninit<f32>]),
+                        )
+                    };
+                    return;
+                }
+                // Contiguous reads, kk contiguous write streams.
+                for (ci, blk) in src.chunks_exact(kk).enumerate() {
+                    for (t, v) in blk.iter().rev().enumerate() {
+                        dst[t * g.c_in + ci].write(*v);
                     }
                 }
             });
+        // SAFETY: the chunks cover all w.len() elements (c_out blocks of kk * c_in), and each
+        // block writes every (t, ci) position exactly once.
+        unsafe { wtt.set_len(w.len()) };
         let gt = Conv2dGeom {
             n: g.n,
             c_in: g.c_out,
@@ -433,7 +532,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             pad: kh - 1 - g.pad,
         };
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
-        conv2d_forward(gy, &wt, None, &gt, gx);
+        forward_impl(gy, &wtt, true, None, &gt, gx);
         return;
     }
     let nbmax = g.group();
@@ -496,8 +595,10 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     if gw.is_empty() || l == 0 {
         return;
     }
-    let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    // The implicit path accumulates image by image when images are large enough for a
+    // product each: the gradient rows then come straight from gy, with no group copy.
+    let nbmax = if implicit && l >= 1024 { 1 } else { g.group() };
     let mut cols = if g.is_pointwise() || implicit {
         Vec::new()
     } else {
@@ -521,7 +622,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         };
         if implicit {
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, nb * l, k, a, xs, g, true, gw) };
+            unsafe { implicit_gemm(g.c_out, nb * l, k, a, false, xs, g, true, 1.0, gw) };
             b0 += nb;
             continue;
         }
@@ -631,6 +732,30 @@ mod tests {
             g(1, 3, 2, 2, 2, 3, 3, 2, 1),
             g(3, 2, 9, 9, 2, 3, 3, 3, 2),
         ]
+    }
+
+    #[test]
+    fn flip_transpose_f32_matches_scalar() {
+        if !fast_f32::<f32>() {
+            return;
+        }
+        for c_in in [1, 15, 16, 17, 40] {
+            for kk in [1, 4, 9, 49] {
+                let src: Vec<f32> = (0..c_in * kk).map(|i| i as f32).collect();
+                let mut dst = vec![std::mem::MaybeUninit::new(-1.0f32); c_in * kk + 3];
+                // SAFETY: AVX-512 checked; buffers hold c_in * kk elements.
+                unsafe { flip_transpose_f32(&src, c_in, kk, &mut dst) };
+                for t in 0..kk {
+                    for ci in 0..c_in {
+                        // SAFETY: every element was initialised above.
+                        let v = unsafe { dst[t * c_in + ci].assume_init() };
+                        assert_eq!(v, src[ci * kk + kk - 1 - t], "c_in{c_in} kk{kk}");
+                    }
+                }
+                // SAFETY: initialised above.
+                assert_eq!(unsafe { dst[c_in * kk].assume_init() }, -1.0);
+            }
+        }
     }
 
     #[test]
@@ -810,7 +935,17 @@ mod tests {
             let mut gw32 = vec![0.0f32; g.w_len()];
             conv2d_backward_weight(&x, &gy, &g, &mut gw);
             conv2d_backward_weight(&f(&x), &f(&gy), &g, &mut gw32);
-            for (name, a, b) in [("y", &y, &y32), ("gx", &gx, &gx32), ("gw", &gw, &gw32)] {
+            // Without a bias the fast path overwrites y (beta 0): stale NaNs must not leak.
+            let mut y0 = vec![0.0; g.y_len()];
+            let mut y032 = vec![f32::NAN; g.y_len()];
+            conv2d_forward(&x, &w, None, &g, &mut y0);
+            conv2d_forward(&f(&x), &f(&w), None, &g, &mut y032);
+            for (name, a, b) in [
+                ("y", &y, &y32),
+                ("y_nobias", &y0, &y032),
+                ("gx", &gx, &gx32),
+                ("gw", &gw, &gw32),
+            ] {
                 let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 for (p, q) in a.iter().zip(b.iter()) {
                     assert!(

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 const MR: usize = 8;
 const NR: usize = 48;
-const KC: usize = 256;
+const KC: usize = 192;
 const MC: usize = 192;
 const NC: usize = NR * 12;
 
@@ -28,7 +28,127 @@ pub(crate) fn available() -> bool {
 }
 
 /// Packs rows `0..mc` and depth `0..kc` of `a` into `MR`-row panels, zero padded.
+///
+/// Row-major `a` (`csa == 1`) goes through 8x16 register transposes; column-major `a`
+/// (`rsa == 1`) copies eight contiguous rows per depth step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, rsa: isize, csa: isize, out: &mut [f32]) {
+    const { assert!(MR == 8) };
+    for (pi, panel) in out
+        .chunks_exact_mut(kc * MR)
+        .take(mc.div_ceil(MR))
+        .enumerate()
+    {
+        let r0 = pi * MR;
+        let rows = MR.min(mc - r0);
+        let dst = panel.as_mut_ptr();
+        if csa == 1 {
+            let src = |r: usize| a.offset((r0 + r) as isize * rsa);
+            let full = kc / 16 * 16;
+            for pb in (0..full).step_by(16) {
+                let mut rv = [_mm512_setzero_ps(); MR];
+                for (r, v) in rv.iter_mut().enumerate().take(rows) {
+                    *v = _mm512_loadu_ps(src(r).add(pb));
+                }
+                let w = transpose8x16(rv);
+                for (i, v) in w.iter().enumerate() {
+                    _mm512_storeu_ps(dst.add(pb * MR + 16 * i), *v);
+                }
+            }
+            for r in 0..MR {
+                for p in full..kc {
+                    *dst.add(p * MR + r) = if r < rows { *src(r).add(p) } else { 0.0 };
+                }
+            }
+        } else if rsa == 1 {
+            let m: __mmask16 = ((1u32 << rows) - 1) as __mmask16;
+            for p in 0..kc {
+                let v = _mm512_maskz_loadu_ps(m, a.offset(p as isize * csa + r0 as isize));
+                _mm512_mask_storeu_ps(dst.add(p * MR), 0xff, v);
+            }
+        } else {
+            for p in 0..kc {
+                let s = a.offset(p as isize * csa + r0 as isize * rsa);
+                for r in 0..MR {
+                    *dst.add(p * MR + r) = if r < rows {
+                        *s.offset(r as isize * rsa)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// Transposes eight rows of sixteen: output vector `i` holds column `2i` of the eight rows,
+/// then column `2i + 1`, i.e. the 128 outputs are `out[q * 8 + r] = rows[r][q]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose8x16(r: [__m512; 8]) -> [__m512; 8] {
+    let a = |i: usize, hi: bool| {
+        if hi {
+            _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1])
+        } else {
+            _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1])
+        }
+    };
+    let (a0, a1, a2, a3) = (a(0, false), a(0, true), a(1, false), a(1, true));
+    let (a4, a5, a6, a7) = (a(2, false), a(2, true), a(3, false), a(3, true));
+    let pd = |x: __m512, y: __m512, hi: bool| {
+        let (x, y) = (_mm512_castps_pd(x), _mm512_castps_pd(y));
+        _mm512_castpd_ps(if hi {
+            _mm512_unpackhi_pd(x, y)
+        } else {
+            _mm512_unpacklo_pd(x, y)
+        })
+    };
+    // b_c: column 4L + c of rows 0..4 in 128-bit lane L; e_c: the same for rows 4..8.
+    let (b0, b1, b2, b3) = (
+        pd(a0, a2, false),
+        pd(a0, a2, true),
+        pd(a1, a3, false),
+        pd(a1, a3, true),
+    );
+    let (e0, e1, e2, e3) = (
+        pd(a4, a6, false),
+        pd(a4, a6, true),
+        pd(a5, a7, false),
+        pd(a5, a7, true),
+    );
+    // W_L = [x0.L, x1.L, x2.L, x3.L] for L in 0..4 (a 4x4 transpose of 128-bit lanes).
+    let lanes = |x0: __m512, x1: __m512, x2: __m512, x3: __m512| {
+        let s0 = _mm512_shuffle_f32x4::<0x44>(x0, x1);
+        let s1 = _mm512_shuffle_f32x4::<0xee>(x0, x1);
+        let s2 = _mm512_shuffle_f32x4::<0x44>(x2, x3);
+        let s3 = _mm512_shuffle_f32x4::<0xee>(x2, x3);
+        [
+            _mm512_shuffle_f32x4::<0x88>(s0, s2),
+            _mm512_shuffle_f32x4::<0xdd>(s0, s2),
+            _mm512_shuffle_f32x4::<0x88>(s1, s3),
+            _mm512_shuffle_f32x4::<0xdd>(s1, s3),
+        ]
+    };
+    let w01 = lanes(b0, e0, b1, e1);
+    let w23 = lanes(b2, e2, b3, e3);
+    // Columns 4L, 4L+1 come from w01[L]; 4L+2, 4L+3 from w23[L].
+    [
+        w01[0], w23[0], w01[1], w23[1], w01[2], w23[2], w01[3], w23[3],
+    ]
+}
+
+/// Scalar [`pack_a`], the reference its vector paths are tested against.
+#[cfg(test)]
+unsafe fn pack_a_scalar(
+    mc: usize,
+    kc: usize,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    out: &mut [f32],
+) {
     for (pi, panel) in out
         .chunks_exact_mut(kc * MR)
         .take(mc.div_ceil(MR))
@@ -203,6 +323,183 @@ impl ConvView {
     }
 }
 
+impl ConvView {
+    /// `dst[t] = cols[r, col0 + t]` for `t` in `0..len`, through [`Self::fill_runs_avx512`].
+    #[cfg(test)]
+    unsafe fn fill_avx512(&self, r: usize, col0: usize, len: usize, dst: *mut f32) {
+        let mut runs = Vec::new();
+        self.runs(col0, len, &mut runs);
+        self.fill_runs_avx512(self.decode(r), &runs, &self.ranges(), dst);
+    }
+
+    /// [`Self::fill_runs`] with `ds = 1`, vectorised with masked loads for strides 1 and 2
+    /// (other strides fall back to the scalar fill). Padding lanes are loaded as zero, so no
+    /// input outside the valid range is read.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn fill_runs_avx512(
+        &self,
+        (ci, ki, kj): (usize, usize, usize),
+        runs: &[Run],
+        rg: &Ranges,
+        dst: *mut f32,
+    ) {
+        let g = &self.g;
+        if g.stride > 2 {
+            return self.fill_runs((ci, ki, kj), runs, rg, dst, 1);
+        }
+        let (x0, x1) = rg.xs[kj];
+        let (y0, y1) = rg.ys[ki];
+        // Even source lanes 0, 2, .., 30 of two concatenated vectors.
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let zero = _mm512_setzero_ps();
+        // Bits lo..hi of a 16-lane mask (clipped to 0..16).
+        let bits = |lo: usize, hi: usize| -> u32 {
+            let (lo, hi) = (lo.min(16), hi.min(16));
+            if hi <= lo {
+                0
+            } else {
+                ((1u32 << hi) - 1) & !((1u32 << lo) - 1)
+            }
+        };
+        for run in runs {
+            let d = dst.add(run.t);
+            let (ox, n) = (run.ox, run.len);
+            if run.oy < y0 || run.oy >= y1 {
+                for c in (0..n).step_by(16) {
+                    _mm512_mask_storeu_ps(d.add(c), bits(0, n - c) as __mmask16, zero);
+                }
+                continue;
+            }
+            let iy = run.oy * g.stride + ki - g.pad;
+            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+            // Valid lanes q: ox + q in x0..x1.
+            let qlo = x0.saturating_sub(ox).min(n);
+            let qhi = x1.saturating_sub(ox).min(n).max(qlo);
+            // Input column of lane q is base + q * stride (may start left of the row).
+            let base = (ox * g.stride + kj) as isize - g.pad as isize;
+            for c in (0..n).step_by(16) {
+                let sm = bits(0, n - c) as __mmask16;
+                let lm = bits(qlo.saturating_sub(c), qhi.saturating_sub(c));
+                let v = if lm == 0 {
+                    zero
+                } else if g.stride == 1 {
+                    _mm512_maskz_loadu_ps(lm as __mmask16, row.wrapping_offset(base + c as isize))
+                } else {
+                    // Spread lane bits to the even source positions of 32 inputs.
+                    let mut m = lm;
+                    m = (m | (m << 8)) & 0x00ff_00ff;
+                    m = (m | (m << 4)) & 0x0f0f_0f0f;
+                    m = (m | (m << 2)) & 0x3333_3333;
+                    m = (m | (m << 1)) & 0x5555_5555;
+                    let src = row.wrapping_offset(base + 2 * c as isize);
+                    let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
+                    let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
+                    _mm512_permutex2var_ps(lo, even, hi)
+                };
+                _mm512_mask_storeu_ps(d.add(c), sm, v);
+            }
+        }
+    }
+}
+
+impl ConvView {
+    /// Pushes the cache lines of the input that im2col rows `r0..r1`, columns `c0..c1` read.
+    fn input_lines(
+        &self,
+        (r0, r1): (usize, usize),
+        (c0, c1): (usize, usize),
+        out: &mut Vec<usize>,
+    ) {
+        let g = &self.g;
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let l = oh * ow;
+        if r1 <= r0 || c1 <= c0 || l == 0 {
+            return;
+        }
+        let (ci0, ci1) = (self.decode(r0).0, self.decode(r1 - 1).0);
+        let (b0, b1) = (c0 / l, (c1 - 1) / l);
+        for b in b0..=b1 {
+            let oy0 = if b == b0 { (c0 % l) / ow } else { 0 };
+            let oy1 = if b == b1 { ((c1 - 1) % l) / ow } else { oh - 1 };
+            let iy0 = (oy0 * g.stride).saturating_sub(g.pad);
+            let iy1 = (oy1 * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
+            for ci in ci0..=ci1 {
+                let plane = self.x.wrapping_add((b * g.c_in + ci) * g.h * g.w) as usize;
+                let (lo, hi) = (plane + iy0 * g.w * 4, plane + iy1 * g.w * 4);
+                let mut a = lo & !63;
+                while a < hi {
+                    out.push(a);
+                    a += 64;
+                }
+            }
+        }
+    }
+}
+
+/// Software prefetches for the next packing step, spread over the micro-kernel calls of the
+/// current one (the packers gather from many short, strided streams the hardware prefetcher
+/// does not follow).
+struct Prefetch {
+    lines: Vec<usize>,
+    pos: usize,
+    per_call: usize,
+}
+
+impl Prefetch {
+    fn new() -> Self {
+        Prefetch {
+            lines: Vec::new(),
+            pos: 0,
+            per_call: 0,
+        }
+    }
+
+    /// Starts a new batch to be issued over `calls` kernel calls.
+    fn reset(&mut self, calls: usize) {
+        self.pos = 0;
+        self.per_call = self.lines.len().div_ceil(calls.max(1));
+    }
+
+    #[inline]
+    fn issue(&mut self) {
+        let end = (self.pos + self.per_call).min(self.lines.len());
+        for &a in &self.lines[self.pos..end] {
+            // SAFETY: prefetches never fault; the address is only a hint.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(a as *const i8) };
+        }
+        self.pos = end;
+    }
+}
+
+/// Pushes the cache lines of rows `r0..r1`, columns `c0..c1` of the strided matrix `p`.
+fn matrix_lines(
+    p: *const f32,
+    rs: isize,
+    cs: isize,
+    (r0, r1): (usize, usize),
+    (c0, c1): (usize, usize),
+    out: &mut Vec<usize>,
+) {
+    // Walk the unit-stride dimension as contiguous stretches.
+    let (outer, inner, so) = if cs == 1 {
+        ((r0, r1), (c0, c1), rs)
+    } else if rs == 1 {
+        ((c0, c1), (r0, r1), cs)
+    } else {
+        return;
+    };
+    for o in outer.0..outer.1 {
+        let base = p.wrapping_offset(o as isize * so) as usize;
+        let (lo, hi) = (base + inner.0 * 4, base + inner.1 * 4);
+        let mut a = lo & !63;
+        while a < hi {
+            out.push(a);
+            a += 64;
+        }
+    }
+}
+
 /// Where the `b` operand of a product comes from.
 #[derive(Clone, Copy)]
 pub(crate) enum BSrc {
@@ -241,6 +538,8 @@ fn next_row(
 ///
 /// `scratch` (at least `NR * kc`) stages the rows of a transposed im2col view before the
 /// register transpose.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn pack_b(
     src: &BSrc,
@@ -290,7 +589,7 @@ unsafe fn pack_b(
                 let mut rd = v.decode(pc);
                 for p in 0..kc {
                     let dst = &mut panel[p * NR..p * NR + NR];
-                    v.fill_runs(rd, &runs, &rg, dst.as_mut_ptr(), 1);
+                    v.fill_runs_avx512(rd, &runs, &rg, dst.as_mut_ptr());
                     dst[cols..].fill(0.0);
                     rd = next_row(rd, &v.g);
                 }
@@ -303,7 +602,7 @@ unsafe fn pack_b(
                 let tmp = &mut scratch[..NR * kc];
                 for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
                     if j < cols {
-                        v.fill_runs(rd, &runs, &rg, row.as_mut_ptr(), 1);
+                        v.fill_runs_avx512(rd, &runs, &rg, row.as_mut_ptr());
                         rd = next_row(rd, &v.g);
                     } else {
                         row.fill(0.0);
@@ -384,7 +683,10 @@ fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
     o
 }
 
-/// `c[0..mr, 0..nr] = alpha * a_panel b_panel + (if accumulate { c } else { beta * c })`.
+/// `c[0..mr, 0..nr] = alpha * a_panel b_panel + beta * c` (`beta == 0`: `c` is not read).
+///
+/// Narrow tail panels (`nr <= 32`, `nr <= 16`) run a kernel with fewer column vectors, so
+/// they do not pay for the full 48-column tile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -399,35 +701,62 @@ unsafe fn kernel(
     alpha: f32,
     beta: f32,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+    if nr > 32 {
+        kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    } else if nr > 16 {
+        kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    } else {
+        kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+    }
+}
+
+/// [`kernel`] over the first `NV` 16-column vectors of the panel (`nr <= 16 NV`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_nv<const NV: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rsc: usize,
+    mr: usize,
+    nr: usize,
+    alpha: f32,
+    beta: f32,
+) {
+    debug_assert!(nr <= 16 * NV && NV <= NR / 16);
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     let (mut a, mut b) = (a, b);
     for _ in 0..kc {
-        let b0 = _mm512_loadu_ps(b);
-        let b1 = _mm512_loadu_ps(b.add(16));
-        let b2 = _mm512_loadu_ps(b.add(32));
+        let mut bv = [_mm512_setzero_ps(); NV];
+        for (v, x) in bv.iter_mut().enumerate() {
+            *x = _mm512_loadu_ps(b.add(16 * v));
+        }
         for (i, row) in acc.iter_mut().enumerate() {
             let av = _mm512_set1_ps(*a.add(i));
-            row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-            row[1] = _mm512_fmadd_ps(av, b1, row[1]);
-            row[2] = _mm512_fmadd_ps(av, b2, row[2]);
+            for v in 0..NV {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
         }
         a = a.add(MR);
         b = b.add(NR);
     }
     let alphav = _mm512_set1_ps(alpha);
     let betav = _mm512_set1_ps(beta);
-    let mask = |v: usize| -> __mmask16 {
+    let mut masks = [0 as __mmask16; NV];
+    for (v, m) in masks.iter_mut().enumerate() {
         let w = nr.saturating_sub(16 * v).min(16);
-        if w == 16 {
+        *m = if w == 16 {
             0xffff
         } else {
             ((1u32 << w) - 1) as __mmask16
-        }
-    };
-    let masks = [mask(0), mask(1), mask(2)];
+        };
+    }
     for (i, row) in acc.iter().enumerate().take(mr) {
         let cr = c.add(i * rsc);
-        for v in 0..3 {
+        for v in 0..NV {
             let m = masks[v];
             if m == 0 {
                 continue;
@@ -442,6 +771,53 @@ unsafe fn kernel(
             _mm512_mask_storeu_ps(p, m, r);
         }
     }
+}
+
+/// The whole `a` operand packed once, shared by all threads and column blocks: depth blocks
+/// of `KC` (the one at depth `pc` starts at `pc * m_pad`), each holding all `MR`-row panels.
+#[derive(Clone, Copy)]
+struct PackedA {
+    ptr: *const f32,
+    m_pad: usize,
+    /// First row (a multiple of `MR`) of the caller's rows within the packed matrix.
+    row0: usize,
+}
+
+// SAFETY: the packed buffer is only read while the product runs.
+unsafe impl Send for PackedA {}
+unsafe impl Sync for PackedA {}
+
+impl PackedA {
+    /// Panels of rows `row..` (a multiple of `MR`) in the depth block at `pc` (depth `kc`).
+    unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
+        debug_assert!(pc.is_multiple_of(KC) && row.is_multiple_of(MR));
+        self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
+    }
+}
+
+/// Packs all of `a` (`m x k`) in the [`PackedA`] layout, in parallel over depth blocks.
+unsafe fn prepack_a(m: usize, k: usize, a: *const f32, rsa: isize, csa: isize) -> Vec<f32> {
+    let m_pad = m.next_multiple_of(MR);
+    let mut out = vec![0.0f32; m_pad * k];
+    let ap = a as usize;
+    out.par_chunks_mut(m_pad * KC)
+        .enumerate()
+        .for_each(|(bi, blk)| {
+            let pc = bi * KC;
+            let kc = KC.min(k - pc);
+            // SAFETY: rows 0..m, depth pc..pc+kc of a exist; blk holds m_pad * kc elements.
+            unsafe {
+                pack_a(
+                    m,
+                    kc,
+                    (ap as *const f32).offset(pc as isize * csa),
+                    rsa,
+                    csa,
+                    blk,
+                )
+            }
+        });
+    out
 }
 
 /// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`).
@@ -459,39 +835,98 @@ unsafe fn sgemm_st(
     beta: f32,
     c: *mut f32,
     rsc: usize,
+    pre: Option<PackedA>,
 ) {
     let (j_begin, j_end) = n;
     let (k_begin, k_end) = k;
+    // Column blocks of (nearly) equal width, so no thin last block repeats the a packing.
+    let ncols = j_end - j_begin;
+    let nc_step = ncols
+        .div_ceil(ncols.div_ceil(NC))
+        .next_multiple_of(NR)
+        .min(NC);
     // Packing buffers sized to the problem, so small products do not pay for full blocks.
     let kmax = KC.min(k_end - k_begin);
-    let mut pa = vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax];
-    let mut pb = vec![0.0f32; kmax * NC.min((j_end - j_begin).next_multiple_of(NR))];
+    let mut pa = if pre.is_some() {
+        Vec::new()
+    } else {
+        vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax]
+    };
+    let mut pb = vec![0.0f32; kmax * nc_step.min(ncols.next_multiple_of(NR))];
     let mut scratch = if matches!(b, BSrc::ColsT(_)) {
         vec![0.0f32; NR * kmax]
     } else {
         Vec::new()
     };
-    for jc in (j_begin..j_end).step_by(NC) {
-        let nc = NC.min(j_end - jc);
+    // Steps in loop order: (jc, pc, ic); each kernel phase prefetches the next step's inputs.
+    let mut pf = Prefetch::new();
+    let (mut a_lines, mut b_lines) = (Vec::new(), Vec::new());
+    let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
+        if pc + KC < k_end {
+            Some((jc, pc + KC))
+        } else if jc + nc_step < j_end {
+            Some((jc + nc_step, k_begin))
+        } else {
+            None
+        }
+    };
+    for jc in (j_begin..j_end).step_by(nc_step) {
+        let nc = nc_step.min(j_end - jc);
         for pc in (k_begin..k_end).step_by(KC) {
             let kc = KC.min(k_end - pc);
             let beta_eff = if pc == k_begin { beta } else { 1.0 };
             pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
+            // Input lines of the next b block (only the im2col views gather).
+            b_lines.clear();
+            if let Some((jn, pn)) = next_b(jc, pc) {
+                let (kn, nn) = (KC.min(k_end - pn), nc_step.min(j_end - jn));
+                match *b {
+                    BSrc::Mat { .. } => {}
+                    BSrc::Cols(v) => v.input_lines((pn, pn + kn), (jn, jn + nn), &mut b_lines),
+                    BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
+                }
+            }
             for ic in (0..m).step_by(MC) {
                 let mc = MC.min(m - ic);
-                pack_a(
-                    mc,
-                    kc,
-                    a.offset(ic as isize * rsa + pc as isize * csa),
-                    rsa,
-                    csa,
-                    &mut pa,
-                );
-                for ir in (0..mc).step_by(MR) {
-                    let ap = pa.as_ptr().add((ir / MR) * kc * MR);
-                    for jr in (0..nc).step_by(NR) {
-                        let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                // Panels of this row block: prepacked for the whole product, or packed now.
+                let pa_blk: *const f32 = match pre {
+                    Some(pk) => pk.block(pc, kc, pk.row0 + ic),
+                    None => {
+                        pack_a(
+                            mc,
+                            kc,
+                            a.offset(ic as isize * rsa + pc as isize * csa),
+                            rsa,
+                            csa,
+                            &mut pa,
+                        );
+                        pa.as_ptr()
+                    }
+                };
+                // Next a block: the next row block, else the first one of the next depth step.
+                pf.lines.clear();
+                let an = if pre.is_some() {
+                    None
+                } else if ic + MC < m {
+                    Some((ic + MC, pc))
+                } else {
+                    next_b(jc, pc).map(|(_, pn)| (0, pn))
+                };
+                if let Some((inx, pn)) = an {
+                    let (mn, kn) = (MC.min(m - inx), KC.min(k_end - pn));
+                    matrix_lines(a, rsa, csa, (inx, inx + mn), (pn, pn + kn), &mut a_lines);
+                    pf.lines.append(&mut a_lines);
+                }
+                if ic + MC >= m {
+                    pf.lines.append(&mut b_lines);
+                }
+                pf.reset(mc.div_ceil(MR) * nc.div_ceil(NR));
+                for jr in (0..nc).step_by(NR) {
+                    let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                    for ir in (0..mc).step_by(MR) {
+                        let ap = pa_blk.add((ir / MR) * kc * MR);
                         let cp = c.add((ic + ir) * rsc + jc + jr);
+                        pf.issue();
                         kernel(
                             kc,
                             ap,
@@ -570,12 +1005,29 @@ pub(crate) unsafe fn sgemm_src(
         let threads = rayon::current_num_threads();
         let work = m * n * k;
         let (ap, cp) = (a as usize, c as usize);
+        // Pack a once for all threads when each of them walks several column blocks (so the
+        // per-block packing would repeat it).
+        let pre = |cols: usize, packed: &mut Vec<f32>| -> Option<PackedA> {
+            // SAFETY: a describes an m x k matrix (the caller's contract).
+            if cols > NC {
+                *packed = prepack_a(m, k, a, rsa, csa);
+                Some(PackedA {
+                    ptr: packed.as_ptr(),
+                    m_pad: m.next_multiple_of(MR),
+                    row0: 0,
+                })
+            } else {
+                None
+            }
+        };
+        let mut buf = Vec::new();
         if threads <= 1 || work < (1 << 18) {
-            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n);
+            let pk = pre(n, &mut buf);
+            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n, pk);
         } else if k >= 4 * m.max(n) {
             // Reduction-heavy (weight gradients): split the depth, each thread packs only its
             // share of b; partial products are summed afterwards.
-            let kp = k.div_ceil(threads).next_multiple_of(KC.min(64)).min(k);
+            let kp = k.div_ceil(threads).next_multiple_of(KC).min(k);
             let parts = k.div_ceil(kp);
             let mut partial = vec![0.0f32; (parts - 1) * m * n];
             let pp = partial.as_mut_ptr() as usize;
@@ -600,6 +1052,7 @@ pub(crate) unsafe fn sgemm_src(
                     bb,
                     cc,
                     n,
+                    None,
                 )
             });
             let cs = std::slice::from_raw_parts_mut(c, m * n);
@@ -610,6 +1063,7 @@ pub(crate) unsafe fn sgemm_src(
             }
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+            let pk = pre(cols, &mut buf);
             (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
                 let j0 = bi * cols;
                 let j1 = (j0 + cols).min(n);
@@ -626,10 +1080,12 @@ pub(crate) unsafe fn sgemm_src(
                     beta,
                     cp as *mut f32,
                     n,
+                    pk,
                 )
             });
         } else {
             let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
+            let pk = pre(n, &mut buf);
             (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
                 let i0 = bi * rows;
                 let mr = rows.min(m - i0);
@@ -646,6 +1102,7 @@ pub(crate) unsafe fn sgemm_src(
                     beta,
                     (cp as *mut f32).add(i0 * n),
                     n,
+                    pk.map(|p| PackedA { row0: i0, ..p }),
                 )
             });
         }
@@ -675,6 +1132,95 @@ mod tests {
             for p in 0..kc {
                 for j in 0..NR {
                     assert_eq!(panel[p * NR + j], rows[j * kc + p], "kc{kc} p{p} j{j}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pack_a_matches_scalar() {
+        if !available() {
+            return;
+        }
+        let (m, k) = (37, 70);
+        let a: Vec<f32> = (0..4 * m * k).map(|i| i as f32 + 0.5).collect();
+        for (mc, kc) in [
+            (37usize, 70usize),
+            (8, 16),
+            (5, 3),
+            (16, 33),
+            (13, 48),
+            (1, 1),
+            (24, 128),
+        ] {
+            for (rsa, csa) in [(k as isize, 1), (1, m as isize), (2, 2 * m as isize)] {
+                let panels = mc.div_ceil(MR) * MR * kc;
+                let (mut p1, mut p2) = (vec![-1.0f32; panels], vec![-2.0f32; panels]);
+                // SAFETY: AVX-512 checked; rows < mc and depth < kc lie inside a.
+                unsafe {
+                    pack_a(mc, kc, a.as_ptr(), rsa, csa, &mut p1);
+                    pack_a_scalar(mc, kc, a.as_ptr(), rsa, csa, &mut p2);
+                }
+                assert_eq!(p1, p2, "mc{mc} kc{kc} rsa{rsa} csa{csa}");
+            }
+        }
+    }
+
+    /// The vectorised im2col fill equals explicit im2col, at offsets that cut rows and
+    /// images, for strides 1..3 (3 is the scalar fallback), paddings 0..3 and widths on both
+    /// sides of the 16-lane vector.
+    #[test]
+    fn conv_view_fill_avx512_matches_im2col() {
+        if !available() {
+            return;
+        }
+        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out: 1,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for g in [
+            g(2, 3, 7, 9, 3, 1, 1),
+            g(3, 2, 9, 6, 3, 2, 1),
+            g(1, 2, 11, 8, 7, 2, 3),
+            g(2, 1, 5, 5, 3, 3, 0),
+            g(2, 2, 5, 37, 3, 1, 1),
+            g(1, 2, 6, 70, 3, 2, 1),
+            g(2, 1, 9, 41, 7, 2, 3),
+            g(1, 2, 4, 33, 1, 2, 0),
+            g(1, 1, 3, 17, 3, 1, 0),
+            g(2, 1, 6, 50, 3, 1, 2),
+            g(1, 1, 7, 35, 3, 2, 0),
+        ] {
+            let x: Vec<f32> = (0..g.x_len()).map(|i| i as f32 + 1.0).collect();
+            let (k, cols_n) = (g.c_in * g.kh * g.kw, g.n * g.out_h() * g.out_w());
+            let mut cols = vec![0.0f32; k * cols_n];
+            crate::conv::im2col(&x, g.n, &g, &mut cols);
+            let v = ConvView { x: x.as_ptr(), g };
+            for r in 0..k {
+                for col0 in [0, 1, 5, cols_n / 3, cols_n - 17.min(cols_n), cols_n - 1] {
+                    if col0 >= cols_n {
+                        continue;
+                    }
+                    for len in [cols_n - col0, 48.min(cols_n - col0), 1] {
+                        let mut d = vec![-1.0f32; len + 1];
+                        // SAFETY: d holds len elements; x holds g.n whole images.
+                        unsafe { v.fill_avx512(r, col0, len, d.as_mut_ptr()) };
+                        for t in 0..len {
+                            assert_eq!(
+                                d[t],
+                                cols[r * cols_n + col0 + t],
+                                "{g:?} r{r} col0{col0} len{len} t{t}"
+                            );
+                        }
+                        assert_eq!(d[len], -1.0, "{g:?}: wrote past the end");
+                    }
                 }
             }
         }
