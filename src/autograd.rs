@@ -1,6 +1,6 @@
 //! Define-by-run reverse-mode autodiff with gradients of any order.
 //!
-//! Every op records a [`Node`]: its parents and a backward rule. A backward rule is written in
+//! Every op records a node: its parents and a backward rule. A backward rule is written in
 //! terms of other tensor ops, so when [`grad`] runs with `create_graph`, the gradient it
 //! returns is itself recorded and can be differentiated again, to any order. Without
 //! `create_graph` the rules run in no-grad mode and the results are constants.

@@ -281,7 +281,7 @@ unsafe fn implicit_gemm<T: Float>(
     sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
 }
 
-/// y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]; overwrites y.
+/// `y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]`; overwrites `y`.
 pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2dGeom, y: &mut [T]) {
     g.check("conv2d_forward");
     assert_eq!(
@@ -450,7 +450,7 @@ unsafe fn flip_transpose_f32(_: &[f32], _: usize, _: usize, _: &mut [std::mem::M
     unreachable!("flip_transpose_f32 without AVX-512")
 }
 
-/// gx = d<gy, conv(x,w)>/dx (a transposed convolution); overwrites gx [n,c_in,h,w].
+/// `gx = d<gy, conv(x,w)>/dx` (a transposed convolution); overwrites `gx` `[n,c_in,h,w]`.
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     g.check("conv2d_backward_input");
     assert_eq!(
@@ -568,7 +568,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
 }
 
-/// gw = d<gy, conv(x,w)>/dw; overwrites gw [c_out,c_in,kh,kw] (summed over the batch).
+/// `gw = d<gy, conv(x,w)>/dw`; overwrites `gw` `[c_out,c_in,kh,kw]` (summed over the batch).
 pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
     g.check("conv2d_backward_weight");
     assert_eq!(

@@ -61,7 +61,7 @@ fn sq_dev_f64<T: Float>(p: &[T], mean: f64) -> f64 {
     acc[0] + acc[1] + acc[2] + acc[3] + tail
 }
 
-/// y = (x - mean[c]) * invstd[c] * gamma[c] + beta[c], with optional fused ReLU; overwrites y.
+/// `y = (x - mean[c]) * invstd[c] * gamma[c] + beta[c]`, with optional fused ReLU; overwrites `y`.
 #[allow(clippy::too_many_arguments)]
 pub fn batch_norm_apply<T: Float>(
     x: &[T],

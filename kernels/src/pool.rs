@@ -222,7 +222,7 @@ unsafe fn sweep_s2_f32(_: &mut [f32], _: &mut [u32], _: *const f32, _: u32) {
     unreachable!("sweep_s2_f32 without AVX-512")
 }
 
-/// Adjoint of gathering by indices: gx (zeroed first, [n,c,h,w]) += gy at indices. Linear in gy.
+/// Adjoint of gathering by indices: `gx` (zeroed first, `[n,c,h,w]`) += `gy` at `indices`. Linear in `gy`.
 pub fn max_pool2d_scatter<T: Float>(gy: &[T], indices: &[u32], g: &Pool2dGeom, gx: &mut [T]) {
     g.check("max_pool2d_scatter");
     assert_eq!(
@@ -260,7 +260,7 @@ pub fn max_pool2d_scatter<T: Float>(gy: &[T], indices: &[u32], g: &Pool2dGeom, g
     });
 }
 
-/// out[n,c,i] = src[n,c,indices[n,c,i]] (src is input-shaped, out is output-shaped): the scatter's adjoint.
+/// `out[n,c,i] = src[n,c,indices[n,c,i]]` (`src` is input-shaped, `out` output-shaped): the scatter's adjoint.
 pub fn max_pool2d_gather<T: Float>(src: &[T], indices: &[u32], g: &Pool2dGeom, out: &mut [T]) {
     g.check("max_pool2d_gather");
     assert_eq!(

@@ -80,7 +80,7 @@ pub fn upsample_bilinear2d<T: Float>(
     });
 }
 
-/// The exact adjoint (transpose) of upsample_bilinear2d: gx[planes,h,w] (overwritten) from gy[planes,oh,ow].
+/// The exact adjoint (transpose) of [`upsample_bilinear2d`]: `gx[planes,h,w]` (overwritten) from `gy[planes,oh,ow]`.
 #[allow(clippy::too_many_arguments)]
 pub fn upsample_bilinear2d_adjoint<T: Float>(
     gy: &[T],

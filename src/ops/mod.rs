@@ -1,4 +1,4 @@
-//! Differentiable ops on [`Tensor`](crate::Tensor), one file per family.
+//! Differentiable ops on [`Tensor`], one file per family.
 //!
 //! Each op's forward sits next to its backward rule, and every backward rule is a short
 //! formula in other differentiable ops (as in PyTorch's `derivatives.yaml`), which is what
