@@ -160,6 +160,20 @@ pub fn kernel_cases(sizes: &[(usize, usize)], batch: usize, width: usize) -> Vec
 }
 
 impl KernelCase {
+    /// The op names [`build`](Self::build) would give, without allocating anything.
+    pub fn op_names(&self) -> Vec<String> {
+        let (base, dirs): (String, &[&str]) = match self.0 {
+            Case::Conv { g, .. } => (
+                format!("conv{}x{}_s{}", g.kh, g.kw, g.stride),
+                &["_fwd", "_bwd_input", "_bwd_weight"],
+            ),
+            Case::MaxPool(_) => ("maxpool3x3_s2".into(), &["_fwd", "_bwd"]),
+            Case::BatchNorm(_) => ("bn_train".into(), &["_fwd", "_bwd"]),
+            Case::Upsample(_) => ("upsample2x".into(), &["_fwd", "_bwd"]),
+        };
+        dirs.iter().map(|d| format!("{base}{d}")).collect()
+    }
+
     /// The case's calls, one per direction (fwd, bwd_input, bwd_weight / fwd, bwd).
     pub fn build(&self) -> Vec<KernelRun> {
         use std::sync::Arc;
@@ -320,6 +334,9 @@ pub fn kernel_bench(
     mut emit: impl FnMut(&BenchRecord),
 ) {
     for case in kernel_cases(sizes, batch, width) {
+        if filter.is_some_and(|p| !case.op_names().iter().any(|n| n.contains(p))) {
+            continue;
+        }
         for mut r in case.build() {
             if filter.is_some_and(|p| !r.op.contains(p)) {
                 continue;

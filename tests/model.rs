@@ -433,3 +433,12 @@ fn torchvision_resnet18_state_dict_fills_the_encoder() {
         "{e}"
     );
 }
+
+#[test]
+fn kernel_bench_cases_name_their_ops_before_building() {
+    // The cheap names used to filter must be exactly the names the built runs carry.
+    for case in furrow::bench::kernel_cases(&[(64, 64)], 1, 4) {
+        let built: Vec<String> = case.build().into_iter().map(|r| r.op).collect();
+        assert_eq!(case.op_names(), built);
+    }
+}
