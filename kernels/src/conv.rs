@@ -281,6 +281,28 @@ unsafe fn implicit_gemm<T: Float>(
     sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
 }
 
+/// Scratch for a group of `nbmax` images: an explicit im2col matrix (unless the product reads
+/// the input directly: pointwise or implicit packing) and a group-layout output buffer.
+fn group_scratch<T: Float>(
+    g: &Conv2dGeom,
+    implicit: bool,
+    nbmax: usize,
+    k: usize,
+    l: usize,
+) -> (Vec<T>, Vec<T>) {
+    let cols = if g.is_pointwise() || implicit {
+        Vec::new()
+    } else {
+        vec![T::ZERO; k * nbmax * l]
+    };
+    let tmp = if nbmax > 1 {
+        vec![T::ZERO; g.c_out * nbmax * l]
+    } else {
+        Vec::new()
+    };
+    (cols, tmp)
+}
+
 /// `y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]`; overwrites `y`.
 pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2dGeom, y: &mut [T]) {
     g.check("conv2d_forward");
@@ -335,16 +357,7 @@ fn forward_impl<T: Float>(
     };
     let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    let mut cols = if g.is_pointwise() || implicit {
-        Vec::new()
-    } else {
-        vec![T::ZERO; k * nbmax * l]
-    };
-    let mut tmp = if nbmax > 1 {
-        vec![T::ZERO; g.c_out * nbmax * l]
-    } else {
-        Vec::new()
-    };
+    let (mut cols, mut tmp) = group_scratch::<T>(g, implicit, nbmax, k, l);
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -599,16 +612,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     // The implicit path accumulates image by image when images are large enough for a
     // product each: the gradient rows then come straight from gy, with no group copy.
     let nbmax = if implicit && l >= 1024 { 1 } else { g.group() };
-    let mut cols = if g.is_pointwise() || implicit {
-        Vec::new()
-    } else {
-        vec![T::ZERO; k * nbmax * l]
-    };
-    let mut tmp = if nbmax > 1 {
-        vec![T::ZERO; g.c_out * nbmax * l]
-    } else {
-        Vec::new()
-    };
+    let (mut cols, mut tmp) = group_scratch::<T>(g, implicit, nbmax, k, l);
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);

@@ -31,34 +31,8 @@ pub fn gemm<T: Float>(
         && n > 0
         && crate::gemm_avx512::available()
     {
-        assert_eq!(
-            a.len(),
-            m * k,
-            "gemm: a has {} elements, expected {m}x{k}",
-            a.len()
-        );
-        assert_eq!(
-            b.len(),
-            k * n,
-            "gemm: b has {} elements, expected {k}x{n}",
-            b.len()
-        );
-        assert_eq!(
-            c.len(),
-            m * n,
-            "gemm: c has {} elements, expected {m}x{n}",
-            c.len()
-        );
-        let (rsa, csa) = if trans_a {
-            (1, m as isize)
-        } else {
-            (k as isize, 1)
-        };
-        let (rsb, csb) = if trans_b {
-            (1, k as isize)
-        } else {
-            (n as isize, 1)
-        };
+        let (rsa, csa, rsb, csb) =
+            operand_strides(m, k, n, a.len(), trans_a, b.len(), trans_b, c.len());
         // SAFETY: T is f32 (checked by TypeId), so the casts are identities; sizes were checked;
         // AVX-512 availability was detected at run time.
         unsafe {
@@ -82,6 +56,47 @@ pub fn gemm<T: Float>(
     gemm_portable(m, k, n, alpha, a, trans_a, b, trans_b, beta, c)
 }
 
+/// Checks the operand lengths of a row-major `m x k` by `k x n` product and returns the
+/// (row, column) strides of `op(a)` and `op(b)`.
+#[allow(clippy::too_many_arguments)]
+fn operand_strides(
+    m: usize,
+    k: usize,
+    n: usize,
+    a_len: usize,
+    trans_a: bool,
+    b_len: usize,
+    trans_b: bool,
+    c_len: usize,
+) -> (isize, isize, isize, isize) {
+    assert_eq!(
+        a_len,
+        m * k,
+        "gemm: a has {a_len} elements, expected {m}x{k}"
+    );
+    assert_eq!(
+        b_len,
+        k * n,
+        "gemm: b has {b_len} elements, expected {k}x{n}"
+    );
+    assert_eq!(
+        c_len,
+        m * n,
+        "gemm: c has {c_len} elements, expected {m}x{n}"
+    );
+    let (rsa, csa) = if trans_a {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (rsb, csb) = if trans_b {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
+    (rsa, csa, rsb, csb)
+}
+
 /// [`gemm`] through `matrixmultiply` only (the portable path, and the reference for the SIMD one).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_portable<T: Float>(
@@ -96,37 +111,11 @@ pub fn gemm_portable<T: Float>(
     beta: T,
     c: &mut [T],
 ) {
-    assert_eq!(
-        a.len(),
-        m * k,
-        "gemm: a has {} elements, expected {m}x{k}",
-        a.len()
-    );
-    assert_eq!(
-        b.len(),
-        k * n,
-        "gemm: b has {} elements, expected {k}x{n}",
-        b.len()
-    );
-    assert_eq!(
-        c.len(),
-        m * n,
-        "gemm: c has {} elements, expected {m}x{n}",
-        c.len()
-    );
+    let (rsa, csa, rsb, csb) =
+        operand_strides(m, k, n, a.len(), trans_a, b.len(), trans_b, c.len());
     if m == 0 || n == 0 {
         return;
     }
-    let (rsa, csa) = if trans_a {
-        (1, m as isize)
-    } else {
-        (k as isize, 1)
-    };
-    let (rsb, csb) = if trans_b {
-        (1, k as isize)
-    } else {
-        (n as isize, 1)
-    };
     let threads = rayon::current_num_threads();
     let flops = m * n * k.max(1);
     if threads <= 1 || flops < PARALLEL_MIN_FLOPS || m < 2 {
