@@ -57,3 +57,16 @@ pub(crate) fn want<T: Float>(
         Ok(None)
     }
 }
+
+/// The elements of `shape`, in row-major order, read from `d` through `read` strides
+/// (0 on broadcast axes): the copy behind expand and permute.
+pub(crate) fn gather_strided<T: Float>(d: &[T], shape: &[usize], read: &[usize]) -> Vec<T> {
+    use crate::tensor::shape::{for_each_run, numel, strides};
+    let mut v = Vec::with_capacity(numel(shape));
+    for_each_run(shape, &strides(shape), read, |_, o, len, _, lo| match lo {
+        0 => v.extend(std::iter::repeat_n(d[o], len)),
+        1 => v.extend_from_slice(&d[o..o + len]),
+        _ => v.extend((0..len).map(|j| d[o + j * lo])),
+    });
+    v
+}

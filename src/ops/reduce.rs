@@ -202,13 +202,7 @@ impl<T: Float> Tensor<T> {
             ));
         }
         let st = broadcast_strides(self.shape(), shape);
-        let d = self.data();
-        let mut v = Vec::with_capacity(numel(shape));
-        for_each_run(shape, &strides(shape), &st, |_, o, len, _, lo| match lo {
-            0 => v.extend(std::iter::repeat_n(d[o], len)),
-            1 => v.extend_from_slice(&d[o..o + len]),
-            _ => v.extend((0..len).map(|j| d[o + j * lo])),
-        });
+        let v = super::gather_strided(self.data(), shape, &st);
         Ok(Tensor::from_op(
             v,
             shape.to_vec(),

@@ -1,7 +1,7 @@
 //! Shape ops: reshape, permute/transpose, narrow and its adjoint, concat, stack.
 
 use crate::error::{Error, Result};
-use crate::tensor::shape::{for_each_offset, norm_axis, numel, strides};
+use crate::tensor::shape::{norm_axis, numel, strides};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
 
@@ -71,9 +71,7 @@ impl<T: Float> Tensor<T> {
         let st = strides(self.shape());
         let out_shape: Vec<usize> = dims.iter().map(|&d| self.shape()[d]).collect();
         let read: Vec<usize> = dims.iter().map(|&d| st[d]).collect();
-        let d = self.data();
-        let mut v = Vec::with_capacity(self.numel());
-        for_each_offset(&out_shape, &read, |_, o| v.push(d[o]));
+        let v = super::gather_strided(self.data(), &out_shape, &read);
         let mut inv = vec![0; r];
         for (i, &dd) in dims.iter().enumerate() {
             inv[dd] = i;

@@ -162,10 +162,3 @@ pub fn for_each_offset2(
         _ => (0..len).for_each(|j| f(ba + j * la, bb + j * lb)),
     })
 }
-
-/// Calls `f(index, offset)` for every element of `shape` read through `strides`, in row-major
-/// order of `shape` (`index` counts 0, 1, 2, ...).
-pub fn for_each_offset(shape: &[usize], strides: &[usize], f: impl FnMut(usize, usize)) {
-    // The row-major index is the offset into a contiguous tensor of the same shape.
-    for_each_offset2(shape, &self::strides(shape), strides, f)
-}
