@@ -1,4 +1,4 @@
-//! Conv2d throughput on the network's real shapes (f32): `cargo run --release -p furrow-kernels --example conv_bench [filter]`.
+//! Conv2d throughput on the network's real shapes (f32): `cargo run --release -p furrow-kernels --example conv_bench [filter [fwd|bwd_in|bwd_w]]`.
 
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
@@ -42,6 +42,9 @@ fn time<F: FnMut()>(mut f: F, flops: f64) -> (f64, f64) {
 
 fn main() {
     let filter = std::env::args().nth(1).unwrap_or_default();
+    // Optional second argument: only this direction (fwd, bwd_in, bwd_w); the others print 0.
+    let only = std::env::args().nth(2).unwrap_or_default();
+    let on = |d: &str| only.is_empty() || only == d;
     let g = |name: &'static str, c_in, h, w, c_out, k, stride, pad| {
         (
             name,
@@ -95,9 +98,22 @@ fn main() {
         let mut gx = vec![0.0f32; g.x_len()];
         let mut gw = vec![0.0f32; g.w_len()];
         let f = g.flops();
-        let a = time(|| conv2d_forward(&x, &w, None, &g, &mut y), f);
-        let b = time(|| conv2d_backward_input(&gy, &w, &g, &mut gx), f);
-        let c = time(|| conv2d_backward_weight(&x, &gy, &g, &mut gw), f);
+        let skip = (0.0, 0.0);
+        let a = if on("fwd") {
+            time(|| conv2d_forward(&x, &w, None, &g, &mut y), f)
+        } else {
+            skip
+        };
+        let b = if on("bwd_in") {
+            time(|| conv2d_backward_input(&gy, &w, &g, &mut gx), f)
+        } else {
+            skip
+        };
+        let c = if on("bwd_w") {
+            time(|| conv2d_backward_weight(&x, &gy, &g, &mut gw), f)
+        } else {
+            skip
+        };
         println!(
             "{name:<28} {:>6.1}/{:<6.1} {:>6.1}/{:<6.1} {:>6.1}/{:<6.1}",
             a.0, a.1, b.0, b.1, c.0, c.1

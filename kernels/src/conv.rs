@@ -240,45 +240,214 @@ fn fast_f32<T: Float>() -> bool {
     std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
 }
 
-/// `c[m, cols] (+)= a[m, k] * cols` (or `* cols^T`) with the im2col matrix left implicit;
+/// `c[m, n] (beta)= a[m, k] * b` with `b` an implicit view ([`crate::gemm_avx512::BSrc`]);
 /// `a_trans`: `a` is stored as `[k, m]`; `c` is scaled by `beta` first (0: overwritten).
 ///
 /// # Safety
-/// `T` must be f32 and AVX-512 available ([`fast_f32`]); `x` holds `nb` whole images of `g`.
-#[allow(clippy::too_many_arguments)]
-unsafe fn implicit_gemm<T: Float>(
-    m: usize,
-    k: usize,
-    n: usize,
+/// `T` must be f32 and AVX-512 available ([`fast_f32`]); the view must cover `k x n`.
+unsafe fn gemm_view<T: Float>(
+    (m, k, n): (usize, usize, usize),
     a: &[T],
     a_trans: bool,
-    x: &[T],
-    g: &Conv2dGeom,
-    transposed: bool,
+    b: crate::gemm_avx512::BSrc,
     beta: f32,
     c: &mut [T],
 ) {
-    use crate::gemm_avx512::{sgemm_src, BSrc, ConvView};
     assert!(
         a.len() == m * k && c.len() == m * n,
-        "implicit_gemm: operand sizes for {m}x{k}x{n}"
+        "gemm_view: operand sizes for {m}x{k}x{n}"
     );
-    let v = ConvView {
-        x: x.as_ptr() as *const f32,
-        g: *g,
-    };
-    let b = if transposed {
-        BSrc::ColsT(v)
-    } else {
-        BSrc::Cols(v)
-    };
     let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
     let (rsa, csa) = if a_trans {
         (1, m as isize)
     } else {
         (k as isize, 1)
     };
-    sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
+    crate::gemm_avx512::sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
+}
+
+/// The implicit im2col matrix of the images at `x` (`transposed`: its transpose).
+fn cols_view<T: Float>(x: &[T], g: &Conv2dGeom, transposed: bool) -> crate::gemm_avx512::BSrc {
+    use crate::gemm_avx512::{BSrc, ConvView};
+    let v = ConvView {
+        x: x.as_ptr() as *const f32,
+        g: *g,
+    };
+    if transposed {
+        BSrc::ColsT(v)
+    } else {
+        BSrc::Cols(v)
+    }
+}
+
+/// Stride-1 convolutions whose padded row is at most this many thousandths of an output row
+/// run on the shifted path ([`Shifted`]); for narrower maps the wasted columns cost more than
+/// the packing they save.
+const SHIFT_MAX_WIDEN: usize = 1060;
+
+/// True when `g` takes the shifted path.
+fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
+    fast_f32::<T>()
+        && g.stride == 1
+        && !g.is_pointwise()
+        && g.k_len() > 0
+        && g.out_h() > 0
+        && g.out_w() > 0
+        && (g.w + 2 * g.pad) * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
+}
+
+/// A stride-1 convolution over a zero-padded copy of a group of images.
+///
+/// Output rows are computed at the padded width `wp` ("wide" columns `(b, oy, 0..wp)`, of
+/// which the last `kw - 1` per row are garbage and dropped), so im2col row `(ci, ki, kj)` is
+/// the padded plane `ci` shifted by `ki * wp + kj`: a contiguous stretch per image, which the
+/// gemm packs with plain copies instead of bounds-checked gathers.
+struct Shifted<T> {
+    /// `[nb, c_in, hp, wp]` zero-padded images, then `kw` zeros of slack (the garbage columns
+    /// of the last row read up to `kw - 2` past the last plane).
+    buf: Vec<T>,
+    /// Row offsets `ci hp wp + ki wp + kj`.
+    offs: Vec<usize>,
+    /// Padded width.
+    wp: usize,
+    /// Wide columns per image, `oh wp`.
+    img_cols: usize,
+    /// Distance between padded images, `c_in hp wp`.
+    img_stride: usize,
+}
+
+impl<T: Float> Shifted<T> {
+    /// Pads the `nb` images of `x`.
+    fn new(x: &[T], nb: usize, g: &Conv2dGeom) -> Self {
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let (hw, php) = (g.h * g.w, hp * wp);
+        let mut buf = vec![T::ZERO; nb * g.c_in * php + g.kw];
+        if hw > 0 {
+            buf[..nb * g.c_in * php]
+                .par_chunks_mut(php)
+                .zip(x[..nb * g.c_in * hw].par_chunks(hw))
+                .for_each(|(d, s)| {
+                    for (y, row) in s.chunks_exact(g.w).enumerate() {
+                        d[(y + g.pad) * wp + g.pad..][..g.w].copy_from_slice(row);
+                    }
+                });
+        }
+        let mut offs = Vec::with_capacity(g.k_len());
+        for ci in 0..g.c_in {
+            for ki in 0..g.kh {
+                for kj in 0..g.kw {
+                    offs.push(ci * php + ki * wp + kj);
+                }
+            }
+        }
+        Shifted {
+            buf,
+            offs,
+            wp,
+            img_cols: g.out_h() * wp,
+            img_stride: g.c_in * php,
+        }
+    }
+
+    /// The view (`transposed`: its transpose) for [`gemm_view`].
+    fn view(&self, transposed: bool) -> crate::gemm_avx512::BSrc {
+        use crate::gemm_avx512::{BSrc, ShiftView};
+        let v = ShiftView {
+            x: self.buf.as_ptr() as *const f32,
+            offs: self.offs.as_ptr(),
+            rows: self.offs.len(),
+            img_cols: self.img_cols,
+            img_stride: self.img_stride,
+        };
+        if transposed {
+            BSrc::ShiftT(v)
+        } else {
+            BSrc::Shift(v)
+        }
+    }
+}
+
+/// Images per group on the shifted path: the padded copy and the wide matrix stay under
+/// [`COLS_BUDGET`] elements each.
+fn shifted_group(g: &Conv2dGeom) -> usize {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    let per = (g.c_in.max(g.c_out) * hp * wp).max(1);
+    (COLS_BUDGET / per).clamp(1, g.n.max(1))
+}
+
+/// [`forward_impl`] on the shifted path.
+fn forward_shifted<T: Float>(
+    x: &[T],
+    w: &[T],
+    w_trans: bool,
+    bias: Option<&[T]>,
+    g: &Conv2dGeom,
+    y: &mut [T],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
+    let nbmax = shifted_group(g);
+    let mut wide: Vec<T> = Vec::new();
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
+        let (ic, wp) = (sh.img_cols, sh.wp);
+        wide.resize(g.c_out * nb * ic, T::ZERO);
+        // SAFETY: fast_f32 holds (shifted_ok); the view covers k rows and nb * ic columns
+        // inside sh.buf (the slack covers the last garbage columns).
+        unsafe {
+            gemm_view(
+                (g.c_out, k, nb * ic),
+                w,
+                w_trans,
+                sh.view(false),
+                0.0,
+                &mut wide,
+            )
+        };
+        // Keep the valid columns, adding the bias.
+        let wide = &wide;
+        y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l]
+            .par_chunks_mut(l)
+            .enumerate()
+            .for_each(|(p, yp)| {
+                let (b, co) = (p / g.c_out, p % g.c_out);
+                let src = &wide[(co * nb + b) * ic..][..ic];
+                let bv = bias.map_or(T::ZERO, |bs| bs[co]);
+                for (yr, sr) in yp.chunks_exact_mut(ow).zip(src.chunks(wp)) {
+                    for (o, v) in yr.iter_mut().zip(sr) {
+                        *o = *v + bv;
+                    }
+                }
+            });
+        b0 += nb;
+    }
+}
+
+/// [`conv2d_backward_weight`] on the shifted path (`gw` already zero).
+fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
+    let nbmax = shifted_group(g);
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
+        let (ic, wp) = (sh.img_cols, sh.wp);
+        // gy at the wide columns, zero at the garbage ones (so they add nothing).
+        let mut gyw = vec![T::ZERO; g.c_out * nb * ic];
+        gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
+            let (co, b) = (p / nb, p % nb);
+            let src = &gy[((b0 + b) * g.c_out + co) * l..][..l];
+            for (dr, sr) in d.chunks_mut(wp).zip(src.chunks_exact(ow)) {
+                dr[..ow].copy_from_slice(sr);
+            }
+        });
+        // SAFETY: as in forward_shifted; gw is c_out x k.
+        unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
+        b0 += nb;
+    }
 }
 
 /// Scratch for a group of `nbmax` images: an explicit im2col matrix (unless the product reads
@@ -355,6 +524,9 @@ fn forward_impl<T: Float>(
         Some(b) => m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v)),
         None => m.fill(T::ZERO),
     };
+    if shifted_ok::<T>(g) {
+        return forward_shifted(x, w, w_trans, bias, g, y);
+    }
     let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     let (mut cols, mut tmp) = group_scratch::<T>(g, implicit, nbmax, k, l);
@@ -377,7 +549,16 @@ fn forward_impl<T: Float>(
                 0.0
             };
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, k, nb * l, w, w_trans, xs, g, false, beta, t) };
+            unsafe {
+                gemm_view(
+                    (g.c_out, k, nb * l),
+                    w,
+                    w_trans,
+                    cols_view(xs, g, false),
+                    beta,
+                    t,
+                )
+            };
             if nb > 1 {
                 unpack_group(&tmp[..g.c_out * nb * l], nb, g.c_out, l, ys);
             }
@@ -608,6 +789,9 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     if gw.is_empty() || l == 0 {
         return;
     }
+    if shifted_ok::<T>(g) {
+        return backward_weight_shifted(x, gy, g, gw);
+    }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     // The implicit path accumulates image by image when images are large enough for a
     // product each: the gradient rows then come straight from gy, with no group copy.
@@ -626,7 +810,16 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         };
         if implicit {
             // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe { implicit_gemm(g.c_out, nb * l, k, a, false, xs, g, true, 1.0, gw) };
+            unsafe {
+                gemm_view(
+                    (g.c_out, nb * l, k),
+                    a,
+                    false,
+                    cols_view(xs, g, true),
+                    1.0,
+                    gw,
+                )
+            };
             b0 += nb;
             continue;
         }
@@ -921,7 +1114,15 @@ mod tests {
             g(5, 64, 7, 10, 24, 3, 1, 1),
             g(1, 20, 9, 9, 8, 3, 1, 0),
             g(2, 3, 40, 40, 8, 7, 2, 3),
+            // Shifted path (wide maps, stride 1): image groups, panel edges, depth blocks.
+            g(2, 40, 6, 40, 20, 3, 1, 1),
+            g(3, 24, 5, 36, 56, 3, 1, 0),
+            g(1, 8, 8, 70, 12, 5, 1, 2),
+            g(2, 70, 4, 50, 9, 3, 1, 1),
         ] {
+            if g.stride == 1 && g.w >= 36 && fast_f32::<f32>() {
+                assert!(shifted_ok::<f32>(&g), "{g:?} should take the shifted path");
+            }
             let x = rnd(g.x_len(), 21);
             let w = rnd(g.w_len(), 22);
             let gy = rnd(g.y_len(), 23);

@@ -500,6 +500,65 @@ fn matrix_lines(
     }
 }
 
+/// A matrix whose row `r` is a stretch of `x` starting at `offs[r]`, read over columns grouped
+/// in images: column `j` is `x[(j / img_cols) * img_stride + j % img_cols + offs[r]]`.
+///
+/// A stride-1 convolution over a zero-padded input is this view with row `(ci, ki, kj)` at
+/// offset `ci * hp * wp + ki * wp + kj`, so packing it is a plain copy (no bounds, no masks
+/// but the panel edge).
+#[derive(Clone, Copy)]
+pub(crate) struct ShiftView {
+    /// Start of the (padded) images.
+    pub x: *const f32,
+    /// Offset of each row, `rows` of them.
+    pub offs: *const usize,
+    /// Number of rows.
+    pub rows: usize,
+    /// Columns per image.
+    pub img_cols: usize,
+    /// Distance between images in `x`.
+    pub img_stride: usize,
+}
+
+impl ShiftView {
+    /// Splits columns `col0..col0+len` at image boundaries: `(t, source offset, length)`.
+    fn segments(&self, col0: usize, len: usize, out: &mut Vec<(usize, usize, usize)>) {
+        out.clear();
+        let (mut b, mut rem) = (col0 / self.img_cols, col0 % self.img_cols);
+        let mut t = 0;
+        while t < len {
+            let n = (self.img_cols - rem).min(len - t);
+            out.push((t, b * self.img_stride + rem, n));
+            t += n;
+            rem = 0;
+            b += 1;
+        }
+    }
+
+    /// Offset of row `r`.
+    #[inline]
+    unsafe fn off(&self, r: usize) -> usize {
+        debug_assert!(r < self.rows);
+        *self.offs.add(r)
+    }
+}
+
+/// `dst[0..n] = src[0..n]` in 16-lane vectors, the tail masked (nothing past `n` is touched).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn copy_f32(src: *const f32, dst: *mut f32, n: usize) {
+    let mut c = 0;
+    while c + 16 <= n {
+        _mm512_storeu_ps(dst.add(c), _mm512_loadu_ps(src.add(c)));
+        c += 16;
+    }
+    if c < n {
+        let m = ((1u32 << (n - c)) - 1) as __mmask16;
+        _mm512_mask_storeu_ps(dst.add(c), m, _mm512_maskz_loadu_ps(m, src.add(c)));
+    }
+}
+
 /// Where the `b` operand of a product comes from.
 #[derive(Clone, Copy)]
 pub(crate) enum BSrc {
@@ -513,6 +572,10 @@ pub(crate) enum BSrc {
     Cols(ConvView),
     /// `b = cols^T` (`[nb oh ow, c_in kh kw]`), the weight gradient's right operand.
     ColsT(ConvView),
+    /// `b` = the shifted view (`[rows, columns]`).
+    Shift(ShiftView),
+    /// `b` = the shifted view transposed (`[columns, rows]`).
+    ShiftT(ShiftView),
 }
 
 // SAFETY: the pointers are only read, and callers keep the data alive for the call.
@@ -604,6 +667,33 @@ unsafe fn pack_b(
                     if j < cols {
                         v.fill_runs_avx512(rd, &runs, &rg, row.as_mut_ptr());
                         rd = next_row(rd, &v.g);
+                    } else {
+                        row.fill(0.0);
+                    }
+                }
+                transpose_rows_into_panel(tmp, kc, panel);
+            }
+            BSrc::Shift(v) => {
+                let mut segs = Vec::with_capacity(4);
+                v.segments(j0, cols, &mut segs);
+                for p in 0..kc {
+                    let (src, dst) = (v.x.add(v.off(pc + p)), panel.as_mut_ptr().add(p * NR));
+                    for &(t, s, n) in &segs {
+                        copy_f32(src.add(s), dst.add(t), n);
+                    }
+                    panel[p * NR + cols..(p + 1) * NR].fill(0.0);
+                }
+            }
+            BSrc::ShiftT(v) => {
+                let mut segs = Vec::with_capacity(4);
+                v.segments(pc, kc, &mut segs);
+                let tmp = &mut scratch[..NR * kc];
+                for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
+                    if j < cols {
+                        let src = v.x.add(v.off(j0 + j));
+                        for &(t, s, n) in &segs {
+                            copy_f32(src.add(s), row.as_mut_ptr().add(t), n);
+                        }
                     } else {
                         row.fill(0.0);
                     }
@@ -853,7 +943,7 @@ unsafe fn sgemm_st(
         vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax]
     };
     let mut pb = vec![0.0f32; kmax * nc_step.min(ncols.next_multiple_of(NR))];
-    let mut scratch = if matches!(b, BSrc::ColsT(_)) {
+    let mut scratch = if matches!(b, BSrc::ColsT(_) | BSrc::ShiftT(_)) {
         vec![0.0f32; NR * kmax]
     } else {
         Vec::new()
@@ -881,7 +971,8 @@ unsafe fn sgemm_st(
             if let Some((jn, pn)) = next_b(jc, pc) {
                 let (kn, nn) = (KC.min(k_end - pn), nc_step.min(j_end - jn));
                 match *b {
-                    BSrc::Mat { .. } => {}
+                    // Contiguous streams: the hardware prefetcher follows them.
+                    BSrc::Mat { .. } | BSrc::Shift(_) | BSrc::ShiftT(_) => {}
                     BSrc::Cols(v) => v.input_lines((pn, pn + kn), (jn, jn + nn), &mut b_lines),
                     BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
                 }
