@@ -302,10 +302,10 @@ fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
 /// which the last `kw - 1` per row are garbage and dropped), so im2col row `(ci, ki, kj)` is
 /// the padded plane `ci` shifted by `ki * wp + kj`: a contiguous stretch per image, which the
 /// gemm packs with plain copies instead of bounds-checked gathers.
-struct Shifted<T> {
+struct Shifted {
     /// `[nb, c_in, hp, wp]` zero-padded images, then `kw` zeros of slack (the garbage columns
-    /// of the last row read up to `kw - 2` past the last plane).
-    buf: Vec<T>,
+    /// of the last row read up to `kw - 2` past the last plane). From the scratch pool.
+    buf: Vec<f32>,
     /// Row offsets `ci hp wp + ki wp + kj`.
     offs: Vec<usize>,
     /// Padded width.
@@ -316,19 +316,28 @@ struct Shifted<T> {
     img_stride: usize,
 }
 
-impl<T: Float> Shifted<T> {
-    /// Pads the `nb` images of `x`.
-    fn new(x: &[T], nb: usize, g: &Conv2dGeom) -> Self {
+impl Shifted {
+    /// Pads the `nb` images of `x` (every element of the copy is written: pooled buffers
+    /// come back dirty).
+    fn new(x: &[f32], nb: usize, g: &Conv2dGeom) -> Self {
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let (hw, php) = (g.h * g.w, hp * wp);
-        let mut buf = vec![T::ZERO; nb * g.c_in * php + g.kw];
-        if hw > 0 {
-            buf[..nb * g.c_in * php]
+        let mut buf = crate::scratch::take(nb * g.c_in * php + g.kw);
+        let (planes, slack) = buf.split_at_mut(nb * g.c_in * php);
+        slack.fill(0.0);
+        if php > 0 {
+            planes
                 .par_chunks_mut(php)
-                .zip(x[..nb * g.c_in * hw].par_chunks(hw))
+                .zip(x[..nb * g.c_in * hw].par_chunks(hw.max(1)))
                 .for_each(|(d, s)| {
-                    for (y, row) in s.chunks_exact(g.w).enumerate() {
-                        d[(y + g.pad) * wp + g.pad..][..g.w].copy_from_slice(row);
+                    let (top, rest) = d.split_at_mut(g.pad * wp);
+                    top.fill(0.0);
+                    let (mid, bottom) = rest.split_at_mut(g.h * wp);
+                    bottom.fill(0.0);
+                    for (dr, sr) in mid.chunks_exact_mut(wp).zip(s.chunks_exact(g.w.max(1))) {
+                        dr[..g.pad].fill(0.0);
+                        dr[g.pad..g.pad + g.w].copy_from_slice(sr);
+                        dr[g.pad + g.w..].fill(0.0);
                     }
                 });
         }
@@ -353,7 +362,7 @@ impl<T: Float> Shifted<T> {
     fn view(&self, transposed: bool) -> crate::gemm_avx512::BSrc {
         use crate::gemm_avx512::{BSrc, ShiftView};
         let v = ShiftView {
-            x: self.buf.as_ptr() as *const f32,
+            x: self.buf.as_ptr(),
             offs: self.offs.as_ptr(),
             rows: self.offs.len(),
             img_cols: self.img_cols,
@@ -367,6 +376,12 @@ impl<T: Float> Shifted<T> {
     }
 }
 
+impl Drop for Shifted {
+    fn drop(&mut self) {
+        crate::scratch::give(std::mem::take(&mut self.buf));
+    }
+}
+
 /// Images per group on the shifted path: the padded copy and the wide matrix stay under
 /// [`COLS_BUDGET`] elements each.
 fn shifted_group(g: &Conv2dGeom) -> usize {
@@ -375,7 +390,21 @@ fn shifted_group(g: &Conv2dGeom) -> usize {
     (COLS_BUDGET / per).clamp(1, g.n.max(1))
 }
 
-/// [`forward_impl`] on the shifted path.
+/// `s` as f32 (the shifted path runs only when `T` is f32, see [`shifted_ok`]).
+fn as_f32<T: Float>(s: &[T]) -> &[f32] {
+    assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
+    // SAFETY: T is f32 (checked above).
+    unsafe { &*(s as *const [T] as *const [f32]) }
+}
+
+/// `s` as mutable f32 (see [`as_f32`]).
+fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
+    assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
+    // SAFETY: T is f32 (checked above).
+    unsafe { &mut *(s as *mut [T] as *mut [f32]) }
+}
+
+/// [`forward_impl`] on the shifted path (`T` is f32).
 fn forward_shifted<T: Float>(
     x: &[T],
     w: &[T],
@@ -384,18 +413,19 @@ fn forward_shifted<T: Float>(
     g: &Conv2dGeom,
     y: &mut [T],
 ) {
+    let (x, w, bias, y) = (as_f32(x), as_f32(w), bias.map(as_f32), as_f32_mut(y));
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
-    let mut wide: Vec<T> = Vec::new();
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
         let (ic, wp) = (sh.img_cols, sh.wp);
-        wide.resize(g.c_out * nb * ic, T::ZERO);
+        let mut wide = crate::scratch::take(g.c_out * nb * ic);
         // SAFETY: fast_f32 holds (shifted_ok); the view covers k rows and nb * ic columns
-        // inside sh.buf (the slack covers the last garbage columns).
+        // inside sh.buf (the slack covers the last garbage columns). beta 0: wide is
+        // overwritten, its stale contents never read.
         unsafe {
             gemm_view(
                 (g.c_out, k, nb * ic),
@@ -407,26 +437,28 @@ fn forward_shifted<T: Float>(
             )
         };
         // Keep the valid columns, adding the bias.
-        let wide = &wide;
+        let wref = &wide;
         y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l]
             .par_chunks_mut(l)
             .enumerate()
             .for_each(|(p, yp)| {
                 let (b, co) = (p / g.c_out, p % g.c_out);
-                let src = &wide[(co * nb + b) * ic..][..ic];
-                let bv = bias.map_or(T::ZERO, |bs| bs[co]);
+                let src = &wref[(co * nb + b) * ic..][..ic];
+                let bv = bias.map_or(0.0, |bs| bs[co]);
                 for (yr, sr) in yp.chunks_exact_mut(ow).zip(src.chunks(wp)) {
                     for (o, v) in yr.iter_mut().zip(sr) {
                         *o = *v + bv;
                     }
                 }
             });
+        crate::scratch::give(wide);
         b0 += nb;
     }
 }
 
-/// [`conv2d_backward_weight`] on the shifted path (`gw` already zero).
+/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero).
 fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+    let (x, gy, gw) = (as_f32(x), as_f32(gy), as_f32_mut(gw));
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
@@ -436,16 +468,18 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
         let (ic, wp) = (sh.img_cols, sh.wp);
         // gy at the wide columns, zero at the garbage ones (so they add nothing).
-        let mut gyw = vec![T::ZERO; g.c_out * nb * ic];
+        let mut gyw = crate::scratch::take(g.c_out * nb * ic);
         gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
             let (co, b) = (p / nb, p % nb);
             let src = &gy[((b0 + b) * g.c_out + co) * l..][..l];
             for (dr, sr) in d.chunks_mut(wp).zip(src.chunks_exact(ow)) {
                 dr[..ow].copy_from_slice(sr);
+                dr[ow..].fill(0.0);
             }
         });
         // SAFETY: as in forward_shifted; gw is c_out x k.
         unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
+        crate::scratch::give(gyw);
         b0 += nb;
     }
 }

@@ -21,5 +21,6 @@ mod gemm_avx512;
 pub mod norm;
 pub mod pool;
 pub mod resize;
+mod scratch;
 
 pub use float::{DType, Float};

@@ -1,0 +1,62 @@
+//! Reusable f32 scratch buffers for the large per-call temporaries of the convolutions.
+//!
+//! A fresh multi-megabyte `Vec` per call costs page faults (the kernel zeroes every new page),
+//! which showed up as ~8 % of a convolution's time; buffers taken here come back dirty.
+
+use std::cell::RefCell;
+
+/// Buffers kept per thread at most; the largest are dropped first beyond this.
+const KEEP: usize = 6;
+
+thread_local! {
+    static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A buffer of `len` elements with unspecified contents (whatever an earlier user left).
+pub(crate) fn take(len: usize) -> Vec<f32> {
+    let mut v = POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        // The smallest buffer that is large enough, else the largest one (grown below).
+        let best = (0..p.len())
+            .filter(|&i| p[i].capacity() >= len)
+            .min_by_key(|&i| p[i].capacity())
+            .or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()));
+        best.map(|i| p.swap_remove(i)).unwrap_or_default()
+    });
+    // resize only writes the part that is new; the rest keeps stale values by design.
+    if v.len() < len {
+        v.resize(len, 0.0);
+    } else {
+        v.truncate(len);
+    }
+    v
+}
+
+/// Returns a buffer to this thread's pool.
+pub(crate) fn give(v: Vec<f32>) {
+    POOL.with(|p| {
+        let mut p = p.borrow_mut();
+        p.push(v);
+        if p.len() > KEEP {
+            let i = (0..p.len()).max_by_key(|&i| p[i].capacity()).unwrap_or(0);
+            p.swap_remove(i);
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn buffers_are_reused_and_sized() {
+        let v = super::take(1000);
+        assert_eq!(v.len(), 1000);
+        let ptr = v.as_ptr();
+        super::give(v);
+        let w = super::take(500);
+        assert_eq!((w.len(), w.as_ptr()), (500, ptr));
+        let big = super::take(5000);
+        assert_eq!(big.len(), 5000);
+        super::give(w);
+        super::give(big);
+    }
+}
