@@ -462,6 +462,8 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
+    // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out].
+    let mut gwt = vec![0.0f32; k * g.c_out];
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -477,11 +479,23 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
                 dr[ow..].fill(0.0);
             }
         });
-        // SAFETY: as in forward_shifted; gw is c_out x k.
-        unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
+        let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
+            unreachable!()
+        };
+        // SAFETY: fast_f32 holds (shifted_ok); the view covers its k rows over nb images
+        // (see forward_shifted); gyw is c_out x nb*ic and gwt k x c_out.
+        unsafe {
+            crate::gemm_avx512::shift_rows_gemm(&v, nb, gyw.as_ptr(), g.c_out, gwt.as_mut_ptr())
+        };
         crate::scratch::give(gyw);
         b0 += nb;
     }
+    // gw[co, r] = gwt[r, co].
+    gw.par_chunks_mut(k).enumerate().for_each(|(co, row)| {
+        for (r, o) in row.iter_mut().enumerate() {
+            *o = gwt[r * g.c_out + co];
+        }
+    });
 }
 
 /// Scratch for a group of `nbmax` images: an explicit im2col matrix (unless the product reads

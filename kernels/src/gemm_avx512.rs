@@ -520,6 +520,10 @@ pub(crate) struct ShiftView {
     pub img_stride: usize,
 }
 
+// SAFETY: the pointers are only read, and callers keep the data alive for the call.
+unsafe impl Send for ShiftView {}
+unsafe impl Sync for ShiftView {}
+
 impl ShiftView {
     /// Splits columns `col0..col0+len` at image boundaries: `(t, source offset, length)`.
     fn segments(&self, col0: usize, len: usize, out: &mut Vec<(usize, usize, usize)>) {
@@ -860,6 +864,128 @@ unsafe fn kernel_nv<const NV: usize>(
             };
             _mm512_mask_storeu_ps(p, m, r);
         }
+    }
+}
+
+/// Rows per call of [`kernel_rows`].
+const RR: usize = 6;
+/// Columns per call of [`kernel_rows`] (four vectors).
+const RN: usize = 64;
+/// Depth per packed block of [`shift_rows_gemm`] (its `b` panel, `RKC x RN`, stays in L1).
+const RKC: usize = 128;
+
+/// `c[i, 0..nr] += sum_p rows[i][p] * b[p * RN + 0..nr]` for `i < mr`: the `a` operand read
+/// straight from `RR` row pointers (unit stride along the depth), no packing.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn kernel_rows(
+    kc: usize,
+    rows: &[*const f32; RR],
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    nr: usize,
+) {
+    let mut acc = [[_mm512_setzero_ps(); 4]; RR];
+    let mut b = b;
+    for p in 0..kc {
+        let bv = [
+            _mm512_loadu_ps(b),
+            _mm512_loadu_ps(b.add(16)),
+            _mm512_loadu_ps(b.add(32)),
+            _mm512_loadu_ps(b.add(48)),
+        ];
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_ps(*rows[i].add(p));
+            for v in 0..4 {
+                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+            }
+        }
+        b = b.add(RN);
+    }
+    for (i, row) in acc.iter().enumerate().take(mr) {
+        for (v, r) in row.iter().enumerate() {
+            let w = nr.saturating_sub(16 * v).min(16);
+            if w == 0 {
+                continue;
+            }
+            let m = ((1u32 << w) - 1) as __mmask16;
+            let p = c.add(i * ldc + 16 * v);
+            _mm512_mask_storeu_ps(p, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, p), *r));
+        }
+    }
+}
+
+/// `ct[r, i] += sum_j view[r, j] * a[i, j]` over the view's rows `r` and columns `j` in
+/// `0..nimg * img_cols`: the weight gradient of a shifted convolution, transposed
+/// (`ct` is `[rows, m]`, row-major; `a` is `[m, nimg * img_cols]`, row-major).
+///
+/// The view is the broadcast operand, read in place through row pointers; only `a` is
+/// packed (transposed, `RKC` columns at a time), so the im2col matrix is never copied.
+/// Threads take disjoint row ranges.
+///
+/// # Safety
+/// Requires `available()`; the view must cover its rows over all `nimg` images; `a` holds
+/// `m * nimg * img_cols` elements and `ct` `rows * m`.
+pub(crate) unsafe fn shift_rows_gemm(
+    v: &ShiftView,
+    nimg: usize,
+    a: *const f32,
+    m: usize,
+    ct: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let (rows, ic) = (v.rows, v.img_cols);
+        let lda = nimg * ic;
+        let threads = rayon::current_num_threads().max(1);
+        let per = rows.div_ceil(threads).next_multiple_of(RR).max(RR);
+        let m_pad = m.next_multiple_of(RN);
+        let (ap, cp, vv) = (a as usize, ct as usize, *v);
+        (0..rows.div_ceil(per)).into_par_iter().for_each(|t| {
+            let (r0, r1) = (t * per, ((t + 1) * per).min(rows));
+            let (a, ct) = (ap as *const f32, cp as *mut f32);
+            // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded.
+            let mut bp = vec![0.0f32; m_pad * RKC];
+            for img in 0..nimg {
+                for pc in (0..ic).step_by(RKC) {
+                    let kc = RKC.min(ic - pc);
+                    for i in 0..m_pad {
+                        let (q, col) = (i / RN, i % RN);
+                        let dst = bp.as_mut_ptr().add(q * RKC * RN + col);
+                        if i < m {
+                            let src = a.add(i * lda + img * ic + pc);
+                            for p in 0..kc {
+                                *dst.add(p * RN) = *src.add(p);
+                            }
+                        } else {
+                            for p in 0..kc {
+                                *dst.add(p * RN) = 0.0;
+                            }
+                        }
+                    }
+                    let base = vv.x.add(img * vv.img_stride + pc);
+                    for q in 0..m_pad / RN {
+                        let b = bp.as_ptr().add(q * RKC * RN);
+                        let nr = RN.min(m - q * RN);
+                        for rg in (r0..r1).step_by(RR) {
+                            let mr = RR.min(r1 - rg);
+                            // Rows past the end repeat the last one (computed, not stored).
+                            let rp: [*const f32; RR] =
+                                std::array::from_fn(|i| base.add(vv.off((rg + i).min(r1 - 1))));
+                            kernel_rows(kc, &rp, b, ct.add(rg * m + q * RN), m, mr, nr);
+                        }
+                    }
+                }
+            }
+        });
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (v, nimg, a, m, ct);
+        unreachable!("shift_rows_gemm without AVX-512");
     }
 }
 
