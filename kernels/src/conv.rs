@@ -280,81 +280,117 @@ fn cols_view<T: Float>(x: &[T], g: &Conv2dGeom, transposed: bool) -> crate::gemm
     }
 }
 
-/// Stride-1 convolutions whose padded row is at most this many thousandths of an output row
-/// run on the shifted path ([`Shifted`]); for narrower maps the wasted columns cost more than
+/// Convolutions whose wide row (see [`Shifted`]) is at most this many thousandths of an
+/// output row run on the shifted path; for narrower maps the wasted columns cost more than
 /// the packing they save.
 const SHIFT_MAX_WIDEN: usize = 1060;
+
+/// Padded size `len + 2 pad` split into `stride` phases: the length of one phase.
+fn phase_len(len: usize, pad: usize, stride: usize) -> usize {
+    (len + 2 * pad).div_ceil(stride)
+}
 
 /// True when `g` takes the shifted path.
 fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
     fast_f32::<T>()
-        && g.stride == 1
+        && g.stride > 0
         && !g.is_pointwise()
         && g.k_len() > 0
         && g.out_h() > 0
         && g.out_w() > 0
-        && (g.w + 2 * g.pad) * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
+        && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
 }
 
-/// A stride-1 convolution over a zero-padded copy of a group of images.
+/// A convolution over a zero-padded, phase-split copy of a group of images.
 ///
-/// Output rows are computed at the padded width `wp` ("wide" columns `(b, oy, 0..wp)`, of
-/// which the last `kw - 1` per row are garbage and dropped), so im2col row `(ci, ki, kj)` is
-/// the padded plane `ci` shifted by `ki * wp + kj`: a contiguous stretch per image, which the
-/// gemm packs with plain copies instead of bounds-checked gathers.
+/// The padded input is split into `stride x stride` phases (phase `(py, px)` holds the
+/// padded pixels `(s qy + py, s qx + px)`, a `hq x wq` plane), so that im2col row
+/// `(ci, ki, kj)` at output `(oy, ox)` reads phase `(ki % s, kj % s)` at
+/// `(oy + ki / s, ox + kj / s)`: unit stride along the output row, whatever the stride.
+/// Output rows are computed at the phase width `wq` ("wide" columns `(b, oy, 0..wq)`, of
+/// which those past `ow` are garbage and dropped), so every row of the im2col matrix is a
+/// contiguous stretch of the copy per image, which the gemm packs with plain copies instead
+/// of bounds-checked gathers (or reads in place, [`backward_weight_shifted`]).
 struct Shifted {
-    /// `[nb, c_in, hp, wp]` zero-padded images, then `kw` zeros of slack (the garbage columns
-    /// of the last row read up to `kw - 2` past the last plane). From the scratch pool.
+    /// `[nb, phases, c_in, hq, wq]` phase planes (the `min(s, kh) x min(s, kw)` read ones), then zeros of slack (the garbage columns of
+    /// the last row read up to `(kw - 1) / s` past the last plane). From the scratch pool.
     buf: Vec<f32>,
-    /// Row offsets `ci hp wp + ki wp + kj`.
+    /// Row offsets: phase plane of `(ci, ki % s, kj % s)` plus `(ki / s) wq + kj / s`.
     offs: Vec<usize>,
-    /// Padded width.
-    wp: usize,
-    /// Wide columns per image, `oh wp`.
+    /// Phase width (the wide row pitch).
+    wq: usize,
+    /// Wide columns per image, `oh wq`.
     img_cols: usize,
-    /// Distance between padded images, `c_in hp wp`.
+    /// Distance between images in `buf`, `phases c_in hq wq`.
     img_stride: usize,
 }
 
 impl Shifted {
-    /// Pads the `nb` images of `x` (every element of the copy is written: pooled buffers
-    /// come back dirty).
+    /// Pads and splits the `nb` images of `x` (every element of the copy is written: pooled
+    /// buffers come back dirty).
     fn new(x: &[f32], nb: usize, g: &Conv2dGeom) -> Self {
-        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let (hw, php) = (g.h * g.w, hp * wp);
-        let mut buf = crate::scratch::take(nb * g.c_in * php + g.kw);
-        let (planes, slack) = buf.split_at_mut(nb * g.c_in * php);
-        slack.fill(0.0);
-        if php > 0 {
-            planes
-                .par_chunks_mut(php)
-                .zip(x[..nb * g.c_in * hw].par_chunks(hw.max(1)))
-                .for_each(|(d, s)| {
-                    let (top, rest) = d.split_at_mut(g.pad * wp);
-                    top.fill(0.0);
-                    let (mid, bottom) = rest.split_at_mut(g.h * wp);
-                    bottom.fill(0.0);
-                    for (dr, sr) in mid.chunks_exact_mut(wp).zip(s.chunks_exact(g.w.max(1))) {
-                        dr[..g.pad].fill(0.0);
-                        dr[g.pad..g.pad + g.w].copy_from_slice(sr);
-                        dr[g.pad + g.w..].fill(0.0);
+        let s = g.stride;
+        let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
+        let (hw, pq) = (g.h * g.w, hq * wq);
+        // Only the phases some kernel tap reads (a 1x1 stride-2 kernel reads one of four).
+        let (sy, sx) = (s.min(g.kh), s.min(g.kw));
+        let img_stride = sy * sx * g.c_in * pq;
+        let slack = (g.kw - 1) / s + 1;
+        let mut buf = crate::scratch::take(nb * img_stride + slack);
+        let (planes, tail) = buf.split_at_mut(nb * img_stride);
+        tail.fill(0.0);
+        if pq > 0 {
+            planes.par_chunks_mut(pq).enumerate().for_each(|(p, d)| {
+                // Plane p = ((b, phase), ci) with phase = py * s + px.
+                let (ci, bp) = (p % g.c_in, p / g.c_in);
+                let (b, ph) = (bp / (sy * sx), bp % (sy * sx));
+                let (py, px) = (ph / sx, ph % sx);
+                let src = &x[(b * g.c_in + ci) * hw..][..hw];
+                // Phase column qx holds input column s qx + px - pad (when in range).
+                let (qx0, qx1) = crate::conv::valid_range(wq, g.w, s, px, g.pad);
+                for (qy, dr) in d.chunks_exact_mut(wq).enumerate() {
+                    let iy = (qy * s + py) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize || qx0 >= qx1 {
+                        dr.fill(0.0);
+                        continue;
                     }
-                });
+                    let row = &src[iy as usize * g.w..][..g.w];
+                    dr[..qx0].fill(0.0);
+                    dr[qx1..].fill(0.0);
+                    let ix0 = qx0 * s + px - g.pad;
+                    if s == 1 {
+                        dr[qx0..qx1].copy_from_slice(&row[ix0..ix0 + (qx1 - qx0)]);
+                    } else {
+                        // Whole strides first (chunks vectorise well), then the last one.
+                        let n = qx1 - qx0;
+                        let full = (g.w - ix0) / s;
+                        let whole = n.min(full);
+                        let out = &mut dr[qx0..qx1];
+                        for (o, c) in out[..whole].iter_mut().zip(row[ix0..].chunks_exact(s)) {
+                            *o = c[0];
+                        }
+                        for (q, o) in out.iter_mut().enumerate().skip(whole) {
+                            *o = row[ix0 + q * s];
+                        }
+                    }
+                }
+            });
         }
         let mut offs = Vec::with_capacity(g.k_len());
         for ci in 0..g.c_in {
             for ki in 0..g.kh {
                 for kj in 0..g.kw {
-                    offs.push(ci * php + ki * wp + kj);
+                    let ph = (ki % s) * sx + kj % s;
+                    offs.push((ph * g.c_in + ci) * pq + (ki / s) * wq + kj / s);
                 }
             }
         }
         Shifted {
             buf,
             offs,
-            wp,
-            img_cols: g.out_h() * wp,
-            img_stride: g.c_in * php,
+            wq,
+            img_cols: g.out_h() * wq,
+            img_stride,
         }
     }
 
@@ -382,11 +418,15 @@ impl Drop for Shifted {
     }
 }
 
-/// Images per group on the shifted path: the padded copy and the wide matrix stay under
-/// [`COLS_BUDGET`] elements each.
+/// Images per group on the shifted path: the phase-split copy and the wide matrix stay
+/// under [`COLS_BUDGET`] elements each.
 fn shifted_group(g: &Conv2dGeom) -> usize {
-    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-    let per = (g.c_in.max(g.c_out) * hp * wp).max(1);
+    let s = g.stride;
+    let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
+    let phases = s.min(g.kh) * s.min(g.kw);
+    let per = (phases * g.c_in * hq * wq)
+        .max(g.c_out * g.out_h() * wq)
+        .max(1);
     (COLS_BUDGET / per).clamp(1, g.n.max(1))
 }
 
@@ -421,7 +461,7 @@ fn forward_shifted<T: Float>(
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
-        let (ic, wp) = (sh.img_cols, sh.wp);
+        let (ic, wp) = (sh.img_cols, sh.wq);
         let mut wide = crate::scratch::take(g.c_out * nb * ic);
         // SAFETY: fast_f32 holds (shifted_ok); the view covers k rows and nb * ic columns
         // inside sh.buf (the slack covers the last garbage columns). beta 0: wide is
@@ -468,7 +508,7 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
-        let (ic, wp) = (sh.img_cols, sh.wp);
+        let (ic, wp) = (sh.img_cols, sh.wq);
         // gy at the wide columns, zero at the garbage ones (so they add nothing).
         let mut gyw = crate::scratch::take(g.c_out * nb * ic);
         gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
@@ -837,7 +877,8 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     if gw.is_empty() || l == 0 {
         return;
     }
-    if shifted_ok::<T>(g) {
+    // 1x1 kernels have too few rows (c_in) for the row-pointer product to beat the packed one.
+    if shifted_ok::<T>(g) && g.kh * g.kw > 1 {
         return backward_weight_shifted(x, gy, g, gw);
     }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
@@ -1155,21 +1196,31 @@ mod tests {
             stride,
             pad,
         };
-        for g in [
+        let implicit = [
             g(2, 40, 12, 17, 20, 3, 1, 1),
             g(2, 33, 13, 11, 200, 3, 2, 1),
             g(1, 3, 30, 22, 16, 7, 2, 3),
             g(5, 64, 7, 10, 24, 3, 1, 1),
             g(1, 20, 9, 9, 8, 3, 1, 0),
             g(2, 3, 40, 40, 8, 7, 2, 3),
+        ];
+        let shifted = [
             // Shifted path (wide maps, stride 1): image groups, panel edges, depth blocks.
             g(2, 40, 6, 40, 20, 3, 1, 1),
             g(3, 24, 5, 36, 56, 3, 1, 0),
             g(1, 8, 8, 70, 12, 5, 1, 2),
             g(2, 70, 4, 50, 9, 3, 1, 1),
-        ] {
-            if g.stride == 1 && g.w >= 36 && fast_f32::<f32>() {
-                assert!(shifted_ok::<f32>(&g), "{g:?} should take the shifted path");
+            // Shifted path at stride 2 (phase-split input): 3x3, odd width, 7x7, 1x1.
+            g(2, 8, 12, 80, 20, 3, 2, 1),
+            g(1, 5, 9, 81, 7, 3, 2, 1),
+            g(1, 3, 20, 150, 16, 7, 2, 3),
+            g(2, 16, 9, 64, 24, 1, 2, 0),
+        ];
+        let cases = implicit.iter().map(|g| (g, false));
+        for (g, is_shifted) in cases.chain(shifted.iter().map(|g| (g, true))) {
+            let g = *g;
+            if fast_f32::<f32>() {
+                assert_eq!(shifted_ok::<f32>(&g), is_shifted, "{g:?}: path");
             }
             let x = rnd(g.x_len(), 21);
             let w = rnd(g.w_len(), 22);

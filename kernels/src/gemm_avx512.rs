@@ -924,7 +924,8 @@ unsafe fn kernel_rows(
 ///
 /// The view is the broadcast operand, read in place through row pointers; only `a` is
 /// packed (transposed, `RKC` columns at a time), so the im2col matrix is never copied.
-/// Threads take disjoint row ranges.
+/// Threads split the depth (each packs only its share of `a`) and their partial sums are
+/// added at the end (`ct` is small: weights).
 ///
 /// # Safety
 /// Requires `available()`; the view must cover its rows over all `nimg` images; `a` holds
@@ -939,53 +940,92 @@ pub(crate) unsafe fn shift_rows_gemm(
     #[cfg(target_arch = "x86_64")]
     {
         let (rows, ic) = (v.rows, v.img_cols);
+        if rows == 0 || m == 0 || ic == 0 {
+            return;
+        }
         let lda = nimg * ic;
-        let threads = rayon::current_num_threads().max(1);
-        let per = rows.div_ceil(threads).next_multiple_of(RR).max(RR);
+        // Depth blocks (image, first column, length), none crossing an image.
+        let blocks: Vec<(usize, usize, usize)> = (0..nimg)
+            .flat_map(|img| {
+                (0..ic)
+                    .step_by(RKC)
+                    .map(move |pc| (img, pc, RKC.min(ic - pc)))
+            })
+            .collect();
+        let threads = rayon::current_num_threads().clamp(1, blocks.len());
+        let per = blocks.len().div_ceil(threads);
         let m_pad = m.next_multiple_of(RN);
-        let (ap, cp, vv) = (a as usize, ct as usize, *v);
-        (0..rows.div_ceil(per)).into_par_iter().for_each(|t| {
-            let (r0, r1) = (t * per, ((t + 1) * per).min(rows));
-            let (a, ct) = (ap as *const f32, cp as *mut f32);
+        let mut partial = vec![0.0f32; (threads - 1) * rows * m];
+        let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
+        let blocks = &blocks;
+        (0..threads).into_par_iter().for_each(|t| {
+            let a = ap as *const f32;
+            // Thread 0 accumulates into ct, the others into their partial buffers.
+            let ct = if t == 0 {
+                cp as *mut f32
+            } else {
+                (pp as *mut f32).add((t - 1) * rows * m)
+            };
             // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded.
             let mut bp = vec![0.0f32; m_pad * RKC];
-            for img in 0..nimg {
-                for pc in (0..ic).step_by(RKC) {
-                    let kc = RKC.min(ic - pc);
-                    for i in 0..m_pad {
-                        let (q, col) = (i / RN, i % RN);
-                        let dst = bp.as_mut_ptr().add(q * RKC * RN + col);
-                        if i < m {
-                            let src = a.add(i * lda + img * ic + pc);
-                            for p in 0..kc {
-                                *dst.add(p * RN) = *src.add(p);
-                            }
-                        } else {
-                            for p in 0..kc {
-                                *dst.add(p * RN) = 0.0;
-                            }
-                        }
-                    }
-                    let base = vv.x.add(img * vv.img_stride + pc);
-                    for q in 0..m_pad / RN {
-                        let b = bp.as_ptr().add(q * RKC * RN);
-                        let nr = RN.min(m - q * RN);
-                        for rg in (r0..r1).step_by(RR) {
-                            let mr = RR.min(r1 - rg);
-                            // Rows past the end repeat the last one (computed, not stored).
-                            let rp: [*const f32; RR] =
-                                std::array::from_fn(|i| base.add(vv.off((rg + i).min(r1 - 1))));
-                            kernel_rows(kc, &rp, b, ct.add(rg * m + q * RN), m, mr, nr);
-                        }
+            for &(img, pc, kc) in blocks.iter().skip(t * per).take(per) {
+                pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp);
+                let base = vv.x.add(img * vv.img_stride + pc);
+                for q in 0..m_pad / RN {
+                    let b = bp.as_ptr().add(q * RKC * RN);
+                    let nr = RN.min(m - q * RN);
+                    for rg in (0..rows).step_by(RR) {
+                        let mr = RR.min(rows - rg);
+                        // Rows past the end repeat the last one (computed, not stored).
+                        let rp: [*const f32; RR] =
+                            std::array::from_fn(|i| base.add(vv.off((rg + i).min(rows - 1))));
+                        kernel_rows(kc, &rp, b, ct.add(rg * m + q * RN), m, mr, nr);
                     }
                 }
             }
         });
+        let cs = std::slice::from_raw_parts_mut(ct, rows * m);
+        for part in partial.chunks_exact(rows * m) {
+            for (o, p) in cs.iter_mut().zip(part) {
+                *o += *p;
+            }
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         let _ = (v, nimg, a, m, ct);
         unreachable!("shift_rows_gemm without AVX-512");
+    }
+}
+
+/// `bp[q][p][c] = a[(q RN + c) * lda + p]` for `p < kc` (zero for rows `>= m`): `RN`-column
+/// panels of `a^T`, through 16x16 register transposes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_rows_b(a: *const f32, lda: usize, m: usize, kc: usize, bp: &mut [f32]) {
+    let m_pad = m.next_multiple_of(RN);
+    assert!(
+        bp.len() >= m_pad * RKC && kc <= RKC,
+        "pack_rows_b: panel too small"
+    );
+    let dst = bp.as_mut_ptr();
+    for i0 in (0..m_pad).step_by(16) {
+        let (q, c0) = (i0 / RN, i0 % RN);
+        let panel = dst.add(q * RKC * RN + c0);
+        for p0 in (0..kc).step_by(16) {
+            let w = 16.min(kc - p0);
+            let lm = ((1u32 << w) - 1) as __mmask16;
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, ri) in r.iter_mut().enumerate() {
+                if i0 + i < m {
+                    *ri = _mm512_maskz_loadu_ps(lm, a.add((i0 + i) * lda + p0));
+                }
+            }
+            let r = transpose16(r);
+            for (p, rp) in r.iter().enumerate().take(w) {
+                _mm512_storeu_ps(panel.add((p0 + p) * RN), *rp);
+            }
+        }
     }
 }
 
