@@ -732,6 +732,214 @@ unsafe fn flip_transpose_f32(_: &[f32], _: usize, _: usize, _: &mut [std::mem::M
     unreachable!("flip_transpose_f32 without AVX-512")
 }
 
+/// Strided input gradients whose wide rows (see [`backward_input_phased`]) are at most this
+/// many thousandths of the valid ones take the phased path.
+const PHASED_MAX_WIDEN: usize = 1100;
+
+/// Input-gradient geometry of one phase `(py, px)` of the padded input (see
+/// [`backward_input_phased`]): tap counts and the valid phase rows and columns.
+struct Phase {
+    py: usize,
+    px: usize,
+    /// Taps `ki = py + s t` (`t < taps_y`) and `kj = px + s u` (`u < taps_x`).
+    taps_y: usize,
+    taps_x: usize,
+    /// Phase rows `qy0..qy1` and columns `qx0..qx1` that land inside the input.
+    qy: (usize, usize),
+    qx: (usize, usize),
+}
+
+impl Phase {
+    fn all(g: &Conv2dGeom) -> Vec<Phase> {
+        let s = g.stride;
+        let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
+        let mut v = Vec::with_capacity(s * s);
+        for py in 0..s {
+            for px in 0..s {
+                v.push(Phase {
+                    py,
+                    px,
+                    taps_y: g.kh.saturating_sub(py).div_ceil(s),
+                    taps_x: g.kw.saturating_sub(px).div_ceil(s),
+                    // Padded row s qy + py is input row s qy + py - pad.
+                    qy: valid_range(hq, g.h, s, py, g.pad),
+                    qx: valid_range(wq, g.w, s, px, g.pad),
+                });
+            }
+        }
+        v
+    }
+}
+
+/// Left/top padding and pitch of the padded gradient of [`backward_input_phased`].
+fn phased_dims(g: &Conv2dGeom) -> (usize, usize, usize, usize) {
+    let s = g.stride;
+    let (ty, tx) = (g.kh.div_ceil(s), g.kw.div_ceil(s));
+    let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
+    let hg = ty - 1 + g.out_h().max(hq);
+    let wg = tx - 1 + g.out_w().max(wq);
+    (ty - 1, tx - 1, hg, wg)
+}
+
+/// True when `g`'s input gradient takes the phased path.
+fn phased_ok<T: Float>(g: &Conv2dGeom) -> bool {
+    // Few input channels (the 7x7 stem's 3) make the phase products too thin to pay, and
+    // kernels smaller than the stride (1x1 stride 2) leave phases without taps.
+    if !fast_f32::<T>()
+        || g.stride == 0
+        || g.c_in < 32
+        || g.kh < g.stride
+        || g.kw < g.stride
+        || g.out_h() == 0
+        || g.out_w() == 0
+    {
+        return false;
+    }
+    let (_, _, _, wg) = phased_dims(g);
+    // The narrowest valid phase row decides how many wide columns are wasted.
+    let valid = Phase::all(g)
+        .iter()
+        .filter(|p| p.taps_y * p.taps_x > 0)
+        .map(|p| p.qx.1 - p.qx.0)
+        .min()
+        .unwrap_or(0);
+    // Narrow maps make four thin products (and their scatters) instead of one: measured
+    // slower than gemm + col2im below ~32 phase columns (conv_bench, 3x3 stride 2).
+    valid >= 32 && wg * 1000 <= valid * PHASED_MAX_WIDEN
+}
+
+/// [`conv2d_backward_input`] for strided convolutions, as `stride^2` stride-1 products.
+///
+/// Input pixel `(iy, ix)` with `iy + pad = s qy + py`, `ix + pad = s qx + px` collects
+/// `gy[co, qy - t, qx - u] w[co, ci, py + s t, px + s u]`: for each phase `(py, px)` a
+/// correlation of `gy` with that phase's taps, i.e. a product of the phase's weights
+/// `[c_in, c_out taps]` with a shifted view of a zero-padded `gy` (as in [`Shifted`]; the
+/// rows of the view are `(co, t, u)`). Each input pixel is in exactly one phase, so the
+/// phases' results are scattered into `gx` with no accumulation (no col2im).
+fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
+    let (gy, w, gx) = (as_f32(gy), as_f32(w), as_f32_mut(gx));
+    let s = g.stride;
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (ly, lx, hg, wg) = phased_dims(g);
+    let (l, hw, pg) = (oh * ow, g.h * g.w, hg * wg);
+    let kk = g.kh * g.kw;
+    // gy zero padded: [n, c_out, hg, wg], gy[oy, ox] at (ly + oy, lx + ox), then slack.
+    let slack = wg + 16;
+    let mut gyp = crate::scratch::take(g.n * g.c_out * pg + slack);
+    {
+        let (planes, tail) = gyp.split_at_mut(g.n * g.c_out * pg);
+        tail.fill(0.0);
+        planes
+            .par_chunks_mut(pg)
+            .zip(gy.par_chunks(l))
+            .for_each(|(d, src)| {
+                d[..ly * wg].fill(0.0);
+                d[(ly + oh) * wg..].fill(0.0);
+                for (dr, sr) in d[ly * wg..(ly + oh) * wg]
+                    .chunks_exact_mut(wg)
+                    .zip(src.chunks_exact(ow))
+                {
+                    dr[..lx].fill(0.0);
+                    dr[lx..lx + ow].copy_from_slice(sr);
+                    dr[lx + ow..].fill(0.0);
+                }
+            });
+    }
+    let mut gx_written = false;
+    for ph in Phase::all(g) {
+        let (qy0, qy1) = ph.qy;
+        let (qx0, qx1) = ph.qx;
+        if qy0 >= qy1 || qx0 >= qx1 {
+            continue;
+        }
+        let rows = qy1 - qy0;
+        let taps = ph.taps_y * ph.taps_x;
+        if taps == 0 {
+            // No tap reaches this phase: its pixels get no gradient.
+            gx.par_chunks_mut(hw).for_each(|plane| {
+                for qy in qy0..qy1 {
+                    let iy = s * qy + ph.py - g.pad;
+                    for qx in qx0..qx1 {
+                        plane[iy * g.w + s * qx + ph.px - g.pad] = 0.0;
+                    }
+                }
+            });
+            continue;
+        }
+        // Phase weights [c_in, (co, t, u)].
+        let k = g.c_out * taps;
+        let mut wp = vec![0.0f32; g.c_in * k];
+        wp.par_chunks_mut(k).enumerate().for_each(|(ci, row)| {
+            for co in 0..g.c_out {
+                for t in 0..ph.taps_y {
+                    for u in 0..ph.taps_x {
+                        let (ki, kj) = (ph.py + s * t, ph.px + s * u);
+                        row[(co * ph.taps_y + t) * ph.taps_x + u] =
+                            w[(co * g.c_in + ci) * kk + ki * g.kw + kj];
+                    }
+                }
+            }
+        });
+        // Row (co, t, u) reads padded gy at (qy - t + ly, qx - u + lx), from qy0, qx0 on.
+        let mut offs = Vec::with_capacity(k);
+        for co in 0..g.c_out {
+            for t in 0..ph.taps_y {
+                for u in 0..ph.taps_x {
+                    offs.push(co * pg + (qy0 + ly - t) * wg + qx0 + lx - u);
+                }
+            }
+        }
+        let img_cols = rows * wg;
+        let nbmax = (COLS_BUDGET / (g.c_in * img_cols).max(1)).clamp(1, g.n);
+        let mut b0 = 0;
+        while b0 < g.n {
+            let nb = nbmax.min(g.n - b0);
+            let v = crate::gemm_avx512::ShiftView {
+                // SAFETY (pointer arithmetic): image b0 lies inside gyp.
+                x: unsafe { gyp.as_ptr().add(b0 * g.c_out * pg) },
+                offs: offs.as_ptr(),
+                rows: k,
+                img_cols,
+                img_stride: g.c_out * pg,
+            };
+            let mut wide = crate::scratch::take(g.c_in * nb * img_cols);
+            // SAFETY: fast_f32 holds (phased_ok); every row of the view over nb images stays
+            // inside gyp (rows below qy1 + ly < hg, the slack covers the last row's spill).
+            unsafe {
+                gemm_view(
+                    (g.c_in, k, nb * img_cols),
+                    &wp,
+                    false,
+                    crate::gemm_avx512::BSrc::Shift(v),
+                    0.0,
+                    &mut wide,
+                )
+            };
+            let wref = &wide;
+            gx[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw]
+                .par_chunks_mut(hw)
+                .enumerate()
+                .for_each(|(p, plane)| {
+                    let (b, ci) = (p / g.c_in, p % g.c_in);
+                    let src = &wref[(ci * nb + b) * img_cols..][..img_cols];
+                    for (r, sr) in src.chunks_exact(wg).enumerate() {
+                        let iy = s * (qy0 + r) + ph.py - g.pad;
+                        let ix0 = s * qx0 + ph.px - g.pad;
+                        let dst = &mut plane[iy * g.w..][..g.w];
+                        for (q, v) in sr[..qx1 - qx0].iter().enumerate() {
+                            dst[ix0 + s * q] = *v;
+                        }
+                    }
+                });
+            crate::scratch::give(wide);
+            b0 += nb;
+        }
+        gx_written = true;
+    }
+    debug_assert!(gx_written || gx.is_empty());
+    crate::scratch::give(gyp);
+}
+
 /// `gx = d<gy, conv(x,w)>/dx` (a transposed convolution); overwrites `gx` `[n,c_in,h,w]`.
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     g.check("conv2d_backward_input");
@@ -761,6 +969,9 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     if l == 0 || g.c_out == 0 {
         gx.fill(T::ZERO);
         return;
+    }
+    if g.stride > 1 && phased_ok::<T>(g) {
+        return backward_input_phased(gy, w, g, gx);
     }
     if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise() {
         // Stride 1: the transposed convolution is a forward convolution of gy with the
@@ -1216,8 +1427,16 @@ mod tests {
             g(1, 3, 20, 150, 16, 7, 2, 3),
             g(2, 16, 9, 64, 24, 1, 2, 0),
         ];
+        // Phased input gradient (stride 2, >= 32 input channels): even and odd sizes.
+        let phased = [g(2, 40, 12, 80, 20, 3, 2, 1), g(1, 33, 9, 81, 50, 3, 2, 1)];
         let cases = implicit.iter().map(|g| (g, false));
-        for (g, is_shifted) in cases.chain(shifted.iter().map(|g| (g, true))) {
+        if fast_f32::<f32>() {
+            for g in &phased {
+                assert!(phased_ok::<f32>(g), "{g:?}: phased input gradient");
+            }
+        }
+        let cases = cases.chain(shifted.iter().map(|g| (g, true)));
+        for (g, is_shifted) in cases.chain(phased.iter().map(|g| (g, true))) {
             let g = *g;
             if fast_f32::<f32>() {
                 assert_eq!(shifted_ok::<f32>(&g), is_shifted, "{g:?}: path");
