@@ -180,6 +180,11 @@ fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
     if hw == 0 {
         return;
     }
+    // Kernels at least as large as the stride overlap their strided writes: accumulate by
+    // phase. (Smaller ones, 1x1 stride 2, write each pixel at most once: the loop below.)
+    if g.stride > 1 && g.kh >= g.stride && g.kw >= g.stride {
+        return col2im_strided(cols, nb, g, gx);
+    }
     gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
         let (b, ci) = (p / g.c_in, p % g.c_in);
         plane.fill(T::ZERO);
@@ -210,6 +215,56 @@ fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
             }
         }
     });
+}
+
+/// [`col2im`] for strides above 1: each plane accumulates into its padded input split into
+/// `stride x stride` phases (see [`Shifted`]), where every im2col row lands on a contiguous
+/// stretch per output row (vectorised adds, no bounds), then one strided pass writes `gx`.
+fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
+    let s = g.stride;
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw) = (oh * ow, g.h * g.w);
+    let row_len = nb * l;
+    let kk = g.kh * g.kw;
+    let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
+    let pq = hq * wq;
+    gx.par_chunks_mut(hw).enumerate().for_each_init(
+        || vec![T::ZERO; s * s * pq],
+        |buf, (p, plane)| {
+            let (b, ci) = (p / g.c_in, p % g.c_in);
+            buf.fill(T::ZERO);
+            for ki in 0..g.kh {
+                for kj in 0..g.kw {
+                    let r = ci * kk + ki * g.kw + kj;
+                    let src = &cols[r * row_len + b * l..][..l];
+                    // Padded (s oy + ki, s ox + kj) = phase (ki % s, kj % s) at
+                    // (oy + ki / s, ox + kj / s).
+                    let ph = &mut buf[((ki % s) * s + kj % s) * pq..][..pq];
+                    let at = (ki / s) * wq + kj / s;
+                    for (oy, sr) in src.chunks_exact(ow).enumerate() {
+                        let d = &mut ph[at + oy * wq..][..ow];
+                        for (o, v) in d.iter_mut().zip(sr) {
+                            *o += *v;
+                        }
+                    }
+                }
+            }
+            for py in 0..s {
+                for px in 0..s {
+                    let ph = &buf[(py * s + px) * pq..][..pq];
+                    let (qy0, qy1) = valid_range(hq, g.h, s, py, g.pad);
+                    let (qx0, qx1) = valid_range(wq, g.w, s, px, g.pad);
+                    for qy in qy0..qy1 {
+                        let iy = s * qy + py - g.pad;
+                        let row = &mut plane[iy * g.w..][..g.w];
+                        for qx in qx0..qx1 {
+                            row[s * qx + px - g.pad] = ph[qy * wq + qx];
+                        }
+                    }
+                }
+            }
+        },
+    );
 }
 
 /// Copies `[c, nb*l]` (channel-major group matrix) into `[nb, c, l]` (batch-major).
