@@ -602,13 +602,14 @@ fn group_scratch<T: Float>(
     k: usize,
     l: usize,
 ) -> (Vec<T>, Vec<T>) {
+    // Both are fully written before they are read (im2col, pack_group, beta-0 products).
     let cols = if g.is_pointwise() || implicit {
         Vec::new()
     } else {
-        vec![T::ZERO; k * nbmax * l]
+        crate::scratch::take_any(k * nbmax * l)
     };
     let tmp = if nbmax > 1 {
-        vec![T::ZERO; g.c_out * nbmax * l]
+        crate::scratch::take_any(g.c_out * nbmax * l)
     } else {
         Vec::new()
     };
@@ -747,6 +748,8 @@ fn forward_impl<T: Float>(
         }
         b0 += nb;
     }
+    crate::scratch::give_any(cols);
+    crate::scratch::give_any(tmp);
 }
 
 /// `dst[t * c_in + ci] = src[ci * kk + kk - 1 - t]` (one output channel's flipped, transposed
@@ -1084,16 +1087,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         return;
     }
     let nbmax = g.group();
-    let mut cols = if g.is_pointwise() {
-        Vec::new()
-    } else {
-        vec![T::ZERO; k * nbmax * l]
-    };
-    let mut tmp = if nbmax > 1 {
-        vec![T::ZERO; g.c_out * nbmax * l]
-    } else {
-        Vec::new()
-    };
+    let (mut cols, mut tmp) = group_scratch::<T>(g, false, nbmax, k, l);
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -1114,6 +1108,8 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         }
         b0 += nb;
     }
+    crate::scratch::give_any(cols);
+    crate::scratch::give_any(tmp);
 }
 
 /// `gw = d<gy, conv(x,w)>/dw`; overwrites `gw` `[c_out,c_in,kh,kw]` (summed over the batch).
@@ -1198,6 +1194,8 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         );
         b0 += nb;
     }
+    crate::scratch::give_any(cols);
+    crate::scratch::give_any(tmp);
 }
 
 /// Direct (7-loop) reference convolution, for tests and checks only.

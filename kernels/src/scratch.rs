@@ -44,6 +44,27 @@ pub(crate) fn give(v: Vec<f32>) {
     });
 }
 
+/// [`take`] for any [`crate::Float`]: pooled when `T` is f32, a fresh zeroed `Vec` otherwise.
+/// Callers must write every element before reading it.
+pub(crate) fn take_any<T: crate::Float>(len: usize) -> Vec<T> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        let v = std::mem::ManuallyDrop::new(take(len));
+        // SAFETY: T is f32 (same type, same layout); the original Vec is not dropped.
+        unsafe { Vec::from_raw_parts(v.as_ptr() as *mut T, v.len(), v.capacity()) }
+    } else {
+        vec![T::ZERO; len]
+    }
+}
+
+/// [`give`] for a buffer from [`take_any`].
+pub(crate) fn give_any<T: crate::Float>(v: Vec<T>) {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        let v = std::mem::ManuallyDrop::new(v);
+        // SAFETY: T is f32 (same type, same layout); the original Vec is not dropped.
+        give(unsafe { Vec::from_raw_parts(v.as_ptr() as *mut f32, v.len(), v.capacity()) });
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
