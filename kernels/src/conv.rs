@@ -998,6 +998,9 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
     crate::scratch::give(gyp);
 }
 
+/// Smallest input map (pixels) whose stride-1 input gradient runs as a flipped forward conv.
+const FLIP_MIN_PIXELS: usize = 128;
+
 /// `gx = d<gy, conv(x,w)>/dx` (a transposed convolution); overwrites `gx` `[n,c_in,h,w]`.
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     g.check("conv2d_backward_input");
@@ -1031,7 +1034,14 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     if g.stride > 1 && phased_ok::<T>(g) {
         return backward_input_phased(gy, w, g, gx);
     }
-    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise() {
+    // On tiny maps (the 512-channel 4x5 and 7x10 layers) the flipped copy of the weights
+    // costs more than col2im saves: measured with conv_bench, below ~128 pixels.
+    if g.stride == 1
+        && g.kh == g.kw
+        && g.pad < g.kh
+        && !g.is_pointwise()
+        && g.h * g.w >= FLIP_MIN_PIXELS
+    {
         // Stride 1: the transposed convolution is a forward convolution of gy with the
         // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
         let (kh, kw) = (g.kh, g.kw);
