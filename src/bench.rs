@@ -5,9 +5,7 @@ use crate::tensor::Tensor;
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
-use furrow_kernels::norm::{
-    batch_norm_apply, batch_norm_backward_input, batch_norm_backward_sums, batch_norm_stats,
-};
+use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward, batch_norm_stats};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_scatter, Pool2dGeom};
 use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
 use std::time::Instant;
@@ -273,13 +271,10 @@ impl KernelCase {
                         "bn_train_bwd",
                         &dims(&s),
                         None,
-                        // As the engine's no-graph backward: the forward's saved statistics, the two
-                        // per-channel sums, then the input gradient.
+                        // As the engine's no-graph backward: the forward's saved statistics, then
+                        // the two per-channel sums and the input gradient in one fused pass.
                         Box::new(move || {
-                            let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &m, &inv);
-                            batch_norm_backward_input(
-                                &x, &gy, n, c, hw, &m, &inv, &gamma, &sg, &sgx, &mut gx,
-                            );
+                            batch_norm_backward(&x, &gy, n, c, hw, &m, &inv, &gamma, Some(&mut gx));
                         }),
                     ),
                 ]

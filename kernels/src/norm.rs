@@ -110,17 +110,187 @@ pub fn batch_norm_apply<T: Float>(
         .for_each(|(p, (yp, xp))| {
             let ch = p % c;
             let (m, s, b) = (mean[ch], invstd[ch] * gamma[ch], beta[ch]);
-            if relu {
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    let t = (v - m) * s + b;
-                    *o = if t > T::ZERO { t } else { T::ZERO };
-                }
+            if avx512() {
+                // SAFETY: AVX-512F detected.
+                unsafe { apply_plane_avx512(xp, m, s, b, relu, yp) }
             } else {
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    *o = (v - m) * s + b;
-                }
+                apply_plane(xp, m, s, b, relu, yp)
             }
         });
+}
+
+/// True when the CPU has AVX-512F: the plane loops below are then compiled for it (the
+/// crate is built for the baseline target, whose auto-vectorised loops are 128-bit).
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One plane of [`batch_norm_apply`]: `y = (x - m) s + b`, then ReLU if asked.
+#[inline(always)]
+fn apply_plane<T: Float>(xp: &[T], m: T, s: T, b: T, relu: bool, yp: &mut [T]) {
+    if relu {
+        for (o, &v) in yp.iter_mut().zip(xp) {
+            let t = (v - m) * s + b;
+            *o = if t > T::ZERO { t } else { T::ZERO };
+        }
+    } else {
+        for (o, &v) in yp.iter_mut().zip(xp) {
+            *o = (v - m) * s + b;
+        }
+    }
+}
+
+/// [`apply_plane`] compiled with AVX-512.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+unsafe fn apply_plane_avx512<T: Float>(xp: &[T], m: T, s: T, b: T, relu: bool, yp: &mut [T]) {
+    apply_plane(xp, m, s, b, relu, yp)
+}
+
+/// Lanes of the per-plane reductions (independent accumulators, so the loops vectorise and
+/// no add waits on the one before).
+const LANES: usize = 32;
+
+/// `(sum g, sum g (v - m))` over one plane, in `LANES` accumulators of `T`, added in f64.
+#[inline(always)]
+fn sums_plane<T: Float>(g: &[T], v: &[T], m: T) -> (f64, f64) {
+    let mut a = [T::ZERO; LANES];
+    let mut d = [T::ZERO; LANES];
+    let mut gc = g.chunks_exact(LANES);
+    let mut vc = v.chunks_exact(LANES);
+    for (gg, vv) in (&mut gc).zip(&mut vc) {
+        for l in 0..LANES {
+            a[l] += gg[l];
+            d[l] += gg[l] * (vv[l] - m);
+        }
+    }
+    for (&gg, &vv) in gc.remainder().iter().zip(vc.remainder()) {
+        a[0] += gg;
+        d[0] += gg * (vv - m);
+    }
+    (
+        a.iter().map(|v| v.to_f64()).sum::<f64>(),
+        d.iter().map(|v| v.to_f64()).sum::<f64>(),
+    )
+}
+
+/// [`sums_plane`] compiled with AVX-512.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+unsafe fn sums_plane_avx512<T: Float>(g: &[T], v: &[T], m: T) -> (f64, f64) {
+    sums_plane(g, v, m)
+}
+
+/// [`batch_norm_backward_sums`] and, when `gx` is given, [`batch_norm_backward_input`] in one
+/// pass per channel: a channel's planes are still in cache when its input gradient is written
+/// (half the memory traffic of the two calls). Returns `(sum gy, sum gy * xhat)`.
+#[allow(clippy::too_many_arguments)]
+pub fn batch_norm_backward<T: Float>(
+    x: &[T],
+    gy: &[T],
+    n: usize,
+    c: usize,
+    hw: usize,
+    mean: &[T],
+    invstd: &[T],
+    gamma: &[T],
+    gx: Option<&mut [T]>,
+) -> (Vec<T>, Vec<T>) {
+    let len = n * c * hw;
+    assert!(
+        x.len() == len && gy.len() == len && gx.as_ref().is_none_or(|g| g.len() == len),
+        "batch_norm_backward: x/gy/gx have {}/{}/{:?} elements, expected {n}x{c}x{hw}",
+        x.len(),
+        gy.len(),
+        gx.as_ref().map(|g| g.len())
+    );
+    assert!(
+        mean.len() == c && invstd.len() == c && gamma.len() == c,
+        "batch_norm_backward: per-channel vectors must have {c} elements"
+    );
+    /// The output, shared by the channel tasks (each writes only its own planes).
+    struct Out<T>(*mut T);
+    // SAFETY: tasks write disjoint planes.
+    unsafe impl<T> Send for Out<T> {}
+    unsafe impl<T> Sync for Out<T> {}
+    let out = gx.map(|g| Out(g.as_mut_ptr()));
+    let out = &out;
+    let m_count = T::from_usize((n * hw).max(1));
+    let fast = avx512();
+    let sums: Vec<(T, T)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (m, s) = (mean[ch], invstd[ch]);
+            let (mut sg, mut sgx) = (0.0f64, 0.0f64);
+            for b in 0..n {
+                let o = (b * c + ch) * hw;
+                let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
+                let (a, d) = if fast {
+                    // SAFETY: AVX-512F detected.
+                    unsafe { sums_plane_avx512(g, v, m) }
+                } else {
+                    sums_plane(g, v, m)
+                };
+                sg += a;
+                sgx += d;
+            }
+            let (sum_g, sum_gx) = (T::from_f64(sg), T::from_f64(sgx * s.to_f64()));
+            if let Some(out) = out {
+                let k = gamma[ch] * s;
+                let (mg, smgx) = (sum_g / m_count, s * (sum_gx / m_count));
+                for b in 0..n {
+                    let o = (b * c + ch) * hw;
+                    // SAFETY: plane (b, ch) is written by this task only; gx has len elements.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(o), hw) };
+                    let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
+                    if fast {
+                        // SAFETY: AVX-512F detected.
+                        unsafe { bwd_input_plane_avx512(g, v, k, mg, m, smgx, dst) }
+                    } else {
+                        bwd_input_plane(g, v, k, mg, m, smgx, dst)
+                    }
+                }
+            }
+            (sum_g, sum_gx)
+        })
+        .collect();
+    sums.into_iter().unzip()
+}
+
+/// One plane of [`batch_norm_backward_input`]: `gx = k (g - mg - (v - mu) s mgx)`.
+#[inline(always)]
+fn bwd_input_plane<T: Float>(gs: &[T], xs: &[T], k: T, mg: T, mu: T, smgx: T, out: &mut [T]) {
+    for ((o, &g), &v) in out.iter_mut().zip(gs).zip(xs) {
+        *o = k * (g - mg - (v - mu) * smgx);
+    }
+}
+
+/// [`bwd_input_plane`] compiled with AVX-512.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+unsafe fn bwd_input_plane_avx512<T: Float>(
+    gs: &[T],
+    xs: &[T],
+    k: T,
+    mg: T,
+    mu: T,
+    smgx: T,
+    out: &mut [T],
+) {
+    bwd_input_plane(gs, xs, k, mg, mu, smgx, out)
 }
 
 /// Per-channel sums `(sum gy, sum gy * xhat)` over n and hw, where `xhat = (x - mean) * invstd`.
@@ -163,29 +333,22 @@ pub fn batch_norm_backward_sums<T: Float>(
     let sums: Vec<(T, T)> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            // Per plane: 8 independent lanes in T (so the loop vectorises), then the planes
-            // are added in f64. sum(gy * xhat) = invstd * sum(gy * (x - mean)).
+            // Per plane in T lanes, then the planes are added in f64.
+            // sum(gy * xhat) = invstd * sum(gy * (x - mean)).
             let (m, s) = (mean[ch], invstd[ch]);
             let (mut sg, mut sgx) = (0.0f64, 0.0f64);
+            let fast = avx512();
             for b in 0..n {
                 let o = (b * c + ch) * hw;
                 let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
-                let mut a = [T::ZERO; 8];
-                let mut d = [T::ZERO; 8];
-                let mut gc = g.chunks_exact(8);
-                let mut vc = v.chunks_exact(8);
-                for (gg, vv) in (&mut gc).zip(&mut vc) {
-                    for l in 0..8 {
-                        a[l] += gg[l];
-                        d[l] += gg[l] * (vv[l] - m);
-                    }
-                }
-                for (&gg, &vv) in gc.remainder().iter().zip(vc.remainder()) {
-                    a[0] += gg;
-                    d[0] += gg * (vv - m);
-                }
-                sg += a.iter().map(|v| v.to_f64()).sum::<f64>();
-                sgx += d.iter().map(|v| v.to_f64()).sum::<f64>();
+                let (a, d) = if fast {
+                    // SAFETY: AVX-512F detected.
+                    unsafe { sums_plane_avx512(g, v, m) }
+                } else {
+                    sums_plane(g, v, m)
+                };
+                sg += a;
+                sgx += d;
             }
             (T::from_f64(sg), T::from_f64(sgx * s.to_f64()))
         })
@@ -239,9 +402,12 @@ pub fn batch_norm_backward_input<T: Float>(
         let (xs, gs) = (&x[p * hw..(p + 1) * hw], &gy[p * hw..(p + 1) * hw]);
         let k = gamma[ch] * invstd[ch];
         let (mg, mgx) = (sum_gy[ch] / m, sum_gyxhat[ch] / m);
-        let (mu, s) = (mean[ch], invstd[ch]);
-        for ((o, &g), &v) in out.iter_mut().zip(gs).zip(xs) {
-            *o = k * (g - mg - (v - mu) * s * mgx);
+        let (mu, smgx) = (mean[ch], invstd[ch] * mgx);
+        if avx512() {
+            // SAFETY: AVX-512F detected.
+            unsafe { bwd_input_plane_avx512(gs, xs, k, mg, mu, smgx, out) }
+        } else {
+            bwd_input_plane(gs, xs, k, mg, mu, smgx, out)
         }
     });
 }
@@ -350,6 +516,54 @@ mod tests {
                     let want = gamma[ch] * inv[ch] * (gy[j] - sg[ch] / m - xh * sgx[ch] / m);
                     assert!((gx[j] - want).abs() < 1e-12);
                 }
+            }
+        }
+    }
+
+    /// The fused pass equals the two separate calls, in f64 and in f32 (whose plane loops
+    /// take the AVX-512 build where the CPU has it), at sizes off the lane count.
+    #[test]
+    fn fused_backward_matches_separate_calls() {
+        for (n, c, hw) in [(2, 3, 5), (3, 4, 77), (1, 2, 1000)] {
+            let x = data(n * c * hw);
+            let gy: Vec<f64> = data(n * c * hw).iter().map(|v| v * 0.5 - 0.3).collect();
+            let (mean, var) = batch_norm_stats(&x, n, c, hw);
+            let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + 1e-5).sqrt()).collect();
+            let gamma: Vec<f64> = (0..c).map(|i| 0.5 + i as f64).collect();
+            let (sg, sgx) = batch_norm_backward_sums(&x, &gy, n, c, hw, &mean, &inv);
+            let mut gx = vec![0.0; n * c * hw];
+            batch_norm_backward_input(&x, &gy, n, c, hw, &mean, &inv, &gamma, &sg, &sgx, &mut gx);
+            let mut gx2 = vec![f64::NAN; n * c * hw];
+            let (sg2, sgx2) =
+                batch_norm_backward(&x, &gy, n, c, hw, &mean, &inv, &gamma, Some(&mut gx2));
+            assert_eq!((&sg, &sgx), (&sg2, &sgx2));
+            assert_eq!(gx, gx2);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let mut gx3 = vec![f32::NAN; n * c * hw];
+            let (sg3, _) = batch_norm_backward(
+                &f(&x),
+                &f(&gy),
+                n,
+                c,
+                hw,
+                &f(&mean),
+                &f(&inv),
+                &f(&gamma),
+                Some(&mut gx3),
+            );
+            // Relative to the size of the terms (gx itself may cancel to nearly zero).
+            let scale = (0..n * c * hw).fold(0.0f64, |m, j| {
+                let ch = (j / hw) % c;
+                m.max((gamma[ch] * inv[ch] * gy[j]).abs())
+            });
+            for (a, b) in gx.iter().zip(&gx3) {
+                assert!((a - *b as f64).abs() <= 1e-4 * scale, "{a} vs {b}");
+            }
+            for (a, b) in sg.iter().zip(&sg3) {
+                assert!(
+                    (a - *b as f64).abs() <= 1e-4 * (1.0 + a.abs()),
+                    "{a} vs {b}"
+                );
             }
         }
     }

@@ -17,9 +17,7 @@ use crate::tensor::Tensor;
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
-use furrow_kernels::norm::{
-    batch_norm_apply, batch_norm_backward_input, batch_norm_backward_sums, batch_norm_stats,
-};
+use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward, batch_norm_stats};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_gather, max_pool2d_scatter, Pool2dGeom};
 use furrow_kernels::resize::{upsample_bilinear2d, upsample_bilinear2d_adjoint};
 use furrow_kernels::Float;
@@ -579,24 +577,20 @@ fn bn_train_backward_fast<T: Float>(
     let x = &ps[0];
     let [n, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
     let hw = h * w;
-    let (sum_g, sum_gx) = batch_norm_backward_sums(x.data(), gy.data(), n, c, hw, mean, invstd);
-    let gx = ps[0].requires_grad().then(|| {
-        let mut out = vec![T::ZERO; x.numel()];
-        batch_norm_backward_input(
-            x.data(),
-            gy.data(),
-            n,
-            c,
-            hw,
-            mean,
-            invstd,
-            ps[1].data(),
-            &sum_g,
-            &sum_gx,
-            &mut out,
-        );
-        Tensor::raw(out, x.shape().to_vec())
-    });
+    // Sums and input gradient in one pass per channel.
+    let mut out = ps[0].requires_grad().then(|| vec![T::ZERO; x.numel()]);
+    let (sum_g, sum_gx) = batch_norm_backward(
+        x.data(),
+        gy.data(),
+        n,
+        c,
+        hw,
+        mean,
+        invstd,
+        ps[1].data(),
+        out.as_deref_mut(),
+    );
+    let gx = out.map(|o| Tensor::raw(o, x.shape().to_vec()));
     let gg = ps[1]
         .requires_grad()
         .then(|| Tensor::raw(sum_gx.clone(), vec![c]));
