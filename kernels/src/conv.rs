@@ -557,8 +557,9 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
-    // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out].
-    let mut gwt = vec![0.0f32; k * g.c_out];
+    // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out] (unused
+    // for 1x1 kernels, which accumulate into gw directly).
+    let mut gwt = vec![0.0f32; if g.kh * g.kw == 1 { 0 } else { k * g.c_out }];
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -574,16 +575,26 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
                 dr[ow..].fill(0.0);
             }
         });
-        let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
-            unreachable!()
-        };
-        // SAFETY: fast_f32 holds (shifted_ok); the view covers its k rows over nb images
-        // (see forward_shifted); gyw is c_out x nb*ic and gwt k x c_out.
-        unsafe {
-            crate::gemm_avx512::shift_rows_gemm(&v, nb, gyw.as_ptr(), g.c_out, gwt.as_mut_ptr())
-        };
+        if g.kh * g.kw == 1 {
+            // 1x1 kernels have too few rows (c_in) for the row-pointer product: a packed
+            // product with the view transposed (rows copied, then register transposes).
+            // SAFETY: as in forward_shifted; gw is c_out x k.
+            unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
+        } else {
+            let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
+                unreachable!()
+            };
+            // SAFETY: fast_f32 holds (shifted_ok); the view covers its k rows over nb images
+            // (see forward_shifted); gyw is c_out x nb*ic and gwt k x c_out.
+            unsafe {
+                crate::gemm_avx512::shift_rows_gemm(&v, nb, gyw.as_ptr(), g.c_out, gwt.as_mut_ptr())
+            };
+        }
         crate::scratch::give(gyw);
         b0 += nb;
+    }
+    if g.kh * g.kw == 1 {
+        return;
     }
     // gw[co, r] = gwt[r, co].
     gw.par_chunks_mut(k).enumerate().for_each(|(co, row)| {
@@ -1149,8 +1160,9 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     if gw.is_empty() || l == 0 {
         return;
     }
-    // 1x1 kernels have too few rows (c_in) for the row-pointer product to beat the packed one.
-    if shifted_ok::<T>(g) && g.kh * g.kw > 1 {
+    // 1x1 kernels over few channels: the copies of the shifted path cost more than the
+    // packed gathers they save (conv_bench: 64 -> 128 at 56x80 slower, 256 -> 512 faster).
+    if shifted_ok::<T>(g) && (g.kh * g.kw > 1 || g.c_in >= 128) {
         return backward_weight_shifted(x, gy, g, gw);
     }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
