@@ -1501,6 +1501,7 @@ mod tests {
             g(1, 5, 9, 81, 7, 3, 2, 1),
             g(1, 3, 20, 150, 16, 7, 2, 3),
             g(2, 16, 9, 64, 24, 1, 2, 0),
+            g(2, 130, 4, 64, 20, 1, 2, 0),
         ];
         // Phased input gradient (stride 2, >= 32 input channels): even and odd sizes.
         let phased = [g(2, 40, 12, 80, 20, 3, 2, 1), g(1, 33, 9, 81, 50, 3, 2, 1)];
