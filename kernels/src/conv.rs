@@ -1133,6 +1133,36 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     crate::scratch::give_any(tmp);
 }
 
+/// Output channels up to which a 1x1 weight gradient is computed as dot products (a gemm
+/// with so few rows wastes most of its micro-kernel; the keypoint head has 3).
+const FEW_OUTPUTS: usize = 8;
+
+/// [`conv2d_backward_weight`] for pointwise convolutions with at most [`FEW_OUTPUTS`] output
+/// channels: `gw[co, ci] = sum_{b, p} gy[b, co, p] x[b, ci, p]`, one input channel per task,
+/// reading each input plane once (`gw` already zero).
+fn backward_weight_few_outputs<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+    let l = g.h * g.w;
+    let cols: Vec<[f64; FEW_OUTPUTS]> = (0..g.c_in)
+        .into_par_iter()
+        .map(|ci| {
+            let mut acc = [0.0f64; FEW_OUTPUTS];
+            for b in 0..g.n {
+                let xp = &x[(b * g.c_in + ci) * l..][..l];
+                for (co, a) in acc.iter_mut().enumerate().take(g.c_out) {
+                    let gp = &gy[(b * g.c_out + co) * l..][..l];
+                    *a += crate::norm::dot(xp, gp);
+                }
+            }
+            acc
+        })
+        .collect();
+    for (ci, acc) in cols.iter().enumerate() {
+        for co in 0..g.c_out {
+            gw[co * g.c_in + ci] = T::from_f64(acc[co]);
+        }
+    }
+}
+
 /// `gw = d<gy, conv(x,w)>/dw`; overwrites `gw` `[c_out,c_in,kh,kw]` (summed over the batch).
 pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
     g.check("conv2d_backward_weight");
@@ -1159,6 +1189,9 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     let (k, hw) = (g.k_len(), g.h * g.w);
     if gw.is_empty() || l == 0 {
         return;
+    }
+    if g.is_pointwise() && g.c_out <= FEW_OUTPUTS {
+        return backward_weight_few_outputs(x, gy, g, gw);
     }
     // 1x1 kernels over few channels: the copies of the shifted path cost more than the
     // packed gathers they save (conv_bench: 64 -> 128 at 56x80 slower, 256 -> 512 faster).
@@ -1489,6 +1522,8 @@ mod tests {
             g(5, 64, 7, 10, 24, 3, 1, 1),
             g(1, 20, 9, 9, 8, 3, 1, 0),
             g(2, 3, 40, 40, 8, 7, 2, 3),
+            // Pointwise with few outputs (the head): dot-product weight gradient.
+            g(2, 20, 9, 40, 3, 1, 1, 0),
         ];
         let shifted = [
             // Shifted path (wide maps, stride 1): image groups, panel edges, depth blocks.

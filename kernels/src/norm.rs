@@ -268,6 +268,44 @@ pub fn batch_norm_backward<T: Float>(
     sums.into_iter().unzip()
 }
 
+/// `sum a b` in `LANES` accumulators of `T`, added in f64 (AVX-512 build where available).
+pub(crate) fn dot<T: Float>(a: &[T], b: &[T]) -> f64 {
+    if avx512() {
+        // SAFETY: AVX-512F detected.
+        unsafe { dot_avx512(a, b) }
+    } else {
+        dot_lanes(a, b)
+    }
+}
+
+#[inline(always)]
+fn dot_lanes<T: Float>(a: &[T], b: &[T]) -> f64 {
+    let mut acc = [T::ZERO; LANES];
+    let mut ac = a.chunks_exact(LANES);
+    let mut bc = b.chunks_exact(LANES);
+    for (x, y) in (&mut ac).zip(&mut bc) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f64 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| (*x * *y).to_f64())
+        .sum();
+    acc.iter().map(|v| v.to_f64()).sum::<f64>() + tail
+}
+
+/// [`dot_lanes`] compiled with AVX-512.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+unsafe fn dot_avx512<T: Float>(a: &[T], b: &[T]) -> f64 {
+    dot_lanes(a, b)
+}
+
 /// One plane of [`batch_norm_backward_input`]: `gx = k (g - mg - (v - mu) s mgx)`.
 #[inline(always)]
 fn bwd_input_plane<T: Float>(gs: &[T], xs: &[T], k: T, mg: T, mu: T, smgx: T, out: &mut [T]) {
