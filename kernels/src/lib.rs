@@ -22,5 +22,6 @@ pub mod norm;
 pub mod pool;
 pub mod resize;
 mod scratch;
+mod simd;
 
 pub use float::{DType, Float};

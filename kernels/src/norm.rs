@@ -1,7 +1,33 @@
 //! Batch normalisation over NCHW tensors viewed as `[n, c, hw]`.
 
+use crate::simd::{multiversion, Level};
 use crate::Float;
 use rayon::prelude::*;
+
+multiversion!(
+    /// [`apply_plane`] at a given instruction-set level.
+    fn apply_plane_mv = apply_plane<T>(xp: &[T], m: T, s: T, b: T, relu: bool, yp: &mut [T]) -> ()
+);
+multiversion!(
+    /// [`sums_plane`] at a given instruction-set level.
+    fn sums_plane_mv = sums_plane<T>(g: &[T], v: &[T], m: T) -> (f64, f64)
+);
+multiversion!(
+    /// [`bwd_input_plane`] at a given instruction-set level.
+    fn bwd_input_plane_mv = bwd_input_plane<T>(
+        gs: &[T],
+        xs: &[T],
+        k: T,
+        mg: T,
+        mu: T,
+        smgx: T,
+        out: &mut [T],
+    ) -> ()
+);
+multiversion!(
+    /// [`dot_lanes`] at a given instruction-set level.
+    fn dot_mv = dot_lanes<T>(a: &[T], b: &[T]) -> f64
+);
 
 /// Per-channel batch mean and *biased* variance over n and hw.
 ///
@@ -110,26 +136,8 @@ pub fn batch_norm_apply<T: Float>(
         .for_each(|(p, (yp, xp))| {
             let ch = p % c;
             let (m, s, b) = (mean[ch], invstd[ch] * gamma[ch], beta[ch]);
-            if avx512() {
-                // SAFETY: AVX-512F detected.
-                unsafe { apply_plane_avx512(xp, m, s, b, relu, yp) }
-            } else {
-                apply_plane(xp, m, s, b, relu, yp)
-            }
+            apply_plane_mv(Level::best(), xp, m, s, b, relu, yp)
         });
-}
-
-/// True when the CPU has AVX-512F: the plane loops below are then compiled for it (the
-/// crate is built for the baseline target, whose auto-vectorised loops are 128-bit).
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// One plane of [`batch_norm_apply`]: `y = (x - m) s + b`, then ReLU if asked.
@@ -145,15 +153,6 @@ fn apply_plane<T: Float>(xp: &[T], m: T, s: T, b: T, relu: bool, yp: &mut [T]) {
             *o = (v - m) * s + b;
         }
     }
-}
-
-/// [`apply_plane`] compiled with AVX-512.
-///
-/// # Safety
-/// AVX-512F must be available.
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn apply_plane_avx512<T: Float>(xp: &[T], m: T, s: T, b: T, relu: bool, yp: &mut [T]) {
-    apply_plane(xp, m, s, b, relu, yp)
 }
 
 /// Lanes of the per-plane reductions (independent accumulators, so the loops vectorise and
@@ -181,15 +180,6 @@ fn sums_plane<T: Float>(g: &[T], v: &[T], m: T) -> (f64, f64) {
         a.iter().map(|v| v.to_f64()).sum::<f64>(),
         d.iter().map(|v| v.to_f64()).sum::<f64>(),
     )
-}
-
-/// [`sums_plane`] compiled with AVX-512.
-///
-/// # Safety
-/// AVX-512F must be available.
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn sums_plane_avx512<T: Float>(g: &[T], v: &[T], m: T) -> (f64, f64) {
-    sums_plane(g, v, m)
 }
 
 /// [`batch_norm_backward_sums`] and, when `gx` is given, [`batch_norm_backward_input`] in one
@@ -227,7 +217,7 @@ pub fn batch_norm_backward<T: Float>(
     let out = gx.map(|g| Out(g.as_mut_ptr()));
     let out = &out;
     let m_count = T::from_usize((n * hw).max(1));
-    let fast = avx512();
+    let level = Level::best();
     let sums: Vec<(T, T)> = (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -236,12 +226,7 @@ pub fn batch_norm_backward<T: Float>(
             for b in 0..n {
                 let o = (b * c + ch) * hw;
                 let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
-                let (a, d) = if fast {
-                    // SAFETY: AVX-512F detected.
-                    unsafe { sums_plane_avx512(g, v, m) }
-                } else {
-                    sums_plane(g, v, m)
-                };
+                let (a, d) = sums_plane_mv(level, g, v, m);
                 sg += a;
                 sgx += d;
             }
@@ -254,12 +239,7 @@ pub fn batch_norm_backward<T: Float>(
                     // SAFETY: plane (b, ch) is written by this task only; gx has len elements.
                     let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(o), hw) };
                     let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
-                    if fast {
-                        // SAFETY: AVX-512F detected.
-                        unsafe { bwd_input_plane_avx512(g, v, k, mg, m, smgx, dst) }
-                    } else {
-                        bwd_input_plane(g, v, k, mg, m, smgx, dst)
-                    }
+                    bwd_input_plane_mv(level, g, v, k, mg, m, smgx, dst);
                 }
             }
             (sum_g, sum_gx)
@@ -270,12 +250,7 @@ pub fn batch_norm_backward<T: Float>(
 
 /// `sum a b` in `LANES` accumulators of `T`, added in f64 (AVX-512 build where available).
 pub(crate) fn dot<T: Float>(a: &[T], b: &[T]) -> f64 {
-    if avx512() {
-        // SAFETY: AVX-512F detected.
-        unsafe { dot_avx512(a, b) }
-    } else {
-        dot_lanes(a, b)
-    }
+    dot_mv(Level::best(), a, b)
 }
 
 #[inline(always)]
@@ -297,38 +272,12 @@ fn dot_lanes<T: Float>(a: &[T], b: &[T]) -> f64 {
     acc.iter().map(|v| v.to_f64()).sum::<f64>() + tail
 }
 
-/// [`dot_lanes`] compiled with AVX-512.
-///
-/// # Safety
-/// AVX-512F must be available.
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn dot_avx512<T: Float>(a: &[T], b: &[T]) -> f64 {
-    dot_lanes(a, b)
-}
-
 /// One plane of [`batch_norm_backward_input`]: `gx = k (g - mg - (v - mu) s mgx)`.
 #[inline(always)]
 fn bwd_input_plane<T: Float>(gs: &[T], xs: &[T], k: T, mg: T, mu: T, smgx: T, out: &mut [T]) {
     for ((o, &g), &v) in out.iter_mut().zip(gs).zip(xs) {
         *o = k * (g - mg - (v - mu) * smgx);
     }
-}
-
-/// [`bwd_input_plane`] compiled with AVX-512.
-///
-/// # Safety
-/// AVX-512F must be available.
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn bwd_input_plane_avx512<T: Float>(
-    gs: &[T],
-    xs: &[T],
-    k: T,
-    mg: T,
-    mu: T,
-    smgx: T,
-    out: &mut [T],
-) {
-    bwd_input_plane(gs, xs, k, mg, mu, smgx, out)
 }
 
 /// Per-channel sums `(sum gy, sum gy * xhat)` over n and hw, where `xhat = (x - mean) * invstd`.
@@ -375,16 +324,11 @@ pub fn batch_norm_backward_sums<T: Float>(
             // sum(gy * xhat) = invstd * sum(gy * (x - mean)).
             let (m, s) = (mean[ch], invstd[ch]);
             let (mut sg, mut sgx) = (0.0f64, 0.0f64);
-            let fast = avx512();
+            let level = Level::best();
             for b in 0..n {
                 let o = (b * c + ch) * hw;
                 let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
-                let (a, d) = if fast {
-                    // SAFETY: AVX-512F detected.
-                    unsafe { sums_plane_avx512(g, v, m) }
-                } else {
-                    sums_plane(g, v, m)
-                };
+                let (a, d) = sums_plane_mv(level, g, v, m);
                 sg += a;
                 sgx += d;
             }
@@ -441,12 +385,7 @@ pub fn batch_norm_backward_input<T: Float>(
         let k = gamma[ch] * invstd[ch];
         let (mg, mgx) = (sum_gy[ch] / m, sum_gyxhat[ch] / m);
         let (mu, smgx) = (mean[ch], invstd[ch] * mgx);
-        if avx512() {
-            // SAFETY: AVX-512F detected.
-            unsafe { bwd_input_plane_avx512(gs, xs, k, mg, mu, smgx, out) }
-        } else {
-            bwd_input_plane(gs, xs, k, mg, mu, smgx, out)
-        }
+        bwd_input_plane_mv(Level::best(), gs, xs, k, mg, mu, smgx, out);
     });
 }
 
@@ -553,6 +492,36 @@ mod tests {
                     let xh = (x[j] - mean[ch]) * inv[ch];
                     let want = gamma[ch] * inv[ch] * (gy[j] - sg[ch] / m - xh * sgx[ch] / m);
                     assert!((gx[j] - want).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    /// Every instruction-set build of the plane loops against the scalar one (f32, sizes off
+    /// the lane count).
+    #[test]
+    fn simd_levels_match_scalar() {
+        for len in [1usize, 31, 32, 33, 100, 1000] {
+            let a: Vec<f32> = data(len).iter().map(|v| *v as f32).collect();
+            let b: Vec<f32> = data(len).iter().map(|v| (*v * 0.7 - 0.2) as f32).collect();
+            for level in Level::all_supported() {
+                let close = |p: f64, q: f64| (p - q).abs() <= 1e-5 * (1.0 + p.abs());
+                let (d0, d1) = (dot_mv(Level::Scalar, &a, &b), dot_mv(level, &a, &b));
+                assert!(close(d0, d1), "{level:?} dot {d0} vs {d1}");
+                let s0 = sums_plane_mv(Level::Scalar, &a, &b, 0.3);
+                let s1 = sums_plane_mv(level, &a, &b, 0.3);
+                assert!(close(s0.0, s1.0) && close(s0.1, s1.1), "{level:?} sums");
+                for relu in [false, true] {
+                    let (mut y0, mut y1) = (vec![0.0f32; len], vec![0.0f32; len]);
+                    apply_plane_mv(Level::Scalar, &a, 0.1, 1.5, -0.2, relu, &mut y0);
+                    apply_plane_mv(level, &a, 0.1, 1.5, -0.2, relu, &mut y1);
+                    assert_eq!(y0, y1, "{level:?} apply relu {relu}");
+                }
+                let (mut g0, mut g1) = (vec![0.0f32; len], vec![0.0f32; len]);
+                bwd_input_plane_mv(Level::Scalar, &a, &b, 0.9, 0.1, 0.2, 0.3, &mut g0);
+                bwd_input_plane_mv(level, &a, &b, 0.9, 0.1, 0.2, 0.3, &mut g1);
+                for (p, q) in g0.iter().zip(&g1) {
+                    assert!((p - q).abs() <= 1e-6 * (1.0 + p.abs()), "{level:?} bwd");
                 }
             }
         }
