@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # furrow against PyTorch on the same machine in one run: kernels and the full forward pass.
 # Usage: scripts/bench_side_by_side.sh [OUT_DIR]   (needs the anchor venv, see scripts/README.md)
-# Run on a quiet machine: nothing else compiling. Writes the four JSONL files and two tables.
+# Run on a quiet machine: nothing else compiling. Writes the JSONL files (per round and merged)
+# and the tables. ROUNDS=3 by default (kernels only).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-bench-out}
@@ -10,8 +11,15 @@ mkdir -p "$out"
 cargo build --release -q
 furrow=target/release/furrow
 { echo "date: $(date -u +%FT%TZ)"; lscpu | grep -E 'Model name|^CPU\(s\)'; "$py" -c 'import torch; print("torch", torch.__version__)'; } > "$out/machine.txt"
-"$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.jsonl"
-RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.jsonl"
+# Kernels: ROUNDS alternating rounds (torch, furrow, torch, ...), each side's rows merged by the
+# smallest median (scripts/best_of.py), so a burst of load elsewhere does not decide a row.
+rounds=${ROUNDS:-3}
+for r in $(seq "$rounds"); do
+  "$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.r$r.jsonl"
+  RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.r$r.jsonl"
+done
+python3 scripts/best_of.py "$out"/torch_kernels.r*.jsonl > "$out/torch_kernels.jsonl"
+python3 scripts/best_of.py "$out"/furrow_kernels.r*.jsonl > "$out/furrow_kernels.jsonl"
 "$py" scripts/torch_forward_bench.py --threads 2 > "$out/torch_forward.jsonl"
 RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.jsonl"
 # One MAML++ meta-iteration (LSLR, MSL, Adam), 128x160, k 5, 3 steps, 1 task: second and first order.
