@@ -5,39 +5,62 @@
 
 use std::cell::RefCell;
 
-/// Buffers kept per thread at most; the largest are dropped first beyond this.
+/// Buffers kept per thread at most; the smallest are dropped first beyond this.
 const KEEP: usize = 6;
+
+/// Elements kept per thread at most (64 MiB of f32).
+const KEEP_ELEMS: usize = 16 << 20;
 
 thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
 /// A buffer of `len` elements with unspecified contents (whatever an earlier user left).
+///
+/// Reuses the smallest pooled buffer whose capacity suffices (without touching its memory:
+/// every pooled buffer was zero-initialised over its whole capacity when it was made), else
+/// allocates a fresh zeroed one (`calloc`: pages are zeroed lazily by the kernel). Buffers are
+/// never grown in place, which would copy and zero-fill megabytes on every size change.
 pub(crate) fn take(len: usize) -> Vec<f32> {
-    let mut v = POOL.with(|p| {
+    let reused = POOL.with(|p| {
         let mut p = p.borrow_mut();
-        // The smallest buffer that is large enough, else the largest one (grown below).
         let best = (0..p.len())
             .filter(|&i| p[i].capacity() >= len)
-            .min_by_key(|&i| p[i].capacity())
-            .or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()));
-        best.map(|i| p.swap_remove(i)).unwrap_or_default()
+            .min_by_key(|&i| p[i].capacity());
+        best.map(|i| p.swap_remove(i))
     });
-    // resize only writes the part that is new; the rest keeps stale values by design.
-    if v.len() < len {
-        v.resize(len, 0.0);
-    } else {
-        v.truncate(len);
+    match reused {
+        Some(mut v) => {
+            // SAFETY: len <= capacity, and all capacity elements were initialised when the
+            // buffer was allocated (vec! below makes capacity == len) and never de-initialised
+            // (f32 has no drop, and truncation does not uninitialise memory).
+            unsafe { v.set_len(len) };
+            v
+        }
+        None => {
+            let v = vec![0.0f32; len];
+            debug_assert_eq!(v.capacity(), len);
+            v
+        }
     }
-    v
 }
 
 /// Returns a buffer to this thread's pool.
 pub(crate) fn give(v: Vec<f32>) {
     POOL.with(|p| {
         let mut p = p.borrow_mut();
+        // Only buffers made by take (capacity == their initialised length) may come back.
+        if v.capacity() == 0 {
+            return;
+        }
         p.push(v);
         if p.len() > KEEP {
+            // Drop the smallest: large buffers are the expensive ones to make again.
+            let i = (0..p.len()).min_by_key(|&i| p[i].capacity()).unwrap_or(0);
+            p.swap_remove(i);
+        }
+        // Bound what a thread holds on to (peak memory), dropping the largest first.
+        while p.iter().map(|v| v.capacity()).sum::<usize>() > KEEP_ELEMS {
             let i = (0..p.len()).max_by_key(|&i| p[i].capacity()).unwrap_or(0);
             p.swap_remove(i);
         }
