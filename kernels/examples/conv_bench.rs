@@ -1,4 +1,4 @@
-//! Conv2d throughput on the network's real shapes (f32): `cargo run --release -p furrow-kernels --example conv_bench [filter [fwd|bwd_in|bwd_w]]`.
+//! Conv2d throughput on the network's real shapes (f32): `cargo run --release -p furrow-kernels --example conv_bench [filter [fwd|bwd_in|bwd_w]]` (batch 5, or BATCH=n).
 
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
@@ -49,7 +49,10 @@ fn main() {
         (
             name,
             Conv2dGeom {
-                n: 5,
+                n: std::env::var("BATCH")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(5),
                 c_in,
                 h,
                 w,

@@ -1162,7 +1162,8 @@ unsafe fn sgemm_st(
                 };
                 // Next a block: the next row block, else the first one of the next depth step.
                 pf.lines.clear();
-                let an = if pre.is_some() {
+                // (Not for thin column blocks: too few kernel calls to spread the hints over.)
+                let an = if pre.is_some() || nc < 2 * NR {
                     None
                 } else if ic + MC < m {
                     Some((ic + MC, pc))
