@@ -6,14 +6,14 @@
 //! 1x1 stride-1 unpadded convolutions skip im2col and multiply the input planes directly.
 //!
 //! Which path a call takes (f32 with AVX-512; f64 and other CPUs always take explicit im2col):
-//! - forward and weight gradient on wide maps (phase row at most [`SHIFT_MAX_WIDEN`] of the
-//!   output row): the shifted path ([`Shifted`]), any stride;
+//! - forward and weight gradient on wide maps (phase row at most `SHIFT_MAX_WIDEN` of the
+//!   output row): the shifted path (`Shifted`), any stride;
 //! - stride-1 input gradient: a forward convolution of `gy` with the flipped kernel (so the
-//!   shifted path again on wide maps), or gemm + col2im on tiny maps ([`FLIP_MIN_PIXELS`]);
+//!   shifted path again on wide maps), or gemm + col2im on tiny maps (`FLIP_MIN_PIXELS`);
 //! - strided input gradient: per-phase shifted products on wide maps
-//!   ([`backward_input_phased`]), else gemm + col2im accumulated by phase;
+//!   (`backward_input_phased`), else gemm + col2im accumulated by phase;
 //! - everything else: implicit im2col (the gemm gathers its packed panels from the input);
-//! - 1x1 weight gradients with at most [`FEW_OUTPUTS`] outputs: dot products.
+//! - 1x1 weight gradients with at most `FEW_OUTPUTS` outputs: dot products.
 //!
 //! The thresholds were set by measurement (`cargo run --release -p furrow-kernels --example
 //! conv_bench`, A/B on the keypoint net's shapes).
