@@ -7,30 +7,24 @@ scripts/bench_side_by_side.sh runs torch and furrow alternately, several rounds,
 side with this, so that a burst of load from other jobs on a shared machine (whichever side it
 hits) does not decide a row. Both sides get the same treatment. Standard library only.
 """
-import json, sys
+import json, os, sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from compare import load  # noqa: E402  (the same JSONL reader as compare.py)
 
 
 def main(paths):
     best, order, seen = {}, [], {}
     for path in paths:
-        with open(path) as f:
-            for line in f:
-                line = line.strip()
-                if not line or line.startswith('#'):
-                    continue
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if not isinstance(r, dict) or 'op' not in r or 'median_s' not in r:
-                    continue
-                key = (r['op'], str(r.get('shape', '')))
-                seen[key] = seen.get(key, 0) + 1
-                if key not in best:
-                    order.append(key)
-                    best[key] = r
-                elif r['median_s'] < best[key]['median_s']:
-                    best[key] = r
+        rows, keys = load(path)
+        for key in keys:
+            r = rows[key]
+            seen[key] = seen.get(key, 0) + 1
+            if key not in best:
+                order.append(key)
+                best[key] = r
+            elif r['median_s'] < best[key]['median_s']:
+                best[key] = r
     for key in order:
         r = dict(best[key])
         r['rounds'] = seen[key]

@@ -317,25 +317,9 @@ pub fn batch_norm_backward_sums<T: Float>(
         "batch_norm_backward_sums: invstd has {} elements, expected {c}",
         invstd.len()
     );
-    let sums: Vec<(T, T)> = (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            // Per plane in T lanes, then the planes are added in f64.
-            // sum(gy * xhat) = invstd * sum(gy * (x - mean)).
-            let (m, s) = (mean[ch], invstd[ch]);
-            let (mut sg, mut sgx) = (0.0f64, 0.0f64);
-            let level = Level::best();
-            for b in 0..n {
-                let o = (b * c + ch) * hw;
-                let (g, v) = (&gy[o..o + hw], &x[o..o + hw]);
-                let (a, d) = sums_plane_mv(level, g, v, m);
-                sg += a;
-                sgx += d;
-            }
-            (T::from_f64(sg), T::from_f64(sgx * s.to_f64()))
-        })
-        .collect();
-    sums.into_iter().unzip()
+    // The fused pass without the input gradient (gamma is then unused).
+    let ones = vec![T::ONE; c];
+    batch_norm_backward(x, gy, n, c, hw, mean, invstd, &ones, None)
 }
 
 /// The input gradient of training-mode batch norm from the two sums of
