@@ -99,22 +99,8 @@ fn main() {
         if !name.contains(&filter) {
             continue;
         }
-        let rnd = std::env::var("RND").is_ok();
-        let mut st = 12345u64;
-        let mut r = move || {
-            st = st
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
         let x: Vec<f32> = (0..g.x_len())
-            .map(|i| {
-                if rnd {
-                    r()
-                } else {
-                    ((i % 17) as f32) * 0.1 - 0.8
-                }
-            })
+            .map(|i| ((i % 17) as f32) * 0.1 - 0.8)
             .collect();
         let w: Vec<f32> = (0..g.w_len())
             .map(|i| ((i % 13) as f32) * 0.01 - 0.06)

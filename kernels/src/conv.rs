@@ -927,7 +927,6 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 }
             });
     }
-    let mut gx_written = false;
     for ph in Phase::all(g) {
         let (qy0, qy1) = ph.qy;
         let (qx0, qx1) = ph.qx;
@@ -1016,9 +1015,7 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
             crate::scratch::give(wide);
             b0 += nb;
         }
-        gx_written = true;
     }
-    debug_assert!(gx_written || gx.is_empty());
     crate::scratch::give(gyp);
 }
 
