@@ -334,6 +334,23 @@ unsafe fn gemm_view<T: Float>(
     crate::gemm_avx512::sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
 }
 
+/// A pooled `[m, n]` buffer holding `a[m, k] * b` (`a` row-major, `b` a view): the "wide"
+/// result of a shifted product, overwritten (beta 0), so its stale contents are never read.
+/// Hand it back with [`crate::scratch::give`].
+///
+/// # Safety
+/// As [`gemm_view`]: AVX-512 available and the view covering `k x n`.
+unsafe fn wide_product(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    a_trans: bool,
+    b: crate::gemm_avx512::BSrc,
+) -> Vec<f32> {
+    let mut wide = crate::scratch::take(m * n);
+    gemm_view((m, k, n), a, a_trans, b, 0.0, &mut wide);
+    wide
+}
+
 /// The implicit im2col matrix of the images at `x` (`transposed`: its transpose).
 fn cols_view<T: Float>(x: &[T], g: &Conv2dGeom, transposed: bool) -> crate::gemm_avx512::BSrc {
     use crate::gemm_avx512::{BSrc, ConvView};
@@ -530,20 +547,9 @@ fn forward_shifted<T: Float>(
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
         let (ic, wp) = (sh.img_cols, sh.wq);
-        let mut wide = crate::scratch::take(g.c_out * nb * ic);
         // SAFETY: fast_f32 holds (shifted_ok); the view covers k rows and nb * ic columns
-        // inside sh.buf (the slack covers the last garbage columns). beta 0: wide is
-        // overwritten, its stale contents never read.
-        unsafe {
-            gemm_view(
-                (g.c_out, k, nb * ic),
-                w,
-                w_trans,
-                sh.view(false),
-                0.0,
-                &mut wide,
-            )
-        };
+        // inside sh.buf (the slack covers the last garbage columns).
+        let wide = unsafe { wide_product((g.c_out, k, nb * ic), w, w_trans, sh.view(false)) };
         // Keep the valid columns, adding the bias.
         let wref = &wide;
         y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l]
@@ -983,17 +989,14 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 img_cols,
                 img_stride: g.c_out * pg,
             };
-            let mut wide = crate::scratch::take(g.c_in * nb * img_cols);
             // SAFETY: fast_f32 holds (phased_ok); every row of the view over nb images stays
             // inside gyp (rows below qy1 + ly < hg, the slack covers the last row's spill).
-            unsafe {
-                gemm_view(
+            let wide = unsafe {
+                wide_product(
                     (g.c_in, k, nb * img_cols),
                     &wp,
                     false,
                     crate::gemm_avx512::BSrc::Shift(v),
-                    0.0,
-                    &mut wide,
                 )
             };
             let wref = &wide;

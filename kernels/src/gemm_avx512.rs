@@ -1377,6 +1377,29 @@ mod tests {
     use super::*;
     use crate::conv::Conv2dGeom;
 
+    /// A square-kernel geometry with one output channel (the im2col views ignore `c_out`).
+    fn square(
+        n: usize,
+        c_in: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Conv2dGeom {
+        Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out: 1,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        }
+    }
+
     #[test]
     fn transpose_matches_scalar() {
         if !available() {
@@ -1432,17 +1455,7 @@ mod tests {
         if !available() {
             return;
         }
-        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out: 1,
-            kh: k,
-            kw: k,
-            stride,
-            pad,
-        };
+        let g = square;
         for g in [
             g(2, 3, 7, 9, 3, 1, 1),
             g(3, 2, 9, 6, 3, 2, 1),
@@ -1487,17 +1500,7 @@ mod tests {
     /// The implicit im2col view, read at arbitrary offsets and strides, equals explicit im2col.
     #[test]
     fn conv_view_fill_matches_im2col() {
-        let g = |n, c_in, h, w, k, stride, pad| Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out: 1,
-            kh: k,
-            kw: k,
-            stride,
-            pad,
-        };
+        let g = square;
         for g in [
             g(2, 3, 7, 9, 3, 1, 1),
             g(3, 2, 9, 6, 3, 2, 1),

@@ -130,13 +130,14 @@ pub fn batch_norm_apply<T: Float>(
     if hw == 0 {
         return;
     }
+    let level = Level::best();
     y.par_chunks_mut(hw)
         .zip(x.par_chunks(hw))
         .enumerate()
         .for_each(|(p, (yp, xp))| {
             let ch = p % c;
             let (m, s, b) = (mean[ch], invstd[ch] * gamma[ch], beta[ch]);
-            apply_plane_mv(Level::best(), xp, m, s, b, relu, yp)
+            apply_plane_mv(level, xp, m, s, b, relu, yp)
         });
 }
 
@@ -232,8 +233,7 @@ pub fn batch_norm_backward<T: Float>(
             }
             let (sum_g, sum_gx) = (T::from_f64(sg), T::from_f64(sgx * s.to_f64()));
             if let Some(out) = out {
-                let k = gamma[ch] * s;
-                let (mg, smgx) = (sum_g / m_count, s * (sum_gx / m_count));
+                let (k, mg, smgx) = bwd_input_coeffs(gamma[ch], s, sum_g, sum_gx, m_count);
                 for b in 0..n {
                     let o = (b * c + ch) * hw;
                     // SAFETY: plane (b, ch) is written by this task only; gx has len elements.
@@ -246,6 +246,12 @@ pub fn batch_norm_backward<T: Float>(
         })
         .collect();
     sums.into_iter().unzip()
+}
+
+/// Per-channel coefficients of the input gradient, `(gamma invstd, sum_gy / m, invstd *
+/// sum_gyxhat / m)`, as [`bwd_input_plane`] takes them (`k`, `mg`, `smgx`).
+fn bwd_input_coeffs<T: Float>(gamma: T, invstd: T, sum_gy: T, sum_gyxhat: T, m: T) -> (T, T, T) {
+    (gamma * invstd, sum_gy / m, invstd * (sum_gyxhat / m))
 }
 
 /// `sum a b` in `LANES` accumulators of `T`, added in f64 (AVX-512 build where available).
@@ -363,13 +369,12 @@ pub fn batch_norm_backward_input<T: Float>(
         return;
     }
     let m = T::from_usize(n * hw);
+    let level = Level::best();
     gx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
         let ch = p % c;
         let (xs, gs) = (&x[p * hw..(p + 1) * hw], &gy[p * hw..(p + 1) * hw]);
-        let k = gamma[ch] * invstd[ch];
-        let (mg, mgx) = (sum_gy[ch] / m, sum_gyxhat[ch] / m);
-        let (mu, smgx) = (mean[ch], invstd[ch] * mgx);
-        bwd_input_plane_mv(Level::best(), gs, xs, k, mg, mu, smgx, out);
+        let (k, mg, smgx) = bwd_input_coeffs(gamma[ch], invstd[ch], sum_gy[ch], sum_gyxhat[ch], m);
+        bwd_input_plane_mv(level, gs, xs, k, mg, mean[ch], smgx, out);
     });
 }
 
