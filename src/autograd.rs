@@ -184,6 +184,8 @@ pub fn grad<T: Float>(
             grads.remove(&t.id())
         };
         let Some(g) = g else { continue };
+        // Accumulation and bookkeeping since the last op built.
+        crate::profile::lap("autograd");
         let pg = (node.backward)(&g, &node.parents, t)?;
         debug_assert_eq!(
             pg.len(),

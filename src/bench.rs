@@ -449,8 +449,10 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         adapt: &adapt,
     };
     let mut times = Vec::new();
+    let mut profile = Vec::new();
     for it in 0..=c.iters {
         let t0 = Instant::now();
+        crate::profile::reset();
         let p = crate::model::ParamMap {
             tensors: all
                 .iter()
@@ -475,9 +477,19 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         let mut grads = g.params;
         grads.extend(g.lrs.into_iter().map(|(k, v)| (format!("lslr.{k}"), v)));
         opt.step(&mut all, &grads)?;
+        crate::profile::lap("adam_step");
         if it > 0 {
             times.push(t0.elapsed().as_secs_f64());
+            if it == 1 {
+                profile = crate::profile::take();
+            }
         }
+    }
+    if crate::profile::enabled() {
+        eprintln!(
+            "FURROW_PROFILE: first timed iteration, by op (main thread wall time)\n{}",
+            crate::profile::format_table(&profile)
+        );
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     Ok(BenchRecord {

@@ -24,6 +24,7 @@ pub mod learn;
 pub mod model;
 pub mod ops;
 pub mod optim;
+pub mod profile;
 pub mod tensor;
 pub mod verify;
 

@@ -37,6 +37,7 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     let cli = Cli::parse();
     let r = match &cli.command {
         Command::Demo(a) => cli::demo::run(a),
@@ -52,5 +53,24 @@ fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// Tells glibc's allocator to keep freed tensor buffers for reuse.
+///
+/// Every op allocates its result, and with glibc's defaults a buffer of a few MiB is mmap'd and
+/// unmapped again when freed, so the next op of that size faults in fresh zeroed pages: in a
+/// MAML++ meta-iteration that is about 100 MiB of page faults and 0.6 s of system time per
+/// iteration (`perf stat -e page-faults furrow bench maml --iters 1` against `--iters 3`).
+/// Serving everything under 32 MiB (glibc's largest mmap threshold) from the heap and never
+/// trimming it makes the steady state fault-free. Library users can get the same with
+/// `GLIBC_TUNABLES=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824`.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread is started.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
 }

@@ -1,8 +1,8 @@
 //! Elementwise ops: arithmetic with NumPy broadcasting, scalar ops and unary functions.
 
-use super::{map1, map2, want};
+use super::{fill_runs, map1, map2, want};
 use crate::error::Result;
-use crate::tensor::shape::{broadcast_shapes, broadcast_strides, for_each_run, numel};
+use crate::tensor::shape::{broadcast_shapes, broadcast_strides};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
 
@@ -28,17 +28,32 @@ fn broadcast_map<T: Float>(
     let sa = broadcast_strides(a.shape(), &out);
     let sb = broadcast_strides(b.shape(), &out);
     let (da, db) = (a.data(), b.data());
-    let mut v = Vec::with_capacity(numel(&out));
-    for_each_run(&out, &sa, &sb, |oa, ob, len, la, lb| match (la, lb) {
-        (1, 1) => v.extend(
-            da[oa..oa + len]
-                .iter()
-                .zip(&db[ob..ob + len])
-                .map(|(&x, &y)| f(x, y)),
-        ),
-        (1, 0) => v.extend(da[oa..oa + len].iter().map(|&x| f(x, db[ob]))),
-        (0, 1) => v.extend(db[ob..ob + len].iter().map(|&y| f(da[oa], y))),
-        _ => v.extend((0..len).map(|j| f(da[oa + j * la], db[ob + j * lb]))),
+    let v = fill_runs(&out, &sa, &sb, |oa, ob, la, lb, dst| {
+        let len = dst.len();
+        match (la, lb) {
+            (1, 1) => {
+                for ((d, &x), &y) in dst.iter_mut().zip(&da[oa..oa + len]).zip(&db[ob..ob + len]) {
+                    d.write(f(x, y));
+                }
+            }
+            (1, 0) => {
+                let y = db[ob];
+                for (d, &x) in dst.iter_mut().zip(&da[oa..oa + len]) {
+                    d.write(f(x, y));
+                }
+            }
+            (0, 1) => {
+                let x = da[oa];
+                for (d, &y) in dst.iter_mut().zip(&db[ob..ob + len]) {
+                    d.write(f(x, y));
+                }
+            }
+            _ => {
+                for (j, d) in dst.iter_mut().enumerate() {
+                    d.write(f(da[oa + j * la], db[ob + j * lb]));
+                }
+            }
+        }
     });
     Ok((v, out))
 }

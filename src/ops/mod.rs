@@ -17,7 +17,7 @@ use furrow_kernels::Float;
 use rayon::prelude::*;
 
 /// Below this many elements, elementwise work stays on one thread.
-const PAR_MIN: usize = 1 << 15;
+pub(crate) const PAR_MIN: usize = 1 << 15;
 
 /// `f` applied to each element, in parallel for large inputs.
 pub(crate) fn map1<T: Float>(x: &[T], f: impl Fn(T) -> T + Sync + Send) -> Vec<T> {
@@ -61,12 +61,57 @@ pub(crate) fn want<T: Float>(
 /// The elements of `shape`, in row-major order, read from `d` through `read` strides
 /// (0 on broadcast axes): the copy behind expand and permute.
 pub(crate) fn gather_strided<T: Float>(d: &[T], shape: &[usize], read: &[usize]) -> Vec<T> {
-    use crate::tensor::shape::{for_each_run, numel, strides};
-    let mut v = Vec::with_capacity(numel(shape));
-    for_each_run(shape, &strides(shape), read, |_, o, len, _, lo| match lo {
-        0 => v.extend(std::iter::repeat_n(d[o], len)),
-        1 => v.extend_from_slice(&d[o..o + len]),
-        _ => v.extend((0..len).map(|j| d[o + j * lo])),
-    });
+    use crate::tensor::shape::strides;
+    fill_runs(shape, &strides(shape), read, |_, o, _, lo, dst| match lo {
+        0 => dst.iter_mut().for_each(|x| {
+            x.write(d[o]);
+        }),
+        1 => dst.iter_mut().zip(&d[o..]).for_each(|(x, &v)| {
+            x.write(v);
+        }),
+        _ => dst.iter_mut().enumerate().for_each(|(j, x)| {
+            x.write(d[o + j * lo]);
+        }),
+    })
+}
+
+/// A new vector of `numel(shape)` elements, written run by run (see [`RunPlan`]): `fill(start_a,
+/// start_b, step_a, step_b, dst)` must write every element of `dst`, the run's output. Large
+/// outputs are filled in parallel over ranges of runs.
+///
+/// [`RunPlan`]: crate::tensor::shape::RunPlan
+pub(crate) fn fill_runs<T: Float>(
+    shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+    fill: impl Fn(usize, usize, usize, usize, &mut [std::mem::MaybeUninit<T>]) + Sync,
+) -> Vec<T> {
+    use crate::tensor::shape::{numel, RunPlan};
+    let n = numel(shape);
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    if n == 0 {
+        return v;
+    }
+    let plan = RunPlan::new(shape, sa, sb);
+    let len = plan.len;
+    let out = &mut v.spare_capacity_mut()[..n];
+    let fill_range = |r0: usize, r1: usize, out: &mut [std::mem::MaybeUninit<T>]| {
+        let mut pos = 0;
+        plan.for_range(r0, r1, |a, b, len, la, lb| {
+            fill(a, b, la, lb, &mut out[pos..pos + len]);
+            pos += len;
+        });
+    };
+    // Runs per parallel chunk: at least PAR_MIN / 4 elements each.
+    let chunk = (PAR_MIN / 4).div_ceil(len.max(1)).max(1);
+    if n >= PAR_MIN && plan.runs > chunk {
+        out.par_chunks_mut(chunk * len)
+            .enumerate()
+            .for_each(|(ci, o)| fill_range(ci * chunk, (ci * chunk + chunk).min(plan.runs), o));
+    } else {
+        fill_range(0, plan.runs, out);
+    }
+    // SAFETY: the runs tile 0..n, and `fill` wrote every element of each run.
+    unsafe { v.set_len(n) };
     v
 }

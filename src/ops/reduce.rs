@@ -1,9 +1,10 @@
 //! Reductions (sum, mean, max, argmax) and their adjoints (expand, sum_to).
 
 use crate::error::{Error, Result};
-use crate::tensor::shape::{broadcast_strides, for_each_run, norm_axis, numel, strides};
+use crate::tensor::shape::{broadcast_strides, norm_axis, numel, strides, RunPlan};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
+use rayon::prelude::*;
 
 /// Sorted, de-duplicated axes, each checked against the rank.
 fn norm_axes(op: &'static str, axes: &[isize], rank: usize) -> Result<Vec<usize>> {
@@ -45,26 +46,50 @@ impl<T: Float> Tensor<T> {
         if ax.len() == 1 && ax[0] == self.rank() - 1 {
             // The common case: contiguous rows.
             let w = self.shape()[ax[0]].max(1);
-            for (o, row) in acc.iter_mut().zip(d.chunks(w)) {
-                *o = row.iter().copied().sum();
+            if d.len() >= super::PAR_MIN && acc.len() > 1 {
+                let min_rows = (super::PAR_MIN / 4).div_ceil(w);
+                acc.par_iter_mut()
+                    .zip(d.par_chunks(w))
+                    .with_min_len(min_rows)
+                    .for_each(|(o, row)| *o = row.iter().copied().sum());
+            } else {
+                for (o, row) in acc.iter_mut().zip(d.chunks(w)) {
+                    *o = row.iter().copied().sum();
+                }
             }
         } else {
             // Runs over the input: a reduced inner axis sums a slice into one output, a kept
             // one adds a slice onto a row of outputs.
             let os = broadcast_strides(&ks, self.shape());
-            for_each_run(
-                self.shape(),
-                &strides(self.shape()),
-                &os,
-                |i, o, len, li, lo| match (li, lo) {
+            let plan = RunPlan::new(self.shape(), &strides(self.shape()), &os);
+            let sum_range = |r0: usize, r1: usize, acc: &mut [T]| {
+                plan.for_range(r0, r1, |i, o, len, li, lo| match (li, lo) {
                     (1, 0) => acc[o] += d[i..i + len].iter().copied().sum::<T>(),
                     (1, 1) => acc[o..o + len]
                         .iter_mut()
                         .zip(&d[i..i + len])
                         .for_each(|(a, &v)| *a += v),
                     _ => (0..len).for_each(|j| acc[o + j * lo] += d[i + j * li]),
-                },
-            );
+                })
+            };
+            // Large inputs with a small result: one private result per thread, summed after.
+            let parts = rayon::current_num_threads().min(plan.runs);
+            if d.len() >= super::PAR_MIN && parts > 1 && acc.len() * parts <= d.len() {
+                let per = plan.runs.div_ceil(parts);
+                let partial: Vec<Vec<T>> = (0..parts)
+                    .into_par_iter()
+                    .map(|t| {
+                        let mut a = vec![T::ZERO; acc.len()];
+                        sum_range(t * per, ((t + 1) * per).min(plan.runs), &mut a);
+                        a
+                    })
+                    .collect();
+                for p in partial {
+                    acc.iter_mut().zip(&p).for_each(|(a, &v)| *a += v);
+                }
+            } else {
+                sum_range(0, plan.runs, &mut acc);
+            }
         }
         let out_shape = if keepdim {
             ks.clone()

@@ -108,6 +108,7 @@ impl<T: Float> Tensor<T> {
         parents: &[&Tensor<T>],
         backward: impl BackwardFn<T> + 'static,
     ) -> Self {
+        crate::profile::lap(op);
         let track = autograd::is_grad_enabled() && parents.iter().any(|p| p.requires_grad());
         let node = track.then(|| Node {
             op,

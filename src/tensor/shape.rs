@@ -114,35 +114,84 @@ pub fn for_each_run(
     shape: &[usize],
     sa: &[usize],
     sb: &[usize],
-    mut f: impl FnMut(usize, usize, usize, usize, usize),
+    f: impl FnMut(usize, usize, usize, usize, usize),
 ) {
     if numel(shape) == 0 {
         return;
     }
-    let (shape, [sa, sb]) = coalesce(shape, [sa, sb]);
-    let rank = shape.len();
-    let last = shape[rank - 1];
-    let (la, lb) = (sa[rank - 1], sb[rank - 1]);
-    let runs = numel(&shape) / last;
-    let mut idx = vec![0usize; rank];
-    let (mut ba, mut bb) = (0usize, 0usize);
-    for r in 0..runs {
-        f(ba, bb, last, la, lb);
-        if r + 1 == runs {
+    let plan = RunPlan::new(shape, sa, sb);
+    plan.for_range(0, plan.runs, f);
+}
+
+/// A walk over `shape` as runs along its coalesced last axis (see [`for_each_run`]), which can
+/// be cut into ranges of runs: the unit of parallel work for strided and broadcast ops.
+#[derive(Clone, Debug)]
+pub struct RunPlan {
+    shape: Vec<usize>,
+    sa: Vec<usize>,
+    sb: Vec<usize>,
+    /// Number of runs.
+    pub runs: usize,
+    /// Elements per run.
+    pub len: usize,
+}
+
+impl RunPlan {
+    /// The runs of `shape` read through the stride sets `sa` and `sb` (shape must be non-empty).
+    pub fn new(shape: &[usize], sa: &[usize], sb: &[usize]) -> Self {
+        let (shape, [sa, sb]) = coalesce(shape, [sa, sb]);
+        let len = shape[shape.len() - 1];
+        let runs = numel(&shape) / len.max(1);
+        RunPlan {
+            shape,
+            sa,
+            sb,
+            runs,
+            len,
+        }
+    }
+
+    /// Calls `f(start_a, start_b, len, step_a, step_b)` for runs `r0..r1`, in order.
+    pub fn for_range(
+        &self,
+        r0: usize,
+        r1: usize,
+        mut f: impl FnMut(usize, usize, usize, usize, usize),
+    ) {
+        if r0 >= r1 {
             return;
         }
-        let mut ax = rank - 1;
-        loop {
-            ax -= 1;
-            idx[ax] += 1;
-            ba += sa[ax];
-            bb += sb[ax];
-            if idx[ax] < shape[ax] {
-                break;
+        let rank = self.shape.len();
+        let (sh, sa, sb) = (&self.shape, &self.sa, &self.sb);
+        let (la, lb) = (sa[rank - 1], sb[rank - 1]);
+        // Multi-index of run r0 over the outer axes, and its offsets.
+        let mut idx = vec![0usize; rank];
+        let (mut ba, mut bb) = (0usize, 0usize);
+        let mut rest = r0;
+        for ax in (0..rank - 1).rev() {
+            idx[ax] = rest % sh[ax];
+            rest /= sh[ax];
+            ba += idx[ax] * sa[ax];
+            bb += idx[ax] * sb[ax];
+        }
+        for r in r0..r1 {
+            f(ba, bb, self.len, la, lb);
+            if r + 1 == r1 {
+                return;
             }
-            ba -= sa[ax] * shape[ax];
-            bb -= sb[ax] * shape[ax];
-            idx[ax] = 0;
+            let mut ax = rank - 1;
+            loop {
+                ax -= 1;
+                idx[ax] += 1;
+                ba += sa[ax];
+                bb += sb[ax];
+                if idx[ax] < sh[ax] {
+                    break;
+                }
+                ba -= sa[ax] * sh[ax];
+                bb -= sb[ax] * sh[ax];
+                idx[ax] = 0;
+            }
         }
     }
 }
