@@ -570,7 +570,8 @@ fn forward_shifted<T: Float>(
     }
 }
 
-/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero).
+/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
+/// kernels, overwritten for larger ones).
 fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
     let (x, gy, gw) = (as_f32(x), as_f32(gy), as_f32_mut(gw));
     let (oh, ow) = (g.out_h(), g.out_w());
@@ -1197,18 +1198,22 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         "conv2d_backward_weight: gw has {} elements, geometry {g:?}",
         gw.len()
     );
-    gw.fill(T::ZERO);
     let l = g.out_h() * g.out_w();
     let (k, hw) = (g.k_len(), g.h * g.w);
-    if gw.is_empty() || l == 0 {
+    if gw.is_empty() || l == 0 || g.n == 0 {
+        gw.fill(T::ZERO);
         return;
     }
     if g.is_pointwise() && g.c_out <= FEW_OUTPUTS {
+        gw.fill(T::ZERO);
         return backward_weight_few_outputs(x, gy, g, gw);
     }
     // 1x1 kernels over few channels: the copies of the shifted path cost more than the
     // packed gathers they save (conv_bench: 64 -> 128 at 56x80 slower, 256 -> 512 faster).
     if shifted_ok::<T>(g) && (g.kh * g.kw > 1 || g.c_in >= 128) {
+        if g.kh * g.kw == 1 {
+            gw.fill(T::ZERO); // accumulated in place; larger kernels overwrite it
+        }
         return backward_weight_shifted(x, gy, g, gw);
     }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
@@ -1219,6 +1224,8 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
+        // The first group overwrites gw (no zero fill, no read of it), later ones add.
+        let beta = if b0 == 0 { 0.0 } else { 1.0 };
         let xs = &x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
         let gys = &gy[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
         let a: &[T] = if nb == 1 {
@@ -1235,7 +1242,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
                     a,
                     false,
                     cols_view(xs, g, true),
-                    1.0,
+                    beta,
                     gw,
                 )
             };
@@ -1257,7 +1264,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
             false,
             cols_ref,
             true,
-            T::ONE,
+            T::from_f64(beta as f64),
             gw,
         );
         b0 += nb;
@@ -1535,6 +1542,8 @@ mod tests {
             g(5, 64, 7, 10, 24, 3, 1, 1),
             g(1, 20, 9, 9, 8, 3, 1, 0),
             g(2, 3, 40, 40, 8, 7, 2, 3),
+            // Over 1024 outputs per image: one product per image (beta 0, then 1).
+            g(2, 3, 64, 64, 8, 7, 2, 3),
             // Pointwise with few outputs (the head): dot-product weight gradient.
             g(2, 20, 9, 40, 3, 1, 1, 0),
         ];
@@ -1575,11 +1584,12 @@ mod tests {
             conv2d_forward(&x, &w, Some(&bias), &g, &mut y);
             conv2d_forward(&f(&x), &f(&w), Some(&f(&bias)), &g, &mut y32);
             let mut gx = vec![0.0; g.x_len()];
-            let mut gx32 = vec![0.0f32; g.x_len()];
+            // Both gradients overwrite their outputs: stale NaNs must not leak either.
+            let mut gx32 = vec![f32::NAN; g.x_len()];
             conv2d_backward_input(&gy, &w, &g, &mut gx);
             conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
             let mut gw = vec![0.0; g.w_len()];
-            let mut gw32 = vec![0.0f32; g.w_len()];
+            let mut gw32 = vec![f32::NAN; g.w_len()];
             conv2d_backward_weight(&x, &gy, &g, &mut gw);
             conv2d_backward_weight(&f(&x), &f(&gy), &g, &mut gw32);
             // Without a bias the fast path overwrites y (beta 0): stale NaNs must not leak.
