@@ -7,6 +7,7 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use crate::scratch;
 use rayon::prelude::*;
 
 const MR: usize = 8;
@@ -1054,7 +1055,8 @@ impl PackedA {
 /// Packs all of `a` (`m x k`) in the [`PackedA`] layout, in parallel over depth blocks.
 unsafe fn prepack_a(m: usize, k: usize, a: *const f32, rsa: isize, csa: isize) -> Vec<f32> {
     let m_pad = m.next_multiple_of(MR);
-    let mut out = vec![0.0f32; m_pad * k];
+    // Every element is written by pack_a (padding rows included); the caller gives it back.
+    let mut out = scratch::take(m_pad * k);
     let ap = a as usize;
     out.par_chunks_mut(m_pad * KC)
         .enumerate()
@@ -1103,14 +1105,16 @@ unsafe fn sgemm_st(
         .min(NC);
     // Packing buffers sized to the problem, so small products do not pay for full blocks.
     let kmax = KC.min(k_end - k_begin);
+    // Pooled (dirty) buffers: the packing writes every element a kernel reads, padding
+    // included, so no zero fill is needed.
     let mut pa = if pre.is_some() {
         Vec::new()
     } else {
-        vec![0.0f32; MC.min(m.next_multiple_of(MR)) * kmax]
+        scratch::take(MC.min(m.next_multiple_of(MR)) * kmax)
     };
-    let mut pb = vec![0.0f32; kmax * nc_step.min(ncols.next_multiple_of(NR))];
-    let mut scratch = if matches!(b, BSrc::ColsT(_) | BSrc::ShiftT(_)) {
-        vec![0.0f32; NR * kmax]
+    let mut pb = scratch::take(kmax * nc_step.min(ncols.next_multiple_of(NR)));
+    let mut tbuf = if matches!(b, BSrc::ColsT(_) | BSrc::ShiftT(_)) {
+        scratch::take(NR * kmax)
     } else {
         Vec::new()
     };
@@ -1131,7 +1135,7 @@ unsafe fn sgemm_st(
         for pc in (k_begin..k_end).step_by(KC) {
             let kc = KC.min(k_end - pc);
             let beta_eff = if pc == k_begin { beta } else { 1.0 };
-            pack_b(b, pc, kc, jc, nc, &mut pb, &mut scratch);
+            pack_b(b, pc, kc, jc, nc, &mut pb, &mut tbuf);
             // Input lines of the next b block (only the im2col views gather).
             b_lines.clear();
             if let Some((jn, pn)) = next_b(jc, pc) {
@@ -1201,6 +1205,9 @@ unsafe fn sgemm_st(
             }
         }
     }
+    scratch::give(pa);
+    scratch::give(pb);
+    scratch::give(tbuf);
 }
 
 /// Parallel `c[m,n] = alpha op(a) op(b) + beta c` (strided `a`, `b`; row-major contiguous `c`).
@@ -1287,7 +1294,8 @@ pub(crate) unsafe fn sgemm_src(
             // share of b; partial products are summed afterwards.
             let kp = k.div_ceil(threads).next_multiple_of(KC).min(k);
             let parts = k.div_ceil(kp);
-            let mut partial = vec![0.0f32; (parts - 1) * m * n];
+            // Overwritten by the beta-0 products below.
+            let mut partial = scratch::take((parts - 1) * m * n);
             let pp = partial.as_mut_ptr() as usize;
             (0..parts).into_par_iter().for_each(|t| {
                 let k0 = t * kp;
@@ -1315,10 +1323,11 @@ pub(crate) unsafe fn sgemm_src(
             });
             let cs = std::slice::from_raw_parts_mut(c, m * n);
             for part in partial.chunks_exact(m * n) {
-                for (o, v) in cs.iter_mut().zip(part) {
-                    *o += *v;
-                }
+                cs.par_chunks_mut(1 << 14)
+                    .zip(part.par_chunks(1 << 14))
+                    .for_each(|(o, p)| o.iter_mut().zip(p).for_each(|(o, v)| *o += *v));
             }
+            scratch::give(partial);
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
             let pk = pre(cols, &mut buf);
@@ -1364,6 +1373,7 @@ pub(crate) unsafe fn sgemm_src(
                 )
             });
         }
+        scratch::give(buf);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

@@ -29,7 +29,7 @@ pub(crate) fn take(len: usize) -> Vec<f32> {
             .min_by_key(|&i| p[i].capacity());
         best.map(|i| p.swap_remove(i))
     });
-    match reused {
+    let v = match reused {
         Some(mut v) => {
             // SAFETY: len <= capacity, and all capacity elements were initialised when the
             // buffer was allocated (vec! below makes capacity == len) and never de-initialised
@@ -42,7 +42,15 @@ pub(crate) fn take(len: usize) -> Vec<f32> {
             debug_assert_eq!(v.capacity(), len);
             v
         }
-    }
+    };
+    // The kernels' own tests get NaN-poisoned buffers, so a read before a write shows.
+    #[cfg(test)]
+    let v = {
+        let mut v = v;
+        v.fill(f32::NAN);
+        v
+    };
+    v
 }
 
 /// Returns a buffer to this thread's pool.
