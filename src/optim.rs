@@ -3,6 +3,7 @@
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 
 /// Adam (Kingma & Ba) with PyTorch's defaults (betas 0.9, 0.999; eps 1e-8; no weight decay).
@@ -78,16 +79,28 @@ impl<T: Float> Adam<T> {
                 .v
                 .entry(name.clone())
                 .or_insert_with(|| vec![T::ZERO; n]);
-            let mut out = Vec::with_capacity(n);
-            for i in 0..n {
-                let gi = g.data()[i].to_f64();
-                let mi = b1 * m[i].to_f64() + (1.0 - b1) * gi;
-                let vi = b2 * v[i].to_f64() + (1.0 - b2) * gi * gi;
-                m[i] = T::from_f64(mi);
-                v[i] = T::from_f64(vi);
-                let denom = (vi / bc2).sqrt() + self.eps;
-                out.push(T::from_f64(p.data()[i].to_f64() - step * mi / denom));
-            }
+            let (gd, pd, eps) = (g.data(), p.data(), self.eps);
+            let mut out: Vec<T> = Vec::with_capacity(n);
+            // Chunks of the moments, the gradient, the parameter and the result, in parallel.
+            const CHUNK: usize = 1 << 14;
+            out.spare_capacity_mut()[..n]
+                .par_chunks_mut(CHUNK)
+                .zip(m.par_chunks_mut(CHUNK))
+                .zip(v.par_chunks_mut(CHUNK))
+                .zip(gd.par_chunks(CHUNK).zip(pd.par_chunks(CHUNK)))
+                .for_each(|(((o, mc), vc), (gc, pc))| {
+                    for ((((o, m), v), &g), &p) in o.iter_mut().zip(mc).zip(vc).zip(gc).zip(pc) {
+                        let gi = g.to_f64();
+                        let mi = b1 * m.to_f64() + (1.0 - b1) * gi;
+                        let vi = b2 * v.to_f64() + (1.0 - b2) * gi * gi;
+                        *m = T::from_f64(mi);
+                        *v = T::from_f64(vi);
+                        let denom = (vi / bc2).sqrt() + eps;
+                        o.write(T::from_f64(p.to_f64() - step * mi / denom));
+                    }
+                });
+            // SAFETY: the chunks cover 0..n and every element was written.
+            unsafe { out.set_len(n) };
             params.insert(
                 name.clone(),
                 Tensor::from_vec(out, p.shape())?.requires_grad_(),

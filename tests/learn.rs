@@ -50,6 +50,35 @@ fn adam_first_step_moves_each_weight_by_lr_against_the_gradient_sign() {
     assert!((p["w"].to_vec()[0] - 0.3).abs() < 1e-6);
 }
 
+#[test]
+fn adam_on_a_large_tensor_matches_the_textbook_update() {
+    // 50_000 elements: several parallel chunks, the last one partial.
+    let n = 50_000;
+    let p0: Vec<f64> = (0..n).map(|i| (i % 97) as f64 * 0.01 - 0.5).collect();
+    let g0: Vec<f64> = (0..n)
+        .map(|i| ((i * 31) % 89) as f64 * 0.02 - 0.9)
+        .collect();
+    let mut p: BTreeMap<String, Tensor<f64>> =
+        [("w".to_string(), Tensor::from_vec(p0.clone(), &[n]).unwrap())].into();
+    let g: BTreeMap<String, Tensor<f64>> =
+        [("w".to_string(), Tensor::from_vec(g0.clone(), &[n]).unwrap())].into();
+    let mut opt = Adam::new(0.01);
+    opt.step(&mut p, &g).unwrap();
+    opt.step(&mut p, &g).unwrap();
+    let (b1, b2, eps, lr) = (0.9f64, 0.999f64, 1e-8, 0.01);
+    let got = p["w"].to_vec();
+    for i in 0..n {
+        let (mut w, mut m, mut v) = (p0[i], 0.0, 0.0);
+        for t in 1..=2 {
+            m = b1 * m + (1.0 - b1) * g0[i];
+            v = b2 * v + (1.0 - b2) * g0[i] * g0[i];
+            let (mh, vh) = (m / (1.0 - b1.powi(t)), v / (1.0 - b2.powi(t)));
+            w -= lr * mh / (vh.sqrt() + eps);
+        }
+        assert!((got[i] - w).abs() < 1e-12, "element {i}: {} vs {w}", got[i]);
+    }
+}
+
 /// A width-2 net, its weights, rates 0.1 for 2 steps, and two tasks' data.
 type Tiny = (
     KeypointNet,

@@ -40,7 +40,7 @@ impl<T: Float> Tensor<T> {
         let nb = numel(&batch);
         let sa = broadcast_strides(&a.shape()[..ra - 2], &batch);
         let sb = broadcast_strides(&b.shape()[..rb - 2], &batch);
-        let mut out = vec![T::ZERO; nb * m * n];
+        let mut out = super::zeros_vec(nb * m * n);
         let (da, db) = (a.data(), b.data());
         let mut bi = 0;
         let mut run = |oa: usize, ob: usize| {

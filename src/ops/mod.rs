@@ -45,6 +45,25 @@ pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Se
     }
 }
 
+/// `n` zeros, written in parallel when `n` is large: the output buffer of a kernel. (A serial
+/// `vec!` of a reused heap block is a memset on one core, a few percent of a convolution.)
+pub(crate) fn zeros_vec<T: Float>(n: usize) -> Vec<T> {
+    if n < PAR_MIN {
+        return vec![T::ZERO; n];
+    }
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(PAR_MIN)
+        .for_each(|c| {
+            for x in c {
+                x.write(T::ZERO);
+            }
+        });
+    // SAFETY: all n elements were written above.
+    unsafe { v.set_len(n) };
+    v
+}
+
 /// Gradient for parent `i` only if it requires one.
 pub(crate) fn want<T: Float>(
     ps: &[Tensor<T>],

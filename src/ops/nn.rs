@@ -117,7 +117,7 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut y = vec![T::ZERO; g.y_len()];
+        let mut y = super::zeros_vec(g.y_len());
         conv2d_forward(
             self.data(),
             weight.data(),
@@ -160,7 +160,7 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut gx = vec![T::ZERO; g.x_len()];
+        let mut gx = super::zeros_vec(g.x_len());
         conv2d_backward_input(self.data(), weight.data(), g, &mut gx);
         let g = *g;
         Ok(Tensor::from_op(
@@ -190,7 +190,7 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut gw = vec![T::ZERO; g.w_len()];
+        let mut gw = super::zeros_vec(g.w_len());
         conv2d_backward_weight(self.data(), gy.data(), g, &mut gw);
         let g = *g;
         Ok(Tensor::from_op(
@@ -251,7 +251,7 @@ impl<T: Float> Tensor<T> {
         let (mean, var) = batch_norm_stats(self.data(), n, c, hw);
         let e = T::from_f64(eps);
         let invstd: Vec<T> = var.iter().map(|&v| T::ONE / (v + e).sqrt()).collect();
-        let mut y = vec![T::ZERO; self.numel()];
+        let mut y = super::zeros_vec(self.numel());
         batch_norm_apply(
             self.data(),
             n,
@@ -348,7 +348,7 @@ impl<T: Float> Tensor<T> {
         }
         let e = T::from_f64(eps);
         let invstd: Vec<T> = var.iter().map(|&v| T::ONE / (v + e).sqrt()).collect();
-        let mut y = vec![T::ZERO; self.numel()];
+        let mut y = super::zeros_vec(self.numel());
         batch_norm_apply(
             self.data(),
             n,
@@ -410,7 +410,7 @@ impl<T: Float> Tensor<T> {
                 format!("window {k} stride {stride} pad {pad} does not fit input {:?} (pad must be at most k/2)", self.shape()),
             ));
         }
-        let mut y = vec![T::ZERO; g.y_len()];
+        let mut y = super::zeros_vec(g.y_len());
         let mut idx = vec![0u32; g.y_len()];
         max_pool2d_forward(self.data(), &g, &mut y, &mut idx);
         let idx = Arc::new(idx);
@@ -431,7 +431,7 @@ impl<T: Float> Tensor<T> {
                 format!("{:?} does not match {g:?}", self.shape()),
             ));
         }
-        let mut gx = vec![T::ZERO; g.x_len()];
+        let mut gx = super::zeros_vec(g.x_len());
         max_pool2d_scatter(self.data(), indices, g, &mut gx);
         let (idx, g) = (indices.clone(), *g);
         Ok(Tensor::from_op(
@@ -451,7 +451,7 @@ impl<T: Float> Tensor<T> {
                 format!("{:?} does not match {g:?}", self.shape()),
             ));
         }
-        let mut y = vec![T::ZERO; g.y_len()];
+        let mut y = super::zeros_vec(g.y_len());
         max_pool2d_gather(self.data(), indices, g, &mut y);
         let (idx, g) = (indices.clone(), *g);
         Ok(Tensor::from_op(
@@ -477,7 +477,7 @@ impl<T: Float> Tensor<T> {
                 format!("cannot resize {:?} to {oh}x{ow}", self.shape()),
             ));
         }
-        let mut y = vec![T::ZERO; n * c * oh * ow];
+        let mut y = super::zeros_vec(n * c * oh * ow);
         upsample_bilinear2d(self.data(), n * c, h, w, oh, ow, align_corners, &mut y);
         Ok(Tensor::from_op(
             y,
@@ -508,7 +508,7 @@ impl<T: Float> Tensor<T> {
                 format!("target size {h}x{w}"),
             ));
         }
-        let mut gx = vec![T::ZERO; n * c * h * w];
+        let mut gx = super::zeros_vec(n * c * h * w);
         upsample_bilinear2d_adjoint(self.data(), n * c, h, w, oh, ow, align_corners, &mut gx);
         Ok(Tensor::from_op(
             gx,
@@ -578,7 +578,7 @@ fn bn_train_backward_fast<T: Float>(
     let [n, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
     let hw = h * w;
     // Sums and input gradient in one pass per channel.
-    let mut out = ps[0].requires_grad().then(|| vec![T::ZERO; x.numel()]);
+    let mut out = ps[0].requires_grad().then(|| super::zeros_vec(x.numel()));
     let (sum_g, sum_gx) = batch_norm_backward(
         x.data(),
         gy.data(),

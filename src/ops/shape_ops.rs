@@ -142,7 +142,7 @@ impl<T: Float> Tensor<T> {
         let outer: usize = self.shape()[..axis].iter().product();
         let inner: usize = self.shape()[axis + 1..].iter().product();
         let d = self.data();
-        let mut v = vec![T::ZERO; outer * full * inner];
+        let mut v = super::zeros_vec(outer * full * inner);
         for o in 0..outer {
             let dst = (o * full + start) * inner;
             v[dst..dst + len * inner].copy_from_slice(&d[o * len * inner..(o + 1) * len * inner]);

@@ -16,7 +16,7 @@ fn lanes(shape: &[usize], a: usize) -> (usize, usize, usize) {
 
 /// Numerically stable (log-)softmax of every lane along the axis.
 fn softmax_lanes<T: Float>(d: &[T], outer: usize, len: usize, inner: usize, log: bool) -> Vec<T> {
-    let mut out = vec![T::ZERO; d.len()];
+    let mut out = super::zeros_vec(d.len());
     for o in 0..outer {
         for i in 0..inner {
             let at = |k: usize| (o * len + k) * inner + i;

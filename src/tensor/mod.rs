@@ -303,7 +303,14 @@ impl<T: Float> Tensor<T> {
 
     /// True if every element is finite.
     pub fn all_finite(&self) -> bool {
-        self.data().iter().all(|v| v.is_finite())
+        use rayon::prelude::*;
+        let d = self.data();
+        if d.len() >= 1 << 16 {
+            d.par_chunks(1 << 14)
+                .all(|c| c.iter().all(|v| v.is_finite()))
+        } else {
+            d.iter().all(|v| v.is_finite())
+        }
     }
 }
 
