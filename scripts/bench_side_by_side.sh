@@ -2,7 +2,7 @@
 # furrow against PyTorch on the same machine in one run: kernels and the full forward pass.
 # Usage: scripts/bench_side_by_side.sh [OUT_DIR]   (needs the anchor venv, see scripts/README.md)
 # Run on a quiet machine: nothing else compiling. Writes the JSONL files (per round and merged)
-# and the tables. ROUNDS=3 by default (kernels only).
+# and the tables. ROUNDS=3 by default.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-bench-out}
@@ -11,34 +11,58 @@ mkdir -p "$out"
 cargo build --release -q
 furrow=target/release/furrow
 { echo "date: $(date -u +%FT%TZ)"; lscpu | grep -E 'Model name|^CPU\(s\)'; "$py" -c 'import torch; print("torch", torch.__version__)'; } > "$out/machine.txt"
-# Kernels: ROUNDS alternating rounds (torch, furrow, torch, ...), each side's rows merged by the
-# smallest median (scripts/best_of.py), so a burst of load elsewhere does not decide a row.
+# Every part runs in ROUNDS alternating rounds (torch, furrow, torch, ...), and each side keeps
+# its smallest median per row (scripts/best_of.py), so a burst of load elsewhere does not decide
+# a row. SKIP_KERNELS=1 keeps the kernel rounds already in OUT_DIR (re-runs forward and MAML only).
 rounds=${ROUNDS:-3}
+if [ "${SKIP_KERNELS:-0}" != 1 ]; then
+  for r in $(seq "$rounds"); do
+    "$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.r$r.jsonl"
+    RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.r$r.jsonl"
+  done
+  python3 scripts/best_of.py "$out"/torch_kernels.r*.jsonl > "$out/torch_kernels.jsonl"
+  python3 scripts/best_of.py "$out"/furrow_kernels.r*.jsonl > "$out/furrow_kernels.jsonl"
+fi
+# Forward pass (each config in a fresh process) and one MAML++ meta-iteration (LSLR, MSL, Adam;
+# 128x160, k 5, 3 steps, 1 task; second and first order), the same alternation.
 for r in $(seq "$rounds"); do
-  "$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.r$r.jsonl"
-  RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.r$r.jsonl"
+  "$py" scripts/torch_forward_bench.py --threads 2 > "$out/torch_forward.r$r.jsonl"
+  RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.r$r.jsonl"
+  : > "$out/torch_maml.r$r.jsonl"; : > "$out/furrow_maml.r$r.jsonl"
+  for order in 2 1; do
+    "$py" /work/shared/anchors/pytorch/maml_step.py --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --threads 2 --iters 3 >> "$out/torch_maml.r$r.jsonl" || true
+    RAYON_NUM_THREADS=2 "$furrow" bench maml --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --iters 3 >> "$out/furrow_maml.r$r.jsonl"
+  done
 done
-python3 scripts/best_of.py "$out"/torch_kernels.r*.jsonl > "$out/torch_kernels.jsonl"
-python3 scripts/best_of.py "$out"/furrow_kernels.r*.jsonl > "$out/furrow_kernels.jsonl"
-"$py" scripts/torch_forward_bench.py --threads 2 > "$out/torch_forward.jsonl"
-RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.jsonl"
-# One MAML++ meta-iteration (LSLR, MSL, Adam), 128x160, k 5, 3 steps, 1 task: second and first order.
-: > "$out/torch_maml.jsonl"; : > "$out/furrow_maml.jsonl"
-for order in 2 1; do
-  "$py" /work/shared/anchors/pytorch/maml_step.py --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --threads 2 --iters 3 >> "$out/torch_maml.jsonl" || true
-  RAYON_NUM_THREADS=2 "$furrow" bench maml --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --iters 3 >> "$out/furrow_maml.jsonl"
-done
+python3 scripts/best_of.py "$out"/torch_forward.r*.jsonl > "$out/torch_forward.jsonl"
+python3 scripts/best_of.py "$out"/furrow_forward.r*.jsonl > "$out/furrow_forward.jsonl"
 python3 - "$out" > "$out/maml.md" <<'PY'
-import json, sys
+import glob, json, sys
 d = sys.argv[1]
-t = [json.loads(l) for l in open(f"{d}/torch_maml.jsonl")]
-f = [json.loads(l) for l in open(f"{d}/furrow_maml.jsonl")]
+def best(side):
+    # Smallest median per meta-gradient order over the rounds (the anchor's lines carry no op).
+    rows = {}
+    for path in sorted(glob.glob(f"{d}/{side}_maml.r*.jsonl")):
+        for line in open(path):
+            if line.strip().startswith("{"):
+                r = json.loads(line)
+                o = r["order"]
+                r["rounds"] = rows.get(o, {}).get("rounds", 0) + 1
+                if o not in rows or r["median_s"] < rows[o]["median_s"]:
+                    rows[o] = r
+                else:
+                    rows[o]["rounds"] = r["rounds"]
+    with open(f"{d}/{side}_maml.jsonl", "w") as f:
+        for o in sorted(rows, reverse=True):
+            f.write(json.dumps(rows[o], sort_keys=True) + "\n")
+    return rows
+t, f = best("torch"), best("furrow")
 print("| MAML++ iteration | torch median s | furrow median s | furrow/torch | torch peak RSS MiB | furrow peak RSS MiB |")
 print("|---|---:|---:|---:|---:|---:|")
-for a in t:
-    b = next((x for x in f if x["order"] == a["order"]), None)
-    if b:
-        print(f"| 5x3x{a['h']}x{a['w']}, 3 steps, order {a['order']} | {a['median_s']:.2f} | {b['median_s']:.2f} | {b['median_s']/a['median_s']:.2f} | {a['peak_rss_mib']} | {b['peak_rss_mib']:.0f} |")
+for o in sorted(t, reverse=True):
+    if o in f:
+        a, b = t[o], f[o]
+        print(f"| 5x3x{a['h']}x{a['w']}, 3 steps, order {o} | {a['median_s']:.2f} | {b['median_s']:.2f} | {b['median_s']/a['median_s']:.2f} | {a['peak_rss_mib']} | {b['peak_rss_mib']:.0f} |")
 PY
 python3 scripts/compare.py "$out/torch_kernels.jsonl" "$out/furrow_kernels.jsonl" > "$out/kernels.md"
 python3 scripts/compare.py "$out/torch_forward.jsonl" "$out/furrow_forward.jsonl" > "$out/forward.md"

@@ -37,7 +37,9 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    keep_freed_memory();
+    if std::env::var_os("FURROW_NO_MALLOPT").is_none() {
+        keep_freed_memory();
+    }
     let cli = Cli::parse();
     let r = match &cli.command {
         Command::Demo(a) => cli::demo::run(a),
@@ -64,7 +66,8 @@ fn main() -> ExitCode {
 /// iteration (`perf stat -e page-faults furrow bench maml --iters 1` against `--iters 3`).
 /// Serving everything under 32 MiB (glibc's largest mmap threshold) from the heap and never
 /// trimming it makes the steady state fault-free. Library users can get the same with
-/// `GLIBC_TUNABLES=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824`.
+/// `GLIBC_TUNABLES=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824`;
+/// `FURROW_NO_MALLOPT=1` leaves glibc's defaults in place (for comparisons).
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; called before any thread is started.
