@@ -36,6 +36,24 @@ fn drop_shape(shape: &[usize], axes: &[usize]) -> Vec<usize> {
         .collect()
 }
 
+/// Sum of a slice in eight interleaved partial sums (which the compiler vectorises; a single
+/// running sum is bound by the add latency, ~8x slower on long rows), combined at the end.
+fn lane_sum<T: Float>(v: &[T]) -> T {
+    let mut acc = [T::ZERO; 8];
+    let chunks = v.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for &x in rest {
+        s += x;
+    }
+    s
+}
+
 impl<T: Float> Tensor<T> {
     /// Sum over `axes` (negative counts from the end); `keepdim` keeps them as size 1.
     pub fn sum(&self, axes: &[isize], keepdim: bool) -> Result<Tensor<T>> {
@@ -51,10 +69,10 @@ impl<T: Float> Tensor<T> {
                 acc.par_iter_mut()
                     .zip(d.par_chunks(w))
                     .with_min_len(min_rows)
-                    .for_each(|(o, row)| *o = row.iter().copied().sum());
+                    .for_each(|(o, row)| *o = lane_sum(row));
             } else {
                 for (o, row) in acc.iter_mut().zip(d.chunks(w)) {
-                    *o = row.iter().copied().sum();
+                    *o = lane_sum(row);
                 }
             }
         } else {
@@ -64,7 +82,7 @@ impl<T: Float> Tensor<T> {
             let plan = RunPlan::new(self.shape(), &strides(self.shape()), &os);
             let sum_range = |r0: usize, r1: usize, acc: &mut [T]| {
                 plan.for_range(r0, r1, |i, o, len, li, lo| match (li, lo) {
-                    (1, 0) => acc[o] += d[i..i + len].iter().copied().sum::<T>(),
+                    (1, 0) => acc[o] += lane_sum(&d[i..i + len]),
                     (1, 1) => acc[o..o + len]
                         .iter_mut()
                         .zip(&d[i..i + len])
