@@ -554,15 +554,18 @@ fn bn_train_backward<T: Float>(
     let var = xc.square()?.mean(&axes, true)?;
     let inv = var.add_scalar(T::from_f64(eps))?.powf(T::from_f64(-0.5))?;
     let xhat = xc.mul(&inv)?;
+    // gy * xhat feeds both the input and the scale gradient: built once (one full-size pass
+    // fewer here, and fewer again when second order differentiates this formula).
+    let gyx = gy.mul(&xhat)?;
     let gx = if x.requires_grad() {
         let t = gy
             .sub(&gy.mean(&axes, true)?)?
-            .sub(&xhat.mul(&gy.mul(&xhat)?.mean(&axes, true)?)?)?;
+            .sub(&xhat.mul(&gyx.mean(&axes, true)?)?)?;
         Some(t.mul(&inv.mul(&per_channel(gamma)?)?)?)
     } else {
         None
     };
-    let gg = want(ps, 1, || gy.mul(&xhat)?.sum(&axes, false))?;
+    let gg = want(ps, 1, || gyx.sum(&axes, false))?;
     let gb = want(ps, 2, || gy.sum(&axes, false))?;
     Ok(vec![gx, gg, gb])
 }
