@@ -956,7 +956,9 @@ pub(crate) unsafe fn shift_rows_gemm(
         let threads = rayon::current_num_threads().clamp(1, blocks.len());
         let per = blocks.len().div_ceil(threads);
         let m_pad = m.next_multiple_of(RN);
-        let mut partial = vec![0.0f32; (threads - 1) * rows * m];
+        // Accumulated into, so zeroed (in parallel: it is weight sized, megabytes deep down).
+        let mut partial = scratch::take((threads - 1) * rows * m);
+        partial.par_chunks_mut(1 << 14).for_each(|c| c.fill(0.0));
         let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
         let blocks = &blocks;
         (0..threads).into_par_iter().for_each(|t| {
@@ -987,10 +989,11 @@ pub(crate) unsafe fn shift_rows_gemm(
         });
         let cs = std::slice::from_raw_parts_mut(ct, rows * m);
         for part in partial.chunks_exact(rows * m) {
-            for (o, p) in cs.iter_mut().zip(part) {
-                *o += *p;
-            }
+            cs.par_chunks_mut(1 << 14)
+                .zip(part.par_chunks(1 << 14))
+                .for_each(|(o, p)| o.iter_mut().zip(p).for_each(|(o, v)| *o += *v));
         }
+        scratch::give(partial);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
