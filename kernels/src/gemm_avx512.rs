@@ -987,13 +987,7 @@ pub(crate) unsafe fn shift_rows_gemm(
                 }
             }
         });
-        let cs = std::slice::from_raw_parts_mut(ct, rows * m);
-        for part in partial.chunks_exact(rows * m) {
-            cs.par_chunks_mut(1 << 14)
-                .zip(part.par_chunks(1 << 14))
-                .for_each(|(o, p)| o.iter_mut().zip(p).for_each(|(o, v)| *o += *v));
-        }
-        scratch::give(partial);
+        add_partials(std::slice::from_raw_parts_mut(ct, rows * m), partial);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -1213,6 +1207,17 @@ unsafe fn sgemm_st(
     scratch::give(tbuf);
 }
 
+/// `c += p` for each `c.len()`-long part `p` of `partials` (threads' partial sums), in
+/// parallel; the pooled buffer goes back afterwards.
+fn add_partials(c: &mut [f32], partials: Vec<f32>) {
+    for part in partials.chunks_exact(c.len().max(1)) {
+        c.par_chunks_mut(1 << 14)
+            .zip(part.par_chunks(1 << 14))
+            .for_each(|(o, p)| o.iter_mut().zip(p).for_each(|(o, v)| *o += *v));
+    }
+    scratch::give(partials);
+}
+
 /// Parallel `c[m,n] = alpha op(a) op(b) + beta c` (strided `a`, `b`; row-major contiguous `c`).
 ///
 /// # Safety
@@ -1324,13 +1329,7 @@ pub(crate) unsafe fn sgemm_src(
                     None,
                 )
             });
-            let cs = std::slice::from_raw_parts_mut(c, m * n);
-            for part in partial.chunks_exact(m * n) {
-                cs.par_chunks_mut(1 << 14)
-                    .zip(part.par_chunks(1 << 14))
-                    .for_each(|(o, p)| o.iter_mut().zip(p).for_each(|(o, v)| *o += *v));
-            }
-            scratch::give(partial);
+            add_partials(std::slice::from_raw_parts_mut(c, m * n), partial);
         } else if n >= 2 * m || m < 2 * MR {
             let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
             let pk = pre(cols, &mut buf);
