@@ -28,33 +28,38 @@ fn broadcast_map<T: Float>(
     let sa = broadcast_strides(a.shape(), &out);
     let sb = broadcast_strides(b.shape(), &out);
     let (da, db) = (a.data(), b.data());
-    let v = fill_runs(&out, &sa, &sb, |oa, ob, la, lb, dst| {
-        let len = dst.len();
-        match (la, lb) {
-            (1, 1) => {
-                for ((d, &x), &y) in dst.iter_mut().zip(&da[oa..oa + len]).zip(&db[ob..ob + len]) {
-                    d.write(f(x, y));
+    // SAFETY: every arm below writes all of dst.
+    let v = unsafe {
+        fill_runs(&out, &sa, &sb, |oa, ob, la, lb, dst| {
+            let len = dst.len();
+            match (la, lb) {
+                (1, 1) => {
+                    for ((d, &x), &y) in
+                        dst.iter_mut().zip(&da[oa..oa + len]).zip(&db[ob..ob + len])
+                    {
+                        d.write(f(x, y));
+                    }
+                }
+                (1, 0) => {
+                    let y = db[ob];
+                    for (d, &x) in dst.iter_mut().zip(&da[oa..oa + len]) {
+                        d.write(f(x, y));
+                    }
+                }
+                (0, 1) => {
+                    let x = da[oa];
+                    for (d, &y) in dst.iter_mut().zip(&db[ob..ob + len]) {
+                        d.write(f(x, y));
+                    }
+                }
+                _ => {
+                    for (j, d) in dst.iter_mut().enumerate() {
+                        d.write(f(da[oa + j * la], db[ob + j * lb]));
+                    }
                 }
             }
-            (1, 0) => {
-                let y = db[ob];
-                for (d, &x) in dst.iter_mut().zip(&da[oa..oa + len]) {
-                    d.write(f(x, y));
-                }
-            }
-            (0, 1) => {
-                let x = da[oa];
-                for (d, &y) in dst.iter_mut().zip(&db[ob..ob + len]) {
-                    d.write(f(x, y));
-                }
-            }
-            _ => {
-                for (j, d) in dst.iter_mut().enumerate() {
-                    d.write(f(da[oa + j * la], db[ob + j * lb]));
-                }
-            }
-        }
-    });
+        })
+    };
     Ok((v, out))
 }
 

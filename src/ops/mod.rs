@@ -81,25 +81,32 @@ pub(crate) fn want<T: Float>(
 /// (0 on broadcast axes): the copy behind expand and permute.
 pub(crate) fn gather_strided<T: Float>(d: &[T], shape: &[usize], read: &[usize]) -> Vec<T> {
     use crate::tensor::shape::strides;
-    fill_runs(shape, &strides(shape), read, |_, o, _, lo, dst| match lo {
-        0 => dst.iter_mut().for_each(|x| {
-            x.write(d[o]);
-        }),
-        1 => dst.iter_mut().zip(&d[o..]).for_each(|(x, &v)| {
-            x.write(v);
-        }),
-        _ => dst.iter_mut().enumerate().for_each(|(j, x)| {
-            x.write(d[o + j * lo]);
-        }),
-    })
+    // SAFETY: every arm writes all of dst.
+    unsafe {
+        fill_runs(shape, &strides(shape), read, |_, o, _, lo, dst| match lo {
+            0 => dst.iter_mut().for_each(|x| {
+                x.write(d[o]);
+            }),
+            1 => dst.iter_mut().zip(&d[o..]).for_each(|(x, &v)| {
+                x.write(v);
+            }),
+            _ => dst.iter_mut().enumerate().for_each(|(j, x)| {
+                x.write(d[o + j * lo]);
+            }),
+        })
+    }
 }
 
 /// A new vector of `numel(shape)` elements, written run by run (see [`RunPlan`]): `fill(start_a,
 /// start_b, step_a, step_b, dst)` must write every element of `dst`, the run's output. Large
 /// outputs are filled in parallel over ranges of runs.
 ///
+/// # Safety
+/// `fill` must write every element of each `dst` it is given: the result is returned as
+/// initialised without another look.
+///
 /// [`RunPlan`]: crate::tensor::shape::RunPlan
-pub(crate) fn fill_runs<T: Float>(
+pub(crate) unsafe fn fill_runs<T: Float>(
     shape: &[usize],
     sa: &[usize],
     sb: &[usize],
@@ -130,7 +137,7 @@ pub(crate) fn fill_runs<T: Float>(
     } else {
         fill_range(0, plan.runs, out);
     }
-    // SAFETY: the runs tile 0..n, and `fill` wrote every element of each run.
+    // SAFETY: the runs tile 0..n, and `fill` wrote every element of each run (the contract).
     unsafe { v.set_len(n) };
     v
 }
