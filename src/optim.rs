@@ -79,6 +79,15 @@ impl<T: Float> Adam<T> {
                 .v
                 .entry(name.clone())
                 .or_insert_with(|| vec![T::ZERO; n]);
+            if m.len() != n || v.len() != n {
+                return Err(Error::shape(
+                    "Adam::step",
+                    format!(
+                        "`{name}` has {n} elements, its moments from earlier steps {}",
+                        m.len()
+                    ),
+                ));
+            }
             let (gd, pd, eps) = (g.data(), p.data(), self.eps);
             let mut out: Vec<T> = Vec::with_capacity(n);
             // Chunks of the moments, the gradient, the parameter and the result, in parallel.
@@ -99,7 +108,8 @@ impl<T: Float> Adam<T> {
                         o.write(T::from_f64(p.to_f64() - step * mi / denom));
                     }
                 });
-            // SAFETY: the chunks cover 0..n and every element was written.
+            // SAFETY: the chunks cover 0..n (m, v, g and p all hold n elements, checked above)
+            // and every element was written.
             unsafe { out.set_len(n) };
             params.insert(
                 name.clone(),

@@ -46,6 +46,14 @@ fn adam_first_step_moves_each_weight_by_lr_against_the_gradient_sign() {
         .unwrap_err()
         .to_string()
         .contains("not finite"));
+    // A parameter that changed size since the last step: its moments no longer fit.
+    let mut p2: BTreeMap<String, Tensor<f64>> = [("w".to_string(), Tensor::zeros(&[4]))].into();
+    let g2: BTreeMap<String, Tensor<f64>> = [("w".to_string(), Tensor::ones(&[4]))].into();
+    assert!(opt
+        .step(&mut p2, &g2)
+        .unwrap_err()
+        .to_string()
+        .contains("moments"));
     sgd_step(&mut p, &g, 1.0).unwrap();
     assert!((p["w"].to_vec()[0] - 0.3).abs() < 1e-6);
 }

@@ -87,9 +87,12 @@ pub(crate) fn gather_strided<T: Float>(d: &[T], shape: &[usize], read: &[usize])
             0 => dst.iter_mut().for_each(|x| {
                 x.write(d[o]);
             }),
-            1 => dst.iter_mut().zip(&d[o..]).for_each(|(x, &v)| {
-                x.write(v);
-            }),
+            1 => {
+                let src = &d[o..o + dst.len()];
+                dst.iter_mut().zip(src).for_each(|(x, &v)| {
+                    x.write(v);
+                })
+            }
             _ => dst.iter_mut().enumerate().for_each(|(j, x)| {
                 x.write(d[o + j * lo]);
             }),
