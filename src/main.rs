@@ -75,7 +75,7 @@ fn main() -> ExitCode {
 /// MAML++ meta-iteration that is about 100 MiB of page faults and 0.6 s of system time per
 /// iteration (`perf stat -e page-faults furrow bench maml --iters 1` against `--iters 3`).
 /// Serving everything under 32 MiB (glibc's largest mmap threshold) from the heap and never
-/// trimming it makes the steady state fault-free. Library users can get the same with
+/// trimming it leaves ~60 faults per iteration and 0.37 s of system time (same measurement). Library users can get the same with
 /// `GLIBC_TUNABLES=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824`;
 /// `FURROW_NO_MALLOPT=1` leaves glibc's defaults in place (for comparisons).
 fn keep_freed_memory() {

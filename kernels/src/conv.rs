@@ -579,9 +579,8 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     let nbmax = shifted_group(g);
     // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out] (unused
     // for 1x1 kernels, which accumulate into gw directly).
-    let mut gwt = crate::scratch::take(if g.kh * g.kw == 1 { 0 } else { k * g.c_out });
-    // Accumulated into over the image groups: zeroed, in parallel.
-    gwt.par_chunks_mut(1 << 14).for_each(|c| c.fill(0.0));
+    // Accumulated into over the image groups.
+    let mut gwt = crate::scratch::take_zeroed(if g.kh * g.kw == 1 { 0 } else { k * g.c_out });
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);

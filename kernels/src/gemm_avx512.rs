@@ -956,9 +956,8 @@ pub(crate) unsafe fn shift_rows_gemm(
         let threads = rayon::current_num_threads().clamp(1, blocks.len());
         let per = blocks.len().div_ceil(threads);
         let m_pad = m.next_multiple_of(RN);
-        // Accumulated into, so zeroed (in parallel: it is weight sized, megabytes deep down).
-        let mut partial = scratch::take((threads - 1) * rows * m);
-        partial.par_chunks_mut(1 << 14).for_each(|c| c.fill(0.0));
+        // Accumulated into by kernel_rows.
+        let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
         let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
         let blocks = &blocks;
         (0..threads).into_par_iter().for_each(|t| {

@@ -53,6 +53,15 @@ pub(crate) fn take(len: usize) -> Vec<f32> {
     v
 }
 
+/// [`take`], zeroed in parallel: for buffers that are accumulated into (weight-sized
+/// megabytes deep in the net, where a serial fill would idle the other cores).
+pub(crate) fn take_zeroed(len: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut v = take(len);
+    v.par_chunks_mut(1 << 14).for_each(|c| c.fill(0.0));
+    v
+}
+
 /// Returns a buffer to this thread's pool.
 pub(crate) fn give(v: Vec<f32>) {
     POOL.with(|p| {
