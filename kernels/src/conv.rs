@@ -6,13 +6,15 @@
 //! 1x1 stride-1 unpadded convolutions skip im2col and multiply the input planes directly.
 //!
 //! Which path a call takes (f32 with AVX-512; f64 and other CPUs always take explicit im2col):
-//! - forward and weight gradient on wide maps (phase row at most `SHIFT_MAX_WIDEN` of the
-//!   output row): the shifted path (`Shifted`), any stride;
-//! - stride-1 input gradient: a forward convolution of `gy` with the flipped kernel (so the
-//!   shifted path again on wide maps), or gemm + col2im on tiny maps (`FLIP_MIN_PIXELS`);
+//! - forward: the im2col matrix as exact runs of a zero-padded, phase-split copy of the
+//!   input (`Shifted::exact_view`), so the gemm packs its panels with plain copies;
+//! - weight gradient on wide maps (phase row at most `SHIFT_MAX_WIDEN` of the output row):
+//!   the shifted path (`Shifted`, wide rows read in place), any stride; on narrower maps the
+//!   exact view (stride 1) or implicit im2col gathered while packing (strided);
+//! - stride-1 input gradient: a forward convolution of `gy` with the flipped kernel, or
+//!   gemm + col2im on tiny maps (`FLIP_MIN_PIXELS`);
 //! - strided input gradient: per-phase shifted products on wide maps
 //!   (`backward_input_phased`), else gemm + col2im accumulated by phase;
-//! - everything else: implicit im2col (the gemm gathers its packed panels from the input);
 //! - 1x1 weight gradients with at most `FEW_OUTPUTS` outputs: dot products.
 //!
 //! The thresholds were set by measurement (`cargo run --release -p furrow-kernels --example
@@ -351,18 +353,12 @@ unsafe fn wide_product(
     wide
 }
 
-/// The implicit im2col matrix of the images at `x` (`transposed`: its transpose).
-fn cols_view<T: Float>(x: &[T], g: &Conv2dGeom, transposed: bool) -> crate::gemm_avx512::BSrc {
-    use crate::gemm_avx512::{BSrc, ConvView};
-    let v = ConvView {
+/// The transposed implicit im2col matrix of the images at `x` (gathered while packing).
+fn cols_t_view<T: Float>(x: &[T], g: &Conv2dGeom) -> crate::gemm_avx512::BSrc {
+    crate::gemm_avx512::BSrc::ColsT(crate::gemm_avx512::ConvView {
         x: x.as_ptr() as *const f32,
         g: *g,
-    };
-    if transposed {
-        BSrc::ColsT(v)
-    } else {
-        BSrc::Cols(v)
-    }
+    })
 }
 
 /// Convolutions whose wide row (see [`Shifted`]) is at most this many thousandths of an
@@ -488,7 +484,28 @@ impl Shifted {
             rows: self.offs.len(),
             img_cols: self.img_cols,
             img_stride: self.img_stride,
+            row_len: self.wq,
+            pitch: self.wq,
         };
+        if transposed {
+            BSrc::ShiftT(v)
+        } else {
+            BSrc::Shift(v)
+        }
+    }
+}
+
+impl Shifted {
+    /// The exact im2col matrix (`[c_in kh kw, nb oh ow]`, `transposed`: its transpose) as a
+    /// view of the copy: each output row is a stretch of `ow` of the `wq` wide columns, so
+    /// the packing copies runs (no bounds, no masks) and no garbage column is computed.
+    fn exact_view(&self, g: &Conv2dGeom, transposed: bool) -> crate::gemm_avx512::BSrc {
+        use crate::gemm_avx512::BSrc;
+        let (BSrc::Shift(mut v) | BSrc::ShiftT(mut v)) = self.view(false) else {
+            unreachable!()
+        };
+        v.img_cols = g.out_h() * g.out_w();
+        v.row_len = g.out_w();
         if transposed {
             BSrc::ShiftT(v)
         } else {
@@ -527,47 +544,6 @@ fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
     assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
     // SAFETY: T is f32 (checked above).
     unsafe { &mut *(s as *mut [T] as *mut [f32]) }
-}
-
-/// [`forward_impl`] on the shifted path (`T` is f32).
-fn forward_shifted<T: Float>(
-    x: &[T],
-    w: &[T],
-    w_trans: bool,
-    bias: Option<&[T]>,
-    g: &Conv2dGeom,
-    y: &mut [T],
-) {
-    let (x, w, bias, y) = (as_f32(x), as_f32(w), bias.map(as_f32), as_f32_mut(y));
-    let (oh, ow) = (g.out_h(), g.out_w());
-    let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
-    let nbmax = shifted_group(g);
-    let mut b0 = 0;
-    while b0 < g.n {
-        let nb = nbmax.min(g.n - b0);
-        let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
-        let (ic, wp) = (sh.img_cols, sh.wq);
-        // SAFETY: fast_f32 holds (shifted_ok); the view covers k rows and nb * ic columns
-        // inside sh.buf (the slack covers the last garbage columns).
-        let wide = unsafe { wide_product((g.c_out, k, nb * ic), w, w_trans, sh.view(false)) };
-        // Keep the valid columns, adding the bias.
-        let wref = &wide;
-        y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l]
-            .par_chunks_mut(l)
-            .enumerate()
-            .for_each(|(p, yp)| {
-                let (b, co) = (p / g.c_out, p % g.c_out);
-                let src = &wref[(co * nb + b) * ic..][..ic];
-                let bv = bias.map_or(0.0, |bs| bs[co]);
-                for (yr, sr) in yp.chunks_exact_mut(ow).zip(src.chunks(wp)) {
-                    for (o, v) in yr.iter_mut().zip(sr) {
-                        *o = *v + bv;
-                    }
-                }
-            });
-        crate::scratch::give(wide);
-        b0 += nb;
-    }
 }
 
 /// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
@@ -701,9 +677,6 @@ fn forward_impl<T: Float>(
         Some(b) => m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v)),
         None => m.fill(T::ZERO),
     };
-    if shifted_ok::<T>(g) {
-        return forward_shifted(x, w, w_trans, bias, g, y);
-    }
     let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     let (mut cols, mut tmp) = group_scratch::<T>(g, implicit, nbmax, k, l);
@@ -725,13 +698,16 @@ fn forward_impl<T: Float>(
             } else {
                 0.0
             };
-            // SAFETY: fast_f32 checked; xs holds nb whole images.
+            // The im2col matrix as exact runs of a padded copy (packing is plain copies).
+            let sh = Shifted::new(as_f32(xs), nb, g);
+            // SAFETY: fast_f32 checked; the view covers k rows and the nb * l columns of the
+            // copy of xs's nb whole images.
             unsafe {
                 gemm_view(
                     (g.c_out, k, nb * l),
                     w,
                     w_trans,
-                    cols_view(xs, g, false),
+                    sh.exact_view(g, false),
                     beta,
                     t,
                 )
@@ -991,6 +967,8 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 rows: k,
                 img_cols,
                 img_stride: g.c_out * pg,
+                row_len: img_cols,
+                pitch: img_cols,
             };
             // SAFETY: fast_f32 holds (phased_ok); every row of the view over nb images stays
             // inside gyp (rows below qy1 + ly < hg, the slack covers the last row's spill).
@@ -1026,7 +1004,7 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
 }
 
 /// Smallest input map (pixels) whose stride-1 input gradient runs as a flipped forward conv.
-const FLIP_MIN_PIXELS: usize = 128;
+const FLIP_MIN_PIXELS: usize = 80;
 
 /// `gx = d<gy, conv(x,w)>/dx` (a transposed convolution); overwrites `gx` `[n,c_in,h,w]`.
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
@@ -1062,7 +1040,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         return backward_input_phased(gy, w, g, gx);
     }
     // On tiny maps (the 512-channel 4x5 and 7x10 layers) the flipped copy of the weights
-    // costs more than col2im saves: measured with conv_bench, below ~128 pixels.
+    // costs more than col2im saves; from 8x10 up the flip wins (A/B, ~12 % at 8x10).
     if g.stride == 1
         && g.kh == g.kw
         && g.pad < g.kh
@@ -1237,17 +1215,15 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
             &tmp[..g.c_out * nb * l]
         };
         if implicit {
-            // SAFETY: fast_f32 checked; xs holds nb whole images.
-            unsafe {
-                gemm_view(
-                    (g.c_out, nb * l, k),
-                    a,
-                    false,
-                    cols_view(xs, g, true),
-                    beta,
-                    gw,
-                )
-            };
+            // Stride 1: exact runs of a padded copy; strided maps are narrow enough (runs of a
+            // few columns) that gathering the packed panels from xs directly costs less
+            // (ab-tested on the 8x10 and 16x20 stride-2 layers).
+            let sh = (g.stride == 1).then(|| Shifted::new(as_f32(xs), nb, g));
+            let view = sh
+                .as_ref()
+                .map_or_else(|| cols_t_view(xs, g), |s| s.exact_view(g, true));
+            // SAFETY: fast_f32 checked; xs holds nb whole images (and sh their copy).
+            unsafe { gemm_view((g.c_out, nb * l, k), a, false, view, beta, gw) };
             b0 += nb;
             continue;
         }

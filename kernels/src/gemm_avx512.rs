@@ -519,6 +519,11 @@ pub(crate) struct ShiftView {
     pub img_cols: usize,
     /// Distance between images in `x`.
     pub img_stride: usize,
+    /// Columns per output row: the image's columns are rows of `row_len` at a source
+    /// distance of `pitch` (equal for a wide view, whose image columns are contiguous).
+    pub row_len: usize,
+    /// Source distance between output rows.
+    pub pitch: usize,
 }
 
 // SAFETY: the pointers are only read, and callers keep the data alive for the call.
@@ -526,17 +531,27 @@ unsafe impl Send for ShiftView {}
 unsafe impl Sync for ShiftView {}
 
 impl ShiftView {
-    /// Splits columns `col0..col0+len` at image boundaries: `(t, source offset, length)`.
+    /// Splits columns `col0..col0+len` into source-contiguous stretches (at image boundaries,
+    /// and at output-row boundaries when `row_len < pitch`): `(t, source offset, length)`.
     fn segments(&self, col0: usize, len: usize, out: &mut Vec<(usize, usize, usize)>) {
         out.clear();
         let (mut b, mut rem) = (col0 / self.img_cols, col0 % self.img_cols);
         let mut t = 0;
         while t < len {
-            let n = (self.img_cols - rem).min(len - t);
-            out.push((t, b * self.img_stride + rem, n));
+            let (oy, ox) = (rem / self.row_len, rem % self.row_len);
+            let avail = if self.row_len == self.pitch {
+                self.img_cols - rem
+            } else {
+                self.row_len - ox
+            };
+            let n = avail.min(len - t);
+            out.push((t, b * self.img_stride + oy * self.pitch + ox, n));
             t += n;
-            rem = 0;
-            b += 1;
+            rem += n;
+            if rem == self.img_cols {
+                rem = 0;
+                b += 1;
+            }
         }
     }
 
@@ -573,8 +588,6 @@ pub(crate) enum BSrc {
         rs: isize,
         cs: isize,
     },
-    /// `b = cols` (`[c_in kh kw, nb oh ow]`), the forward convolution's right operand.
-    Cols(ConvView),
     /// `b = cols^T` (`[nb oh ow, c_in kh kw]`), the weight gradient's right operand.
     ColsT(ConvView),
     /// `b` = the shifted view (`[rows, columns]`).
@@ -650,18 +663,6 @@ unsafe fn pack_b(
                     }
                 }
             }
-            BSrc::Cols(v) => {
-                let rg = v.ranges();
-                let mut runs = Vec::with_capacity(NR);
-                v.runs(j0, cols, &mut runs);
-                let mut rd = v.decode(pc);
-                for p in 0..kc {
-                    let dst = &mut panel[p * NR..p * NR + NR];
-                    v.fill_runs_avx512(rd, &runs, &rg, dst.as_mut_ptr());
-                    dst[cols..].fill(0.0);
-                    rd = next_row(rd, &v.g);
-                }
-            }
             BSrc::ColsT(v) => {
                 let rg = v.ranges();
                 let mut runs = Vec::new();
@@ -679,7 +680,7 @@ unsafe fn pack_b(
                 transpose_rows_into_panel(tmp, kc, panel);
             }
             BSrc::Shift(v) => {
-                let mut segs = Vec::with_capacity(4);
+                let mut segs = Vec::with_capacity(16);
                 v.segments(j0, cols, &mut segs);
                 for p in 0..kc {
                     let (src, dst) = (v.x.add(v.off(pc + p)), panel.as_mut_ptr().add(p * NR));
@@ -690,7 +691,7 @@ unsafe fn pack_b(
                 }
             }
             BSrc::ShiftT(v) => {
-                let mut segs = Vec::with_capacity(4);
+                let mut segs = Vec::with_capacity(16);
                 v.segments(pc, kc, &mut segs);
                 let tmp = &mut scratch[..NR * kc];
                 for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
@@ -929,8 +930,8 @@ unsafe fn kernel_rows(
 /// added at the end (`ct` is small: weights).
 ///
 /// # Safety
-/// Requires `available()`; the view must cover its rows over all `nimg` images; `a` holds
-/// `m * nimg * img_cols` elements and `ct` `rows * m`.
+/// Requires `available()`; the view must be a wide one (`row_len == pitch`) covering its
+/// rows over all `nimg` images; `a` holds `m * nimg * img_cols` elements and `ct` `rows * m`.
 pub(crate) unsafe fn shift_rows_gemm(
     v: &ShiftView,
     nimg: usize,
@@ -938,6 +939,10 @@ pub(crate) unsafe fn shift_rows_gemm(
     m: usize,
     ct: *mut f32,
 ) {
+    assert_eq!(
+        v.row_len, v.pitch,
+        "shift_rows_gemm: the view must be wide (contiguous image columns)"
+    );
     #[cfg(target_arch = "x86_64")]
     {
         let (rows, ic) = (v.rows, v.img_cols);
@@ -1139,7 +1144,6 @@ unsafe fn sgemm_st(
                 match *b {
                     // Contiguous streams: the hardware prefetcher follows them.
                     BSrc::Mat { .. } | BSrc::Shift(_) | BSrc::ShiftT(_) => {}
-                    BSrc::Cols(v) => v.input_lines((pn, pn + kn), (jn, jn + nn), &mut b_lines),
                     BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
                 }
             }
@@ -1387,6 +1391,27 @@ pub(crate) unsafe fn sgemm_src(
 mod tests {
     use super::*;
     use crate::conv::Conv2dGeom;
+
+    #[test]
+    fn shift_view_segments_split_at_rows_and_images() {
+        let offs = [0usize];
+        let v = |row_len, pitch, img_cols| ShiftView {
+            x: std::ptr::null(),
+            offs: offs.as_ptr(),
+            rows: 1,
+            img_cols,
+            img_stride: 100,
+            row_len,
+            pitch,
+        };
+        let mut out = Vec::new();
+        // Exact view: 2 rows of 3 columns at pitch 5 per image.
+        v(3, 5, 6).segments(2, 7, &mut out);
+        assert_eq!(out, [(0, 2, 1), (1, 5, 3), (4, 100, 3)]);
+        // Wide view: an image's columns are one stretch.
+        v(5, 5, 10).segments(3, 12, &mut out);
+        assert_eq!(out, [(0, 3, 7), (7, 100, 5)]);
+    }
 
     /// A square-kernel geometry with one output channel (the im2col views ignore `c_out`).
     fn square(
