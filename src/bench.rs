@@ -29,25 +29,33 @@ pub struct BenchRecord {
     pub peak_rss_mib: Option<f64>,
 }
 
-/// Times `f`: `warm` untimed calls, then at least `min_reps` and at least `min_time` seconds.
+/// Times `f`: `warm` untimed calls, then at least `min_reps` and at least `min_time` seconds
+/// (at most `max_reps` calls past `min_reps`). Returns (median, fastest, calls).
 pub fn time_it(
     mut f: impl FnMut(),
     warm: usize,
     min_reps: usize,
     min_time: f64,
+    max_reps: usize,
 ) -> (f64, f64, usize) {
     for _ in 0..warm {
         f();
     }
     let mut t = Vec::new();
     let start = Instant::now();
-    while t.len() < min_reps || (start.elapsed().as_secs_f64() < min_time && t.len() < 1000) {
+    while t.len() < min_reps || (start.elapsed().as_secs_f64() < min_time && t.len() < max_reps) {
         let s = Instant::now();
         f();
         t.push(s.elapsed().as_secs_f64());
     }
-    t.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    (t[t.len() / 2], t[0], t.len())
+    t.sort_by(|a, b| a.total_cmp(b));
+    let mid = t.len() / 2;
+    let median = if t.len() % 2 == 0 {
+        (t[mid - 1] + t[mid]) / 2.0
+    } else {
+        t[mid]
+    };
+    (median, t[0], t.len())
 }
 
 /// Peak resident set size of this process so far, in MiB (Linux `VmHWM`).
@@ -317,37 +325,97 @@ impl KernelCase {
     }
 }
 
+/// How [`kernel_bench`] times each op: the protocol of the PyTorch anchor
+/// (`scripts/torch_kernels_bench.py`), so that the two sides are measured alike.
+#[derive(Clone, Copy, Debug)]
+pub struct KernelBenchOpts {
+    /// Keep repeating each op for at least this many seconds.
+    pub min_time: f64,
+    /// Re-measure noisy rows (median over 1.5x the fastest call) up to this many more times,
+    /// keeping the attempt with the lowest median.
+    pub retries: usize,
+    /// Seconds after which no re-measurement starts.
+    pub budget_s: f64,
+}
+
+impl Default for KernelBenchOpts {
+    fn default() -> Self {
+        KernelBenchOpts {
+            min_time: 0.4,
+            retries: 3,
+            budget_s: 150.0,
+        }
+    }
+}
+
+/// A row whose timing a burst of load elsewhere may have decided (the anchor's rule).
+pub fn is_noisy(r: &BenchRecord) -> bool {
+    r.median_s > 1.5 * r.min_s
+}
+
 /// Measures every kernel and direction of the net at `batch x 3 x h x w` for each size.
 ///
-/// `filter` keeps only ops whose name contains it. `emit` receives each record as it is made.
+/// `filter` keeps only ops whose name contains it. Each op is timed (3 warm calls, then at
+/// least 7 calls and `min_time` seconds, at most 200 calls); noisy rows ([`is_noisy`]) are
+/// measured again, as the PyTorch anchor does. `on_op` hears each op's name before it is
+/// timed (for progress). Returns the records in the net's order with the number of attempts
+/// each took.
 pub fn kernel_bench(
     sizes: &[(usize, usize)],
     batch: usize,
     width: usize,
-    min_time: f64,
+    opts: KernelBenchOpts,
     filter: Option<&str>,
-    mut emit: impl FnMut(&BenchRecord),
-) {
-    for case in kernel_cases(sizes, batch, width) {
-        if filter.is_some_and(|p| !case.op_names().iter().any(|n| n.contains(p))) {
-            continue;
-        }
-        for mut r in case.build() {
-            if filter.is_some_and(|p| !r.op.contains(p)) {
+    mut on_op: impl FnMut(&str),
+) -> Vec<(BenchRecord, usize)> {
+    let start = Instant::now();
+    let cases: Vec<KernelCase> = kernel_cases(sizes, batch, width)
+        .into_iter()
+        .filter(|c| filter.is_none_or(|p| c.op_names().iter().any(|n| n.contains(p))))
+        .collect();
+    // Per case, its rows (None until measured) and attempts.
+    let mut rows: Vec<Vec<Option<(BenchRecord, usize)>>> = vec![Vec::new(); cases.len()];
+    for round in 0..=opts.retries {
+        for (case, out) in cases.iter().zip(rows.iter_mut()) {
+            let retry = round > 0;
+            if retry
+                && (start.elapsed().as_secs_f64() > opts.budget_s
+                    || !out.iter().flatten().any(|(r, _)| is_noisy(r)))
+            {
                 continue;
             }
-            let (median_s, min_s, reps) = time_it(&mut r.run, 2, 5, min_time);
-            emit(&BenchRecord {
-                op: r.op,
-                shape: r.shape,
-                median_s,
-                min_s,
-                reps,
-                gflops: r.flops.map(|fl| fl / median_s / 1e9),
-                peak_rss_mib: None,
-            });
+            for (i, mut r) in case
+                .build()
+                .into_iter()
+                .filter(|r| filter.is_none_or(|p| r.op.contains(p)))
+                .enumerate()
+            {
+                if out.len() <= i {
+                    out.push(None);
+                }
+                if out[i].as_ref().is_some_and(|(old, _)| !is_noisy(old)) {
+                    continue;
+                }
+                on_op(&format!("{} {}", r.op, r.shape));
+                let (median_s, min_s, reps) = time_it(&mut r.run, 3, 7, opts.min_time, 200);
+                let new = BenchRecord {
+                    op: r.op,
+                    shape: r.shape,
+                    median_s,
+                    min_s,
+                    reps,
+                    gflops: r.flops.map(|fl| fl / median_s / 1e9),
+                    peak_rss_mib: None,
+                };
+                out[i] = Some(match out[i].take() {
+                    Some((old, n)) if old.median_s <= new.median_s => (old, n + 1),
+                    Some((_, n)) => (new, n + 1),
+                    None => (new, 1),
+                });
+            }
         }
     }
+    rows.into_iter().flatten().flatten().collect()
 }
 
 /// Times the eval-mode forward of a width-`width` net on `batch x 3 x h x w` (no graph kept).
@@ -374,6 +442,7 @@ pub fn forward_bench(
         1,
         5,
         min_time,
+        1000,
     );
     if let Some(e) = err {
         return Err(e);

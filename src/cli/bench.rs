@@ -1,6 +1,6 @@
 //! `furrow bench kernels|forward`: JSON lines, one per measured op.
 
-use furrow::bench::{forward_bench, kernel_bench, BenchRecord};
+use furrow::bench::{forward_bench, is_noisy, kernel_bench, BenchRecord, KernelBenchOpts};
 
 /// Arguments of `furrow bench`.
 #[derive(clap::Args, Debug)]
@@ -25,6 +25,12 @@ enum What {
         /// Keep repeating each op for at least this many seconds.
         #[arg(long, default_value_t = 0.4)]
         min_time: f64,
+        /// Re-measure noisy rows (median over 1.5x the fastest call) up to this many times.
+        #[arg(long, default_value_t = 3)]
+        retries: usize,
+        /// Seconds after which no re-measurement starts.
+        #[arg(long, default_value_t = 150.0)]
+        budget: f64,
         /// Only ops whose name contains this.
         #[arg(long)]
         filter: Option<String>,
@@ -197,15 +203,33 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             batch,
             width,
             min_time,
+            retries,
+            budget,
             filter,
         } => {
             let sizes = parse_sizes(sizes)?;
             if *batch == 0 || *width == 0 {
                 return Err("--batch and --width must be at least 1".into());
             }
-            kernel_bench(&sizes, *batch, *width, *min_time, filter.as_deref(), |r| {
-                println!("{}", json(r, &[]))
+            let opts = KernelBenchOpts {
+                min_time: *min_time,
+                retries: *retries,
+                budget_s: *budget,
+            };
+            // Ticked between ops only (no drawing thread beside the timed kernels).
+            let pb = indicatif::ProgressBar::new_spinner();
+            let rows = kernel_bench(&sizes, *batch, *width, opts, filter.as_deref(), |op| {
+                pb.set_message(format!("timing {op}"));
+                pb.tick();
             });
+            pb.finish_and_clear();
+            for (r, attempts) in rows {
+                let extra = [
+                    ("attempts", attempts.into()),
+                    ("noisy", is_noisy(&r).into()),
+                ];
+                println!("{}", json(&r, &extra));
+            }
         }
         What::Forward {
             sizes,
