@@ -442,16 +442,14 @@ impl Shifted {
                     if s == 1 {
                         dr[qx0..qx1].copy_from_slice(&row[ix0..ix0 + (qx1 - qx0)]);
                     } else {
-                        // Whole strides first (chunks vectorise well), then the last one.
-                        let n = qx1 - qx0;
-                        let full = (g.w - ix0) / s;
-                        let whole = n.min(full);
                         let out = &mut dr[qx0..qx1];
-                        for (o, c) in out[..whole].iter_mut().zip(row[ix0..].chunks_exact(s)) {
-                            *o = c[0];
-                        }
-                        for (q, o) in out.iter_mut().enumerate().skip(whole) {
-                            *o = row[ix0 + q * s];
+                        match s {
+                            // The net's strided layers: a constant stride vectorises.
+                            2 => take_strided::<2>(out, &row[ix0..]),
+                            _ => out
+                                .iter_mut()
+                                .zip(row[ix0..].iter().step_by(s))
+                                .for_each(|(o, v)| *o = *v),
                         }
                     }
                 }
@@ -517,6 +515,18 @@ impl Shifted {
 impl Drop for Shifted {
     fn drop(&mut self) {
         crate::scratch::give(std::mem::take(&mut self.buf));
+    }
+}
+
+/// `out[q] = src[q S]` (`src` holds at least `(out.len() - 1) S + 1` elements): whole
+/// `S`-chunks first, which the compiler turns into vector shuffles, then the last element.
+fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
+    let whole = out.len().min(src.len() / S);
+    for (o, c) in out[..whole].iter_mut().zip(src.chunks_exact(S)) {
+        *o = c[0];
+    }
+    for (q, o) in out.iter_mut().enumerate().skip(whole) {
+        *o = src[q * S];
     }
 }
 
