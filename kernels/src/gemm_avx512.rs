@@ -823,6 +823,13 @@ unsafe fn kernel_nv<const NV: usize>(
     beta: f32,
 ) {
     debug_assert!(nr <= 16 * NV && NV <= NR / 16);
+    // The c tile is read (beta != 0) and written after the loop: fetch its lines now, so
+    // their latency hides behind the products.
+    for i in 0..mr {
+        for v in 0..NV {
+            _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
+        }
+    }
     let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     let (mut a, mut b) = (a, b);
     for _ in 0..kc {
