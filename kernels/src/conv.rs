@@ -232,6 +232,50 @@ fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
     });
 }
 
+/// [`col2im`] from the transposed matrix `cols_t` (`[nb oh ow, c_in kh kw]`): each input
+/// plane sums, per output pixel, its run of `kh kw` taps.
+fn col2im_t<T: Float>(cols_t: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw, kk, k) = (oh * ow, g.h * g.w, g.kh * g.kw, g.k_len());
+    if hw == 0 {
+        return;
+    }
+    assert!(
+        cols_t.len() >= nb * l * k && gx.len() >= nb * g.c_in * hw,
+        "col2im_t: buffers too small for {nb} images of {g:?}"
+    );
+    let (ys, xs): (Vec<_>, Vec<_>) = (
+        (0..g.kh)
+            .map(|ki| valid_range(oh, g.h, g.stride, ki, g.pad))
+            .collect(),
+        (0..g.kw)
+            .map(|kj| valid_range(ow, g.w, g.stride, kj, g.pad))
+            .collect(),
+    );
+    gx[..nb * g.c_in * hw]
+        .par_chunks_mut(hw)
+        .enumerate()
+        .for_each(|(p, plane)| {
+            let (b, ci) = (p / g.c_in, p % g.c_in);
+            plane.fill(T::ZERO);
+            for ki in 0..g.kh {
+                let (y0, y1) = ys[ki];
+                for oy in y0..y1 {
+                    let iy = oy * g.stride + ki - g.pad;
+                    let dst = &mut plane[iy * g.w..][..g.w];
+                    for kj in 0..g.kw {
+                        let (x0, x1) = xs[kj];
+                        let r = ci * kk + ki * g.kw + kj;
+                        for ox in x0..x1 {
+                            let v = cols_t[(b * l + oy * ow + ox) * k + r];
+                            dst[ox * g.stride + kj - g.pad] += v;
+                        }
+                    }
+                }
+            }
+        });
+}
+
 /// [`col2im`] for strides above 1: each plane accumulates into its padded input split into
 /// `stride x stride` phases (see [`Shifted`]), where every im2col row lands on a contiguous
 /// stretch per output row (vectorised adds, no bounds), then one strided pass writes `gx`.
@@ -965,7 +1009,9 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 }
             }
         }
-        let img_cols = rows * wg;
+        // Exact columns: each phase row's valid qx0..qx1 of the wg-wide padded row.
+        let valid = qx1 - qx0;
+        let img_cols = rows * valid;
         let nbmax = (COLS_BUDGET / (g.c_in * img_cols).max(1)).clamp(1, g.n);
         let mut b0 = 0;
         while b0 < g.n {
@@ -977,8 +1023,8 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 rows: k,
                 img_cols,
                 img_stride: g.c_out * pg,
-                row_len: img_cols,
-                pitch: img_cols,
+                row_len: valid,
+                pitch: wg,
             };
             // SAFETY: fast_f32 holds (phased_ok); every row of the view over nb images stays
             // inside gyp (rows below qy1 + ly < hg, the slack covers the last row's spill).
@@ -997,11 +1043,11 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 .for_each(|(p, plane)| {
                     let (b, ci) = (p / g.c_in, p % g.c_in);
                     let src = &wref[(ci * nb + b) * img_cols..][..img_cols];
-                    for (r, sr) in src.chunks_exact(wg).enumerate() {
+                    for (r, sr) in src.chunks_exact(valid).enumerate() {
                         let iy = s * (qy0 + r) + ph.py - g.pad;
                         let ix0 = s * qx0 + ph.px - g.pad;
                         let dst = &mut plane[iy * g.w..][..g.w];
-                        for (q, v) in sr[..qx1 - qx0].iter().enumerate() {
+                        for (q, v) in sr.iter().enumerate() {
                             dst[ix0 + s * q] = *v;
                         }
                     }
@@ -1128,8 +1174,18 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             gemm(k, g.c_out, l, T::ONE, w, true, a, false, T::ZERO, gxs);
         } else {
             let c = &mut cols[..k * nb * l];
-            gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
-            col2im(c, nb, g, gxs);
+            if 16 * nb * l <= k {
+                // Few output pixels, many (ci, tap) rows (the 4x5 maps): the product
+                // transposed, so that its short side is the row count (whole register
+                // panels of columns, the small gy operand packed once) and col2im reads
+                // rows of taps. A/B: +10-15 % at 4x5; at a ratio of 3-13 (16x20 stride 2,
+                // 7x10) it lost 5-7 %.
+                gemm(nb * l, g.c_out, k, T::ONE, a, true, w, false, T::ZERO, c);
+                col2im_t(c, nb, g, gxs);
+            } else {
+                gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
+                col2im(c, nb, g, gxs);
+            }
         }
         b0 += nb;
     }
@@ -1344,6 +1400,10 @@ mod tests {
             g(5, 8, 3, 4, 16, 3, 3, 1, 1),
             g(1, 3, 2, 2, 2, 3, 3, 2, 1),
             g(3, 2, 9, 9, 2, 3, 3, 3, 2),
+            // Few output pixels, many tap rows: the transposed input-gradient product.
+            g(2, 48, 3, 4, 5, 3, 3, 1, 1),
+            g(1, 20, 5, 6, 4, 3, 3, 2, 1),
+            g(1, 40, 3, 3, 3, 2, 3, 1, 0),
         ]
     }
 
