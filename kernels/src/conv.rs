@@ -258,13 +258,11 @@ fn col2im_t<T: Float>(cols_t: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
         .for_each(|(p, plane)| {
             let (b, ci) = (p / g.c_in, p % g.c_in);
             plane.fill(T::ZERO);
-            for ki in 0..g.kh {
-                let (y0, y1) = ys[ki];
+            for (ki, &(y0, y1)) in ys.iter().enumerate() {
                 for oy in y0..y1 {
                     let iy = oy * g.stride + ki - g.pad;
                     let dst = &mut plane[iy * g.w..][..g.w];
-                    for kj in 0..g.kw {
-                        let (x0, x1) = xs[kj];
+                    for (kj, &(x0, x1)) in xs.iter().enumerate() {
                         let r = ci * kk + ki * g.kw + kj;
                         for ox in x0..x1 {
                             let v = cols_t[(b * l + oy * ow + ox) * k + r];
