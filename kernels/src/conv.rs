@@ -186,6 +186,16 @@ pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T
         });
 }
 
+/// The `nb x c_in` planes of `gx` tagged with their index `b c_in + ci`, channel-major: the
+/// products before col2im split their rows (channels) between threads, so walking the planes
+/// channel by channel has each thread read the rows that its own cache holds.
+fn planes_by_channel<T>(gx: &mut [T], nb: usize, c_in: usize, hw: usize) -> Vec<(usize, &mut [T])> {
+    let mut planes: Vec<(usize, &mut [T])> =
+        gx[..nb * c_in * hw].chunks_mut(hw).enumerate().collect();
+    planes.sort_by_key(|(p, _)| (p % c_in, p / c_in));
+    planes
+}
+
 /// Accumulates `cols` `[c_in*kh*kw, nb*oh*ow]` into `gx` (`[nb, c_in, h, w]`, overwritten).
 fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
     let (oh, ow) = (g.out_h(), g.out_w());
@@ -200,8 +210,9 @@ fn col2im<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
     if g.stride > 1 && g.kh >= g.stride && g.kw >= g.stride {
         return col2im_strided(cols, nb, g, gx);
     }
-    gx.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
-        let (b, ci) = (p / g.c_in, p % g.c_in);
+    let mut planes = planes_by_channel(gx, nb, g.c_in, hw);
+    planes.par_iter_mut().for_each(|(p, plane)| {
+        let (b, ci) = (*p / g.c_in, *p % g.c_in);
         plane.fill(T::ZERO);
         for ki in 0..g.kh {
             let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
@@ -252,26 +263,24 @@ fn col2im_t<T: Float>(cols_t: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
             .map(|kj| valid_range(ow, g.w, g.stride, kj, g.pad))
             .collect(),
     );
-    gx[..nb * g.c_in * hw]
-        .par_chunks_mut(hw)
-        .enumerate()
-        .for_each(|(p, plane)| {
-            let (b, ci) = (p / g.c_in, p % g.c_in);
-            plane.fill(T::ZERO);
-            for (ki, &(y0, y1)) in ys.iter().enumerate() {
-                for oy in y0..y1 {
-                    let iy = oy * g.stride + ki - g.pad;
-                    let dst = &mut plane[iy * g.w..][..g.w];
-                    for (kj, &(x0, x1)) in xs.iter().enumerate() {
-                        let r = ci * kk + ki * g.kw + kj;
-                        for ox in x0..x1 {
-                            let v = cols_t[(b * l + oy * ow + ox) * k + r];
-                            dst[ox * g.stride + kj - g.pad] += v;
-                        }
+    let mut planes = planes_by_channel(gx, nb, g.c_in, hw);
+    planes.par_iter_mut().for_each(|(p, plane)| {
+        let (b, ci) = (*p / g.c_in, *p % g.c_in);
+        plane.fill(T::ZERO);
+        for (ki, &(y0, y1)) in ys.iter().enumerate() {
+            for oy in y0..y1 {
+                let iy = oy * g.stride + ki - g.pad;
+                let dst = &mut plane[iy * g.w..][..g.w];
+                for (kj, &(x0, x1)) in xs.iter().enumerate() {
+                    let r = ci * kk + ki * g.kw + kj;
+                    for ox in x0..x1 {
+                        let v = cols_t[(b * l + oy * ow + ox) * k + r];
+                        dst[ox * g.stride + kj - g.pad] += v;
                     }
                 }
             }
-        });
+        }
+    });
 }
 
 /// [`col2im`] for strides above 1: each plane accumulates into its padded input split into
@@ -285,10 +294,11 @@ fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T])
     let kk = g.kh * g.kw;
     let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
     let pq = hq * wq;
-    gx.par_chunks_mut(hw).enumerate().for_each_init(
+    let mut planes = planes_by_channel(gx, nb, g.c_in, hw);
+    planes.par_iter_mut().for_each_init(
         || vec![T::ZERO; s * s * pq],
         |buf, (p, plane)| {
-            let (b, ci) = (p / g.c_in, p % g.c_in);
+            let (b, ci) = (*p / g.c_in, *p % g.c_in);
             buf.fill(T::ZERO);
             for ki in 0..g.kh {
                 for kj in 0..g.kw {
