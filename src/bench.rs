@@ -29,8 +29,9 @@ pub struct BenchRecord {
     pub peak_rss_mib: Option<f64>,
 }
 
-/// Times `f`: `warm` untimed calls, then at least `min_reps` and at least `min_time` seconds
-/// (at most `max_reps` calls past `min_reps`). Returns (median, fastest, calls).
+/// Times `f`: `warm` untimed calls, then at least `min_reps` calls and at least `min_time`
+/// seconds, but no more than `max_reps` calls once `min_reps` are done. Returns (median,
+/// fastest, calls).
 pub fn time_it(
     mut f: impl FnMut(),
     warm: usize,

@@ -551,8 +551,8 @@ impl Shifted {
     /// the packing copies runs (no bounds, no masks) and no garbage column is computed.
     fn exact_view(&self, g: &Conv2dGeom, transposed: bool) -> crate::gemm_avx512::BSrc {
         use crate::gemm_avx512::BSrc;
-        let (BSrc::Shift(mut v) | BSrc::ShiftT(mut v)) = self.view(false) else {
-            unreachable!()
+        let BSrc::Shift(mut v) = self.view(false) else {
+            unreachable!("view(false) is a Shift view")
         };
         v.img_cols = g.out_h() * g.out_w();
         v.row_len = g.out_w();

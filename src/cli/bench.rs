@@ -23,13 +23,13 @@ enum What {
         #[arg(long, default_value_t = 64)]
         width: usize,
         /// Keep repeating each op for at least this many seconds.
-        #[arg(long, default_value_t = 0.4)]
+        #[arg(long, default_value_t = KernelBenchOpts::default().min_time)]
         min_time: f64,
         /// Re-measure noisy rows (median over 1.5x the fastest call) up to this many times.
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = KernelBenchOpts::default().retries)]
         retries: usize,
         /// Seconds after which no re-measurement starts.
-        #[arg(long, default_value_t = 150.0)]
+        #[arg(long, default_value_t = KernelBenchOpts::default().budget_s)]
         budget: f64,
         /// Only ops whose name contains this.
         #[arg(long)]
