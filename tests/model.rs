@@ -354,11 +354,17 @@ fn checkpoints_are_written_atomically() {
     for _ in 0..3 {
         save_checkpoint(&path, &net, &p, &bn, &BTreeMap::new(), &BTreeMap::new()).unwrap();
     }
+    // Only this file's temporaries: tests running beside this one save checkpoints into the
+    // same directory, and theirs may be in flight.
     let dir = path.parent().unwrap();
     let leftovers: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
         .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".atomic.safetensors.tmp-")
+        })
         .collect();
     assert!(leftovers.is_empty());
     assert!(load_checkpoint::<f32>(&path, &net, false).is_ok());
