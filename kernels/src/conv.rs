@@ -7,7 +7,9 @@
 //!
 //! Which path a call takes (f32 with AVX-512; f64 and other CPUs always take explicit im2col):
 //! - forward: the im2col matrix as exact runs of a zero-padded, phase-split copy of the
-//!   input (`Shifted::exact_view`), so the gemm packs its panels with plain copies;
+//!   input (`Shifted::exact_view`), so the gemm packs its panels with plain copies; with few
+//!   output channels (`IN_PLACE_MAX_ROWS`) on wide maps the product reads the copy in place
+//!   instead (`crate::shift_gemm`), writing NCHW output directly;
 //! - weight gradient on wide maps (phase row at most `SHIFT_MAX_WIDEN` of the output row):
 //!   the shifted path (`Shifted`, wide rows read in place), any stride; on narrower maps the
 //!   exact view (stride 1) or implicit im2col gathered while packing (strided);
@@ -468,7 +470,8 @@ impl Shifted {
         // Only the phases some kernel tap reads (a 1x1 stride-2 kernel reads one of four).
         let (sy, sx) = (s.min(g.kh), s.min(g.kw));
         let img_stride = sy * sx * g.c_in * pq;
-        let slack = (g.kw - 1) / s + 1;
+        // (In-place tiles read up to 47 past an image's last wide column.)
+        let slack = (g.kw - 1) / s + 1 + 48;
         let mut buf = crate::scratch::take(nb * img_stride + slack);
         let (planes, tail) = buf.split_at_mut(nb * img_stride);
         tail.fill(0.0);
@@ -687,6 +690,37 @@ fn group_scratch<T: Float>(
     (cols, tmp)
 }
 
+/// Output channels (rows of the product) up to which a forward convolution reads its
+/// shifted copy in place ([`crate::shift_gemm`]): with few rows a packed panel serves few
+/// kernel calls, so its copy costs more than the in-place kernel's unaligned loads and
+/// garbage columns. Alternating A/B runs against the packed product (300+ pairs each):
+/// +4-12 % at 64 rows (56x80, 32x40) and at 128 rows with depth 576-1152; -2 to -6 % at
+/// 128-256 rows with depth 2304-3456.
+const IN_PLACE_MAX_ROWS: usize = 64;
+
+/// Larger row counts still read in place up to this depth (see [`IN_PLACE_MAX_ROWS`]).
+const IN_PLACE_WIDE_ROWS: (usize, usize) = (128, 1152);
+
+/// Phase rows at most this many thousandths of the output rows (the garbage columns the
+/// in-place kernel computes; 1100 admits the 16x20 maps' 22-wide rows).
+const IN_PLACE_MAX_WIDEN: usize = 1100;
+
+/// True when the forward convolution `g` (f32, shifted copy) reads its copy in place.
+fn in_place_ok(g: &Conv2dGeom) -> bool {
+    let (m, k) = (g.c_out, g.k_len());
+    (m <= IN_PLACE_MAX_ROWS || (m <= IN_PLACE_WIDE_ROWS.0 && k <= IN_PLACE_WIDE_ROWS.1))
+        && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
+}
+
+/// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
+fn init_nchw<T: Float>(y: &mut [T], l: usize, bias: Option<&[T]>) {
+    if let Some(b) = bias {
+        y.chunks_mut(l)
+            .enumerate()
+            .for_each(|(p, r)| r.fill(b[p % b.len()]));
+    }
+}
+
 /// `y[n,c_out,oh,ow] = conv(x[n,c_in,h,w], w[c_out,c_in,kh,kw]) + bias[c_out]`; overwrites `y`.
 pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2dGeom, y: &mut [T]) {
     g.check("conv2d_forward");
@@ -748,6 +782,44 @@ fn forward_impl<T: Float>(
         let xs = &x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw];
         let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
         if implicit {
+            // The im2col matrix as exact runs of a padded copy (packing is plain copies).
+            let sh = Shifted::new(as_f32(xs), nb, g);
+            if in_place_ok(g) {
+                // Read in place, written straight into the NCHW output (no group buffer).
+                let beta = if bias.is_some() {
+                    init_nchw(ys, l, bias);
+                    1.0
+                } else {
+                    0.0
+                };
+                let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
+                    unreachable!("exact_view(false) is a Shift view")
+                };
+                let (rsa, csa) = if w_trans {
+                    (1, g.c_out as isize)
+                } else {
+                    (k as isize, 1)
+                };
+                // SAFETY: fast_f32 checked (T is f32, AVX-512 present); the view covers k
+                // rows over nb images of the copy, whose slack covers the tiles' overreach;
+                // w is c_out x k (or its transpose), ys is nb x c_out x l.
+                unsafe {
+                    crate::shift_gemm::shift_gemm(
+                        g.c_out,
+                        k,
+                        as_f32(w).as_ptr(),
+                        rsa,
+                        csa,
+                        &v,
+                        nb,
+                        beta,
+                        as_f32_mut(ys).as_mut_ptr(),
+                        (l, g.c_out * l),
+                    )
+                };
+                b0 += nb;
+                continue;
+            }
             let t = if nb == 1 {
                 &mut *ys
             } else {
@@ -760,8 +832,6 @@ fn forward_impl<T: Float>(
             } else {
                 0.0
             };
-            // The im2col matrix as exact runs of a padded copy (packing is plain copies).
-            let sh = Shifted::new(as_f32(xs), nb, g);
             // SAFETY: fast_f32 checked; the view covers k rows and the nb * l columns of the
             // copy of xs's nb whole images.
             unsafe {
@@ -1615,6 +1685,10 @@ mod tests {
             g(1, 3, 20, 150, 16, 7, 2, 3),
             g(2, 16, 9, 64, 24, 1, 2, 0),
             g(2, 130, 4, 64, 20, 1, 2, 0),
+            // Forward read in place at 90 rows (a row tail), and packed at 100 rows with
+            // depth over 1152 (see IN_PLACE_MAX_ROWS).
+            g(2, 20, 6, 40, 90, 3, 1, 1),
+            g(1, 130, 6, 40, 100, 3, 1, 1),
         ];
         // Phased input gradient (stride 2, >= 32 input channels): even and odd sizes.
         let phased = [g(2, 40, 12, 80, 20, 3, 2, 1), g(1, 33, 9, 81, 50, 3, 2, 1)];
@@ -1623,6 +1697,14 @@ mod tests {
             for g in &phased {
                 assert!(phased_ok::<f32>(g), "{g:?}: phased input gradient");
             }
+        }
+        if fast_f32::<f32>() {
+            let in_place: Vec<bool> = shifted.iter().map(in_place_ok).collect();
+            assert!(
+                in_place[9] && !in_place[10],
+                "in-place choice: {in_place:?}"
+            );
+            assert!(in_place.iter().filter(|&&b| b).count() >= 5);
         }
         let cases = cases.chain(shifted.iter().map(|g| (g, true)));
         for (g, is_shifted) in cases.chain(phased.iter().map(|g| (g, true))) {

@@ -10,10 +10,10 @@ use std::arch::x86_64::*;
 use crate::scratch;
 use rayon::prelude::*;
 
-const MR: usize = 8;
+pub(crate) const MR: usize = 8;
 const NR: usize = 48;
-const KC: usize = 192;
-const MC: usize = 192;
+pub(crate) const KC: usize = 192;
+pub(crate) const MC: usize = 192;
 const NC: usize = NR * 12;
 
 /// True when the AVX-512 path can run on this CPU.
@@ -557,7 +557,7 @@ impl ShiftView {
 
     /// Offset of row `r`.
     #[inline]
-    unsafe fn off(&self, r: usize) -> usize {
+    pub(crate) unsafe fn off(&self, r: usize) -> usize {
         debug_assert!(r < self.rows);
         *self.offs.add(r)
     }
@@ -1041,11 +1041,11 @@ unsafe fn pack_rows_b(a: *const f32, lda: usize, m: usize, kc: usize, bp: &mut [
 /// The whole `a` operand packed once, shared by all threads and column blocks: depth blocks
 /// of `KC` (the one at depth `pc` starts at `pc * m_pad`), each holding all `MR`-row panels.
 #[derive(Clone, Copy)]
-struct PackedA {
-    ptr: *const f32,
-    m_pad: usize,
+pub(crate) struct PackedA {
+    pub ptr: *const f32,
+    pub m_pad: usize,
     /// First row (a multiple of `MR`) of the caller's rows within the packed matrix.
-    row0: usize,
+    pub row0: usize,
 }
 
 // SAFETY: the packed buffer is only read while the product runs.
@@ -1054,14 +1054,20 @@ unsafe impl Sync for PackedA {}
 
 impl PackedA {
     /// Panels of rows `row..` (a multiple of `MR`) in the depth block at `pc` (depth `kc`).
-    unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
+    pub(crate) unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
         debug_assert!(pc.is_multiple_of(KC) && row.is_multiple_of(MR));
         self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
     }
 }
 
 /// Packs all of `a` (`m x k`) in the [`PackedA`] layout, in parallel over depth blocks.
-unsafe fn prepack_a(m: usize, k: usize, a: *const f32, rsa: isize, csa: isize) -> Vec<f32> {
+pub(crate) unsafe fn prepack_a(
+    m: usize,
+    k: usize,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+) -> Vec<f32> {
     let m_pad = m.next_multiple_of(MR);
     // Every element is written by pack_a (padding rows included); the caller gives it back.
     let mut out = scratch::take(m_pad * k);

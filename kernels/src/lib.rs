@@ -9,8 +9,9 @@
 //! f32 products on CPUs with AVX-512 (detected at run time) use this crate's own packed 8x48
 //! micro-kernel gemm. f32 convolutions on wide maps copy the input once, zero padded and split
 //! into stride phases, so every im2col row is a contiguous stretch (the "shifted" path of
-//! [`conv`]): the gemm packs it with plain copies, and the weight gradient reads it in place
-//! through row pointers; strided input gradients run as one such product per phase. Narrow
+//! [`conv`]): the gemm packs it with plain copies (or, for products with few rows, its
+//! kernel reads the copy in place), and the weight gradient reads it in place through row
+//! pointers; strided input gradients run as one such product per phase. Narrow
 //! maps pack the im2col operand straight from the input ("implicit im2col"). Everything else
 //! (f64, other CPUs) takes the portable path: explicit im2col plus `matrixmultiply` (which has
 //! its own AVX2/FMA kernels, picked at run time). Plain loops (batch norm) are built for
@@ -27,6 +28,7 @@ pub mod norm;
 pub mod pool;
 pub mod resize;
 mod scratch;
+mod shift_gemm;
 mod simd;
 
 pub use float::{DType, Float};
