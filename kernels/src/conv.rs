@@ -706,9 +706,15 @@ const IN_PLACE_WIDE_ROWS: (usize, usize) = (128, 1152);
 const IN_PLACE_MAX_WIDEN: usize = 1100;
 
 /// True when the forward convolution `g` (f32, shifted copy) reads its copy in place.
+///
+/// Kernels up to 3x3 only: the 7x7 stem at 224x320 ran at 0.66-0.73x of the packed product
+/// in place (its 147 rows reach 48 lines of twelve phase planes per tile, which no longer
+/// stay in L1 beside the weights), while 1x1 stride-2 layers gained 11-31 %.
 fn in_place_ok(g: &Conv2dGeom) -> bool {
     let (m, k) = (g.c_out, g.k_len());
     (m <= IN_PLACE_MAX_ROWS || (m <= IN_PLACE_WIDE_ROWS.0 && k <= IN_PLACE_WIDE_ROWS.1))
+        && g.kh <= 3
+        && g.kw <= 3
         && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
