@@ -899,42 +899,64 @@ fn forward_impl<T: Float>(
     crate::scratch::give_any(tmp);
 }
 
-/// `dst[t * c_in + ci] = src[ci * kk + kk - 1 - t]` (one output channel's flipped, transposed
-/// weights), sixteen input channels per gather.
+/// Rows `ci0..ci0 + rows` of the flipped, channel-transposed weights:
+/// `dst[(ci - ci0) * c_out kk + co * kk + t] = w[(co * c_in + ci) * kk + kk - 1 - t]`, one
+/// masked load, lane reversal and store per `(co, ci)` block (kernels up to 4x4; larger ones
+/// are copied element by element).
+///
+/// For each `co` the rows' blocks are one contiguous stretch of `w`: reading one row at a
+/// time would stride by `c_in kk` floats, which for 768 channels maps every read to four L1
+/// sets (15 % of a small-map input gradient's time in conflict misses).
 ///
 /// # Safety
 /// AVX-512F must be available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn flip_transpose_f32(
-    src: &[f32],
-    c_in: usize,
-    kk: usize,
+unsafe fn flip_rows_f32(
+    w: &[f32],
+    (c_out, c_in, kk): (usize, usize, usize),
+    (ci0, rows): (usize, usize),
     dst: &mut [std::mem::MaybeUninit<f32>],
 ) {
     use std::arch::x86_64::*;
+    let row = c_out * kk;
     assert!(
-        src.len() >= c_in * kk && dst.len() >= c_in * kk && 16 * kk <= i32::MAX as usize,
-        "flip_transpose_f32: buffers too small"
+        w.len() >= c_out * c_in * kk && dst.len() >= rows * row && ci0 + rows <= c_in,
+        "flip_rows_f32: buffers too small"
     );
-    let lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-    let step = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(kk as i32));
     let d = dst.as_mut_ptr() as *mut f32;
-    for ci in (0..c_in).step_by(16) {
-        let cnt = (c_in - ci).min(16);
-        let m = ((1u32 << cnt) - 1) as __mmask16;
-        let base = src.as_ptr().add(ci * kk);
-        for t in 0..kk {
-            let idx = _mm512_add_epi32(step, _mm512_set1_epi32((kk - 1 - t) as i32));
-            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, idx, base);
-            _mm512_mask_storeu_ps(d.add(t * c_in + ci), m, v);
+    if kk > 16 {
+        for co in 0..c_out {
+            for r in 0..rows {
+                let src = &w[(co * c_in + ci0 + r) * kk..][..kk];
+                for (t, v) in src.iter().rev().enumerate() {
+                    *d.add(r * row + co * kk + t) = *v;
+                }
+            }
+        }
+        return;
+    }
+    // Lane j takes source lane kk - 1 - j.
+    let rev: [i32; 16] = std::array::from_fn(|j| (kk as i32 - 1 - j as i32).max(0));
+    let rev = _mm512_loadu_si512(rev.as_ptr() as *const _);
+    let m = ((1u32 << kk) - 1) as __mmask16;
+    for co in 0..c_out {
+        let src = w.as_ptr().add((co * c_in + ci0) * kk);
+        for r in 0..rows {
+            let v = _mm512_maskz_loadu_ps(m, src.add(r * kk));
+            _mm512_mask_storeu_ps(d.add(r * row + co * kk), m, _mm512_permutexvar_ps(rev, v));
         }
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn flip_transpose_f32(_: &[f32], _: usize, _: usize, _: &mut [std::mem::MaybeUninit<f32>]) {
-    unreachable!("flip_transpose_f32 without AVX-512")
+unsafe fn flip_rows_f32(
+    _: &[f32],
+    _: (usize, usize, usize),
+    _: (usize, usize),
+    _: &mut [std::mem::MaybeUninit<f32>],
+) {
+    unreachable!("flip_rows_f32 without AVX-512")
 }
 
 /// Strided input gradients whose wide rows (see [`backward_input_phased`]) are at most this
@@ -1143,6 +1165,9 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
     crate::scratch::give(gyp);
 }
 
+/// Rows of the flipped weights built per task (see [`flip_rows_f32`]).
+const FLIP_ROWS: usize = 16;
+
 /// Smallest input map (pixels) whose stride-1 input gradient runs as a flipped forward conv.
 const FLIP_MIN_PIXELS: usize = 80;
 
@@ -1190,41 +1215,51 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // Stride 1: the transposed convolution is a forward convolution of gy with the
         // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
         let (kh, kw) = (g.kh, g.kw);
-        // The forward convolution's weight matrix would be wt[ci, (co, t)] = w[co, ci, kk-1-t]
-        // (channels transposed, both spatial flips at once). Build its transpose
-        // wtt[(co, t), ci] instead: each co block is a local [c_in, kk] -> [kk, c_in] transpose
-        // of contiguous memory, and the product reads it as a transposed left operand.
+        // The forward convolution's weight matrix is wt[ci, (co, t)] = w[co, ci, kk-1-t]
+        // (channels transposed, both spatial flips at once). On the f32 path it is built as
+        // is (row-major: each (co, ci) block of kk taps reversed in registers; the gemm packs
+        // it with register transposes); elsewhere as its transpose wtt[(co, t), ci] (each
+        // co block a local [c_in, kk] -> [kk, c_in] transpose of contiguous memory), which
+        // the product reads as a transposed left operand.
         let kk = kh * kw;
+        let fast = fast_f32::<T>();
         // Every element is written below, so the buffer skips the zero fill.
         let mut wtt: Vec<T> = Vec::with_capacity(w.len());
-        wtt.spare_capacity_mut()
-            .par_chunks_mut(kk * g.c_in)
-            .enumerate()
-            .for_each(|(co, dst)| {
-                let src = &w[co * g.c_in * kk..][..g.c_in * kk];
-                if fast_f32::<T>() {
-                    // SAFETY: T is f32 (fast_f32), AVX-512 detected; src and dst hold
-                    // c_in * kk elements each.
+        if fast {
+            wtt.spare_capacity_mut()
+                .par_chunks_mut(FLIP_ROWS * kk * g.c_out)
+                .enumerate()
+                .for_each(|(blk, dst)| {
+                    let ci0 = blk * FLIP_ROWS;
+                    let rows = FLIP_ROWS.min(g.c_in - ci0);
+                    // SAFETY: T is f32 (fast_f32), AVX-512 detected; w holds c_out c_in kk
+                    // elements and dst rows c_out kk.
                     unsafe {
-                        flip_transpose_f32(
-                            &*(src as *const [T] as *const [f32]),
-                            g.c_in,
-                            kk,
+                        flip_rows_f32(
+                            as_f32(w),
+                            (g.c_out, g.c_in, kk),
+                            (ci0, rows),
                             &mut *(dst as *mut [std::mem::MaybeUninit<T>]
                                 as *mut [std::mem::MaybeUninit<f32>]),
                         )
-                    };
-                    return;
-                }
-                // Contiguous reads, kk contiguous write streams.
-                for (ci, blk) in src.chunks_exact(kk).enumerate() {
-                    for (t, v) in blk.iter().rev().enumerate() {
-                        dst[t * g.c_in + ci].write(*v);
                     }
-                }
-            });
-        // SAFETY: the chunks cover all w.len() elements (c_out blocks of kk * c_in), and each
-        // block writes every (t, ci) position exactly once.
+                });
+        } else {
+            wtt.spare_capacity_mut()
+                .par_chunks_mut(kk * g.c_in)
+                .enumerate()
+                .for_each(|(co, dst)| {
+                    let src = &w[co * g.c_in * kk..][..g.c_in * kk];
+                    // Contiguous reads, kk contiguous write streams.
+                    for (ci, blk) in src.chunks_exact(kk).enumerate() {
+                        for (t, v) in blk.iter().rev().enumerate() {
+                            dst[t * g.c_in + ci].write(*v);
+                        }
+                    }
+                });
+        }
+        // SAFETY: the chunks cover all w.len() elements (c_in rows of c_out kk, or c_out
+        // blocks of kk c_in), and each writes every one of its positions exactly once.
         unsafe { wtt.set_len(w.len()) };
         let gt = Conv2dGeom {
             n: g.n,
@@ -1238,7 +1273,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             pad: kh - 1 - g.pad,
         };
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
-        forward_impl(gy, &wtt, true, None, &gt, gx);
+        forward_impl(gy, &wtt, !fast, None, &gt, gx);
         return;
     }
     let nbmax = g.group();
@@ -1492,25 +1527,31 @@ mod tests {
     }
 
     #[test]
-    fn flip_transpose_f32_matches_scalar() {
+    fn flip_rows_f32_matches_scalar() {
         if !fast_f32::<f32>() {
             return;
         }
-        for c_in in [1, 15, 16, 17, 40] {
-            for kk in [1, 4, 9, 49] {
-                let src: Vec<f32> = (0..c_in * kk).map(|i| i as f32).collect();
-                let mut dst = vec![std::mem::MaybeUninit::new(-1.0f32); c_in * kk + 3];
-                // SAFETY: AVX-512 checked; buffers hold c_in * kk elements.
-                unsafe { flip_transpose_f32(&src, c_in, kk, &mut dst) };
-                for t in 0..kk {
-                    for ci in 0..c_in {
-                        // SAFETY: every element was initialised above.
-                        let v = unsafe { dst[t * c_in + ci].assume_init() };
-                        assert_eq!(v, src[ci * kk + kk - 1 - t], "c_in{c_in} kk{kk}");
+        for (c_out, c_in) in [(1, 1), (3, 17), (16, 2)] {
+            for kk in [1, 4, 9, 16, 49] {
+                let w: Vec<f32> = (0..c_out * c_in * kk).map(|i| i as f32).collect();
+                for (ci0, rows) in [(0, c_in), (c_in - 1, 1), (c_in / 2, c_in - c_in / 2)] {
+                    let row = c_out * kk;
+                    let mut dst = vec![std::mem::MaybeUninit::new(-1.0f32); rows * row + 3];
+                    // SAFETY: AVX-512 checked; buffers hold the sizes flip_rows_f32 asserts.
+                    unsafe { flip_rows_f32(&w, (c_out, c_in, kk), (ci0, rows), &mut dst) };
+                    for r in 0..rows {
+                        for co in 0..c_out {
+                            for t in 0..kk {
+                                // SAFETY: every element was initialised above.
+                                let v = unsafe { dst[r * row + co * kk + t].assume_init() };
+                                let want = w[(co * c_in + ci0 + r) * kk + kk - 1 - t];
+                                assert_eq!(v, want, "c_out {c_out} c_in {c_in} kk {kk} ci0 {ci0}");
+                            }
+                        }
                     }
+                    // SAFETY: initialised above; nothing past the rows is written.
+                    assert_eq!(unsafe { dst[rows * row].assume_init() }, -1.0);
                 }
-                // SAFETY: initialised above.
-                assert_eq!(unsafe { dst[c_in * kk].assume_init() }, -1.0);
             }
         }
     }
