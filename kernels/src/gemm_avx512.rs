@@ -473,34 +473,6 @@ impl Prefetch {
     }
 }
 
-/// Pushes the cache lines of rows `r0..r1`, columns `c0..c1` of the strided matrix `p`.
-fn matrix_lines(
-    p: *const f32,
-    rs: isize,
-    cs: isize,
-    (r0, r1): (usize, usize),
-    (c0, c1): (usize, usize),
-    out: &mut Vec<usize>,
-) {
-    // Walk the unit-stride dimension as contiguous stretches.
-    let (outer, inner, so) = if cs == 1 {
-        ((r0, r1), (c0, c1), rs)
-    } else if rs == 1 {
-        ((c0, c1), (r0, r1), cs)
-    } else {
-        return;
-    };
-    for o in outer.0..outer.1 {
-        let base = p.wrapping_offset(o as isize * so) as usize;
-        let (lo, hi) = (base + inner.0 * 4, base + inner.1 * 4);
-        let mut a = lo & !63;
-        while a < hi {
-            out.push(a);
-            a += 64;
-        }
-    }
-}
-
 /// A matrix whose row `r` is a stretch of `x` starting at `offs[r]`, read over columns grouped
 /// in images: column `j` is `x[(j / img_cols) * img_stride + j % img_cols + offs[r]]`.
 ///
@@ -1132,9 +1104,10 @@ unsafe fn sgemm_st(
     } else {
         Vec::new()
     };
-    // Steps in loop order: (jc, pc, ic); each kernel phase prefetches the next step's inputs.
+    // Steps in loop order: (jc, pc, ic); the last row block's kernels prefetch the input lines
+    // the next b block gathers.
     let mut pf = Prefetch::new();
-    let (mut a_lines, mut b_lines) = (Vec::new(), Vec::new());
+    let mut b_lines = Vec::new();
     let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
         if pc + KC < k_end {
             Some((jc, pc + KC))
@@ -1177,21 +1150,9 @@ unsafe fn sgemm_st(
                         pa.as_ptr()
                     }
                 };
-                // Next a block: the next row block, else the first one of the next depth step.
+                // (No hints for the next a block: A/B, dropping them gained 1-4 % on the small-map
+                // products that packed a per block, and changed nothing elsewhere.)
                 pf.lines.clear();
-                // (Not for thin column blocks: too few kernel calls to spread the hints over.)
-                let an = if pre.is_some() || nc < 2 * NR {
-                    None
-                } else if ic + MC < m {
-                    Some((ic + MC, pc))
-                } else {
-                    next_b(jc, pc).map(|(_, pn)| (0, pn))
-                };
-                if let Some((inx, pn)) = an {
-                    let (mn, kn) = (MC.min(m - inx), KC.min(k_end - pn));
-                    matrix_lines(a, rsa, csa, (inx, inx + mn), (pn, pn + kn), &mut a_lines);
-                    pf.lines.append(&mut a_lines);
-                }
                 if ic + MC >= m {
                     pf.lines.append(&mut b_lines);
                 }
