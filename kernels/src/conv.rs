@@ -318,6 +318,20 @@ fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T])
                     }
                 }
             }
+            if s == 2 {
+                // Each input row interleaves two phase rows: one pass of paired stores
+                // (the element-wise strided writes below were most of col2im's time).
+                for (iy, row) in plane.chunks_exact_mut(g.w).enumerate() {
+                    let (py, qy) = ((iy + g.pad) % 2, (iy + g.pad) / 2);
+                    // Column 2i reads phase column i + pad / 2 of phase pad % 2, column
+                    // 2i + 1 column i + ceil(pad / 2) of the other phase.
+                    let (pe, po) = (g.pad % 2, (g.pad + 1) % 2);
+                    let even = &buf[(py * 2 + pe) * pq + qy * wq + g.pad / 2..];
+                    let odd = &buf[(py * 2 + po) * pq + qy * wq + g.pad.div_ceil(2)..];
+                    interleave2(row, even, odd);
+                }
+                return;
+            }
             for py in 0..s {
                 for px in 0..s {
                     let ph = &buf[(py * s + px) * pq..][..pq];
@@ -334,6 +348,23 @@ fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T])
             }
         },
     );
+}
+
+/// `row[2 i] = even[i]`, `row[2 i + 1] = odd[i]` over the whole row (odd lengths end on an
+/// even element).
+fn interleave2<T: Float>(row: &mut [T], even: &[T], odd: &[T]) {
+    let pairs = row.len() / 2;
+    for ((d, e), o) in row
+        .chunks_exact_mut(2)
+        .zip(&even[..pairs])
+        .zip(&odd[..pairs])
+    {
+        d[0] = *e;
+        d[1] = *o;
+    }
+    if row.len() % 2 == 1 {
+        row[2 * pairs] = even[pairs];
+    }
 }
 
 /// Copies `[c, nb*l]` (channel-major group matrix) into `[nb, c, l]` (batch-major).
@@ -1072,13 +1103,22 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
                 }
             });
     }
+    // Per phase with taps: its weights [c_in, (co, t, u)], view row offsets and valid
+    // columns (phases no tap reaches get zeros).
+    struct Prod {
+        ph: Phase,
+        wp: Vec<f32>,
+        offs: Vec<usize>,
+        valid: usize,
+        img_cols: usize,
+    }
+    let mut prods = Vec::new();
     for ph in Phase::all(g) {
         let (qy0, qy1) = ph.qy;
         let (qx0, qx1) = ph.qx;
         if qy0 >= qy1 || qx0 >= qx1 {
             continue;
         }
-        let rows = qy1 - qy0;
         let taps = ph.taps_y * ph.taps_x;
         if taps == 0 {
             // No tap reaches this phase: its pixels get no gradient.
@@ -1117,50 +1157,93 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
         }
         // Exact columns: each phase row's valid qx0..qx1 of the wg-wide padded row.
         let valid = qx1 - qx0;
-        let img_cols = rows * valid;
-        let nbmax = (COLS_BUDGET / (g.c_in * img_cols).max(1)).clamp(1, g.n);
-        let mut b0 = 0;
-        while b0 < g.n {
-            let nb = nbmax.min(g.n - b0);
+        prods.push(Prod {
+            img_cols: (qy1 - qy0) * valid,
+            ph,
+            wp,
+            offs,
+            valid,
+        });
+    }
+    // Stride 2 with all four phases computed: every input row interleaves two phase rows,
+    // written in one pass of paired stores (the element-wise strided scatter below was
+    // 14 % of the 56x80 layer's time).
+    let paired = s == 2 && prods.len() == 4;
+    let most_cols = prods.iter().map(|p| p.img_cols).max().unwrap_or(1);
+    let nbmax = (COLS_BUDGET / (g.c_in * most_cols).max(1)).clamp(1, g.n);
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let mut wides = Vec::with_capacity(prods.len());
+        for pr in &prods {
             let v = crate::gemm_avx512::ShiftView {
                 // SAFETY (pointer arithmetic): image b0 lies inside gyp.
                 x: unsafe { gyp.as_ptr().add(b0 * g.c_out * pg) },
-                offs: offs.as_ptr(),
-                rows: k,
-                img_cols,
+                offs: pr.offs.as_ptr(),
+                rows: pr.offs.len(),
+                img_cols: pr.img_cols,
                 img_stride: g.c_out * pg,
-                row_len: valid,
+                row_len: pr.valid,
                 pitch: wg,
             };
             // SAFETY: fast_f32 holds (phased_ok); every row of the view over nb images stays
             // inside gyp (rows below qy1 + ly < hg, the slack covers the last row's spill).
             let wide = unsafe {
                 wide_product(
-                    (g.c_in, k, nb * img_cols),
-                    &wp,
+                    (g.c_in, pr.offs.len(), nb * pr.img_cols),
+                    &pr.wp,
                     false,
                     crate::gemm_avx512::BSrc::Shift(v),
                 )
             };
-            let wref = &wide;
+            if !paired {
+                let (ph, valid, img_cols) = (&pr.ph, pr.valid, pr.img_cols);
+                let wref = &wide;
+                gx[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw]
+                    .par_chunks_mut(hw)
+                    .enumerate()
+                    .for_each(|(p, plane)| {
+                        let (b, ci) = (p / g.c_in, p % g.c_in);
+                        let src = &wref[(ci * nb + b) * img_cols..][..img_cols];
+                        for (r, sr) in src.chunks_exact(valid).enumerate() {
+                            let iy = s * (ph.qy.0 + r) + ph.py - g.pad;
+                            let ix0 = s * ph.qx.0 + ph.px - g.pad;
+                            let dst = &mut plane[iy * g.w..][..g.w];
+                            for (q, v) in sr.iter().enumerate() {
+                                dst[ix0 + s * q] = *v;
+                            }
+                        }
+                    });
+                crate::scratch::give(wide);
+            } else {
+                wides.push(wide);
+            }
+        }
+        if paired {
+            // Phase (py, px) is prods[2 py + px] (Phase::all's order, none skipped).
+            let (prods, wides) = (&prods, &wides);
             gx[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw]
                 .par_chunks_mut(hw)
                 .enumerate()
                 .for_each(|(p, plane)| {
                     let (b, ci) = (p / g.c_in, p % g.c_in);
-                    let src = &wref[(ci * nb + b) * img_cols..][..img_cols];
-                    for (r, sr) in src.chunks_exact(valid).enumerate() {
-                        let iy = s * (qy0 + r) + ph.py - g.pad;
-                        let ix0 = s * qx0 + ph.px - g.pad;
-                        let dst = &mut plane[iy * g.w..][..g.w];
-                        for (q, v) in sr.iter().enumerate() {
-                            dst[ix0 + s * q] = *v;
-                        }
+                    for (iy, row) in plane.chunks_exact_mut(g.w).enumerate() {
+                        let (py, qy) = ((iy + g.pad) % 2, (iy + g.pad) / 2);
+                        // Column 2i is phase pad % 2's first valid column plus i, column
+                        // 2i + 1 the other phase's (see col2im_strided).
+                        let part = |px: usize| {
+                            let pr = &prods[2 * py + px];
+                            let start = (ci * nb + b) * pr.img_cols + (qy - pr.ph.qy.0) * pr.valid;
+                            &wides[2 * py + px][start..start + pr.valid]
+                        };
+                        interleave2(row, part(g.pad % 2), part((g.pad + 1) % 2));
                     }
                 });
-            crate::scratch::give(wide);
-            b0 += nb;
         }
+        for wide in wides {
+            crate::scratch::give(wide);
+        }
+        b0 += nb;
     }
     crate::scratch::give(gyp);
 }
@@ -1738,7 +1821,13 @@ mod tests {
             g(1, 130, 6, 40, 100, 3, 1, 1),
         ];
         // Phased input gradient (stride 2, >= 32 input channels): even and odd sizes.
-        let phased = [g(2, 40, 12, 80, 20, 3, 2, 1), g(1, 33, 9, 81, 50, 3, 2, 1)];
+        // Paired rows at stride 2 (odd and even padding), phase by phase at stride 3.
+        let phased = [
+            g(2, 40, 12, 80, 20, 3, 2, 1),
+            g(1, 33, 9, 81, 50, 3, 2, 1),
+            g(1, 32, 8, 80, 8, 4, 2, 2),
+            g(1, 32, 9, 100, 8, 3, 3, 1),
+        ];
         let cases = implicit.iter().map(|g| (g, false));
         if fast_f32::<f32>() {
             for g in &phased {
