@@ -589,7 +589,7 @@ fn next_row(
 
 /// Packs depth `pc..pc+kc` and columns `jc..jc+nc` of `b` into `NR`-column panels, zero padded.
 ///
-/// `scratch` (at least `NR * kc`) stages the rows of a transposed im2col view before the
+/// `scratch` (at least `NR * kc`) stages the rows of a transposed implicit im2col view before the
 /// register transpose.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -663,20 +663,47 @@ unsafe fn pack_b(
                 }
             }
             BSrc::ShiftT(v) => {
+                // panel[p][j] = x[off(j0 + j) + src(pc + p)]: one 16-row gather per vector
+                // and pixel, stored in place. (Copying the rows out and transposing them
+                // was 19 % of a 16x20 weight gradient; A/B the gathers gained 2-8 % on the
+                // 7x10-16x20 layers.)
                 let mut segs = Vec::with_capacity(16);
                 v.segments(pc, kc, &mut segs);
-                let tmp = &mut scratch[..NR * kc];
-                for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
-                    if j < cols {
-                        let src = v.x.add(v.off(j0 + j));
-                        for &(t, s, n) in &segs {
-                            copy_f32(src.add(s), row.as_mut_ptr().add(t), n);
+                let mut idx = [_mm512_setzero_si512(); NR / 16];
+                let mut msk = [0 as __mmask16; NR / 16];
+                for q in 0..NR / 16 {
+                    let lanes: [i32; 16] = std::array::from_fn(|l| {
+                        let j = 16 * q + l;
+                        if j < cols {
+                            i32::try_from(v.off(j0 + j)).expect("pack_b: view row offset over i32")
+                        } else {
+                            0
                         }
+                    });
+                    idx[q] = _mm512_loadu_si512(lanes.as_ptr() as *const _);
+                    let w = cols.saturating_sub(16 * q).min(16);
+                    msk[q] = if w == 16 {
+                        0xffff
                     } else {
-                        row.fill(0.0);
+                        ((1u32 << w) - 1) as __mmask16
+                    };
+                }
+                let dst = panel.as_mut_ptr();
+                for &(t, s0, n) in &segs {
+                    for c in 0..n {
+                        let base = v.x.add(s0 + c);
+                        let d = dst.add((t + c) * NR);
+                        for q in 0..NR / 16 {
+                            let g = _mm512_mask_i32gather_ps::<4>(
+                                _mm512_setzero_ps(),
+                                msk[q],
+                                idx[q],
+                                base,
+                            );
+                            _mm512_storeu_ps(d.add(16 * q), g);
+                        }
                     }
                 }
-                transpose_rows_into_panel(tmp, kc, panel);
             }
         }
     }
@@ -1099,7 +1126,7 @@ unsafe fn sgemm_st(
         scratch::take(MC.min(m.next_multiple_of(MR)) * kmax)
     };
     let mut pb = scratch::take(kmax * nc_step.min(ncols.next_multiple_of(NR)));
-    let mut tbuf = if matches!(b, BSrc::ColsT(_) | BSrc::ShiftT(_)) {
+    let mut tbuf = if matches!(b, BSrc::ColsT(_)) {
         scratch::take(NR * kmax)
     } else {
         Vec::new()
