@@ -670,7 +670,7 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
         });
         if g.kh * g.kw == 1 {
             // 1x1 kernels have too few rows (c_in) for the row-pointer product: a packed
-            // product with the view transposed (rows copied, then register transposes).
+            // product with the view transposed (gathered into the panels).
             // SAFETY: as in forward_shifted; gw is c_out x k.
             unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
         } else {
