@@ -1820,8 +1820,8 @@ mod tests {
             g(2, 20, 6, 40, 90, 3, 1, 1),
             g(1, 130, 6, 40, 100, 3, 1, 1),
         ];
-        // Phased input gradient (stride 2, >= 32 input channels): even and odd sizes.
-        // Paired rows at stride 2 (odd and even padding), phase by phase at stride 3.
+        // Phased input gradient (>= 32 input channels), even and odd sizes: paired rows at
+        // stride 2 (odd and even padding), phase by phase at stride 3.
         let phased = [
             g(2, 40, 12, 80, 20, 3, 2, 1),
             g(1, 33, 9, 81, 50, 3, 2, 1),
