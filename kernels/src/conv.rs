@@ -321,11 +321,11 @@ fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T])
             if s == 2 {
                 // Each input row interleaves two phase rows: one pass of paired stores
                 // (the element-wise strided writes below were most of col2im's time).
+                // Column 2i reads phase column i + pad / 2 of phase pad % 2, column 2i + 1
+                // column i + ceil(pad / 2) of the other phase.
+                let (pe, po) = (g.pad % 2, (g.pad + 1) % 2);
                 for (iy, row) in plane.chunks_exact_mut(g.w).enumerate() {
                     let (py, qy) = ((iy + g.pad) % 2, (iy + g.pad) / 2);
-                    // Column 2i reads phase column i + pad / 2 of phase pad % 2, column
-                    // 2i + 1 column i + ceil(pad / 2) of the other phase.
-                    let (pe, po) = (g.pad % 2, (g.pad + 1) % 2);
                     let even = &buf[(py * 2 + pe) * pq + qy * wq + g.pad / 2..];
                     let odd = &buf[(py * 2 + po) * pq + qy * wq + g.pad.div_ceil(2)..];
                     interleave2(row, even, odd);
@@ -478,8 +478,10 @@ fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
 /// contiguous stretch of the copy per image, which the gemm packs with plain copies instead
 /// of bounds-checked gathers (or reads in place, [`backward_weight_shifted`]).
 struct Shifted {
-    /// `[nb, phases, c_in, hq, wq]` phase planes (the `min(s, kh) x min(s, kw)` read ones), then zeros of slack (the garbage columns of
-    /// the last row read up to `(kw - 1) / s` past the last plane). From the scratch pool.
+    /// `[nb, phases, c_in, hq, wq]` phase planes (the `min(s, kh) x min(s, kw)` read ones),
+    /// then zeros of slack: the garbage columns of the last row read up to `(kw - 1) / s`
+    /// past the last plane, and in-place tiles (`shift_gemm`) up to 47 more. From the
+    /// scratch pool.
     buf: Vec<f32>,
     /// Row offsets: phase plane of `(ci, ki % s, kj % s)` plus `(ki / s) wq + kj / s`.
     offs: Vec<usize>,
@@ -812,7 +814,13 @@ fn forward_impl<T: Float>(
     };
     let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    let (mut cols, mut tmp) = group_scratch::<T>(g, implicit, nbmax, k, l);
+    // The in-place product writes NCHW output directly: no group buffer to take.
+    let in_place = implicit && in_place_ok(g);
+    let (mut cols, mut tmp) = if in_place {
+        (Vec::new(), Vec::new())
+    } else {
+        group_scratch::<T>(g, implicit, nbmax, k, l)
+    };
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -821,7 +829,7 @@ fn forward_impl<T: Float>(
         if implicit {
             // The im2col matrix as exact runs of a padded copy (packing is plain copies).
             let sh = Shifted::new(as_f32(xs), nb, g);
-            if in_place_ok(g) {
+            if in_place {
                 // Read in place, written straight into the NCHW output (no group buffer).
                 let beta = if bias.is_some() {
                     init_nchw(ys, l, bias);
