@@ -432,7 +432,7 @@ unsafe fn wide_product(
     a: &[f32],
     a_trans: bool,
     b: crate::gemm_avx512::BSrc,
-) -> Vec<f32> {
+) -> crate::scratch::Buf {
     let mut wide = crate::scratch::take(m * n);
     gemm_view((m, k, n), a, a_trans, b, 0.0, &mut wide);
     wide
@@ -482,7 +482,7 @@ struct Shifted {
     /// then zeros of slack: the garbage columns of the last row read up to `(kw - 1) / s`
     /// past the last plane, and in-place tiles (`shift_gemm`) up to 47 more. From the
     /// scratch pool.
-    buf: Vec<f32>,
+    buf: crate::scratch::Buf,
     /// Row offsets: phase plane of `(ci, ki % s, kj % s)` plus `(ki / s) wq + kj / s`.
     offs: Vec<usize>,
     /// Phase width (the wide row pitch).
@@ -708,17 +708,17 @@ fn group_scratch<T: Float>(
     nbmax: usize,
     k: usize,
     l: usize,
-) -> (Vec<T>, Vec<T>) {
+) -> (crate::scratch::Buf<T>, crate::scratch::Buf<T>) {
     // Both are fully written before they are read (im2col, pack_group, beta-0 products).
     let cols = if g.is_pointwise() || implicit {
-        Vec::new()
+        Default::default()
     } else {
         crate::scratch::take_any(k * nbmax * l)
     };
     let tmp = if nbmax > 1 {
         crate::scratch::take_any(g.c_out * nbmax * l)
     } else {
-        Vec::new()
+        Default::default()
     };
     (cols, tmp)
 }
@@ -817,7 +817,7 @@ fn forward_impl<T: Float>(
     // The in-place product writes NCHW output directly: no group buffer to take.
     let in_place = implicit && in_place_ok(g);
     let (mut cols, mut tmp) = if in_place {
-        (Vec::new(), Vec::new())
+        Default::default()
     } else {
         group_scratch::<T>(g, implicit, nbmax, k, l)
     };

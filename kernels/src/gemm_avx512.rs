@@ -979,8 +979,9 @@ pub(crate) unsafe fn shift_rows_gemm(
             } else {
                 (pp as *mut f32).add((t - 1) * rows * m)
             };
-            // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded.
-            let mut bp = vec![0.0f32; m_pad * RKC];
+            // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded
+            // (pack_rows_b writes every element the kernels read).
+            let mut bp = scratch::take(m_pad * RKC);
             for &(img, pc, kc) in blocks.iter().skip(t * per).take(per) {
                 pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp);
                 let base = vv.x.add(img * vv.img_stride + pc);
@@ -996,6 +997,7 @@ pub(crate) unsafe fn shift_rows_gemm(
                     }
                 }
             }
+            scratch::give(bp);
         });
         add_partials(std::slice::from_raw_parts_mut(ct, rows * m), partial);
     }
@@ -1066,7 +1068,7 @@ pub(crate) unsafe fn prepack_a(
     a: *const f32,
     rsa: isize,
     csa: isize,
-) -> Vec<f32> {
+) -> scratch::Buf {
     let m_pad = m.next_multiple_of(MR);
     // Every element is written by pack_a (padding rows included); the caller gives it back.
     let mut out = scratch::take(m_pad * k);
@@ -1121,7 +1123,7 @@ unsafe fn sgemm_st(
     // Pooled (dirty) buffers: the packing writes every element a kernel reads, padding
     // included, so no zero fill is needed.
     let mut pa = if pre.is_some() {
-        Vec::new()
+        scratch::Buf::default()
     } else {
         scratch::take(MC.min(m.next_multiple_of(MR)) * kmax)
     };
@@ -1129,7 +1131,7 @@ unsafe fn sgemm_st(
     let mut tbuf = if matches!(b, BSrc::ColsT(_)) {
         scratch::take(NR * kmax)
     } else {
-        Vec::new()
+        scratch::Buf::default()
     };
     // Steps in loop order: (jc, pc, ic); the last row block's kernels prefetch the input lines
     // the next b block gathers.
@@ -1214,7 +1216,7 @@ unsafe fn sgemm_st(
 
 /// `c += p` for each `c.len()`-long part `p` of `partials` (threads' partial sums), in
 /// parallel; the pooled buffer goes back afterwards.
-fn add_partials(c: &mut [f32], partials: Vec<f32>) {
+fn add_partials(c: &mut [f32], partials: scratch::Buf) {
     for part in partials.chunks_exact(c.len().max(1)) {
         c.par_chunks_mut(1 << 14)
             .zip(part.par_chunks(1 << 14))
@@ -1285,7 +1287,7 @@ pub(crate) unsafe fn sgemm_src(
         let (ap, cp) = (a as usize, c as usize);
         // Pack a once for all threads when each of them walks several column blocks (so the
         // per-block packing would repeat it).
-        let pre = |cols: usize, packed: &mut Vec<f32>| -> Option<PackedA> {
+        let pre = |cols: usize, packed: &mut scratch::Buf| -> Option<PackedA> {
             // SAFETY: a describes an m x k matrix (the caller's contract).
             if cols > NC {
                 *packed = prepack_a(m, k, a, rsa, csa);
@@ -1298,7 +1300,7 @@ pub(crate) unsafe fn sgemm_src(
                 None
             }
         };
-        let mut buf = Vec::new();
+        let mut buf = scratch::Buf::default();
         if threads <= 1 || work < (1 << 18) {
             let pk = pre(n, &mut buf);
             sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n, pk);

@@ -15,47 +15,94 @@ thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// A buffer of `len` elements with unspecified contents (whatever an earlier user left).
+/// Alignment of every pooled buffer's first element, in bytes: one cache line, one AVX-512
+/// vector. The allocator gives 16; a packed panel starting 16 bytes into a line makes every
+/// vector load of it split two lines, which cost 4-11 % of a matrix product (A/B, one process).
+const ALIGN: usize = 64;
+
+/// Spare elements allocated past `len`, so an aligned start always fits.
+const PAD: usize = ALIGN / std::mem::size_of::<f32>();
+
+/// A buffer from the pool: `len` elements starting at a 64-byte boundary of its allocation.
+#[derive(Debug)]
+pub(crate) struct Buf<T = f32> {
+    v: Vec<T>,
+    off: usize,
+    len: usize,
+}
+
+impl<T> Default for Buf<T> {
+    fn default() -> Self {
+        Self {
+            v: Vec::new(),
+            off: 0,
+            len: 0,
+        }
+    }
+}
+
+impl<T> std::ops::Deref for Buf<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.v[self.off..self.off + self.len]
+    }
+}
+
+impl<T> std::ops::DerefMut for Buf<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        &mut self.v[self.off..self.off + self.len]
+    }
+}
+
+/// Where `len` elements can start at an [`ALIGN`] boundary of `v`'s allocation, if they fit.
+fn aligned_start(v: &Vec<f32>, len: usize) -> Option<usize> {
+    let off = v.as_ptr().align_offset(ALIGN);
+    (off + len <= v.capacity()).then_some(off)
+}
+
+/// A buffer of `len` elements with unspecified contents (whatever an earlier user left),
+/// starting at a 64-byte boundary.
 ///
-/// Reuses the smallest pooled buffer whose capacity suffices (without touching its memory:
-/// every pooled buffer was zero-initialised over its whole capacity when it was made), else
-/// allocates a fresh zeroed one (`calloc`: pages are zeroed lazily by the kernel). Buffers are
-/// never grown in place, which would copy and zero-fill megabytes on every size change.
-pub(crate) fn take(len: usize) -> Vec<f32> {
+/// Reuses the smallest pooled buffer that holds `len` aligned elements (without touching its
+/// memory: every pooled buffer was zero-initialised over its whole capacity when it was made),
+/// else allocates a fresh zeroed one (`calloc`: pages are zeroed lazily by the kernel).
+/// Buffers are never grown in place, which would copy and zero-fill megabytes on every size
+/// change.
+pub(crate) fn take(len: usize) -> Buf {
     let reused = POOL.with(|p| {
         let mut p = p.borrow_mut();
         let best = (0..p.len())
-            .filter(|&i| p[i].capacity() >= len)
+            .filter(|&i| aligned_start(&p[i], len).is_some())
             .min_by_key(|&i| p[i].capacity());
         best.map(|i| p.swap_remove(i))
     });
-    let v = match reused {
-        Some(mut v) => {
-            // SAFETY: len <= capacity, and all capacity elements were initialised when the
-            // buffer was allocated (vec! below makes capacity == len) and never de-initialised
-            // (f32 has no drop, and truncation does not uninitialise memory).
-            unsafe { v.set_len(len) };
-            v
-        }
+    let mut v = match reused {
+        Some(v) => v,
         None => {
-            let v = vec![0.0f32; len];
-            debug_assert_eq!(v.capacity(), len);
+            let v = vec![0.0f32; len + PAD];
+            debug_assert_eq!(v.capacity(), len + PAD);
             v
         }
     };
+    let off = aligned_start(&v, len).expect("a buffer padded by one alignment holds len");
+    // SAFETY: off + len <= capacity, and all capacity elements were initialised when the
+    // buffer was allocated (vec! above makes capacity == len + PAD) and never de-initialised (f32
+    // has no drop, and truncation does not uninitialise memory).
+    unsafe { v.set_len(off + len) };
+    let b = Buf { v, off, len };
     // The kernels' own tests get NaN-poisoned buffers, so a read before a write shows.
     #[cfg(test)]
-    let v = {
-        let mut v = v;
-        v.fill(f32::NAN);
-        v
+    let b = {
+        let mut b = b;
+        b.fill(f32::NAN);
+        b
     };
-    v
+    b
 }
 
 /// [`take`], zeroed in parallel: for buffers that are accumulated into (weight-sized
 /// megabytes deep in the net, where a serial fill would idle the other cores).
-pub(crate) fn take_zeroed(len: usize) -> Vec<f32> {
+pub(crate) fn take_zeroed(len: usize) -> Buf {
     use rayon::prelude::*;
     let mut v = take(len);
     v.par_chunks_mut(1 << 14).for_each(|c| c.fill(0.0));
@@ -63,10 +110,11 @@ pub(crate) fn take_zeroed(len: usize) -> Vec<f32> {
 }
 
 /// Returns a buffer to this thread's pool.
-pub(crate) fn give(v: Vec<f32>) {
+pub(crate) fn give(b: Buf) {
+    let v = b.v;
     POOL.with(|p| {
         let mut p = p.borrow_mut();
-        // Only buffers made by take (capacity == their initialised length) may come back.
+        // Only buffers made by take (initialised over their whole capacity) may come back.
         if v.capacity() == 0 {
             return;
         }
@@ -84,24 +132,32 @@ pub(crate) fn give(v: Vec<f32>) {
     });
 }
 
-/// [`take`] for any [`crate::Float`]: pooled when `T` is f32, a fresh zeroed `Vec` otherwise.
-/// Callers must write every element before reading it.
-pub(crate) fn take_any<T: crate::Float>(len: usize) -> Vec<T> {
+/// [`take`] for any [`crate::Float`]: pooled when `T` is f32, a fresh zeroed (unaligned)
+/// buffer otherwise. Callers must write every element before reading it.
+pub(crate) fn take_any<T: crate::Float>(len: usize) -> Buf<T> {
     if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
-        let v = std::mem::ManuallyDrop::new(take(len));
+        let Buf { v, off, len } = take(len);
+        let v = std::mem::ManuallyDrop::new(v);
         // SAFETY: T is f32 (same type, same layout); the original Vec is not dropped.
-        unsafe { Vec::from_raw_parts(v.as_ptr() as *mut T, v.len(), v.capacity()) }
+        let v = unsafe { Vec::from_raw_parts(v.as_ptr() as *mut T, v.len(), v.capacity()) };
+        Buf { v, off, len }
     } else {
-        vec![T::ZERO; len]
+        Buf {
+            v: vec![T::ZERO; len],
+            off: 0,
+            len,
+        }
     }
 }
 
 /// [`give`] for a buffer from [`take_any`].
-pub(crate) fn give_any<T: crate::Float>(v: Vec<T>) {
+pub(crate) fn give_any<T: crate::Float>(b: Buf<T>) {
     if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        let Buf { v, off, len } = b;
         let v = std::mem::ManuallyDrop::new(v);
         // SAFETY: T is f32 (same type, same layout); the original Vec is not dropped.
-        give(unsafe { Vec::from_raw_parts(v.as_ptr() as *mut f32, v.len(), v.capacity()) });
+        let v = unsafe { Vec::from_raw_parts(v.as_ptr() as *mut f32, v.len(), v.capacity()) };
+        give(Buf { v, off, len });
     }
 }
 
@@ -112,6 +168,7 @@ mod tests {
         let v = super::take(1000);
         assert_eq!(v.len(), 1000);
         let ptr = v.as_ptr();
+        assert_eq!(ptr as usize % super::ALIGN, 0, "aligned start");
         super::give(v);
         let w = super::take(500);
         assert_eq!((w.len(), w.as_ptr()), (500, ptr));
