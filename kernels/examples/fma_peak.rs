@@ -1,0 +1,64 @@
+//! The machine's fp32 FMA ceiling: 24 independent AVX-512 FMA chains per thread, on every
+//! thread at once (`cargo run --release -p furrow-kernels --example fma_peak [threads]`,
+//! default 2). Registers only, no memory traffic: no kernel can beat this number.
+
+use std::time::Instant;
+
+/// FMA steps per chain in one timed call.
+const STEPS: usize = 100_000_000;
+
+/// GFLOP/s of one call on this thread (24 chains x 16 lanes x 2 flops per step).
+#[cfg(target_arch = "x86_64")]
+fn one_thread() -> f64 {
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run(n: usize) -> f32 {
+        use std::arch::x86_64::*;
+        let mut acc = [_mm512_set1_ps(0.0); 24];
+        let (a, b) = (_mm512_set1_ps(1.000_000_1), _mm512_set1_ps(0.999_999_9));
+        for _ in 0..n {
+            for r in acc.iter_mut() {
+                *r = _mm512_fmadd_ps(a, *r, b);
+            }
+        }
+        let mut s = _mm512_setzero_ps();
+        for r in acc {
+            s = _mm512_add_ps(s, r);
+        }
+        _mm512_reduce_add_ps(s)
+    }
+    let t = Instant::now();
+    // SAFETY: main checked AVX-512F before starting the threads.
+    let s = unsafe { run(STEPS) };
+    let e = t.elapsed().as_secs_f64();
+    std::hint::black_box(s);
+    (STEPS * 24 * 32) as f64 / e / 1e9
+}
+
+#[cfg(target_arch = "x86_64")]
+fn main() {
+    if !std::is_x86_feature_detected!("avx512f") {
+        println!("no AVX-512F on this CPU: the ceiling measured here needs it");
+        return;
+    }
+    let threads: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    for round in 1..=3 {
+        let per: Vec<f64> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..threads).map(|_| s.spawn(one_thread)).collect();
+            hs.into_iter().map(|h| h.join().expect("thread")).collect()
+        });
+        let list: Vec<String> = per.iter().map(|g| format!("{g:.1}")).collect();
+        println!(
+            "round {round}: {threads} threads, {:.1} GFLOP/s in all (per thread {})",
+            per.iter().sum::<f64>(),
+            list.join(", ")
+        );
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn main() {
+    println!("fma_peak measures AVX-512 FMA throughput; not an x86-64 machine");
+}
