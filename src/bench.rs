@@ -1,7 +1,7 @@
 //! Benchmarks behind `furrow bench`: every kernel of the keypoint net at its real shapes, and
 //! the full forward pass. Each result is one JSON-ready [`BenchRecord`].
 
-use crate::tensor::Tensor;
+use crate::tensor::{Aligned, Tensor};
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
@@ -200,27 +200,30 @@ impl KernelCase {
                 let b = bias.then(|| randv(g.c_out, 4));
                 let fl = Some(g.flops());
                 let (x1, w1, w2, x3, g2, g3) = (x.clone(), wt.clone(), wt, x, gy.clone(), gy);
-                let mut y = vec![0.0; g.y_len()];
-                let mut gx = vec![0.0; g.x_len()];
-                let mut gw = vec![0.0; g.w_len()];
+                // Outputs aligned as the engine's conv ops allocate them (ops::zeros_aligned).
+                let mut y = Aligned::filled(g.y_len(), 0.0f32, 1 << 14);
+                let mut gx = Aligned::filled(g.x_len(), 0.0f32, 1 << 14);
+                let mut gw = Aligned::filled(g.w_len(), 0.0f32, 1 << 14);
                 vec![
                     k(
                         &format!("{base}_fwd"),
                         &shape,
                         fl,
-                        Box::new(move || conv2d_forward(&x1, &w1, b.as_deref(), &g, &mut y)),
+                        Box::new(move || {
+                            conv2d_forward(&x1, &w1, b.as_deref(), &g, y.as_mut_slice())
+                        }),
                     ),
                     k(
                         &format!("{base}_bwd_input"),
                         &shape,
                         fl,
-                        Box::new(move || conv2d_backward_input(&g2, &w2, &g, &mut gx)),
+                        Box::new(move || conv2d_backward_input(&g2, &w2, &g, gx.as_mut_slice())),
                     ),
                     k(
                         &format!("{base}_bwd_weight"),
                         &shape,
                         fl,
-                        Box::new(move || conv2d_backward_weight(&x3, &g3, &g, &mut gw)),
+                        Box::new(move || conv2d_backward_weight(&x3, &g3, &g, gw.as_mut_slice())),
                     ),
                 ]
             }

@@ -45,6 +45,13 @@ pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Se
     }
 }
 
+/// `n` zeros on a 64-byte boundary, written in parallel: the output buffer of a convolution
+/// (its vector stores no longer split cache lines: A/B +2.6-4.1 % on six of 69 conv rows,
+/// +-1.5 % on the rest).
+pub(crate) fn zeros_aligned<T: Float>(n: usize) -> crate::tensor::Aligned<T> {
+    crate::tensor::Aligned::filled(n, T::ZERO, PAR_MIN)
+}
+
 /// `n` zeros, written in parallel when `n` is large: the output buffer of a kernel. (A serial
 /// `vec!` of a reused heap block is a memset on one core, a few percent of a convolution.)
 pub(crate) fn zeros_vec<T: Float>(n: usize) -> Vec<T> {

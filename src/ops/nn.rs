@@ -13,7 +13,7 @@
 use super::want;
 use crate::autograd::is_grad_enabled;
 use crate::error::{Error, Result};
-use crate::tensor::Tensor;
+use crate::tensor::{Storage, Tensor};
 use furrow_kernels::conv::{
     conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
 };
@@ -117,21 +117,21 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut y = super::zeros_vec(g.y_len());
+        let mut y = super::zeros_aligned(g.y_len());
         conv2d_forward(
             self.data(),
             weight.data(),
             bias.map(|b| b.data()),
             &g,
-            &mut y,
+            y.as_mut_slice(),
         );
         let shape = vec![n, co, g.out_h(), g.out_w()];
         let mut parents = vec![self, weight];
         if let Some(b) = bias {
             parents.push(b);
         }
-        Ok(Tensor::from_op(
-            y,
+        Ok(Tensor::from_op_storage(
+            Arc::new(Storage::from_aligned(y)),
             shape,
             "conv2d",
             &parents,
@@ -160,11 +160,11 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut gx = super::zeros_vec(g.x_len());
-        conv2d_backward_input(self.data(), weight.data(), g, &mut gx);
+        let mut gx = super::zeros_aligned(g.x_len());
+        conv2d_backward_input(self.data(), weight.data(), g, gx.as_mut_slice());
         let g = *g;
-        Ok(Tensor::from_op(
-            gx,
+        Ok(Tensor::from_op_storage(
+            Arc::new(Storage::from_aligned(gx)),
             vec![g.n, g.c_in, g.h, g.w],
             "conv2d_input_grad",
             &[self, weight],
@@ -190,11 +190,11 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let mut gw = super::zeros_vec(g.w_len());
-        conv2d_backward_weight(self.data(), gy.data(), g, &mut gw);
+        let mut gw = super::zeros_aligned(g.w_len());
+        conv2d_backward_weight(self.data(), gy.data(), g, gw.as_mut_slice());
         let g = *g;
-        Ok(Tensor::from_op(
-            gw,
+        Ok(Tensor::from_op_storage(
+            Arc::new(Storage::from_aligned(gw)),
             vec![g.c_out, g.c_in, g.kh, g.kw],
             "conv2d_weight_grad",
             &[self, gy],

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use std::fmt;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-pub use storage::{live_buffers, Storage};
+pub use storage::{live_buffers, Aligned, Storage};
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
 
