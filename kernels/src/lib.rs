@@ -20,6 +20,7 @@
 
 #![warn(missing_docs)]
 
+pub mod aligned;
 pub mod conv;
 pub mod float;
 pub mod gemm;
@@ -31,4 +32,5 @@ mod scratch;
 mod shift_gemm;
 mod simd;
 
+pub use aligned::Aligned;
 pub use float::{DType, Float};

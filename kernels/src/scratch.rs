@@ -15,49 +15,13 @@ thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Alignment of every pooled buffer's first element, in bytes: one cache line, one AVX-512
-/// vector. The allocator gives 16; a packed panel starting 16 bytes into a line makes every
-/// vector load of it split two lines, which cost 4-11 % of a matrix product (A/B, one process).
-const ALIGN: usize = 64;
+/// A pooled buffer: `len` elements starting at a 64-byte boundary of its allocation (so that
+/// no vector load of a packed panel splits two cache lines, see [`crate::aligned`]).
+pub(crate) type Buf<T = f32> = crate::aligned::Aligned<T>;
 
-/// Spare elements allocated past `len`, so an aligned start always fits.
-const PAD: usize = ALIGN / std::mem::size_of::<f32>();
-
-/// A buffer from the pool: `len` elements starting at a 64-byte boundary of its allocation.
-#[derive(Debug)]
-pub(crate) struct Buf<T = f32> {
-    v: Vec<T>,
-    off: usize,
-    len: usize,
-}
-
-impl<T> Default for Buf<T> {
-    fn default() -> Self {
-        Self {
-            v: Vec::new(),
-            off: 0,
-            len: 0,
-        }
-    }
-}
-
-impl<T> std::ops::Deref for Buf<T> {
-    type Target = [T];
-    fn deref(&self) -> &[T] {
-        &self.v[self.off..self.off + self.len]
-    }
-}
-
-impl<T> std::ops::DerefMut for Buf<T> {
-    fn deref_mut(&mut self) -> &mut [T] {
-        &mut self.v[self.off..self.off + self.len]
-    }
-}
-
-/// Where `len` elements can start at an [`ALIGN`] boundary of `v`'s allocation, if they fit.
+/// Where `len` elements start at a 64-byte boundary of `v`'s allocation, if they fit.
 fn aligned_start(v: &Vec<f32>, len: usize) -> Option<usize> {
-    let off = v.as_ptr().align_offset(ALIGN);
-    (off + len <= v.capacity()).then_some(off)
+    Buf::<f32>::start_in(v, v.capacity(), len)
 }
 
 /// A buffer of `len` elements with unspecified contents (whatever an earlier user left),
@@ -79,8 +43,8 @@ pub(crate) fn take(len: usize) -> Buf {
     let mut v = match reused {
         Some(v) => v,
         None => {
-            let v = vec![0.0f32; len + PAD];
-            debug_assert_eq!(v.capacity(), len + PAD);
+            let v = vec![0.0f32; len + Buf::<f32>::PAD];
+            debug_assert_eq!(v.capacity(), len + Buf::<f32>::PAD);
             v
         }
     };
@@ -168,7 +132,7 @@ mod tests {
         let v = super::take(1000);
         assert_eq!(v.len(), 1000);
         let ptr = v.as_ptr();
-        assert_eq!(ptr as usize % super::ALIGN, 0, "aligned start");
+        assert_eq!(ptr as usize % crate::aligned::ALIGN, 0, "aligned start");
         super::give(v);
         let w = super::take(500);
         assert_eq!((w.len(), w.as_ptr()), (500, ptr));

@@ -46,7 +46,7 @@ pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Se
 }
 
 /// `n` zeros on a 64-byte boundary, written in parallel: the output buffer of a convolution
-/// (its vector stores no longer split cache lines: A/B +2.6-4.1 % on six of 69 conv rows,
+/// (its vector stores no longer split cache lines: A/B +2.6-4.1 % on seven of 69 conv rows,
 /// +-1.5 % on the rest).
 pub(crate) fn zeros_aligned<T: Float>(n: usize) -> crate::tensor::Aligned<T> {
     crate::tensor::Aligned::filled(n, T::ZERO, PAR_MIN)

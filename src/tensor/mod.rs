@@ -5,12 +5,13 @@ pub mod storage;
 
 use crate::autograd::{self, BackwardFn, Node};
 use crate::error::{Error, Result};
+pub use furrow_kernels::Aligned;
 use furrow_kernels::Float;
 use rand::{Rng, SeedableRng};
 use std::fmt;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-pub use storage::{live_buffers, Aligned, Storage};
+pub use storage::{live_buffers, Storage};
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
 

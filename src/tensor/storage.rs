@@ -1,5 +1,6 @@
 //! Reference-counted tensor buffers, with a live-buffer counter for memory tests.
 
+use furrow_kernels::Aligned;
 use std::sync::atomic::{AtomicI64, Ordering};
 
 static LIVE_BUFFERS: AtomicI64 = AtomicI64::new(0);
@@ -24,46 +25,6 @@ pub struct Storage<T> {
     len: usize,
 }
 
-/// A zeroed buffer whose first element sits on a 64-byte boundary (one cache line, one AVX-512
-/// vector), for kernel outputs: a kernel's vector stores into a 16-byte-aligned `Vec` split two
-/// lines each. Turn it into a tensor's storage with [`Storage::from_aligned`].
-#[derive(Debug)]
-pub struct Aligned<T> {
-    data: Vec<T>,
-    off: usize,
-    len: usize,
-}
-
-/// Byte alignment of [`Aligned`] buffers.
-const ALIGN: usize = 64;
-
-impl<T: Copy + Send + Sync> Aligned<T> {
-    /// `len` copies of `value`, written in parallel chunks of `chunk` elements.
-    pub fn filled(len: usize, value: T, chunk: usize) -> Self {
-        use rayon::prelude::*;
-        let pad = ALIGN.div_ceil(std::mem::size_of::<T>().max(1));
-        let mut data: Vec<T> = Vec::with_capacity(len + pad);
-        let off = data.as_ptr().align_offset(ALIGN).min(pad);
-        let spare = &mut data.spare_capacity_mut()[..off + len];
-        for x in &mut spare[..off] {
-            x.write(value);
-        }
-        spare[off..].par_chunks_mut(chunk.max(1)).for_each(|c| {
-            c.iter_mut().for_each(|x| {
-                x.write(value);
-            })
-        });
-        // SAFETY: the first off + len elements were written above.
-        unsafe { data.set_len(off + len) };
-        Aligned { data, off, len }
-    }
-
-    /// The elements.
-    pub fn as_mut_slice(&mut self) -> &mut [T] {
-        &mut self.data[self.off..self.off + self.len]
-    }
-}
-
 impl<T> Storage<T> {
     /// Wraps a vector, counting it as live.
     pub fn new(data: Vec<T>) -> Self {
@@ -71,13 +32,10 @@ impl<T> Storage<T> {
         Self::count(Storage { data, off: 0, len })
     }
 
-    /// Wraps an aligned buffer, counting it as live.
+    /// Wraps an aligned buffer (a kernel's output), counting it as live.
     pub fn from_aligned(a: Aligned<T>) -> Self {
-        Self::count(Storage {
-            data: a.data,
-            off: a.off,
-            len: a.len,
-        })
+        let (data, off, len) = a.into_parts();
+        Self::count(Storage { data, off, len })
     }
 
     fn count(self) -> Self {
@@ -110,21 +68,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn aligned_buffers_start_on_a_line_and_hold_their_values() {
-        for len in [0, 1, 17, 100_000] {
+    fn storage_from_an_aligned_buffer_keeps_its_elements_and_alignment() {
+        // (Aligned::filled itself is tested in furrow-kernels.)
+        for len in [0, 17, 100_000] {
             let mut a = Aligned::<f32>::filled(len, 0.0, 4096);
-            assert_eq!(a.as_mut_slice().len(), len);
-            assert_eq!(a.as_mut_slice().as_ptr() as usize % ALIGN, 0, "len {len}");
-            a.as_mut_slice()
-                .iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = i as f32);
+            let vals = a.as_mut_slice();
+            vals.iter_mut().enumerate().for_each(|(i, x)| *x = i as f32);
             let s = Storage::from_aligned(a);
+            assert_eq!(s.as_slice().len(), len);
+            assert_eq!(s.as_slice().as_ptr() as usize % 64, 0, "len {len}");
             assert!(s.as_slice().iter().enumerate().all(|(i, &x)| x == i as f32));
         }
-        let z = Aligned::<f64>::filled(1000, 0.0, 64);
-        let s = Storage::from_aligned(z);
-        assert!(s.as_slice().iter().all(|&x| x == 0.0));
-        assert_eq!(s.as_slice().as_ptr() as usize % ALIGN, 0);
     }
 }
