@@ -751,6 +751,29 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
         && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
+/// Depth up to which a forward convolution runs with its output channels along the vectors
+/// ([`crate::shift_gemm_t`]; see [`channel_vectors_ok`]).
+const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
+
+/// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
+/// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels.
+///
+/// 3x3 stride 1 only. Alternating A/B runs against the pixel-vector products (pair medians;
+/// the stride-1 input gradients run as such forward convolutions too): +1-8 % on nine of the
+/// net's forward layers and +2-6 % on four input gradients (64x32x40, 128x28x40, 256x14x20,
+/// 384x16x20); at depth 4608-6912 (512-768 input channels on the small maps) -2 to -4 %,
+/// with 768 output channels -8 %, with 192 on the 56x80 map (22400 pixels) -11 %: those
+/// keep the pixel-vector products. Stride 2 was within +-5 % either way.
+fn channel_vectors_ok(g: &Conv2dGeom) -> bool {
+    let (m, k) = (g.c_out, g.k_len());
+    let pixels = g.n * g.out_h() * g.out_w();
+    g.stride == 1
+        && (g.kh, g.kw) == (3, 3)
+        && (16..=512).contains(&m)
+        && k <= CHANNEL_VECTORS_MAX_DEPTH
+        && (m <= 128 || pixels <= 8192)
+}
+
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
 fn init_nchw<T: Float>(y: &mut [T], l: usize, bias: Option<&[T]>) {
     if let Some(b) = bias {
@@ -816,7 +839,7 @@ fn forward_impl<T: Float>(
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     // The in-place product writes NCHW output directly: no group buffer to take.
     let in_place = implicit && in_place_ok(g);
-    let (mut cols, mut tmp) = if in_place {
+    let (mut cols, mut tmp) = if in_place || (implicit && channel_vectors_ok(g)) {
         Default::default()
     } else {
         group_scratch::<T>(g, implicit, nbmax, k, l)
@@ -829,6 +852,34 @@ fn forward_impl<T: Float>(
         if implicit {
             // The im2col matrix as exact runs of a padded copy (packing is plain copies).
             let sh = Shifted::new(as_f32(xs), nb, g);
+            if channel_vectors_ok(g) {
+                let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
+                    unreachable!("exact_view(false) is a Shift view")
+                };
+                let (rsa, csa) = if w_trans {
+                    (1, g.c_out as isize)
+                } else {
+                    (k as isize, 1)
+                };
+                // SAFETY: fast_f32 checked (T is f32, AVX-512 present); the view covers k
+                // rows over nb images of the copy; w is c_out x k (or its transpose), ys is
+                // nb x c_out x l.
+                unsafe {
+                    crate::shift_gemm_t::shift_gemm_t(
+                        g.c_out,
+                        k,
+                        as_f32(w).as_ptr(),
+                        rsa,
+                        csa,
+                        &v,
+                        nb,
+                        bias.map(as_f32),
+                        as_f32_mut(ys).as_mut_ptr(),
+                    )
+                };
+                b0 += nb;
+                continue;
+            }
             if in_place {
                 // Read in place, written straight into the NCHW output (no group buffer).
                 let beta = if bias.is_some() {

@@ -30,6 +30,7 @@ pub mod pool;
 pub mod resize;
 mod scratch;
 mod shift_gemm;
+mod shift_gemm_t;
 mod simd;
 
 pub use aligned::Aligned;

@@ -1,0 +1,556 @@
+//! The forward product of a shifted convolution with the output channels along the vectors.
+//!
+//! `y[b, o, q] = sum_r w[o, r] x[src(b, q) + offs[r]]`: the same product as
+//! [`crate::shift_gemm`], transposed. There the vectors run along output pixels, loaded
+//! straight from the zero-padded copy: the loads split cache lines (the im2col rows start
+//! at every offset), the tiles compute the garbage columns past each output row, and with
+//! more than 64 output channels the copy had to be packed first. Here a tile is six output
+//! pixels, each read through its own pointer into the copy (a broadcast per pixel and depth
+//! step, so no load splits a line, and pixels of different rows or images share a tile, so
+//! no garbage is computed), times 64 output channels from packed weight panels (four
+//! aligned vector loads per step, so every net layer's channel count is whole panels). This
+//! is how oneDNN's direct convolutions block their registers (output width by
+//! output-channel vectors).
+//!
+//! The tiles accumulate into a pixel-major buffer `[pixels, channels]`, which one
+//! transposing pass (adding the bias) turns into the NCHW output.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use crate::gemm_avx512::ShiftView;
+use crate::scratch;
+use rayon::prelude::*;
+
+/// Output channels per weight panel (four 16-lane vectors).
+const NR: usize = 64;
+
+/// Output pixels per tile.
+const MR: usize = 6;
+
+/// Depth per block: a panel (`TKC x 64` floats) and the copy's lines for a block of tiles
+/// stay in L1 together.
+const TKC: usize = 128;
+
+/// Weight matrices of at least this many elements are packed one depth block at a time by
+/// each thread for its own channels (the channel split): packed whole, their panels went
+/// to memory and back, and the packing took 12 % of a 768->256 14x20 layer.
+const BIG_WEIGHTS: usize = 1 << 20;
+
+/// Elements of the pixel-major accumulator per super-block of tiles (512 KiB): on the large
+/// maps the whole accumulator (up to 17 MB) went to memory and back once per depth block.
+const SUPER_FLOATS: usize = 1 << 17;
+
+/// Tiles per block: each weight panel is loaded once per block of tiles.
+const TILES_PER_BLOCK: usize = 24;
+
+/// Output channels `o0..o1` of `w` (`m x k`, strides `rsa`, `csa`) packed into 64-channel
+/// panels per depth block: block `pc` starts at `pc * pad(o1 - o0)`, and holds the panels
+/// one after another, each `kc x 64` (`panel[p * 64 + j] = w[o0 + 64 jp + j, pc + p]`,
+/// zero past `o1`).
+#[cfg(target_arch = "x86_64")]
+struct PackedW {
+    buf: scratch::Buf,
+    /// Channels covered, rounded up to whole panels.
+    m_pad: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PackedW {
+    /// Packs channels `o0..o1` of `w` (in parallel over depth blocks when `par`).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn new(
+        (o0, o1): (usize, usize),
+        k: usize,
+        w: *const f32,
+        rsa: isize,
+        csa: isize,
+        par: bool,
+    ) -> Self {
+        let m_pad = (o1 - o0).next_multiple_of(NR);
+        // Every element is written below (zero padding included).
+        let mut buf = scratch::take(m_pad * k);
+        let (wp, bp) = (
+            w.offset(o0 as isize * rsa) as usize,
+            buf.as_mut_ptr() as usize,
+        );
+        let m = o1 - o0;
+        // One task per 16 channels, each over the whole depth: the weight rows are read as
+        // long sequential streams (tasks per depth block read 512-byte pieces of every row,
+        // which the prefetchers did not follow: 3.4x slower).
+        let pack = |q: usize| {
+            let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
+            let rows = (m - (jp * NR + j0).min(m)).min(16);
+            for pc in (0..k).step_by(TKC) {
+                let kc = TKC.min(k - pc);
+                // SAFETY: rows o0+jp*NR+j0.. and depth pc..pc+kc of w exist (the caller's
+                // contract); the panel's columns j0..j0+16 are this task's alone.
+                unsafe {
+                    pack_vector(
+                        rows,
+                        kc,
+                        (wp as *const f32)
+                            .offset((jp * NR + j0) as isize * rsa + pc as isize * csa),
+                        rsa,
+                        csa,
+                        (bp as *mut f32).add(pc * m_pad + jp * kc * NR + j0),
+                    )
+                }
+            }
+        };
+        let tasks = m_pad / 16;
+        if par {
+            (0..tasks).into_par_iter().for_each(pack);
+        } else {
+            (0..tasks).for_each(pack);
+        }
+        PackedW { buf, m_pad }
+    }
+
+    /// Panel `jp` of the depth block at `pc` (depth `kc`).
+    unsafe fn panel(&self, pc: usize, kc: usize, jp: usize) -> *const f32 {
+        self.buf.as_ptr().add(pc * self.m_pad + jp * kc * NR)
+    }
+}
+
+/// `dst[p * NR + j] = w[j, p]` for `j < rows`, `p < kc`; zero for `rows <= j < 16` (one
+/// 16-channel column of a panel).
+///
+/// Row-major `w` (`csa == 1`) goes through 16x16 register transposes, column-major `w`
+/// (`rsa == 1`) copies 16 channels per vector.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_vector(
+    rows: usize,
+    kc: usize,
+    w: *const f32,
+    rsa: isize,
+    csa: isize,
+    dst: *mut f32,
+) {
+    if rows == 0 {
+        for p in 0..kc {
+            _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
+        }
+    } else if csa == 1 {
+        for p0 in (0..kc).step_by(16) {
+            let depth = (kc - p0).min(16);
+            let dm = ((1u32 << depth) - 1) as __mmask16;
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (j, v) in r.iter_mut().enumerate().take(rows) {
+                *v = _mm512_maskz_loadu_ps(dm, w.offset(j as isize * rsa).add(p0));
+            }
+            let t = crate::gemm_avx512::transpose16(r);
+            for (q, v) in t.iter().enumerate().take(depth) {
+                _mm512_storeu_ps(dst.add((p0 + q) * NR), *v);
+            }
+        }
+    } else if rsa == 1 {
+        let cm = ((1u32 << rows) - 1) as __mmask16;
+        for p in 0..kc {
+            let v = _mm512_maskz_loadu_ps(cm, w.offset(p as isize * csa));
+            _mm512_storeu_ps(dst.add(p * NR), v);
+        }
+    } else {
+        for p in 0..kc {
+            for j in 0..16 {
+                *dst.add(p * NR + j) = if j < rows {
+                    *w.offset(j as isize * rsa + p as isize * csa)
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+}
+
+/// `ct[i, 0..16 NV] (+)= sum_p x[src[i] + offs[p]] panel[p, 0..16 NV]` for the tile's six
+/// pixels `i` (`first`: overwrite, else accumulate); `ct` rows `ldt` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_t<const NV: usize>(
+    kc: usize,
+    x: *const f32,
+    src: *const usize,
+    offs: *const usize,
+    panel: *const f32,
+    ct: *mut f32,
+    ldt: usize,
+    first: bool,
+) {
+    let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
+    if !first {
+        for i in 0..MR {
+            for v in 0..NV {
+                _mm_prefetch::<_MM_HINT_T0>(ct.add(i * ldt + 16 * v) as *const i8);
+            }
+        }
+    }
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    let mut w = panel;
+    for p in 0..kc {
+        let o = *offs.add(p);
+        let mut wv = [_mm512_setzero_ps(); NV];
+        for (v, r) in wv.iter_mut().enumerate() {
+            *r = _mm512_load_ps(w.add(16 * v));
+        }
+        for (i, row) in acc.iter_mut().enumerate() {
+            let s = _mm512_set1_ps(*bases[i].add(o));
+            for v in 0..NV {
+                row[v] = _mm512_fmadd_ps(s, wv[v], row[v]);
+            }
+        }
+        w = w.add(NR);
+    }
+    for (i, row) in acc.iter().enumerate() {
+        let r = ct.add(i * ldt);
+        for (v, a) in row.iter().enumerate() {
+            let p = r.add(16 * v);
+            let out = if first {
+                *a
+            } else {
+                _mm512_add_ps(_mm512_load_ps(p), *a)
+            };
+            _mm512_store_ps(p, out);
+        }
+    }
+}
+
+/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `ct`
+/// (`ldt` floats per pixel, channel 0 of `pw` at column 0).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn run(
+    wts: Weights,
+    m: usize,
+    k: usize,
+    v: &ShiftView,
+    srcs: &[usize],
+    (t0, t1): (usize, usize),
+    ct: *mut f32,
+    ldt: usize,
+) {
+    let panels = m.div_ceil(NR);
+    // Just-in-time packing: this depth block's panels only (they stay in L2).
+    let mut local = match wts {
+        Weights::Rows { .. } => scratch::take(panels * NR * TKC.min(k)),
+        Weights::Packed(_) => scratch::Buf::default(),
+    };
+    // Tiles whose rows of ct stay in L2 while every depth block passes over them.
+    let per_super = (SUPER_FLOATS / (MR * ldt)).next_multiple_of(TILES_PER_BLOCK);
+    for s0 in (t0..t1).step_by(per_super) {
+        let s1 = (s0 + per_super).min(t1);
+        for pc in (0..k).step_by(TKC) {
+            let kc = TKC.min(k - pc);
+            let offs = v.offs.add(pc);
+            let block = match wts {
+                Weights::Packed(pw) => pw.panel(pc, kc, 0),
+                Weights::Rows { w, rsa, csa } => {
+                    let dst = local.as_mut_ptr();
+                    for q in 0..panels * NR / 16 {
+                        let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
+                        let rows = (m - (jp * NR + j0).min(m)).min(16);
+                        pack_vector(
+                            rows,
+                            kc,
+                            w.offset((jp * NR + j0) as isize * rsa + pc as isize * csa),
+                            rsa,
+                            csa,
+                            dst.add(jp * kc * NR + j0),
+                        );
+                    }
+                    local.as_ptr()
+                }
+            };
+            for b0 in (s0..s1).step_by(TILES_PER_BLOCK) {
+                let b1 = (b0 + TILES_PER_BLOCK).min(s1);
+                for jp in 0..panels {
+                    let wp = block.add(jp * kc * NR);
+                    let nv = (m - jp * NR).min(NR).div_ceil(16);
+                    for t in b0..b1 {
+                        let (src, c) = (srcs.as_ptr().add(t * MR), ct.add(t * MR * ldt + jp * NR));
+                        match nv {
+                            4 => kernel_t::<4>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
+                            3 => kernel_t::<3>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
+                            2 => kernel_t::<2>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
+                            _ => kernel_t::<1>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
+                        }
+                    }
+                }
+            }
+        }
+    }
+    scratch::give(local);
+}
+
+/// Where [`run`] finds its weight panels.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Weights<'a> {
+    /// Packed once for the whole product.
+    Packed(&'a PackedW),
+    /// The caller's rows (`m x k`, strides `rsa`, `csa`), packed one depth block at a time.
+    Rows {
+        w: *const f32,
+        rsa: isize,
+        csa: isize,
+    },
+}
+
+/// `y[b, o0 + c, q] = ct[b l + q, c] + bias[o0 + c]` for `c < oc` (at most 16) and every
+/// pixel `q < l` of image `b` (`y` NCHW with `m` channels), through 16x16 transposes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn store_nchw(
+    ct: *const f32,
+    ldt: usize,
+    (b, o0, oc): (usize, usize, usize),
+    l: usize,
+    m: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    let cm = ((1u32 << oc) - 1) as __mmask16;
+    let bv: [__m512; 16] = std::array::from_fn(|c| match bias {
+        Some(bs) if c < oc => _mm512_set1_ps(bs[o0 + c]),
+        _ => _mm512_setzero_ps(),
+    });
+    for q0 in (0..l).step_by(16) {
+        let n = (l - q0).min(16);
+        let mut r = [_mm512_setzero_ps(); 16];
+        for (j, v) in r.iter_mut().enumerate().take(n) {
+            *v = _mm512_maskz_loadu_ps(cm, ct.add((b * l + q0 + j) * ldt));
+        }
+        let t = crate::gemm_avx512::transpose16(r);
+        let qm = ((1u32 << n) - 1) as __mmask16;
+        for c in 0..oc {
+            let out = y.add((b * m + o0 + c) * l + q0);
+            _mm512_mask_storeu_ps(out, qm, _mm512_add_ps(t[c], bv[c]));
+        }
+    }
+}
+
+/// `y = w[m, k] * view + bias` for an exact shifted view (`row_len` output columns per row at
+/// source pitch `pitch`, `img_cols` pixels per image), written as NCHW `[nimg, m, img_cols]`.
+///
+/// # Safety
+/// Requires AVX-512F. The view has `k` rows over `nimg` images of the copy; `w` (strides
+/// `rsa`, `csa`) is `m x k`; `y` holds `nimg * m * img_cols` elements and aliases nothing.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn shift_gemm_t(
+    m: usize,
+    k: usize,
+    w: *const f32,
+    rsa: isize,
+    csa: isize,
+    v: &ShiftView,
+    nimg: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    assert!(
+        v.rows == k
+            && v.row_len > 0
+            && v.row_len <= v.pitch
+            && v.img_cols.is_multiple_of(v.row_len),
+        "shift_gemm_t: view of {} rows, row_len {}, pitch {}, {} columns per image, for depth {k}",
+        v.rows,
+        v.row_len,
+        v.pitch,
+        v.img_cols
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        let l = v.img_cols;
+        let total = nimg * l;
+        if m == 0 || total == 0 {
+            return;
+        }
+        assert!(k > 0, "shift_gemm_t: depth 0");
+        // Each pixel's first element in the copy; the last tile's missing pixels repeat
+        // pixel 0 (computed, never stored to y).
+        let tiles = total.div_ceil(MR);
+        let srcs: Vec<usize> = (0..tiles * MR)
+            .map(|q| {
+                let q = if q < total { q } else { 0 };
+                let (b, r) = (q / l, q % l);
+                b * v.img_stride + (r / v.row_len) * v.pitch + r % v.row_len
+            })
+            .collect();
+        let threads = rayon::current_num_threads().max(1);
+        let ldt = m.next_multiple_of(NR);
+        // Every element of the pixel rows read back is written by the first depth block.
+        let mut ct = scratch::take(tiles * MR * ldt);
+        let (ctp, vv) = (ct.as_mut_ptr() as usize, *v);
+        let wp = w as usize;
+        // Split the pixels unless that leaves the threads clearly unequal shares and the
+        // channels split more evenly into whole panels (the small maps' many channels).
+        let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
+        let per_ch = m.div_ceil(threads).next_multiple_of(16);
+        let ch_share = per_ch * threads * 1000 / m;
+        if threads == 1 || per_ch < NR || (pix_share <= ch_share && m * k < BIG_WEIGHTS) {
+            // Pixel split: weights packed once for all.
+            let pw = PackedW::new((0, m), k, w, rsa, csa, threads > 1);
+            let per = tiles.div_ceil(threads);
+            (0..threads).into_par_iter().for_each(|t| {
+                let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
+                if t0 < t1 {
+                    // SAFETY: tiles t0..t1 own their rows of ct.
+                    unsafe {
+                        run(
+                            Weights::Packed(&pw),
+                            m,
+                            k,
+                            &vv,
+                            &srcs,
+                            (t0, t1),
+                            ctp as *mut f32,
+                            ldt,
+                        )
+                    }
+                }
+            });
+            scratch::give(pw.buf);
+        } else {
+            // Channel split (few pixels): each thread packs and computes its own channels.
+            let per = per_ch;
+            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+                let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct.
+                unsafe {
+                    let w = (wp as *const f32).offset(o0 as isize * rsa);
+                    let c = (ctp as *mut f32).add(o0);
+                    run(
+                        Weights::Rows { w, rsa, csa },
+                        o1 - o0,
+                        k,
+                        &vv,
+                        &srcs,
+                        (0, tiles),
+                        c,
+                        ldt,
+                    );
+                }
+            });
+        }
+        // ct back to NCHW, 16 channels of one image per task.
+        let yp = y as usize;
+        let blocks = m.div_ceil(16);
+        (0..nimg * blocks).into_par_iter().for_each(|t| {
+            let (b, o0) = (t / blocks, (t % blocks) * 16);
+            // SAFETY: each task writes its own 16 channel rows of image b.
+            unsafe {
+                store_nchw(
+                    (ctp as *const f32).add(o0),
+                    ldt,
+                    (b, o0, (m - o0).min(16)),
+                    l,
+                    m,
+                    bias,
+                    yp as *mut f32,
+                )
+            }
+        });
+        scratch::give(ct);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, w, rsa, csa, v, nimg, bias, y);
+        unreachable!("shift_gemm_t without AVX-512");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, pitch, oh, nimg)`, with
+    /// the weights row-major and transposed, with and without a bias.
+    fn check(m: usize, k: usize, ow: usize, pitch: usize, oh: usize, nimg: usize) {
+        let mut seed = 11u64 + (m * 31 + k) as u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        let img_stride = oh * pitch + 64;
+        let offs: Vec<usize> = (0..k).map(|r| (r * 37) % 64).collect();
+        let x: Vec<f32> = (0..nimg * img_stride + 64).map(|_| rnd()).collect();
+        let w: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+        let wt: Vec<f32> = (0..k * m).map(|i| w[(i % m) * k + i / m]).collect();
+        let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
+        let l = oh * ow;
+        let v = ShiftView {
+            x: x.as_ptr(),
+            offs: offs.as_ptr(),
+            rows: k,
+            img_cols: l,
+            img_stride,
+            row_len: ow,
+            pitch,
+        };
+        for (trans, with_bias) in [(false, false), (true, true), (false, true)] {
+            // Garbage in y: every element must be overwritten.
+            let mut y = vec![f32::NAN; nimg * m * l];
+            let (wp, rsa, csa) = if trans {
+                (wt.as_ptr(), 1, m as isize)
+            } else {
+                (w.as_ptr(), k as isize, 1)
+            };
+            let b = with_bias.then_some(&bias[..]);
+            // SAFETY: AVX-512 checked by the caller; x covers every row offset of every pixel.
+            unsafe { shift_gemm_t(m, k, wp, rsa, csa, &v, nimg, b, y.as_mut_ptr()) };
+            for bi in 0..nimg {
+                for o in 0..m {
+                    for q in 0..l {
+                        let src = bi * img_stride + (q / ow) * pitch + q % ow;
+                        let want: f32 =
+                            (0..k).map(|r| w[o * k + r] * x[src + offs[r]]).sum::<f32>()
+                                + if with_bias { bias[o] } else { 0.0 };
+                        let got = y[(bi * m + o) * l + q];
+                        assert!(
+                            (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                            "m {m} k {k} {oh}x{ow} trans {trans}: y[{bi}, {o}, {q}] = {got}, want {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn matches_a_naive_product() {
+        if !crate::gemm_avx512::available() {
+            return;
+        }
+        // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
+        // tile short of six pixels, tiles across rows and images, single-column maps.
+        for &(m, k, ow, pitch, oh, nimg) in &[
+            (64, 27, 5, 7, 4, 2),
+            (13, 9, 3, 5, 3, 1),
+            (100, 200, 10, 12, 3, 3),
+            (128, 300, 1, 3, 5, 1),
+            (70, 400, 7, 9, 2, 2),
+        ] {
+            check(m, k, ow, pitch, oh, nimg);
+        }
+    }
+
+    #[test]
+    fn channel_split_and_super_blocks_match_a_naive_product() {
+        if !crate::gemm_avx512::available() {
+            return;
+        }
+        // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
+        // (when the pool has several threads).
+        check(160, BIG_WEIGHTS / 160 + 7, 3, 5, 2, 1);
+        // More tiles than one super-block of the accumulator in each thread's share.
+        let tiles = 2 * (SUPER_FLOATS / (MR * 64)).next_multiple_of(TILES_PER_BLOCK) + 5;
+        check(32, 20, 16, 18, (tiles * MR).div_ceil(16), 1);
+    }
+}
