@@ -751,8 +751,8 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
         && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
-/// Depth up to which a forward convolution runs with its output channels along the vectors
-/// ([`crate::shift_gemm_t`]; see [`channel_vectors_ok`]).
+/// Depth above which a forward convolution with more than 256 output channels keeps the
+/// pixel-vector products (see [`channel_vectors_ok`]).
 const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
 
 /// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
@@ -761,16 +761,18 @@ const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
 /// 3x3 stride 1 only. Alternating A/B runs against the pixel-vector products (pair medians;
 /// the stride-1 input gradients run as such forward convolutions too): +1-8 % on nine of the
 /// net's forward layers and +2-6 % on four input gradients (64x32x40, 128x28x40, 256x14x20,
-/// 384x16x20); at depth 4608-6912 (512-768 input channels on the small maps) -2 to -4 %,
-/// with 768 output channels -8 %, with 192 on the 56x80 map (22400 pixels) -11 %: those
-/// keep the pixel-vector products. Stride 2 was within +-5 % either way.
+/// 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512 4x5 forwards but -8 to
+/// -15 % on the 512->512 7x10 one (so beyond depth 3456 only up to 256 output channels: the
+/// 4x5 layer's gain goes with the 7x10 loss); with 768 output channels -8 %, with 192 on the
+/// 56x80 map (22400 pixels) -11 to -13 %: those keep the pixel-vector products. Stride 2 was
+/// within +-5 % either way.
 fn channel_vectors_ok(g: &Conv2dGeom) -> bool {
     let (m, k) = (g.c_out, g.k_len());
     let pixels = g.n * g.out_h() * g.out_w();
     g.stride == 1
         && (g.kh, g.kw) == (3, 3)
         && (16..=512).contains(&m)
-        && k <= CHANNEL_VECTORS_MAX_DEPTH
+        && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256)
         && (m <= 128 || pixels <= 8192)
 }
 

@@ -253,14 +253,20 @@ unsafe fn run(
                     for q in 0..panels * NR / 16 {
                         let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
                         let rows = (m - (jp * NR + j0).min(m)).min(16);
-                        pack_vector(
-                            rows,
-                            kc,
-                            w.offset((jp * NR + j0) as isize * rsa + pc as isize * csa),
-                            rsa,
-                            csa,
-                            dst.add(jp * kc * NR + j0),
-                        );
+                        let src = w.offset((jp * NR + j0) as isize * rsa + pc as isize * csa);
+                        if csa == 1 && pc + kc < k {
+                            // These rows' next depth block, into L2 while this one computes:
+                            // 512-byte pieces of rows far apart, which the hardware
+                            // prefetchers do not follow (A/B +4-7 % on the deep layers).
+                            let next = TKC.min(k - pc - kc);
+                            for j in 0..rows {
+                                let r = src.offset(j as isize * rsa).add(kc);
+                                for c in (0..next).step_by(16) {
+                                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
+                                }
+                            }
+                        }
+                        pack_vector(rows, kc, src, rsa, csa, dst.add(jp * kc * NR + j0));
                     }
                     local.as_ptr()
                 }
