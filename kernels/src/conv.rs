@@ -23,6 +23,7 @@
 //! conv_bench`, A/B on the keypoint net's shapes).
 
 use crate::gemm::gemm;
+use crate::shift_gemm_t::{shift_gemm_t, WeightSrc};
 use crate::Float;
 use rayon::prelude::*;
 
@@ -756,24 +757,49 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
 const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
 
 /// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
-/// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels.
+/// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels; `flipped`: it is
+/// a stride-1 input gradient, whose weights are packed from the flipped kernel on the fly.
 ///
-/// 3x3 stride 1 only. Alternating A/B runs against the pixel-vector products (pair medians;
-/// the stride-1 input gradients run as such forward convolutions too): +1-8 % on nine of the
-/// net's forward layers and +2-6 % on four input gradients (64x32x40, 128x28x40, 256x14x20,
-/// 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512 4x5 forwards but -8 to
-/// -15 % on the 512->512 7x10 one (so beyond depth 3456 only up to 256 output channels: the
-/// 4x5 layer's gain goes with the 7x10 loss); with 768 output channels -8 %, with 192 on the
-/// 56x80 map (22400 pixels) -11 to -13 %: those keep the pixel-vector products. Stride 2 was
+/// 3x3 stride 1 only. Alternating A/B runs against the pixel-vector products (pair medians):
+/// +1-8 % on nine of the net's forward layers and +2-6 % on four input gradients (64x32x40,
+/// 128x28x40, 256x14x20, 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512
+/// 4x5 forwards but -8 to -15 % on the 512->512 7x10 one (so a forward beyond depth 3456
+/// takes it only up to 256 output channels); with 192 output channels on the 56x80 map
+/// (22400 pixels) -11 to -14 % (that input gradient keeps the pixel vectors). Stride 2 was
 /// within +-5 % either way.
-fn channel_vectors_ok(g: &Conv2dGeom) -> bool {
+fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
     let (m, k) = (g.c_out, g.k_len());
     let pixels = g.n * g.out_h() * g.out_w();
     g.stride == 1
         && (g.kh, g.kw) == (3, 3)
-        && (16..=512).contains(&m)
-        && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256)
+        && m >= 16
+        && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256)))
         && (m <= 128 || pixels <= 8192)
+}
+
+/// The forward convolution `g` as channel-vector products ([`crate::shift_gemm_t`]), one per
+/// group of images, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
+fn forward_channel_vectors(
+    x: &[f32],
+    w: WeightSrc,
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    y: &mut [f32],
+) {
+    let (l, hw, nbmax) = (g.out_h() * g.out_w(), g.h * g.w, g.group());
+    let mut b0 = 0;
+    while b0 < g.n {
+        let nb = nbmax.min(g.n - b0);
+        let sh = Shifted::new(&x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw], nb, g);
+        let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
+            unreachable!("exact_view(false) is a Shift view")
+        };
+        let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
+        // SAFETY: callers check fast_f32 (AVX-512 present); the view covers k rows over nb
+        // images of the copy; w describes c_out x k; ys is nb x c_out x l.
+        unsafe { shift_gemm_t(g.c_out, g.k_len(), w, &v, nb, bias, ys.as_mut_ptr()) };
+        b0 += nb;
+    }
 }
 
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
@@ -841,7 +867,23 @@ fn forward_impl<T: Float>(
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     // The in-place product writes NCHW output directly: no group buffer to take.
     let in_place = implicit && in_place_ok(g);
-    let (mut cols, mut tmp) = if in_place || (implicit && channel_vectors_ok(g)) {
+    if implicit && channel_vectors_ok(g, false) {
+        let src = if w_trans {
+            WeightSrc::Mat {
+                ptr: as_f32(w).as_ptr(),
+                rs: 1,
+                cs: g.c_out as isize,
+            }
+        } else {
+            WeightSrc::Mat {
+                ptr: as_f32(w).as_ptr(),
+                rs: k as isize,
+                cs: 1,
+            }
+        };
+        return forward_channel_vectors(as_f32(x), src, bias.map(as_f32), g, as_f32_mut(y));
+    }
+    let (mut cols, mut tmp) = if in_place {
         Default::default()
     } else {
         group_scratch::<T>(g, implicit, nbmax, k, l)
@@ -854,34 +896,6 @@ fn forward_impl<T: Float>(
         if implicit {
             // The im2col matrix as exact runs of a padded copy (packing is plain copies).
             let sh = Shifted::new(as_f32(xs), nb, g);
-            if channel_vectors_ok(g) {
-                let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
-                    unreachable!("exact_view(false) is a Shift view")
-                };
-                let (rsa, csa) = if w_trans {
-                    (1, g.c_out as isize)
-                } else {
-                    (k as isize, 1)
-                };
-                // SAFETY: fast_f32 checked (T is f32, AVX-512 present); the view covers k
-                // rows over nb images of the copy; w is c_out x k (or its transpose), ys is
-                // nb x c_out x l.
-                unsafe {
-                    crate::shift_gemm_t::shift_gemm_t(
-                        g.c_out,
-                        k,
-                        as_f32(w).as_ptr(),
-                        rsa,
-                        csa,
-                        &v,
-                        nb,
-                        bias.map(as_f32),
-                        as_f32_mut(ys).as_mut_ptr(),
-                    )
-                };
-                b0 += nb;
-                continue;
-            }
             if in_place {
                 // Read in place, written straight into the NCHW output (no group buffer).
                 let beta = if bias.is_some() {
@@ -1348,24 +1362,44 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     if g.stride > 1 && phased_ok::<T>(g) {
         return backward_input_phased(gy, w, g, gx);
     }
+    // Stride 1: the transposed convolution is a forward convolution of gy with the spatially
+    // flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
+    let flippable = g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise();
+    let gt = Conv2dGeom {
+        n: g.n,
+        c_in: g.c_out,
+        h: g.out_h(),
+        w: g.out_w(),
+        c_out: g.c_in,
+        kh: g.kh,
+        kw: g.kw,
+        stride: 1,
+        pad: g.kh.saturating_sub(1 + g.pad),
+    };
+    let kk = g.kh * g.kw;
+    if flippable && fast_f32::<T>() && channel_vectors_ok(&gt, true) {
+        debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
+        // The channel-vector product packs its panels straight from w, flipping and
+        // transposing on the way: no flipped copy of the weights, which is why the tiny
+        // maps take this path too. A/B against the flipped copy on the channel-vector
+        // product: +3-10 % at 8x10-16x20, +-1 % elsewhere; against col2im on the 4x5 map
+        // +25-29 %, on the 7x10 one +2-8 %.
+        let src = WeightSrc::Flipped {
+            ptr: as_f32(w).as_ptr(),
+            m: g.c_in,
+            kk,
+        };
+        return forward_channel_vectors(as_f32(gy), src, None, &gt, as_f32_mut(gx));
+    }
     // On tiny maps (the 512-channel 4x5 and 7x10 layers) the flipped copy of the weights
     // costs more than col2im saves; from 8x10 up the flip wins (A/B, ~12 % at 8x10).
-    if g.stride == 1
-        && g.kh == g.kw
-        && g.pad < g.kh
-        && !g.is_pointwise()
-        && g.h * g.w >= FLIP_MIN_PIXELS
-    {
-        // Stride 1: the transposed convolution is a forward convolution of gy with the
-        // spatially flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
-        let (kh, kw) = (g.kh, g.kw);
+    if flippable && g.h * g.w >= FLIP_MIN_PIXELS {
         // The forward convolution's weight matrix is wt[ci, (co, t)] = w[co, ci, kk-1-t]
         // (channels transposed, both spatial flips at once). On the f32 path it is built as
         // is (row-major: each (co, ci) block of kk taps reversed in registers; the gemm packs
         // it with register transposes); elsewhere as its transpose wtt[(co, t), ci] (each
         // co block a local [c_in, kk] -> [kk, c_in] transpose of contiguous memory), which
         // the product reads as a transposed left operand.
-        let kk = kh * kw;
         let fast = fast_f32::<T>();
         // Every element is written below, so the buffer skips the zero fill.
         let mut wtt: Vec<T> = Vec::with_capacity(w.len());
@@ -1405,18 +1439,6 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // SAFETY: the chunks cover all w.len() elements (c_in rows of c_out kk, or c_out
         // blocks of kk c_in), and each writes every one of its positions exactly once.
         unsafe { wtt.set_len(w.len()) };
-        let gt = Conv2dGeom {
-            n: g.n,
-            c_in: g.c_out,
-            h: g.out_h(),
-            w: g.out_w(),
-            c_out: g.c_in,
-            kh,
-            kw,
-            stride: 1,
-            pad: kh - 1 - g.pad,
-        };
-        debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         forward_impl(gy, &wtt, !fast, None, &gt, gx);
         return;
     }

@@ -57,23 +57,12 @@ struct PackedW {
 
 #[cfg(target_arch = "x86_64")]
 impl PackedW {
-    /// Packs channels `o0..o1` of `w` (in parallel over depth blocks when `par`).
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn new(
-        (o0, o1): (usize, usize),
-        k: usize,
-        w: *const f32,
-        rsa: isize,
-        csa: isize,
-        par: bool,
-    ) -> Self {
+    /// Packs channels `o0..o1` of `src` (in parallel over 16-channel columns when `par`).
+    unsafe fn new((o0, o1): (usize, usize), k: usize, src: WeightSrc, par: bool) -> Self {
         let m_pad = (o1 - o0).next_multiple_of(NR);
         // Every element is written below (zero padding included).
         let mut buf = scratch::take(m_pad * k);
-        let (wp, bp) = (
-            w.offset(o0 as isize * rsa) as usize,
-            buf.as_mut_ptr() as usize,
-        );
+        let bp = buf.as_mut_ptr() as usize;
         let m = o1 - o0;
         // One task per 16 channels, each over the whole depth: the weight rows are read as
         // long sequential streams (tasks per depth block read 512-byte pieces of every row,
@@ -83,16 +72,14 @@ impl PackedW {
             let rows = (m - (jp * NR + j0).min(m)).min(16);
             for pc in (0..k).step_by(TKC) {
                 let kc = TKC.min(k - pc);
-                // SAFETY: rows o0+jp*NR+j0.. and depth pc..pc+kc of w exist (the caller's
-                // contract); the panel's columns j0..j0+16 are this task's alone.
+                // SAFETY: channels o0+jp*NR+j0.. and depth pc..pc+kc of src exist (the
+                // caller's contract); the panel's columns j0..j0+16 are this task's alone.
                 unsafe {
                     pack_vector(
+                        &src,
+                        o0 + jp * NR + j0,
                         rows,
-                        kc,
-                        (wp as *const f32)
-                            .offset((jp * NR + j0) as isize * rsa + pc as isize * csa),
-                        rsa,
-                        csa,
+                        (pc, kc),
                         (bp as *mut f32).add(pc * m_pad + jp * kc * NR + j0),
                     )
                 }
@@ -113,54 +100,127 @@ impl PackedW {
     }
 }
 
-/// `dst[p * NR + j] = w[j, p]` for `j < rows`, `p < kc`; zero for `rows <= j < 16` (one
-/// 16-channel column of a panel).
+/// The weight matrix `w[o, p]` (output channel, depth) of a channel-vector product.
+#[derive(Clone, Copy)]
+pub(crate) enum WeightSrc {
+    /// `w[o, p] = ptr[o * rs + p * cs]`.
+    Mat {
+        ptr: *const f32,
+        rs: isize,
+        cs: isize,
+    },
+    /// The kernel of a stride-1 input gradient, flipped and channel-transposed on the fly:
+    /// `w[o, p] = ptr[((p / kk) * m + o) * kk + kk - 1 - p % kk]` for the convolution's own
+    /// weights `[c_out, m, kk]` (`m`: its input channels, the product's output channels).
+    Flipped {
+        ptr: *const f32,
+        m: usize,
+        kk: usize,
+    },
+}
+
+// SAFETY: the pointers are only read, and callers keep the data alive for the call.
+unsafe impl Send for WeightSrc {}
+unsafe impl Sync for WeightSrc {}
+
+/// `dst[p * NR + j] = w[o + j, pc + p]` for `j < rows`, `p < kc`; zero for `rows <= j < 16`
+/// (one 16-channel column of a panel).
 ///
-/// Row-major `w` (`csa == 1`) goes through 16x16 register transposes, column-major `w`
-/// (`rsa == 1`) copies 16 channels per vector.
+/// Row-major `w` (`cs == 1`) goes through 16x16 register transposes, column-major `w`
+/// (`rs == 1`) copies 16 channels per vector, and the flipped kernel gathers the 16
+/// channels' tap per depth step (no flipped copy of the weights is made).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_vector(
+    src: &WeightSrc,
+    o: usize,
     rows: usize,
-    kc: usize,
-    w: *const f32,
-    rsa: isize,
-    csa: isize,
+    (pc, kc): (usize, usize),
     dst: *mut f32,
 ) {
-    if rows == 0 {
-        for p in 0..kc {
-            _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
-        }
-    } else if csa == 1 {
-        for p0 in (0..kc).step_by(16) {
-            let depth = (kc - p0).min(16);
-            let dm = ((1u32 << depth) - 1) as __mmask16;
-            let mut r = [_mm512_setzero_ps(); 16];
-            for (j, v) in r.iter_mut().enumerate().take(rows) {
-                *v = _mm512_maskz_loadu_ps(dm, w.offset(j as isize * rsa).add(p0));
-            }
-            let t = crate::gemm_avx512::transpose16(r);
-            for (q, v) in t.iter().enumerate().take(depth) {
-                _mm512_storeu_ps(dst.add((p0 + q) * NR), *v);
+    let cm = ((1u32 << rows) - 1) as __mmask16;
+    match *src {
+        _ if rows == 0 => {
+            for p in 0..kc {
+                _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
             }
         }
-    } else if rsa == 1 {
-        let cm = ((1u32 << rows) - 1) as __mmask16;
-        for p in 0..kc {
-            let v = _mm512_maskz_loadu_ps(cm, w.offset(p as isize * csa));
-            _mm512_storeu_ps(dst.add(p * NR), v);
-        }
-    } else {
-        for p in 0..kc {
-            for j in 0..16 {
-                *dst.add(p * NR + j) = if j < rows {
-                    *w.offset(j as isize * rsa + p as isize * csa)
-                } else {
-                    0.0
-                };
+        WeightSrc::Mat { ptr, rs, cs: 1 } => {
+            let w = ptr.offset(o as isize * rs + pc as isize);
+            for p0 in (0..kc).step_by(16) {
+                let depth = (kc - p0).min(16);
+                let dm = ((1u32 << depth) - 1) as __mmask16;
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (j, v) in r.iter_mut().enumerate().take(rows) {
+                    *v = _mm512_maskz_loadu_ps(dm, w.offset(j as isize * rs).add(p0));
+                }
+                let t = crate::gemm_avx512::transpose16(r);
+                for (q, v) in t.iter().enumerate().take(depth) {
+                    _mm512_storeu_ps(dst.add((p0 + q) * NR), *v);
+                }
             }
         }
+        WeightSrc::Mat { ptr, rs: 1, cs } => {
+            let w = ptr.offset(o as isize + pc as isize * cs);
+            for p in 0..kc {
+                let v = _mm512_maskz_loadu_ps(cm, w.offset(p as isize * cs));
+                _mm512_storeu_ps(dst.add(p * NR), v);
+            }
+        }
+        WeightSrc::Mat { ptr, rs, cs } => {
+            for p in 0..kc {
+                for j in 0..16 {
+                    *dst.add(p * NR + j) = if j < rows {
+                        *ptr.offset((o + j) as isize * rs + (pc + p) as isize * cs)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        WeightSrc::Flipped { ptr, m, kk } => {
+            let idx = _mm512_mullo_epi32(
+                _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                _mm512_set1_epi32(kk as i32),
+            );
+            let (mut co, mut t) = (pc / kk, pc % kk);
+            for p in 0..kc {
+                let base = ptr.add((co * m + o) * kk + kk - 1 - t);
+                let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, base);
+                _mm512_storeu_ps(dst.add(p * NR), v);
+                t += 1;
+                if t == kk {
+                    (co, t) = (co + 1, 0);
+                }
+            }
+        }
+    }
+}
+
+/// Prefetches (into L2) what [`pack_vector`] reads for channels `o..o + rows` at depth
+/// `pc..pc + kc`: pieces of rows far apart (512 bytes of each weight row, or each input
+/// channel's taps of the flipped kernel), which the hardware prefetchers do not follow.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, (pc, kc): (usize, usize)) {
+    match *src {
+        WeightSrc::Mat { ptr, rs, cs: 1 } => {
+            for j in 0..rows {
+                let r = ptr.offset((o + j) as isize * rs + pc as isize);
+                for c in (0..kc).step_by(16) {
+                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
+                }
+            }
+        }
+        WeightSrc::Flipped { ptr, m, kk } => {
+            for co in pc / kk..(pc + kc).div_ceil(kk) {
+                let r = ptr.add((co * m + o) * kk);
+                for c in (0..rows * kk + 15).step_by(16) {
+                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
+                }
+            }
+        }
+        WeightSrc::Mat { .. } => {}
     }
 }
 
@@ -236,7 +296,7 @@ unsafe fn run(
     let panels = m.div_ceil(NR);
     // Just-in-time packing: this depth block's panels only (they stay in L2).
     let mut local = match wts {
-        Weights::Rows { .. } => scratch::take(panels * NR * TKC.min(k)),
+        Weights::Src { .. } => scratch::take(panels * NR * TKC.min(k)),
         Weights::Packed(_) => scratch::Buf::default(),
     };
     // Tiles whose rows of ct stay in L2 while every depth block passes over them.
@@ -248,25 +308,18 @@ unsafe fn run(
             let offs = v.offs.add(pc);
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
-                Weights::Rows { w, rsa, csa } => {
+                Weights::Src { src, o0 } => {
                     let dst = local.as_mut_ptr();
                     for q in 0..panels * NR / 16 {
                         let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
                         let rows = (m - (jp * NR + j0).min(m)).min(16);
-                        let src = w.offset((jp * NR + j0) as isize * rsa + pc as isize * csa);
-                        if csa == 1 && pc + kc < k {
-                            // These rows' next depth block, into L2 while this one computes:
-                            // 512-byte pieces of rows far apart, which the hardware
-                            // prefetchers do not follow (A/B +4-7 % on the deep layers).
-                            let next = TKC.min(k - pc - kc);
-                            for j in 0..rows {
-                                let r = src.offset(j as isize * rsa).add(kc);
-                                for c in (0..next).step_by(16) {
-                                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
-                                }
-                            }
+                        let o = o0 + jp * NR + j0;
+                        if pc + kc < k {
+                            // This column's next depth block, into L2 while this one
+                            // computes (A/B +4-7 % on the deep layers).
+                            prefetch_weights(&src, o, rows, (pc + kc, TKC.min(k - pc - kc)));
                         }
-                        pack_vector(rows, kc, src, rsa, csa, dst.add(jp * kc * NR + j0));
+                        pack_vector(&src, o, rows, (pc, kc), dst.add(jp * kc * NR + j0));
                     }
                     local.as_ptr()
                 }
@@ -298,12 +351,8 @@ unsafe fn run(
 enum Weights<'a> {
     /// Packed once for the whole product.
     Packed(&'a PackedW),
-    /// The caller's rows (`m x k`, strides `rsa`, `csa`), packed one depth block at a time.
-    Rows {
-        w: *const f32,
-        rsa: isize,
-        csa: isize,
-    },
+    /// Channels `o0..` of the caller's weights, packed one depth block at a time.
+    Src { src: WeightSrc, o0: usize },
 }
 
 /// `y[b, o0 + c, q] = ct[b l + q, c] + bias[o0 + c]` for `c < oc` (at most 16) and every
@@ -344,15 +393,12 @@ unsafe fn store_nchw(
 /// source pitch `pitch`, `img_cols` pixels per image), written as NCHW `[nimg, m, img_cols]`.
 ///
 /// # Safety
-/// Requires AVX-512F. The view has `k` rows over `nimg` images of the copy; `w` (strides
-/// `rsa`, `csa`) is `m x k`; `y` holds `nimg * m * img_cols` elements and aliases nothing.
-#[allow(clippy::too_many_arguments)]
+/// Requires AVX-512F. The view has `k` rows over `nimg` images of the copy; `w` describes an
+/// `m x k` matrix; `y` holds `nimg * m * img_cols` elements and aliases nothing.
 pub(crate) unsafe fn shift_gemm_t(
     m: usize,
     k: usize,
-    w: *const f32,
-    rsa: isize,
-    csa: isize,
+    w: WeightSrc,
     v: &ShiftView,
     nimg: usize,
     bias: Option<&[f32]>,
@@ -392,7 +438,6 @@ pub(crate) unsafe fn shift_gemm_t(
         // Every element of the pixel rows read back is written by the first depth block.
         let mut ct = scratch::take(tiles * MR * ldt);
         let (ctp, vv) = (ct.as_mut_ptr() as usize, *v);
-        let wp = w as usize;
         // Split the pixels unless that leaves the threads clearly unequal shares and the
         // channels split more evenly into whole panels (the small maps' many channels).
         let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
@@ -400,7 +445,7 @@ pub(crate) unsafe fn shift_gemm_t(
         let ch_share = per_ch * threads * 1000 / m;
         if threads == 1 || per_ch < NR || (pix_share <= ch_share && m * k < BIG_WEIGHTS) {
             // Pixel split: weights packed once for all.
-            let pw = PackedW::new((0, m), k, w, rsa, csa, threads > 1);
+            let pw = PackedW::new((0, m), k, w, threads > 1);
             let per = tiles.div_ceil(threads);
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
@@ -428,10 +473,9 @@ pub(crate) unsafe fn shift_gemm_t(
                 let (o0, o1) = (t * per, ((t + 1) * per).min(m));
                 // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct.
                 unsafe {
-                    let w = (wp as *const f32).offset(o0 as isize * rsa);
                     let c = (ctp as *mut f32).add(o0);
                     run(
-                        Weights::Rows { w, rsa, csa },
+                        Weights::Src { src: w, o0 },
                         o1 - o0,
                         k,
                         &vv,
@@ -465,7 +509,7 @@ pub(crate) unsafe fn shift_gemm_t(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (m, k, w, rsa, csa, v, nimg, bias, y);
+        let _ = (m, k, w, v, nimg, bias, y);
         unreachable!("shift_gemm_t without AVX-512");
     }
 }
@@ -489,6 +533,14 @@ mod tests {
         let x: Vec<f32> = (0..nimg * img_stride + 64).map(|_| rnd()).collect();
         let w: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
         let wt: Vec<f32> = (0..k * m).map(|i| w[(i % m) * k + i / m]).collect();
+        // The same matrix as the flipped kernel of an input gradient [k / kk, m, kk].
+        let kk = [9, 3, 1].into_iter().find(|d| k.is_multiple_of(*d)).unwrap();
+        let mut wf = vec![0.0f32; m * k];
+        for o in 0..m {
+            for p in 0..k {
+                wf[((p / kk) * m + o) * kk + kk - 1 - p % kk] = w[o * k + p];
+            }
+        }
         let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
         let l = oh * ow;
         let v = ShiftView {
@@ -500,17 +552,32 @@ mod tests {
             row_len: ow,
             pitch,
         };
-        for (trans, with_bias) in [(false, false), (true, true), (false, true)] {
+        for (layout, with_bias) in [(0, false), (1, true), (0, true), (2, true)] {
+            let trans = layout == 1;
             // Garbage in y: every element must be overwritten.
             let mut y = vec![f32::NAN; nimg * m * l];
-            let (wp, rsa, csa) = if trans {
-                (wt.as_ptr(), 1, m as isize)
+            let src = if layout == 2 {
+                WeightSrc::Flipped {
+                    ptr: wf.as_ptr(),
+                    m,
+                    kk,
+                }
+            } else if trans {
+                WeightSrc::Mat {
+                    ptr: wt.as_ptr(),
+                    rs: 1,
+                    cs: m as isize,
+                }
             } else {
-                (w.as_ptr(), k as isize, 1)
+                WeightSrc::Mat {
+                    ptr: w.as_ptr(),
+                    rs: k as isize,
+                    cs: 1,
+                }
             };
             let b = with_bias.then_some(&bias[..]);
             // SAFETY: AVX-512 checked by the caller; x covers every row offset of every pixel.
-            unsafe { shift_gemm_t(m, k, wp, rsa, csa, &v, nimg, b, y.as_mut_ptr()) };
+            unsafe { shift_gemm_t(m, k, src, &v, nimg, b, y.as_mut_ptr()) };
             for bi in 0..nimg {
                 for o in 0..m {
                     for q in 0..l {
@@ -521,7 +588,7 @@ mod tests {
                         let got = y[(bi * m + o) * l + q];
                         assert!(
                             (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
-                            "m {m} k {k} {oh}x{ow} trans {trans}: y[{bi}, {o}, {q}] = {got}, want {want}"
+                            "m {m} k {k} {oh}x{ow} layout {layout}: y[{bi}, {o}, {q}] = {got}, want {want}"
                         );
                     }
                 }
