@@ -1381,9 +1381,9 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         // The channel-vector product packs its panels straight from w, flipping and
         // transposing on the way: no flipped copy of the weights, which is why the tiny
-        // maps take this path too. A/B against the flipped copy on the channel-vector
-        // product: +3-10 % at 8x10-16x20, +-1 % elsewhere; against col2im on the 4x5 map
-        // +25-29 %, on the 7x10 one +2-8 %.
+        // maps take this path too. A/B (pair medians of the time) against the flipped copy
+        // on the channel-vector product: 0.90-0.97 at 8x10-16x20, 0.98-1.01 elsewhere;
+        // against col2im on the 4x5 map 0.71-0.75, on the 7x10 one 0.92-0.98.
         let src = WeightSrc::Flipped {
             ptr: as_f32(w).as_ptr(),
             m: g.c_in,

@@ -534,7 +534,10 @@ mod tests {
         let w: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
         let wt: Vec<f32> = (0..k * m).map(|i| w[(i % m) * k + i / m]).collect();
         // The same matrix as the flipped kernel of an input gradient [k / kk, m, kk].
-        let kk = [9, 3, 1].into_iter().find(|d| k.is_multiple_of(*d)).unwrap();
+        let kk = [9, 3, 1]
+            .into_iter()
+            .find(|d| k.is_multiple_of(*d))
+            .unwrap();
         let mut wf = vec![0.0f32; m * k];
         for o in 0..m {
             for p in 0..k {
