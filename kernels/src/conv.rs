@@ -756,21 +756,26 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
 /// pixel-vector products (see [`channel_vectors_ok`]).
 const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
 
+/// Output pixels (all images) from which a stride-2 forward convolution runs with its output
+/// channels along the vectors (see [`channel_vectors_ok`]).
+const STRIDE2_MIN_PIXELS: usize = 4096;
+
 /// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
 /// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels; `flipped`: it is
 /// a stride-1 input gradient, whose weights are packed from the flipped kernel on the fly.
 ///
-/// 3x3 stride 1 only. Alternating A/B runs against the pixel-vector products (pair medians):
+/// 3x3 kernels. Alternating A/B runs against the pixel-vector products (pair medians):
 /// +1-8 % on nine of the net's forward layers and +2-6 % on four input gradients (64x32x40,
 /// 128x28x40, 256x14x20, 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512
 /// 4x5 forwards but -8 to -15 % on the 512->512 7x10 one (so a forward beyond depth 3456
 /// takes it only up to 256 output channels); with 192 output channels on the 56x80 map
-/// (22400 pixels) -11 to -14 % (that input gradient keeps the pixel vectors). Stride 2 was
-/// within +-5 % either way.
+/// (22400 pixels) -11 to -14 % (that input gradient keeps the pixel vectors). Stride 2: the
+/// 64->128 56x80 forward (5600 output pixels) +8-11 %; the others from 8x10 to 28x40 (at
+/// most 1600 output pixels) between -10 and +5 %, so they keep the pixel vectors.
 fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
     let (m, k) = (g.c_out, g.k_len());
     let pixels = g.n * g.out_h() * g.out_w();
-    g.stride == 1
+    (g.stride == 1 || (g.stride == 2 && !flipped && pixels >= STRIDE2_MIN_PIXELS))
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
         && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256)))
@@ -1902,6 +1907,8 @@ mod tests {
             // depth over 1152 (see IN_PLACE_MAX_ROWS).
             g(2, 20, 6, 40, 90, 3, 1, 1),
             g(1, 130, 6, 40, 100, 3, 1, 1),
+            // Stride 2 with output channels along the vectors (>= 4096 output pixels).
+            g(2, 8, 130, 71, 20, 3, 2, 1),
         ];
         // Phased input gradient (>= 32 input channels), even and odd sizes: paired rows at
         // stride 2 (odd and even padding), phase by phase at stride 3.
@@ -1924,6 +1931,12 @@ mod tests {
                 "in-place choice: {in_place:?}"
             );
             assert!(in_place.iter().filter(|&&b| b).count() >= 5);
+            // Channel vectors at stride 2 on the last one only.
+            let cv: Vec<bool> = shifted
+                .iter()
+                .map(|g| channel_vectors_ok(g, false))
+                .collect();
+            assert!(cv[11] && !cv[4] && cv[9], "channel-vector choice: {cv:?}");
         }
         let cases = cases.chain(shifted.iter().map(|g| (g, true)));
         for (g, is_shifted) in cases.chain(phased.iter().map(|g| (g, true))) {
