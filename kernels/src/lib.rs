@@ -10,13 +10,15 @@
 //! micro-kernel gemm. f32 convolutions on wide maps copy the input once, zero padded and split
 //! into stride phases, so every im2col row is a contiguous stretch (the "shifted" path of
 //! [`conv`]): the gemm packs it with plain copies (or, for products with few rows, its
-//! kernel reads the copy in place), and the weight gradient reads it in place through row
-//! pointers; strided input gradients run as one such product per phase. Narrow
-//! maps pack the im2col operand straight from the input ("implicit im2col"). Everything else
-//! (f64, other CPUs) takes the portable path: explicit im2col plus `matrixmultiply` (which has
-//! its own AVX2/FMA kernels, picked at run time). Plain loops (batch norm) are built for
-//! AVX-512, AVX2+FMA and the baseline and dispatched at run time (`simd`). Every path is tested
-//! against naive scalar references or the f64 generic path.
+//! kernel reads the copy in place, or, for most 3x3 layers, the product runs with its output
+//! channels along the vectors and one pointer per output pixel, `shift_gemm_t`), and the
+//! weight gradient reads it in place through row pointers; strided input gradients run as
+//! one such product per phase. Narrow maps pack the im2col operand straight from the input
+//! ("implicit im2col"). Everything else (f64, other CPUs) takes the portable path: explicit
+//! im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels, picked at run time).
+//! Plain loops (batch norm) are built for AVX-512, AVX2+FMA and the baseline and dispatched at
+//! run time (`simd`). Every path is tested against naive scalar references or the f64 generic
+//! path.
 
 #![warn(missing_docs)]
 

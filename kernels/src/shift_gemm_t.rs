@@ -44,7 +44,7 @@ const SUPER_FLOATS: usize = 1 << 17;
 /// Tiles per block: each weight panel is loaded once per block of tiles.
 const TILES_PER_BLOCK: usize = 24;
 
-/// Output channels `o0..o1` of `w` (`m x k`, strides `rsa`, `csa`) packed into 64-channel
+/// Output channels `o0..o1` of a weight matrix `w` ([`WeightSrc`]) packed into 64-channel
 /// panels per depth block: block `pc` starts at `pc * pad(o1 - o0)`, and holds the panels
 /// one after another, each `kc x 64` (`panel[p * 64 + j] = w[o0 + 64 jp + j, pc + p]`,
 /// zero past `o1`).
