@@ -292,6 +292,7 @@ unsafe fn run(
     (t0, t1): (usize, usize),
     ct: *mut f32,
     ldt: usize,
+    out: &Out,
 ) {
     let panels = m.div_ceil(NR);
     // Just-in-time packing: this depth block's panels only (they stay in L2).
@@ -341,6 +342,16 @@ unsafe fn run(
                 }
             }
         }
+        // The super-block's pixels are done: to NCHW while their rows of ct are in L2 (a
+        // separate parallel pass over all of ct afterwards was 2.5 % of the 192->64 32x40
+        // layer's samples; A/B this is +1.5-10 % on eight forward layers).
+        store_nchw(
+            ct,
+            ldt,
+            (s0 * MR, (s1 * MR).min(out.total)),
+            out.o0 + m,
+            out,
+        );
     }
     scratch::give(local);
 }
@@ -355,37 +366,53 @@ enum Weights<'a> {
     Src { src: WeightSrc, o0: usize },
 }
 
-/// `y[b, o0 + c, q] = ct[b l + q, c] + bias[o0 + c]` for `c < oc` (at most 16) and every
-/// pixel `q < l` of image `b` (`y` NCHW with `m` channels), through 16x16 transposes.
+/// Where [`run`] writes its finished pixels: the NCHW output `[images, m, l]` of `total`
+/// pixels and its bias, and the first channel of the caller's share.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Out<'a> {
+    y: *mut f32,
+    m: usize,
+    l: usize,
+    total: usize,
+    o0: usize,
+    bias: Option<&'a [f32]>,
+}
+
+/// `y[b, o, q] = ct[b l + q, o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
+/// images) and channels `o0..o1` (`ct`'s column 0 is channel `out.o0`), through 16x16
+/// transposes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn store_nchw(
-    ct: *const f32,
-    ldt: usize,
-    (b, o0, oc): (usize, usize, usize),
-    l: usize,
-    m: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    let cm = ((1u32 << oc) - 1) as __mmask16;
-    let bv: [__m512; 16] = std::array::from_fn(|c| match bias {
-        Some(bs) if c < oc => _mm512_set1_ps(bs[o0 + c]),
-        _ => _mm512_setzero_ps(),
-    });
-    for q0 in (0..l).step_by(16) {
-        let n = (l - q0).min(16);
-        let mut r = [_mm512_setzero_ps(); 16];
-        for (j, v) in r.iter_mut().enumerate().take(n) {
-            *v = _mm512_maskz_loadu_ps(cm, ct.add((b * l + q0 + j) * ldt));
+unsafe fn store_nchw(ct: *const f32, ldt: usize, (q0, q1): (usize, usize), o1: usize, out: &Out) {
+    let (l, m) = (out.l, out.m);
+    let mut q = q0;
+    while q < q1 {
+        let b = q / l;
+        let end = ((b + 1) * l).min(q1);
+        for c0 in (out.o0..o1).step_by(16) {
+            let oc = (o1 - c0).min(16);
+            let cm = ((1u32 << oc) - 1) as __mmask16;
+            let bv: [__m512; 16] = std::array::from_fn(|c| match out.bias {
+                Some(bs) if c < oc => _mm512_set1_ps(bs[c0 + c]),
+                _ => _mm512_setzero_ps(),
+            });
+            let col = ct.add(c0 - out.o0);
+            for p in (q..end).step_by(16) {
+                let n = (end - p).min(16);
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (j, v) in r.iter_mut().enumerate().take(n) {
+                    *v = _mm512_maskz_loadu_ps(cm, col.add((p + j) * ldt));
+                }
+                let t = crate::gemm_avx512::transpose16(r);
+                let qm = ((1u32 << n) - 1) as __mmask16;
+                for c in 0..oc {
+                    let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
+                    _mm512_mask_storeu_ps(dst, qm, _mm512_add_ps(t[c], bv[c]));
+                }
+            }
         }
-        let t = crate::gemm_avx512::transpose16(r);
-        let qm = ((1u32 << n) - 1) as __mmask16;
-        for c in 0..oc {
-            let out = y.add((b * m + o0 + c) * l + q0);
-            _mm512_mask_storeu_ps(out, qm, _mm512_add_ps(t[c], bv[c]));
-        }
+        q = end;
     }
 }
 
@@ -437,7 +464,7 @@ pub(crate) unsafe fn shift_gemm_t(
         let ldt = m.next_multiple_of(NR);
         // Every element of the pixel rows read back is written by the first depth block.
         let mut ct = scratch::take(tiles * MR * ldt);
-        let (ctp, vv) = (ct.as_mut_ptr() as usize, *v);
+        let (ctp, vv, yp) = (ct.as_mut_ptr() as usize, *v, y as usize);
         // Split the pixels unless that leaves the threads clearly unequal shares and the
         // channels split more evenly into whole panels (the small maps' many channels).
         let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
@@ -450,7 +477,15 @@ pub(crate) unsafe fn shift_gemm_t(
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
                 if t0 < t1 {
-                    // SAFETY: tiles t0..t1 own their rows of ct.
+                    let out = Out {
+                        y: yp as *mut f32,
+                        m,
+                        l,
+                        total,
+                        o0: 0,
+                        bias,
+                    };
+                    // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
                     unsafe {
                         run(
                             Weights::Packed(&pw),
@@ -461,6 +496,7 @@ pub(crate) unsafe fn shift_gemm_t(
                             (t0, t1),
                             ctp as *mut f32,
                             ldt,
+                            &out,
                         )
                     }
                 }
@@ -471,7 +507,16 @@ pub(crate) unsafe fn shift_gemm_t(
             let per = per_ch;
             (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
                 let (o0, o1) = (t * per, ((t + 1) * per).min(m));
-                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct.
+                let out = Out {
+                    y: yp as *mut f32,
+                    m,
+                    l,
+                    total,
+                    o0,
+                    bias,
+                };
+                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
+                // channels of y.
                 unsafe {
                     let c = (ctp as *mut f32).add(o0);
                     run(
@@ -483,28 +528,11 @@ pub(crate) unsafe fn shift_gemm_t(
                         (0, tiles),
                         c,
                         ldt,
+                        &out,
                     );
                 }
             });
         }
-        // ct back to NCHW, 16 channels of one image per task.
-        let yp = y as usize;
-        let blocks = m.div_ceil(16);
-        (0..nimg * blocks).into_par_iter().for_each(|t| {
-            let (b, o0) = (t / blocks, (t % blocks) * 16);
-            // SAFETY: each task writes its own 16 channel rows of image b.
-            unsafe {
-                store_nchw(
-                    (ctp as *const f32).add(o0),
-                    ldt,
-                    (b, o0, (m - o0).min(16)),
-                    l,
-                    m,
-                    bias,
-                    yp as *mut f32,
-                )
-            }
-        });
         scratch::give(ct);
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -624,7 +652,7 @@ mod tests {
         }
         // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
         // (when the pool has several threads).
-        check(160, BIG_WEIGHTS / 160 + 7, 3, 5, 2, 1);
+        check(160, BIG_WEIGHTS / 160 + 7, 3, 5, 2, 2);
         // More tiles than one super-block of the accumulator in each thread's share.
         let tiles = 2 * (SUPER_FLOATS / (MR * 64)).next_multiple_of(TILES_PER_BLOCK) + 5;
         check(32, 20, 16, 18, (tiles * MR).div_ceil(16), 1);
