@@ -525,21 +525,22 @@ impl Shifted {
                         continue;
                     }
                     let row = &src[iy as usize * g.w..][..g.w];
+                    if s == 1 {
+                        // SAFETY: the shifted path runs with AVX-512 (fast_f32).
+                        unsafe { pad_row(dr, row, g.pad) };
+                        continue;
+                    }
                     dr[..qx0].fill(0.0);
                     dr[qx1..].fill(0.0);
                     let ix0 = qx0 * s + px - g.pad;
-                    if s == 1 {
-                        dr[qx0..qx1].copy_from_slice(&row[ix0..ix0 + (qx1 - qx0)]);
-                    } else {
-                        let out = &mut dr[qx0..qx1];
-                        match s {
-                            // The net's strided layers: a constant stride vectorises.
-                            2 => take_strided::<2>(out, &row[ix0..]),
-                            _ => out
-                                .iter_mut()
-                                .zip(row[ix0..].iter().step_by(s))
-                                .for_each(|(o, v)| *o = *v),
-                        }
+                    let out = &mut dr[qx0..qx1];
+                    match s {
+                        // The net's strided layers: a constant stride vectorises.
+                        2 => take_strided::<2>(out, &row[ix0..]),
+                        _ => out
+                            .iter_mut()
+                            .zip(row[ix0..].iter().step_by(s))
+                            .for_each(|(o, v)| *o = *v),
                     }
                 }
             });
@@ -604,6 +605,41 @@ impl Shifted {
 impl Drop for Shifted {
     fn drop(&mut self) {
         crate::scratch::give(std::mem::take(&mut self.buf));
+    }
+}
+
+/// `dst[q] = src[q - pad]` where that is in `src`, zero elsewhere: one masked load and store
+/// per 16 elements. (The padded copy's rows are short, 7-82 elements on the net's maps: two
+/// zero fills and a copy per row through `memset` / `memcpy` calls were 4.7 % of the 384->128
+/// 16x20 forward's samples; A/B +0.3-2.4 % on nine stride-1 layers.)
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
+    use std::arch::x86_64::*;
+    let n = dst.len();
+    let (lo, hi) = (pad.min(n), (pad + src.len()).min(n));
+    // Lanes outside lo..hi are masked off, so base never reads outside src.
+    let base = src.as_ptr().wrapping_sub(pad);
+    for c in (0..n).step_by(16) {
+        let lane_mask = |e: usize| -> u32 { (1u32 << e.saturating_sub(c).min(16)) - 1 };
+        let valid = (lane_mask(hi) & !lane_mask(lo)) as __mmask16;
+        let v = _mm512_maskz_loadu_ps(valid, base.wrapping_add(c));
+        _mm512_mask_storeu_ps(dst.as_mut_ptr().add(c), lane_mask(n) as __mmask16, v);
+    }
+}
+
+/// [`pad_row`] where AVX-512 is not compiled in (never called: the shifted path needs it).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
+    for (q, d) in dst.iter_mut().enumerate() {
+        *d = q
+            .checked_sub(pad)
+            .and_then(|i| src.get(i))
+            .copied()
+            .unwrap_or(0.0);
     }
 }
 
@@ -1695,6 +1731,35 @@ mod tests {
             g(1, 20, 5, 6, 4, 3, 3, 2, 1),
             g(1, 40, 3, 3, 3, 2, 3, 1, 0),
         ]
+    }
+
+    #[test]
+    fn pad_row_matches_scalar() {
+        if !crate::gemm_avx512::available() {
+            return;
+        }
+        let src: Vec<f32> = (0..100).map(|i| i as f32 + 1.0).collect();
+        for (n, len, pad) in [
+            (7, 5, 1),
+            (22, 20, 1),
+            (82, 80, 1),
+            (16, 16, 0),
+            (40, 33, 3),
+            (5, 9, 2),
+            (33, 0, 1),
+        ] {
+            let mut got = vec![f32::NAN; n];
+            // SAFETY: AVX-512 checked above.
+            unsafe { pad_row(&mut got, &src[..len], pad) };
+            let want: Vec<f32> = (0..n)
+                .map(|q| {
+                    q.checked_sub(pad)
+                        .filter(|&i| i < len)
+                        .map_or(0.0, |i| src[i])
+                })
+                .collect();
+            assert_eq!(got, want, "n {n} len {len} pad {pad}");
+        }
     }
 
     #[test]
