@@ -1934,6 +1934,44 @@ mod tests {
         }
     }
 
+    /// Channel-vector convolutions over several image groups (a padded copy of over half of
+    /// COLS_BUDGET per image), forward and input gradient, against the generic f64 path.
+    #[test]
+    fn channel_vector_image_groups_match_f64() {
+        let g = Conv2dGeom {
+            n: 2,
+            c_in: 16,
+            h: 363,
+            w: 365,
+            c_out: 16,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        };
+        assert!(shifted_group(&g) < g.n, "{g:?}: one group");
+        // The input gradient's forward convolution (square channels: the same geometry).
+        let gt = g;
+        if fast_f32::<f32>() {
+            assert!(channel_vectors_ok(&g, false) && channel_vectors_ok(&gt, true));
+        }
+        let x = rnd(g.x_len(), 21);
+        let w = rnd(g.w_len(), 22);
+        let gy = rnd(g.y_len(), 23);
+        let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+        let mut y = vec![0.0; g.y_len()];
+        let mut y32 = vec![0.0f32; g.y_len()];
+        conv2d_forward(&x, &w, None, &g, &mut y);
+        conv2d_forward(&f(&x), &f(&w), None, &g, &mut y32);
+        let mut gx = vec![0.0; g.x_len()];
+        let mut gx32 = vec![0.0f32; g.x_len()];
+        conv2d_backward_input(&gy, &w, &g, &mut gx);
+        conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
+        for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
+            assert!((a - *b as f64).abs() < 1e-4, "element {i}: {a} vs {b}");
+        }
+    }
+
     /// The f32 implicit-im2col (AVX-512) path against the generic f64 path, at shapes that
     /// cross the packing block sizes (depth > 256, several 48-column panels, > 192 rows).
     #[test]
