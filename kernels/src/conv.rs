@@ -803,9 +803,10 @@ const STRIDE2_MIN_PIXELS: usize = 4096;
 /// 3x3 kernels. Alternating A/B runs against the pixel-vector products (pair medians):
 /// +1-8 % on nine of the net's forward layers and +2-6 % on four input gradients (64x32x40,
 /// 128x28x40, 256x14x20, 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512
-/// 4x5 forwards but -8 to -15 % on the 512->512 7x10 one (so a forward beyond depth 3456
-/// takes it only up to 256 output channels); with 192 output channels on the 56x80 map
-/// (22400 pixels) -11 to -14 % (that input gradient keeps the pixel vectors). Stride 2: the
+/// 4x5 forwards (+6-10 % once whole batches ran at once) but -7 to -15 % on the 512->512
+/// 7x10 one (so a forward beyond depth 3456 takes it only up to 256 output channels or 128
+/// pixels); with 192 output channels on the 56x80 map (22400 pixels) -11 to -14 %, and still
+/// -2 % with whole batches (that input gradient keeps the pixel vectors). Stride 2: the
 /// 64->128 56x80 forward (5600 output pixels) +8-11 %; the others from 8x10 to 28x40 (at
 /// most 1600 output pixels) between -10 and +5 %, so they keep the pixel vectors.
 fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
@@ -814,7 +815,7 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
     (g.stride == 1 || (g.stride == 2 && !flipped && pixels >= STRIDE2_MIN_PIXELS))
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
-        && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256)))
+        && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256 || pixels <= 128)))
         && (m <= 128 || pixels <= 8192)
 }
 
