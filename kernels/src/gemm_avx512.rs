@@ -527,6 +527,22 @@ impl ShiftView {
         }
     }
 
+    /// Panics (naming `caller`) unless this is an exact view of depth `k`: whole output rows
+    /// of `row_len` columns at source distance `pitch >= row_len`.
+    pub(crate) fn check_exact(&self, k: usize, caller: &str) {
+        assert!(
+            self.rows == k
+                && self.row_len > 0
+                && self.row_len <= self.pitch
+                && self.img_cols.is_multiple_of(self.row_len),
+            "{caller}: view of {} rows, row_len {}, pitch {}, {} columns per image, for depth {k}",
+            self.rows,
+            self.row_len,
+            self.pitch,
+            self.img_cols
+        );
+    }
+
     /// Offset of row `r`.
     #[inline]
     pub(crate) unsafe fn off(&self, r: usize) -> usize {

@@ -216,17 +216,7 @@ pub(crate) unsafe fn shift_gemm(
     c: *mut f32,
     (ldc, c_img): (usize, usize),
 ) {
-    assert!(
-        v.rows == k
-            && v.row_len > 0
-            && v.row_len <= v.pitch
-            && v.img_cols.is_multiple_of(v.row_len),
-        "shift_gemm: view of {} rows, row_len {}, pitch {}, {} columns per image, for depth {k}",
-        v.rows,
-        v.row_len,
-        v.pitch,
-        v.img_cols
-    );
+    v.check_exact(k, "shift_gemm");
     #[cfg(target_arch = "x86_64")]
     {
         if m == 0 || nimg * v.img_cols == 0 {

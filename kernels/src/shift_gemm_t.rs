@@ -431,17 +431,7 @@ pub(crate) unsafe fn shift_gemm_t(
     bias: Option<&[f32]>,
     y: *mut f32,
 ) {
-    assert!(
-        v.rows == k
-            && v.row_len > 0
-            && v.row_len <= v.pitch
-            && v.img_cols.is_multiple_of(v.row_len),
-        "shift_gemm_t: view of {} rows, row_len {}, pitch {}, {} columns per image, for depth {k}",
-        v.rows,
-        v.row_len,
-        v.pitch,
-        v.img_cols
-    );
+    v.check_exact(k, "shift_gemm_t");
     #[cfg(target_arch = "x86_64")]
     {
         let l = v.img_cols;
