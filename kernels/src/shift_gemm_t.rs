@@ -81,6 +81,7 @@ impl PackedW {
                         rows,
                         (pc, kc),
                         (bp as *mut f32).add(pc * m_pad + jp * kc * NR + j0),
+                        false,
                     )
                 }
             }
@@ -126,9 +127,10 @@ unsafe impl Sync for WeightSrc {}
 /// `dst[p * NR + j] = w[o + j, pc + p]` for `j < rows`, `p < kc`; zero for `rows <= j < 16`
 /// (one 16-channel column of a panel).
 ///
-/// Row-major `w` (`cs == 1`) goes through 16x16 register transposes, column-major `w`
-/// (`rs == 1`) copies 16 channels per vector, and the flipped kernel gathers the 16
-/// channels' tap per depth step (no flipped copy of the weights is made).
+/// Row-major `w` (`cs == 1`) goes through 16x16 register transposes, or with `gather` one
+/// 16-row gather per depth step; column-major `w` (`rs == 1`) copies 16 channels per vector,
+/// and the flipped kernel gathers the 16 channels' tap per depth step (no flipped copy of the
+/// weights is made).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_vector(
@@ -137,12 +139,25 @@ unsafe fn pack_vector(
     rows: usize,
     (pc, kc): (usize, usize),
     dst: *mut f32,
+    gather: bool,
 ) {
     let cm = ((1u32 << rows) - 1) as __mmask16;
     match *src {
         _ if rows == 0 => {
             for p in 0..kc {
                 _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
+            }
+        }
+        // (Row strides past i32 range, which a gather's indices cannot hold, transpose.)
+        WeightSrc::Mat { ptr, rs, cs: 1 } if gather && rs <= (i32::MAX / 16) as isize => {
+            let idx = _mm512_mullo_epi32(
+                _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                _mm512_set1_epi32(rs as i32),
+            );
+            let w = ptr.offset(o as isize * rs + pc as isize);
+            for p in 0..kc {
+                let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, w.add(p));
+                _mm512_storeu_ps(dst.add(p * NR), v);
             }
         }
         WeightSrc::Mat { ptr, rs, cs: 1 } => {
@@ -320,7 +335,9 @@ unsafe fn run(
                             // computes (A/B +4-7 % on the deep layers).
                             prefetch_weights(&src, o, rows, (pc + kc, TKC.min(k - pc - kc)));
                         }
-                        pack_vector(&src, o, rows, (pc, kc), dst.add(jp * kc * NR + j0));
+                        // Gathers rather than transposes here: A/B +1-8 % on the deep
+                        // small-map forwards (+-1.5 %, mixed, for the whole-matrix packing).
+                        pack_vector(&src, o, rows, (pc, kc), dst.add(jp * kc * NR + j0), true);
                     }
                     local.as_ptr()
                 }
