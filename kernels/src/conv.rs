@@ -910,10 +910,7 @@ fn forward_impl<T: Float>(
         Some(b) => m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v)),
         None => m.fill(T::ZERO),
     };
-    let nbmax = g.group();
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    // The in-place product writes NCHW output directly: no group buffer to take.
-    let in_place = implicit && in_place_ok(g);
     if implicit && channel_vectors_ok(g, false) {
         let src = if w_trans {
             WeightSrc::Mat {
@@ -930,6 +927,9 @@ fn forward_impl<T: Float>(
         };
         return forward_channel_vectors(as_f32(x), src, bias.map(as_f32), g, as_f32_mut(y));
     }
+    let nbmax = g.group();
+    // The in-place product writes NCHW output directly: no group buffer to take.
+    let in_place = implicit && in_place_ok(g);
     let (mut cols, mut tmp) = if in_place {
         Default::default()
     } else {

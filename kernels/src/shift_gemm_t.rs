@@ -55,6 +55,13 @@ struct PackedW {
     m_pad: usize,
 }
 
+/// Column `q` of the 16-channel columns of `m` channels in 64-channel panels: its panel, its
+/// first channel within the panel, and how many of its 16 channels exist.
+fn column(q: usize, m: usize) -> (usize, usize, usize) {
+    let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
+    (jp, j0, (m - (jp * NR + j0).min(m)).min(16))
+}
+
 #[cfg(target_arch = "x86_64")]
 impl PackedW {
     /// Packs channels `o0..o1` of `src` (in parallel over 16-channel columns when `par`).
@@ -68,8 +75,7 @@ impl PackedW {
         // long sequential streams (tasks per depth block read 512-byte pieces of every row,
         // which the prefetchers did not follow: 3.4x slower).
         let pack = |q: usize| {
-            let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
-            let rows = (m - (jp * NR + j0).min(m)).min(16);
+            let (jp, j0, rows) = column(q, m);
             for pc in (0..k).step_by(TKC) {
                 let kc = TKC.min(k - pc);
                 // SAFETY: channels o0+jp*NR+j0.. and depth pc..pc+kc of src exist (the
@@ -327,16 +333,16 @@ unsafe fn run(
                 Weights::Src { src, o0 } => {
                     let dst = local.as_mut_ptr();
                     for q in 0..panels * NR / 16 {
-                        let (jp, j0) = (q / (NR / 16), 16 * (q % (NR / 16)));
-                        let rows = (m - (jp * NR + j0).min(m)).min(16);
+                        let (jp, j0, rows) = column(q, m);
                         let o = o0 + jp * NR + j0;
                         if pc + kc < k {
                             // This column's next depth block, into L2 while this one
-                            // computes (A/B +4-7 % on the deep layers).
+                            // computes (A/B +3-7 % on six of seven deep-layer rows).
                             prefetch_weights(&src, o, rows, (pc + kc, TKC.min(k - pc - kc)));
                         }
-                        // Gathers rather than transposes here: A/B +1-8 % on the deep
-                        // small-map forwards (+-1.5 %, mixed, for the whole-matrix packing).
+                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
+                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
+                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
                         pack_vector(&src, o, rows, (pc, kc), dst.add(jp * kc * NR + j0), true);
                     }
                     local.as_ptr()
