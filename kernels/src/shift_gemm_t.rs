@@ -321,8 +321,12 @@ unsafe fn run(
         Weights::Src { .. } => scratch::take(panels * NR * TKC.min(k)),
         Weights::Packed(_) => scratch::Buf::default(),
     };
-    // Tiles whose rows of ct stay in L2 while every depth block passes over them.
-    let per_super = (SUPER_FLOATS / (MR * ldt)).next_multiple_of(TILES_PER_BLOCK);
+    // Tiles whose rows of ct stay in L2 while every depth block passes over them: this run
+    // touches only its own m columns of each row (sized by the whole row `ldt`, the channel
+    // split's super-blocks came out twice as many, each repacking the weights; A/B +6-7 % on
+    // the 768->256 8x10 input gradient, +1 % at 14x20, forwards within +-0.5 %).
+    let per_super =
+        (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
         for pc in (0..k).step_by(TKC) {
@@ -666,8 +670,9 @@ mod tests {
         // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
         // (when the pool has several threads).
         check(160, BIG_WEIGHTS / 160 + 7, 3, 5, 2, 2);
-        // More tiles than one super-block of the accumulator in each thread's share.
-        let tiles = 2 * (SUPER_FLOATS / (MR * 64)).next_multiple_of(TILES_PER_BLOCK) + 5;
+        // More tiles than one super-block of the accumulator (sized by the run's 32
+        // channels) in each thread's share.
+        let tiles = 2 * (SUPER_FLOATS / (MR * 32)).next_multiple_of(TILES_PER_BLOCK) + 5;
         check(32, 20, 16, 18, (tiles * MR).div_ceil(16), 1);
     }
 }
