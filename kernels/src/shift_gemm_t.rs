@@ -32,6 +32,16 @@ const MR: usize = 6;
 /// stay in L1 together.
 const TKC: usize = 128;
 
+/// Depth per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of tiles
+/// there reads about 20 lines per input channel (3.8 padded rows), so at [`TKC`] the lines
+/// and the panel (32 KiB) overflowed L1 (A/B +1-6 % on the 64->64 56x80 forward, +1-2 % on
+/// the 192->64 one and on the 64->64 input gradient; on narrower rows 64 was 5 % slower at
+/// 16x20 and within 1 % at 28x40, and 192 was 3-6 % slower everywhere).
+const TKC_WIDE: usize = 64;
+
+/// Copy pitch from which the depth blocks are [`TKC_WIDE`] deep.
+const WIDE_PITCH: usize = 64;
+
 /// Weight matrices of at least this many elements are packed one depth block at a time by
 /// each thread for its own channels (the channel split): packed whole, their panels went
 /// to memory and back, and the packing took 12 % of a 768->256 14x20 layer.
@@ -65,7 +75,13 @@ fn column(q: usize, m: usize) -> (usize, usize, usize) {
 #[cfg(target_arch = "x86_64")]
 impl PackedW {
     /// Packs channels `o0..o1` of `src` (in parallel over 16-channel columns when `par`).
-    unsafe fn new((o0, o1): (usize, usize), k: usize, src: WeightSrc, par: bool) -> Self {
+    unsafe fn new(
+        (o0, o1): (usize, usize),
+        k: usize,
+        tkc: usize,
+        src: WeightSrc,
+        par: bool,
+    ) -> Self {
         let m_pad = (o1 - o0).next_multiple_of(NR);
         // Every element is written below (zero padding included).
         let mut buf = scratch::take(m_pad * k);
@@ -76,8 +92,8 @@ impl PackedW {
         // which the prefetchers did not follow: 3.4x slower).
         let pack = |q: usize| {
             let (jp, j0, rows) = column(q, m);
-            for pc in (0..k).step_by(TKC) {
-                let kc = TKC.min(k - pc);
+            for pc in (0..k).step_by(tkc) {
+                let kc = tkc.min(k - pc);
                 // SAFETY: channels o0+jp*NR+j0.. and depth pc..pc+kc of src exist (the
                 // caller's contract); the panel's columns j0..j0+16 are this task's alone.
                 unsafe {
@@ -307,7 +323,7 @@ unsafe fn kernel_t<const NV: usize>(
 unsafe fn run(
     wts: Weights,
     m: usize,
-    k: usize,
+    (k, tkc): (usize, usize),
     v: &ShiftView,
     srcs: &[usize],
     (t0, t1): (usize, usize),
@@ -318,7 +334,7 @@ unsafe fn run(
     let panels = m.div_ceil(NR);
     // Just-in-time packing: this depth block's panels only (they stay in L2).
     let mut local = match wts {
-        Weights::Src { .. } => scratch::take(panels * NR * TKC.min(k)),
+        Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
         Weights::Packed(_) => scratch::Buf::default(),
     };
     // Tiles whose rows of ct stay in L2 while every depth block passes over them: this run
@@ -329,8 +345,8 @@ unsafe fn run(
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
-        for pc in (0..k).step_by(TKC) {
-            let kc = TKC.min(k - pc);
+        for pc in (0..k).step_by(tkc) {
+            let kc = tkc.min(k - pc);
             let offs = v.offs.add(pc);
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
@@ -342,7 +358,7 @@ unsafe fn run(
                         if pc + kc < k {
                             // This column's next depth block, into L2 while this one
                             // computes (A/B +3-7 % on six of seven deep-layer rows).
-                            prefetch_weights(&src, o, rows, (pc + kc, TKC.min(k - pc - kc)));
+                            prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
                         }
                         // Gathers rather than transposes here: A/B +1-8 % on the 512->512
                         // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
@@ -478,6 +494,7 @@ pub(crate) unsafe fn shift_gemm_t(
             })
             .collect();
         let threads = rayon::current_num_threads().max(1);
+        let tkc = if v.pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
         let ldt = m.next_multiple_of(NR);
         // Every element of the pixel rows read back is written by the first depth block.
         let mut ct = scratch::take(tiles * MR * ldt);
@@ -489,7 +506,7 @@ pub(crate) unsafe fn shift_gemm_t(
         let ch_share = per_ch * threads * 1000 / m;
         if threads == 1 || per_ch < NR || (pix_share <= ch_share && m * k < BIG_WEIGHTS) {
             // Pixel split: weights packed once for all.
-            let pw = PackedW::new((0, m), k, w, threads > 1);
+            let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
             let per = tiles.div_ceil(threads);
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
@@ -507,7 +524,7 @@ pub(crate) unsafe fn shift_gemm_t(
                         run(
                             Weights::Packed(&pw),
                             m,
-                            k,
+                            (k, tkc),
                             &vv,
                             &srcs,
                             (t0, t1),
@@ -539,7 +556,7 @@ pub(crate) unsafe fn shift_gemm_t(
                     run(
                         Weights::Src { src: w, o0 },
                         o1 - o0,
-                        k,
+                        (k, tkc),
                         &vv,
                         &srcs,
                         (0, tiles),
@@ -650,8 +667,10 @@ mod tests {
             return;
         }
         // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
-        // tile short of six pixels, tiles across rows and images, single-column maps.
+        // tile short of six pixels, tiles across rows and images, single-column maps, and a
+        // copy wide enough for the shallower depth blocks (TKC_WIDE).
         for &(m, k, ow, pitch, oh, nimg) in &[
+            (80, 150, 62, WIDE_PITCH, 2, 2),
             (64, 27, 5, 7, 4, 2),
             (13, 9, 3, 5, 3, 1),
             (100, 200, 10, 12, 3, 3),
