@@ -793,8 +793,12 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
 const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
 
 /// Output pixels (all images) from which a stride-2 forward convolution runs with its output
-/// channels along the vectors (see [`channel_vectors_ok`]).
+/// channels along the vectors whatever its input channels (see [`channel_vectors_ok`]).
 const STRIDE2_MIN_PIXELS: usize = 4096;
+
+/// Input channels from which a stride-2 forward convolution on fewer pixels runs with its
+/// output channels along the vectors (see [`channel_vectors_ok`]).
+const STRIDE2_MIN_CHANNELS: usize = 128;
 
 /// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
 /// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels; `flipped`: it is
@@ -807,12 +811,17 @@ const STRIDE2_MIN_PIXELS: usize = 4096;
 /// 7x10 one (so a forward beyond depth 3456 takes it only up to 256 output channels or 128
 /// pixels); with 192 output channels on the 56x80 map (22400 pixels) -11 to -14 %, and still
 /// -2 % with whole batches (that input gradient keeps the pixel vectors). Stride 2: the
-/// 64->128 56x80 forward (5600 output pixels) +8-11 %; the others from 8x10 to 28x40 (at
-/// most 1600 output pixels) between -10 and +5 %, so they keep the pixel vectors.
+/// 64->128 56x80 forward (5600 output pixels) +8-11 %. On the smaller maps, first between -10
+/// and +5 %; once whole batches ran at once and the big weights were gathered, +5 % on
+/// 128->256 28x40, +14-15 % on 256->512 8x10, +1-3 % on 128->256 16x20 and +-1 % on 256->512
+/// 14x20, but still -10 to -13 % on 64->128 32x40, which keeps the pixel vectors.
 fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
     let (m, k) = (g.c_out, g.k_len());
     let pixels = g.n * g.out_h() * g.out_w();
-    (g.stride == 1 || (g.stride == 2 && !flipped && pixels >= STRIDE2_MIN_PIXELS))
+    (g.stride == 1
+        || (g.stride == 2
+            && !flipped
+            && (pixels >= STRIDE2_MIN_PIXELS || g.c_in >= STRIDE2_MIN_CHANNELS)))
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
         && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256 || pixels <= 128)))
@@ -2016,8 +2025,10 @@ mod tests {
             // depth over 1152 (see IN_PLACE_MAX_ROWS).
             g(2, 20, 6, 40, 90, 3, 1, 1),
             g(1, 130, 6, 40, 100, 3, 1, 1),
-            // Stride 2 with output channels along the vectors (>= 4096 output pixels).
+            // Stride 2 with output channels along the vectors (>= 4096 output pixels, or
+            // >= 128 input channels).
             g(2, 8, 130, 71, 20, 3, 2, 1),
+            g(2, 130, 6, 80, 20, 3, 2, 1),
         ];
         // Phased input gradient (>= 32 input channels), even and odd sizes: paired rows at
         // stride 2 (odd and even padding), phase by phase at stride 3.
@@ -2040,12 +2051,15 @@ mod tests {
                 "in-place choice: {in_place:?}"
             );
             assert!(in_place.iter().filter(|&&b| b).count() >= 5);
-            // Channel vectors at stride 2 on the last one only.
+            // Channel vectors at stride 2 on the last two only.
             let cv: Vec<bool> = shifted
                 .iter()
                 .map(|g| channel_vectors_ok(g, false))
                 .collect();
-            assert!(cv[11] && !cv[4] && cv[9], "channel-vector choice: {cv:?}");
+            assert!(
+                cv[11] && cv[12] && !cv[4] && cv[9],
+                "channel-vector choice: {cv:?}"
+            );
         }
         let cases = cases.chain(shifted.iter().map(|g| (g, true)));
         for (g, is_shifted) in cases.chain(phased.iter().map(|g| (g, true))) {
