@@ -788,10 +788,6 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
         && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
-/// Depth above which a forward convolution with more than 256 output channels keeps the
-/// pixel-vector products (see [`channel_vectors_ok`]).
-const CHANNEL_VECTORS_MAX_DEPTH: usize = 3456;
-
 /// Output pixels (all images) from which a stride-2 forward convolution runs with its output
 /// channels along the vectors whatever its input channels (see [`channel_vectors_ok`]).
 const STRIDE2_MIN_PIXELS: usize = 4096;
@@ -807,16 +803,16 @@ const STRIDE2_MIN_CHANNELS: usize = 128;
 /// 3x3 kernels. Alternating A/B runs against the pixel-vector products (pair medians):
 /// +1-8 % on nine of the net's forward layers and +2-6 % on four input gradients (64x32x40,
 /// 128x28x40, 256x14x20, 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512
-/// 4x5 forwards (+6-10 % once whole batches ran at once) but -7 to -15 % on the 512->512
-/// 7x10 one (so a forward beyond depth 3456 takes it only up to 256 output channels or 128
-/// pixels); with 192 output channels on the 56x80 map (22400 pixels) -11 to -14 %, and still
-/// -2 % with whole batches (that input gradient keeps the pixel vectors). Stride 2: the
-/// 64->128 56x80 forward (5600 output pixels) +8-11 %. On the smaller maps, first between -10
-/// and +5 %; once whole batches ran at once and the big weights were gathered, +5 % on
-/// 128->256 28x40, +14-15 % on 256->512 8x10, +1-3 % on 128->256 16x20 and +-1 % on 256->512
-/// 14x20, but still -10 to -13 % on 64->128 32x40, which keeps the pixel vectors.
+/// 4x5 forwards (+6-10 % once whole batches ran at once); on the 512->512 7x10 forward first
+/// -7 to -15 %, but +3-4 % once the big weights were gathered per thread. The 192-channel
+/// input gradient on the 56x80 map (22400 pixels): -11 to -14 %, -2 % with whole batches, and
+/// +0-1 % with 64-deep blocks on wide copies. Stride 2: the 64->128 56x80 forward (5600
+/// output pixels) +8-11 %. On the smaller maps, first between -10 and +5 %; once whole batches
+/// ran at once and the big weights were gathered, +5 % on 128->256 28x40, +14-15 % on
+/// 256->512 8x10, +1-3 % on 128->256 16x20 and +-1 % on 256->512 14x20, but still -10 to
+/// -13 % on 64->128 32x40, which keeps the pixel vectors.
 fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
-    let (m, k) = (g.c_out, g.k_len());
+    let m = g.c_out;
     let pixels = g.n * g.out_h() * g.out_w();
     (g.stride == 1
         || (g.stride == 2
@@ -824,8 +820,7 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
             && (pixels >= STRIDE2_MIN_PIXELS || g.c_in >= STRIDE2_MIN_CHANNELS)))
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
-        && (flipped || (m <= 512 && (k <= CHANNEL_VECTORS_MAX_DEPTH || m <= 256 || pixels <= 128)))
-        && (m <= 128 || pixels <= 8192)
+        && (flipped || m <= 512)
 }
 
 /// The forward convolution `g` as channel-vector products ([`crate::shift_gemm_t`]), one per
