@@ -51,6 +51,10 @@ const BIG_WEIGHTS: usize = 1 << 20;
 /// maps the whole accumulator (up to 17 MB) went to memory and back once per depth block.
 const SUPER_FLOATS: usize = 1 << 17;
 
+/// Tiles from which a product of at most two panels splits its pixels among the threads
+/// whatever their shares: a tile more for one thread is then under 1 % of its work.
+const PIXEL_SPLIT_MIN_TILES: usize = 128;
+
 /// Tiles per block: each weight panel is loaded once per block of tiles.
 const TILES_PER_BLOCK: usize = 24;
 
@@ -499,12 +503,17 @@ pub(crate) unsafe fn shift_gemm_t(
         // Every element of the pixel rows read back is written by the first depth block.
         let mut ct = scratch::take(tiles * MR * ldt);
         let (ctp, vv, yp) = (ct.as_mut_ptr() as usize, *v, y as usize);
-        // Split the pixels unless that leaves the threads clearly unequal shares and the
-        // channels split more evenly into whole panels (the small maps' many channels).
+        // Split the pixels unless they leave the threads less equal shares than the
+        // channels in whole panels do (the small maps' many channels), or the weights are
+        // big. With many tiles and at most two panels the pixels split anyway: by shares
+        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
+        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
+        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
         let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
         let per_ch = m.div_ceil(threads).next_multiple_of(16);
         let ch_share = per_ch * threads * 1000 / m;
-        if threads == 1 || per_ch < NR || (pix_share <= ch_share && m * k < BIG_WEIGHTS) {
+        let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
+        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
             let per = tiles.div_ceil(threads);
