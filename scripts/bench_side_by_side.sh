@@ -11,20 +11,27 @@ mkdir -p "$out"
 cargo build --release -q
 furrow=target/release/furrow
 { echo "date: $(date -u +%FT%TZ)"; lscpu | grep -E 'Model name|^CPU\(s\)'; "$py" -c 'import torch; print("torch", torch.__version__)'; } > "$out/machine.txt"
-# Every part runs in ROUNDS alternating rounds (torch, furrow, torch, ...), and each side keeps
-# its smallest median per row (scripts/best_of.py), so a burst of load elsewhere does not decide
-# a row. SKIP_KERNELS=1 keeps the kernel rounds already in OUT_DIR (re-runs forward and MAML only).
+# Every part runs in ROUNDS rounds, and each side keeps its smallest median per row
+# (scripts/best_of.py), so a burst of load elsewhere does not decide a row. The kernels are
+# measured shape by shape, torch and furrow in alternation (scripts/bench_kernels_interleaved.py),
+# so both sides of a row run seconds apart; KERNELS=suites alternates whole suites instead (torch,
+# furrow, torch, ...: the two sides of a row minutes apart). SKIP_KERNELS=1 keeps the kernel
+# rounds already in OUT_DIR (re-runs forward and MAML only).
 rounds=${ROUNDS:-3}
 if [ "${SKIP_KERNELS:-0}" != 1 ]; then
-  for r in $(seq "$rounds"); do
-    "$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.r$r.jsonl"
-    RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.r$r.jsonl"
-  done
+  if [ "${KERNELS:-interleaved}" = suites ]; then
+    for r in $(seq "$rounds"); do
+      "$py" scripts/torch_kernels_bench.py --threads 2 > "$out/torch_kernels.r$r.jsonl"
+      RAYON_NUM_THREADS=2 "$furrow" bench kernels > "$out/furrow_kernels.r$r.jsonl"
+    done
+  else
+    "$py" scripts/bench_kernels_interleaved.py --furrow "$furrow" --out "$out" --rounds "$rounds" --threads 2
+  fi
   python3 scripts/best_of.py "$out"/torch_kernels.r*.jsonl > "$out/torch_kernels.jsonl"
   python3 scripts/best_of.py "$out"/furrow_kernels.r*.jsonl > "$out/furrow_kernels.jsonl"
 fi
 # Forward pass (each config in a fresh process) and one MAML++ meta-iteration (LSLR, MSL, Adam;
-# 128x160, k 5, 3 steps, 1 task; second and first order), the same alternation.
+# 128x160, k 5, 3 steps, 1 task; second and first order), in alternating rounds.
 for r in $(seq "$rounds"); do
   "$py" scripts/torch_forward_bench.py --threads 2 > "$out/torch_forward.r$r.jsonl"
   RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.r$r.jsonl"

@@ -85,6 +85,69 @@ def conv_key(o):
     return (f"conv{o['k']}x{o['k']}_s{o['s']}", f"{o['n']}x{o['cin']}x{o['h']}x{o['w']}->{o['cout']}")
 
 
+def shape_groups(batch, sizes):
+    """Distinct shapes of the net at batch `batch` for the comma-separated `sizes` (HxW), in the
+    net's order: {(base, shape): dict(op=..., layers=[where it occurs])}."""
+    groups = {}
+    for size in sizes.split(','):
+        h, w = map(int, size.split('x'))
+        for o in net_ops(batch, h, w):
+            if o['kind'] == 'conv':
+                base, shape = conv_key(o)
+            else:
+                base, shape = o['kind'], 'x'.join(map(str, o['shape']))
+            g = groups.setdefault((base, shape), dict(op=o, layers=[]))
+            g['layers'].append(o['layer'])
+    return groups
+
+
+def build(o):
+    """Allocate one shape's tensors; return [(op name, fn, flops)]."""
+    if o['kind'] == 'conv':
+        n, cin, h, w, cout, k, s, p = (o[x] for x in ('n', 'cin', 'h', 'w', 'cout', 'k', 's', 'p'))
+        base = f'conv{k}x{k}_s{s}'
+        x = torch.randn(n, cin, h, w)
+        wt = torch.randn(cout, cin, k, k) * (2.0 / (cin * k * k)) ** 0.5
+        b = torch.randn(cout) if o['bias'] else None
+        y = F.conv2d(x, wt, b, s, p)
+        gy = torch.randn_like(y)
+        flops = 2 * n * cout * y.shape[2] * y.shape[3] * cin * k * k
+        bias_sizes = [cout] if o['bias'] else None
+        bwd = lambda mask: aten.convolution_backward(gy, x, wt, bias_sizes, [s, s], [p, p], [1, 1],
+                                                     False, [0, 0], 1, mask)
+        # sanity: the masked kernel returns what autograd returns
+        if base == 'conv3x3_s2' and cin == 64:
+            with torch.enable_grad():
+                xr, wr = x.clone().requires_grad_(), wt.clone().requires_grad_()
+                gx_ref, gw_ref = torch.autograd.grad(F.conv2d(xr, wr, None, s, p), [xr, wr], gy)
+            gx, _, _ = bwd([True, False, False]); _, gw, _ = bwd([False, True, False])
+            assert torch.allclose(gx, gx_ref, rtol=1e-4, atol=1e-4) and torch.allclose(gw, gw_ref, rtol=1e-3, atol=1e-2)
+        return [(base + '_fwd', lambda: F.conv2d(x, wt, b, s, p), flops),
+                (base + '_bwd_input', lambda: bwd([True, False, False]), flops),
+                (base + '_bwd_weight', lambda: bwd([False, True, False]), flops)]
+    n, c, h, w = o['shape']
+    x = torch.randn(n, c, h, w)
+    if o['kind'] == 'maxpool':
+        y, idx = aten.max_pool2d_with_indices(x, [3, 3], [2, 2], [1, 1])
+        gy = torch.randn_like(y)
+        return [('maxpool3x3_s2_fwd', lambda: aten.max_pool2d_with_indices(x, [3, 3], [2, 2], [1, 1]), None),
+                ('maxpool3x3_s2_bwd', lambda: aten.max_pool2d_with_indices_backward(
+                    gy, x, [3, 3], [2, 2], [1, 1], [1, 1], False, idx), None)]
+    if o['kind'] == 'upsample':
+        gy = torch.randn(n, c, 2 * h, 2 * w)
+        return [('upsample2x_fwd', lambda: F.interpolate(x, scale_factor=2, mode='bilinear', align_corners=True), None),
+                ('upsample2x_bwd', lambda: aten.upsample_bilinear2d_backward(
+                    gy, [2 * h, 2 * w], [n, c, h, w], True, None, None), None)]
+    assert o['kind'] == 'bn'
+    wt, b = torch.rand(c) + 0.5, torch.randn(c)
+    rm, rv = torch.zeros(c), torch.ones(c)
+    y, sm, si = aten.native_batch_norm(x, wt, b, rm, rv, True, 0.1, 1e-5)
+    gy = torch.randn_like(y)
+    return [('bn_train_fwd', lambda: aten.native_batch_norm(x, wt, b, rm, rv, True, 0.1, 1e-5), None),
+            ('bn_train_bwd', lambda: aten.native_batch_norm_backward(
+                gy, x, wt, rm, rv, sm, si, True, 1e-5, [True, True, True]), None)]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument('--threads', type=int, default=2)
@@ -105,63 +168,7 @@ def main():
     torch.manual_seed(0)
     t_all = time.perf_counter()
 
-    # group identical shapes, remembering where they occur
-    groups = {}
-    for size in a.sizes.split(','):
-        h, w = map(int, size.split('x'))
-        for o in net_ops(a.batch, h, w):
-            if o['kind'] == 'conv':
-                base, shape = conv_key(o)
-            else:
-                base, shape = o['kind'], 'x'.join(map(str, o['shape']))
-            g = groups.setdefault((base, shape), dict(op=o, layers=[]))
-            g['layers'].append(o['layer'])
-
-    def build(o):
-        """Allocate one shape's tensors; return [(op name, fn, flops)]."""
-        if o['kind'] == 'conv':
-            n, cin, h, w, cout, k, s, p = (o[x] for x in ('n', 'cin', 'h', 'w', 'cout', 'k', 's', 'p'))
-            base = f'conv{k}x{k}_s{s}'
-            x = torch.randn(n, cin, h, w)
-            wt = torch.randn(cout, cin, k, k) * (2.0 / (cin * k * k)) ** 0.5
-            b = torch.randn(cout) if o['bias'] else None
-            y = F.conv2d(x, wt, b, s, p)
-            gy = torch.randn_like(y)
-            flops = 2 * n * cout * y.shape[2] * y.shape[3] * cin * k * k
-            bias_sizes = [cout] if o['bias'] else None
-            bwd = lambda mask: aten.convolution_backward(gy, x, wt, bias_sizes, [s, s], [p, p], [1, 1],
-                                                         False, [0, 0], 1, mask)
-            # sanity: the masked kernel returns what autograd returns
-            if base == 'conv3x3_s2' and cin == 64:
-                with torch.enable_grad():
-                    xr, wr = x.clone().requires_grad_(), wt.clone().requires_grad_()
-                    gx_ref, gw_ref = torch.autograd.grad(F.conv2d(xr, wr, None, s, p), [xr, wr], gy)
-                gx, _, _ = bwd([True, False, False]); _, gw, _ = bwd([False, True, False])
-                assert torch.allclose(gx, gx_ref, rtol=1e-4, atol=1e-4) and torch.allclose(gw, gw_ref, rtol=1e-3, atol=1e-2)
-            return [(base + '_fwd', lambda: F.conv2d(x, wt, b, s, p), flops),
-                    (base + '_bwd_input', lambda: bwd([True, False, False]), flops),
-                    (base + '_bwd_weight', lambda: bwd([False, True, False]), flops)]
-        n, c, h, w = o['shape']
-        x = torch.randn(n, c, h, w)
-        if o['kind'] == 'maxpool':
-            y, idx = aten.max_pool2d_with_indices(x, [3, 3], [2, 2], [1, 1])
-            gy = torch.randn_like(y)
-            return [('maxpool3x3_s2_fwd', lambda: aten.max_pool2d_with_indices(x, [3, 3], [2, 2], [1, 1]), None),
-                    ('maxpool3x3_s2_bwd', lambda: aten.max_pool2d_with_indices_backward(
-                        gy, x, [3, 3], [2, 2], [1, 1], [1, 1], False, idx), None)]
-        if o['kind'] == 'upsample':
-            gy = torch.randn(n, c, 2 * h, 2 * w)
-            return [('upsample2x_fwd', lambda: F.interpolate(x, scale_factor=2, mode='bilinear', align_corners=True), None),
-                    ('upsample2x_bwd', lambda: aten.upsample_bilinear2d_backward(
-                        gy, [2 * h, 2 * w], [n, c, h, w], True, None, None), None)]
-        assert o['kind'] == 'bn'
-        wt, b = torch.rand(c) + 0.5, torch.randn(c)
-        rm, rv = torch.zeros(c), torch.ones(c)
-        y, sm, si = aten.native_batch_norm(x, wt, b, rm, rv, True, 0.1, 1e-5)
-        gy = torch.randn_like(y)
-        return [('bn_train_fwd', lambda: aten.native_batch_norm(x, wt, b, rm, rv, True, 0.1, 1e-5), None),
-                ('bn_train_bwd', lambda: aten.native_batch_norm_backward(
-                    gy, x, wt, rm, rv, sm, si, True, 1e-5, [True, True, True]), None)]
+    groups = shape_groups(a.batch, a.sizes)
 
     def measure(fn):
         # the quiet wait is skipped once half the budget is gone, so a busy machine cannot stretch the run

@@ -181,6 +181,15 @@ impl KernelCase {
         dirs.iter().map(|d| format!("{base}{d}")).collect()
     }
 
+    /// The `shape` field of the case's rows: `NxCinxHxW->Cout` for convs, `NxCxHxW` of the
+    /// input otherwise.
+    pub fn shape(&self) -> String {
+        match self.0 {
+            Case::Conv { g, .. } => format!("{}x{}x{}x{}->{}", g.n, g.c_in, g.h, g.w, g.c_out),
+            Case::MaxPool(s) | Case::BatchNorm(s) | Case::Upsample(s) => dims(&s),
+        }
+    }
+
     /// The case's calls, one per direction (fwd, bwd_input, bwd_weight / fwd, bwd).
     pub fn build(&self) -> Vec<KernelRun> {
         use std::sync::Arc;
@@ -193,7 +202,7 @@ impl KernelCase {
         match self.0 {
             Case::Conv { g, bias } => {
                 let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
-                let shape = format!("{}x{}x{}x{}->{}", g.n, g.c_in, g.h, g.w, g.c_out);
+                let shape = self.shape();
                 let x = Arc::new(randv(g.x_len(), 1));
                 let wt = Arc::new(randv(g.w_len(), 2));
                 let gy = Arc::new(randv(g.y_len(), 3));
@@ -359,7 +368,9 @@ pub fn is_noisy(r: &BenchRecord) -> bool {
 
 /// Measures every kernel and direction of the net at `batch x 3 x h x w` for each size.
 ///
-/// `filter` keeps only ops whose name contains it. Each op is timed (3 warm calls, then at
+/// `filter` keeps only ops whose name contains it, and `shape` only the cases of that shape
+/// ([`KernelCase::shape`]; `scripts/bench_kernels_interleaved.py` measures one shape at a time
+/// this way, alternating with PyTorch). Each op is timed (3 warm calls, then at
 /// least 7 calls and `min_time` seconds, at most 200 calls); noisy rows ([`is_noisy`]) are
 /// measured again, as the PyTorch anchor does. `on_op` hears each op's name before it is
 /// timed (for progress). Returns the records in the net's order with the number of attempts
@@ -370,12 +381,14 @@ pub fn kernel_bench(
     width: usize,
     opts: KernelBenchOpts,
     filter: Option<&str>,
+    shape: Option<&str>,
     mut on_op: impl FnMut(&str),
 ) -> Vec<(BenchRecord, usize)> {
     let start = Instant::now();
     let cases: Vec<KernelCase> = kernel_cases(sizes, batch, width)
         .into_iter()
         .filter(|c| filter.is_none_or(|p| c.op_names().iter().any(|n| n.contains(p))))
+        .filter(|c| shape.is_none_or(|s| c.shape() == s))
         .collect();
     // Per case, its rows (None until measured) and attempts.
     let mut rows: Vec<Vec<Option<(BenchRecord, usize)>>> = vec![Vec::new(); cases.len()];

@@ -34,6 +34,9 @@ enum What {
         /// Only ops whose name contains this.
         #[arg(long)]
         filter: Option<String>,
+        /// Only the shape given exactly as in the rows' `shape` field (e.g. `5x64x56x80->64`).
+        #[arg(long)]
+        shape: Option<String>,
     },
     /// The full net's eval-mode forward pass and its peak memory (each config in a fresh process).
     Forward {
@@ -206,6 +209,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             retries,
             budget,
             filter,
+            shape,
         } => {
             let sizes = parse_sizes(sizes)?;
             if *batch == 0 || *width == 0 {
@@ -218,11 +222,19 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             };
             // Ticked between ops only (no drawing thread beside the timed kernels).
             let pb = indicatif::ProgressBar::new_spinner();
-            let rows = kernel_bench(&sizes, *batch, *width, opts, filter.as_deref(), |op| {
+            let only = (filter.as_deref(), shape.as_deref());
+            let rows = kernel_bench(&sizes, *batch, *width, opts, only.0, only.1, |op| {
                 pb.set_message(format!("timing {op}"));
                 pb.tick();
             });
             pb.finish_and_clear();
+            if rows.is_empty() && shape.is_some() {
+                return Err(format!(
+                    "no kernel row has shape {:?} (see the shape field of `furrow bench kernels`)",
+                    shape.as_deref().unwrap_or_default()
+                )
+                .into());
+            }
             for (r, attempts) in rows {
                 let extra = [
                     ("attempts", attempts.into()),
