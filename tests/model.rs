@@ -444,7 +444,48 @@ fn torchvision_resnet18_state_dict_fills_the_encoder() {
 fn kernel_bench_cases_name_their_ops_before_building() {
     // The cheap names used to filter must be exactly the names the built runs carry.
     for case in furrow::bench::kernel_cases(&[(64, 64)], 1, 4) {
-        let built: Vec<String> = case.build().into_iter().map(|r| r.op).collect();
+        let runs = case.build();
+        let built: Vec<String> = runs.iter().map(|r| r.op.clone()).collect();
         assert_eq!(case.op_names(), built);
+        // And the cheap shape (the --shape filter) is the shape of every run.
+        assert!(
+            runs.iter().all(|r| r.shape == case.shape()),
+            "{}",
+            case.shape()
+        );
     }
+}
+
+#[test]
+fn kernel_bench_keeps_only_the_named_shape_and_ops() {
+    let opts = furrow::bench::KernelBenchOpts {
+        min_time: 0.0,
+        retries: 0,
+        budget_s: 0.0,
+    };
+    let shape = "1x4x16x16->4";
+    let rows = furrow::bench::kernel_bench(
+        &[(64, 64)],
+        1,
+        4,
+        opts,
+        Some("conv3x3_s1"),
+        Some(shape),
+        |_| {},
+    );
+    let ops: Vec<&str> = rows.iter().map(|(r, _)| r.op.as_str()).collect();
+    assert_eq!(
+        ops,
+        [
+            "conv3x3_s1_fwd",
+            "conv3x3_s1_bwd_input",
+            "conv3x3_s1_bwd_weight"
+        ]
+    );
+    assert!(rows
+        .iter()
+        .all(|(r, _)| r.shape == shape && r.median_s > 0.0));
+    let none =
+        furrow::bench::kernel_bench(&[(64, 64)], 1, 4, opts, None, Some("1x2x3x4->5"), |_| {});
+    assert!(none.is_empty());
 }
