@@ -617,7 +617,7 @@ impl Drop for Shifted {
 /// AVX-512F must be available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
+pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
     use std::arch::x86_64::*;
     let n = dst.len();
     let (lo, hi) = (pad.min(n), (pad + src.len()).min(n));
@@ -633,7 +633,7 @@ unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
 
 /// [`pad_row`] where AVX-512 is not compiled in (never called: the shifted path needs it).
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
+pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
     for (q, d) in dst.iter_mut().enumerate() {
         *d = q
             .checked_sub(pad)
@@ -836,6 +836,35 @@ fn forward_channel_vectors(
     // with im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers ran image by
     // image, repacking the weights each time (A/B whole batches +6-14 % on the layers that
     // had been split into 2-5 groups, +2-4 % on three input gradients).
+    if g.stride == 1 {
+        // Padded just in time, super-block by super-block, by the thread that reads it: the
+        // padded copy of the whole batch was 5-11 % of the 28x40-56x80 layers' samples (A/B
+        // +1-5.5 % on 13 of 14 forwards, +1-7 % on 13 of 14 input gradients, -0.6 % on the
+        // 384->128 28x40 one).
+        let inp = crate::shift_gemm_t::JitInput {
+            x: x.as_ptr(),
+            c: g.c_in,
+            h: g.h,
+            w: g.w,
+            kh: g.kh,
+            kw: g.kw,
+            pad: g.pad,
+        };
+        // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w
+        // describes c_out x k; y is n x c_out x oh ow.
+        unsafe {
+            crate::shift_gemm_t::shift_gemm_t_jit(
+                g.c_out,
+                g.k_len(),
+                w,
+                &inp,
+                g.n,
+                bias,
+                y.as_mut_ptr(),
+            )
+        };
+        return;
+    }
     let nbmax = shifted_group(g);
     let (l, hw) = (g.out_h() * g.out_w(), g.h * g.w);
     let mut b0 = 0;

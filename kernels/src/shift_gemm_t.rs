@@ -14,6 +14,11 @@
 //!
 //! The tiles accumulate into a pixel-major buffer `[pixels, channels]`, which one
 //! transposing pass (adding the bias) turns into the NCHW output.
+//!
+//! Stride-1 inputs are not copied beforehand: [`JitInput`] pads, for each super-block of
+//! tiles and each depth block, just the rows and channels those read, in the computing
+//! thread's own buffer ([`shift_gemm_t_jit`]); [`shift_gemm_t`] reads a padded copy made by
+//! the caller (the stride-2 forwards, whose copy is split into phases).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -328,8 +333,7 @@ unsafe fn run(
     wts: Weights,
     m: usize,
     (k, tkc): (usize, usize),
-    v: &ShiftView,
-    srcs: &[usize],
+    input: Input,
     (t0, t1): (usize, usize),
     ct: *mut f32,
     ldt: usize,
@@ -347,11 +351,30 @@ unsafe fn run(
     // the 768->256 8x10 input gradient, +1 % at 14x20, forwards within +-0.5 %).
     let per_super =
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
+    // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
+    let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
+        let jit = match input {
+            Input::Jit(inp) => Some(inp.super_block(
+                (s0 * MR, (s1 * MR).min(out.total)),
+                (s1 - s0) * MR,
+                tkc,
+                &mut jbuf,
+                &mut jat,
+            )),
+            Input::View(..) => None,
+        };
         for pc in (0..k).step_by(tkc) {
             let kc = tkc.min(k - pc);
-            let offs = v.offs.add(pc);
+            let (x, srcs, offs) = match (input, &jit) {
+                (Input::View(v, srcs), _) => (v.x, srcs.as_ptr().add(s0 * MR), v.offs.add(pc)),
+                (Input::Jit(inp), Some(sb)) => {
+                    inp.depth_block(sb, (pc, kc), &mut jbuf, &mut joffs);
+                    (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr())
+                }
+                (Input::Jit(_), None) => unreachable!("a just-in-time input has its super-block"),
+            };
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -378,12 +401,12 @@ unsafe fn run(
                     let wp = block.add(jp * kc * NR);
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
                     for t in b0..b1 {
-                        let (src, c) = (srcs.as_ptr().add(t * MR), ct.add(t * MR * ldt + jp * NR));
+                        let (src, c) = (srcs.add((t - s0) * MR), ct.add(t * MR * ldt + jp * NR));
                         match nv {
-                            4 => kernel_t::<4>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
-                            3 => kernel_t::<3>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
-                            2 => kernel_t::<2>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
-                            _ => kernel_t::<1>(kc, v.x, src, offs, wp, c, ldt, pc == 0),
+                            4 => kernel_t::<4>(kc, x, src, offs, wp, c, ldt, pc == 0),
+                            3 => kernel_t::<3>(kc, x, src, offs, wp, c, ldt, pc == 0),
+                            2 => kernel_t::<2>(kc, x, src, offs, wp, c, ldt, pc == 0),
+                            _ => kernel_t::<1>(kc, x, src, offs, wp, c, ldt, pc == 0),
                         }
                     }
                 }
@@ -401,6 +424,138 @@ unsafe fn run(
         );
     }
     scratch::give(local);
+    scratch::give(jbuf);
+}
+
+/// Where [`run`] reads its pixels: an exact view of a padded copy with each pixel's first
+/// element (all tiles), or a [`JitInput`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    View(&'a ShiftView, &'a [usize]),
+    Jit(&'a JitInput),
+}
+
+/// A stride-1 convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel,
+/// depth rows `(ci, ki, kj)`), zero padded just in time: for each super-block of tiles and
+/// each depth block, the thread computing them copies the rows and channels they read into
+/// its own buffer (in L2 while it computes), instead of a padded copy of the whole batch
+/// made beforehand (written to memory and read back).
+#[derive(Clone, Copy)]
+pub(crate) struct JitInput {
+    /// The input.
+    pub x: *const f32,
+    /// Input channels, rows and columns.
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    /// Kernel rows and columns, and the padding.
+    pub kh: usize,
+    pub kw: usize,
+    pub pad: usize,
+}
+
+// SAFETY: the pointer is only read, and callers keep the data alive for the call.
+unsafe impl Send for JitInput {}
+unsafe impl Sync for JitInput {}
+
+/// One super-block's layout in a [`JitInput`]'s buffer: per image it touches (`b`, output
+/// rows `ya..=yb`), a segment of `cb` channel planes of `rows` padded rows (`pitch` floats).
+struct SuperBlock {
+    segs: Vec<(usize, usize, usize)>,
+    plane: usize,
+    seg: usize,
+}
+
+impl JitInput {
+    /// Output columns, pixels per image and the padded row's length.
+    fn dims(&self) -> (usize, usize, usize) {
+        let ow = self.w + 2 * self.pad + 1 - self.kw;
+        let oh = self.h + 2 * self.pad + 1 - self.kh;
+        (ow, oh * ow, self.w + 2 * self.pad)
+    }
+
+    /// Lays out the super-block of output pixels `q0..q1` (over all images; `n` tile pixels,
+    /// those past `q1` repeating `q0`) and writes each tile pixel's first element to `at`.
+    fn super_block(
+        &self,
+        (q0, q1): (usize, usize),
+        n: usize,
+        tkc: usize,
+        buf: &mut scratch::Buf,
+        at: &mut Vec<usize>,
+    ) -> SuperBlock {
+        let (ow, l, pitch) = self.dims();
+        let segs: Vec<(usize, usize, usize)> = (q0 / l..=(q1 - 1) / l)
+            .map(|b| {
+                let (a, z) = (q0.max(b * l) - b * l, q1.min((b + 1) * l) - 1 - b * l);
+                (b, a / ow, z / ow)
+            })
+            .collect();
+        let rows = segs
+            .iter()
+            .map(|&(_, ya, yb)| yb - ya + self.kh)
+            .max()
+            .unwrap_or(0);
+        // A depth block spans at most this many input channels.
+        let cb = tkc.div_ceil(self.kh * self.kw) + 1;
+        let plane = rows * pitch;
+        let seg = cb * plane;
+        if buf.len() < segs.len() * seg {
+            scratch::give(std::mem::take(buf));
+            *buf = scratch::take(segs.len() * seg);
+        }
+        at.clear();
+        at.extend((0..n).map(|i| {
+            let q = if q0 + i < q1 { q0 + i } else { q0 };
+            let (b, r) = (q / l, q % l);
+            let (oy, ox) = (r / ow, r % ow);
+            let j = b - segs[0].0;
+            j * seg + (oy - segs[j].1) * pitch + ox
+        }));
+        SuperBlock { segs, plane, seg }
+    }
+
+    /// Copies the input channels that depth rows `pc..pc + kc` read for the super-block `sb`
+    /// into `buf` (zero padded) and writes those rows' offsets to `offs`.
+    ///
+    /// # Safety
+    /// AVX-512F; `x` holds every image the super-block touches.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn depth_block(
+        &self,
+        sb: &SuperBlock,
+        (pc, kc): (usize, usize),
+        buf: &mut scratch::Buf,
+        offs: &mut Vec<usize>,
+    ) {
+        let (_, _, pitch) = self.dims();
+        let kk = self.kh * self.kw;
+        let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
+        for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
+            for ci in c0..c1 {
+                let plane = std::slice::from_raw_parts(
+                    self.x.add((b * self.c + ci) * self.h * self.w),
+                    self.h * self.w,
+                );
+                let dst = &mut buf[j * sb.seg + (ci - c0) * sb.plane..][..sb.plane];
+                for (rr, row) in dst.chunks_exact_mut(pitch).enumerate() {
+                    // Padded row rr is input row ya + rr - pad.
+                    match (ya + rr).checked_sub(self.pad).filter(|&iy| iy < self.h) {
+                        Some(iy) if rr < yb - ya + self.kh => {
+                            crate::conv::pad_row(row, &plane[iy * self.w..][..self.w], self.pad)
+                        }
+                        _ => row.fill(0.0),
+                    }
+                }
+            }
+        }
+        offs.clear();
+        offs.extend((pc..pc + kc).map(|r| {
+            let (ci, t) = (r / kk, r % kk);
+            (ci - c0) * sb.plane + (t / self.kw) * pitch + t % self.kw
+        }));
+    }
 }
 
 /// Where [`run`] finds its weight panels.
@@ -497,12 +652,72 @@ pub(crate) unsafe fn shift_gemm_t(
                 b * v.img_stride + (r / v.row_len) * v.pitch + r % v.row_len
             })
             .collect();
-        let threads = rayon::current_num_threads().max(1);
         let tkc = if v.pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
+        product(m, k, w, Input::View(v, &srcs), (l, total), tkc, bias, y);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, w, v, nimg, bias, y);
+        unreachable!("shift_gemm_t without AVX-512");
+    }
+}
+
+/// [`shift_gemm_t`] for a stride-1 convolution's input read through a [`JitInput`]: `y =
+/// w[m, k] * im2col(x) + bias`, NCHW `[nimg, m, oh ow]`, with no padded copy made first.
+///
+/// # Safety
+/// Requires AVX-512F. `inp.x` holds `nimg` images of `inp.c x inp.h x inp.w`; `k` is
+/// `c kh kw`; `w` describes an `m x k` matrix; `y` holds `nimg * m * oh * ow` elements and
+/// aliases nothing.
+pub(crate) unsafe fn shift_gemm_t_jit(
+    m: usize,
+    k: usize,
+    w: WeightSrc,
+    inp: &JitInput,
+    nimg: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t_jit: depth");
+    #[cfg(target_arch = "x86_64")]
+    {
+        let (_, l, pitch) = inp.dims();
+        let total = nimg * l;
+        if m == 0 || total == 0 {
+            return;
+        }
+        let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
+        product(m, k, w, Input::Jit(inp), (l, total), tkc, bias, y);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, w, inp, nimg, bias, y);
+        unreachable!("shift_gemm_t_jit without AVX-512");
+    }
+}
+
+/// The threads' split of a channel-vector product over `total` output pixels (`l` per
+/// image), and its runs.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn product(
+    m: usize,
+    k: usize,
+    w: WeightSrc,
+    input: Input,
+    (l, total): (usize, usize),
+    tkc: usize,
+    bias: Option<&[f32]>,
+    y: *mut f32,
+) {
+    assert!(k > 0, "shift_gemm_t: depth 0");
+    let tiles = total.div_ceil(MR);
+    {
+        let threads = rayon::current_num_threads().max(1);
         let ldt = m.next_multiple_of(NR);
         // Every element of the pixel rows read back is written by the first depth block.
         let mut ct = scratch::take(tiles * MR * ldt);
-        let (ctp, vv, yp) = (ct.as_mut_ptr() as usize, *v, y as usize);
+        let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
         // Split the pixels unless they leave the threads less equal shares than the
         // channels in whole panels do (the small maps' many channels), or the weights are
         // big. With many tiles and at most two panels the pixels split anyway: by shares
@@ -534,8 +749,7 @@ pub(crate) unsafe fn shift_gemm_t(
                             Weights::Packed(&pw),
                             m,
                             (k, tkc),
-                            &vv,
-                            &srcs,
+                            input,
                             (t0, t1),
                             ctp as *mut f32,
                             ldt,
@@ -566,8 +780,7 @@ pub(crate) unsafe fn shift_gemm_t(
                         Weights::Src { src: w, o0 },
                         o1 - o0,
                         (k, tkc),
-                        &vv,
-                        &srcs,
+                        input,
                         (0, tiles),
                         c,
                         ldt,
@@ -577,11 +790,6 @@ pub(crate) unsafe fn shift_gemm_t(
             });
         }
         scratch::give(ct);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, w, v, nimg, bias, y);
-        unreachable!("shift_gemm_t without AVX-512");
     }
 }
 
@@ -688,6 +896,80 @@ mod tests {
         ] {
             check(m, k, ow, pitch, oh, nimg);
         }
+    }
+
+    /// Checks `shift_gemm_t_jit` against a naive convolution (stride 1) of `nimg` images.
+    fn check_jit(
+        m: usize,
+        c: usize,
+        (h, w): (usize, usize),
+        (kh, kw, pad): (usize, usize, usize),
+        nimg: usize,
+    ) {
+        let mut seed = 5u64 + (m * 131 + c * 7 + h) as u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        let x: Vec<f32> = (0..nimg * c * h * w).map(|_| rnd()).collect();
+        let k = c * kh * kw;
+        let wt: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+        let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
+        let (oh, ow) = (h + 2 * pad + 1 - kh, w + 2 * pad + 1 - kw);
+        let inp = JitInput {
+            x: x.as_ptr(),
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            pad,
+        };
+        let mut y = vec![f32::NAN; nimg * m * oh * ow];
+        let src = WeightSrc::Mat {
+            ptr: wt.as_ptr(),
+            rs: k as isize,
+            cs: 1,
+        };
+        // SAFETY: AVX-512 checked by the caller; the sizes are the function's contract.
+        unsafe { shift_gemm_t_jit(m, k, src, &inp, nimg, Some(&bias), y.as_mut_ptr()) };
+        for b in 0..nimg {
+            for o in 0..m {
+                for (oy, ox) in (0..oh).flat_map(|a| (0..ow).map(move |z| (a, z))) {
+                    let mut want = bias[o];
+                    for r in 0..k {
+                        let (ci, t) = (r / (kh * kw), r % (kh * kw));
+                        let (iy, ix) = (oy + t / kw, ox + t % kw);
+                        if (pad..h + pad).contains(&iy) && (pad..w + pad).contains(&ix) {
+                            want += wt[o * k + r] * x[((b * c + ci) * h + iy - pad) * w + ix - pad];
+                        }
+                    }
+                    let got = y[((b * m + o) * oh + oy) * ow + ox];
+                    assert!(
+                        (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        "m {m} c {c} {h}x{w} k {kh}x{kw} pad {pad}: y[{b}, {o}, {oy}, {ox}] = {got}, want {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn just_in_time_padding_matches_a_naive_convolution() {
+        if !crate::gemm_avx512::available() {
+            return;
+        }
+        // 3x3 with padding 1 (depth blocks ending inside a channel, a last tile short of six
+        // pixels), wide rows (64-deep blocks), no padding, 5x5 with padding 2 on a map
+        // narrower than the kernel's reach, one-row maps, and many images per super-block.
+        check_jit(70, 30, (7, 9), (3, 3, 1), 3);
+        check_jit(64, 20, (5, 70), (3, 3, 1), 2);
+        check_jit(16, 9, (6, 7), (3, 3, 0), 2);
+        check_jit(20, 6, (3, 4), (5, 5, 2), 2);
+        check_jit(33, 17, (1, 11), (3, 3, 1), 4);
+        check_jit(16, 3, (2, 3), (3, 3, 1), 300);
     }
 
     #[test]
