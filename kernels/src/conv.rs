@@ -453,7 +453,7 @@ fn cols_t_view<T: Float>(x: &[T], g: &Conv2dGeom) -> crate::gemm_avx512::BSrc {
 const SHIFT_MAX_WIDEN: usize = 1060;
 
 /// Padded size `len + 2 pad` split into `stride` phases: the length of one phase.
-fn phase_len(len: usize, pad: usize, stride: usize) -> usize {
+pub(crate) fn phase_len(len: usize, pad: usize, stride: usize) -> usize {
     (len + 2 * pad).div_ceil(stride)
 }
 
@@ -645,7 +645,7 @@ pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
 
 /// `out[q] = src[q S]` (`src` holds at least `(out.len() - 1) S + 1` elements): whole
 /// `S`-chunks first, which the compiler turns into vector shuffles, then the last element.
-fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
+pub(crate) fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
     let whole = out.len().min(src.len() / S);
     for (o, c) in out[..whole].iter_mut().zip(src.chunks_exact(S)) {
         *o = c[0];
@@ -823,6 +823,10 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
         && (flipped || m <= 512)
 }
 
+/// Output pixels (all images) from which a strided channel-vector forward pads its input just
+/// in time (see [`forward_channel_vectors`]).
+const JIT_STRIDE2_MIN_PIXELS: usize = 256;
+
 /// The forward convolution `g` as channel-vector products ([`crate::shift_gemm_t`]), one per
 /// group of images, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
 fn forward_channel_vectors(
@@ -836,11 +840,13 @@ fn forward_channel_vectors(
     // with im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers ran image by
     // image, repacking the weights each time (A/B whole batches +6-14 % on the layers that
     // had been split into 2-5 groups, +2-4 % on three input gradients).
-    if g.stride == 1 {
-        // Padded just in time, super-block by super-block, by the thread that reads it: the
-        // padded copy of the whole batch was 5-11 % of the 28x40-56x80 layers' samples (A/B
-        // +1-5.5 % on 13 of 14 forwards, +1-7 % on 13 of 14 input gradients, -0.6 % on the
-        // 384->128 28x40 one).
+    // Padded just in time, super-block by super-block, by the thread that reads it: the
+    // padded copy of the whole batch was 5-11 % of the 28x40-56x80 layers' samples (A/B
+    // +1-5.5 % on 13 of 14 stride-1 forwards, +1-7 % on 13 of 14 input gradients, -0.6 % on
+    // the 384->128 28x40 one; at stride 2 +4-9 % on 64->128 56x80, 128->256 28x40 and 16x20
+    // and 256->512 14x20, but -7 % on 256->512 8x10, whose 100 output pixels make the
+    // per-row copy work of each depth block weigh more, so it keeps the batch copy).
+    if g.stride == 1 || g.n * g.out_h() * g.out_w() >= JIT_STRIDE2_MIN_PIXELS {
         let inp = crate::shift_gemm_t::JitInput {
             x: x.as_ptr(),
             c: g.c_in,
@@ -849,6 +855,7 @@ fn forward_channel_vectors(
             kh: g.kh,
             kw: g.kw,
             pad: g.pad,
+            stride: g.stride,
         };
         // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w
         // describes c_out x k; y is n x c_out x oh ow.

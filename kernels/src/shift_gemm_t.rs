@@ -15,10 +15,11 @@
 //! The tiles accumulate into a pixel-major buffer `[pixels, channels]`, which one
 //! transposing pass (adding the bias) turns into the NCHW output.
 //!
-//! Stride-1 inputs are not copied beforehand: [`JitInput`] pads, for each super-block of
-//! tiles and each depth block, just the rows and channels those read, in the computing
-//! thread's own buffer ([`shift_gemm_t_jit`]); [`shift_gemm_t`] reads a padded copy made by
-//! the caller (the stride-2 forwards, whose copy is split into phases).
+//! Inputs are mostly not copied beforehand: [`JitInput`] pads (and splits into stride
+//! phases), for each super-block of tiles and each depth block, just the rows and channels
+//! those read, in the computing thread's own buffer ([`shift_gemm_t_jit`]); [`shift_gemm_t`]
+//! reads a padded copy of the whole batch made by the caller (the stride-2 forwards with few
+//! output pixels).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -436,8 +437,8 @@ enum Input<'a> {
     Jit(&'a JitInput),
 }
 
-/// A stride-1 convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel,
-/// depth rows `(ci, ki, kj)`), zero padded just in time: for each super-block of tiles and
+/// A convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel, a stride,
+/// depth rows `(ci, ki, kj)`), zero padded (and split into stride phases) just in time: for each super-block of tiles and
 /// each depth block, the thread computing them copies the rows and channels they read into
 /// its own buffer (in L2 while it computes), instead of a padded copy of the whole batch
 /// made beforehand (written to memory and read back).
@@ -449,10 +450,11 @@ pub(crate) struct JitInput {
     pub c: usize,
     pub h: usize,
     pub w: usize,
-    /// Kernel rows and columns, and the padding.
+    /// Kernel rows and columns, the padding and the stride.
     pub kh: usize,
     pub kw: usize,
     pub pad: usize,
+    pub stride: usize,
 }
 
 // SAFETY: the pointer is only read, and callers keep the data alive for the call.
@@ -460,7 +462,8 @@ unsafe impl Send for JitInput {}
 unsafe impl Sync for JitInput {}
 
 /// One super-block's layout in a [`JitInput`]'s buffer: per image it touches (`b`, output
-/// rows `ya..=yb`), a segment of `cb` channel planes of `rows` padded rows (`pitch` floats).
+/// rows `ya..=yb`), a segment (`seg` floats) of `cb` channels' phase planes (`plane` floats:
+/// rows of the phase width).
 struct SuperBlock {
     segs: Vec<(usize, usize, usize)>,
     plane: usize,
@@ -468,11 +471,18 @@ struct SuperBlock {
 }
 
 impl JitInput {
-    /// Output columns, pixels per image and the padded row's length.
+    /// Output columns, pixels per image, and the phase planes' row length (the padded row's
+    /// at stride 1; a plane per stride phase holds padded pixels `(s qy + py, s qx + px)`).
     fn dims(&self) -> (usize, usize, usize) {
-        let ow = self.w + 2 * self.pad + 1 - self.kw;
-        let oh = self.h + 2 * self.pad + 1 - self.kh;
-        (ow, oh * ow, self.w + 2 * self.pad)
+        let s = self.stride;
+        let ow = (self.w + 2 * self.pad - self.kw) / s + 1;
+        let oh = (self.h + 2 * self.pad - self.kh) / s + 1;
+        (ow, oh * ow, crate::conv::phase_len(self.w, self.pad, s))
+    }
+
+    /// Stride phases read in each direction.
+    fn phases(&self) -> (usize, usize) {
+        (self.stride.min(self.kh), self.stride.min(self.kw))
     }
 
     /// Lays out the super-block of output pixels `q0..q1` (over all images; `n` tile pixels,
@@ -485,22 +495,24 @@ impl JitInput {
         buf: &mut scratch::Buf,
         at: &mut Vec<usize>,
     ) -> SuperBlock {
-        let (ow, l, pitch) = self.dims();
+        let (ow, l, wq) = self.dims();
+        let (sy, sx) = self.phases();
         let segs: Vec<(usize, usize, usize)> = (q0 / l..=(q1 - 1) / l)
             .map(|b| {
                 let (a, z) = (q0.max(b * l) - b * l, q1.min((b + 1) * l) - 1 - b * l);
                 (b, a / ow, z / ow)
             })
             .collect();
+        let reach = (self.kh - 1) / self.stride + 1;
         let rows = segs
             .iter()
-            .map(|&(_, ya, yb)| yb - ya + self.kh)
+            .map(|&(_, ya, yb)| yb - ya + reach)
             .max()
             .unwrap_or(0);
         // A depth block spans at most this many input channels.
         let cb = tkc.div_ceil(self.kh * self.kw) + 1;
-        let plane = rows * pitch;
-        let seg = cb * plane;
+        let plane = rows * wq;
+        let seg = cb * sy * sx * plane;
         if buf.len() < segs.len() * seg {
             scratch::give(std::mem::take(buf));
             *buf = scratch::take(segs.len() * seg);
@@ -511,13 +523,13 @@ impl JitInput {
             let (b, r) = (q / l, q % l);
             let (oy, ox) = (r / ow, r % ow);
             let j = b - segs[0].0;
-            j * seg + (oy - segs[j].1) * pitch + ox
+            j * seg + (oy - segs[j].1) * wq + ox
         }));
         SuperBlock { segs, plane, seg }
     }
 
     /// Copies the input channels that depth rows `pc..pc + kc` read for the super-block `sb`
-    /// into `buf` (zero padded) and writes those rows' offsets to `offs`.
+    /// into `buf` (zero padded, split into phases) and writes those rows' offsets to `offs`.
     ///
     /// # Safety
     /// AVX-512F; `x` holds every image the super-block touches.
@@ -529,23 +541,46 @@ impl JitInput {
         buf: &mut scratch::Buf,
         offs: &mut Vec<usize>,
     ) {
-        let (_, _, pitch) = self.dims();
+        let (_, _, wq) = self.dims();
+        let (s, (sy, sx)) = (self.stride, self.phases());
         let kk = self.kh * self.kw;
         let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
+        let reach = (self.kh - 1) / s + 1;
         for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
             for ci in c0..c1 {
-                let plane = std::slice::from_raw_parts(
+                let src = std::slice::from_raw_parts(
                     self.x.add((b * self.c + ci) * self.h * self.w),
                     self.h * self.w,
                 );
-                let dst = &mut buf[j * sb.seg + (ci - c0) * sb.plane..][..sb.plane];
-                for (rr, row) in dst.chunks_exact_mut(pitch).enumerate() {
-                    // Padded row rr is input row ya + rr - pad.
-                    match (ya + rr).checked_sub(self.pad).filter(|&iy| iy < self.h) {
-                        Some(iy) if rr < yb - ya + self.kh => {
-                            crate::conv::pad_row(row, &plane[iy * self.w..][..self.w], self.pad)
+                for ph in 0..sy * sx {
+                    let (py, px) = (ph / sx, ph % sx);
+                    let at = j * sb.seg + ((ci - c0) * sy * sx + ph) * sb.plane;
+                    let (qx0, qx1) = crate::conv::valid_range(wq, self.w, s, px, self.pad);
+                    for (rr, dr) in buf[at..at + sb.plane].chunks_exact_mut(wq).enumerate() {
+                        // Phase row rr is padded row s (ya + rr) + py, input row that - pad.
+                        let iy = (s * (ya + rr) + py)
+                            .checked_sub(self.pad)
+                            .filter(|&iy| iy < self.h);
+                        let Some(iy) = iy.filter(|_| rr < yb - ya + reach && qx0 < qx1) else {
+                            dr.fill(0.0);
+                            continue;
+                        };
+                        let row = &src[iy * self.w..][..self.w];
+                        if s == 1 {
+                            crate::conv::pad_row(dr, row, self.pad);
+                            continue;
                         }
-                        _ => row.fill(0.0),
+                        dr[..qx0].fill(0.0);
+                        dr[qx1..].fill(0.0);
+                        let ix0 = qx0 * s + px - self.pad;
+                        let out = &mut dr[qx0..qx1];
+                        match s {
+                            2 => crate::conv::take_strided::<2>(out, &row[ix0..]),
+                            _ => out
+                                .iter_mut()
+                                .zip(row[ix0..].iter().step_by(s))
+                                .for_each(|(o, v)| *o = *v),
+                        }
                     }
                 }
             }
@@ -553,7 +588,9 @@ impl JitInput {
         offs.clear();
         offs.extend((pc..pc + kc).map(|r| {
             let (ci, t) = (r / kk, r % kk);
-            (ci - c0) * sb.plane + (t / self.kw) * pitch + t % self.kw
+            let (ky, kx) = (t / self.kw, t % self.kw);
+            let ph = (ky % s) * sx + kx % s;
+            ((ci - c0) * sy * sx + ph) * sb.plane + (ky / s) * wq + kx / s
         }));
     }
 }
@@ -898,12 +935,12 @@ mod tests {
         }
     }
 
-    /// Checks `shift_gemm_t_jit` against a naive convolution (stride 1) of `nimg` images.
+    /// Checks `shift_gemm_t_jit` against a naive convolution of `nimg` images.
     fn check_jit(
         m: usize,
         c: usize,
         (h, w): (usize, usize),
-        (kh, kw, pad): (usize, usize, usize),
+        (kh, kw, pad, stride): (usize, usize, usize, usize),
         nimg: usize,
     ) {
         let mut seed = 5u64 + (m * 131 + c * 7 + h) as u64;
@@ -917,7 +954,10 @@ mod tests {
         let k = c * kh * kw;
         let wt: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
         let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
-        let (oh, ow) = (h + 2 * pad + 1 - kh, w + 2 * pad + 1 - kw);
+        let (oh, ow) = (
+            (h + 2 * pad - kh) / stride + 1,
+            (w + 2 * pad - kw) / stride + 1,
+        );
         let inp = JitInput {
             x: x.as_ptr(),
             c,
@@ -926,6 +966,7 @@ mod tests {
             kh,
             kw,
             pad,
+            stride,
         };
         let mut y = vec![f32::NAN; nimg * m * oh * ow];
         let src = WeightSrc::Mat {
@@ -941,7 +982,7 @@ mod tests {
                     let mut want = bias[o];
                     for r in 0..k {
                         let (ci, t) = (r / (kh * kw), r % (kh * kw));
-                        let (iy, ix) = (oy + t / kw, ox + t % kw);
+                        let (iy, ix) = (stride * oy + t / kw, stride * ox + t % kw);
                         if (pad..h + pad).contains(&iy) && (pad..w + pad).contains(&ix) {
                             want += wt[o * k + r] * x[((b * c + ci) * h + iy - pad) * w + ix - pad];
                         }
@@ -964,12 +1005,17 @@ mod tests {
         // 3x3 with padding 1 (depth blocks ending inside a channel, a last tile short of six
         // pixels), wide rows (64-deep blocks), no padding, 5x5 with padding 2 on a map
         // narrower than the kernel's reach, one-row maps, and many images per super-block.
-        check_jit(70, 30, (7, 9), (3, 3, 1), 3);
-        check_jit(64, 20, (5, 70), (3, 3, 1), 2);
-        check_jit(16, 9, (6, 7), (3, 3, 0), 2);
-        check_jit(20, 6, (3, 4), (5, 5, 2), 2);
-        check_jit(33, 17, (1, 11), (3, 3, 1), 4);
-        check_jit(16, 3, (2, 3), (3, 3, 1), 300);
+        check_jit(70, 30, (7, 9), (3, 3, 1, 1), 3);
+        check_jit(64, 20, (5, 70), (3, 3, 1, 1), 2);
+        check_jit(16, 9, (6, 7), (3, 3, 0, 1), 2);
+        check_jit(20, 6, (3, 4), (5, 5, 2, 1), 2);
+        check_jit(33, 17, (1, 11), (3, 3, 1, 1), 4);
+        check_jit(16, 3, (2, 3), (3, 3, 1, 1), 300);
+        // Stride 2 (phase planes), even and odd sizes, and stride 3.
+        check_jit(40, 20, (8, 10), (3, 3, 1, 2), 3);
+        check_jit(24, 7, (9, 13), (3, 3, 1, 2), 2);
+        check_jit(16, 5, (5, 140), (3, 3, 1, 2), 2);
+        check_jit(16, 4, (10, 11), (5, 5, 2, 3), 2);
     }
 
     #[test]
