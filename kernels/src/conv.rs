@@ -516,32 +516,12 @@ impl Shifted {
                 let (b, ph) = (bp / (sy * sx), bp % (sy * sx));
                 let (py, px) = (ph / sx, ph % sx);
                 let src = &x[(b * g.c_in + ci) * hw..][..hw];
-                // Phase column qx holds input column s qx + px - pad (when in range).
-                let (qx0, qx1) = crate::conv::valid_range(wq, g.w, s, px, g.pad);
+                let cols = valid_range(wq, g.w, s, px, g.pad);
                 for (qy, dr) in d.chunks_exact_mut(wq).enumerate() {
-                    let iy = (qy * s + py) as isize - g.pad as isize;
-                    if iy < 0 || iy >= g.h as isize || qx0 >= qx1 {
-                        dr.fill(0.0);
-                        continue;
-                    }
-                    let row = &src[iy as usize * g.w..][..g.w];
-                    if s == 1 {
-                        // SAFETY: the shifted path runs with AVX-512 (fast_f32).
-                        unsafe { pad_row(dr, row, g.pad) };
-                        continue;
-                    }
-                    dr[..qx0].fill(0.0);
-                    dr[qx1..].fill(0.0);
-                    let ix0 = qx0 * s + px - g.pad;
-                    let out = &mut dr[qx0..qx1];
-                    match s {
-                        // The net's strided layers: a constant stride vectorises.
-                        2 => take_strided::<2>(out, &row[ix0..]),
-                        _ => out
-                            .iter_mut()
-                            .zip(row[ix0..].iter().step_by(s))
-                            .for_each(|(o, v)| *o = *v),
-                    }
+                    let iy = (qy * s + py).checked_sub(g.pad).filter(|&iy| iy < g.h);
+                    let row = iy.map(|iy| &src[iy * g.w..][..g.w]);
+                    // SAFETY: the shifted path runs with AVX-512 (fast_f32).
+                    unsafe { phase_row(dr, row, (s, px, g.pad), cols) };
                 }
             });
         }
@@ -608,6 +588,47 @@ impl Drop for Shifted {
     }
 }
 
+/// Row `dr` of a stride phase plane (padded columns `s qx + px`) from the input row `row`
+/// zero padded by `pad`; zeros for `None` (a padded row outside the input). `(qx0, qx1)`:
+/// the phase columns inside the input, `valid_range(dr.len(), row.len(), s, px, pad)`
+/// (computed once per plane by the callers: two divisions per row were noticeable on short
+/// rows).
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+pub(crate) unsafe fn phase_row(
+    dr: &mut [f32],
+    row: Option<&[f32]>,
+    (s, px, pad): (usize, usize, usize),
+    (qx0, qx1): (usize, usize),
+) {
+    let Some(row) = row else {
+        dr.fill(0.0);
+        return;
+    };
+    if s == 1 {
+        return pad_row(dr, row, pad);
+    }
+    // Phase column qx holds input column s qx + px - pad.
+    if qx0 >= qx1 {
+        dr.fill(0.0);
+        return;
+    }
+    dr[..qx0].fill(0.0);
+    dr[qx1..].fill(0.0);
+    let ix0 = qx0 * s + px - pad;
+    let out = &mut dr[qx0..qx1];
+    match s {
+        // The net's strided layers: a constant stride vectorises.
+        2 => take_strided::<2>(out, &row[ix0..]),
+        _ => out
+            .iter_mut()
+            .zip(row[ix0..].iter().step_by(s))
+            .for_each(|(o, v)| *o = *v),
+    }
+}
+
 /// `dst[q] = src[q - pad]` where that is in `src`, zero elsewhere: one masked load and store
 /// per 16 elements. (The padded copy's rows are short, 7-82 elements on the net's maps: two
 /// zero fills and a copy per row through `memset` / `memcpy` calls were 4.7 % of the 384->128
@@ -645,7 +666,7 @@ pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
 
 /// `out[q] = src[q S]` (`src` holds at least `(out.len() - 1) S + 1` elements): whole
 /// `S`-chunks first, which the compiler turns into vector shuffles, then the last element.
-pub(crate) fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
+fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
     let whole = out.len().min(src.len() / S);
     for (o, c) in out[..whole].iter_mut().zip(src.chunks_exact(S)) {
         *o = c[0];

@@ -555,32 +555,14 @@ impl JitInput {
                 for ph in 0..sy * sx {
                     let (py, px) = (ph / sx, ph % sx);
                     let at = j * sb.seg + ((ci - c0) * sy * sx + ph) * sb.plane;
-                    let (qx0, qx1) = crate::conv::valid_range(wq, self.w, s, px, self.pad);
+                    let cols = crate::conv::valid_range(wq, self.w, s, px, self.pad);
                     for (rr, dr) in buf[at..at + sb.plane].chunks_exact_mut(wq).enumerate() {
                         // Phase row rr is padded row s (ya + rr) + py, input row that - pad.
                         let iy = (s * (ya + rr) + py)
                             .checked_sub(self.pad)
-                            .filter(|&iy| iy < self.h);
-                        let Some(iy) = iy.filter(|_| rr < yb - ya + reach && qx0 < qx1) else {
-                            dr.fill(0.0);
-                            continue;
-                        };
-                        let row = &src[iy * self.w..][..self.w];
-                        if s == 1 {
-                            crate::conv::pad_row(dr, row, self.pad);
-                            continue;
-                        }
-                        dr[..qx0].fill(0.0);
-                        dr[qx1..].fill(0.0);
-                        let ix0 = qx0 * s + px - self.pad;
-                        let out = &mut dr[qx0..qx1];
-                        match s {
-                            2 => crate::conv::take_strided::<2>(out, &row[ix0..]),
-                            _ => out
-                                .iter_mut()
-                                .zip(row[ix0..].iter().step_by(s))
-                                .for_each(|(o, v)| *o = *v),
-                        }
+                            .filter(|&iy| iy < self.h && rr < yb - ya + reach);
+                        let row = iy.map(|iy| &src[iy * self.w..][..self.w]);
+                        crate::conv::phase_row(dr, row, (s, px, self.pad), cols);
                     }
                 }
             }
@@ -834,16 +816,20 @@ unsafe fn product(
 mod tests {
     use super::*;
 
-    /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, pitch, oh, nimg)`, with
-    /// the weights row-major and transposed, with and without a bias.
-    fn check(m: usize, k: usize, ow: usize, pitch: usize, oh: usize, nimg: usize) {
-        let mut seed = 11u64 + (m * 31 + k) as u64;
-        let mut rnd = || {
+    /// Uniform values in [-0.5, 0.5) from `seed` (a linear congruential generator).
+    fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+        move || {
             seed = seed
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-        };
+        }
+    }
+
+    /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, pitch, oh, nimg)`, with
+    /// the weights row-major and transposed, with and without a bias.
+    fn check(m: usize, k: usize, ow: usize, pitch: usize, oh: usize, nimg: usize) {
+        let mut rnd = uniform(11 + (m * 31 + k) as u64);
         let img_stride = oh * pitch + 64;
         let offs: Vec<usize> = (0..k).map(|r| (r * 37) % 64).collect();
         let x: Vec<f32> = (0..nimg * img_stride + 64).map(|_| rnd()).collect();
@@ -943,13 +929,7 @@ mod tests {
         (kh, kw, pad, stride): (usize, usize, usize, usize),
         nimg: usize,
     ) {
-        let mut seed = 5u64 + (m * 131 + c * 7 + h) as u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-        };
+        let mut rnd = uniform(5 + (m * 131 + c * 7 + h) as u64);
         let x: Vec<f32> = (0..nimg * c * h * w).map(|_| rnd()).collect();
         let k = c * kh * kw;
         let wt: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
