@@ -438,10 +438,10 @@ enum Input<'a> {
 }
 
 /// A convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel, a stride,
-/// depth rows `(ci, ki, kj)`), zero padded (and split into stride phases) just in time: for each super-block of tiles and
-/// each depth block, the thread computing them copies the rows and channels they read into
-/// its own buffer (in L2 while it computes), instead of a padded copy of the whole batch
-/// made beforehand (written to memory and read back).
+/// depth rows `(ci, ki, kj)`), zero padded (and split into stride phases) just in time: for
+/// each super-block of tiles and each depth block, the thread computing them copies the rows
+/// and channels they read into its own buffer (in L2 while it computes), instead of a padded
+/// copy of the whole batch made beforehand (written to memory and read back).
 #[derive(Clone, Copy)]
 pub(crate) struct JitInput {
     /// The input.
