@@ -517,14 +517,20 @@ impl JitInput {
             scratch::give(std::mem::take(buf));
             *buf = scratch::take(segs.len() * seg);
         }
+        // Pixel by pixel with counters (no divisions per pixel).
         at.clear();
-        at.extend((0..n).map(|i| {
-            let q = if q0 + i < q1 { q0 + i } else { q0 };
-            let (b, r) = (q / l, q % l);
-            let (oy, ox) = (r / ow, r % ow);
-            let j = b - segs[0].0;
-            j * seg + (oy - segs[j].1) * wq + ox
-        }));
+        let (mut j, mut oy, mut ox) = (0, segs[0].1, q0 % l % ow);
+        for _ in q0..q1 {
+            at.push(j * seg + (oy - segs[j].1) * wq + ox);
+            ox += 1;
+            if ox == ow {
+                (ox, oy) = (0, oy + 1);
+                if oy * ow == l {
+                    (j, oy) = (j + 1, 0);
+                }
+            }
+        }
+        at.resize(n, at[0]);
         SuperBlock { segs, plane, seg }
     }
 
