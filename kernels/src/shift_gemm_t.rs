@@ -35,11 +35,13 @@ const NR: usize = 64;
 const MR: usize = 6;
 
 /// Depth per block: a panel (`TKC x 64` floats) and the copy's lines for a block of tiles
-/// stay in L1 together.
-const TKC: usize = 128;
+/// stay in L1 together. (128 with the batch copy; with the just-in-time padding, A/B 96 is
+/// +0.2-4.5 % on 14 forward layers of the narrower maps, -0.4 % on the 256->512 14x20
+/// stride-2 one, and +0-7 % on 8 input gradients.)
+const TKC: usize = 96;
 
 /// Depth per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of tiles
-/// there reads about 20 lines per input channel (3.8 padded rows), so at [`TKC`] the lines
+/// there reads about 20 lines per input channel (3.8 padded rows), so 128 deep the lines
 /// and the panel (32 KiB) overflowed L1 (A/B +1-6 % on the 64->64 56x80 forward, +1-2 % on
 /// the 192->64 one and on the 64->64 input gradient; on narrower rows 64 was 5 % slower at
 /// 16x20 and within 1 % at 28x40, and 192 was 3-6 % slower everywhere).
