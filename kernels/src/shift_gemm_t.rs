@@ -37,7 +37,8 @@ const MR: usize = 6;
 /// Depth per block: a panel (`TKC x 64` floats) and the copy's lines for a block of tiles
 /// stay in L1 together. (128 with the batch copy; with the just-in-time padding, A/B 96 is
 /// +0.2-4.5 % on 14 forward layers of the narrower maps, -0.4 % on the 256->512 14x20
-/// stride-2 one, and +0-7 % on 8 input gradients.)
+/// stride-2 one, and -1 to +7 % on 8 input gradients: a re-run on the 256->256 8x10 one
+/// gave -0.4 to -0.8 %.)
 const TKC: usize = 96;
 
 /// Depth per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of tiles
