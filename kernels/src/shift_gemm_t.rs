@@ -669,7 +669,6 @@ pub(crate) unsafe fn shift_gemm_t(
         if m == 0 || total == 0 {
             return;
         }
-        assert!(k > 0, "shift_gemm_t: depth 0");
         // Each pixel's first element in the copy; the last tile's missing pixels repeat
         // pixel 0 (computed, never stored to y).
         let tiles = total.div_ceil(MR);
@@ -680,8 +679,7 @@ pub(crate) unsafe fn shift_gemm_t(
                 b * v.img_stride + (r / v.row_len) * v.pitch + r % v.row_len
             })
             .collect();
-        let tkc = if v.pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
-        product(m, k, w, Input::View(v, &srcs), (l, total), tkc, bias, y);
+        product(m, k, w, Input::View(v, &srcs), (l, total), v.pitch, bias, y);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -714,8 +712,7 @@ pub(crate) unsafe fn shift_gemm_t_jit(
         if m == 0 || total == 0 {
             return;
         }
-        let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
-        product(m, k, w, Input::Jit(inp), (l, total), tkc, bias, y);
+        product(m, k, w, Input::Jit(inp), (l, total), pitch, bias, y);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -725,7 +722,7 @@ pub(crate) unsafe fn shift_gemm_t_jit(
 }
 
 /// The threads' split of a channel-vector product over `total` output pixels (`l` per
-/// image), and its runs.
+/// image; input rows `pitch` floats apart), and its runs.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn product(
@@ -734,91 +731,91 @@ unsafe fn product(
     w: WeightSrc,
     input: Input,
     (l, total): (usize, usize),
-    tkc: usize,
+    pitch: usize,
     bias: Option<&[f32]>,
     y: *mut f32,
 ) {
     assert!(k > 0, "shift_gemm_t: depth 0");
     let tiles = total.div_ceil(MR);
-    {
-        let threads = rayon::current_num_threads().max(1);
-        let ldt = m.next_multiple_of(NR);
-        // Every element of the pixel rows read back is written by the first depth block.
-        let mut ct = scratch::take(tiles * MR * ldt);
-        let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
-        // Split the pixels unless they leave the threads less equal shares than the
-        // channels in whole panels do (the small maps' many channels), or the weights are
-        // big. With many tiles and at most two panels the pixels split anyway: by shares
-        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
-        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
-        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
-        let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
-        let per_ch = m.div_ceil(threads).next_multiple_of(16);
-        let ch_share = per_ch * threads * 1000 / m;
-        let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
-            // Pixel split: weights packed once for all.
-            let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
-            let per = tiles.div_ceil(threads);
-            (0..threads).into_par_iter().for_each(|t| {
-                let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
-                if t0 < t1 {
-                    let out = Out {
-                        y: yp as *mut f32,
-                        m,
-                        l,
-                        total,
-                        o0: 0,
-                        bias,
-                    };
-                    // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
-                    unsafe {
-                        run(
-                            Weights::Packed(&pw),
-                            m,
-                            (k, tkc),
-                            input,
-                            (t0, t1),
-                            ctp as *mut f32,
-                            ldt,
-                            &out,
-                        )
-                    }
-                }
-            });
-            scratch::give(pw.buf);
-        } else {
-            // Channel split (few pixels): each thread packs and computes its own channels.
-            let per = per_ch;
-            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
-                let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+    // Depth per block by the input's row length (`pitch` floats between rows).
+    let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
+    let threads = rayon::current_num_threads().max(1);
+    let ldt = m.next_multiple_of(NR);
+    // Every element of the pixel rows read back is written by the first depth block.
+    let mut ct = scratch::take(tiles * MR * ldt);
+    let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
+    // Split the pixels unless they leave the threads less equal shares than the
+    // channels in whole panels do (the small maps' many channels), or the weights are
+    // big. With many tiles and at most two panels the pixels split anyway: by shares
+    // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
+    // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
+    // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
+    let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
+    let per_ch = m.div_ceil(threads).next_multiple_of(16);
+    let ch_share = per_ch * threads * 1000 / m;
+    let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
+    if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
+        // Pixel split: weights packed once for all.
+        let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
+        let per = tiles.div_ceil(threads);
+        (0..threads).into_par_iter().for_each(|t| {
+            let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
+            if t0 < t1 {
                 let out = Out {
                     y: yp as *mut f32,
                     m,
                     l,
                     total,
-                    o0,
+                    o0: 0,
                     bias,
                 };
-                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
-                // channels of y.
+                // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
                 unsafe {
-                    let c = (ctp as *mut f32).add(o0);
                     run(
-                        Weights::Src { src: w, o0 },
-                        o1 - o0,
+                        Weights::Packed(&pw),
+                        m,
                         (k, tkc),
                         input,
-                        (0, tiles),
-                        c,
+                        (t0, t1),
+                        ctp as *mut f32,
                         ldt,
                         &out,
-                    );
+                    )
                 }
-            });
-        }
-        scratch::give(ct);
+            }
+        });
+        scratch::give(pw.buf);
+    } else {
+        // Channel split (few pixels): each thread packs and computes its own channels.
+        let per = per_ch;
+        (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+            let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+            let out = Out {
+                y: yp as *mut f32,
+                m,
+                l,
+                total,
+                o0,
+                bias,
+            };
+            // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
+            // channels of y.
+            unsafe {
+                let c = (ctp as *mut f32).add(o0);
+                run(
+                    Weights::Src { src: w, o0 },
+                    o1 - o0,
+                    (k, tkc),
+                    input,
+                    (0, tiles),
+                    c,
+                    ldt,
+                    &out,
+                );
+            }
+        });
     }
+    scratch::give(ct);
 }
 
 #[cfg(test)]
