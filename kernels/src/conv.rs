@@ -23,7 +23,7 @@
 //! conv_bench`, A/B on the keypoint net's shapes).
 
 use crate::gemm::gemm;
-use crate::shift_gemm_t::{shift_gemm_t, WeightSrc};
+use crate::shift_gemm_t::{shift_gemm_t, JitInput, WeightSrc};
 use crate::Float;
 use rayon::prelude::*;
 
@@ -809,14 +809,6 @@ fn in_place_ok(g: &Conv2dGeom) -> bool {
         && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
-/// Output pixels (all images) from which a stride-2 forward convolution runs with its output
-/// channels along the vectors whatever its input channels (see [`channel_vectors_ok`]).
-const STRIDE2_MIN_PIXELS: usize = 4096;
-
-/// Input channels from which a stride-2 forward convolution on fewer pixels runs with its
-/// output channels along the vectors (see [`channel_vectors_ok`]).
-const STRIDE2_MIN_CHANNELS: usize = 128;
-
 /// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
 /// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels; `flipped`: it is
 /// a stride-1 input gradient, whose weights are packed from the flipped kernel on the fly.
@@ -831,25 +823,18 @@ const STRIDE2_MIN_CHANNELS: usize = 128;
 /// output pixels) +8-11 %. On the smaller maps, first between -10 and +5 %; once whole batches
 /// ran at once and the big weights were gathered, +5 % on 128->256 28x40, +14-15 % on
 /// 256->512 8x10, +1-3 % on 128->256 16x20 and +-1 % on 256->512 14x20, but still -10 to
-/// -13 % on 64->128 32x40, which keeps the pixel vectors.
+/// -13 % on 64->128 32x40, until its input was padded just in time and copied row by row
+/// (then +17 %).
 fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
     let m = g.c_out;
-    let pixels = g.n * g.out_h() * g.out_w();
-    (g.stride == 1
-        || (g.stride == 2
-            && !flipped
-            && (pixels >= STRIDE2_MIN_PIXELS || g.c_in >= STRIDE2_MIN_CHANNELS)))
+    (g.stride == 1 || (g.stride == 2 && !flipped))
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
         && (flipped || m <= 512)
 }
 
-/// Output pixels (all images) from which a strided channel-vector forward pads its input just
-/// in time (see [`forward_channel_vectors`]).
-const JIT_STRIDE2_MIN_PIXELS: usize = 256;
-
-/// The forward convolution `g` as channel-vector products ([`crate::shift_gemm_t`]), one per
-/// group of images, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
+/// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
+/// the whole batch, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
 fn forward_channel_vectors(
     x: &[f32],
     w: WeightSrc,
@@ -857,57 +842,29 @@ fn forward_channel_vectors(
     g: &Conv2dGeom,
     y: &mut [f32],
 ) {
-    // Groups bounded by the copy and the output, not by an im2col matrix (none is made):
-    // with im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers ran image by
-    // image, repacking the weights each time (A/B whole batches +6-14 % on the layers that
-    // had been split into 2-5 groups, +2-4 % on three input gradients).
+    // The whole batch at once, not groups bounded by an im2col matrix (none is made): with
+    // im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers ran image by image,
+    // repacking the weights each time (A/B whole batches +6-14 % on the layers that had been
+    // split into 2-5 groups, +2-4 % on three input gradients).
     // Padded just in time, super-block by super-block, by the thread that reads it: the
     // padded copy of the whole batch was 5-11 % of the 28x40-56x80 layers' samples (A/B
     // +1-5.5 % on 13 of 14 stride-1 forwards, +1-7 % on 13 of 14 input gradients, -0.6 % on
     // the 384->128 28x40 one; at stride 2 +4-9 % on 64->128 56x80, 128->256 28x40 and 16x20
-    // and 256->512 14x20, but -7 % on 256->512 8x10, whose 100 output pixels make the
-    // per-row copy work of each depth block weigh more, so it keeps the batch copy).
-    if g.stride == 1 || g.n * g.out_h() * g.out_w() >= JIT_STRIDE2_MIN_PIXELS {
-        let inp = crate::shift_gemm_t::JitInput {
-            x: x.as_ptr(),
-            c: g.c_in,
-            h: g.h,
-            w: g.w,
-            kh: g.kh,
-            kw: g.kw,
-            pad: g.pad,
-            stride: g.stride,
-        };
-        // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w
-        // describes c_out x k; y is n x c_out x oh ow.
-        unsafe {
-            crate::shift_gemm_t::shift_gemm_t_jit(
-                g.c_out,
-                g.k_len(),
-                w,
-                &inp,
-                g.n,
-                bias,
-                y.as_mut_ptr(),
-            )
-        };
-        return;
-    }
-    let nbmax = shifted_group(g);
-    let (l, hw) = (g.out_h() * g.out_w(), g.h * g.w);
-    let mut b0 = 0;
-    while b0 < g.n {
-        let nb = nbmax.min(g.n - b0);
-        let sh = Shifted::new(&x[b0 * g.c_in * hw..(b0 + nb) * g.c_in * hw], nb, g);
-        let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
-            unreachable!("exact_view(false) is a Shift view")
-        };
-        let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
-        // SAFETY: callers check fast_f32 (AVX-512 present); the view covers k rows over nb
-        // images of the copy; w describes c_out x k; ys is nb x c_out x l.
-        unsafe { shift_gemm_t(g.c_out, g.k_len(), w, &v, nb, bias, ys.as_mut_ptr()) };
-        b0 += nb;
-    }
+    // and 256->512 14x20; on 256->512 8x10 first -7 %, +10 % once the rows were copied with
+    // their padding zeroed once per super-block).
+    let inp = JitInput {
+        x: x.as_ptr(),
+        c: g.c_in,
+        h: g.h,
+        w: g.w,
+        kh: g.kh,
+        kw: g.kw,
+        pad: g.pad,
+        stride: g.stride,
+    };
+    // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w describes
+    // c_out x k; y is n x c_out x oh ow.
+    unsafe { shift_gemm_t(g.c_out, g.k_len(), w, &inp, g.n, bias, y.as_mut_ptr()) };
 }
 
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
@@ -2077,8 +2034,8 @@ mod tests {
             // depth over 1152 (see IN_PLACE_MAX_ROWS).
             g(2, 20, 6, 40, 90, 3, 1, 1),
             g(1, 130, 6, 40, 100, 3, 1, 1),
-            // Stride 2 with output channels along the vectors (>= 4096 output pixels, or
-            // >= 128 input channels).
+            // Stride 2 with output channels along the vectors, on many output pixels or
+            // many input channels.
             g(2, 8, 130, 71, 20, 3, 2, 1),
             g(2, 130, 6, 80, 20, 3, 2, 1),
         ];
@@ -2103,13 +2060,14 @@ mod tests {
                 "in-place choice: {in_place:?}"
             );
             assert!(in_place.iter().filter(|&&b| b).count() >= 5);
-            // Channel vectors at stride 2 on the last two only.
+            // Channel vectors at stride 2 for 3x3 kernels with >= 16 output channels; the
+            // 7-channel one keeps the pixel vectors.
             let cv: Vec<bool> = shifted
                 .iter()
                 .map(|g| channel_vectors_ok(g, false))
                 .collect();
             assert!(
-                cv[11] && cv[12] && !cv[4] && cv[9],
+                cv[11] && cv[12] && cv[4] && !cv[5] && !cv[6] && cv[9],
                 "channel-vector choice: {cv:?}"
             );
         }

@@ -15,16 +15,13 @@
 //! The tiles accumulate into a pixel-major buffer `[pixels, channels]`, which one
 //! transposing pass (adding the bias) turns into the NCHW output.
 //!
-//! Inputs are mostly not copied beforehand: [`JitInput`] pads (and splits into stride
-//! phases), for each super-block of tiles and each depth block, just the rows and channels
-//! those read, in the computing thread's own buffer ([`shift_gemm_t_jit`]); [`shift_gemm_t`]
-//! reads a padded copy of the whole batch made by the caller (the stride-2 forwards with few
-//! output pixels).
+//! Inputs are not copied beforehand: [`JitInput`] pads (and splits into stride phases), for
+//! each super-block of tiles and each depth block, just the rows and channels those read, in
+//! the computing thread's own buffer.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use crate::gemm_avx512::ShiftView;
 use crate::scratch;
 use rayon::prelude::*;
 
@@ -337,7 +334,7 @@ unsafe fn run(
     wts: Weights,
     m: usize,
     (k, tkc): (usize, usize),
-    input: Input,
+    inp: &JitInput,
     (t0, t1): (usize, usize),
     ct: *mut f32,
     ldt: usize,
@@ -359,26 +356,17 @@ unsafe fn run(
     let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
-        let jit = match input {
-            Input::Jit(inp) => Some(inp.super_block(
-                (s0 * MR, (s1 * MR).min(out.total)),
-                (s1 - s0) * MR,
-                tkc,
-                &mut jbuf,
-                &mut jat,
-            )),
-            Input::View(..) => None,
-        };
+        let sb = inp.super_block(
+            (s0 * MR, (s1 * MR).min(out.total)),
+            (s1 - s0) * MR,
+            tkc,
+            &mut jbuf,
+            &mut jat,
+        );
         for pc in (0..k).step_by(tkc) {
             let kc = tkc.min(k - pc);
-            let (x, srcs, offs) = match (input, &jit) {
-                (Input::View(v, srcs), _) => (v.x, srcs.as_ptr().add(s0 * MR), v.offs.add(pc)),
-                (Input::Jit(inp), Some(sb)) => {
-                    inp.depth_block(sb, (pc, kc), &mut jbuf, &mut joffs);
-                    (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr())
-                }
-                (Input::Jit(_), None) => unreachable!("a just-in-time input has its super-block"),
-            };
+            inp.depth_block(&sb, (pc, kc), &mut jbuf, &mut joffs);
+            let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -429,15 +417,6 @@ unsafe fn run(
     }
     scratch::give(local);
     scratch::give(jbuf);
-}
-
-/// Where [`run`] reads its pixels: an exact view of a padded copy with each pixel's first
-/// element (all tiles), or a [`JitInput`].
-#[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-enum Input<'a> {
-    View(&'a ShiftView, &'a [usize]),
-    Jit(&'a JitInput),
 }
 
 /// A convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel, a stride,
@@ -722,56 +701,14 @@ unsafe fn store_nchw(ct: *const f32, ldt: usize, (q0, q1): (usize, usize), o1: u
     }
 }
 
-/// `y = w[m, k] * view + bias` for an exact shifted view (`row_len` output columns per row at
-/// source pitch `pitch`, `img_cols` pixels per image), written as NCHW `[nimg, m, img_cols]`.
-///
-/// # Safety
-/// Requires AVX-512F. The view has `k` rows over `nimg` images of the copy; `w` describes an
-/// `m x k` matrix; `y` holds `nimg * m * img_cols` elements and aliases nothing.
-pub(crate) unsafe fn shift_gemm_t(
-    m: usize,
-    k: usize,
-    w: WeightSrc,
-    v: &ShiftView,
-    nimg: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    v.check_exact(k, "shift_gemm_t");
-    #[cfg(target_arch = "x86_64")]
-    {
-        let l = v.img_cols;
-        let total = nimg * l;
-        if m == 0 || total == 0 {
-            return;
-        }
-        // Each pixel's first element in the copy; the last tile's missing pixels repeat
-        // pixel 0 (computed, never stored to y).
-        let tiles = total.div_ceil(MR);
-        let srcs: Vec<usize> = (0..tiles * MR)
-            .map(|q| {
-                let q = if q < total { q } else { 0 };
-                let (b, r) = (q / l, q % l);
-                b * v.img_stride + (r / v.row_len) * v.pitch + r % v.row_len
-            })
-            .collect();
-        product(m, k, w, Input::View(v, &srcs), (l, total), v.pitch, bias, y);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, w, v, nimg, bias, y);
-        unreachable!("shift_gemm_t without AVX-512");
-    }
-}
-
-/// [`shift_gemm_t`] for a stride-1 convolution's input read through a [`JitInput`]: `y =
-/// w[m, k] * im2col(x) + bias`, NCHW `[nimg, m, oh ow]`, with no padded copy made first.
+/// The convolution of a [`JitInput`] as a channel-vector product: `y = w[m, k] * im2col(x)
+/// + bias`, NCHW `[nimg, m, oh ow]`, with no padded copy made first.
 ///
 /// # Safety
 /// Requires AVX-512F. `inp.x` holds `nimg` images of `inp.c x inp.h x inp.w`; `k` is
 /// `c kh kw`; `w` describes an `m x k` matrix; `y` holds `nimg * m * oh * ow` elements and
 /// aliases nothing.
-pub(crate) unsafe fn shift_gemm_t_jit(
+pub(crate) unsafe fn shift_gemm_t(
     m: usize,
     k: usize,
     w: WeightSrc,
@@ -780,7 +717,7 @@ pub(crate) unsafe fn shift_gemm_t_jit(
     bias: Option<&[f32]>,
     y: *mut f32,
 ) {
-    assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t_jit: depth");
+    assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
     #[cfg(target_arch = "x86_64")]
     {
         let (_, l, pitch) = inp.dims();
@@ -788,12 +725,12 @@ pub(crate) unsafe fn shift_gemm_t_jit(
         if m == 0 || total == 0 {
             return;
         }
-        product(m, k, w, Input::Jit(inp), (l, total), pitch, bias, y);
+        product(m, k, w, inp, (l, total), pitch, bias, y);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         let _ = (m, k, w, inp, nimg, bias, y);
-        unreachable!("shift_gemm_t_jit without AVX-512");
+        unreachable!("shift_gemm_t without AVX-512");
     }
 }
 
@@ -805,7 +742,7 @@ unsafe fn product(
     m: usize,
     k: usize,
     w: WeightSrc,
-    input: Input,
+    inp: &JitInput,
     (l, total): (usize, usize),
     pitch: usize,
     bias: Option<&[f32]>,
@@ -851,7 +788,7 @@ unsafe fn product(
                         Weights::Packed(&pw),
                         m,
                         (k, tkc),
-                        input,
+                        inp,
                         (t0, t1),
                         ctp as *mut f32,
                         ldt,
@@ -882,7 +819,7 @@ unsafe fn product(
                     Weights::Src { src: w, o0 },
                     o1 - o0,
                     (k, tkc),
-                    input,
+                    inp,
                     (0, tiles),
                     c,
                     ldt,
@@ -908,13 +845,13 @@ mod tests {
         }
     }
 
-    /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, pitch, oh, nimg)`, with
-    /// the weights row-major and transposed, with and without a bias.
-    fn check(m: usize, k: usize, ow: usize, pitch: usize, oh: usize, nimg: usize) {
+    /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, oh, nimg)` (a 1x1
+    /// convolution of `k` channels), with the weights row-major, transposed and as a flipped
+    /// kernel, with and without a bias.
+    fn check(m: usize, k: usize, ow: usize, oh: usize, nimg: usize) {
         let mut rnd = uniform(11 + (m * 31 + k) as u64);
-        let img_stride = oh * pitch + 64;
-        let offs: Vec<usize> = (0..k).map(|r| (r * 37) % 64).collect();
-        let x: Vec<f32> = (0..nimg * img_stride + 64).map(|_| rnd()).collect();
+        let l = oh * ow;
+        let x: Vec<f32> = (0..nimg * k * l).map(|_| rnd()).collect();
         let w: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
         let wt: Vec<f32> = (0..k * m).map(|i| w[(i % m) * k + i / m]).collect();
         // The same matrix as the flipped kernel of an input gradient [k / kk, m, kk].
@@ -929,15 +866,15 @@ mod tests {
             }
         }
         let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
-        let l = oh * ow;
-        let v = ShiftView {
+        let inp = JitInput {
             x: x.as_ptr(),
-            offs: offs.as_ptr(),
-            rows: k,
-            img_cols: l,
-            img_stride,
-            row_len: ow,
-            pitch,
+            c: k,
+            h: oh,
+            w: ow,
+            kh: 1,
+            kw: 1,
+            pad: 0,
+            stride: 1,
         };
         for (layout, with_bias) in [(0, false), (1, true), (0, true), (2, true)] {
             let trans = layout == 1;
@@ -963,15 +900,15 @@ mod tests {
                 }
             };
             let b = with_bias.then_some(&bias[..]);
-            // SAFETY: AVX-512 checked by the caller; x covers every row offset of every pixel.
-            unsafe { shift_gemm_t(m, k, src, &v, nimg, b, y.as_mut_ptr()) };
+            // SAFETY: AVX-512 checked by the caller; the sizes are the function's contract.
+            unsafe { shift_gemm_t(m, k, src, &inp, nimg, b, y.as_mut_ptr()) };
             for bi in 0..nimg {
                 for o in 0..m {
                     for q in 0..l {
-                        let src = bi * img_stride + (q / ow) * pitch + q % ow;
-                        let want: f32 =
-                            (0..k).map(|r| w[o * k + r] * x[src + offs[r]]).sum::<f32>()
-                                + if with_bias { bias[o] } else { 0.0 };
+                        let want: f32 = (0..k)
+                            .map(|r| w[o * k + r] * x[(bi * k + r) * l + q])
+                            .sum::<f32>()
+                            + if with_bias { bias[o] } else { 0.0 };
                         let got = y[(bi * m + o) * l + q];
                         assert!(
                             (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
@@ -991,19 +928,19 @@ mod tests {
         // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
         // tile short of six pixels, tiles across rows and images, single-column maps, and a
         // copy wide enough for the shallower depth blocks (TKC_WIDE).
-        for &(m, k, ow, pitch, oh, nimg) in &[
-            (80, 150, 62, WIDE_PITCH, 2, 2),
-            (64, 27, 5, 7, 4, 2),
-            (13, 9, 3, 5, 3, 1),
-            (100, 200, 10, 12, 3, 3),
-            (128, 300, 1, 3, 5, 1),
-            (70, 400, 7, 9, 2, 2),
+        for &(m, k, ow, oh, nimg) in &[
+            (80, 150, WIDE_PITCH + 2, 2, 2),
+            (64, 27, 5, 4, 2),
+            (13, 9, 3, 3, 1),
+            (100, 200, 10, 3, 3),
+            (128, 300, 1, 5, 1),
+            (70, 400, 7, 2, 2),
         ] {
-            check(m, k, ow, pitch, oh, nimg);
+            check(m, k, ow, oh, nimg);
         }
     }
 
-    /// Checks `shift_gemm_t_jit` against a naive convolution of `nimg` images.
+    /// Checks `shift_gemm_t` against a naive convolution of `nimg` images.
     fn check_jit(
         m: usize,
         c: usize,
@@ -1037,7 +974,7 @@ mod tests {
             cs: 1,
         };
         // SAFETY: AVX-512 checked by the caller; the sizes are the function's contract.
-        unsafe { shift_gemm_t_jit(m, k, src, &inp, nimg, Some(&bias), y.as_mut_ptr()) };
+        unsafe { shift_gemm_t(m, k, src, &inp, nimg, Some(&bias), y.as_mut_ptr()) };
         for b in 0..nimg {
             for o in 0..m {
                 for (oy, ox) in (0..oh).flat_map(|a| (0..ow).map(move |z| (a, z))) {
@@ -1092,10 +1029,10 @@ mod tests {
         }
         // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
         // (when the pool has several threads).
-        check(160, BIG_WEIGHTS / 160 + 7, 3, 5, 2, 2);
+        check(160, BIG_WEIGHTS / 160 + 7, 3, 2, 2);
         // More tiles than one super-block of the accumulator (sized by the run's 32
         // channels) in each thread's share.
         let tiles = 2 * (SUPER_FLOATS / (MR * 32)).next_multiple_of(TILES_PER_BLOCK) + 5;
-        check(32, 20, 16, 18, (tiles * MR).div_ceil(16), 1);
+        check(32, 20, 16, (tiles * MR).div_ceil(16), 1);
     }
 }
