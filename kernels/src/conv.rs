@@ -509,7 +509,46 @@ impl Shifted {
         let mut buf = crate::scratch::take(nb * img_stride + slack);
         let (planes, tail) = buf.split_at_mut(nb * img_stride);
         tail.fill(0.0);
-        if pq > 0 {
+        if pq > 0 && s == 2 && (sy, sx) == (2, 2) {
+            // Each input row split into both column phases at once, for each image, row
+            // phase and channel (A/B +2-4.5 % on three stride-2 weight gradients, within
+            // 0.6 % on the other three and the 7x7 stem's forward and weight gradient).
+            let dst = planes.as_mut_ptr() as usize;
+            (0..nb * 2 * g.c_in).into_par_iter().for_each(|t| {
+                let (b, py, ci) = (t / (2 * g.c_in), t / g.c_in % 2, t % g.c_in);
+                let src = &x[(b * g.c_in + ci) * hw..][..hw];
+                let plane = |px: usize| (((b * 4 + py * 2 + px) * g.c_in) + ci) * pq;
+                let cols = [0, 1].map(|px| valid_range(wq, g.w, s, px, g.pad));
+                for qy in 0..hq {
+                    // SAFETY: task t alone writes row qy of its two planes, inside planes.
+                    let d = [0, 1].map(|px| unsafe {
+                        std::slice::from_raw_parts_mut(
+                            (dst as *mut f32).add(plane(px) + qy * wq),
+                            wq,
+                        )
+                    });
+                    match (qy * s + py).checked_sub(g.pad).filter(|&iy| iy < g.h) {
+                        None => d.into_iter().for_each(|r| r.fill(0.0)),
+                        Some(iy) => {
+                            let [d0, d1] = d;
+                            d0[..cols[0].0].fill(0.0);
+                            d0[cols[0].1..].fill(0.0);
+                            d1[..cols[1].0].fill(0.0);
+                            d1[cols[1].1..].fill(0.0);
+                            // SAFETY: AVX-512 (fast_f32); the row and both phase rows exist.
+                            unsafe {
+                                split_row2(
+                                    src[iy * g.w..].as_ptr(),
+                                    g.w,
+                                    g.pad,
+                                    (d0.as_mut_ptr(), d1.as_mut_ptr()),
+                                )
+                            };
+                        }
+                    }
+                }
+            });
+        } else if pq > 0 {
             planes.par_chunks_mut(pq).enumerate().for_each(|(p, d)| {
                 // Plane p = ((b, phase), ci) with phase = py * s + px.
                 let (ci, bp) = (p % g.c_in, p / g.c_in);
@@ -626,6 +665,37 @@ pub(crate) unsafe fn phase_row(
             .iter_mut()
             .zip(row[ix0..].iter().step_by(s))
             .for_each(|(o, v)| *o = *v),
+    }
+}
+
+/// Splits the input row `src` (`w` floats) into the two column phases of a stride-2 copy
+/// with padding `pad`: input column `ix` goes to column `(ix + pad) / 2` of phase row
+/// `(ix + pad) % 2` of `d` (the even columns to one, the odd ones to the other), through two
+/// masked loads and two permutes per 32 columns. The phase rows' padding is not written.
+///
+/// # Safety
+/// AVX-512F; `src` holds `w` floats and each phase row `(w + 2 pad).div_ceil(2)`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
+    use std::arch::x86_64::*;
+    let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
+    let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
+    for x0 in (0..w).step_by(32) {
+        let left = w - x0;
+        // Lanes past the row are masked off: nothing outside it is read.
+        let lo = _mm512_maskz_loadu_ps(mask(left.min(16)), src.add(x0));
+        let hi = _mm512_maskz_loadu_ps(
+            mask(left.saturating_sub(16).min(16)),
+            src.wrapping_add(x0 + 16),
+        );
+        let q = x0 / 2;
+        let (ne, no) = (left.div_ceil(2).min(16), (left / 2).min(16));
+        _mm512_mask_storeu_ps(de.add(q), mask(ne), _mm512_permutex2var_ps(lo, even, hi));
+        _mm512_mask_storeu_ps(d_o.add(q), mask(no), _mm512_permutex2var_ps(lo, odd, hi));
     }
 }
 

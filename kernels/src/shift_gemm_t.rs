@@ -538,8 +538,6 @@ impl JitInput {
         let (s, pad, w) = (self.stride, self.pad, self.w);
         let reach = (self.kh - 1) / s + 1;
         let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
-        let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-        let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
         let dst = buf.as_mut_ptr();
         for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
             // Input rows whose padded row s (ya + rr) + py has rr < the rows read.
@@ -560,26 +558,8 @@ impl JitInput {
                         }
                         continue;
                     }
-                    // Input column ix goes to phase (ix + pad) % 2, column (ix + pad) / 2:
-                    // the even columns to phase pe, the odd ones to the other.
-                    let pe = pad % 2;
                     let row = |px: usize| dst.add(slot + (py * 2 + px) * sb.plane + rr * wq);
-                    let (de, d_o) = (row(pe).add(pad / 2), row(1 - pe).add(pad.div_ceil(2)));
-                    for x0 in (0..w).step_by(32) {
-                        let left = w - x0;
-                        let lo = _mm512_maskz_loadu_ps(mask(left.min(16)), src.add(x0));
-                        let hi = _mm512_maskz_loadu_ps(
-                            mask(left.saturating_sub(16).min(16)),
-                            src.wrapping_add(x0 + 16),
-                        );
-                        let q = x0 / 2;
-                        let ne = left.div_ceil(2).min(16);
-                        let no = (left / 2).min(16);
-                        let ve = _mm512_permutex2var_ps(lo, even, hi);
-                        let vo = _mm512_permutex2var_ps(lo, odd, hi);
-                        _mm512_mask_storeu_ps(de.add(q), mask(ne), ve);
-                        _mm512_mask_storeu_ps(d_o.add(q), mask(no), vo);
-                    }
+                    crate::conv::split_row2(src, w, pad, (row(0), row(1)));
                 }
             }
         }
