@@ -772,6 +772,68 @@ fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
     unsafe { &mut *(s as *mut [T] as *mut [f32]) }
 }
 
+/// `dst[c, r] = src[r, c]` for a row-major `src` of `rows x cols`, through 16x16 register
+/// transposes, in parallel over blocks of 16 rows of `dst`.
+///
+/// # Safety
+/// AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_into(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(
+        src.len() == rows * cols && dst.len() == rows * cols,
+        "transpose_into: sizes"
+    );
+    if rows == 0 {
+        return;
+    }
+    let mask = |n: usize| ((1u32 << n) - 1) as __mmask16;
+    dst.par_chunks_mut(16 * rows)
+        .enumerate()
+        .for_each(|(cb, d)| {
+            let (c0, cn) = (16 * cb, (cols - 16 * cb).min(16));
+            for r0 in (0..rows).step_by(16) {
+                let rn = (rows - r0).min(16);
+                let mut v = [_mm512_setzero_ps(); 16];
+                for (i, r) in v.iter_mut().enumerate().take(rn) {
+                    // SAFETY: row r0 + i, columns c0..c0 + cn of src.
+                    *r = unsafe {
+                        _mm512_maskz_loadu_ps(mask(cn), src.as_ptr().add((r0 + i) * cols + c0))
+                    };
+                }
+                let t = crate::gemm_avx512::transpose16(v);
+                for (c, tc) in t.iter().enumerate().take(cn) {
+                    // SAFETY: row c of this block of dst, columns r0..r0 + rn.
+                    unsafe {
+                        _mm512_mask_storeu_ps(d.as_mut_ptr().add(c * rows + r0), mask(rn), *tc)
+                    };
+                }
+            }
+        });
+}
+
+/// [`transpose_into`] element by element (where AVX-512 is not compiled in, and as the
+/// tests' reference).
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn transpose_scalar(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
+    assert!(
+        src.len() == rows * cols && dst.len() == rows * cols,
+        "transpose_scalar: sizes"
+    );
+    for (c, row) in dst.chunks_mut(rows.max(1)).enumerate() {
+        for (r, o) in row.iter_mut().enumerate() {
+            *o = src[r * cols + c];
+        }
+    }
+}
+
+/// [`transpose_into`] where AVX-512 is not compiled in (the shifted path never runs there).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn transpose_into(src: &[f32], shape: (usize, usize), dst: &mut [f32]) {
+    transpose_scalar(src, shape, dst)
+}
+
 /// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
 /// kernels, overwritten for larger ones).
 fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
@@ -819,12 +881,11 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     if g.kh * g.kw == 1 {
         return;
     }
-    // gw[co, r] = gwt[r, co].
-    gw.par_chunks_mut(k).enumerate().for_each(|(co, row)| {
-        for (r, o) in row.iter_mut().enumerate() {
-            *o = gwt[r * g.c_out + co];
-        }
-    });
+    // gw[co, r] = gwt[r, co], through register transposes (element by element, the strided
+    // reads were 4 % of the 128->256 28x40 stride-2 layer's samples; A/B +5.7 % there, +1 %
+    // on 64->128 56x80 and 128->128 28x40, within 0.3 % on five other layers).
+    // SAFETY: the shifted path runs with AVX-512 (fast_f32).
+    unsafe { transpose_into(&gwt[..k * g.c_out], (k, g.c_out), gw) };
     crate::scratch::give(gwt);
 }
 
@@ -2063,6 +2124,22 @@ mod tests {
 
     /// The f32 implicit-im2col (AVX-512) path against the generic f64 path, at shapes that
     /// cross the packing block sizes (depth > 256, several 48-column panels, > 192 rows).
+    #[test]
+    fn register_transposes_match_the_scalar_transpose() {
+        if !crate::gemm_avx512::available() {
+            return;
+        }
+        // Whole 16x16 blocks, row and column tails, a single row and a single column.
+        for (rows, cols) in [(32, 16), (1152, 256), (37, 21), (5, 40), (1, 17), (19, 1)] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let (mut want, mut got) = (vec![0.0; rows * cols], vec![f32::NAN; rows * cols]);
+            transpose_scalar(&src, (rows, cols), &mut want);
+            // SAFETY: AVX-512 checked above.
+            unsafe { transpose_into(&src, (rows, cols), &mut got) };
+            assert_eq!(got, want, "{rows}x{cols}");
+        }
+    }
+
     #[test]
     fn f32_fast_path_matches_f64_generic_at_larger_shapes() {
         let g = |n, c_in, h, w, c_out, k, stride, pad| Conv2dGeom {
