@@ -1079,7 +1079,9 @@ fn forward_impl<T: Float>(
     let nbmax = g.group();
     // The in-place product writes NCHW output directly: no group buffer to take.
     let in_place = implicit && in_place_ok(g);
-    let (mut cols, mut tmp) = if in_place {
+    // Groups of images written straight into the NCHW output (no group buffer either).
+    let direct = implicit && nbmax * l >= 2 * g.c_out;
+    let (mut cols, mut tmp) = if in_place || direct {
         Default::default()
     } else {
         group_scratch::<T>(g, implicit, nbmax, k, l)
@@ -1123,6 +1125,39 @@ fn forward_impl<T: Float>(
                         beta,
                         as_f32_mut(ys).as_mut_ptr(),
                         (l, g.c_out * l),
+                    )
+                };
+                b0 += nb;
+                continue;
+            }
+            if nb > 1 && direct {
+                // Written straight into the NCHW output, each thread's columns cut at image
+                // ends (the group buffer's copy-out was 11 % of the 128x160 stem's forward;
+                // A/B +15 % there).
+                let beta = if bias.is_some() {
+                    init_nchw(ys, l, bias);
+                    1.0
+                } else {
+                    0.0
+                };
+                let (rsa, csa) = if w_trans {
+                    (1, g.c_out as isize)
+                } else {
+                    (k as isize, 1)
+                };
+                // SAFETY: fast_f32 checked; the view covers k rows and the nb * l columns of
+                // the copy of xs's nb whole images; ys is nb x c_out x l.
+                unsafe {
+                    crate::gemm_avx512::sgemm_src_images(
+                        g.c_out,
+                        k,
+                        (nb, l),
+                        as_f32(w).as_ptr(),
+                        rsa,
+                        csa,
+                        &sh.exact_view(g, false),
+                        beta,
+                        as_f32_mut(ys).as_mut_ptr(),
                     )
                 };
                 b0 += nb;

@@ -1407,6 +1407,78 @@ pub(crate) unsafe fn sgemm_src(
     }
 }
 
+/// As [`sgemm_src`] with `alpha` 1 for `n = nb l` columns that are `nb` images of `l`
+/// pixels, written straight into the NCHW output `y` (`[nb, m, l]`: column `b l + q` of row
+/// `i` at `y[(b m + i) l + q]`), so no group buffer is copied out afterwards. The columns
+/// split evenly between the threads, each share cut at image ends.
+///
+/// # Safety
+/// As [`sgemm_src`]; `y` holds `nb m l` elements.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm_src_images(
+    m: usize,
+    k: usize,
+    (nb, l): (usize, usize),
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: &BSrc,
+    beta: f32,
+    y: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let n = nb * l;
+        if n == 0 || m == 0 {
+            return;
+        }
+        let threads = rayon::current_num_threads().max(1);
+        let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+        let mut buf = scratch::Buf::default();
+        let pk = (cols > NC).then(|| {
+            buf = prepack_a(m, k, a, rsa, csa);
+            PackedA {
+                ptr: buf.as_ptr(),
+                m_pad: m.next_multiple_of(MR),
+                row0: 0,
+            }
+        });
+        let (ap, yp) = (a as usize, y as usize);
+        (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
+            let (mut j, j1) = (bi * cols, ((bi + 1) * cols).min(n));
+            while j < j1 {
+                let img = j / l;
+                let e = j1.min((img + 1) * l);
+                // Column j of image img lands at y[img m l + (j - img l)] of row 0: c is
+                // placed so that c + j is there, with rows l apart.
+                let c = (yp as *mut f32).add(img * (m - 1) * l);
+                // SAFETY: disjoint column ranges of disjoint images' planes.
+                sgemm_st(
+                    m,
+                    (0, k),
+                    (j, e),
+                    1.0,
+                    ap as *const f32,
+                    rsa,
+                    csa,
+                    b,
+                    beta,
+                    c,
+                    l,
+                    pk,
+                );
+                j = e;
+            }
+        });
+        scratch::give(buf);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, nb, l, a, rsa, csa, b, beta, y);
+        unreachable!("sgemm_src_images called without AVX-512");
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1453,6 +1525,61 @@ mod tests {
             kw: k,
             stride,
             pad,
+        }
+    }
+
+    #[test]
+    fn image_blocked_products_match_a_naive_product() {
+        if !available() {
+            return;
+        }
+        // Images whose pixels are not whole 48-column tiles, shares cut inside an image,
+        // one image, and enough columns per share for the prepacked a (over NC).
+        for (m, k, nb, l, beta) in [
+            (20, 30, 3, 101, 0.0),
+            (64, 147, 5, 700, 1.0),
+            (9, 5, 1, 50, 1.0),
+            (16, 40, 2, 2 * NC + 7, 0.0),
+        ] {
+            let n = nb * l;
+            let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 13) as f32 - 6.0).collect();
+            let bm: Vec<f32> = (0..k * n).map(|i| ((i * 5) % 11) as f32 * 0.25).collect();
+            let y0: Vec<f32> = (0..nb * m * l).map(|i| (i % 3) as f32).collect();
+            let mut y = y0.clone();
+            let b = BSrc::Mat {
+                ptr: bm.as_ptr(),
+                rs: n as isize,
+                cs: 1,
+            };
+            // SAFETY: AVX-512 checked above; a is m x k, b k x n, y nb x m x l.
+            unsafe {
+                sgemm_src_images(
+                    m,
+                    k,
+                    (nb, l),
+                    a.as_ptr(),
+                    k as isize,
+                    1,
+                    &b,
+                    beta,
+                    y.as_mut_ptr(),
+                )
+            };
+            for img in 0..nb {
+                for i in 0..m {
+                    for q in 0..l {
+                        let j = img * l + q;
+                        let at = (img * m + i) * l + q;
+                        let want = (0..k).map(|p| a[i * k + p] * bm[p * n + j]).sum::<f32>()
+                            + beta * y0[at];
+                        assert!(
+                            (y[at] - want).abs() <= 1e-3 * (1.0 + want.abs()),
+                            "{m}x{k}x{nb}x{l}: y[{img}, {i}, {q}] = {}, want {want}",
+                            y[at]
+                        );
+                    }
+                }
+            }
         }
     }
 
