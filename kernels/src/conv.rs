@@ -1094,46 +1094,8 @@ fn forward_impl<T: Float>(
         if implicit {
             // The im2col matrix as exact runs of a padded copy (packing is plain copies).
             let sh = Shifted::new(as_f32(xs), nb, g);
-            if in_place {
-                // Read in place, written straight into the NCHW output (no group buffer).
-                let beta = if bias.is_some() {
-                    init_nchw(ys, l, bias);
-                    1.0
-                } else {
-                    0.0
-                };
-                let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
-                    unreachable!("exact_view(false) is a Shift view")
-                };
-                let (rsa, csa) = if w_trans {
-                    (1, g.c_out as isize)
-                } else {
-                    (k as isize, 1)
-                };
-                // SAFETY: fast_f32 checked (T is f32, AVX-512 present); the view covers k
-                // rows over nb images of the copy, whose slack covers the tiles' overreach;
-                // w is c_out x k (or its transpose), ys is nb x c_out x l.
-                unsafe {
-                    crate::shift_gemm::shift_gemm(
-                        g.c_out,
-                        k,
-                        as_f32(w).as_ptr(),
-                        rsa,
-                        csa,
-                        &v,
-                        nb,
-                        beta,
-                        as_f32_mut(ys).as_mut_ptr(),
-                        (l, g.c_out * l),
-                    )
-                };
-                b0 += nb;
-                continue;
-            }
-            if nb > 1 && direct {
-                // Written straight into the NCHW output, each thread's columns cut at image
-                // ends (the group buffer's copy-out was 11 % of the 128x160 stem's forward;
-                // A/B +15 % there).
+            if in_place || (nb > 1 && direct) {
+                // Written straight into the NCHW output (no group buffer).
                 let beta = if bias.is_some() {
                     init_nchw(ys, l, bias);
                     1.0
@@ -1145,21 +1107,48 @@ fn forward_impl<T: Float>(
                 } else {
                     (k as isize, 1)
                 };
-                // SAFETY: fast_f32 checked; the view covers k rows and the nb * l columns of
-                // the copy of xs's nb whole images; ys is nb x c_out x l.
-                unsafe {
-                    crate::gemm_avx512::sgemm_src_images(
-                        g.c_out,
-                        k,
-                        (nb, l),
-                        as_f32(w).as_ptr(),
-                        rsa,
-                        csa,
-                        &sh.exact_view(g, false),
-                        beta,
-                        as_f32_mut(ys).as_mut_ptr(),
-                    )
-                };
+                let (wp, yp) = (as_f32(w).as_ptr(), as_f32_mut(ys).as_mut_ptr());
+                if in_place {
+                    // Read in place.
+                    let crate::gemm_avx512::BSrc::Shift(v) = sh.exact_view(g, false) else {
+                        unreachable!("exact_view(false) is a Shift view")
+                    };
+                    // SAFETY: fast_f32 checked (T is f32, AVX-512 present); the view covers
+                    // k rows over nb images of the copy, whose slack covers the tiles'
+                    // overreach; w is c_out x k (or its transpose), ys is nb x c_out x l.
+                    unsafe {
+                        crate::shift_gemm::shift_gemm(
+                            g.c_out,
+                            k,
+                            wp,
+                            rsa,
+                            csa,
+                            &v,
+                            nb,
+                            beta,
+                            yp,
+                            (l, g.c_out * l),
+                        )
+                    };
+                } else {
+                    // Packed, each thread's columns cut at image ends (the group buffer's
+                    // copy-out was 11 % of the 128x160 stem's forward; A/B +15 % there).
+                    // SAFETY: fast_f32 checked; the view covers k rows and the nb * l
+                    // columns of the copy of xs's nb whole images; ys is nb x c_out x l.
+                    unsafe {
+                        crate::gemm_avx512::sgemm_src_images(
+                            g.c_out,
+                            k,
+                            (nb, l),
+                            wp,
+                            rsa,
+                            csa,
+                            &sh.exact_view(g, false),
+                            beta,
+                            yp,
+                        )
+                    };
+                }
                 b0 += nb;
                 continue;
             }
