@@ -772,6 +772,15 @@ fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
     unsafe { &mut *(s as *mut [T] as *mut [f32]) }
 }
 
+/// [`split_row2`] where AVX-512 is not compiled in (never called: the shifted path needs it).
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
+    for ix in 0..w {
+        let dst = if (ix + pad) % 2 == 0 { d.0 } else { d.1 };
+        *dst.add((ix + pad) / 2) = *src.add(ix);
+    }
+}
+
 /// `dst[c, r] = src[r, c]` for a row-major `src` of `rows x cols`, through 16x16 register
 /// transposes, in parallel over blocks of 16 rows of `dst`.
 ///
