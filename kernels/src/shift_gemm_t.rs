@@ -582,13 +582,13 @@ impl JitInput {
         let (s, (sy, sx)) = (self.stride, self.phases());
         let kk = self.kh * self.kw;
         let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
-        let reach = (self.kh - 1) / s + 1;
         if s <= 2 && sy == s && sx == s {
             // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
             // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
             // one call each (with their padding), which were 5-11 % of the samples.
             self.copy_rows(sb, (c0, c1), buf);
         } else {
+            let reach = (self.kh - 1) / s + 1;
             for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
                 for ci in c0..c1 {
                     let src = std::slice::from_raw_parts(
@@ -705,110 +705,93 @@ pub(crate) unsafe fn shift_gemm_t(
         if m == 0 || total == 0 {
             return;
         }
-        product(m, k, w, inp, (l, total), pitch, bias, y);
+        assert!(k > 0, "shift_gemm_t: depth 0");
+        let tiles = total.div_ceil(MR);
+        // Depth per block by the input's row length (`pitch` floats between rows).
+        let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
+        let threads = rayon::current_num_threads().max(1);
+        let ldt = m.next_multiple_of(NR);
+        // Every element of the pixel rows read back is written by the first depth block.
+        let mut ct = scratch::take(tiles * MR * ldt);
+        let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
+        // Split the pixels unless they leave the threads less equal shares than the
+        // channels in whole panels do (the small maps' many channels), or the weights are
+        // big. With many tiles and at most two panels the pixels split anyway: by shares
+        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
+        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
+        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
+        let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
+        let per_ch = m.div_ceil(threads).next_multiple_of(16);
+        let ch_share = per_ch * threads * 1000 / m;
+        let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
+        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
+            // Pixel split: weights packed once for all.
+            let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
+            let per = tiles.div_ceil(threads);
+            (0..threads).into_par_iter().for_each(|t| {
+                let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
+                if t0 < t1 {
+                    let out = Out {
+                        y: yp as *mut f32,
+                        m,
+                        l,
+                        total,
+                        o0: 0,
+                        bias,
+                    };
+                    // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
+                    unsafe {
+                        run(
+                            Weights::Packed(&pw),
+                            m,
+                            (k, tkc),
+                            inp,
+                            (t0, t1),
+                            ctp as *mut f32,
+                            ldt,
+                            &out,
+                        )
+                    }
+                }
+            });
+            scratch::give(pw.buf);
+        } else {
+            // Channel split (few pixels): each thread packs and computes its own channels.
+            let per = per_ch;
+            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+                let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+                let out = Out {
+                    y: yp as *mut f32,
+                    m,
+                    l,
+                    total,
+                    o0,
+                    bias,
+                };
+                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
+                // channels of y.
+                unsafe {
+                    let c = (ctp as *mut f32).add(o0);
+                    run(
+                        Weights::Src { src: w, o0 },
+                        o1 - o0,
+                        (k, tkc),
+                        inp,
+                        (0, tiles),
+                        c,
+                        ldt,
+                        &out,
+                    );
+                }
+            });
+        }
+        scratch::give(ct);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         let _ = (m, k, w, inp, nimg, bias, y);
         unreachable!("shift_gemm_t without AVX-512");
     }
-}
-
-/// The threads' split of a channel-vector product over `total` output pixels (`l` per
-/// image; input rows `pitch` floats apart), and its runs.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn product(
-    m: usize,
-    k: usize,
-    w: WeightSrc,
-    inp: &JitInput,
-    (l, total): (usize, usize),
-    pitch: usize,
-    bias: Option<&[f32]>,
-    y: *mut f32,
-) {
-    assert!(k > 0, "shift_gemm_t: depth 0");
-    let tiles = total.div_ceil(MR);
-    // Depth per block by the input's row length (`pitch` floats between rows).
-    let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
-    let threads = rayon::current_num_threads().max(1);
-    let ldt = m.next_multiple_of(NR);
-    // Every element of the pixel rows read back is written by the first depth block.
-    let mut ct = scratch::take(tiles * MR * ldt);
-    let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
-    // Split the pixels unless they leave the threads less equal shares than the
-    // channels in whole panels do (the small maps' many channels), or the weights are
-    // big. With many tiles and at most two panels the pixels split anyway: by shares
-    // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
-    // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
-    // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
-    let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
-    let per_ch = m.div_ceil(threads).next_multiple_of(16);
-    let ch_share = per_ch * threads * 1000 / m;
-    let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-    if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
-        // Pixel split: weights packed once for all.
-        let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
-        let per = tiles.div_ceil(threads);
-        (0..threads).into_par_iter().for_each(|t| {
-            let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
-            if t0 < t1 {
-                let out = Out {
-                    y: yp as *mut f32,
-                    m,
-                    l,
-                    total,
-                    o0: 0,
-                    bias,
-                };
-                // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
-                unsafe {
-                    run(
-                        Weights::Packed(&pw),
-                        m,
-                        (k, tkc),
-                        inp,
-                        (t0, t1),
-                        ctp as *mut f32,
-                        ldt,
-                        &out,
-                    )
-                }
-            }
-        });
-        scratch::give(pw.buf);
-    } else {
-        // Channel split (few pixels): each thread packs and computes its own channels.
-        let per = per_ch;
-        (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
-            let (o0, o1) = (t * per, ((t + 1) * per).min(m));
-            let out = Out {
-                y: yp as *mut f32,
-                m,
-                l,
-                total,
-                o0,
-                bias,
-            };
-            // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
-            // channels of y.
-            unsafe {
-                let c = (ctp as *mut f32).add(o0);
-                run(
-                    Weights::Src { src: w, o0 },
-                    o1 - o0,
-                    (k, tkc),
-                    inp,
-                    (0, tiles),
-                    c,
-                    ldt,
-                    &out,
-                );
-            }
-        });
-    }
-    scratch::give(ct);
 }
 
 #[cfg(test)]
@@ -823,6 +806,34 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
         }
+    }
+
+    /// `shift_gemm_t` of `nimg` images `x` of `c x h x w` (a `kh x kw` kernel, padding,
+    /// stride) with `m` output channels, into an output that starts as garbage (NaN: every
+    /// element must be overwritten).
+    fn jit_product(
+        x: &[f32],
+        (c, h, w): (usize, usize, usize),
+        (kh, kw, pad, stride): (usize, usize, usize, usize),
+        (m, nimg): (usize, usize),
+        src: WeightSrc,
+        bias: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let inp = JitInput {
+            x: x.as_ptr(),
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            pad,
+            stride,
+        };
+        let (_, l, _) = inp.dims();
+        let mut y = vec![f32::NAN; nimg * m * l];
+        // SAFETY: AVX-512 checked by the callers; the sizes are the function's contract.
+        unsafe { shift_gemm_t(m, c * kh * kw, src, &inp, nimg, bias, y.as_mut_ptr()) };
+        y
     }
 
     /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, oh, nimg)` (a 1x1
@@ -846,20 +857,8 @@ mod tests {
             }
         }
         let bias: Vec<f32> = (0..m).map(|_| rnd()).collect();
-        let inp = JitInput {
-            x: x.as_ptr(),
-            c: k,
-            h: oh,
-            w: ow,
-            kh: 1,
-            kw: 1,
-            pad: 0,
-            stride: 1,
-        };
         for (layout, with_bias) in [(0, false), (1, true), (0, true), (2, true)] {
             let trans = layout == 1;
-            // Garbage in y: every element must be overwritten.
-            let mut y = vec![f32::NAN; nimg * m * l];
             let src = if layout == 2 {
                 WeightSrc::Flipped {
                     ptr: wf.as_ptr(),
@@ -880,8 +879,7 @@ mod tests {
                 }
             };
             let b = with_bias.then_some(&bias[..]);
-            // SAFETY: AVX-512 checked by the caller; the sizes are the function's contract.
-            unsafe { shift_gemm_t(m, k, src, &inp, nimg, b, y.as_mut_ptr()) };
+            let y = jit_product(&x, (k, oh, ow), (1, 1, 0, 1), (m, nimg), src, b);
             for bi in 0..nimg {
                 for o in 0..m {
                     for q in 0..l {
@@ -937,24 +935,13 @@ mod tests {
             (h + 2 * pad - kh) / stride + 1,
             (w + 2 * pad - kw) / stride + 1,
         );
-        let inp = JitInput {
-            x: x.as_ptr(),
-            c,
-            h,
-            w,
-            kh,
-            kw,
-            pad,
-            stride,
-        };
-        let mut y = vec![f32::NAN; nimg * m * oh * ow];
         let src = WeightSrc::Mat {
             ptr: wt.as_ptr(),
             rs: k as isize,
             cs: 1,
         };
-        // SAFETY: AVX-512 checked by the caller; the sizes are the function's contract.
-        unsafe { shift_gemm_t(m, k, src, &inp, nimg, Some(&bias), y.as_mut_ptr()) };
+        let geo = (kh, kw, pad, stride);
+        let y = jit_product(&x, (c, h, w), geo, (m, nimg), src, Some(&bias));
         for b in 0..nimg {
             for o in 0..m {
                 for (oy, ox) in (0..oh).flat_map(|a| (0..ow).map(move |z| (a, z))) {
