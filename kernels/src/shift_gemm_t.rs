@@ -53,9 +53,12 @@ const WIDE_PITCH: usize = 64;
 /// to memory and back, and the packing took 12 % of a 768->256 14x20 layer.
 const BIG_WEIGHTS: usize = 1 << 20;
 
-/// Elements of the pixel-major accumulator per super-block of tiles (512 KiB): on the large
+/// Elements of the pixel-major accumulator per super-block of tiles (1 MiB): on the large
 /// maps the whole accumulator (up to 17 MB) went to memory and back once per depth block.
-const SUPER_FLOATS: usize = 1 << 17;
+/// (512 KiB before: A/B 1 MiB is +2.5 % on the 768->256 14x20 and 256->256 14x20 input
+/// gradients, whose channel split repacks the weights per super-block, and +1 % on three
+/// forwards; 2 MiB was no better.)
+const SUPER_FLOATS: usize = 1 << 18;
 
 /// Tiles from which a product of at most two panels splits its pixels among the threads
 /// whatever their shares: a tile more for one thread is then under 1 % of its work.
@@ -325,6 +328,38 @@ unsafe fn kernel_t<const NV: usize>(
     }
 }
 
+/// Cache lines prefetched into L2 a few after each kernel call, spread over a depth block's
+/// compute rather than issued in one burst.
+#[cfg(target_arch = "x86_64")]
+#[derive(Default)]
+struct Spread {
+    lines: Vec<usize>,
+    at: usize,
+    per_call: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Spread {
+    /// Starts over with the lines `fill` appends, spread over `calls` kernel calls.
+    fn start(&mut self, calls: usize, fill: impl FnOnce(&mut Vec<usize>)) {
+        self.lines.clear();
+        fill(&mut self.lines);
+        self.at = 0;
+        self.per_call = self.lines.len().div_ceil(calls.max(1));
+    }
+
+    /// Prefetches the next few lines.
+    #[inline]
+    fn step(&mut self) {
+        let end = (self.at + self.per_call).min(self.lines.len());
+        for &a in &self.lines[self.at..end] {
+            // SAFETY: a prefetch never faults, whatever the address.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(a as *const i8) };
+        }
+        self.at = end;
+    }
+}
+
 /// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `ct`
 /// (`ldt` floats per pixel, channel 0 of `pw` at column 0).
 #[cfg(target_arch = "x86_64")]
@@ -354,6 +389,7 @@ unsafe fn run(
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
     // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
     let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
+    let mut source = Spread::default();
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
         let sb = inp.super_block(
@@ -367,6 +403,15 @@ unsafe fn run(
             let kc = tkc.min(k - pc);
             inp.depth_block(&sb, (pc, kc), &mut jbuf, &mut joffs);
             let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
+            // The input rows of the next depth block, into L2 while this one computes, for
+            // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
+            // maps, and -2 to +2 % as one burst per block).
+            let npc = pc + kc;
+            source.start((s1 - s0) * panels, |v| {
+                if npc < k {
+                    inp.source_lines(&sb, (npc, tkc.min(k - npc)), v)
+                }
+            });
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -393,6 +438,7 @@ unsafe fn run(
                     let wp = block.add(jp * kc * NR);
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
                     for t in b0..b1 {
+                        source.step();
                         let (src, c) = (srcs.add((t - s0) * MR), ct.add(t * MR * ldt + jp * NR));
                         match nv {
                             4 => kernel_t::<4>(kc, x, src, offs, wp, c, ldt, pc == 0),
@@ -526,6 +572,35 @@ impl JitInput {
         SuperBlock { segs, plane, seg }
     }
 
+    /// The input rows `iy0..iy1` that output rows `ya..=yb` read: those whose padded row
+    /// `s (ya + rr) + py` has `rr` below the phase rows read.
+    fn input_rows(&self, ya: usize, yb: usize) -> (usize, usize) {
+        let (s, pad, h) = (self.stride, self.pad, self.h);
+        let reach = (self.kh - 1) / s + 1;
+        let iy0 = (s * ya).saturating_sub(pad).min(h);
+        let iy1 = (s * (yb + reach - 1) + s).saturating_sub(pad).min(h);
+        (iy0, iy1)
+    }
+
+    /// Appends the cache lines of the input that [`Self::depth_block`] copies for depth rows
+    /// `pc..pc + kc` of the super-block `sb`.
+    fn source_lines(&self, sb: &SuperBlock, (pc, kc): (usize, usize), out: &mut Vec<usize>) {
+        let kk = self.kh * self.kw;
+        let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
+        for &(b, ya, yb) in &sb.segs {
+            let (iy0, iy1) = self.input_rows(ya, yb);
+            if iy0 == iy1 {
+                continue;
+            }
+            let bytes = 4 * (iy1 - iy0) * self.w;
+            for ci in c0..c1 {
+                let plane = (b * self.c + ci) * self.h;
+                let a = self.x.wrapping_add((plane + iy0) * self.w) as usize;
+                out.extend((a / 64..=(a + bytes - 1) / 64).map(|l| l * 64));
+            }
+        }
+    }
+
     /// The valid pixels of input channels `c0..c1` for the super-block `sb` into `buf`, whose
     /// padding [`Self::super_block`] zeroed: input row by input row, each split into its
     /// stride phases at once (stride 1 or 2, every phase read).
@@ -536,13 +611,10 @@ impl JitInput {
     unsafe fn copy_rows(&self, sb: &SuperBlock, (c0, c1): (usize, usize), buf: &mut [f32]) {
         let (_, _, wq) = self.dims();
         let (s, pad, w) = (self.stride, self.pad, self.w);
-        let reach = (self.kh - 1) / s + 1;
         let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
         let dst = buf.as_mut_ptr();
         for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
-            // Input rows whose padded row s (ya + rr) + py has rr < the rows read.
-            let iy0 = (s * ya).saturating_sub(pad).min(self.h);
-            let iy1 = (s * (yb + reach - 1) + s).saturating_sub(pad).min(self.h);
+            let (iy0, iy1) = self.input_rows(ya, yb);
             for ci in c0..c1 {
                 let plane = self.x.add((b * self.c + ci) * self.h * w);
                 let slot = j * sb.seg + (ci - c0) * s * s * sb.plane;
