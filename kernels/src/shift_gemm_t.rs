@@ -1062,6 +1062,63 @@ mod tests {
     }
 
     #[test]
+    fn prefetched_source_lines_cover_the_rows_each_depth_block_reads() {
+        use std::collections::HashSet;
+        // (c, h, w, kernel, pad, stride, images, pixels per super-block)
+        for &(c, h, w, kk, pad, stride, nimg, per) in &[
+            (5, 9, 20, 3, 1, 1, 3, 60),
+            (4, 7, 33, 3, 1, 2, 2, 25),
+            (3, 11, 35, 5, 2, 2, 2, 1000),
+            (6, 6, 7, 3, 0, 1, 2, 13),
+            (2, 10, 11, 5, 2, 3, 1, 7),
+        ] {
+            let x = vec![0.0f32; nimg * c * h * w];
+            let inp = JitInput {
+                x: x.as_ptr(),
+                c,
+                h,
+                w,
+                kh: kk,
+                kw: kk,
+                pad,
+                stride,
+            };
+            let (ow, l, _) = inp.dims();
+            let line = |i: usize| (x.as_ptr() as usize + 4 * i) / 64 * 64;
+            let (first, last) = (line(0), line(x.len() - 1));
+            let (mut buf, mut at) = (scratch::Buf::default(), Vec::new());
+            let k = c * kk * kk;
+            for q0 in (0..nimg * l).step_by(per) {
+                let q1 = (q0 + per).min(nimg * l);
+                let sb = inp.super_block((q0, q1), q1 - q0, TKC, &mut buf, &mut at);
+                for pc in (0..k).step_by(TKC / 4) {
+                    let kc = (TKC / 4).min(k - pc);
+                    let mut got = Vec::new();
+                    inp.source_lines(&sb, (pc, kc), &mut got);
+                    let got: HashSet<usize> = got.into_iter().collect();
+                    // Every input element a pixel of this super-block reads at these depths.
+                    for q in q0..q1 {
+                        let (b, oy, ox) = (q / l, q % l / ow, q % l % ow);
+                        for r in pc..pc + kc {
+                            let (ci, t) = (r / (kk * kk), r % (kk * kk));
+                            let (iy, ix) = (stride * oy + t / kk, stride * ox + t % kk);
+                            if (pad..h + pad).contains(&iy) && (pad..w + pad).contains(&ix) {
+                                let i = ((b * c + ci) * h + iy - pad) * w + ix - pad;
+                                assert!(
+                                    got.contains(&line(i)),
+                                    "{c}x{h}x{w} k{kk} s{stride}: q {q} r {r}"
+                                );
+                            }
+                        }
+                    }
+                    assert!(got.iter().all(|&a| (first..=last).contains(&a)));
+                }
+            }
+            scratch::give(buf);
+        }
+    }
+
+    #[test]
     fn channel_split_and_super_blocks_match_a_naive_product() {
         if !crate::gemm_avx512::available() {
             return;
