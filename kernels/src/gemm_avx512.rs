@@ -438,17 +438,19 @@ impl ConvView {
     }
 }
 
-/// Software prefetches for the next packing step, spread over the micro-kernel calls of the
-/// current one (the packers gather from many short, strided streams the hardware prefetcher
-/// does not follow).
-struct Prefetch {
-    lines: Vec<usize>,
+/// Software prefetches (into L2) for the next packing or copying step, spread over the kernel
+/// calls of the current one (the packers gather from many short, strided streams the hardware
+/// prefetcher does not follow; one burst per step queued behind itself).
+pub(crate) struct Prefetch {
+    /// The cache lines (addresses) to prefetch, in order.
+    pub(crate) lines: Vec<usize>,
     pos: usize,
     per_call: usize,
 }
 
 impl Prefetch {
-    fn new() -> Self {
+    /// An empty queue.
+    pub(crate) fn new() -> Self {
         Prefetch {
             lines: Vec::new(),
             pos: 0,
@@ -456,14 +458,15 @@ impl Prefetch {
         }
     }
 
-    /// Starts a new batch to be issued over `calls` kernel calls.
-    fn reset(&mut self, calls: usize) {
+    /// Starts a new batch (the lines now in `lines`) to be issued over `calls` kernel calls.
+    pub(crate) fn reset(&mut self, calls: usize) {
         self.pos = 0;
         self.per_call = self.lines.len().div_ceil(calls.max(1));
     }
 
+    /// Issues the next few prefetches of the batch.
     #[inline]
-    fn issue(&mut self) {
+    pub(crate) fn issue(&mut self) {
         let end = (self.pos + self.per_call).min(self.lines.len());
         for &a in &self.lines[self.pos..end] {
             // SAFETY: prefetches never fault; the address is only a hint.

@@ -328,38 +328,6 @@ unsafe fn kernel_t<const NV: usize>(
     }
 }
 
-/// Cache lines prefetched into L2 a few after each kernel call, spread over a depth block's
-/// compute rather than issued in one burst.
-#[cfg(target_arch = "x86_64")]
-#[derive(Default)]
-struct Spread {
-    lines: Vec<usize>,
-    at: usize,
-    per_call: usize,
-}
-
-#[cfg(target_arch = "x86_64")]
-impl Spread {
-    /// Starts over with the lines `fill` appends, spread over `calls` kernel calls.
-    fn start(&mut self, calls: usize, fill: impl FnOnce(&mut Vec<usize>)) {
-        self.lines.clear();
-        fill(&mut self.lines);
-        self.at = 0;
-        self.per_call = self.lines.len().div_ceil(calls.max(1));
-    }
-
-    /// Prefetches the next few lines.
-    #[inline]
-    fn step(&mut self) {
-        let end = (self.at + self.per_call).min(self.lines.len());
-        for &a in &self.lines[self.at..end] {
-            // SAFETY: a prefetch never faults, whatever the address.
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(a as *const i8) };
-        }
-        self.at = end;
-    }
-}
-
 /// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `ct`
 /// (`ldt` floats per pixel, channel 0 of `pw` at column 0).
 #[cfg(target_arch = "x86_64")]
@@ -389,7 +357,7 @@ unsafe fn run(
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
     // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
     let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
-    let mut source = Spread::default();
+    let mut source = crate::gemm_avx512::Prefetch::new();
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
         let sb = inp.super_block(
@@ -407,11 +375,11 @@ unsafe fn run(
             // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
             // maps, and -2 to +2 % as one burst per block).
             let npc = pc + kc;
-            source.start((s1 - s0) * panels, |v| {
-                if npc < k {
-                    inp.source_lines(&sb, (npc, tkc.min(k - npc)), v)
-                }
-            });
+            source.lines.clear();
+            if npc < k {
+                inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
+            }
+            source.reset((s1 - s0) * panels);
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -438,7 +406,7 @@ unsafe fn run(
                     let wp = block.add(jp * kc * NR);
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
                     for t in b0..b1 {
-                        source.step();
+                        source.issue();
                         let (src, c) = (srcs.add((t - s0) * MR), ct.add(t * MR * ldt + jp * NR));
                         match nv {
                             4 => kernel_t::<4>(kc, x, src, offs, wp, c, ldt, pc == 0),
