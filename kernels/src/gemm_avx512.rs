@@ -427,15 +427,15 @@ impl ConvView {
             let iy1 = (oy1 * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
             for ci in ci0..=ci1 {
                 let plane = self.x.wrapping_add((b * g.c_in + ci) * g.h * g.w) as usize;
-                let (lo, hi) = (plane + iy0 * g.w * 4, plane + iy1 * g.w * 4);
-                let mut a = lo & !63;
-                while a < hi {
-                    out.push(a);
-                    a += 64;
-                }
+                push_lines(out, plane + iy0 * g.w * 4, plane + iy1 * g.w * 4);
             }
         }
     }
+}
+
+/// Appends the cache lines (their start addresses) of the bytes `lo..hi`.
+pub(crate) fn push_lines(out: &mut Vec<usize>, lo: usize, hi: usize) {
+    out.extend((lo / 64..hi.div_ceil(64)).map(|l| l * 64));
 }
 
 /// Software prefetches (into L2) for the next packing or copying step, spread over the kernel

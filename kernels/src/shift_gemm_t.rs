@@ -553,20 +553,24 @@ impl JitInput {
     /// Appends the cache lines of the input that [`Self::depth_block`] copies for depth rows
     /// `pc..pc + kc` of the super-block `sb`.
     fn source_lines(&self, sb: &SuperBlock, (pc, kc): (usize, usize), out: &mut Vec<usize>) {
-        let kk = self.kh * self.kw;
-        let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
+        let (c0, c1) = self.depth_channels(pc, kc);
         for &(b, ya, yb) in &sb.segs {
             let (iy0, iy1) = self.input_rows(ya, yb);
             if iy0 == iy1 {
                 continue;
             }
-            let bytes = 4 * (iy1 - iy0) * self.w;
             for ci in c0..c1 {
-                let plane = (b * self.c + ci) * self.h;
-                let a = self.x.wrapping_add((plane + iy0) * self.w) as usize;
-                out.extend((a / 64..=(a + bytes - 1) / 64).map(|l| l * 64));
+                let plane = self.x.wrapping_add((b * self.c + ci) * self.h * self.w) as usize;
+                let row = |iy: usize| plane + 4 * iy * self.w;
+                crate::gemm_avx512::push_lines(out, row(iy0), row(iy1));
             }
         }
+    }
+
+    /// The input channels `c0..c1` that depth rows `pc..pc + kc` read.
+    fn depth_channels(&self, pc: usize, kc: usize) -> (usize, usize) {
+        let kk = self.kh * self.kw;
+        (pc / kk, (pc + kc - 1) / kk + 1)
     }
 
     /// The valid pixels of input channels `c0..c1` for the super-block `sb` into `buf`, whose
@@ -621,7 +625,7 @@ impl JitInput {
         let (_, _, wq) = self.dims();
         let (s, (sy, sx)) = (self.stride, self.phases());
         let kk = self.kh * self.kw;
-        let (c0, c1) = (pc / kk, (pc + kc - 1) / kk + 1);
+        let (c0, c1) = self.depth_channels(pc, kc);
         if s <= 2 && sy == s && sx == s {
             // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
             // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
