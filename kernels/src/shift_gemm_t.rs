@@ -12,7 +12,7 @@
 //! is how oneDNN's direct convolutions block their registers (output width by
 //! output-channel vectors).
 //!
-//! The tiles accumulate into a pixel-major buffer `[pixels, channels]`, which one
+//! The tiles accumulate into a buffer of their own `6 x 64` blocks ([`Acc`]), which one
 //! transposing pass (adding the bias) turns into the NCHW output.
 //!
 //! Inputs are not copied beforehand: [`JitInput`] pads (and splits into stride phases), for
@@ -275,11 +275,11 @@ unsafe fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, (pc, kc): (us
 }
 
 /// `ct[i, 0..16 NV] (+)= sum_p x[src[i] + offs[p]] panel[p, 0..16 NV]` for the tile's six
-/// pixels `i` (`first`: overwrite, else accumulate); `ct` rows `ldt` apart.
+/// pixels `i` (`first`: overwrite, else accumulate); `ct` is the tile's block of
+/// [`Acc`], rows `NR` apart.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
 unsafe fn kernel_t<const NV: usize>(
     kc: usize,
     x: *const f32,
@@ -287,14 +287,13 @@ unsafe fn kernel_t<const NV: usize>(
     offs: *const usize,
     panel: *const f32,
     ct: *mut f32,
-    ldt: usize,
     first: bool,
 ) {
     let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
     if !first {
         for i in 0..MR {
             for v in 0..NV {
-                _mm_prefetch::<_MM_HINT_T0>(ct.add(i * ldt + 16 * v) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(ct.add(i * NR + 16 * v) as *const i8);
             }
         }
     }
@@ -315,7 +314,7 @@ unsafe fn kernel_t<const NV: usize>(
         w = w.add(NR);
     }
     for (i, row) in acc.iter().enumerate() {
-        let r = ct.add(i * ldt);
+        let r = ct.add(i * NR);
         for (v, a) in row.iter().enumerate() {
             let p = r.add(16 * v);
             let out = if first {
@@ -328,31 +327,68 @@ unsafe fn kernel_t<const NV: usize>(
     }
 }
 
-/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `ct`
-/// (`ldt` floats per pixel, channel 0 of `pw` at column 0).
+/// A run's accumulator: per tile (from `t0`) and weight panel, a block of the tile's six
+/// pixel rows of 64 channels, so that each kernel call reads and writes 24 consecutive
+/// lines. (Rows of all the channels, `m` floats per pixel, put every tile's rows of a panel
+/// in the same few L1 sets, 2 KiB apart for 512 channels: skipping the read-back there was
+/// +5-11 %. A/B the blocks are +4-11 % on the forwards and input gradients of the 8x10,
+/// 7x10 and 4x5 maps and the 768->256 14x20 forward, and within +-2 % with one panel.)
+#[derive(Clone, Copy)]
+struct Acc {
+    ptr: *mut f32,
+    /// The run's first tile.
+    t0: usize,
+    /// The run's weight panels.
+    panels: usize,
+}
+
+impl Acc {
+    /// Floats of the blocks of `tiles` tiles and `panels` panels.
+    fn len(tiles: usize, panels: usize) -> usize {
+        tiles * panels * MR * NR
+    }
+
+    /// The block of tile `t` and panel `jp`.
+    ///
+    /// # Safety
+    /// `t0 <= t` and `jp < panels`, and the buffer holds the run's tiles.
+    unsafe fn block(&self, t: usize, jp: usize) -> *mut f32 {
+        self.ptr.add(((t - self.t0) * self.panels + jp) * MR * NR)
+    }
+
+    /// Pixel `q`'s accumulator from the run's channel `c` on (to the end of its panel).
+    ///
+    /// # Safety
+    /// As for [`Self::block`], for pixel `q`'s tile and channel `c`'s panel.
+    unsafe fn at(&self, q: usize, c: usize) -> *const f32 {
+        self.block(q / MR, c / NR).add(q % MR * NR + c % NR)
+    }
+}
+
+/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `acc`
+/// (the run's own, `acc.t0 == t0`, `acc.panels` the panels of `m` channels).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn run(
     wts: Weights,
     m: usize,
     (k, tkc): (usize, usize),
     inp: &JitInput,
     (t0, t1): (usize, usize),
-    ct: *mut f32,
-    ldt: usize,
+    acc: Acc,
     out: &Out,
 ) {
     let panels = m.div_ceil(NR);
+    debug_assert!(acc.t0 == t0 && acc.panels == panels);
     // Just-in-time packing: this depth block's panels only (they stay in L2).
     let mut local = match wts {
         Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
         Weights::Packed(_) => scratch::Buf::default(),
     };
-    // Tiles whose rows of ct stay in L2 while every depth block passes over them: this run
-    // touches only its own m columns of each row (sized by the whole row `ldt`, the channel
-    // split's super-blocks came out twice as many, each repacking the weights; A/B +6-7 % on
-    // the 768->256 8x10 input gradient, +1 % at 14x20, forwards within +-0.5 %).
+    // Tiles whose accumulator blocks stay in L2 while every depth block passes over them
+    // (sized by all the channels, not the run's own, the channel split's super-blocks came
+    // out twice as many, each repacking the weights; A/B +6-7 % on the 768->256 8x10 input
+    // gradient, +1 % at 14x20, forwards within +-0.5 %).
     let per_super =
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
     // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
@@ -407,27 +443,21 @@ unsafe fn run(
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
                     for t in b0..b1 {
                         source.issue();
-                        let (src, c) = (srcs.add((t - s0) * MR), ct.add(t * MR * ldt + jp * NR));
+                        let (src, c) = (srcs.add((t - s0) * MR), acc.block(t, jp));
                         match nv {
-                            4 => kernel_t::<4>(kc, x, src, offs, wp, c, ldt, pc == 0),
-                            3 => kernel_t::<3>(kc, x, src, offs, wp, c, ldt, pc == 0),
-                            2 => kernel_t::<2>(kc, x, src, offs, wp, c, ldt, pc == 0),
-                            _ => kernel_t::<1>(kc, x, src, offs, wp, c, ldt, pc == 0),
+                            4 => kernel_t::<4>(kc, x, src, offs, wp, c, pc == 0),
+                            3 => kernel_t::<3>(kc, x, src, offs, wp, c, pc == 0),
+                            2 => kernel_t::<2>(kc, x, src, offs, wp, c, pc == 0),
+                            _ => kernel_t::<1>(kc, x, src, offs, wp, c, pc == 0),
                         }
                     }
                 }
             }
         }
-        // The super-block's pixels are done: to NCHW while their rows of ct are in L2 (a
-        // separate parallel pass over all of ct afterwards was 2.5 % of the 192->64 32x40
-        // layer's samples; A/B this is +1.5-10 % on eight forward layers).
-        store_nchw(
-            ct,
-            ldt,
-            (s0 * MR, (s1 * MR).min(out.total)),
-            out.o0 + m,
-            out,
-        );
+        // The super-block's pixels are done: to NCHW while their blocks are in L2 (a
+        // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
+        // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
+        store_nchw(&acc, (s0 * MR, (s1 * MR).min(out.total)), out.o0 + m, out);
     }
     scratch::give(local);
     scratch::give(jbuf);
@@ -688,12 +718,12 @@ struct Out<'a> {
     bias: Option<&'a [f32]>,
 }
 
-/// `y[b, o, q] = ct[b l + q, o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
-/// images) and channels `o0..o1` (`ct`'s column 0 is channel `out.o0`), through 16x16
+/// `y[b, o, q] = acc[b l + q, o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
+/// images) and channels `o0..o1` (`acc`'s channel 0 is channel `out.o0`), through 16x16
 /// transposes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn store_nchw(ct: *const f32, ldt: usize, (q0, q1): (usize, usize), o1: usize, out: &Out) {
+unsafe fn store_nchw(acc: &Acc, (q0, q1): (usize, usize), o1: usize, out: &Out) {
     let (l, m) = (out.l, out.m);
     let mut q = q0;
     while q < q1 {
@@ -706,12 +736,11 @@ unsafe fn store_nchw(ct: *const f32, ldt: usize, (q0, q1): (usize, usize), o1: u
                 Some(bs) if c < oc => _mm512_set1_ps(bs[c0 + c]),
                 _ => _mm512_setzero_ps(),
             });
-            let col = ct.add(c0 - out.o0);
             for p in (q..end).step_by(16) {
                 let n = (end - p).min(16);
                 let mut r = [_mm512_setzero_ps(); 16];
                 for (j, v) in r.iter_mut().enumerate().take(n) {
-                    *v = _mm512_maskz_loadu_ps(cm, col.add((p + j) * ldt));
+                    *v = _mm512_maskz_loadu_ps(cm, acc.at(p + j, c0 - out.o0));
                 }
                 let t = crate::gemm_avx512::transpose16(r);
                 let qm = ((1u32 << n) - 1) as __mmask16;
@@ -754,10 +783,7 @@ pub(crate) unsafe fn shift_gemm_t(
         // Depth per block by the input's row length (`pitch` floats between rows).
         let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
         let threads = rayon::current_num_threads().max(1);
-        let ldt = m.next_multiple_of(NR);
-        // Every element of the pixel rows read back is written by the first depth block.
-        let mut ct = scratch::take(tiles * MR * ldt);
-        let (ctp, yp) = (ct.as_mut_ptr() as usize, y as usize);
+        let yp = y as usize;
         // Split the pixels unless they leave the threads less equal shares than the
         // channels in whole panels do (the small maps' many channels), or the weights are
         // big. With many tiles and at most two panels the pixels split anyway: by shares
@@ -772,6 +798,10 @@ pub(crate) unsafe fn shift_gemm_t(
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
             let per = tiles.div_ceil(threads);
+            let panels = m.div_ceil(NR);
+            // Every element of the blocks read back is written by the first depth block.
+            let mut ct = scratch::take(Acc::len(tiles, panels));
+            let ctp = ct.as_mut_ptr() as usize;
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
                 if t0 < t1 {
@@ -783,25 +813,30 @@ pub(crate) unsafe fn shift_gemm_t(
                         o0: 0,
                         bias,
                     };
-                    // SAFETY: tiles t0..t1 own their rows of ct and their pixels of y.
-                    unsafe {
-                        run(
-                            Weights::Packed(&pw),
-                            m,
-                            (k, tkc),
-                            inp,
-                            (t0, t1),
-                            ctp as *mut f32,
-                            ldt,
-                            &out,
-                        )
-                    }
+                    let acc = Acc {
+                        ptr: (ctp as *mut f32).wrapping_add(Acc::len(t0, panels)),
+                        t0,
+                        panels,
+                    };
+                    // SAFETY: tiles t0..t1 own their blocks of ct and their pixels of y.
+                    unsafe { run(Weights::Packed(&pw), m, (k, tkc), inp, (t0, t1), acc, &out) }
                 }
             });
             scratch::give(pw.buf);
+            scratch::give(ct);
         } else {
             // Channel split (few pixels): each thread packs and computes its own channels.
             let per = per_ch;
+            let panels = |o0: usize, o1: usize| (o1 - o0).div_ceil(NR);
+            // Every element of the blocks read back is written by the first depth block.
+            let mut ct = scratch::take(Acc::len(
+                tiles,
+                (0..m)
+                    .step_by(per)
+                    .map(|o0| panels(o0, (o0 + per).min(m)))
+                    .sum(),
+            ));
+            let ctp = ct.as_mut_ptr() as usize;
             (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
                 let (o0, o1) = (t * per, ((t + 1) * per).min(m));
                 let out = Out {
@@ -812,24 +847,28 @@ pub(crate) unsafe fn shift_gemm_t(
                     o0,
                     bias,
                 };
-                // SAFETY: w has rows o0..o1; this thread owns columns o0..o1 of ct and those
-                // channels of y.
+                // Threads before this one have whole panels of `per` channels each.
+                let acc = Acc {
+                    ptr: (ctp as *mut f32).wrapping_add(Acc::len(tiles, t * panels(0, per))),
+                    t0: 0,
+                    panels: panels(o0, o1),
+                };
+                // SAFETY: w has rows o0..o1; this thread owns its blocks of ct and channels
+                // o0..o1 of y.
                 unsafe {
-                    let c = (ctp as *mut f32).add(o0);
                     run(
                         Weights::Src { src: w, o0 },
                         o1 - o0,
                         (k, tkc),
                         inp,
                         (0, tiles),
-                        c,
-                        ldt,
+                        acc,
                         &out,
                     );
                 }
             });
+            scratch::give(ct);
         }
-        scratch::give(ct);
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -1102,5 +1141,11 @@ mod tests {
         // channels) in each thread's share.
         let tiles = 2 * (SUPER_FLOATS / (MR * 32)).next_multiple_of(TILES_PER_BLOCK) + 5;
         check(32, 20, 16, (tiles * MR).div_ceil(16), 1);
+        // The same for the channel split (160 channels in 80-channel halves, each its own
+        // blocks of the accumulator: an odd number of tiles shares them out less evenly).
+        let tiles = 2 * (SUPER_FLOATS / (MR * 160)).next_multiple_of(TILES_PER_BLOCK) + 5;
+        let oh = (tiles * MR).div_ceil(7) | 1;
+        assert!((7 * oh).div_ceil(MR) % 2 == 1);
+        check(160, 20, 7, oh, 1);
     }
 }
