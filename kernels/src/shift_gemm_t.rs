@@ -17,7 +17,8 @@
 //!
 //! Inputs are not copied beforehand: [`JitInput`] pads (and splits into stride phases), for
 //! each super-block of tiles and each depth block, just the rows and channels those read, in
-//! the computing thread's own buffer.
+//! the computing thread's own buffer. On small maps the border pixels get tiles of their own
+//! ([`Borders`]), which skip the depth rows of the taps that would read the padding.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -63,6 +64,13 @@ const SUPER_FLOATS: usize = 1 << 18;
 /// Tiles from which a product of at most two panels splits its pixels among the threads
 /// whatever their shares: a tile more for one thread is then under 1 % of its work.
 const PIXEL_SPLIT_MIN_TILES: usize = 128;
+
+/// The least share of a super-block's depth steps that grouping its border pixels must save:
+/// their tiles fill less well and read pixels of many rows. (A/B against no grouping: +6-13 %
+/// on the 4x5, 7x10 and 8x10 maps' forwards and input gradients (they save 12-21 % of the
+/// steps), +2-8 % on the 14x20 ones (7.5-8 %), but -3 to -4 % on the 128-channel 16x20 ones
+/// (6.2-6.9 %), which this keeps ungrouped.)
+const BORDER_GAIN: f64 = 0.07;
 
 /// Tiles per block: each weight panel is loaded once per block of tiles.
 const TILES_PER_BLOCK: usize = 24;
@@ -276,15 +284,18 @@ unsafe fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, (pc, kc): (us
 
 /// `ct[i, 0..16 NV] (+)= sum_p x[src[i] + offs[p]] panel[p, 0..16 NV]` for the tile's six
 /// pixels `i` (`first`: overwrite, else accumulate); `ct` is the tile's block of
-/// [`Acc`], rows `NR` apart.
+/// [`Acc`], rows `NR` apart. With `LIST`, the `kc` steps run the depth rows `rows[0..kc]`
+/// (`p` above): those a border tile's pixels do not read from the padding ([`Borders`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn kernel_t<const NV: usize>(
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_t<const NV: usize, const LIST: bool>(
     kc: usize,
     x: *const f32,
     src: *const usize,
     offs: *const usize,
+    rows: *const u32,
     panel: *const f32,
     ct: *mut f32,
     first: bool,
@@ -300,10 +311,15 @@ unsafe fn kernel_t<const NV: usize>(
     let mut acc = [[_mm512_setzero_ps(); NV]; MR];
     let mut w = panel;
     for p in 0..kc {
-        let o = *offs.add(p);
+        let (o, wp) = if LIST {
+            let r = *rows.add(p) as usize;
+            (*offs.add(r), panel.add(r * NR))
+        } else {
+            (*offs.add(p), w)
+        };
         let mut wv = [_mm512_setzero_ps(); NV];
         for (v, r) in wv.iter_mut().enumerate() {
-            *r = _mm512_load_ps(w.add(16 * v));
+            *r = _mm512_load_ps(wp.add(16 * v));
         }
         for (i, row) in acc.iter_mut().enumerate() {
             let s = _mm512_set1_ps(*bases[i].add(o));
@@ -327,7 +343,7 @@ unsafe fn kernel_t<const NV: usize>(
     }
 }
 
-/// A run's accumulator: per tile (from `t0`) and weight panel, a block of the tile's six
+/// A super-block's accumulator: per tile and weight panel, a block of the tile's six
 /// pixel rows of 64 channels, so that each kernel call reads and writes 24 consecutive
 /// lines. (Rows of all the channels, `m` floats per pixel, put every tile's rows of a panel
 /// in the same few L1 sets, 2 KiB apart for 512 channels: skipping the read-back there was
@@ -336,8 +352,6 @@ unsafe fn kernel_t<const NV: usize>(
 #[derive(Clone, Copy)]
 struct Acc {
     ptr: *mut f32,
-    /// The run's first tile.
-    t0: usize,
     /// The run's weight panels.
     panels: usize,
 }
@@ -348,25 +362,25 @@ impl Acc {
         tiles * panels * MR * NR
     }
 
-    /// The block of tile `t` and panel `jp`.
+    /// The block of the super-block's tile `t` and panel `jp`.
     ///
     /// # Safety
-    /// `t0 <= t` and `jp < panels`, and the buffer holds the run's tiles.
+    /// `jp < panels`, and the buffer holds tile `t`.
     unsafe fn block(&self, t: usize, jp: usize) -> *mut f32 {
-        self.ptr.add(((t - self.t0) * self.panels + jp) * MR * NR)
+        self.ptr.add((t * self.panels + jp) * MR * NR)
     }
 
-    /// Pixel `q`'s accumulator from the run's channel `c` on (to the end of its panel).
+    /// The accumulator of the tile pixel `slot` (`tile * MR + row`) from the run's channel
+    /// `c` on (to the end of its panel).
     ///
     /// # Safety
-    /// As for [`Self::block`], for pixel `q`'s tile and channel `c`'s panel.
-    unsafe fn at(&self, q: usize, c: usize) -> *const f32 {
-        self.block(q / MR, c / NR).add(q % MR * NR + c % NR)
+    /// As for [`Self::block`], for the slot's tile and channel `c`'s panel.
+    unsafe fn at(&self, slot: usize, c: usize) -> *const f32 {
+        self.block(slot / MR, c / NR).add(slot % MR * NR + c % NR)
     }
 }
 
-/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), into `acc`
-/// (the run's own, `acc.t0 == t0`, `acc.panels` the panels of `m` channels).
+/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn run(
@@ -375,11 +389,13 @@ unsafe fn run(
     (k, tkc): (usize, usize),
     inp: &JitInput,
     (t0, t1): (usize, usize),
-    acc: Acc,
     out: &Out,
 ) {
     let panels = m.div_ceil(NR);
-    debug_assert!(acc.t0 == t0 && acc.panels == panels);
+    // The super-block's accumulator (every element read back is written by the first depth
+    // block).
+    let mut abuf = scratch::Buf::default();
+    let kk = inp.kh * inp.kw;
     // Just-in-time packing: this depth block's panels only (they stay in L2).
     let mut local = match wts {
         Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
@@ -396,13 +412,22 @@ unsafe fn run(
     let mut source = crate::gemm_avx512::Prefetch::new();
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
-        let sb = inp.super_block(
-            (s0 * MR, (s1 * MR).min(out.total)),
-            (s1 - s0) * MR,
-            tkc,
-            &mut jbuf,
-            &mut jat,
-        );
+        let (q0, q1) = (s0 * MR, (s1 * MR).min(out.total));
+        let sb = inp.super_block((q0, q1), (s1 - s0) * MR, tkc, &mut jbuf, &mut jat);
+        // The border pixels in tiles of their own, where that skips enough of the padding.
+        let borders = inp.borders((q0, q1), tkc);
+        if let Some(b) = &borders {
+            jat = b.pixel.iter().map(|&q| jat[q]).collect();
+        }
+        let tiles = borders.as_ref().map_or(s1 - s0, |b| b.group.len());
+        if abuf.len() < Acc::len(tiles, panels) {
+            scratch::give(std::mem::take(&mut abuf));
+            abuf = scratch::take(Acc::len(tiles, panels));
+        }
+        let acc = Acc {
+            ptr: abuf.as_mut_ptr(),
+            panels,
+        };
         for pc in (0..k).step_by(tkc) {
             let kc = tkc.min(k - pc);
             inp.depth_block(&sb, (pc, kc), &mut jbuf, &mut joffs);
@@ -415,7 +440,8 @@ unsafe fn run(
             if npc < k {
                 inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
             }
-            source.reset((s1 - s0) * panels);
+            source.reset(tiles * panels);
+
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -436,19 +462,32 @@ unsafe fn run(
                     local.as_ptr()
                 }
             };
-            for b0 in (s0..s1).step_by(TILES_PER_BLOCK) {
-                let b1 = (b0 + TILES_PER_BLOCK).min(s1);
+            for b0 in (0..tiles).step_by(TILES_PER_BLOCK) {
+                let b1 = (b0 + TILES_PER_BLOCK).min(tiles);
                 for jp in 0..panels {
                     let wp = block.add(jp * kc * NR);
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
                     for t in b0..b1 {
+                        let (src, c) = (srcs.add(t * MR), acc.block(t, jp));
+                        // A border tile runs the depth rows its pixels read, if any (with
+                        // none in the first block it still zeroes its accumulator).
+                        let list = borders.as_ref().and_then(|b| b.rows(t, pc % kk, kc));
+                        let (n, rows) = match list {
+                            Some([]) if pc > 0 => continue,
+                            Some(l) => (l.len(), l.as_ptr()),
+                            None => (kc, std::ptr::null()),
+                        };
                         source.issue();
-                        let (src, c) = (srcs.add((t - s0) * MR), acc.block(t, jp));
-                        match nv {
-                            4 => kernel_t::<4>(kc, x, src, offs, wp, c, pc == 0),
-                            3 => kernel_t::<3>(kc, x, src, offs, wp, c, pc == 0),
-                            2 => kernel_t::<2>(kc, x, src, offs, wp, c, pc == 0),
-                            _ => kernel_t::<1>(kc, x, src, offs, wp, c, pc == 0),
+                        let first = pc == 0;
+                        match (nv, list.is_some()) {
+                            (4, false) => kernel_t::<4, false>(n, x, src, offs, rows, wp, c, first),
+                            (3, false) => kernel_t::<3, false>(n, x, src, offs, rows, wp, c, first),
+                            (2, false) => kernel_t::<2, false>(n, x, src, offs, rows, wp, c, first),
+                            (_, false) => kernel_t::<1, false>(n, x, src, offs, rows, wp, c, first),
+                            (4, true) => kernel_t::<4, true>(n, x, src, offs, rows, wp, c, first),
+                            (3, true) => kernel_t::<3, true>(n, x, src, offs, rows, wp, c, first),
+                            (2, true) => kernel_t::<2, true>(n, x, src, offs, rows, wp, c, first),
+                            (_, true) => kernel_t::<1, true>(n, x, src, offs, rows, wp, c, first),
                         }
                     }
                 }
@@ -457,10 +496,46 @@ unsafe fn run(
         // The super-block's pixels are done: to NCHW while their blocks are in L2 (a
         // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
         // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
-        store_nchw(&acc, (s0 * MR, (s1 * MR).min(out.total)), out.o0 + m, out);
+        let slots = borders.as_ref().map(|b| b.slot.as_slice());
+        store_nchw(&acc, slots, (q0, q1), out.o0 + m, out);
     }
     scratch::give(local);
+    scratch::give(abuf);
     scratch::give(jbuf);
+}
+
+/// A super-block's output pixels grouped by the kernel taps that read the input rather than
+/// its zero padding, each group in tiles of its own, so that the tiles of the border pixels
+/// skip the depth rows of their other taps (oneDNN's direct convolutions skip them too: a
+/// 4x5 map's 3x3 taps are 28 % padding, a 7x10 map's 16 %, a 14x20 map's 8 %).
+struct Borders {
+    /// Per tile, its group.
+    group: Vec<usize>,
+    /// Per group, its taps (bit `ky kw + kx`).
+    taps: Vec<u64>,
+    /// Taps per pixel (`kh kw`).
+    kk: usize,
+    /// Per group and depth block phase `ph` (`pc % kk`, the first row's tap), the rows `p`
+    /// of a block (up to `tkc`) whose tap `(ph + p) % kk` the group reads; empty for the
+    /// full group.
+    rows: Vec<Vec<u32>>,
+    /// Per tile pixel (`tile * MR + row`), its output pixel (from the super-block's first);
+    /// a group's last tile repeats its first pixel.
+    pixel: Vec<usize>,
+    /// Per output pixel (from the super-block's first), its tile pixel.
+    slot: Vec<usize>,
+}
+
+impl Borders {
+    /// The rows below `kc` that tile `t` runs of a block at phase `ph`, or `None` for all.
+    fn rows(&self, t: usize, ph: usize, kc: usize) -> Option<&[u32]> {
+        let g = self.group[t];
+        if self.taps[g] == u64::MAX {
+            return None;
+        }
+        let r = &self.rows[g * self.kk + ph];
+        Some(&r[..r.partition_point(|&p| (p as usize) < kc)])
+    }
 }
 
 /// A convolution's input `[n, c, h, w]` (zero padding `pad`, a `kh x kw` kernel, a stride,
@@ -568,6 +643,115 @@ impl JitInput {
         }
         at.resize(n, at[0]);
         SuperBlock { segs, plane, seg }
+    }
+
+    /// The output pixels `q0..q1` grouped by the taps that read the input (not the padding),
+    /// if that saves at least [`BORDER_GAIN`] of the tiles' depth steps (rows of up to `tkc`
+    /// per depth block).
+    fn borders(&self, (q0, q1): (usize, usize), tkc: usize) -> Option<Borders> {
+        let kk = self.kh * self.kw;
+        if kk > 64 || q0 == q1 {
+            return None;
+        }
+        let (ow, l, _) = self.dims();
+        // Each output row's (column's) class: which kernel rows (columns) read the input, bit
+        // t for 0 <= s o + t - pad < n; a pixel's class is its row's and its column's.
+        let classes = |n_out: usize, k: usize, n: usize| {
+            let mut masks: Vec<u64> = Vec::new();
+            let ids: Vec<usize> = (0..n_out)
+                .map(|o| {
+                    let m = (0..k)
+                        .filter(|&t| {
+                            (self.stride * o + t)
+                                .checked_sub(self.pad)
+                                .is_some_and(|i| i < n)
+                        })
+                        .fold(0, |m, t| m | 1 << t);
+                    masks.iter().position(|&x| x == m).unwrap_or_else(|| {
+                        masks.push(m);
+                        masks.len() - 1
+                    })
+                })
+                .collect();
+            (masks, ids)
+        };
+        let (rm, rid) = classes(l / ow, self.kh, self.h);
+        let (cm, cid) = classes(ow, self.kw, self.w);
+        let taps: Vec<u64> = (0..rm.len() * cm.len())
+            .map(|c| {
+                let (r, k) = (rm[c / cm.len()], cm[c % cm.len()]);
+                (0..kk)
+                    .filter(|&t| r >> (t / self.kw) & 1 != 0 && k >> (t % self.kw) & 1 != 0)
+                    .fold(0u64, |m, t| m | 1 << t)
+            })
+            .collect();
+        // Pixel by pixel with counters (no divisions per pixel).
+        let mut class = Vec::with_capacity(q1 - q0);
+        let (mut oy, mut ox) = (q0 % l / ow, q0 % l % ow);
+        for _ in q0..q1 {
+            class.push(rid[oy] * cm.len() + cid[ox]);
+            ox += 1;
+            if ox == ow {
+                (ox, oy) = (0, oy + 1);
+                if oy * ow == l {
+                    oy = 0;
+                }
+            }
+        }
+        let mut count = vec![0usize; taps.len()];
+        class.iter().for_each(|&c| count[c] += 1);
+        let steps: usize = (count.iter().zip(&taps))
+            .map(|(&n, &t)| n.div_ceil(MR) * t.count_ones() as usize)
+            .sum();
+        if steps as f64 > (1.0 - BORDER_GAIN) * ((q1 - q0).div_ceil(MR) * kk) as f64 {
+            return None;
+        }
+        // The groups: the classes present, the full one first; raster order within each.
+        let mut order: Vec<usize> = (0..taps.len()).filter(|&c| count[c] > 0).collect();
+        order.sort_by_key(|&c| std::cmp::Reverse(taps[c].count_ones()));
+        let mut b = Borders {
+            group: Vec::new(),
+            taps: Vec::new(),
+            kk,
+            rows: Vec::new(),
+            pixel: Vec::new(),
+            slot: vec![0; q1 - q0],
+        };
+        let mut next = vec![0; taps.len()];
+        for (g, &c) in order.iter().enumerate() {
+            next[c] = b.group.len() * MR;
+            b.group.resize(b.group.len() + count[c].div_ceil(MR), g);
+            b.taps.push(if taps[c].count_ones() as usize == kk {
+                u64::MAX
+            } else {
+                taps[c]
+            });
+        }
+        b.pixel = vec![usize::MAX; b.group.len() * MR];
+        for (q, &c) in class.iter().enumerate() {
+            (b.slot[q], b.pixel[next[c]]) = (next[c], q);
+            next[c] += 1;
+        }
+        // A group's last tile repeats its first pixel.
+        for t in 0..b.group.len() {
+            let first = b.pixel[t * MR];
+            b.pixel[t * MR..(t + 1) * MR]
+                .iter_mut()
+                .filter(|p| **p == usize::MAX)
+                .for_each(|p| *p = first);
+        }
+        for &taps in &b.taps {
+            for ph in 0..kk {
+                b.rows.push(if taps == u64::MAX {
+                    Vec::new()
+                } else {
+                    (0..tkc as u32)
+                        .filter(|&p| taps >> ((ph + p as usize) % kk) & 1 != 0)
+                        .collect()
+                });
+            }
+        }
+        Some(b)
     }
 
     /// The input rows `iy0..iy1` that output rows `ya..=yb` read: those whose padded row
@@ -718,12 +902,19 @@ struct Out<'a> {
     bias: Option<&'a [f32]>,
 }
 
-/// `y[b, o, q] = acc[b l + q, o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
-/// images) and channels `o0..o1` (`acc`'s channel 0 is channel `out.o0`), through 16x16
-/// transposes.
+/// `y[b, o, q] = acc[slot(q), o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
+/// images; `slots[q - q0]`, or `q - q0` without) and channels `o0..o1` (`acc`'s channel 0
+/// is channel `out.o0`), through 16x16 transposes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn store_nchw(acc: &Acc, (q0, q1): (usize, usize), o1: usize, out: &Out) {
+unsafe fn store_nchw(
+    acc: &Acc,
+    slots: Option<&[usize]>,
+    (q0, q1): (usize, usize),
+    o1: usize,
+    out: &Out,
+) {
+    let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
     let (l, m) = (out.l, out.m);
     let mut q = q0;
     while q < q1 {
@@ -740,7 +931,7 @@ unsafe fn store_nchw(acc: &Acc, (q0, q1): (usize, usize), o1: usize, out: &Out) 
                 let n = (end - p).min(16);
                 let mut r = [_mm512_setzero_ps(); 16];
                 for (j, v) in r.iter_mut().enumerate().take(n) {
-                    *v = _mm512_maskz_loadu_ps(cm, acc.at(p + j, c0 - out.o0));
+                    *v = _mm512_maskz_loadu_ps(cm, acc.at(slot(p + j), c0 - out.o0));
                 }
                 let t = crate::gemm_avx512::transpose16(r);
                 let qm = ((1u32 << n) - 1) as __mmask16;
@@ -798,10 +989,7 @@ pub(crate) unsafe fn shift_gemm_t(
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
             let per = tiles.div_ceil(threads);
-            let panels = m.div_ceil(NR);
-            // Every element of the blocks read back is written by the first depth block.
-            let mut ct = scratch::take(Acc::len(tiles, panels));
-            let ctp = ct.as_mut_ptr() as usize;
+
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
                 if t0 < t1 {
@@ -813,30 +1001,14 @@ pub(crate) unsafe fn shift_gemm_t(
                         o0: 0,
                         bias,
                     };
-                    let acc = Acc {
-                        ptr: (ctp as *mut f32).wrapping_add(Acc::len(t0, panels)),
-                        t0,
-                        panels,
-                    };
-                    // SAFETY: tiles t0..t1 own their blocks of ct and their pixels of y.
-                    unsafe { run(Weights::Packed(&pw), m, (k, tkc), inp, (t0, t1), acc, &out) }
+                    // SAFETY: tiles t0..t1 own their pixels of y.
+                    unsafe { run(Weights::Packed(&pw), m, (k, tkc), inp, (t0, t1), &out) }
                 }
             });
             scratch::give(pw.buf);
-            scratch::give(ct);
         } else {
             // Channel split (few pixels): each thread packs and computes its own channels.
             let per = per_ch;
-            let panels = |o0: usize, o1: usize| (o1 - o0).div_ceil(NR);
-            // Every element of the blocks read back is written by the first depth block.
-            let mut ct = scratch::take(Acc::len(
-                tiles,
-                (0..m)
-                    .step_by(per)
-                    .map(|o0| panels(o0, (o0 + per).min(m)))
-                    .sum(),
-            ));
-            let ctp = ct.as_mut_ptr() as usize;
             (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
                 let (o0, o1) = (t * per, ((t + 1) * per).min(m));
                 let out = Out {
@@ -847,14 +1019,7 @@ pub(crate) unsafe fn shift_gemm_t(
                     o0,
                     bias,
                 };
-                // Threads before this one have whole panels of `per` channels each.
-                let acc = Acc {
-                    ptr: (ctp as *mut f32).wrapping_add(Acc::len(tiles, t * panels(0, per))),
-                    t0: 0,
-                    panels: panels(o0, o1),
-                };
-                // SAFETY: w has rows o0..o1; this thread owns its blocks of ct and channels
-                // o0..o1 of y.
+                // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
                 unsafe {
                     run(
                         Weights::Src { src: w, o0 },
@@ -862,12 +1027,10 @@ pub(crate) unsafe fn shift_gemm_t(
                         (k, tkc),
                         inp,
                         (0, tiles),
-                        acc,
                         &out,
                     );
                 }
             });
-            scratch::give(ct);
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -1044,6 +1207,78 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn border_groups_skip_exactly_the_taps_that_read_the_padding() {
+        // (c, h, w, kernel, pad, stride, images, pixels per super-block)
+        let mut grouped = 0;
+        for &(c, h, w, kk, pad, stride, nimg, per) in &[
+            (3, 4, 5, 3, 1, 1, 5, 1000),
+            (2, 7, 10, 3, 1, 1, 5, 1000),
+            (2, 7, 10, 3, 1, 1, 5, 33),
+            (2, 8, 9, 3, 1, 2, 3, 1000),
+            (1, 6, 7, 5, 2, 1, 2, 1000),
+            (2, 5, 5, 3, 0, 1, 2, 1000),
+            (2, 3, 40, 3, 1, 1, 2, 1000),
+        ] {
+            let x = vec![0.0f32; nimg * c * h * w];
+            let inp = JitInput {
+                x: x.as_ptr(),
+                c,
+                h,
+                w,
+                kh: kk,
+                kw: kk,
+                pad,
+                stride,
+            };
+            let (ow, l, _) = inp.dims();
+            let reads = |q: usize, t: usize| {
+                let (oy, ox) = (q % l / ow, q % ow);
+                let (iy, ix) = (stride * oy + t / kk, stride * ox + t % kk);
+                (pad..h + pad).contains(&iy) && (pad..w + pad).contains(&ix)
+            };
+            for q0 in (0..nimg * l).step_by(per) {
+                let q1 = (q0 + per).min(nimg * l);
+                let Some(b) = inp.borders((q0, q1), TKC) else {
+                    continue;
+                };
+                grouped += 1;
+                assert_eq!(b.pixel.len(), b.group.len() * MR);
+                for q in q0..q1 {
+                    let slot = b.slot[q - q0];
+                    assert_eq!(b.pixel[slot], q - q0, "{h}x{w} s{stride}: pixel {q}");
+                    // The tile's group runs exactly the taps this pixel reads from the input.
+                    let taps = b.taps[b.group[slot / MR]];
+                    for t in 0..kk * kk {
+                        let runs = taps == u64::MAX || taps >> t & 1 != 0;
+                        assert_eq!(runs, reads(q, t), "{h}x{w} s{stride}: pixel {q} tap {t}");
+                    }
+                }
+                // Every tile pixel (the repeats too) belongs to its tile's group.
+                for (slot, &q) in b.pixel.iter().enumerate() {
+                    assert_eq!(b.group[b.slot[q] / MR], b.group[slot / MR]);
+                }
+                for (t, &g) in b.group.iter().enumerate() {
+                    for ph in 0..kk * kk {
+                        let want: Vec<u32> = (0..TKC as u32)
+                            .filter(|&p| {
+                                let tap = (ph + p as usize) % (kk * kk);
+                                b.taps[g] != u64::MAX && b.taps[g] >> tap & 1 != 0
+                            })
+                            .collect();
+                        let got = b.rows(t, ph, TKC).map_or(Vec::new(), |r| r.to_vec());
+                        assert_eq!(got, want);
+                    }
+                }
+            }
+        }
+        // Grouped: the whole 4x5 and 7x10 batches and the 3x40 strip (all its rows are
+        // borders). Not: the unpadded map, 33-pixel super-blocks and the 5x5 kernel's 25
+        // classes (too many part-filled tiles), the stride-2 map (only its first row and
+        // column are borders).
+        assert_eq!(grouped, 3);
     }
 
     #[test]
