@@ -39,14 +39,14 @@ const MR: usize = 6;
 /// gave -0.4 to -0.8 %.)
 const TKC: usize = 96;
 
-/// Depth per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of tiles
-/// there reads about 20 lines per input channel (3.8 padded rows), so 128 deep the lines
-/// and the panel (32 KiB) overflowed L1 (A/B +1-6 % on the 64->64 56x80 forward, +1-2 % on
-/// the 192->64 one and on the 64->64 input gradient; on narrower rows 64 was 5 % slower at
-/// 16x20 and within 1 % at 28x40, and 192 was 3-6 % slower everywhere).
-const TKC_WIDE: usize = 64;
+/// Tiles per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of 24
+/// tiles there reads about 20 lines per input channel (3.8 padded rows), 16 about 16. (Their
+/// depth blocks were 64 deep until the accumulator blocks, 128 deep had overflowed L1; since,
+/// A/B 96 deep with 16 tiles per block is +1-4.7 % on the four 56x80 forwards and input
+/// gradients, 96 with 24 +0.4-3 %, 48 with 24 -1 to -3 %.)
+const TILES_PER_BLOCK_WIDE: usize = 16;
 
-/// Copy pitch from which the depth blocks are [`TKC_WIDE`] deep.
+/// Copy pitch from which the blocks of tiles are [`TILES_PER_BLOCK_WIDE`] long.
 const WIDE_PITCH: usize = 64;
 
 /// Weight matrices of at least this many elements are packed one depth block at a time by
@@ -407,6 +407,11 @@ unsafe fn run(
     // gradient, +1 % at 14x20, forwards within +-0.5 %).
     let per_super =
         (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
+    let per_block = if inp.dims().2 >= WIDE_PITCH {
+        TILES_PER_BLOCK_WIDE
+    } else {
+        TILES_PER_BLOCK
+    };
     // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
     let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
     let mut source = crate::gemm_avx512::Prefetch::new();
@@ -462,8 +467,8 @@ unsafe fn run(
                     local.as_ptr()
                 }
             };
-            for b0 in (0..tiles).step_by(TILES_PER_BLOCK) {
-                let b1 = (b0 + TILES_PER_BLOCK).min(tiles);
+            for b0 in (0..tiles).step_by(per_block) {
+                let b1 = (b0 + per_block).min(tiles);
                 for jp in 0..panels {
                     let wp = block.add(jp * kc * NR);
                     let nv = (m - jp * NR).min(NR).div_ceil(16);
@@ -964,15 +969,13 @@ pub(crate) unsafe fn shift_gemm_t(
     assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
     #[cfg(target_arch = "x86_64")]
     {
-        let (_, l, pitch) = inp.dims();
+        let (_, l, _) = inp.dims();
         let total = nimg * l;
         if m == 0 || total == 0 {
             return;
         }
         assert!(k > 0, "shift_gemm_t: depth 0");
         let tiles = total.div_ceil(MR);
-        // Depth per block by the input's row length (`pitch` floats between rows).
-        let tkc = if pitch >= WIDE_PITCH { TKC_WIDE } else { TKC };
         let threads = rayon::current_num_threads().max(1);
         let yp = y as usize;
         // Split the pixels unless they leave the threads less equal shares than the
@@ -987,7 +990,7 @@ pub(crate) unsafe fn shift_gemm_t(
         let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
         if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
             // Pixel split: weights packed once for all.
-            let pw = PackedW::new((0, m), k, tkc, w, threads > 1);
+            let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
             let per = tiles.div_ceil(threads);
 
             (0..threads).into_par_iter().for_each(|t| {
@@ -1002,7 +1005,7 @@ pub(crate) unsafe fn shift_gemm_t(
                         bias,
                     };
                     // SAFETY: tiles t0..t1 own their pixels of y.
-                    unsafe { run(Weights::Packed(&pw), m, (k, tkc), inp, (t0, t1), &out) }
+                    unsafe { run(Weights::Packed(&pw), m, (k, TKC), inp, (t0, t1), &out) }
                 }
             });
             scratch::give(pw.buf);
@@ -1024,7 +1027,7 @@ pub(crate) unsafe fn shift_gemm_t(
                     run(
                         Weights::Src { src: w, o0 },
                         o1 - o0,
-                        (k, tkc),
+                        (k, TKC),
                         inp,
                         (0, tiles),
                         &out,
@@ -1151,7 +1154,7 @@ mod tests {
         }
         // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
         // tile short of six pixels, tiles across rows and images, single-column maps, and a
-        // copy wide enough for the shallower depth blocks (TKC_WIDE).
+        // copy wide enough for the shorter blocks of tiles (TILES_PER_BLOCK_WIDE).
         for &(m, k, ow, oh, nimg) in &[
             (80, 150, WIDE_PITCH + 2, 2, 2),
             (64, 27, 5, 4, 2),
