@@ -69,15 +69,27 @@ pub fn upsample_bilinear2d<T: Float>(
     );
     let ty = taps::<T>(h, oh, align_corners);
     let tx = taps::<T>(w, ow, align_corners);
-    y.par_chunks_mut(oh * ow).enumerate().for_each(|(p, yp)| {
-        let xp = &x[p * h * w..][..h * w];
-        for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-            let (r0, r1) = (&xp[y0 * w..][..w], &xp[y1 * w..][..w]);
-            for (o, &(x0, x1, wx0, wx1)) in yp[oy * ow..][..ow].iter_mut().zip(&tx) {
-                *o = wy0 * (wx0 * r0[x0] + wx1 * r0[x1]) + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
+    // Separable: each input row at the output's columns once, then each output row from two
+    // of those (contiguous, so it vectorises). The same operations in the same order as
+    // interpolating each output pixel from its four taps, at 1.5 instead of 6 multiplies
+    // per output for a 2x upsample.
+    y.par_chunks_mut(oh * ow).enumerate().for_each_init(
+        || vec![T::ZERO; h * ow],
+        |hrows, (p, yp)| {
+            let xp = &x[p * h * w..][..h * w];
+            for (hr, xr) in hrows.chunks_exact_mut(ow).zip(xp.chunks_exact(w)) {
+                for (o, &(x0, x1, wx0, wx1)) in hr.iter_mut().zip(&tx) {
+                    *o = wx0 * xr[x0] + wx1 * xr[x1];
+                }
             }
-        }
-    });
+            for (yr, &(y0, y1, wy0, wy1)) in yp.chunks_exact_mut(ow).zip(&ty) {
+                let (r0, r1) = (&hrows[y0 * ow..][..ow], &hrows[y1 * ow..][..ow]);
+                for ((o, &a), &b) in yr.iter_mut().zip(r0).zip(r1) {
+                    *o = wy0 * a + wy1 * b;
+                }
+            }
+        },
+    );
 }
 
 /// The exact adjoint (transpose) of [`upsample_bilinear2d`]: `gx[planes,h,w]` (overwritten) from `gy[planes,oh,ow]`.
@@ -104,36 +116,42 @@ pub fn upsample_bilinear2d_adjoint<T: Float>(
         "upsample_bilinear2d_adjoint: gx has {} elements, expected {planes}x{h}x{w}",
         gx.len()
     );
-    gx.fill(T::ZERO);
     if gy.is_empty() || gx.is_empty() {
+        gx.fill(T::ZERO);
         return;
     }
     let ty = taps::<T>(h, oh, align_corners);
     let tx = taps::<T>(w, ow, align_corners);
-    // Gather form of the transpose: per input index, the output taps that read it.
+    // Gather form of the horizontal transpose: per input column, the output taps that read it.
     let (xo, xe) = transpose_taps(&tx, w);
-    let (yo, ye) = transpose_taps(&ty, h);
-    gx.par_chunks_mut(h * w).enumerate().for_each(|(p, gp)| {
-        let gyp = &gy[p * oh * ow..][..oh * ow];
-        // Horizontal adjoint of every output row: hrow[oy, x] = sum_ox wx(ox, x) gy[oy, ox].
-        let mut hrows = vec![T::ZERO; oh * w];
-        for (hr, gr) in hrows.chunks_exact_mut(w).zip(gyp.chunks_exact(ow)) {
-            for (x, o) in hr.iter_mut().enumerate() {
-                *o = xe[xo[x]..xo[x + 1]]
-                    .iter()
-                    .map(|&(ox, wt)| wt * gr[ox])
-                    .sum();
-            }
-        }
-        // Vertical adjoint: gx[y] = sum_oy wy(oy, y) hrow[oy].
-        for (y, gr) in gp.chunks_exact_mut(w).enumerate() {
-            for &(oy, wt) in &ye[yo[y]..yo[y + 1]] {
-                for (o, &v) in gr.iter_mut().zip(&hrows[oy * w..][..w]) {
-                    *o += wt * v;
+    // Vertical first, so that the scalar gathers run over h rows, not oh (2x fewer for a 2x
+    // upsample); the vertical pass adds whole rows (vectorised). One buffer per task.
+    gx.par_chunks_mut(h * w).enumerate().for_each_init(
+        || vec![T::ZERO; h * ow],
+        |vrows, (p, gp)| {
+            let gyp = &gy[p * oh * ow..][..oh * ow];
+            // Vertical adjoint: vrow[y] = sum_oy wy(oy, y) gy[oy] (each output row into the
+            // two input rows it reads).
+            vrows.fill(T::ZERO);
+            for (gr, &(y0, y1, wy0, wy1)) in gyp.chunks_exact(ow).zip(&ty) {
+                for (o, &g) in vrows[y0 * ow..][..ow].iter_mut().zip(gr) {
+                    *o += wy0 * g;
+                }
+                for (o, &g) in vrows[y1 * ow..][..ow].iter_mut().zip(gr) {
+                    *o += wy1 * g;
                 }
             }
-        }
-    });
+            // Horizontal adjoint of each: gx[y, x] = sum_ox wx(ox, x) vrow[y, ox].
+            for (gr, vr) in gp.chunks_exact_mut(w).zip(vrows.chunks_exact(ow)) {
+                for (x, o) in gr.iter_mut().enumerate() {
+                    *o = xe[xo[x]..xo[x + 1]]
+                        .iter()
+                        .map(|&(ox, wt)| wt * vr[ox])
+                        .sum();
+                }
+            }
+        },
+    );
 }
 
 /// For each input index `i`, the `(output index, weight)` pairs of `taps` that read `i` (CSR).
