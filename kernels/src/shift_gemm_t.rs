@@ -1212,6 +1212,24 @@ mod tests {
         }
     }
 
+    /// A [`JitInput`] over `x` (images of `c x h x w`) for a square `kk x kk` kernel.
+    fn square_input(
+        x: &[f32],
+        (c, h, w): (usize, usize, usize),
+        (kk, pad, stride): (usize, usize, usize),
+    ) -> JitInput {
+        JitInput {
+            x: x.as_ptr(),
+            c,
+            h,
+            w,
+            kh: kk,
+            kw: kk,
+            pad,
+            stride,
+        }
+    }
+
     #[test]
     fn border_groups_skip_exactly_the_taps_that_read_the_padding() {
         // (c, h, w, kernel, pad, stride, images, pixels per super-block)
@@ -1226,16 +1244,7 @@ mod tests {
             (2, 3, 40, 3, 1, 1, 2, 1000),
         ] {
             let x = vec![0.0f32; nimg * c * h * w];
-            let inp = JitInput {
-                x: x.as_ptr(),
-                c,
-                h,
-                w,
-                kh: kk,
-                kw: kk,
-                pad,
-                stride,
-            };
+            let inp = square_input(&x, (c, h, w), (kk, pad, stride));
             let (ow, l, _) = inp.dims();
             let reads = |q: usize, t: usize| {
                 let (oy, ox) = (q % l / ow, q % ow);
@@ -1322,16 +1331,7 @@ mod tests {
             (2, 10, 11, 5, 2, 3, 1, 7),
         ] {
             let x = vec![0.0f32; nimg * c * h * w];
-            let inp = JitInput {
-                x: x.as_ptr(),
-                c,
-                h,
-                w,
-                kh: kk,
-                kw: kk,
-                pad,
-                stride,
-            };
+            let inp = square_input(&x, (c, h, w), (kk, pad, stride));
             let (ow, l, _) = inp.dims();
             let line = |i: usize| (x.as_ptr() as usize + 4 * i) / 64 * 64;
             let (first, last) = (line(0), line(x.len() - 1));
