@@ -54,7 +54,7 @@ const WIDE_PITCH: usize = 64;
 /// to memory and back, and the packing took 12 % of a 768->256 14x20 layer.
 const BIG_WEIGHTS: usize = 1 << 20;
 
-/// Elements of the pixel-major accumulator per super-block of tiles (1 MiB): on the large
+/// Elements of the accumulator ([`Acc`]) per super-block of tiles (1 MiB): on the large
 /// maps the whole accumulator (up to 17 MB) went to memory and back once per depth block.
 /// (512 KiB before: A/B 1 MiB is +2.5 % on the 768->256 14x20 and 256->256 14x20 input
 /// gradients, whose channel split repacks the weights per super-block, and +1 % on three
@@ -516,7 +516,8 @@ unsafe fn run(
 struct Borders {
     /// Per tile, its group.
     group: Vec<usize>,
-    /// Per group, its taps (bit `ky kw + kx`).
+    /// Per group, its taps (bit `ky kw + kx`; `u64::MAX` for all of them, which run every
+    /// depth row without a list).
     taps: Vec<u64>,
     /// Taps per pixel (`kh kw`).
     kk: usize,
