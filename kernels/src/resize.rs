@@ -71,8 +71,8 @@ pub fn upsample_bilinear2d<T: Float>(
     let tx = taps::<T>(w, ow, align_corners);
     // Separable: each input row at the output's columns once, then each output row from two
     // of those (contiguous, so it vectorises). The same operations in the same order as
-    // interpolating each output pixel from its four taps, at 1.5 instead of 6 multiplies
-    // per output for a 2x upsample.
+    // interpolating each output pixel from its four taps, at 3 instead of 6 multiplies per
+    // output for a 2x upsample (1 for the input rows, 2 for the blend).
     y.par_chunks_mut(oh * ow).enumerate().for_each_init(
         || vec![T::ZERO; h * ow],
         |hrows, (p, yp)| {
@@ -331,6 +331,33 @@ mod tests {
         upsample_bilinear2d(&x, 1, 2, 2, 4, 4, true, &mut y);
         let t = 1.0 / 3.0;
         assert!((y[1] - (1.0 + t)).abs() < 1e-12 && y[15] == 4.0);
+    }
+
+    #[test]
+    fn separable_forward_is_the_four_tap_blend_exactly() {
+        for &(h, w, oh, ow) in SHAPES {
+            for ac in [false, true] {
+                let planes = 2;
+                let x: Vec<f32> = (0..planes * h * w)
+                    .map(|i| (i as f32 * 0.37).sin())
+                    .collect();
+                let mut y = vec![0.0f32; planes * oh * ow];
+                upsample_bilinear2d(&x, planes, h, w, oh, ow, ac, &mut y);
+                let (ty, tx) = (taps::<f32>(h, oh, ac), taps::<f32>(w, ow, ac));
+                for p in 0..planes {
+                    for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                        let r0 = &x[(p * h + y0) * w..][..w];
+                        let r1 = &x[(p * h + y1) * w..][..w];
+                        for (ox, &(x0, x1, wx0, wx1)) in tx.iter().enumerate() {
+                            let want = wy0 * (wx0 * r0[x0] + wx1 * r0[x1])
+                                + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
+                            let got = y[(p * oh + oy) * ow + ox];
+                            assert_eq!(got.to_bits(), want.to_bits(), "{h}x{w}->{oh}x{ow}");
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -386,16 +386,15 @@ impl Acc {
 unsafe fn run(
     wts: Weights,
     m: usize,
-    (k, tkc): (usize, usize),
+    k: usize,
     inp: &JitInput,
     (t0, t1): (usize, usize),
     out: &Out,
 ) {
-    let panels = m.div_ceil(NR);
+    let (panels, tkc) = (m.div_ceil(NR), TKC);
     // The super-block's accumulator (every element read back is written by the first depth
     // block).
     let mut abuf = scratch::Buf::default();
-    let kk = inp.kh * inp.kw;
     // Just-in-time packing: this depth block's panels only (they stay in L2).
     let mut local = match wts {
         Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
@@ -446,7 +445,6 @@ unsafe fn run(
                 inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
             }
             source.reset(tiles * panels);
-
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
                 Weights::Src { src, o0 } => {
@@ -476,7 +474,7 @@ unsafe fn run(
                         let (src, c) = (srcs.add(t * MR), acc.block(t, jp));
                         // A border tile runs the depth rows its pixels read, if any (with
                         // none in the first block it still zeroes its accumulator).
-                        let list = borders.as_ref().and_then(|b| b.rows(t, pc % kk, kc));
+                        let list = borders.as_ref().and_then(|b| b.rows(t, pc, kc));
                         let (n, rows) = match list {
                             Some([]) if pc > 0 => continue,
                             Some(l) => (l.len(), l.as_ptr()),
@@ -533,13 +531,14 @@ struct Borders {
 }
 
 impl Borders {
-    /// The rows below `kc` that tile `t` runs of a block at phase `ph`, or `None` for all.
-    fn rows(&self, t: usize, ph: usize, kc: usize) -> Option<&[u32]> {
+    /// The rows below `kc` that tile `t` runs of the depth block from row `pc`, or `None` for
+    /// all.
+    fn rows(&self, t: usize, pc: usize, kc: usize) -> Option<&[u32]> {
         let g = self.group[t];
         if self.taps[g] == u64::MAX {
             return None;
         }
-        let r = &self.rows[g * self.kk + ph];
+        let r = &self.rows[g * self.kk + pc % self.kk];
         Some(&r[..r.partition_point(|&p| (p as usize) < kc)])
     }
 }
@@ -993,7 +992,6 @@ pub(crate) unsafe fn shift_gemm_t(
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
             let per = tiles.div_ceil(threads);
-
             (0..threads).into_par_iter().for_each(|t| {
                 let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
                 if t0 < t1 {
@@ -1006,7 +1004,7 @@ pub(crate) unsafe fn shift_gemm_t(
                         bias,
                     };
                     // SAFETY: tiles t0..t1 own their pixels of y.
-                    unsafe { run(Weights::Packed(&pw), m, (k, TKC), inp, (t0, t1), &out) }
+                    unsafe { run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out) }
                 }
             });
             scratch::give(pw.buf);
@@ -1028,7 +1026,7 @@ pub(crate) unsafe fn shift_gemm_t(
                     run(
                         Weights::Src { src: w, o0 },
                         o1 - o0,
-                        (k, TKC),
+                        k,
                         inp,
                         (0, tiles),
                         &out,
