@@ -1155,6 +1155,7 @@ fn forward_impl<T: Float>(
                             &sh.exact_view(g, false),
                             beta,
                             yp,
+                            crate::gemm_avx512::STREAM_MIN_BYTES,
                         )
                     };
                 }

@@ -15,6 +15,11 @@ const NR: usize = 48;
 pub(crate) const KC: usize = 192;
 pub(crate) const MC: usize = 192;
 const NC: usize = NR * 12;
+/// A thread's share of a product's output from which [`sgemm_src_images`] streams it past the
+/// caches (non-temporal stores): 4x a core's 2 MiB L2, so the share could not stay there for
+/// the next op anyway, and the stores skip reading each line before writing it (the 224x320
+/// stem's 11.5 MiB shares, A/B +5-9 %; the 128x160 stem's 3.3 MiB ones were neutral).
+pub(crate) const STREAM_MIN_BYTES: usize = 8 << 20;
 
 /// True when the AVX-512 path can run on this CPU.
 pub(crate) fn available() -> bool {
@@ -798,6 +803,8 @@ pub(crate) fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
 }
 
 /// `c[0..mr, 0..nr] = alpha * a_panel b_panel + beta * c` (`beta == 0`: `c` is not read).
+/// With `stream` (only with `beta == 0`) full 64-byte-aligned vectors of `c` are written with
+/// non-temporal stores; the caller fences them ([`_mm_sfence`]).
 ///
 /// Narrow tail panels (`nr <= 32`, `nr <= 16`) run a kernel with fewer column vectors, so
 /// they do not pay for the full 48-column tile.
@@ -814,13 +821,14 @@ unsafe fn kernel(
     nr: usize,
     alpha: f32,
     beta: f32,
+    stream: bool,
 ) {
     if nr > 32 {
-        kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+        kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
     } else if nr > 16 {
-        kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+        kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
     } else {
-        kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta)
+        kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
     }
 }
 
@@ -839,11 +847,12 @@ unsafe fn kernel_nv<const NV: usize>(
     nr: usize,
     alpha: f32,
     beta: f32,
+    stream: bool,
 ) {
     debug_assert!(nr <= 16 * NV && NV <= NR / 16);
     // The c tile is read (beta != 0) and written after the loop: fetch its lines now, so
     // their latency hides behind the products.
-    for i in 0..mr {
+    for i in 0..if stream { 0 } else { mr } {
         for v in 0..NV {
             _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
         }
@@ -883,6 +892,10 @@ unsafe fn kernel_nv<const NV: usize>(
                 continue;
             }
             let p = cr.add(16 * v);
+            if stream && m == 0xffff && (p as usize).is_multiple_of(64) {
+                _mm512_stream_ps(p, _mm512_mul_ps(alphav, row[v]));
+                continue;
+            }
             let r = if beta == 0.0 {
                 _mm512_mul_ps(alphav, row[v])
             } else {
@@ -1112,7 +1125,8 @@ pub(crate) unsafe fn prepack_a(
     out
 }
 
-/// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`).
+/// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`); `stream`:
+/// written with non-temporal stores where `beta` is 0 and `k` is one depth block.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn sgemm_st(
@@ -1128,6 +1142,7 @@ unsafe fn sgemm_st(
     c: *mut f32,
     rsc: usize,
     pre: Option<PackedA>,
+    stream: bool,
 ) {
     let (j_begin, j_end) = n;
     let (k_begin, k_end) = k;
@@ -1156,6 +1171,7 @@ unsafe fn sgemm_st(
     // the next b block gathers.
     let mut pf = Prefetch::new();
     let mut b_lines = Vec::new();
+    let stream = stream && beta == 0.0 && k_end - k_begin <= KC;
     let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
         if pc + KC < k_end {
             Some((jc, pc + KC))
@@ -1222,11 +1238,15 @@ unsafe fn sgemm_st(
                             NR.min(nc - jr),
                             alpha,
                             beta_eff,
+                            stream,
                         );
                     }
                 }
             }
         }
+    }
+    if stream {
+        _mm_sfence();
     }
     scratch::give(pa);
     scratch::give(pb);
@@ -1322,7 +1342,21 @@ pub(crate) unsafe fn sgemm_src(
         let mut buf = scratch::Buf::default();
         if threads <= 1 || work < (1 << 18) {
             let pk = pre(n, &mut buf);
-            sgemm_st(m, (0, k), (0, n), alpha, a, rsa, csa, b, beta, c, n, pk);
+            sgemm_st(
+                m,
+                (0, k),
+                (0, n),
+                alpha,
+                a,
+                rsa,
+                csa,
+                b,
+                beta,
+                c,
+                n,
+                pk,
+                false,
+            );
         } else if k >= 4 * m.max(n) {
             // Reduction-heavy (weight gradients): split the depth, each thread packs only its
             // share of b; partial products are summed afterwards.
@@ -1353,6 +1387,7 @@ pub(crate) unsafe fn sgemm_src(
                     cc,
                     n,
                     None,
+                    false,
                 )
             });
             add_partials(std::slice::from_raw_parts_mut(c, m * n), partial);
@@ -1376,6 +1411,7 @@ pub(crate) unsafe fn sgemm_src(
                     cp as *mut f32,
                     n,
                     pk,
+                    false,
                 )
             });
         } else {
@@ -1398,6 +1434,7 @@ pub(crate) unsafe fn sgemm_src(
                     (cp as *mut f32).add(i0 * n),
                     n,
                     pk.map(|p| PackedA { row0: i0, ..p }),
+                    false,
                 )
             });
         }
@@ -1415,6 +1452,10 @@ pub(crate) unsafe fn sgemm_src(
 /// `i` at `y[(b m + i) l + q]`), so no group buffer is copied out afterwards. The columns
 /// split evenly between the threads, each share cut at image ends.
 ///
+/// With `beta` 0 and `k` within one depth block, a thread whose share of `y` is at least
+/// `stream_min_bytes` writes it with non-temporal stores ([`STREAM_MIN_BYTES`] is the
+/// convolutions' choice); the results are the same either way.
+///
 /// # Safety
 /// As [`sgemm_src`]; `y` holds `nb m l` elements.
 #[allow(clippy::too_many_arguments)]
@@ -1428,6 +1469,7 @@ pub(crate) unsafe fn sgemm_src_images(
     b: &BSrc,
     beta: f32,
     y: *mut f32,
+    stream_min_bytes: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -1447,6 +1489,7 @@ pub(crate) unsafe fn sgemm_src_images(
             }
         });
         let (ap, yp) = (a as usize, y as usize);
+        let stream = m * cols * size_of::<f32>() >= stream_min_bytes;
         (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
             let (mut j, j1) = (bi * cols, ((bi + 1) * cols).min(n));
             while j < j1 {
@@ -1469,6 +1512,7 @@ pub(crate) unsafe fn sgemm_src_images(
                     c,
                     l,
                     pk,
+                    stream,
                 );
                 j = e;
             }
@@ -1537,37 +1581,54 @@ mod tests {
             return;
         }
         // Images whose pixels are not whole 48-column tiles, shares cut inside an image,
-        // one image, and enough columns per share for the prepacked a (over NC).
+        // one image, enough columns per share for the prepacked a (over NC), and images of
+        // whole vectors (streamed stores where aligned).
         for (m, k, nb, l, beta) in [
             (20, 30, 3, 101, 0.0),
             (64, 147, 5, 700, 1.0),
             (9, 5, 1, 50, 1.0),
             (16, 40, 2, 2 * NC + 7, 0.0),
+            (64, 147, 3, 1280, 0.0),
+            (24, 300, 2, 2 * NC, 0.0),
         ] {
             let n = nb * l;
             let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 13) as f32 - 6.0).collect();
             let bm: Vec<f32> = (0..k * n).map(|i| ((i * 5) % 11) as f32 * 0.25).collect();
             let y0: Vec<f32> = (0..nb * m * l).map(|i| (i % 3) as f32).collect();
-            let mut y = y0.clone();
             let b = BSrc::Mat {
                 ptr: bm.as_ptr(),
                 rs: n as isize,
                 cs: 1,
             };
-            // SAFETY: AVX-512 checked above; a is m x k, b k x n, y nb x m x l.
-            unsafe {
-                sgemm_src_images(
-                    m,
-                    k,
-                    (nb, l),
-                    a.as_ptr(),
-                    k as isize,
-                    1,
-                    &b,
-                    beta,
-                    y.as_mut_ptr(),
-                )
+            let run = |stream_min_bytes: usize, off: usize| {
+                let mut yb = crate::Aligned::filled(nb * m * l + 16, 0.0f32, 1 << 14);
+                yb[off..off + nb * m * l].copy_from_slice(&y0);
+                // SAFETY: AVX-512 checked above; a is m x k, b k x n, yb[off..] nb x m x l.
+                unsafe {
+                    sgemm_src_images(
+                        m,
+                        k,
+                        (nb, l),
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        &b,
+                        beta,
+                        yb.as_mut_ptr().add(off),
+                        stream_min_bytes,
+                    )
+                };
+                yb[off..off + nb * m * l].to_vec()
             };
+            let y = run(usize::MAX, 0);
+            // Streamed stores (aligned, and misaligned where they fall back to plain ones)
+            // write the same values.
+            for off in [0, 1] {
+                assert!(
+                    run(0, off) == y,
+                    "{m}x{k}x{nb}x{l}: streamed at offset {off} differs"
+                );
+            }
             for img in 0..nb {
                 for i in 0..m {
                     for q in 0..l {
