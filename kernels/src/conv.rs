@@ -1004,7 +1004,18 @@ fn forward_channel_vectors(
     };
     // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w describes
     // c_out x k; y is n x c_out x oh ow.
-    unsafe { shift_gemm_t(g.c_out, g.k_len(), w, &inp, g.n, bias, y.as_mut_ptr()) };
+    unsafe {
+        shift_gemm_t(
+            g.c_out,
+            g.k_len(),
+            w,
+            &inp,
+            g.n,
+            bias,
+            y.as_mut_ptr(),
+            crate::gemm_avx512::STREAM_MIN_BYTES,
+        )
+    };
 }
 
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.

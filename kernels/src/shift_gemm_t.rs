@@ -414,6 +414,9 @@ unsafe fn run(
     // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
     let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
     let mut source = crate::gemm_avx512::Prefetch::new();
+    // A share that cannot stay in the caches for the next op goes past them (see
+    // STREAM_MIN_BYTES).
+    let stream = (t1 - t0) * MR * m * size_of::<f32>() >= out.stream_min_bytes;
     for s0 in (t0..t1).step_by(per_super) {
         let s1 = (s0 + per_super).min(t1);
         let (q0, q1) = (s0 * MR, (s1 * MR).min(out.total));
@@ -500,7 +503,10 @@ unsafe fn run(
         // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
         // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
         let slots = borders.as_ref().map(|b| b.slot.as_slice());
-        store_nchw(&acc, slots, (q0, q1), out.o0 + m, out);
+        store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
+    }
+    if stream {
+        _mm_sfence();
     }
     scratch::give(local);
     scratch::give(abuf);
@@ -905,11 +911,15 @@ struct Out<'a> {
     total: usize,
     o0: usize,
     bias: Option<&'a [f32]>,
+    /// A thread's share of `y` from which it is written with non-temporal stores.
+    stream_min_bytes: usize,
 }
 
 /// `y[b, o, q] = acc[slot(q), o - o0] + bias[o]` for the pixels `q0..q1` (counted over all
 /// images; `slots[q - q0]`, or `q - q0` without) and channels `o0..o1` (`acc`'s channel 0
-/// is channel `out.o0`), through 16x16 transposes.
+/// is channel `out.o0`), through 16x16 transposes of 16 pixels that start a cache line
+/// where the planes allow (whole lines; `stream`: written with non-temporal stores, which
+/// the caller fences).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn store_nchw(
@@ -918,6 +928,7 @@ unsafe fn store_nchw(
     (q0, q1): (usize, usize),
     o1: usize,
     out: &Out,
+    stream: bool,
 ) {
     let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
     let (l, m) = (out.l, out.m);
@@ -932,8 +943,9 @@ unsafe fn store_nchw(
                 Some(bs) if c < oc => _mm512_set1_ps(bs[c0 + c]),
                 _ => _mm512_setzero_ps(),
             });
-            for p in (q..end).step_by(16) {
-                let n = (end - p).min(16);
+            let mut p = q;
+            while p < end {
+                let n = (end - p).min(16 - (p - b * l) % 16);
                 let mut r = [_mm512_setzero_ps(); 16];
                 for (j, v) in r.iter_mut().enumerate().take(n) {
                     *v = _mm512_maskz_loadu_ps(cm, acc.at(slot(p + j), c0 - out.o0));
@@ -942,8 +954,13 @@ unsafe fn store_nchw(
                 let qm = ((1u32 << n) - 1) as __mmask16;
                 for c in 0..oc {
                     let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
-                    _mm512_mask_storeu_ps(dst, qm, _mm512_add_ps(t[c], bv[c]));
+                    if stream && n == 16 && (dst as usize).is_multiple_of(64) {
+                        _mm512_stream_ps(dst, _mm512_add_ps(t[c], bv[c]));
+                    } else {
+                        _mm512_mask_storeu_ps(dst, qm, _mm512_add_ps(t[c], bv[c]));
+                    }
                 }
+                p += n;
             }
         }
         q = end;
@@ -956,7 +973,8 @@ unsafe fn store_nchw(
 /// # Safety
 /// Requires AVX-512F. `inp.x` holds `nimg` images of `inp.c x inp.h x inp.w`; `k` is
 /// `c kh kw`; `w` describes an `m x k` matrix; `y` holds `nimg * m * oh * ow` elements and
-/// aliases nothing.
+/// aliases nothing. A thread whose share of `y` is at least `stream_min_bytes` writes it
+/// with non-temporal stores (the same values).
 pub(crate) unsafe fn shift_gemm_t(
     m: usize,
     k: usize,
@@ -965,6 +983,7 @@ pub(crate) unsafe fn shift_gemm_t(
     nimg: usize,
     bias: Option<&[f32]>,
     y: *mut f32,
+    stream_min_bytes: usize,
 ) {
     assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
     #[cfg(target_arch = "x86_64")]
@@ -1002,6 +1021,7 @@ pub(crate) unsafe fn shift_gemm_t(
                         total,
                         o0: 0,
                         bias,
+                        stream_min_bytes,
                     };
                     // SAFETY: tiles t0..t1 own their pixels of y.
                     unsafe { run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out) }
@@ -1020,6 +1040,7 @@ pub(crate) unsafe fn shift_gemm_t(
                     total,
                     o0,
                     bias,
+                    stream_min_bytes,
                 };
                 // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
                 unsafe {
@@ -1078,9 +1099,30 @@ mod tests {
             stride,
         };
         let (_, l, _) = inp.dims();
-        let mut y = vec![f32::NAN; nimg * m * l];
-        // SAFETY: AVX-512 checked by the callers; the sizes are the function's contract.
-        unsafe { shift_gemm_t(m, c * kh * kw, src, &inp, nimg, bias, y.as_mut_ptr()) };
+        let run = |stream_min_bytes| {
+            let mut y = crate::Aligned::filled(nimg * m * l, f32::NAN, 1 << 14);
+            // SAFETY: AVX-512 checked by the callers; the sizes are the function's contract.
+            unsafe {
+                shift_gemm_t(
+                    m,
+                    c * kh * kw,
+                    src,
+                    &inp,
+                    nimg,
+                    bias,
+                    y.as_mut_ptr(),
+                    stream_min_bytes,
+                )
+            };
+            y.to_vec()
+        };
+        let y = run(usize::MAX);
+        // Written with non-temporal stores (wherever 16 pixels fill an aligned line): the
+        // same values.
+        assert!(
+            run(0) == y,
+            "{m} x {c}x{h}x{w} k {kh}x{kw}: the streamed output differs"
+        );
         y
     }
 
