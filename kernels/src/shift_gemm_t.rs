@@ -975,6 +975,7 @@ unsafe fn store_nchw(
 /// `c kh kw`; `w` describes an `m x k` matrix; `y` holds `nimg * m * oh * ow` elements and
 /// aliases nothing. A thread whose share of `y` is at least `stream_min_bytes` writes it
 /// with non-temporal stores (the same values).
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn shift_gemm_t(
     m: usize,
     k: usize,
