@@ -993,21 +993,13 @@ pub(crate) unsafe fn shift_rows_gemm(
             return;
         }
         let lda = nimg * ic;
-        // Depth blocks (image, first column, length), none crossing an image.
-        let blocks: Vec<(usize, usize, usize)> = (0..nimg)
-            .flat_map(|img| {
-                (0..ic)
-                    .step_by(RKC)
-                    .map(move |pc| (img, pc, RKC.min(ic - pc)))
-            })
-            .collect();
-        let threads = rayon::current_num_threads().clamp(1, blocks.len());
-        let per = blocks.len().div_ceil(threads);
+        let threads = rayon::current_num_threads().clamp(1, lda.div_ceil(RKC));
+        let shares = depth_shares(nimg, ic, threads);
         let m_pad = m.next_multiple_of(RN);
         // Accumulated into by kernel_rows.
         let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
         let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
-        let blocks = &blocks;
+        let shares = &shares;
         (0..threads).into_par_iter().for_each(|t| {
             let a = ap as *const f32;
             // Thread 0 accumulates into ct, the others into their partial buffers.
@@ -1019,7 +1011,7 @@ pub(crate) unsafe fn shift_rows_gemm(
             // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded
             // (pack_rows_b writes every element the kernels read).
             let mut bp = scratch::take(m_pad * RKC);
-            for &(img, pc, kc) in blocks.iter().skip(t * per).take(per) {
+            for &(img, pc, kc) in &shares[t] {
                 pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp);
                 let base = vv.x.add(img * vv.img_stride + pc);
                 for q in 0..m_pad / RN {
@@ -1043,6 +1035,33 @@ pub(crate) unsafe fn shift_rows_gemm(
         let _ = (v, nimg, a, m, ct);
         unreachable!("shift_rows_gemm without AVX-512");
     }
+}
+
+/// Per thread, its depth blocks `(image, first column, length)` of [`shift_rows_gemm`]: the
+/// `nimg * ic` columns in equal shares, each cut at image ends into nearly equal blocks of at
+/// most [`RKC`]. (Whole blocks dealt out per thread gave the 128->256 28x40 stride-2 weight
+/// gradient's two threads 894 and 626 of its 1520 columns: three blocks per image, 128, 128
+/// and 38 wide.)
+fn depth_shares(nimg: usize, ic: usize, threads: usize) -> Vec<Vec<(usize, usize, usize)>> {
+    let total = nimg * ic;
+    (0..threads)
+        .map(|t| {
+            let (a, b) = (t * total / threads, (t + 1) * total / threads);
+            let mut out = Vec::new();
+            let mut j = a;
+            while j < b {
+                let (img, c0) = (j / ic, j % ic);
+                let len = (b - j).min(ic - c0);
+                let pieces = len.div_ceil(RKC);
+                for i in 0..pieces {
+                    let (p0, p1) = (i * len / pieces, (i + 1) * len / pieces);
+                    out.push((img, c0 + p0, p1 - p0));
+                }
+                j += len;
+            }
+            out
+        })
+        .collect()
 }
 
 /// `bp[q][p][c] = a[(q RN + c) * lda + p]` for `p < kc` (zero for rows `>= m`): `RN`-column
@@ -1649,6 +1668,40 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn depth_shares_are_even_and_cover_every_column_once() {
+        for (nimg, ic, threads) in [
+            (5, 294, 2),
+            (5, 4592, 2),
+            (1, 100, 2),
+            (3, 129, 3),
+            (2, 7, 1),
+        ] {
+            let shares = depth_shares(nimg, ic, threads);
+            let mut seen = vec![0u32; nimg * ic];
+            for share in &shares {
+                let cols: usize = share.iter().map(|b| b.2).sum();
+                assert!(
+                    cols.abs_diff(nimg * ic / threads) <= 1,
+                    "{nimg}x{ic}/{threads}: {cols}"
+                );
+                for &(img, pc, kc) in share {
+                    assert!(
+                        kc > 0 && kc <= RKC && pc + kc <= ic,
+                        "{nimg}x{ic}: block {pc}+{kc}"
+                    );
+                    for c in pc..pc + kc {
+                        seen[img * ic + c] += 1;
+                    }
+                }
+            }
+            assert!(
+                seen.iter().all(|&n| n == 1),
+                "{nimg}x{ic}/{threads}: columns not covered once"
+            );
         }
     }
 
