@@ -1008,7 +1008,14 @@ pub(crate) unsafe fn shift_gemm_t(
         let per_ch = m.div_ceil(threads).next_multiple_of(16);
         let ch_share = per_ch * threads * 1000 / m;
         let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS) {
+        // At stride 1, whole panels per thread split the channels whatever the pixels: each
+        // thread's blocks of tiles then pass over one weight panel after another without
+        // switching back (A/B +8-9 % on the 256->256 14x20 forward and input gradient, +3-6 %
+        // on the 128- and 384-channel 16x20 forwards, +1-2 % on the 384->128 28x40 one; at
+        // stride 2 -2 to -9 % on four forwards, which keep the shares rule; with 96 channels
+        // per thread, -4 to -5 % on the 192-channel input gradients).
+        let whole_panels = inp.stride == 1 && per_ch.is_multiple_of(NR);
+        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
             let per = tiles.div_ceil(threads);
