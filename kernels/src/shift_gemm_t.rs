@@ -1008,13 +1008,14 @@ pub(crate) unsafe fn shift_gemm_t(
         let per_ch = m.div_ceil(threads).next_multiple_of(16);
         let ch_share = per_ch * threads * 1000 / m;
         let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-        // At stride 1, whole panels per thread split the channels whatever the pixels: each
-        // thread's blocks of tiles then pass over one weight panel after another without
-        // switching back (A/B +8-9 % on the 256->256 14x20 forward and input gradient, +3-6 %
-        // on the 128- and 384-channel 16x20 forwards, +1-2 % on the 384->128 28x40 one; at
-        // stride 2 -2 to -9 % on four forwards, which keep the shares rule; with 96 channels
-        // per thread, -4 to -5 % on the 192-channel input gradients).
-        let whole_panels = inp.stride == 1 && per_ch.is_multiple_of(NR);
+        // At stride 1, equal shares of whole panels split the channels whatever the pixels:
+        // each thread's blocks of tiles then pass over one weight panel after another without
+        // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
+        // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
+        // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
+        // forced at stride 2, -2 to -9 % on four forwards, which keep the shares rule; with 96
+        // channels per thread, -4 to -5 % on the 192-channel input gradients).
+        let whole_panels = inp.stride == 1 && per_ch.is_multiple_of(NR) && per_ch * threads == m;
         if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
