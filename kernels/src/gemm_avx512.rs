@@ -18,12 +18,13 @@ const NC: usize = NR * 12;
 /// A thread's share of a convolution's output from which the products write it past the
 /// caches (non-temporal stores: [`sgemm_src_images`], and the channel-vector products of
 /// [`crate::shift_gemm_t`]). At 8 MiB, 4x a core's 2 MiB L2, the share could not stay there
-/// for the next op anyway, and the stores skip reading each line before writing it: A/B +5-9 %
-/// on the 224x320 stem's forward (11.5 MiB shares) and +6-6.5 % on the 192->64 56x80 input
+/// for the next op anyway, and the stores skip reading each line before writing it: A/B +5-10 %
+/// on the 224x320 stem's forward (11.5 MiB shares) and +6-8 % on the 192->64 56x80 input
 /// gradient (8.6 MiB), with the 224x320 first-order MAML++ iteration unchanged (3.77-4.13 s
 /// against 3.89-4.11 s). Streaming every share instead made the 56x80 layers' products
-/// +2-5 % faster but the 5x224x320 forward 7 % and the 128x160 MAML++ iteration 5-35 % slower:
-/// the next op then read those outputs from memory, not from the caches.
+/// +2-5 % faster but the 5x224x320 forward 7-35 % and the 128x160 MAML++ iteration 5-42 %
+/// slower (three and two runs): the next op then read those outputs from memory, not from the
+/// caches.
 pub(crate) const STREAM_MIN_BYTES: usize = 8 << 20;
 
 /// True when the AVX-512 path can run on this CPU.
