@@ -1013,9 +1013,13 @@ pub(crate) unsafe fn shift_gemm_t(
         // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
         // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
         // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
-        // forced at stride 2, -2 to -9 % on four forwards, which keep the shares rule; with 96
-        // channels per thread, -4 to -5 % on the 192-channel input gradients).
-        let whole_panels = inp.stride == 1 && per_ch.is_multiple_of(NR) && per_ch * threads == m;
+        // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
+        // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
+        // forward, three runs): with one, each thread's padding and phase split of the whole
+        // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
+        let whole_panels = (inp.stride == 1 || per_ch >= 2 * NR)
+            && per_ch.is_multiple_of(NR)
+            && per_ch * threads == m;
         if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
             // Pixel split: weights packed once for all.
             let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
