@@ -857,10 +857,12 @@ unsafe fn kernel_nv<const NV: usize>(
 ) {
     debug_assert!(nr <= 16 * NV && NV <= NR / 16);
     // The c tile is read (beta != 0) and written after the loop: fetch its lines now, so
-    // their latency hides behind the products.
-    for i in 0..if stream { 0 } else { mr } {
-        for v in 0..NV {
-            _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
+    // their latency hides behind the products. Streamed tiles are neither read nor cached.
+    if !stream {
+        for i in 0..mr {
+            for v in 0..NV {
+                _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
+            }
         }
     }
     let mut acc = [[_mm512_setzero_ps(); NV]; MR];
@@ -1607,7 +1609,7 @@ mod tests {
         }
         // Images whose pixels are not whole 48-column tiles, shares cut inside an image,
         // one image, enough columns per share for the prepacked a (over NC), and images of
-        // whole vectors (streamed stores where aligned).
+        // whole vectors (streamed stores where aligned; not at depth 300, two depth blocks).
         for (m, k, nb, l, beta) in [
             (20, 30, 3, 101, 0.0),
             (64, 147, 5, 700, 1.0),
