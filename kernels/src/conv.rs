@@ -24,6 +24,7 @@
 
 use crate::gemm::gemm;
 use crate::shift_gemm_t::{shift_gemm_t, JitInput, WeightSrc};
+use crate::simd::Level;
 use crate::Float;
 use rayon::prelude::*;
 
@@ -391,6 +392,16 @@ fn pack_group<T: Float>(src: &[T], nb: usize, c: usize, l: usize, dst: &mut [T])
     });
 }
 
+/// The instruction set of the channel-vector product ([`crate::shift_gemm_t`]) for `T`: f32
+/// on CPUs with AVX-512F, or with AVX2 and FMA.
+fn channel_level<T: Float>() -> Option<Level> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        crate::shift_gemm_t::level()
+    } else {
+        None
+    }
+}
+
 /// True when `T` is f32 and the AVX-512 implicit-im2col path can run.
 fn fast_f32<T: Float>() -> bool {
     std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
@@ -639,8 +650,37 @@ impl Drop for Shifted {
 pub(crate) unsafe fn phase_row(
     dr: &mut [f32],
     row: Option<&[f32]>,
+    spp: (usize, usize, usize),
+    cols: (usize, usize),
+) {
+    phase_row_with(dr, row, spp, cols, |d, r, p| unsafe { pad_row(d, r, p) })
+}
+
+/// [`phase_row`] for CPUs with AVX2 and FMA (rows padded by [`pad_row_scalar`], which the
+/// compiler vectorises for AVX2 here).
+///
+/// # Safety
+/// AVX2 and FMA must be available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn phase_row_avx2(
+    dr: &mut [f32],
+    row: Option<&[f32]>,
+    spp: (usize, usize, usize),
+    cols: (usize, usize),
+) {
+    phase_row_with(dr, row, spp, cols, pad_row_scalar)
+}
+
+/// The body of [`phase_row`], with the stride-1 row padding `pad_row` of the caller's
+/// instruction set.
+#[inline(always)]
+unsafe fn phase_row_with(
+    dr: &mut [f32],
+    row: Option<&[f32]>,
     (s, px, pad): (usize, usize, usize),
     (qx0, qx1): (usize, usize),
+    pad_row: impl Fn(&mut [f32], &[f32], usize),
 ) {
     let Some(row) = row else {
         dr.fill(0.0);
@@ -725,13 +765,17 @@ pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
 /// [`pad_row`] where AVX-512 is not compiled in (never called: the shifted path needs it).
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
-    for (q, d) in dst.iter_mut().enumerate() {
-        *d = q
-            .checked_sub(pad)
-            .and_then(|i| src.get(i))
-            .copied()
-            .unwrap_or(0.0);
-    }
+    pad_row_scalar(dst, src, pad)
+}
+
+/// [`pad_row`] in plain Rust (the AVX2 path's, and the reference in tests).
+#[inline(always)]
+pub(crate) fn pad_row_scalar(dst: &mut [f32], src: &[f32], pad: usize) {
+    let n = dst.len();
+    let (lo, hi) = (pad.min(n), (pad + src.len()).min(n));
+    dst[..lo].fill(0.0);
+    dst[lo..hi].copy_from_slice(&src[..hi - lo]);
+    dst[hi..].fill(0.0);
 }
 
 /// `out[q] = src[q S]` (`src` holds at least `(out.len() - 1) S + 1` elements): whole
@@ -775,8 +819,26 @@ fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
 /// [`split_row2`] where AVX-512 is not compiled in (never called: the shifted path needs it).
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
+    split_row2_scalar(src, w, pad, d)
+}
+
+/// [`split_row2`] in plain Rust (the AVX2 path's, and the reference in tests).
+///
+/// # Safety
+/// As for [`split_row2`], without the instruction set.
+#[inline(always)]
+pub(crate) unsafe fn split_row2_scalar(
+    src: *const f32,
+    w: usize,
+    pad: usize,
+    d: (*mut f32, *mut f32),
+) {
     for ix in 0..w {
-        let dst = if (ix + pad) % 2 == 0 { d.0 } else { d.1 };
+        let dst = if (ix + pad).is_multiple_of(2) {
+            d.0
+        } else {
+            d.1
+        };
         *dst.add((ix + pad) / 2) = *src.add(ix);
     }
 }
@@ -976,6 +1038,7 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 /// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
 /// the whole batch, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
 fn forward_channel_vectors(
+    level: Level,
     x: &[f32],
     w: WeightSrc,
     bias: Option<&[f32]>,
@@ -1002,10 +1065,11 @@ fn forward_channel_vectors(
         pad: g.pad,
         stride: g.stride,
     };
-    // SAFETY: callers check fast_f32 (AVX-512 present); x is n x c_in x h x w; w describes
-    // c_out x k; y is n x c_out x oh ow.
+    // SAFETY: callers check channel_level (the CPU supports level); x is n x c_in x h x w;
+    // w describes c_out x k; y is n x c_out x oh ow.
     unsafe {
         shift_gemm_t(
+            level,
             g.c_out,
             g.k_len(),
             w,
@@ -1080,7 +1144,9 @@ fn forward_impl<T: Float>(
         None => m.fill(T::ZERO),
     };
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    if implicit && channel_vectors_ok(g, false) {
+    let channel =
+        channel_level::<T>().filter(|_| !g.is_pointwise() && k > 0 && channel_vectors_ok(g, false));
+    if let Some(level) = channel {
         let src = if w_trans {
             WeightSrc::Mat {
                 ptr: as_f32(w).as_ptr(),
@@ -1094,7 +1160,8 @@ fn forward_impl<T: Float>(
                 cs: 1,
             }
         };
-        return forward_channel_vectors(as_f32(x), src, bias.map(as_f32), g, as_f32_mut(y));
+        let (x, y) = (as_f32(x), as_f32_mut(y));
+        return forward_channel_vectors(level, x, src, bias.map(as_f32), g, y);
     }
     let nbmax = g.group();
     // The in-place product writes NCHW output directly: no group buffer to take.
@@ -1618,7 +1685,8 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         pad: g.kh.saturating_sub(1 + g.pad),
     };
     let kk = g.kh * g.kw;
-    if flippable && fast_f32::<T>() && channel_vectors_ok(&gt, true) {
+    let channel = channel_level::<T>().filter(|_| flippable && channel_vectors_ok(&gt, true));
+    if let Some(level) = channel {
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         // The channel-vector product packs its panels straight from w, flipping and
         // transposing on the way: no flipped copy of the weights, which is why the tiny
@@ -1630,7 +1698,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             m: g.c_in,
             kk,
         };
-        return forward_channel_vectors(as_f32(gy), src, None, &gt, as_f32_mut(gx));
+        return forward_channel_vectors(level, as_f32(gy), src, None, &gt, as_f32_mut(gx));
     }
     // On tiny maps (the 512-channel 4x5 and 7x10 layers) the flipped copy of the weights
     // costs more than col2im saves; from 8x10 up the flip wins (A/B, ~12 % at 8x10).

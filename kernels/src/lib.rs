@@ -14,7 +14,9 @@
 //! channels along the vectors and one pointer per output pixel, `shift_gemm_t`), and the
 //! weight gradient reads it in place through row pointers; strided input gradients run as
 //! one such product per phase. Narrow maps pack the im2col operand straight from the input
-//! ("implicit im2col"). Everything else (f64, other CPUs) takes the portable path: explicit
+//! ("implicit im2col"). On CPUs with AVX2 and FMA but no AVX-512, the channel-vector product
+//! (3x3 forwards and stride-1 input gradients) runs with its own AVX2 micro-kernel on the
+//! same panels and tiles. Everything else (f64, other CPUs) takes the portable path: explicit
 //! im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels, picked at run time).
 //! Plain loops (batch norm) are built for AVX-512, AVX2+FMA and the baseline and dispatched at
 //! run time (`simd`). Every path is tested against naive scalar references or the f64 generic

@@ -19,11 +19,16 @@
 //! each super-block of tiles and each depth block, just the rows and channels those read, in
 //! the computing thread's own buffer. On small maps the border pixels get tiles of their own
 //! ([`Borders`]), which skip the depth rows of the taps that would read the padding.
+//!
+//! The driver is written once ([`run_with`]) and compiled for AVX-512F and for AVX2 with FMA
+//! ([`Isa`]); the AVX2 tile kernel computes the same tile as four strips of 16 channels, in
+//! the same order, so both give the same bits.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
 use crate::scratch;
+use crate::simd::Level;
 use rayon::prelude::*;
 
 /// Output channels per weight panel (four 16-lane vectors).
@@ -96,7 +101,7 @@ fn column(q: usize, m: usize) -> (usize, usize, usize) {
 #[cfg(target_arch = "x86_64")]
 impl PackedW {
     /// Packs channels `o0..o1` of `src` (in parallel over 16-channel columns when `par`).
-    unsafe fn new(
+    unsafe fn new<I: Isa>(
         (o0, o1): (usize, usize),
         k: usize,
         tkc: usize,
@@ -118,7 +123,7 @@ impl PackedW {
                 // SAFETY: channels o0+jp*NR+j0.. and depth pc..pc+kc of src exist (the
                 // caller's contract); the panel's columns j0..j0+16 are this task's alone.
                 unsafe {
-                    pack_vector(
+                    I::pack_vector(
                         &src,
                         o0 + jp * NR + j0,
                         rows,
@@ -166,6 +171,366 @@ pub(crate) enum WeightSrc {
 // SAFETY: the pointers are only read, and callers keep the data alive for the call.
 unsafe impl Send for WeightSrc {}
 unsafe impl Sync for WeightSrc {}
+
+/// What a channel-vector product needs of an instruction set: its micro-kernel, its weight
+/// packing, its transposing store and its input row copies, and [`run_with`] compiled with
+/// the set's features enabled ([`Isa::run`]). The panels, tiles and accumulator blocks are the
+/// same on every set.
+#[cfg(target_arch = "x86_64")]
+trait Isa {
+    /// The tile kernel ([`kernel_t`]).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn kernel<const NV: usize, const LIST: bool>(
+        kc: usize,
+        x: *const f32,
+        src: *const usize,
+        offs: *const usize,
+        rows: *const u32,
+        panel: *const f32,
+        ct: *mut f32,
+        first: bool,
+    );
+    /// One 16-channel column of a weight panel ([`pack_vector`]).
+    unsafe fn pack_vector(
+        src: &WeightSrc,
+        o: usize,
+        rows: usize,
+        blk: (usize, usize),
+        dst: *mut f32,
+        gather: bool,
+    );
+    /// A super-block's pixels to NCHW ([`store_nchw`]).
+    unsafe fn store_nchw(
+        acc: &Acc,
+        slots: Option<&[usize]>,
+        q: (usize, usize),
+        o1: usize,
+        out: &Out,
+        stream: bool,
+    );
+    /// `dst[0..n] = src[0..n]`.
+    unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize);
+    /// [`crate::conv::split_row2`].
+    unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32));
+    /// [`crate::conv::phase_row`].
+    unsafe fn phase_row(
+        dr: &mut [f32],
+        row: Option<&[f32]>,
+        spp: (usize, usize, usize),
+        cols: (usize, usize),
+    );
+    /// depth block
+    fn tkc() -> usize;
+    /// [`run_with`] on this set.
+    unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out);
+}
+
+/// AVX-512F: 16-lane vectors, four per panel row.
+#[cfg(target_arch = "x86_64")]
+struct Avx512;
+
+#[cfg(target_arch = "x86_64")]
+impl Isa for Avx512 {
+    fn tkc() -> usize {
+        TKC
+    }
+    #[inline(always)]
+    unsafe fn kernel<const NV: usize, const LIST: bool>(
+        kc: usize,
+        x: *const f32,
+        src: *const usize,
+        offs: *const usize,
+        rows: *const u32,
+        panel: *const f32,
+        ct: *mut f32,
+        first: bool,
+    ) {
+        kernel_t::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first)
+    }
+    #[inline(always)]
+    unsafe fn pack_vector(
+        src: &WeightSrc,
+        o: usize,
+        rows: usize,
+        blk: (usize, usize),
+        dst: *mut f32,
+        gather: bool,
+    ) {
+        pack_vector(src, o, rows, blk, dst, gather)
+    }
+    #[inline(always)]
+    unsafe fn store_nchw(
+        acc: &Acc,
+        slots: Option<&[usize]>,
+        q: (usize, usize),
+        o1: usize,
+        out: &Out,
+        stream: bool,
+    ) {
+        store_nchw(acc, slots, q, o1, out, stream)
+    }
+    #[inline(always)]
+    unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize) {
+        copy_row_avx512(src, dst, n)
+    }
+    #[inline(always)]
+    unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
+        crate::conv::split_row2(src, w, pad, d)
+    }
+    #[inline(always)]
+    unsafe fn phase_row(
+        dr: &mut [f32],
+        row: Option<&[f32]>,
+        spp: (usize, usize, usize),
+        cols: (usize, usize),
+    ) {
+        crate::conv::phase_row(dr, row, spp, cols)
+    }
+    #[inline(always)]
+    unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
+        run_avx512(wts, m, k, inp, t, out)
+    }
+}
+
+/// AVX2 with FMA: 8-lane vectors; a tile's 64 channels are computed as four 6 x 16 strips
+/// (12 accumulators of the 16 registers).
+#[cfg(target_arch = "x86_64")]
+struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Isa for Avx2 {
+    fn tkc() -> usize {
+        TKC
+    }
+    #[inline(always)]
+    unsafe fn kernel<const NV: usize, const LIST: bool>(
+        kc: usize,
+        x: *const f32,
+        src: *const usize,
+        offs: *const usize,
+        rows: *const u32,
+        panel: *const f32,
+        ct: *mut f32,
+        first: bool,
+    ) {
+        kernel_t_avx2::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first)
+    }
+    #[inline(always)]
+    unsafe fn pack_vector(
+        src: &WeightSrc,
+        o: usize,
+        rows: usize,
+        blk: (usize, usize),
+        dst: *mut f32,
+        _gather: bool,
+    ) {
+        pack_vector_avx2(src, o, rows, blk, dst)
+    }
+    #[inline(always)]
+    unsafe fn store_nchw(
+        acc: &Acc,
+        slots: Option<&[usize]>,
+        q: (usize, usize),
+        o1: usize,
+        out: &Out,
+        _stream: bool,
+    ) {
+        store_nchw_avx2(acc, slots, q, o1, out)
+    }
+    #[inline(always)]
+    unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize) {
+        std::ptr::copy_nonoverlapping(src, dst, n)
+    }
+    #[inline(always)]
+    unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
+        crate::conv::split_row2_scalar(src, w, pad, d)
+    }
+    #[inline(always)]
+    unsafe fn phase_row(
+        dr: &mut [f32],
+        row: Option<&[f32]>,
+        spp: (usize, usize, usize),
+        cols: (usize, usize),
+    ) {
+        crate::conv::phase_row_avx2(dr, row, spp, cols)
+    }
+    #[inline(always)]
+    unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
+        run_avx2(wts, m, k, inp, t, out)
+    }
+}
+
+/// [`run_with`] compiled for AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_avx512(
+    wts: Weights,
+    m: usize,
+    k: usize,
+    inp: &JitInput,
+    t: (usize, usize),
+    out: &Out,
+) {
+    run_with::<Avx512>(wts, m, k, inp, t, out)
+}
+
+/// [`run_with`] compiled for AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_avx2(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
+    run_with::<Avx2>(wts, m, k, inp, t, out)
+}
+
+/// The instruction set the channel-vector product runs on here, if it runs at all (AVX-512F,
+/// else AVX2 with FMA).
+pub(crate) fn level() -> Option<Level> {
+    [Level::Avx512, Level::Avx2Fma]
+        .into_iter()
+        .find(|l| l.supported())
+}
+
+/// `dst[0..n] = src[0..n]`, one masked load and store per 16 floats (rows are short).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn copy_row_avx512(src: *const f32, dst: *mut f32, n: usize) {
+    for x0 in (0..n).step_by(16) {
+        let k = ((1u32 << (n - x0).min(16)) - 1) as __mmask16;
+        let v = _mm512_maskz_loadu_ps(k, src.add(x0));
+        _mm512_mask_storeu_ps(dst.add(x0), k, v);
+    }
+}
+
+/// [`pack_vector`] for AVX2: element by element (the compiler vectorises what it can), zero
+/// past `rows`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_vector_avx2(
+    src: &WeightSrc,
+    o: usize,
+    rows: usize,
+    (pc, kc): (usize, usize),
+    dst: *mut f32,
+) {
+    for p in 0..kc {
+        std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
+    }
+    match *src {
+        WeightSrc::Mat { ptr, rs, cs } => {
+            for j in 0..rows {
+                let row = ptr.offset((o + j) as isize * rs + pc as isize * cs);
+                for p in 0..kc {
+                    *dst.add(p * NR + j) = *row.offset(p as isize * cs);
+                }
+            }
+        }
+        WeightSrc::Flipped { ptr, m, kk } => {
+            let (mut co, mut t) = (pc / kk, pc % kk);
+            for p in 0..kc {
+                let base = ptr.add((co * m + o) * kk + kk - 1 - t);
+                for j in 0..rows {
+                    *dst.add(p * NR + j) = *base.add(j * kk);
+                }
+                t += 1;
+                if t == kk {
+                    (co, t) = (co + 1, 0);
+                }
+            }
+        }
+    }
+}
+
+/// [`kernel_t`] for AVX2 and FMA: the tile's `16 NV` channels as `NV` strips of six pixels
+/// by two 8-lane vectors, each strip a pass over the depth steps (the pixels' broadcasts are
+/// repeated per strip; 12 accumulators, two weight vectors and a broadcast fill 15 of the 16
+/// registers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
+    kc: usize,
+    x: *const f32,
+    src: *const usize,
+    offs: *const usize,
+    rows: *const u32,
+    panel: *const f32,
+    ct: *mut f32,
+    first: bool,
+) {
+    let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
+    for v in 0..NV {
+        let col = 16 * v;
+        let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+        let mut w = panel.add(col);
+        for p in 0..kc {
+            let (o, wp) = if LIST {
+                let r = *rows.add(p) as usize;
+                (*offs.add(r), panel.add(r * NR + col))
+            } else {
+                (*offs.add(p), w)
+            };
+            let w0 = _mm256_load_ps(wp);
+            let w1 = _mm256_load_ps(wp.add(8));
+            for (i, row) in acc.iter_mut().enumerate() {
+                let s = _mm256_broadcast_ss(&*bases[i].add(o));
+                row[0] = _mm256_fmadd_ps(s, w0, row[0]);
+                row[1] = _mm256_fmadd_ps(s, w1, row[1]);
+            }
+            w = w.add(NR);
+        }
+        for (i, row) in acc.iter().enumerate() {
+            let r = ct.add(i * NR + col);
+            for (h, a) in row.iter().enumerate() {
+                let p = r.add(8 * h);
+                let out = if first {
+                    *a
+                } else {
+                    _mm256_add_ps(_mm256_load_ps(p), *a)
+                };
+                _mm256_store_ps(p, out);
+            }
+        }
+    }
+}
+
+/// [`store_nchw`] for AVX2, without streaming: per 16 channels and up to 16 pixels of a
+/// plane, each channel's row of pixels gathered from the accumulator blocks (in L1).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_nchw_avx2(
+    acc: &Acc,
+    slots: Option<&[usize]>,
+    (q0, q1): (usize, usize),
+    o1: usize,
+    out: &Out,
+) {
+    let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
+    let (l, m) = (out.l, out.m);
+    let mut q = q0;
+    while q < q1 {
+        let b = q / l;
+        let end = ((b + 1) * l).min(q1);
+        for c0 in (out.o0..o1).step_by(16) {
+            let oc = (o1 - c0).min(16);
+            let mut p = q;
+            while p < end {
+                let n = (end - p).min(16);
+                let src: [*const f32; 16] =
+                    std::array::from_fn(|j| acc.at(slot(p + j.min(n - 1)), c0 - out.o0));
+                for c in 0..oc {
+                    let bc = out.bias.map_or(0.0, |bs| bs[c0 + c]);
+                    let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
+                    for (j, s) in src.iter().enumerate().take(n) {
+                        *dst.add(j) = *s.add(c) + bc;
+                    }
+                }
+                p += n;
+            }
+        }
+        q = end;
+    }
+}
 
 /// `dst[p * NR + j] = w[o + j, pc + p]` for `j < rows`, `p < kc`; zero for `rows <= j < 16`
 /// (one 16-channel column of a panel).
@@ -259,7 +624,6 @@ unsafe fn pack_vector(
 /// `pc..pc + kc`: pieces of rows far apart (512 bytes of each weight row, or each input
 /// channel's taps of the flipped kernel), which the hardware prefetchers do not follow.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
 unsafe fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, (pc, kc): (usize, usize)) {
     match *src {
         WeightSrc::Mat { ptr, rs, cs: 1 } => {
@@ -380,10 +744,11 @@ impl Acc {
     }
 }
 
-/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them).
+/// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), on the
+/// instruction set `I` (inlined into its [`Isa::run`], which enables its features).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn run(
+#[inline(always)]
+unsafe fn run_with<I: Isa>(
     wts: Weights,
     m: usize,
     k: usize,
@@ -391,7 +756,7 @@ unsafe fn run(
     (t0, t1): (usize, usize),
     out: &Out,
 ) {
-    let (panels, tkc) = (m.div_ceil(NR), TKC);
+    let (panels, tkc) = (m.div_ceil(NR), I::tkc());
     // The super-block's accumulator (every element read back is written by the first depth
     // block).
     let mut abuf = scratch::Buf::default();
@@ -437,7 +802,7 @@ unsafe fn run(
         };
         for pc in (0..k).step_by(tkc) {
             let kc = tkc.min(k - pc);
-            inp.depth_block(&sb, (pc, kc), &mut jbuf, &mut joffs);
+            inp.depth_block::<I>(&sb, (pc, kc), &mut jbuf, &mut joffs);
             let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
             // The input rows of the next depth block, into L2 while this one computes, for
             // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
@@ -463,7 +828,8 @@ unsafe fn run(
                         // Gathers rather than transposes here: A/B +1-8 % on the 512->512
                         // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
                         // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
-                        pack_vector(&src, o, rows, (pc, kc), dst.add(jp * kc * NR + j0), true);
+                        let d = dst.add(jp * kc * NR + j0);
+                        I::pack_vector(&src, o, rows, (pc, kc), d, true);
                     }
                     local.as_ptr()
                 }
@@ -486,14 +852,22 @@ unsafe fn run(
                         source.issue();
                         let first = pc == 0;
                         match (nv, list.is_some()) {
-                            (4, false) => kernel_t::<4, false>(n, x, src, offs, rows, wp, c, first),
-                            (3, false) => kernel_t::<3, false>(n, x, src, offs, rows, wp, c, first),
-                            (2, false) => kernel_t::<2, false>(n, x, src, offs, rows, wp, c, first),
-                            (_, false) => kernel_t::<1, false>(n, x, src, offs, rows, wp, c, first),
-                            (4, true) => kernel_t::<4, true>(n, x, src, offs, rows, wp, c, first),
-                            (3, true) => kernel_t::<3, true>(n, x, src, offs, rows, wp, c, first),
-                            (2, true) => kernel_t::<2, true>(n, x, src, offs, rows, wp, c, first),
-                            (_, true) => kernel_t::<1, true>(n, x, src, offs, rows, wp, c, first),
+                            (4, false) => {
+                                I::kernel::<4, false>(n, x, src, offs, rows, wp, c, first)
+                            }
+                            (3, false) => {
+                                I::kernel::<3, false>(n, x, src, offs, rows, wp, c, first)
+                            }
+                            (2, false) => {
+                                I::kernel::<2, false>(n, x, src, offs, rows, wp, c, first)
+                            }
+                            (_, false) => {
+                                I::kernel::<1, false>(n, x, src, offs, rows, wp, c, first)
+                            }
+                            (4, true) => I::kernel::<4, true>(n, x, src, offs, rows, wp, c, first),
+                            (3, true) => I::kernel::<3, true>(n, x, src, offs, rows, wp, c, first),
+                            (2, true) => I::kernel::<2, true>(n, x, src, offs, rows, wp, c, first),
+                            (_, true) => I::kernel::<1, true>(n, x, src, offs, rows, wp, c, first),
                         }
                     }
                 }
@@ -503,7 +877,7 @@ unsafe fn run(
         // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
         // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
         let slots = borders.as_ref().map(|b| b.slot.as_slice());
-        store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
+        I::store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
     }
     if stream {
         _mm_sfence();
@@ -803,12 +1177,11 @@ impl JitInput {
     /// stride phases at once (stride 1 or 2, every phase read).
     ///
     /// # Safety
-    /// AVX-512F; `x` holds every image the super-block touches.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn copy_rows(&self, sb: &SuperBlock, (c0, c1): (usize, usize), buf: &mut [f32]) {
+    /// `I`'s features; `x` holds every image the super-block touches.
+    #[inline(always)]
+    unsafe fn copy_rows<I: Isa>(&self, sb: &SuperBlock, (c0, c1): (usize, usize), buf: &mut [f32]) {
         let (_, _, wq) = self.dims();
         let (s, pad, w) = (self.stride, self.pad, self.w);
-        let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
         let dst = buf.as_mut_ptr();
         for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
             let (iy0, iy1) = self.input_rows(ya, yb);
@@ -819,16 +1192,11 @@ impl JitInput {
                     let (py, rr) = ((iy + pad) % s, (iy + pad) / s - ya);
                     let src = plane.add(iy * w);
                     if s == 1 {
-                        let d = dst.add(slot + rr * wq + pad);
-                        for x0 in (0..w).step_by(16) {
-                            let k = mask((w - x0).min(16));
-                            let v = _mm512_maskz_loadu_ps(k, src.add(x0));
-                            _mm512_mask_storeu_ps(d.add(x0), k, v);
-                        }
+                        I::copy_row(src, dst.add(slot + rr * wq + pad), w);
                         continue;
                     }
                     let row = |px: usize| dst.add(slot + (py * 2 + px) * sb.plane + rr * wq);
-                    crate::conv::split_row2(src, w, pad, (row(0), row(1)));
+                    I::split_row2(src, w, pad, (row(0), row(1)));
                 }
             }
         }
@@ -838,9 +1206,9 @@ impl JitInput {
     /// into `buf` (zero padded, split into phases) and writes those rows' offsets to `offs`.
     ///
     /// # Safety
-    /// AVX-512F; `x` holds every image the super-block touches.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn depth_block(
+    /// `I`'s features; `x` holds every image the super-block touches.
+    #[inline(always)]
+    unsafe fn depth_block<I: Isa>(
         &self,
         sb: &SuperBlock,
         (pc, kc): (usize, usize),
@@ -855,7 +1223,7 @@ impl JitInput {
             // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
             // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
             // one call each (with their padding), which were 5-11 % of the samples.
-            self.copy_rows(sb, (c0, c1), buf);
+            self.copy_rows::<I>(sb, (c0, c1), buf);
         } else {
             let reach = (self.kh - 1) / s + 1;
             for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
@@ -874,7 +1242,7 @@ impl JitInput {
                                 .checked_sub(self.pad)
                                 .filter(|&iy| iy < self.h && rr < yb - ya + reach);
                             let row = iy.map(|iy| &src[iy * self.w..][..self.w]);
-                            crate::conv::phase_row(dr, row, (s, px, self.pad), cols);
+                            I::phase_row(dr, row, (s, px, self.pad), cols);
                         }
                     }
                 }
@@ -971,12 +1339,13 @@ unsafe fn store_nchw(
 /// + bias`, NCHW `[nimg, m, oh ow]`, with no padded copy made first.
 ///
 /// # Safety
-/// Requires AVX-512F. `inp.x` holds `nimg` images of `inp.c x inp.h x inp.w`; `k` is
+/// The CPU supports `level`, which is AVX-512F or AVX2 with FMA. `inp.x` holds `nimg` images of `inp.c x inp.h x inp.w`; `k` is
 /// `c kh kw`; `w` describes an `m x k` matrix; `y` holds `nimg * m * oh * ow` elements and
 /// aliases nothing. A thread whose share of `y` is at least `stream_min_bytes` writes it
 /// with non-temporal stores (the same values).
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn shift_gemm_t(
+    level: Level,
     m: usize,
     k: usize,
     w: WeightSrc,
@@ -987,92 +1356,108 @@ pub(crate) unsafe fn shift_gemm_t(
     stream_min_bytes: usize,
 ) {
     assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
-    #[cfg(target_arch = "x86_64")]
-    {
-        let (_, l, _) = inp.dims();
-        let total = nimg * l;
-        if m == 0 || total == 0 {
-            return;
-        }
-        assert!(k > 0, "shift_gemm_t: depth 0");
-        let tiles = total.div_ceil(MR);
-        let threads = rayon::current_num_threads().max(1);
-        let yp = y as usize;
-        // Split the pixels unless they leave the threads less equal shares than the
-        // channels in whole panels do (the small maps' many channels), or the weights are
-        // big. With many tiles and at most two panels the pixels split anyway: by shares
-        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
-        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
-        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
-        let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
-        let per_ch = m.div_ceil(threads).next_multiple_of(16);
-        let ch_share = per_ch * threads * 1000 / m;
-        let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-        // At stride 1, equal shares of whole panels split the channels whatever the pixels:
-        // each thread's blocks of tiles then pass over one weight panel after another without
-        // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
-        // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
-        // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
-        // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
-        // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
-        // forward, three runs): with one, each thread's padding and phase split of the whole
-        // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
-        let whole_panels = (inp.stride == 1 || per_ch >= 2 * NR)
-            && per_ch.is_multiple_of(NR)
-            && per_ch * threads == m;
-        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
-            // Pixel split: weights packed once for all.
-            let pw = PackedW::new((0, m), k, TKC, w, threads > 1);
-            let per = tiles.div_ceil(threads);
-            (0..threads).into_par_iter().for_each(|t| {
-                let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
-                if t0 < t1 {
-                    let out = Out {
-                        y: yp as *mut f32,
-                        m,
-                        l,
-                        total,
-                        o0: 0,
-                        bias,
-                        stream_min_bytes,
-                    };
-                    // SAFETY: tiles t0..t1 own their pixels of y.
-                    unsafe { run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out) }
-                }
-            });
-            scratch::give(pw.buf);
-        } else {
-            // Channel split (few pixels): each thread packs and computes its own channels.
-            let per = per_ch;
-            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
-                let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+    let args = (m, k, w, nimg, bias, y, stream_min_bytes);
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx512 => product::<Avx512>(inp, args),
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2Fma => product::<Avx2>(inp, args),
+        _ => unreachable!("shift_gemm_t at {level:?}: callers check `level()`"),
+    }
+}
+
+/// The arguments of [`shift_gemm_t`] after its input: `m`, `k`, `w`, `nimg`, `bias`, `y` and
+/// `stream_min_bytes`.
+type ProductArgs<'a> = (
+    usize,
+    usize,
+    WeightSrc,
+    usize,
+    Option<&'a [f32]>,
+    *mut f32,
+    usize,
+);
+
+/// [`shift_gemm_t`] on the instruction set `I`.
+#[cfg(target_arch = "x86_64")]
+unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_bytes): ProductArgs) {
+    let (_, l, _) = inp.dims();
+    let total = nimg * l;
+    if m == 0 || total == 0 {
+        return;
+    }
+    assert!(k > 0, "shift_gemm_t: depth 0");
+    let tiles = total.div_ceil(MR);
+    let threads = rayon::current_num_threads().max(1);
+    let yp = y as usize;
+    // Split the pixels unless they leave the threads less equal shares than the
+    // channels in whole panels do (the small maps' many channels), or the weights are
+    // big. With many tiles and at most two panels the pixels split anyway: by shares
+    // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
+    // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
+    // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
+    let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
+    let per_ch = m.div_ceil(threads).next_multiple_of(16);
+    let ch_share = per_ch * threads * 1000 / m;
+    let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
+    // At stride 1, equal shares of whole panels split the channels whatever the pixels:
+    // each thread's blocks of tiles then pass over one weight panel after another without
+    // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
+    // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
+    // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
+    // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
+    // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
+    // forward, three runs): with one, each thread's padding and phase split of the whole
+    // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
+    let whole_panels =
+        (inp.stride == 1 || per_ch >= 2 * NR) && per_ch.is_multiple_of(NR) && per_ch * threads == m;
+    if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
+        // Pixel split: weights packed once for all.
+        let pw = PackedW::new::<I>((0, m), k, I::tkc(), w, threads > 1);
+        let per = tiles.div_ceil(threads);
+        (0..threads).into_par_iter().for_each(|t| {
+            let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
+            if t0 < t1 {
                 let out = Out {
                     y: yp as *mut f32,
                     m,
                     l,
                     total,
-                    o0,
+                    o0: 0,
                     bias,
                     stream_min_bytes,
                 };
-                // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
-                unsafe {
-                    run(
-                        Weights::Src { src: w, o0 },
-                        o1 - o0,
-                        k,
-                        inp,
-                        (0, tiles),
-                        &out,
-                    );
-                }
-            });
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, w, inp, nimg, bias, y);
-        unreachable!("shift_gemm_t without AVX-512");
+                // SAFETY: tiles t0..t1 own their pixels of y.
+                unsafe { I::run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out) }
+            }
+        });
+        scratch::give(pw.buf);
+    } else {
+        // Channel split (few pixels): each thread packs and computes its own channels.
+        let per = per_ch;
+        (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+            let (o0, o1) = (t * per, ((t + 1) * per).min(m));
+            let out = Out {
+                y: yp as *mut f32,
+                m,
+                l,
+                total,
+                o0,
+                bias,
+                stream_min_bytes,
+            };
+            // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
+            unsafe {
+                I::run(
+                    Weights::Src { src: w, o0 },
+                    o1 - o0,
+                    k,
+                    inp,
+                    (0, tiles),
+                    &out,
+                );
+            }
+        });
     }
 }
 
@@ -1112,11 +1497,13 @@ mod tests {
             stride,
         };
         let (_, l, _) = inp.dims();
-        let run = |stream_min_bytes| {
+        let run = |level, stream_min_bytes| {
             let mut y = crate::Aligned::filled(nimg * m * l, f32::NAN, 1 << 14);
-            // SAFETY: AVX-512 checked by the callers; the sizes are the function's contract.
+            // SAFETY: the level is supported (the callers check level(), the loop below
+            // supported()); the sizes are the function's contract.
             unsafe {
                 shift_gemm_t(
+                    level,
                     m,
                     c * kh * kw,
                     src,
@@ -1129,13 +1516,23 @@ mod tests {
             };
             y.to_vec()
         };
-        let y = run(usize::MAX);
+        let best = level().expect("callers check level()");
+        let y = run(best, usize::MAX);
         // Written with non-temporal stores (wherever 16 pixels fill an aligned line): the
         // same values.
         assert!(
-            run(0) == y,
+            run(best, 0) == y,
             "{m} x {c}x{h}x{w} k {kh}x{kw}: the streamed output differs"
         );
+        // Every instruction set sums each element in the same order: the same values.
+        for other in [Level::Avx512, Level::Avx2Fma] {
+            if other != best && other.supported() {
+                assert!(
+                    run(other, usize::MAX) == y,
+                    "{m} x {c}x{h}x{w} k {kh}x{kw}: {other:?} differs from {best:?}"
+                );
+            }
+        }
         y
     }
 
@@ -1203,7 +1600,7 @@ mod tests {
 
     #[test]
     fn matches_a_naive_product() {
-        if !crate::gemm_avx512::available() {
+        if level().is_none() {
             return;
         }
         // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
@@ -1349,7 +1746,7 @@ mod tests {
 
     #[test]
     fn just_in_time_padding_matches_a_naive_convolution() {
-        if !crate::gemm_avx512::available() {
+        if level().is_none() {
             return;
         }
         // 3x3 with padding 1 (depth blocks ending inside a channel, a last tile short of six
@@ -1423,7 +1820,7 @@ mod tests {
 
     #[test]
     fn channel_split_and_super_blocks_match_a_naive_product() {
-        if !crate::gemm_avx512::available() {
+        if level().is_none() {
             return;
         }
         // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
