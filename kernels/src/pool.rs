@@ -1,5 +1,6 @@
 //! 2-D max pooling over NCHW tensors, with argmax indices for the backward pass.
 
+use crate::simd::Level;
 use crate::Float;
 use rayon::prelude::*;
 
@@ -115,10 +116,11 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
     let xr: Vec<(usize, usize)> = (0..g.k)
         .map(|dx| crate::conv::valid_range(ow, g.w, g.stride, dx, g.pad))
         .collect();
-    // Stride-2 f32 windows (the network's 3x3/2 pool) sweep 16 outputs per AVX-512 step.
-    let simd_s2 = g.stride == 2
-        && std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()
-        && crate::gemm_avx512::available();
+    // Stride-2 f32 windows (the network's 3x3/2 pool) sweep 16 outputs per AVX-512 step, or
+    // 8 per AVX2 one.
+    let simd_s2 = (g.stride == 2 && std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>())
+        .then(sweep_level)
+        .flatten();
     y.par_chunks_mut(ohw)
         .zip(indices.par_chunks_mut(ohw))
         .enumerate()
@@ -146,11 +148,13 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
                             continue;
                         }
                         let ix0 = lo * g.stride + dx - g.pad;
-                        if simd_s2 {
-                            // SAFETY: T is f32 (checked with simd_s2); cells ix0 + 2q for q < hi - lo
-                            // lie in the row (valid_range), the output slices hold hi - lo cells.
+                        if let Some(level) = simd_s2 {
+                            // SAFETY: T is f32 (checked with simd_s2), the CPU supports level;
+                            // cells ix0 + 2q for q < hi - lo lie in the row (valid_range), the
+                            // output slices hold hi - lo cells.
                             unsafe {
-                                sweep_s2_f32(
+                                sweep_s2(
+                                    level,
                                     &mut *(&mut best[lo..hi] as *mut [T] as *mut [f32]),
                                     &mut bi[lo..hi],
                                     (row.as_ptr() as *const f32).add(ix0),
@@ -214,6 +218,71 @@ unsafe fn sweep_s2_f32(best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: 
         _mm512_mask_storeu_ps(bp.add(c), take, v);
         let idx = _mm512_add_epi32(_mm512_set1_epi32((idx0 + 2 * c as u32) as i32), even);
         _mm512_mask_storeu_epi32(ip.add(c) as *mut i32, take, idx);
+    }
+}
+
+/// The instruction set of the stride-2 sweep on this CPU: AVX-512F, or AVX2 with FMA.
+fn sweep_level() -> Option<Level> {
+    [Level::Avx512, Level::Avx2Fma]
+        .into_iter()
+        .find(|l| l.supported())
+}
+
+/// The stride-2 sweep ([`sweep_s2_f32`]) at `level`.
+///
+/// # Safety
+/// The CPU supports `level` (AVX-512F or AVX2); the rest as for [`sweep_s2_f32`].
+unsafe fn sweep_s2(level: Level, best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx512 => sweep_s2_f32(best, bi, row, idx0),
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2Fma => sweep_s2_f32_avx2(best, bi, row, idx0),
+        _ => unreachable!("sweep_s2 at {level:?}"),
+    }
+}
+
+/// [`sweep_s2_f32`] with AVX2: eight outputs per step (the even cells of two loads), the
+/// last outputs, whose odd neighbour may lie past the row, one by one.
+///
+/// # Safety
+/// AVX2 must be available; the rest as for [`sweep_s2_f32`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sweep_s2_f32_avx2(best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
+    use std::arch::x86_64::*;
+    let n = best.len();
+    assert!(bi.len() >= n, "sweep_s2_f32_avx2: index slice too short");
+    let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
+    let even = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
+    let mut c = 0;
+    // Cells up to 2 (n - 1) are readable: a step reads 16 from 2c.
+    while c + 9 <= n {
+        let src = row.add(2 * c);
+        let (lo, hi) = (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)));
+        // Even cells: lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6, then the 64-bit pairs in order.
+        let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(
+            _mm256_shuffle_ps::<0x88>(lo, hi),
+        )));
+        let b = _mm256_loadu_ps(bp.add(c));
+        let take = _mm256_or_ps(
+            _mm256_cmp_ps::<_CMP_GT_OQ>(v, b),
+            _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),
+        );
+        _mm256_storeu_ps(bp.add(c), _mm256_blendv_ps(b, v, take));
+        let idx = _mm256_add_epi32(_mm256_set1_epi32((idx0 + 2 * c as u32) as i32), even);
+        let old = _mm256_loadu_si256(ip.add(c) as *const __m256i);
+        let new = _mm256_blendv_epi8(old, idx, _mm256_castps_si256(take));
+        _mm256_storeu_si256(ip.add(c) as *mut __m256i, new);
+        c += 8;
+    }
+    for q in c..n {
+        let v = *row.add(2 * q);
+        #[allow(clippy::eq_op)]
+        if v > best[q] || v != v {
+            best[q] = v;
+            bi[q] = idx0 + 2 * q as u32;
+        }
     }
 }
 
@@ -410,6 +479,45 @@ mod tests {
                         (a.is_nan() && b.is_nan()) || *a == *b as f64,
                         "{g:?} variant {variant}: {a} vs {b}"
                     );
+                }
+            }
+        }
+    }
+
+    /// Every instruction set's stride-2 sweep against the scalar rule: the same bests and
+    /// indices, NaNs and ties included, at lengths around the vector widths.
+    #[test]
+    fn stride2_sweeps_match_the_scalar_rule() {
+        for level in [Level::Avx512, Level::Avx2Fma] {
+            if !level.supported() {
+                continue;
+            }
+            for n in [1, 7, 8, 9, 15, 16, 17, 25, 40] {
+                let row: Vec<f32> = (0..2 * n - 1)
+                    .map(|i| match i % 13 {
+                        0 => f32::NAN,
+                        5 => f32::NEG_INFINITY,
+                        _ => ((i * 7 + 3) % 5) as f32,
+                    })
+                    .collect();
+                let start: Vec<f32> = (0..n).map(|q| ((q * 3) % 4) as f32).collect();
+                let (mut best, mut bi) = (start.clone(), (0..n as u32).collect::<Vec<_>>());
+                // SAFETY: the level is supported; row holds 2n - 1 cells.
+                unsafe { sweep_s2(level, &mut best, &mut bi, row.as_ptr(), 100) };
+                for q in 0..n {
+                    let v = row[2 * q];
+                    let take = v > start[q] || v.is_nan();
+                    let (want, wi) = if take {
+                        (v, 100 + 2 * q as u32)
+                    } else {
+                        (start[q], q as u32)
+                    };
+                    assert!(
+                        (want.is_nan() && best[q].is_nan()) || want == best[q],
+                        "{level:?} n {n}: best[{q}] = {}, want {want}",
+                        best[q]
+                    );
+                    assert_eq!(bi[q], wi, "{level:?} n {n}: index {q}");
                 }
             }
         }

@@ -401,8 +401,9 @@ unsafe fn copy_row_avx512(src: *const f32, dst: *mut f32, n: usize) {
     }
 }
 
-/// [`pack_vector`] for AVX2: element by element (the compiler vectorises what it can), zero
-/// past `rows`.
+/// [`pack_vector`] for AVX2: row-major weights and the flipped 3x3 kernel through 8x8
+/// register transposes (eight channels' rows of eight depth steps, or taps, at a time),
+/// other layouts element by element; zero past `rows`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pack_vector_avx2(
@@ -415,7 +416,59 @@ unsafe fn pack_vector_avx2(
     for p in 0..kc {
         std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
     }
+    // Lanes 0..n of a maskload.
+    let lanes = |n: usize| {
+        let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
+    };
     match *src {
+        WeightSrc::Mat { ptr, rs, cs: 1 } => {
+            for h in 0..rows.div_ceil(8) {
+                let n = (rows - 8 * h).min(8);
+                let w = ptr.offset((o + 8 * h) as isize * rs + pc as isize);
+                for p0 in (0..kc).step_by(8) {
+                    let depth = (kc - p0).min(8);
+                    let m = lanes(depth);
+                    let mut r = [_mm256_setzero_ps(); 8];
+                    for (j, v) in r.iter_mut().enumerate().take(n) {
+                        *v = _mm256_maskload_ps(w.offset(j as isize * rs).add(p0), m);
+                    }
+                    let t = transpose8(r);
+                    for (q, v) in t.iter().enumerate().take(depth) {
+                        _mm256_storeu_ps(dst.add((p0 + q) * NR + 8 * h), *v);
+                    }
+                }
+            }
+        }
+        WeightSrc::Flipped { ptr, m, kk: 9 } => {
+            // Depth p = 9 co + t' holds tap 8 - t' of input channel co.
+            for h in 0..rows.div_ceil(8) {
+                let n = (rows - 8 * h).min(8);
+                for co in pc / 9..(pc + kc).div_ceil(9) {
+                    let base = ptr.add((co * m + o + 8 * h) * 9);
+                    let mut r = [_mm256_setzero_ps(); 8];
+                    for (j, v) in r.iter_mut().enumerate().take(n) {
+                        *v = _mm256_loadu_ps(base.add(j * 9));
+                    }
+                    let t = transpose8(r);
+                    let mut last = [0.0f32; 8];
+                    for (j, v) in last.iter_mut().enumerate().take(n) {
+                        *v = *base.add(j * 9 + 8);
+                    }
+                    for tap in 0..9 {
+                        let Some(p) = (co * 9 + 8 - tap).checked_sub(pc).filter(|&p| p < kc) else {
+                            continue;
+                        };
+                        let v = if tap == 8 {
+                            _mm256_loadu_ps(last.as_ptr())
+                        } else {
+                            t[tap]
+                        };
+                        _mm256_storeu_ps(dst.add(p * NR + 8 * h), v);
+                    }
+                }
+            }
+        }
         WeightSrc::Mat { ptr, rs, cs } => {
             for j in 0..rows {
                 let row = ptr.offset((o + j) as isize * rs + pc as isize * cs);
@@ -438,6 +491,43 @@ unsafe fn pack_vector_avx2(
             }
         }
     }
+}
+
+/// The 8x8 transpose of eight rows of eight floats (AVX).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+    let a: [__m256; 8] = std::array::from_fn(|i| {
+        let (x, y) = (r[i / 2 * 2], r[i / 2 * 2 + 1]);
+        if i % 2 == 0 {
+            _mm256_unpacklo_ps(x, y)
+        } else {
+            _mm256_unpackhi_ps(x, y)
+        }
+    });
+    // a[0] = r0 r1 interleaved low (00 10 01 11 | 04 14 05 15), a[1] high, a[2], a[3] for
+    // r2 r3, ...
+    let b: [__m256; 8] = std::array::from_fn(|i| {
+        let (g, lo) = (i / 4, i % 4);
+        let (x, y) = (a[4 * g + lo % 2], a[4 * g + 2 + lo % 2]);
+        if lo < 2 {
+            _mm256_shuffle_ps::<0x44>(x, y)
+        } else {
+            _mm256_shuffle_ps::<0xEE>(x, y)
+        }
+    });
+    // b[0] = column 0 and 4 of rows 0-3, b[2] columns 1 and 5, b[1] columns 2 and 6, b[3]
+    // columns 3 and 7; b[4..8] the same for rows 4-7.
+    let col = [0, 2, 1, 3];
+    std::array::from_fn(|c| {
+        let (x, y) = (b[col[c % 4]], b[4 + col[c % 4]]);
+        if c < 4 {
+            _mm256_permute2f128_ps::<0x20>(x, y)
+        } else {
+            _mm256_permute2f128_ps::<0x31>(x, y)
+        }
+    })
 }
 
 /// [`kernel_t`] for AVX2 and FMA: the tile's `16 NV` channels as `NV` strips of six pixels
