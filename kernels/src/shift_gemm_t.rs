@@ -450,19 +450,15 @@ unsafe fn pack_vector_avx2(
                     for (j, v) in r.iter_mut().enumerate().take(n) {
                         *v = _mm256_loadu_ps(base.add(j * 9));
                     }
-                    let t = transpose8(r);
                     let mut last = [0.0f32; 8];
                     for (j, v) in last.iter_mut().enumerate().take(n) {
                         *v = *base.add(j * 9 + 8);
                     }
-                    for tap in 0..9 {
+                    let t = transpose8(r);
+                    let taps = t.iter().copied().chain([_mm256_loadu_ps(last.as_ptr())]);
+                    for (tap, v) in taps.enumerate() {
                         let Some(p) = (co * 9 + 8 - tap).checked_sub(pc).filter(|&p| p < kc) else {
                             continue;
-                        };
-                        let v = if tap == 8 {
-                            _mm256_loadu_ps(last.as_ptr())
-                        } else {
-                            t[tap]
                         };
                         _mm256_storeu_ps(dst.add(p * NR + 8 * h), v);
                     }
