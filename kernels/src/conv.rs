@@ -1857,6 +1857,9 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         return backward_weight_shifted(x, gy, g, gw);
     }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    if !implicit && chunked_weight_gradient_ok(g) {
+        return backward_weight_chunked(x, gy, g, gw);
+    }
     // The implicit path accumulates image by image when images are large enough for a
     // product each: the gradient rows then come straight from gy, with no group copy.
     let nbmax = if implicit && l >= 1024 { 1 } else { g.group() };
@@ -1909,6 +1912,137 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     }
     crate::scratch::give_any(cols);
     crate::scratch::give_any(tmp);
+}
+
+/// Output pixels per im2col chunk of [`backward_weight_chunked`]. (A/B against whole-group
+/// im2col on a 2-core EPYC: with chunks of 14-113 pixels, 65536 floats, the deep layers ran
+/// 1.2-3x slower; 256 and 1024 pixels gave the same gains on the wide maps.)
+const WGRAD_CHUNK: usize = 256;
+
+/// True when the portable weight gradient of `g` runs in pixel chunks per thread
+/// ([`backward_weight_chunked`]): many output pixels and a small gradient, of which each
+/// thread keeps a whole partial. A/B against whole-group im2col and a product split over
+/// the gradient's rows or columns (2-core EPYC, pair medians of 20): +4-15 % on the 64->64
+/// 32x40 and 56x80, 128->128 28x40, 64->128 56x80 stride-2 and 192->64 56x80 layers, -3 % on
+/// the 192->64 32x40 one; with fewer pixels or bigger gradients, -3 to -68 %.
+fn chunked_weight_gradient_ok(g: &Conv2dGeom) -> bool {
+    let k = g.k_len();
+    !g.is_pointwise() && k > 0 && g.n * g.out_h() * g.out_w() >= 5000 && g.c_out * k <= 150_000
+}
+
+/// The weight gradient on the portable path: each thread takes an equal share of the batch's
+/// output pixels, and per chunk of them (within one image) fills an im2col chunk `[k, chunk]`
+/// and adds its product with the matching columns of `gy` to its own partial gradient; the
+/// partials are summed at the end. (The whole-group im2col matrix went to memory and back:
+/// 51 MB for the 64->64 56x80 layer.)
+fn backward_weight_chunked<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    let total = g.n * l;
+    let chunk = WGRAD_CHUNK;
+    let threads = rayon::current_num_threads().clamp(1, total.div_ceil(chunk));
+    let per = total.div_ceil(threads);
+    let gwp = gw.as_mut_ptr() as usize;
+    let partials: Vec<crate::scratch::Buf<T>> = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let (c0, c1) = (t * per, ((t + 1) * per).min(total));
+            // Thread 0 accumulates in gw itself; the others in scratch. Every element is
+            // written by the first chunk's product (beta 0).
+            let mut part = if t == 0 {
+                Default::default()
+            } else {
+                crate::scratch::take_any::<T>(g.c_out * k)
+            };
+            let dst = if t == 0 {
+                gwp as *mut T
+            } else {
+                part.as_mut_ptr()
+            };
+            let mut cols = crate::scratch::take_any::<T>(k * chunk);
+            let mut q = c0;
+            while q < c1 {
+                let b = q / l;
+                let q1 = (q + chunk).min(c1).min((b + 1) * l);
+                let n = q1 - q;
+                let img = &x[b * g.c_in * hw..][..g.c_in * hw];
+                im2col_range(img, g, (q - b * l, q1 - b * l), &mut cols[..k * n]);
+                let beta = if q == c0 { T::ZERO } else { T::ONE };
+                // SAFETY: gy holds image b's c_out rows of l pixels (columns q - b l .. + n);
+                // cols is k x n; dst is this thread's c_out x k partial (gw's own for t 0).
+                unsafe {
+                    T::gemm_raw(
+                        g.c_out,
+                        n,
+                        k,
+                        T::ONE,
+                        gy.as_ptr().add(b * g.c_out * l + q - b * l),
+                        l as isize,
+                        1,
+                        cols.as_ptr(),
+                        1,
+                        n as isize,
+                        beta,
+                        dst,
+                        k as isize,
+                        1,
+                    )
+                };
+                q = q1;
+            }
+            crate::scratch::give_any(cols);
+            part
+        })
+        .collect();
+    for part in partials.into_iter().skip(1) {
+        gw.par_chunks_mut(4096)
+            .zip(part.par_chunks(4096))
+            .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d += *s));
+        crate::scratch::give_any(part);
+    }
+}
+
+/// Fills `cols` `[c_in kh kw, p1 - p0]` with the im2col columns of output pixels `p0..p1` of
+/// the one image `x` (`[c_in, h, w]`).
+fn im2col_range<T: Float>(x: &[T], g: &Conv2dGeom, (p0, p1): (usize, usize), cols: &mut [T]) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (n, hw) = (p1 - p0, g.h * g.w);
+    for (r, row) in cols.chunks_exact_mut(n).enumerate() {
+        let kj = r % g.kw;
+        let ki = (r / g.kw) % g.kh;
+        let ci = r / (g.kw * g.kh);
+        let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
+        let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
+        let plane = &x[ci * hw..][..hw];
+        let mut q = p0;
+        while q < p1 {
+            let (oy, ox) = (q / ow, q % ow);
+            let e = (p1 - q).min(ow - ox);
+            let dst = &mut row[q - p0..][..e];
+            if oy < y0 || oy >= y1 {
+                dst.fill(T::ZERO);
+            } else {
+                let src = &plane[(oy * g.stride + ki - g.pad) * g.w..][..g.w];
+                // Output columns a..b of ox..ox + e read the input.
+                let a = x0.clamp(ox, ox + e);
+                let b = x1.clamp(a, ox + e);
+                dst[..a - ox].fill(T::ZERO);
+                dst[b - ox..].fill(T::ZERO);
+                if a < b {
+                    let ix0 = a * g.stride + kj - g.pad;
+                    let out = &mut dst[a - ox..b - ox];
+                    if g.stride == 1 {
+                        out.copy_from_slice(&src[ix0..ix0 + (b - a)]);
+                    } else {
+                        out.iter_mut()
+                            .zip(src[ix0..].iter().step_by(g.stride))
+                            .for_each(|(d, s)| *d = *s);
+                    }
+                }
+            }
+            q += e;
+        }
+    }
 }
 
 /// Direct (7-loop) reference convolution, for tests and checks only.
@@ -2136,6 +2270,74 @@ mod tests {
             e[i] = 1.0;
             conv2d_forward_naive(&x, &e, None, &g, &mut y);
             assert!((dot(&y, &gy) - gw[i]).abs() < 1e-12);
+        }
+    }
+
+    /// `gw[co, ci, ki, kj] = sum_{b, oy, ox} gy[b, co, oy, ox] x[b, ci, iy, ix]`, directly.
+    fn naive_weight_gradient(x: &[f64], gy: &[f64], g: &Conv2dGeom) -> Vec<f64> {
+        let (oh, ow) = (g.out_h(), g.out_w());
+        let mut gw = vec![0.0; g.w_len()];
+        for (i, v) in gw.iter_mut().enumerate() {
+            let (kj, ki) = (i % g.kw, (i / g.kw) % g.kh);
+            let (ci, co) = ((i / (g.kw * g.kh)) % g.c_in, i / (g.kw * g.kh * g.c_in));
+            for b in 0..g.n {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let iy = (oy * g.stride + ki) as isize - g.pad as isize;
+                        let ix = (ox * g.stride + kj) as isize - g.pad as isize;
+                        if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                            continue;
+                        }
+                        let xv = x[((b * g.c_in + ci) * g.h + iy as usize) * g.w + ix as usize];
+                        *v += gy[((b * g.c_out + co) * oh + oy) * ow + ox] * xv;
+                    }
+                }
+            }
+        }
+        gw
+    }
+
+    /// The chunked weight gradient (per-thread pixel shares, chunks cut at image ends and in
+    /// mid-row) against the direct sum, in f64 and f32, with a garbage-filled output.
+    #[test]
+    fn chunked_weight_gradient_matches_the_direct_sum() {
+        let big = |stride, pad, kh| Conv2dGeom {
+            n: 3,
+            c_in: 2,
+            h: 45,
+            w: 61,
+            c_out: 3,
+            kh,
+            kw: kh,
+            stride,
+            pad,
+        };
+        let mut all = geoms();
+        all.extend([big(1, 1, 3), big(2, 1, 3), big(2, 3, 7), big(1, 0, 2)]);
+        for g in all {
+            if g.k_len() == 0 || g.out_h() * g.out_w() == 0 || g.n == 0 {
+                continue;
+            }
+            let x = rnd(g.x_len(), 21);
+            let gy = rnd(g.y_len(), 22);
+            let want = naive_weight_gradient(&x, &gy, &g);
+            let mut gw = vec![f64::NAN; g.w_len()];
+            backward_weight_chunked(&x, &gy, &g, &mut gw);
+            for (i, (a, b)) in gw.iter().zip(&want).enumerate() {
+                assert!((a - b).abs() < 1e-10, "{g:?}: gw[{i}] = {a}, want {b}");
+            }
+            let (x32, gy32): (Vec<f32>, Vec<f32>) = (
+                x.iter().map(|&v| v as f32).collect(),
+                gy.iter().map(|&v| v as f32).collect(),
+            );
+            let mut gw32 = vec![f32::NAN; g.w_len()];
+            backward_weight_chunked(&x32, &gy32, &g, &mut gw32);
+            for (i, (a, b)) in gw32.iter().zip(&want).enumerate() {
+                assert!(
+                    (*a as f64 - b).abs() < 1e-3 * (1.0 + b.abs()),
+                    "{g:?} f32: gw[{i}] = {a}, want {b}"
+                );
+            }
         }
     }
 
