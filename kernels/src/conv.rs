@@ -1035,6 +1035,25 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
         && (flipped || m <= 512)
 }
 
+/// True when the forward convolution `g` is a 7x7 stride-2 stem (ResNet's first layer) with
+/// 16-512 output channels, which on AVX2+FMA runs as a channel-vector product too.
+///
+/// Without AVX-512 the pixel-vector (im2col) path reached only ~50 GFLOP/s here, its
+/// 147-deep products too short for the packing to pay. Alternating A/B runs on a 2-core EPYC
+/// (Zen 3, AVX2), `furrow bench kernels --filter conv7x7_s2_fwd`, four pairs: 5x3x128x160->64
+/// 3.4-5.1 ms against 6.8-7.9 ms, 5x3x224x320->64 13.3-16.5 ms against 20.6-27.1 ms.
+/// (AVX-512 keeps its implicit-im2col path, measured on its own machine.)
+fn stem_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
+    level == Level::Avx2Fma && (g.kh, g.kw, g.stride) == (7, 7, 2) && (16..=512).contains(&g.c_out)
+}
+
+/// True when the forward convolution `g` at `level` runs as a channel-vector product.
+fn forward_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
+    !g.is_pointwise()
+        && g.k_len() > 0
+        && (channel_vectors_ok(g, false) || stem_channel_vectors_ok(g, level))
+}
+
 /// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
 /// the whole batch, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
 fn forward_channel_vectors(
@@ -1144,8 +1163,7 @@ fn forward_impl<T: Float>(
         None => m.fill(T::ZERO),
     };
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    let channel =
-        channel_level::<T>().filter(|_| !g.is_pointwise() && k > 0 && channel_vectors_ok(g, false));
+    let channel = channel_level::<T>().filter(|&level| forward_channel_vectors_ok(g, level));
     if let Some(level) = channel {
         let src = if w_trans {
             WeightSrc::Mat {
@@ -2434,6 +2452,55 @@ mod tests {
         conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
         for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
             assert!((a - *b as f64).abs() < 1e-4, "element {i}: {a} vs {b}");
+        }
+    }
+
+    /// The 7x7 stride-2 stem in f32 (a channel-vector product where AVX2+FMA is the best
+    /// level, implicit im2col on AVX-512) against the generic f64 path: odd and even sizes, 64 and 20 output channels
+    /// (a partial 16-channel vector), with and without bias.
+    #[test]
+    fn stem_channel_vectors_match_f64() {
+        let stem = |n, h, w, c_out| Conv2dGeom {
+            n,
+            c_in: 3,
+            h,
+            w,
+            c_out,
+            kh: 7,
+            kw: 7,
+            stride: 2,
+            pad: 3,
+        };
+        assert!(forward_channel_vectors_ok(
+            &stem(1, 8, 8, 64),
+            Level::Avx2Fma
+        ));
+        assert!(!forward_channel_vectors_ok(
+            &stem(1, 8, 8, 8),
+            Level::Avx2Fma
+        ));
+        assert!(!stem_channel_vectors_ok(&stem(1, 8, 8, 64), Level::Avx512));
+        let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+        for (i, g) in [stem(2, 37, 45, 64), stem(1, 64, 80, 20), stem(3, 9, 14, 33)]
+            .iter()
+            .enumerate()
+        {
+            let x = rnd(g.x_len(), 31 + i as u64);
+            let w = rnd(g.w_len(), 41 + i as u64);
+            let b = rnd(g.c_out, 51 + i as u64);
+            for bias in [None, Some(&b[..])] {
+                let mut y = vec![0.0; g.y_len()];
+                conv2d_forward(&x, &w, bias, g, &mut y);
+                let mut y32 = vec![f32::NAN; g.y_len()];
+                let b32 = bias.map(f);
+                conv2d_forward(&f(&x), &f(&w), b32.as_deref(), g, &mut y32);
+                for (j, (a, c)) in y.iter().zip(&y32).enumerate() {
+                    assert!(
+                        (a - *c as f64).abs() < 1e-4,
+                        "{g:?} element {j}: {a} vs {c}"
+                    );
+                }
+            }
         }
     }
 
