@@ -508,7 +508,7 @@ struct Shifted {
 impl Shifted {
     /// Pads and splits the `nb` images of `x` (every element of the copy is written: pooled
     /// buffers come back dirty).
-    fn new(x: &[f32], nb: usize, g: &Conv2dGeom) -> Self {
+    fn new(x: &[f32], nb: usize, g: &Conv2dGeom, level: Level) -> Self {
         let s = g.stride;
         let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
         let (hw, pq) = (g.h * g.w, hq * wq);
@@ -546,14 +546,15 @@ impl Shifted {
                             d0[cols[0].1..].fill(0.0);
                             d1[..cols[1].0].fill(0.0);
                             d1[cols[1].1..].fill(0.0);
-                            // SAFETY: AVX-512 (fast_f32); the row and both phase rows exist.
+                            let (sp, dp) =
+                                (src[iy * g.w..].as_ptr(), (d0.as_mut_ptr(), d1.as_mut_ptr()));
+                            // SAFETY: the caller's level is supported; the row and both
+                            // phase rows exist.
                             unsafe {
-                                split_row2(
-                                    src[iy * g.w..].as_ptr(),
-                                    g.w,
-                                    g.pad,
-                                    (d0.as_mut_ptr(), d1.as_mut_ptr()),
-                                )
+                                match level {
+                                    Level::Avx512 => split_row2(sp, g.w, g.pad, dp),
+                                    _ => split_row2_scalar(sp, g.w, g.pad, dp),
+                                }
                             };
                         }
                     }
@@ -570,8 +571,8 @@ impl Shifted {
                 for (qy, dr) in d.chunks_exact_mut(wq).enumerate() {
                     let iy = (qy * s + py).checked_sub(g.pad).filter(|&iy| iy < g.h);
                     let row = iy.map(|iy| &src[iy * g.w..][..g.w]);
-                    // SAFETY: the shifted path runs with AVX-512 (fast_f32).
-                    unsafe { phase_row(dr, row, (s, px, g.pad), cols) };
+                    // SAFETY: the caller's level is supported.
+                    unsafe { phase_row_at(level, dr, row, (s, px, g.pad), cols) };
                 }
             });
         }
@@ -670,6 +671,26 @@ pub(crate) unsafe fn phase_row_avx2(
     cols: (usize, usize),
 ) {
     phase_row_with(dr, row, spp, cols, pad_row_scalar)
+}
+
+/// [`phase_row`] at instruction set `level`.
+///
+/// # Safety
+/// `level` must be supported.
+unsafe fn phase_row_at(
+    level: Level,
+    dr: &mut [f32],
+    row: Option<&[f32]>,
+    spp: (usize, usize, usize),
+    cols: (usize, usize),
+) {
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx512 => phase_row(dr, row, spp, cols),
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2Fma => phase_row_avx2(dr, row, spp, cols),
+        _ => phase_row_with(dr, row, spp, cols, pad_row_scalar),
+    }
 }
 
 /// The body of [`phase_row`], with the stride-1 row padding `pad_row` of the caller's
@@ -905,9 +926,32 @@ unsafe fn transpose_into(src: &[f32], shape: (usize, usize), dst: &mut [f32]) {
     transpose_scalar(src, shape, dst)
 }
 
+/// `dst[c, r] = src[r, c]` for `src` of shape `(rows, cols)`, in parallel over the rows of
+/// `dst`.
+fn transpose_par(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
+    assert!(
+        src.len() == rows * cols && dst.len() == rows * cols,
+        "transpose_par: sizes"
+    );
+    if rows == 0 {
+        return;
+    }
+    dst.par_chunks_mut(rows).enumerate().for_each(|(c, d)| {
+        d.iter_mut()
+            .zip(src[c..].iter().step_by(cols))
+            .for_each(|(d, s)| *d = *s)
+    });
+}
+
 /// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
 /// kernels, overwritten for larger ones).
-fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
+fn backward_weight_shifted<T: Float>(
+    x: &[T],
+    gy: &[T],
+    g: &Conv2dGeom,
+    gw: &mut [T],
+    level: Level,
+) {
     let (x, gy, gw) = (as_f32(x), as_f32(gy), as_f32_mut(gw));
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
@@ -919,7 +963,7 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
-        let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g);
+        let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g, level);
         let (ic, wp) = (sh.img_cols, sh.wq);
         // gy at the wide columns, zero at the garbage ones (so they add nothing).
         let mut gyw = crate::scratch::take(g.c_out * nb * ic);
@@ -932,6 +976,10 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
             }
         });
         if g.kh * g.kw == 1 {
+            assert!(
+                level == Level::Avx512,
+                "1x1 shifted weight gradient needs AVX-512"
+            );
             // 1x1 kernels have too few rows (c_in) for the row-pointer product: a packed
             // product with the view transposed (gathered into the panels).
             // SAFETY: as in forward_shifted; gw is c_out x k.
@@ -943,7 +991,14 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
             // SAFETY: fast_f32 holds (shifted_ok); the view covers its k rows over nb images
             // (see forward_shifted); gyw is c_out x nb*ic and gwt k x c_out.
             unsafe {
-                crate::gemm_avx512::shift_rows_gemm(&v, nb, gyw.as_ptr(), g.c_out, gwt.as_mut_ptr())
+                crate::gemm_avx512::shift_rows_gemm(
+                    &v,
+                    nb,
+                    gyw.as_ptr(),
+                    g.c_out,
+                    gwt.as_mut_ptr(),
+                    level,
+                )
             };
         }
         crate::scratch::give(gyw);
@@ -955,8 +1010,11 @@ fn backward_weight_shifted<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
     // gw[co, r] = gwt[r, co], through register transposes (element by element, the strided
     // reads were 4 % of the 128->256 28x40 stride-2 layer's samples; A/B +5.7 % there, +1 %
     // on 64->128 56x80 and 128->128 28x40, within 0.3 % on five other layers).
-    // SAFETY: the shifted path runs with AVX-512 (fast_f32).
-    unsafe { transpose_into(&gwt[..k * g.c_out], (k, g.c_out), gw) };
+    match level {
+        // SAFETY: AVX-512 is supported (the caller's level).
+        Level::Avx512 => unsafe { transpose_into(&gwt[..k * g.c_out], (k, g.c_out), gw) },
+        _ => transpose_par(&gwt[..k * g.c_out], (k, g.c_out), gw),
+    }
     crate::scratch::give(gwt);
 }
 
@@ -1033,6 +1091,33 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
         && (g.kh, g.kw) == (3, 3)
         && m >= 16
         && (flipped || m <= 512)
+}
+
+/// The instruction set at which the weight gradient of `g` runs on the shifted path where
+/// AVX-512 is missing: f32 with AVX2 and FMA, kernels larger than 1x1, and a wide copy of
+/// `gy` under [`crate::gemm_avx512::STREAM_MIN_BYTES`] per image group.
+///
+/// A/B against the portable paths (im2col chunks or whole groups and matrixmultiply) on a
+/// 2-core EPYC (Zen 3, AVX2), in-process pair medians of 10-16: +11 to +37 % on the 64->64,
+/// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
+/// 28x40 ones and the 128->128 28x40 one, +7 % on the 128x160 stem. The maps of 16x20 and
+/// smaller keep the portable paths (their phase rows are over `SHIFT_MAX_WIDEN` of the
+/// output rows; unchanged code, so their +-4 % in the same runs is the noise). The 224x320
+/// stem stays off too: its 23 MB copy of `gy` went to memory and back (-3 to -6 % against
+/// the chunked path).
+fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
+    channel_level::<T>().filter(|&level| {
+        let wq = phase_len(g.w, g.pad, g.stride);
+        let gy_copy = shifted_group(g) * g.c_out * g.out_h() * wq * std::mem::size_of::<f32>();
+        level == Level::Avx2Fma
+            && g.stride > 0
+            && g.kh * g.kw > 1
+            && g.k_len() > 0
+            && g.out_h() > 0
+            && g.out_w() > 0
+            && wq * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
+            && gy_copy < crate::gemm_avx512::STREAM_MIN_BYTES
+    })
 }
 
 /// True when the forward convolution `g` is a 7x7 stride-2 stem (ResNet's first layer) with
@@ -1198,7 +1283,7 @@ fn forward_impl<T: Float>(
         let ys = &mut y[b0 * g.c_out * l..(b0 + nb) * g.c_out * l];
         if implicit {
             // The im2col matrix as exact runs of a padded copy (packing is plain copies).
-            let sh = Shifted::new(as_f32(xs), nb, g);
+            let sh = Shifted::new(as_f32(xs), nb, g, Level::Avx512);
             if in_place || (nb > 1 && direct) {
                 // Written straight into the NCHW output (no group buffer).
                 let beta = if bias.is_some() {
@@ -1872,7 +1957,10 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         if g.kh * g.kw == 1 {
             gw.fill(T::ZERO); // accumulated in place; larger kernels overwrite it
         }
-        return backward_weight_shifted(x, gy, g, gw);
+        return backward_weight_shifted(x, gy, g, gw, Level::Avx512);
+    }
+    if let Some(level) = shifted_weight_level::<T>(g) {
+        return backward_weight_shifted(x, gy, g, gw, level);
     }
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     if !implicit && chunked_weight_gradient_ok(g) {
@@ -1899,7 +1987,7 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
             // Stride 1: exact runs of a padded copy; strided maps are narrow enough (runs of a
             // few columns) that gathering the packed panels from xs directly costs less
             // (ab-tested on the 8x10 and 16x20 stride-2 layers).
-            let sh = (g.stride == 1).then(|| Shifted::new(as_f32(xs), nb, g));
+            let sh = (g.stride == 1).then(|| Shifted::new(as_f32(xs), nb, g, Level::Avx512));
             let view = sh
                 .as_ref()
                 .map_or_else(|| cols_t_view(xs, g), |s| s.exact_view(g, true));
@@ -2452,6 +2540,52 @@ mod tests {
         conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
         for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
             assert!((a - *b as f64).abs() < 1e-4, "element {i}: {a} vs {b}");
+        }
+    }
+
+    /// The shifted weight gradient (row-pointer product) at every supported instruction set
+    /// against the f64 direct sum: odd sizes, stride 2, several image groups, channel counts
+    /// that leave partial 16-channel strips and 64-channel panels, depth past one block.
+    #[test]
+    fn shifted_weight_gradient_matches_the_direct_sum_at_every_level() {
+        let g = |n, c_in, h, w, c_out, k, stride, pad| Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        let cases = [
+            g(2, 5, 13, 11, 20, 3, 1, 1),
+            g(3, 4, 17, 23, 70, 3, 2, 1),
+            g(1, 3, 30, 41, 16, 7, 2, 3),
+            g(2, 7, 9, 300, 9, 3, 1, 0),
+            // Several image groups (a copy of over half of COLS_BUDGET per image).
+            g(2, 2, 363, 365, 17, 3, 1, 1),
+        ];
+        assert!(shifted_group(&cases[4]) < cases[4].n, "one group");
+        for geom in &cases {
+            let x = rnd(geom.x_len(), 61);
+            let gy = rnd(geom.y_len(), 62);
+            let want = naive_weight_gradient(&x, &gy, geom);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let (x32, gy32) = (f(&x), f(&gy));
+            // f32 rounding grows with the square root of the terms per element.
+            let tol = 1e-5 + 2e-6 * ((geom.n * geom.out_h() * geom.out_w()) as f64).sqrt();
+            for level in Level::all_supported() {
+                let mut gw = vec![f32::NAN; geom.w_len()];
+                backward_weight_shifted(&x32, &gy32, geom, &mut gw, level);
+                for (i, (a, b)) in want.iter().zip(&gw).enumerate() {
+                    assert!(
+                        (a - *b as f64).abs() < tol,
+                        "{geom:?} {level:?} [{i}]: {a} vs {b}"
+                    );
+                }
+            }
         }
     }
 

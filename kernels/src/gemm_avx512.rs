@@ -922,6 +922,14 @@ const RN: usize = 64;
 /// Depth per packed block of [`shift_rows_gemm`] (its `b` panel, `RKC x RN`, stays in L1).
 const RKC: usize = 128;
 
+/// [`RKC`] on AVX2: the kernels there run strip by strip over all rows, so only a strip of
+/// the panel (`RKC_AVX2 x 16` floats, 16 KiB) and a tile's six rows need to stay in L1. (A/B
+/// on a 2-core EPYC, Zen 3 with 32 KiB L1, in-process pair medians of 10: 256 against 128
+/// +13-28 % on the 64->64 32x40 and 56x80, 192->64 56x80 and 128->128 28x40 weight
+/// gradients, within +-4 % on six others; 384 and 512 against 256 -5 to -21 % on those
+/// four, +8-11 % on the 224x320 stem.)
+const RKC_AVX2: usize = 256;
+
 /// `c[i, 0..nr] += sum_p rows[i][p] * b[p * RN + 0..nr]` for `i < mr`: the `a` operand read
 /// straight from `RR` row pointers (unit stride along the depth), no packing.
 #[cfg(target_arch = "x86_64")]
@@ -966,6 +974,97 @@ unsafe fn kernel_rows(
     }
 }
 
+/// One 16-column strip of [`kernel_rows`] on AVX2 with FMA: `c[i, 0..w] += sum_p rows[i][p]
+/// * b[p * RN + 0..w]` for `i < mr`, `w <= 16` (the strip's 16 columns of `b` are read
+/// whatever `w`). Each element sums its products in the same order as AVX-512's.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_rows_avx2(
+    kc: usize,
+    rows: &[*const f32; RR],
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    w: usize,
+) {
+    let mut acc = [[_mm256_setzero_ps(); 2]; RR];
+    let mut bs = b;
+    for p in 0..kc {
+        let bv = [_mm256_loadu_ps(bs), _mm256_loadu_ps(bs.add(8))];
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm256_broadcast_ss(&*rows[i].add(p));
+            row[0] = _mm256_fmadd_ps(av, bv[0], row[0]);
+            row[1] = _mm256_fmadd_ps(av, bv[1], row[1]);
+        }
+        bs = bs.add(RN);
+    }
+    for (i, row) in acc.iter().enumerate().take(mr) {
+        let p = c.add(i * ldc);
+        if w == 16 {
+            _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), row[0]));
+            _mm256_storeu_ps(p.add(8), _mm256_add_ps(_mm256_loadu_ps(p.add(8)), row[1]));
+        } else {
+            let mut v = [0.0f32; 16];
+            _mm256_storeu_ps(v.as_mut_ptr(), row[0]);
+            _mm256_storeu_ps(v.as_mut_ptr().add(8), row[1]);
+            for (j, x) in v.iter().enumerate().take(w) {
+                *p.add(j) += *x;
+            }
+        }
+    }
+}
+
+/// [`kernel_rows`] in plain Rust (the tests' reference; the same sums in the same order).
+#[cfg(target_arch = "x86_64")]
+unsafe fn kernel_rows_scalar(
+    kc: usize,
+    rows: &[*const f32; RR],
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    mr: usize,
+    nr: usize,
+) {
+    for (i, row) in rows.iter().enumerate().take(mr) {
+        for j in 0..nr {
+            let mut acc = 0.0f32;
+            for p in 0..kc {
+                acc = (*row.add(p)).mul_add(*b.add(p * RN + j), acc);
+            }
+            *c.add(i * ldc + j) += acc;
+        }
+    }
+}
+
+/// [`pack_rows_b`] in plain Rust (for AVX2 and the scalar level).
+#[cfg(target_arch = "x86_64")]
+unsafe fn pack_rows_b_scalar(
+    a: *const f32,
+    lda: usize,
+    m: usize,
+    (kc, rkc): (usize, usize),
+    bp: &mut [f32],
+) {
+    let m_pad = m.next_multiple_of(RN);
+    assert!(
+        bp.len() >= m_pad * rkc && kc <= rkc,
+        "pack_rows_b_scalar: panel too small"
+    );
+    for i in 0..m_pad {
+        let (q, c) = (i / RN, i % RN);
+        let panel = &mut bp[q * rkc * RN..];
+        if i < m {
+            let src = std::slice::from_raw_parts(a.add(i * lda), kc);
+            for (p, v) in src.iter().enumerate() {
+                panel[p * RN + c] = *v;
+            }
+        } else {
+            (0..kc).for_each(|p| panel[p * RN + c] = 0.0);
+        }
+    }
+}
+
 /// `ct[r, i] += sum_j view[r, j] * a[i, j]` over the view's rows `r` and columns `j` in
 /// `0..nimg * img_cols`: the weight gradient of a shifted convolution, transposed
 /// (`ct` is `[rows, m]`, row-major; `a` is `[m, nimg * img_cols]`, row-major).
@@ -976,7 +1075,7 @@ unsafe fn kernel_rows(
 /// added at the end (`ct` is small: weights).
 ///
 /// # Safety
-/// Requires `available()`; the view must be a wide one (`row_len == pitch`) covering its
+/// `level` must be supported; the view must be a wide one (`row_len == pitch`) covering its
 /// rows over all `nimg` images; `a` holds `m * nimg * img_cols` elements and `ct` `rows * m`.
 pub(crate) unsafe fn shift_rows_gemm(
     v: &ShiftView,
@@ -984,6 +1083,7 @@ pub(crate) unsafe fn shift_rows_gemm(
     a: *const f32,
     m: usize,
     ct: *mut f32,
+    level: crate::simd::Level,
 ) {
     assert_eq!(
         v.row_len, v.pitch,
@@ -991,15 +1091,21 @@ pub(crate) unsafe fn shift_rows_gemm(
     );
     #[cfg(target_arch = "x86_64")]
     {
+        use crate::simd::Level;
         let (rows, ic) = (v.rows, v.img_cols);
         if rows == 0 || m == 0 || ic == 0 {
             return;
         }
         let lda = nimg * ic;
-        let threads = rayon::current_num_threads().clamp(1, lda.div_ceil(RKC));
-        let shares = depth_shares(nimg, ic, threads);
+        let rkc = if level == Level::Avx512 {
+            RKC
+        } else {
+            RKC_AVX2
+        };
+        let threads = rayon::current_num_threads().clamp(1, lda.div_ceil(rkc));
+        let shares = depth_shares(nimg, ic, threads, rkc);
         let m_pad = m.next_multiple_of(RN);
-        // Accumulated into by kernel_rows.
+        // Accumulated into by the kernels.
         let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
         let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
         let shares = &shares;
@@ -1011,21 +1117,46 @@ pub(crate) unsafe fn shift_rows_gemm(
             } else {
                 (pp as *mut f32).add((t - 1) * rows * m)
             };
-            // b panels of one depth block: [m_pad / RN][RKC][RN], a transposed, zero padded
-            // (pack_rows_b writes every element the kernels read).
-            let mut bp = scratch::take(m_pad * RKC);
+            // b panels of one depth block: [m_pad / RN][rkc][RN], a transposed, zero padded
+            // (the packing writes every element the kernels read).
+            let mut bp = scratch::take(m_pad * rkc);
             for &(img, pc, kc) in &shares[t] {
-                pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp);
+                let a = a.add(img * ic + pc);
+                match level {
+                    Level::Avx512 => pack_rows_b(a, lda, m, kc, &mut bp),
+                    _ => pack_rows_b_scalar(a, lda, m, (kc, rkc), &mut bp),
+                }
                 let base = vv.x.add(img * vv.img_stride + pc);
+                // Rows past the end repeat the last one (computed, not stored).
+                let row_ptrs = |rg: usize| -> [*const f32; RR] {
+                    std::array::from_fn(|i| base.add(vv.off((rg + i).min(rows - 1))))
+                };
                 for q in 0..m_pad / RN {
-                    let b = bp.as_ptr().add(q * RKC * RN);
+                    let b = bp.as_ptr().add(q * rkc * RN);
                     let nr = RN.min(m - q * RN);
-                    for rg in (0..rows).step_by(RR) {
-                        let mr = RR.min(rows - rg);
-                        // Rows past the end repeat the last one (computed, not stored).
-                        let rp: [*const f32; RR] =
-                            std::array::from_fn(|i| base.add(vv.off((rg + i).min(rows - 1))));
-                        kernel_rows(kc, &rp, b, ct.add(rg * m + q * RN), m, mr, nr);
+                    match level {
+                        Level::Avx512 => {
+                            for rg in (0..rows).step_by(RR) {
+                                let c = ct.add(rg * m + q * RN);
+                                kernel_rows(kc, &row_ptrs(rg), b, c, m, RR.min(rows - rg), nr);
+                            }
+                        }
+                        _ => {
+                            // Strip by strip over all the rows: a strip's 16 columns of the
+                            // panel (rkc lines) stay in L1.
+                            for j0 in (0..nr).step_by(16) {
+                                let w = (nr - j0).min(16);
+                                for rg in (0..rows).step_by(RR) {
+                                    let c = ct.add(rg * m + q * RN + j0);
+                                    let (rp, mr) = (row_ptrs(rg), RR.min(rows - rg));
+                                    if level == Level::Avx2Fma {
+                                        kernel_rows_avx2(kc, &rp, b.add(j0), c, m, mr, w);
+                                    } else {
+                                        kernel_rows_scalar(kc, &rp, b.add(j0), c, m, mr, w);
+                                    }
+                                }
+                            }
+                        }
                     }
                 }
             }
@@ -1035,7 +1166,7 @@ pub(crate) unsafe fn shift_rows_gemm(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (v, nimg, a, m, ct);
+        let _ = (v, nimg, a, m, ct, level);
         unreachable!("shift_rows_gemm without AVX-512");
     }
 }
@@ -1045,7 +1176,12 @@ pub(crate) unsafe fn shift_rows_gemm(
 /// most [`RKC`]. (Whole blocks dealt out per thread gave the 128->256 28x40 stride-2 weight
 /// gradient's two threads 894 and 626 of its 1520 columns: three blocks per image, 128, 128
 /// and 38 wide.)
-fn depth_shares(nimg: usize, ic: usize, threads: usize) -> Vec<Vec<(usize, usize, usize)>> {
+fn depth_shares(
+    nimg: usize,
+    ic: usize,
+    threads: usize,
+    rkc: usize,
+) -> Vec<Vec<(usize, usize, usize)>> {
     let total = nimg * ic;
     (0..threads)
         .map(|t| {
@@ -1055,7 +1191,7 @@ fn depth_shares(nimg: usize, ic: usize, threads: usize) -> Vec<Vec<(usize, usize
             while j < b {
                 let (img, c0) = (j / ic, j % ic);
                 let len = (b - j).min(ic - c0);
-                let pieces = len.div_ceil(RKC);
+                let pieces = len.div_ceil(rkc);
                 for i in 0..pieces {
                     let (p0, p1) = (i * len / pieces, (i + 1) * len / pieces);
                     out.push((img, c0 + p0, p1 - p0));
@@ -1683,28 +1819,30 @@ mod tests {
             (3, 129, 3),
             (2, 7, 1),
         ] {
-            let shares = depth_shares(nimg, ic, threads);
-            let mut seen = vec![0u32; nimg * ic];
-            for share in &shares {
-                let cols: usize = share.iter().map(|b| b.2).sum();
-                assert!(
-                    cols.abs_diff(nimg * ic / threads) <= 1,
-                    "{nimg}x{ic}/{threads}: {cols}"
-                );
-                for &(img, pc, kc) in share {
+            for rkc in [RKC, RKC_AVX2] {
+                let shares = depth_shares(nimg, ic, threads, rkc);
+                let mut seen = vec![0u32; nimg * ic];
+                for share in &shares {
+                    let cols: usize = share.iter().map(|b| b.2).sum();
                     assert!(
-                        kc > 0 && kc <= RKC && pc + kc <= ic,
-                        "{nimg}x{ic}: block {pc}+{kc}"
+                        cols.abs_diff(nimg * ic / threads) <= 1,
+                        "{nimg}x{ic}/{threads}: {cols}"
                     );
-                    for c in pc..pc + kc {
-                        seen[img * ic + c] += 1;
+                    for &(img, pc, kc) in share {
+                        assert!(
+                            kc > 0 && kc <= rkc && pc + kc <= ic,
+                            "{nimg}x{ic}: block {pc}+{kc}"
+                        );
+                        for c in pc..pc + kc {
+                            seen[img * ic + c] += 1;
+                        }
                     }
                 }
+                assert!(
+                    seen.iter().all(|&n| n == 1),
+                    "{nimg}x{ic}/{threads}: columns not covered once"
+                );
             }
-            assert!(
-                seen.iter().all(|&n| n == 1),
-                "{nimg}x{ic}/{threads}: columns not covered once"
-            );
         }
     }
 
