@@ -1100,9 +1100,9 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 /// A/B against the portable paths (im2col chunks or whole groups and matrixmultiply) on a
 /// 2-core EPYC (Zen 3, AVX2), in-process pair medians of 10-16: +11 to +37 % on the 64->64,
 /// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
-/// 28x40 ones and the 128->128 28x40 one, +7 % on the 128x160 stem. The maps of 16x20 and
-/// smaller keep the portable paths (their phase rows are over `SHIFT_MAX_WIDEN` of the
-/// output rows; unchanged code, so their +-4 % in the same runs is the noise). The 224x320
+/// 28x40 ones and the 128->128 28x40 one, +7 % on the 128x160 stem. Most layers of 16x20
+/// maps and smaller keep the portable paths (see [`avx2_weight_max_widen`]; unchanged code,
+/// so their +-4 % in the same runs is the noise). The 224x320
 /// stem stays off too: its 23 MB copy of `gy` went to memory and back (-3 to -6 % against
 /// the chunked path).
 fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
@@ -1115,9 +1115,24 @@ fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
             && g.k_len() > 0
             && g.out_h() > 0
             && g.out_w() > 0
-            && wq * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
+            && wq * 1000 <= g.out_w() * avx2_weight_max_widen(g)
             && gy_copy < crate::gemm_avx512::STREAM_MIN_BYTES
     })
+}
+
+/// The widest phase row (per mille of the output row) at which the AVX2 weight gradient of
+/// `g` takes the shifted path: [`SHIFT_MAX_WIDEN`], or 1100 (the 16x20 maps' 22 columns for
+/// 20) at stride 1 with at most 128 output channels. (A/B on a 2-core EPYC, in-process pair
+/// medians of 16: +17 % and +22 % on the 128->128 and 384->128 16x20 layers; of 10 with 1500
+/// for all: -6 to -78 % on the eight others of 4x5-16x20 maps, the worst those with 512
+/// output channels, whose per-thread partial gradients of 2.4M floats were swept once per
+/// depth block.)
+fn avx2_weight_max_widen(g: &Conv2dGeom) -> usize {
+    if g.stride == 1 && g.c_out <= 128 {
+        1100
+    } else {
+        SHIFT_MAX_WIDEN
+    }
 }
 
 /// True when the forward convolution `g` is a 7x7 stride-2 stem (ResNet's first layer) with
@@ -2568,6 +2583,12 @@ mod tests {
             g(2, 2, 363, 365, 17, 3, 1, 1),
         ];
         assert!(shifted_group(&cases[4]) < cases[4].n, "one group");
+        if channel_level::<f32>() == Some(Level::Avx2Fma) {
+            let on = |g: Conv2dGeom| shifted_weight_level::<f32>(&g).is_some();
+            assert!(on(g(5, 128, 16, 20, 128, 3, 1, 1)) && on(g(5, 3, 128, 160, 64, 7, 2, 3)));
+            assert!(!on(g(5, 512, 4, 5, 512, 3, 1, 1)) && !on(g(5, 3, 224, 320, 64, 7, 2, 3)));
+            assert!(!on(g(5, 64, 32, 40, 128, 1, 2, 0)));
+        }
         for geom in &cases {
             let x = rnd(geom.x_len(), 61);
             let gy = rnd(geom.y_len(), 62);
