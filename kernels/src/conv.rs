@@ -965,16 +965,22 @@ fn backward_weight_shifted<T: Float>(
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g, level);
         let (ic, wp) = (sh.img_cols, sh.wq);
-        // gy at the wide columns, zero at the garbage ones (so they add nothing).
-        let mut gyw = crate::scratch::take(g.c_out * nb * ic);
-        gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
-            let (co, b) = (p / nb, p % nb);
-            let src = &gy[((b0 + b) * g.c_out + co) * l..][..l];
-            for (dr, sr) in d.chunks_mut(wp).zip(src.chunks_exact(ow)) {
-                dr[..ow].copy_from_slice(sr);
-                dr[ow..].fill(0.0);
-            }
-        });
+        // AVX-512 packs gy from a copy at the wide columns, zero at the garbage ones (so
+        // they add nothing); the other levels pack it from gy itself.
+        // (A/B on a 2-core EPYC, pair medians of 10: +23.5 % on the 224x320 stem, +7 % on the
+        // 128x160 one, +0.5-3 % on six 3x3 layers.)
+        let wide = level == Level::Avx512 || g.kh * g.kw == 1;
+        let mut gyw = crate::scratch::take(if wide { g.c_out * nb * ic } else { 0 });
+        if wide {
+            gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
+                let (co, b) = (p / nb, p % nb);
+                let src = &gy[((b0 + b) * g.c_out + co) * l..][..l];
+                for (dr, sr) in d.chunks_mut(wp).zip(src.chunks_exact(ow)) {
+                    dr[..ow].copy_from_slice(sr);
+                    dr[ow..].fill(0.0);
+                }
+            });
+        }
         if g.kh * g.kw == 1 {
             assert!(
                 level == Level::Avx512,
@@ -988,17 +994,20 @@ fn backward_weight_shifted<T: Float>(
             let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
                 unreachable!()
             };
-            // SAFETY: fast_f32 holds (shifted_ok); the view covers its k rows over nb images
-            // (see forward_shifted); gyw is c_out x nb*ic and gwt k x c_out.
+            use crate::gemm_avx512::RowsA;
+            let a = if wide {
+                RowsA::Wide(gyw.as_ptr())
+            } else {
+                RowsA::Nchw {
+                    ptr: gy[b0 * g.c_out * l..].as_ptr(),
+                    ow,
+                }
+            };
+            // SAFETY: the level is supported; the view covers its k rows over nb images
+            // (see forward_shifted); gyw is c_out x nb*ic (or gy holds the nb images from
+            // b0) and gwt k x c_out.
             unsafe {
-                crate::gemm_avx512::shift_rows_gemm(
-                    &v,
-                    nb,
-                    gyw.as_ptr(),
-                    g.c_out,
-                    gwt.as_mut_ptr(),
-                    level,
-                )
+                crate::gemm_avx512::shift_rows_gemm(&v, nb, a, g.c_out, gwt.as_mut_ptr(), level)
             };
         }
         crate::scratch::give(gyw);
@@ -1094,21 +1103,19 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 }
 
 /// The instruction set at which the weight gradient of `g` runs on the shifted path where
-/// AVX-512 is missing: f32 with AVX2 and FMA, kernels larger than 1x1, and a wide copy of
-/// `gy` under [`crate::gemm_avx512::STREAM_MIN_BYTES`] per image group.
+/// AVX-512 is missing: f32 with AVX2 and FMA, kernels larger than 1x1.
 ///
 /// A/B against the portable paths (im2col chunks or whole groups and matrixmultiply) on a
 /// 2-core EPYC (Zen 3, AVX2), in-process pair medians of 10-16: +11 to +37 % on the 64->64,
 /// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
 /// 28x40 ones and the 128->128 28x40 one, +7 % on the 128x160 stem. Most layers of 16x20
 /// maps and smaller keep the portable paths (see [`avx2_weight_max_widen`]; unchanged code,
-/// so their +-4 % in the same runs is the noise). The 224x320
-/// stem stays off too: its 23 MB copy of `gy` went to memory and back (-3 to -6 % against
-/// the chunked path).
+/// so their +-4 % in the same runs is the noise). The 224x320 stem first lost 3-6 % against
+/// the chunked path, its 23 MB wide copy of `gy` going to memory and back; packed from `gy`
+/// itself since, it gains 6 % (pair medians of 12).
 fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
     channel_level::<T>().filter(|&level| {
         let wq = phase_len(g.w, g.pad, g.stride);
-        let gy_copy = shifted_group(g) * g.c_out * g.out_h() * wq * std::mem::size_of::<f32>();
         level == Level::Avx2Fma
             && g.stride > 0
             && g.kh * g.kw > 1
@@ -1116,7 +1123,6 @@ fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
             && g.out_h() > 0
             && g.out_w() > 0
             && wq * 1000 <= g.out_w() * avx2_weight_max_widen(g)
-            && gy_copy < crate::gemm_avx512::STREAM_MIN_BYTES
     })
 }
 
@@ -2586,7 +2592,7 @@ mod tests {
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
             let on = |g: Conv2dGeom| shifted_weight_level::<f32>(&g).is_some();
             assert!(on(g(5, 128, 16, 20, 128, 3, 1, 1)) && on(g(5, 3, 128, 160, 64, 7, 2, 3)));
-            assert!(!on(g(5, 512, 4, 5, 512, 3, 1, 1)) && !on(g(5, 3, 224, 320, 64, 7, 2, 3)));
+            assert!(!on(g(5, 512, 4, 5, 512, 3, 1, 1)) && on(g(5, 3, 224, 320, 64, 7, 2, 3)));
             assert!(!on(g(5, 64, 32, 40, 128, 1, 2, 0)));
         }
         for geom in &cases {

@@ -1037,30 +1037,58 @@ unsafe fn kernel_rows_scalar(
     }
 }
 
-/// [`pack_rows_b`] in plain Rust (for AVX2 and the scalar level).
+/// The `a` operand of [`shift_rows_gemm`]: `m` rows over the view's wide columns.
+#[derive(Clone, Copy)]
+pub(crate) enum RowsA {
+    /// Row-major `[m, nimg * img_cols]`, zero at the garbage columns (AVX-512).
+    Wide(*const f32),
+    /// The output gradient itself, NCHW `[nimg, m, oh, ow]` (`oh = img_cols / pitch`): wide
+    /// column `oy * pitch + ox` of row `i` is `(i, oy, ox)` for `ox < ow`, zero past it, so
+    /// no wide copy is made (on AVX2 and the scalar level).
+    Nchw {
+        /// Start of the first image.
+        ptr: *const f32,
+        /// Output row length.
+        ow: usize,
+    },
+}
+
+// SAFETY: the pointers are only read, and callers keep the data alive for the call.
+unsafe impl Send for RowsA {}
+unsafe impl Sync for RowsA {}
+
+/// [`pack_rows_b`] in plain Rust from an NCHW image `(ptr, l, ow, pitch)` (`[m, l]`, rows of
+/// `ow`): wide columns `pc..pc + kc` (of `pitch` per output row), zero at `ox >= ow`, in
+/// panels `rkc` deep.
 #[cfg(target_arch = "x86_64")]
-unsafe fn pack_rows_b_scalar(
-    a: *const f32,
-    lda: usize,
+unsafe fn pack_rows_b_nchw(
+    (ptr, l, ow, pitch): (*const f32, usize, usize, usize),
     m: usize,
-    (kc, rkc): (usize, usize),
+    (pc, kc, rkc): (usize, usize, usize),
     bp: &mut [f32],
 ) {
     let m_pad = m.next_multiple_of(RN);
     assert!(
-        bp.len() >= m_pad * rkc && kc <= rkc,
-        "pack_rows_b_scalar: panel too small"
+        bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
+        "pack_rows_b_nchw: panel too small"
     );
     for i in 0..m_pad {
         let (q, c) = (i / RN, i % RN);
         let panel = &mut bp[q * rkc * RN..];
-        if i < m {
-            let src = std::slice::from_raw_parts(a.add(i * lda), kc);
-            for (p, v) in src.iter().enumerate() {
-                panel[p * RN + c] = *v;
-            }
-        } else {
+        if i >= m {
             (0..kc).for_each(|p| panel[p * RN + c] = 0.0);
+            continue;
+        }
+        let row = std::slice::from_raw_parts(ptr.add(i * l), l);
+        // Output row by output row: its ow pixels, then its pitch - ow zeros.
+        let mut p = 0;
+        while p < kc {
+            let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
+            let n = (pitch - ox).min(kc - p);
+            for (t, dst) in (p..p + n).zip(ox..) {
+                panel[t * RN + c] = if dst < ow { row[oy * ow + dst] } else { 0.0 };
+            }
+            p += n;
         }
     }
 }
@@ -1080,7 +1108,7 @@ unsafe fn pack_rows_b_scalar(
 pub(crate) unsafe fn shift_rows_gemm(
     v: &ShiftView,
     nimg: usize,
-    a: *const f32,
+    a: RowsA,
     m: usize,
     ct: *mut f32,
     level: crate::simd::Level,
@@ -1107,10 +1135,13 @@ pub(crate) unsafe fn shift_rows_gemm(
         let m_pad = m.next_multiple_of(RN);
         // Accumulated into by the kernels.
         let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
-        let (ap, cp, pp, vv) = (a as usize, ct as usize, partial.as_mut_ptr() as usize, *v);
+        let (cp, pp, vv) = (ct as usize, partial.as_mut_ptr() as usize, *v);
         let shares = &shares;
+        assert!(
+            matches!(a, RowsA::Wide(_)) == (level == Level::Avx512),
+            "shift_rows_gemm: wide rows are for AVX-512, NCHW ones for the other levels"
+        );
         (0..threads).into_par_iter().for_each(|t| {
-            let a = ap as *const f32;
             // Thread 0 accumulates into ct, the others into their partial buffers.
             let ct = if t == 0 {
                 cp as *mut f32
@@ -1121,10 +1152,13 @@ pub(crate) unsafe fn shift_rows_gemm(
             // (the packing writes every element the kernels read).
             let mut bp = scratch::take(m_pad * rkc);
             for &(img, pc, kc) in &shares[t] {
-                let a = a.add(img * ic + pc);
-                match level {
-                    Level::Avx512 => pack_rows_b(a, lda, m, kc, &mut bp),
-                    _ => pack_rows_b_scalar(a, lda, m, (kc, rkc), &mut bp),
+                match (a, level) {
+                    (RowsA::Wide(a), _) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
+                    (RowsA::Nchw { ptr, ow }, _) => {
+                        let l = ic / vv.pitch * ow;
+                        let src = (ptr.add(img * m * l), l, ow, vv.pitch);
+                        pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
+                    }
                 }
                 let base = vv.x.add(img * vv.img_stride + pc);
                 // Rows past the end repeat the last one (computed, not stored).
