@@ -16,7 +16,7 @@ scripts/compare.py joins, as scripts/bench_side_by_side.sh does.
 
 usage: ~/.cache/furrow-anchor-venv/bin/python scripts/bench_kernels_interleaved.py \\
            --furrow target/release/furrow --out DIR [--rounds 4] [--threads 2] [--batch 5] \\
-           [--sizes 128x160,224x320] [--min-time 0.4] [--retries 3] [--quiet-wait 1]
+           [--sizes 128x160,224x320] [--min-time 0.4] [--retries 3] [--quiet-wait 1] [--only S]
 """
 import argparse, json, os, subprocess, sys, time
 sys.dont_write_bytecode = True  # no __pycache__ in the repository
@@ -79,13 +79,18 @@ def main():
     ap.add_argument('--retries', type=int, default=3)
     ap.add_argument('--quiet-wait', type=float, default=1.0,
                     help='before each side of a shape, wait up to this many seconds for the CPUs to be idle')
+    ap.add_argument('--only', action='append', default=[],
+                    help='only the shapes whose "KIND SHAPE" contains this (repeatable), e.g. "conv3x3_s1 5x384x28x40"')
     a = ap.parse_args()
     if not os.path.exists(a.furrow):
         sys.exit(f'{a.furrow}: no such binary (cargo build --release)')
     os.makedirs(a.out, exist_ok=True)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    groups = list(shape_groups(a.batch, a.sizes).items())
+    groups = [(key, g) for key, g in shape_groups(a.batch, a.sizes).items()
+              if not a.only or any(o in f'{key[0]} {key[1]}' for o in a.only)]
+    if not groups:
+        sys.exit(f'no shape matches {a.only}')
     t0 = time.perf_counter()
     for rnd in range(1, a.rounds + 1):
         trows, frows = [], []

@@ -219,7 +219,7 @@ trait Isa {
         spp: (usize, usize, usize),
         cols: (usize, usize),
     );
-    /// depth block
+    /// Depth per block ([`TKC`] on both sets).
     fn tkc() -> usize;
     /// [`run_with`] on this set.
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out);
