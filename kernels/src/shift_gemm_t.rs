@@ -333,9 +333,9 @@ impl Isa for Avx2 {
         q: (usize, usize),
         o1: usize,
         out: &Out,
-        _stream: bool,
+        stream: bool,
     ) {
-        store_nchw_avx2(acc, slots, q, o1, out)
+        store_nchw_avx2(acc, slots, q, o1, out, stream)
     }
     #[inline(always)]
     unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize) {
@@ -580,8 +580,13 @@ unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
     }
 }
 
-/// [`store_nchw`] for AVX2, without streaming: per 16 channels and up to 16 pixels of a
-/// plane, each channel's row of pixels gathered from the accumulator blocks (in L1).
+/// [`store_nchw`] for AVX2: per 8 channels and up to 8 pixels of an image's plane, the
+/// pixels' channel vectors from the accumulator blocks through an 8x8 register transpose
+/// (each channel's pixels one store), with non-temporal stores where `stream` and a whole,
+/// aligned vector. (Gathered element by element before: A/B on a 2-core EPYC, pair medians
+/// of 10, the transposes are +14-17 % on both stems' forwards and +3-6 % on the 64-channel
+/// 32x40 and 56x80 forwards and input gradient; streaming adds +1-2 % on the two products
+/// that stream, the 224x320 stem and the 192->64 56x80 input gradient.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn store_nchw_avx2(
@@ -590,25 +595,44 @@ unsafe fn store_nchw_avx2(
     (q0, q1): (usize, usize),
     o1: usize,
     out: &Out,
+    stream: bool,
 ) {
     let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
     let (l, m) = (out.l, out.m);
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let lane = |n: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
     let mut q = q0;
     while q < q1 {
         let b = q / l;
         let end = ((b + 1) * l).min(q1);
-        for c0 in (out.o0..o1).step_by(16) {
-            let oc = (o1 - c0).min(16);
+        for c0 in (out.o0..o1).step_by(8) {
+            let oc = (o1 - c0).min(8);
+            let bv: [__m256; 8] = std::array::from_fn(|c| match out.bias {
+                Some(bs) if c < oc => _mm256_set1_ps(bs[c0 + c]),
+                _ => _mm256_setzero_ps(),
+            });
             let mut p = q;
             while p < end {
-                let n = (end - p).min(16);
-                let src: [*const f32; 16] =
-                    std::array::from_fn(|j| acc.at(slot(p + j.min(n - 1)), c0 - out.o0));
+                let n = (end - p).min(8);
+                // Rows past n stay zero; channels past oc are read (inside the panel's
+                // block) but never stored.
+                let mut r = [_mm256_setzero_ps(); 8];
+                for (j, v) in r.iter_mut().enumerate().take(n) {
+                    *v = _mm256_loadu_ps(acc.at(slot(p + j), c0 - out.o0));
+                }
+                let t = transpose8(r);
+                let mask = lane(n);
                 for c in 0..oc {
-                    let bc = out.bias.map_or(0.0, |bs| bs[c0 + c]);
                     let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
-                    for (j, s) in src.iter().enumerate().take(n) {
-                        *dst.add(j) = *s.add(c) + bc;
+                    let v = _mm256_add_ps(t[c], bv[c]);
+                    if n == 8 {
+                        if stream && (dst as usize).is_multiple_of(32) {
+                            _mm256_stream_ps(dst, v);
+                        } else {
+                            _mm256_storeu_ps(dst, v);
+                        }
+                    } else {
+                        _mm256_maskstore_ps(dst, mask, v);
                     }
                 }
                 p += n;
