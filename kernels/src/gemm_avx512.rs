@@ -1057,6 +1057,61 @@ pub(crate) enum RowsA {
 unsafe impl Send for RowsA {}
 unsafe impl Sync for RowsA {}
 
+/// [`pack_rows_b_nchw`] on AVX2: eight rows by eight columns at a time through an 8x8
+/// register transpose where all eight columns are inside an output row, column by column
+/// elsewhere (the same values). (A/B against the scalar packing on a 2-core EPYC, pair
+/// medians of 10-14: +3-12 % on six 3x3 weight gradients, +17 % and +32 % on the 224x320
+/// and 128x160 stems: the scalar one, with its stores 256 bytes apart, was 10 % of the
+/// 64->64 56x80 layer's samples.)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pack_rows_b_nchw_avx2(
+    (ptr, l, ow, pitch): (*const f32, usize, usize, usize),
+    m: usize,
+    (pc, kc, rkc): (usize, usize, usize),
+    bp: &mut [f32],
+) {
+    let m_pad = m.next_multiple_of(RN);
+    assert!(
+        bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
+        "pack_rows_b_nchw_avx2: panel too small"
+    );
+    for i0 in (0..m_pad).step_by(8) {
+        let (q, c0) = (i0 / RN, i0 % RN);
+        let panel = bp.as_mut_ptr().add(q * rkc * RN + c0);
+        let rows = m.saturating_sub(i0).min(8);
+        let mut p = 0;
+        while p < kc {
+            let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
+            let run = (pitch - ox).min(kc - p);
+            let mut t = 0;
+            while t < run {
+                let x = ox + t;
+                if rows == 8 && x + 8 <= ow && t + 8 <= run {
+                    let r: [__m256; 8] = std::array::from_fn(|j| {
+                        _mm256_loadu_ps(ptr.add((i0 + j) * l + oy * ow + x))
+                    });
+                    for (u, v) in crate::shift_gemm_t::transpose8(r).iter().enumerate() {
+                        _mm256_storeu_ps(panel.add((p + t + u) * RN), *v);
+                    }
+                    t += 8;
+                } else {
+                    let d = panel.add((p + t) * RN);
+                    for j in 0..8 {
+                        *d.add(j) = if j < rows && x < ow {
+                            *ptr.add((i0 + j) * l + oy * ow + x)
+                        } else {
+                            0.0
+                        };
+                    }
+                    t += 1;
+                }
+            }
+            p += run;
+        }
+    }
+}
+
 /// [`pack_rows_b`] in plain Rust from an NCHW image `(ptr, l, ow, pitch)` (`[m, l]`, rows of
 /// `ow`): wide columns `pc..pc + kc` (of `pitch` per output row), zero at `ox >= ow`, in
 /// panels `rkc` deep.
@@ -1157,7 +1212,11 @@ pub(crate) unsafe fn shift_rows_gemm(
                     (RowsA::Nchw { ptr, ow }, _) => {
                         let l = ic / vv.pitch * ow;
                         let src = (ptr.add(img * m * l), l, ow, vv.pitch);
-                        pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
+                        if level == Level::Avx2Fma {
+                            pack_rows_b_nchw_avx2(src, m, (pc, kc, rkc), &mut bp)
+                        } else {
+                            pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
+                        }
                     }
                 }
                 let base = vv.x.add(img * vv.img_stride + pc);
