@@ -553,6 +553,8 @@ impl Shifted {
                             unsafe {
                                 match level {
                                     Level::Avx512 => split_row2(sp, g.w, g.pad, dp),
+                                    #[cfg(target_arch = "x86_64")]
+                                    Level::Avx2Fma => split_row2_avx2(sp, g.w, g.pad, dp),
                                     _ => split_row2_scalar(sp, g.w, g.pad, dp),
                                 }
                             };
@@ -837,13 +839,49 @@ fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
     unsafe { &mut *(s as *mut [T] as *mut [f32]) }
 }
 
+/// [`split_row2`] on AVX2: sixteen input columns at a time, their even and odd columns
+/// gathered by lane permutes (the same values as [`split_row2_scalar`]). (A/B against the
+/// scalar split on a 2-core EPYC, pair medians of 10: +5-6 % on three stride-2 forwards,
+/// +3-4 % on both stems' forwards and the 224x320 one's weight gradient.)
+///
+/// # Safety
+/// AVX2 and FMA must be available; the rows as for [`split_row2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn split_row2_avx2(
+    src: *const f32,
+    w: usize,
+    pad: usize,
+    d: (*mut f32, *mut f32),
+) {
+    use std::arch::x86_64::*;
+    // Input column ix goes to phase (ix + pad) % 2 at (ix + pad) / 2: the even columns to
+    // `de`, the odd ones to `d_o`, each at ix / 2.
+    let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
+    let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
+    let split = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+    let mut x0 = 0;
+    while x0 + 16 <= w {
+        // a = e0..e3 o0..o3, b = e4..e7 o4..o7.
+        let a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0)), split);
+        let b = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0 + 8)), split);
+        _mm256_storeu_ps(de.add(x0 / 2), _mm256_permute2f128_ps::<0x20>(a, b));
+        _mm256_storeu_ps(d_o.add(x0 / 2), _mm256_permute2f128_ps::<0x31>(a, b));
+        x0 += 16;
+    }
+    for ix in x0..w {
+        let dst = if ix.is_multiple_of(2) { de } else { d_o };
+        *dst.add(ix / 2) = *src.add(ix);
+    }
+}
+
 /// [`split_row2`] where AVX-512 is not compiled in (never called: the shifted path needs it).
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
     split_row2_scalar(src, w, pad, d)
 }
 
-/// [`split_row2`] in plain Rust (the AVX2 path's, and the reference in tests).
+/// [`split_row2`] in plain Rust (the scalar level's, and the reference in tests).
 ///
 /// # Safety
 /// As for [`split_row2`], without the instruction set.
@@ -2260,6 +2298,60 @@ mod tests {
             g(1, 20, 5, 6, 4, 3, 3, 2, 1),
             g(1, 40, 3, 3, 3, 2, 3, 1, 0),
         ]
+    }
+
+    /// The stride-2 column split at every supported level against the scalar rule: odd and
+    /// even widths and paddings, rows shorter than a vector, and nothing written outside
+    /// the phase rows.
+    #[test]
+    fn split_row2_matches_the_scalar_rule_at_every_level() {
+        let src: Vec<f32> = (0..200).map(|i| i as f32 + 1.0).collect();
+        for level in Level::all_supported() {
+            for (w, pad) in [
+                (160usize, 1usize),
+                (161, 1),
+                (80, 2),
+                (47, 3),
+                (15, 1),
+                (16, 0),
+                (1, 1),
+                (33, 0),
+            ] {
+                let half = (w + 2 * pad).div_ceil(2);
+                // Each phase row with a guard element either side.
+                let mut got = [vec![f32::NAN; half + 2], vec![f32::NAN; half + 2]];
+                let mut want = got.clone();
+                let split = |rows: &mut [Vec<f32>; 2], f: &dyn Fn(*mut f32, *mut f32)| {
+                    let [a, b] = rows;
+                    f(a[1..].as_mut_ptr(), b[1..].as_mut_ptr())
+                };
+                split(&mut want, &|a, b| unsafe {
+                    split_row2_scalar(src.as_ptr(), w, pad, (a, b))
+                });
+                // SAFETY: the level is supported; the rows hold `half` elements past their
+                // guards.
+                split(&mut got, &|a, b| unsafe {
+                    match level {
+                        #[cfg(target_arch = "x86_64")]
+                        Level::Avx512 => split_row2(src.as_ptr(), w, pad, (a, b)),
+                        #[cfg(target_arch = "x86_64")]
+                        Level::Avx2Fma => split_row2_avx2(src.as_ptr(), w, pad, (a, b)),
+                        _ => split_row2_scalar(src.as_ptr(), w, pad, (a, b)),
+                    }
+                });
+                let bits = |r: &[Vec<f32>; 2]| {
+                    r.iter()
+                        .flatten()
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<u32>>()
+                };
+                assert_eq!(bits(&got), bits(&want), "{level:?} w {w} pad {pad}");
+                assert!(
+                    got.iter().all(|r| r[0].is_nan()),
+                    "{level:?}: wrote before a row"
+                );
+            }
+        }
     }
 
     #[test]

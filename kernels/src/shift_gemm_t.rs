@@ -343,7 +343,7 @@ impl Isa for Avx2 {
     }
     #[inline(always)]
     unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
-        crate::conv::split_row2_scalar(src, w, pad, d)
+        crate::conv::split_row2_avx2(src, w, pad, d)
     }
     #[inline(always)]
     unsafe fn phase_row(
