@@ -964,21 +964,60 @@ unsafe fn transpose_into(src: &[f32], shape: (usize, usize), dst: &mut [f32]) {
     transpose_scalar(src, shape, dst)
 }
 
-/// `dst[c, r] = src[r, c]` for `src` of shape `(rows, cols)`, in parallel over the rows of
-/// `dst`.
+/// `dst[c, r] = src[r, c]` for `src` of shape `(rows, cols)`, in parallel over blocks of
+/// eight rows of `dst`, through 8x8 register transposes on AVX2 (element by element, each
+/// read a cache line of its own, the 512->512 4x5 weight gradient's 9 MB transpose took
+/// longer than its product).
 fn transpose_par(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
     assert!(
         src.len() == rows * cols && dst.len() == rows * cols,
         "transpose_par: sizes"
     );
-    if rows == 0 {
+    if rows == 0 || cols == 0 {
         return;
     }
-    dst.par_chunks_mut(rows).enumerate().for_each(|(c, d)| {
-        d.iter_mut()
-            .zip(src[c..].iter().step_by(cols))
-            .for_each(|(d, s)| *d = *s)
-    });
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = Level::Avx2Fma.supported();
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    dst.par_chunks_mut(8 * rows)
+        .enumerate()
+        .for_each(|(cb, d)| {
+            let c0 = cb * 8;
+            let cn = (cols - c0).min(8);
+            let mut r0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if avx2 && cn == 8 {
+                // SAFETY: AVX2 detected; rows r0..r0 + 8 of src hold columns c0..c0 + 8, and
+                // rows 0..8 of this block of dst columns r0..r0 + 8.
+                unsafe { transpose_block8(src, cols, c0, rows, d) };
+                r0 = rows / 8 * 8;
+            }
+            for r in r0..rows {
+                for c in 0..cn {
+                    d[c * rows + r] = src[r * cols + c0 + c];
+                }
+            }
+        });
+}
+
+/// The whole-vector part of [`transpose_par`] for dst rows `c0..c0 + 8` (`d`, `8 x rows`):
+/// src rows in groups of eight.
+///
+/// # Safety
+/// AVX2 must be available; `c0 + 8 <= cols`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transpose_block8(src: &[f32], cols: usize, c0: usize, rows: usize, d: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(c0 + 8 <= cols && d.len() >= 8 * rows && src.len() >= rows * cols);
+    for r0 in (0..rows / 8 * 8).step_by(8) {
+        let v: [__m256; 8] =
+            std::array::from_fn(|j| _mm256_loadu_ps(src.as_ptr().add((r0 + j) * cols + c0)));
+        for (c, t) in crate::shift_gemm_t::transpose8(v).iter().enumerate() {
+            _mm256_storeu_ps(d.as_mut_ptr().add(c * rows + r0), *t);
+        }
+    }
 }
 
 /// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
@@ -2298,6 +2337,28 @@ mod tests {
             g(1, 20, 5, 6, 4, 3, 3, 2, 1),
             g(1, 40, 3, 3, 3, 2, 3, 1, 0),
         ]
+    }
+
+    /// The parallel transpose (8x8 register blocks where AVX2 is there) against the scalar
+    /// one, at sizes with and without partial blocks.
+    #[test]
+    fn transpose_par_matches_the_scalar_transpose() {
+        for (rows, cols) in [
+            (1, 1),
+            (8, 8),
+            (17, 64),
+            (576, 64),
+            (147, 20),
+            (3, 9),
+            (64, 13),
+        ] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let mut want = vec![f32::NAN; rows * cols];
+            let mut got = vec![f32::NAN; rows * cols];
+            transpose_scalar(&src, (rows, cols), &mut want);
+            transpose_par(&src, (rows, cols), &mut got);
+            assert_eq!(got, want, "{rows} x {cols}");
+        }
     }
 
     /// The stride-2 column split at every supported level against the scalar rule: odd and
