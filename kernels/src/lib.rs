@@ -15,9 +15,13 @@
 //! weight gradient reads it in place through row pointers; strided input gradients run as
 //! one such product per phase. Narrow maps pack the im2col operand straight from the input
 //! ("implicit im2col"). On CPUs with AVX2 and FMA but no AVX-512, the channel-vector product
-//! (3x3 forwards and stride-1 input gradients) runs with its own AVX2 micro-kernel on the
-//! same panels and tiles. Everything else (f64, other CPUs) takes the portable path: explicit
-//! im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels, picked at run time).
+//! (3x3 forwards, the 7x7 stride-2 stem's forward and stride-1 input gradients) runs with its
+//! own AVX2 micro-kernel on the same panels and tiles, and the weight gradients of the wide
+//! maps (and the stems) run as the same row-pointer products as on AVX-512, with an AVX2
+//! kernel and `gy` packed straight from NCHW. Everything else (f64, other CPUs, and on AVX2
+//! the small maps' weight gradients, strided input gradients and 1x1 products) takes the
+//! portable path: explicit im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels,
+//! picked at run time).
 //! Plain loops (batch norm) are built for AVX-512, AVX2+FMA and the baseline and dispatched at
 //! run time (`simd`). Every path is tested against naive scalar references or the f64 generic
 //! path.
