@@ -1,6 +1,7 @@
-//! The machine's fp32 FMA ceiling: 24 independent AVX-512 FMA chains per thread, on every
-//! thread at once (`cargo run --release -p furrow-kernels --example fma_peak [threads]`,
-//! default 2). Registers only, no memory traffic: no kernel can beat this number.
+//! The machine's fp32 FMA ceiling: independent FMA chains per thread (24 AVX-512 ones, or 12
+//! AVX2 ones where AVX-512 is missing), on every thread at once (`cargo run --release -p
+//! furrow-kernels --example fma_peak [threads]`, default 2). Registers only, no memory
+//! traffic: no kernel can beat this number.
 
 use std::time::Instant;
 
@@ -9,7 +10,7 @@ const STEPS: usize = 100_000_000;
 
 /// GFLOP/s of one call on this thread (24 chains x 16 lanes x 2 flops per step).
 #[cfg(target_arch = "x86_64")]
-fn one_thread() -> f64 {
+fn one_thread_avx512() -> f64 {
     #[target_feature(enable = "avx512f")]
     unsafe fn run(n: usize) -> f32 {
         use std::arch::x86_64::*;
@@ -34,12 +35,46 @@ fn one_thread() -> f64 {
     (STEPS * 24 * 32) as f64 / e / 1e9
 }
 
+/// GFLOP/s of one call on this thread (12 chains x 8 lanes x 2 flops per step: 12 of the 16
+/// registers, enough to cover the FMA latency of two pipes).
+#[cfg(target_arch = "x86_64")]
+fn one_thread_avx2() -> f64 {
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run(n: usize) -> f32 {
+        use std::arch::x86_64::*;
+        let mut acc = [_mm256_set1_ps(0.0); 12];
+        let (a, b) = (_mm256_set1_ps(1.000_000_1), _mm256_set1_ps(0.999_999_9));
+        for _ in 0..n {
+            for r in acc.iter_mut() {
+                *r = _mm256_fmadd_ps(a, *r, b);
+            }
+        }
+        let mut s = _mm256_setzero_ps();
+        for r in acc {
+            s = _mm256_add_ps(s, r);
+        }
+        let mut v = [0.0f32; 8];
+        _mm256_storeu_ps(v.as_mut_ptr(), s);
+        v.iter().sum()
+    }
+    let t = Instant::now();
+    // SAFETY: main checked AVX2 and FMA before starting the threads.
+    let s = unsafe { run(STEPS) };
+    let e = t.elapsed().as_secs_f64();
+    std::hint::black_box(s);
+    (STEPS * 12 * 16) as f64 / e / 1e9
+}
+
 #[cfg(target_arch = "x86_64")]
 fn main() {
-    if !std::is_x86_feature_detected!("avx512f") {
-        println!("no AVX-512F on this CPU: the ceiling measured here needs it");
+    let (name, one_thread): (&str, fn() -> f64) = if std::is_x86_feature_detected!("avx512f") {
+        ("AVX-512", one_thread_avx512)
+    } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        ("AVX2+FMA", one_thread_avx2)
+    } else {
+        println!("neither AVX-512F nor AVX2+FMA on this CPU: no ceiling measured");
         return;
-    }
+    };
     let threads: usize = std::env::args()
         .nth(1)
         .and_then(|s| s.parse().ok())
@@ -51,7 +86,7 @@ fn main() {
         });
         let list: Vec<String> = per.iter().map(|g| format!("{g:.1}")).collect();
         println!(
-            "round {round}: {threads} threads, {:.1} GFLOP/s in all (per thread {})",
+            "round {round} ({name}): {threads} threads, {:.1} GFLOP/s in all (per thread {})",
             per.iter().sum::<f64>(),
             list.join(", ")
         );
@@ -60,5 +95,5 @@ fn main() {
 
 #[cfg(not(target_arch = "x86_64"))]
 fn main() {
-    println!("fma_peak measures AVX-512 FMA throughput; not an x86-64 machine");
+    println!("fma_peak measures x86-64 FMA throughput; not an x86-64 machine");
 }
