@@ -2296,6 +2296,31 @@ pub fn conv2d_forward_naive<T: Float>(
 mod tests {
     use super::*;
 
+    /// A geometry with a square `k x k` kernel.
+    #[allow(clippy::too_many_arguments)]
+    fn square(
+        n: usize,
+        c_in: usize,
+        h: usize,
+        w: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Conv2dGeom {
+        Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        }
+    }
+
     fn rnd(len: usize, seed: u64) -> Vec<f64> {
         let mut s = seed
             .wrapping_mul(6364136223846793005)
@@ -2729,17 +2754,7 @@ mod tests {
     /// that leave partial 16-channel strips and 64-channel panels, depth past one block.
     #[test]
     fn shifted_weight_gradient_matches_the_direct_sum_at_every_level() {
-        let g = |n, c_in, h, w, c_out, k, stride, pad| Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out,
-            kh: k,
-            kw: k,
-            stride,
-            pad,
-        };
+        let g = square;
         let cases = [
             g(2, 5, 13, 11, 20, 3, 1, 1),
             g(3, 4, 17, 23, 70, 3, 2, 1),
@@ -2845,17 +2860,7 @@ mod tests {
 
     #[test]
     fn f32_fast_path_matches_f64_generic_at_larger_shapes() {
-        let g = |n, c_in, h, w, c_out, k, stride, pad| Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out,
-            kh: k,
-            kw: k,
-            stride,
-            pad,
-        };
+        let g = square;
         let implicit = [
             g(2, 40, 12, 17, 20, 3, 1, 1),
             g(2, 33, 13, 11, 200, 3, 2, 1),
