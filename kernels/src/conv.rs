@@ -1192,7 +1192,9 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 /// A/B against the portable paths (im2col chunks or whole groups and matrixmultiply) on a
 /// 2-core EPYC (Zen 3, AVX2), in-process pair medians of 10-16: +11 to +37 % on the 64->64,
 /// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
-/// 28x40 ones and the 128->128 28x40 one, +7 % on the 128x160 stem. Most layers of 16x20
+/// 28x40 ones and the 128->128 28x40 one (the 192->64 56x80 one +21 % over 16 pairs after
+/// -8 % over 10), +4.5 % and -2 to +4 % on the 56x80 and 28x40 stride-2 ones, +7 % on the
+/// 128x160 stem. Most layers of 16x20
 /// maps and smaller keep the portable paths (see [`avx2_weight_max_widen`]; unchanged code,
 /// so their +-4 % in the same runs is the noise). The 224x320 stem first lost 3-6 % against
 /// the chunked path, its 23 MB wide copy of `gy` going to memory and back; packed from `gy`
