@@ -163,36 +163,10 @@ pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T
     cols.par_chunks_mut(row_len)
         .enumerate()
         .for_each(|(r, row)| {
-            let kj = r % g.kw;
-            let ki = (r / g.kw) % g.kh;
             let ci = r / (g.kw * g.kh);
-            let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
-            let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
-            for b in 0..nb {
+            for (b, out) in row.chunks_exact_mut(l).enumerate() {
                 let plane = &x[(b * g.c_in + ci) * hw..][..hw];
-                let out = &mut row[b * l..][..l];
-                out[..y0 * ow].fill(T::ZERO);
-                out[y1 * ow..].fill(T::ZERO);
-                for oy in y0..y1 {
-                    let iy = oy * g.stride + ki - g.pad;
-                    let src = &plane[iy * g.w..][..g.w];
-                    let dst = &mut out[oy * ow..][..ow];
-                    dst[..x0].fill(T::ZERO);
-                    dst[x1..].fill(T::ZERO);
-                    if x0 < x1 {
-                        let ix0 = x0 * g.stride + kj - g.pad;
-                        if g.stride == 1 {
-                            dst[x0..x1].copy_from_slice(&src[ix0..ix0 + (x1 - x0)]);
-                        } else {
-                            for (d, s) in dst[x0..x1]
-                                .iter_mut()
-                                .zip(src[ix0..].iter().step_by(g.stride))
-                            {
-                                *d = *s;
-                            }
-                        }
-                    }
-                }
+                im2col_row(plane, g, r, (0, l), out);
             }
         });
 }
@@ -477,13 +451,18 @@ pub(crate) fn phase_len(len: usize, pad: usize, stride: usize) -> usize {
 
 /// True when `g` takes the shifted path.
 fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    fast_f32::<T>()
-        && g.stride > 0
+    fast_f32::<T>() && shifted_geometry_ok(g, SHIFT_MAX_WIDEN)
+}
+
+/// True when `g` has a shifted copy to read (not pointwise, some output) whose phase rows
+/// are at most `max_widen` per mille of the output rows.
+fn shifted_geometry_ok(g: &Conv2dGeom, max_widen: usize) -> bool {
+    g.stride > 0
         && !g.is_pointwise()
         && g.k_len() > 0
         && g.out_h() > 0
         && g.out_w() > 0
-        && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * SHIFT_MAX_WIDEN
+        && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * max_widen
 }
 
 /// A convolution over a zero-padded, phase-split copy of a group of images.
@@ -557,14 +536,7 @@ impl Shifted {
                                 (src[iy * g.w..].as_ptr(), (d0.as_mut_ptr(), d1.as_mut_ptr()));
                             // SAFETY: the caller's level is supported; the row and both
                             // phase rows exist.
-                            unsafe {
-                                match level {
-                                    Level::Avx512 => split_row2(sp, g.w, g.pad, dp),
-                                    #[cfg(target_arch = "x86_64")]
-                                    Level::Avx2Fma => split_row2_avx2(sp, g.w, g.pad, dp),
-                                    _ => split_row2_scalar(sp, g.w, g.pad, dp),
-                                }
-                            };
+                            unsafe { split_row2_at(level, sp, g.w, g.pad, dp) };
                         }
                     }
                 }
@@ -882,6 +854,25 @@ pub(crate) unsafe fn split_row2_avx2(
     }
 }
 
+/// [`split_row2`] at instruction set `level`.
+///
+/// # Safety
+/// `level` must be supported; the rows as for [`split_row2`].
+unsafe fn split_row2_at(
+    level: Level,
+    src: *const f32,
+    w: usize,
+    pad: usize,
+    d: (*mut f32, *mut f32),
+) {
+    match level {
+        Level::Avx512 => split_row2(src, w, pad, d),
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2Fma => split_row2_avx2(src, w, pad, d),
+        _ => split_row2_scalar(src, w, pad, d),
+    }
+}
+
 /// [`split_row2`] where AVX-512 is not compiled in (never called: the shifted path needs it).
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
@@ -1194,21 +1185,16 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 /// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
 /// 28x40 ones and the 128->128 28x40 one (the 192->64 56x80 one +21 % over 16 pairs after
 /// -8 % over 10), +4.5 % and -2 to +4 % on the 56x80 and 28x40 stride-2 ones, +7 % on the
-/// 128x160 stem. Most layers of 16x20
-/// maps and smaller keep the portable paths (see [`avx2_weight_max_widen`]; unchanged code,
-/// so their +-4 % in the same runs is the noise). The 224x320 stem first lost 3-6 % against
-/// the chunked path, its 23 MB wide copy of `gy` going to memory and back; packed from `gy`
-/// itself since, it gains 6 % (pair medians of 12).
+/// 128x160 stem. Most layers of 16x20 maps and smaller keep the portable paths (see
+/// [`avx2_weight_max_widen`]; unchanged code, so their +-4 % in the same runs is the noise).
+/// The 224x320 stem first lost 3-6 % against the chunked path, its 23 MB wide copy of `gy`
+/// going to memory and back; packed from `gy` itself since, it gains 6 % (pair medians of
+/// 12).
 fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
     channel_level::<T>().filter(|&level| {
-        let wq = phase_len(g.w, g.pad, g.stride);
         level == Level::Avx2Fma
-            && g.stride > 0
             && g.kh * g.kw > 1
-            && g.k_len() > 0
-            && g.out_h() > 0
-            && g.out_w() > 0
-            && wq * 1000 <= g.out_w() * avx2_weight_max_widen(g)
+            && shifted_geometry_ok(g, avx2_weight_max_widen(g))
     })
 }
 
@@ -2218,43 +2204,54 @@ fn backward_weight_chunked<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut
 /// Fills `cols` `[c_in kh kw, p1 - p0]` with the im2col columns of output pixels `p0..p1` of
 /// the one image `x` (`[c_in, h, w]`).
 fn im2col_range<T: Float>(x: &[T], g: &Conv2dGeom, (p0, p1): (usize, usize), cols: &mut [T]) {
-    let (oh, ow) = (g.out_h(), g.out_w());
-    let (n, hw) = (p1 - p0, g.h * g.w);
-    for (r, row) in cols.chunks_exact_mut(n).enumerate() {
-        let kj = r % g.kw;
-        let ki = (r / g.kw) % g.kh;
+    let hw = g.h * g.w;
+    for (r, row) in cols.chunks_exact_mut(p1 - p0).enumerate() {
         let ci = r / (g.kw * g.kh);
-        let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
-        let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
-        let plane = &x[ci * hw..][..hw];
-        let mut q = p0;
-        while q < p1 {
-            let (oy, ox) = (q / ow, q % ow);
-            let e = (p1 - q).min(ow - ox);
-            let dst = &mut row[q - p0..][..e];
-            if oy < y0 || oy >= y1 {
-                dst.fill(T::ZERO);
-            } else {
-                let src = &plane[(oy * g.stride + ki - g.pad) * g.w..][..g.w];
-                // Output columns a..b of ox..ox + e read the input.
-                let a = x0.clamp(ox, ox + e);
-                let b = x1.clamp(a, ox + e);
-                dst[..a - ox].fill(T::ZERO);
-                dst[b - ox..].fill(T::ZERO);
-                if a < b {
-                    let ix0 = a * g.stride + kj - g.pad;
-                    let out = &mut dst[a - ox..b - ox];
-                    if g.stride == 1 {
-                        out.copy_from_slice(&src[ix0..ix0 + (b - a)]);
-                    } else {
-                        out.iter_mut()
-                            .zip(src[ix0..].iter().step_by(g.stride))
-                            .for_each(|(d, s)| *d = *s);
-                    }
+        im2col_row(&x[ci * hw..][..hw], g, r, (p0, p1), row);
+    }
+}
+
+/// Fills `dst` with im2col row `r` (`(ci, ki, kj)`) at output pixels `p0..p1` of one image,
+/// read from its input plane `plane` (`[h, w]`, channel `ci`): zero where the tap reads the
+/// padding.
+fn im2col_row<T: Float>(
+    plane: &[T],
+    g: &Conv2dGeom,
+    r: usize,
+    (p0, p1): (usize, usize),
+    dst: &mut [T],
+) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (kj, ki) = (r % g.kw, (r / g.kw) % g.kh);
+    let (x0, x1) = valid_range(ow, g.w, g.stride, kj, g.pad);
+    let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
+    let mut q = p0;
+    while q < p1 {
+        let (oy, ox) = (q / ow, q % ow);
+        let e = (p1 - q).min(ow - ox);
+        let dst = &mut dst[q - p0..][..e];
+        if oy < y0 || oy >= y1 {
+            dst.fill(T::ZERO);
+        } else {
+            let src = &plane[(oy * g.stride + ki - g.pad) * g.w..][..g.w];
+            // Output columns a..b of ox..ox + e read the input.
+            let a = x0.clamp(ox, ox + e);
+            let b = x1.clamp(a, ox + e);
+            dst[..a - ox].fill(T::ZERO);
+            dst[b - ox..].fill(T::ZERO);
+            if a < b {
+                let ix0 = a * g.stride + kj - g.pad;
+                let out = &mut dst[a - ox..b - ox];
+                if g.stride == 1 {
+                    out.copy_from_slice(&src[ix0..ix0 + (b - a)]);
+                } else {
+                    out.iter_mut()
+                        .zip(src[ix0..].iter().step_by(g.stride))
+                        .for_each(|(d, s)| *d = *s);
                 }
             }
-            q += e;
         }
+        q += e;
     }
 }
 
@@ -2426,13 +2423,7 @@ mod tests {
                 // SAFETY: the level is supported; the rows hold `half` elements past their
                 // guards.
                 split(&mut got, &|a, b| unsafe {
-                    match level {
-                        #[cfg(target_arch = "x86_64")]
-                        Level::Avx512 => split_row2(src.as_ptr(), w, pad, (a, b)),
-                        #[cfg(target_arch = "x86_64")]
-                        Level::Avx2Fma => split_row2_avx2(src.as_ptr(), w, pad, (a, b)),
-                        _ => split_row2_scalar(src.as_ptr(), w, pad, (a, b)),
-                    }
+                    split_row2_at(level, src.as_ptr(), w, pad, (a, b))
                 });
                 let bits = |r: &[Vec<f32>; 2]| {
                     r.iter()

@@ -1150,7 +1150,7 @@ unsafe fn pack_rows_b_nchw(
 
 /// `ct[r, i] += sum_j view[r, j] * a[i, j]` over the view's rows `r` and columns `j` in
 /// `0..nimg * img_cols`: the weight gradient of a shifted convolution, transposed
-/// (`ct` is `[rows, m]`, row-major; `a` is `[m, nimg * img_cols]`, row-major).
+/// (`ct` is `[rows, m]`, row-major; `a` is `m` rows over those columns, [`RowsA`]).
 ///
 /// The view is the broadcast operand, read in place through row pointers; only `a` is
 /// packed (transposed, `RKC` columns at a time), so the im2col matrix is never copied.
@@ -1159,7 +1159,8 @@ unsafe fn pack_rows_b_nchw(
 ///
 /// # Safety
 /// `level` must be supported; the view must be a wide one (`row_len == pitch`) covering its
-/// rows over all `nimg` images; `a` holds `m * nimg * img_cols` elements and `ct` `rows * m`.
+/// rows over all `nimg` images; `a` is [`RowsA::Wide`] (`m * nimg * img_cols` elements) on
+/// AVX-512 and [`RowsA::Nchw`] (`nimg * m * oh * ow`) elsewhere; `ct` holds `rows * m`.
 pub(crate) unsafe fn shift_rows_gemm(
     v: &ShiftView,
     nimg: usize,
@@ -1207,9 +1208,9 @@ pub(crate) unsafe fn shift_rows_gemm(
             // (the packing writes every element the kernels read).
             let mut bp = scratch::take(m_pad * rkc);
             for &(img, pc, kc) in &shares[t] {
-                match (a, level) {
-                    (RowsA::Wide(a), _) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
-                    (RowsA::Nchw { ptr, ow }, _) => {
+                match a {
+                    RowsA::Wide(a) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
+                    RowsA::Nchw { ptr, ow } => {
                         let l = ic / vv.pitch * ow;
                         let src = (ptr.add(img * m * l), l, ow, vv.pitch);
                         if level == Level::Avx2Fma {

@@ -219,8 +219,6 @@ trait Isa {
         spp: (usize, usize, usize),
         cols: (usize, usize),
     );
-    /// Depth per block ([`TKC`] on both sets).
-    fn tkc() -> usize;
     /// [`run_with`] on this set.
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out);
 }
@@ -231,9 +229,6 @@ struct Avx512;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx512 {
-    fn tkc() -> usize {
-        TKC
-    }
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -299,9 +294,6 @@ struct Avx2;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx2 {
-    fn tkc() -> usize {
-        TKC
-    }
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -866,7 +858,7 @@ unsafe fn run_with<I: Isa>(
     (t0, t1): (usize, usize),
     out: &Out,
 ) {
-    let (panels, tkc) = (m.div_ceil(NR), I::tkc());
+    let (panels, tkc) = (m.div_ceil(NR), TKC);
     // The super-block's accumulator (every element read back is written by the first depth
     // block).
     let mut abuf = scratch::Buf::default();
@@ -1523,7 +1515,7 @@ unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_by
         (inp.stride == 1 || per_ch >= 2 * NR) && per_ch.is_multiple_of(NR) && per_ch * threads == m;
     if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
         // Pixel split: weights packed once for all.
-        let pw = PackedW::new::<I>((0, m), k, I::tkc(), w, threads > 1);
+        let pw = PackedW::new::<I>((0, m), k, TKC, w, threads > 1);
         let per = tiles.div_ceil(threads);
         (0..threads).into_par_iter().for_each(|t| {
             let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
