@@ -1252,6 +1252,12 @@ fn forward_channel_vectors(
     // the 384->128 28x40 one; at stride 2 +4-9 % on 64->128 56x80, 128->256 28x40 and 16x20
     // and 256->512 14x20; on 256->512 8x10 first -7 %, +10 % once the rows were copied with
     // their padding zeroed once per super-block).
+    #[cfg(target_arch = "x86_64")]
+    if crate::winograd::ok(g, level) {
+        // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
+        // n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x h x w.
+        return unsafe { crate::winograd::conv3x3_s1(x, w, bias, g, y) };
+    }
     let inp = JitInput {
         x: x.as_ptr(),
         c: g.c_in,
@@ -2739,6 +2745,53 @@ mod tests {
         conv2d_backward_input(&f(&gy), &f(&w), &g, &mut gx32);
         for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
             assert!((a - *b as f64).abs() < 1e-4, "element {i}: {a} vs {b}");
+        }
+    }
+
+    /// 3x3 stride-1 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA, else the
+    /// channel-vector product) against the generic f64 path: forward with bias and input
+    /// gradient, odd sizes, channel counts off the 6-channel groups, depth past one block.
+    #[test]
+    fn winograd_layers_match_f64() {
+        let g = square;
+        let cases = [
+            g(1, 20, 17, 30, 24, 3, 1, 1),
+            g(3, 7, 11, 25, 17, 3, 1, 1),
+            g(2, 130, 14, 20, 40, 3, 1, 1),
+        ];
+        #[cfg(target_arch = "x86_64")]
+        if channel_level::<f32>() == Some(Level::Avx2Fma) {
+            for geom in &cases {
+                assert!(crate::winograd::ok(geom, Level::Avx2Fma), "{geom:?}");
+            }
+            assert!(!crate::winograd::ok(
+                &g(5, 512, 4, 5, 512, 3, 1, 1),
+                Level::Avx2Fma
+            ));
+            assert!(!crate::winograd::ok(
+                &g(5, 64, 32, 40, 64, 3, 2, 1),
+                Level::Avx2Fma
+            ));
+        }
+        for geom in &cases {
+            let x = rnd(geom.x_len(), 71);
+            let w = rnd(geom.w_len(), 72);
+            let b = rnd(geom.c_out, 73);
+            let gy = rnd(geom.y_len(), 74);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let mut y = vec![0.0; geom.y_len()];
+            let mut y32 = vec![f32::NAN; geom.y_len()];
+            conv2d_forward(&x, &w, Some(&b), geom, &mut y);
+            conv2d_forward(&f(&x), &f(&w), Some(&f(&b)), geom, &mut y32);
+            let mut gx = vec![0.0; geom.x_len()];
+            let mut gx32 = vec![f32::NAN; geom.x_len()];
+            conv2d_backward_input(&gy, &w, geom, &mut gx);
+            conv2d_backward_input(&f(&gy), &f(&w), geom, &mut gx32);
+            // f32 rounding grows with the square root of the terms per element.
+            let tol = 2e-6 * ((9 * geom.c_in.max(geom.c_out)) as f64).sqrt();
+            for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
+                assert!((a - *b as f64).abs() < tol, "{geom:?} [{i}]: {a} vs {b}");
+            }
         }
     }
 

@@ -526,7 +526,7 @@ pub(crate) fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
+pub(crate) unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
     kc: usize,
     x: *const f32,
     src: *const usize,

@@ -1,0 +1,629 @@
+//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering F(2x2, 3x3).
+//!
+//! Each 2x2 block of output pixels (a *tile*) is `A^T [(G g G^T) . (B^T d B)] A` for the
+//! tile's 4x4 input patch `d` and each 3x3 kernel `g` (Lavin and Gray, "Fast Algorithms for
+//! Convolutional Neural Networks", 2016): 16 products per tile and channel pair where the
+//! direct convolution does 36, 2.25x fewer. The products are 16 matrix products, one per
+//! position `xi` of the 4x4 transformed tile:
+//! `M[xi][o][t] = sum_c U[xi][o][c] V[xi][c][t]`, with `U = G g G^T` the transformed
+//! weights and `V = B^T d B` the transformed input.
+//!
+//! They run on the channel-vector product's AVX2 tile kernel
+//! ([`crate::shift_gemm_t`]) with the roles of its operands swapped: the 64 lanes of a panel
+//! are 64 tiles (`V` is written by the input transform straight in the panel layout, one
+//! block of 64 tiles at a time), and the kernel's six "pixels" are six output channels, each
+//! read through its own pointer into its row of `U`. The accumulator blocks then hold, for
+//! six channels, the 64 tiles along the vectors, which is the layout the output transform
+//! needs to write the NCHW rows.
+//!
+//! Only f32 on AVX2 with FMA takes this path ([`ok`]); the transforms are exact in
+//! binary (coefficients 0, +-1 and 1/2), and the rounding differs from the direct sum by a
+//! few units in the last place of the inputs' magnitude (tested against an f64 direct
+//! convolution).
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use crate::conv::Conv2dGeom;
+use crate::scratch;
+use crate::shift_gemm_t::WeightSrc;
+use crate::simd::Level;
+use rayon::prelude::*;
+
+/// Tiles per block: the width of one panel of the tile kernel (four 16-lane columns).
+const NT: usize = 64;
+
+/// Output channels per kernel call (the tile kernel's six "pixels").
+const OG: usize = 6;
+
+/// Input channels per depth block: the block's `TKC x 64` panel of `V` stays in L1 while
+/// the kernel passes over all the output channels.
+const TKC: usize = 96;
+
+/// Positions of a transformed 4x4 tile.
+const XI: usize = 16;
+
+/// True when the f32 convolution `g` runs here by Winograd's F(2x2, 3x3) at `level`: a 3x3
+/// kernel at stride 1 and padding 1 with at least 16 output channels, on AVX2 with FMA, and
+/// at least one whole block of [`NT`] tiles per thread's share.
+///
+/// A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
+/// medians of 6: 1.27-1.77x as fast on the 56x80, 32x40 and 28x40 layers' forwards and input
+/// gradients, 1.23-1.43x on the 16x20 and 14x20 ones, 1.10-1.16x on the 8x10 ones and
+/// 1.02x on the 512->512 7x10 forward; 2.2-2.5x slower on the 512->512 4x5 ones (30 tiles,
+/// one block, and 16 MB of transformed weights for 0.47 GFLOP), which keep the product.
+pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
+    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
+    level == Level::Avx2Fma
+        && (g.kh, g.kw, g.stride, g.pad) == (3, 3, 1, 1)
+        && g.c_out >= 16
+        && g.c_in > 0
+        && tiles >= NT
+        && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1)
+}
+
+/// Element `w[o, p]` of a weight matrix (depth `p = 9 c + 3 ky + kx`).
+///
+/// # Safety
+/// `src` describes a matrix holding `(o, p)`.
+unsafe fn weight_at(src: &WeightSrc, o: usize, p: usize) -> f32 {
+    match *src {
+        WeightSrc::Mat { ptr, rs, cs } => *ptr.offset(o as isize * rs + p as isize * cs),
+        WeightSrc::Flipped { ptr, m, kk } => *ptr.add(((p / kk) * m + o) * kk + kk - 1 - p % kk),
+    }
+}
+
+/// `U[xi][o][c] = (G g G^T)[xi]` for every output channel `o < m` and input channel `c < c_in`
+/// of the 3x3 kernels `g[ky][kx] = w[o, 9 c + 3 ky + kx]`, with
+/// `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`.
+///
+/// Eight input channels at a time where their kernels are nine contiguous floats (row-major
+/// weights, and the flipped kernel of an input gradient): eight kernels through an 8x8
+/// transpose, so the taps are vectors over the channels.
+///
+/// # Safety
+/// `src` describes an `m x 9 c_in` matrix; AVX2 and FMA are present.
+#[cfg(target_arch = "x86_64")]
+unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize) -> scratch::Buf {
+    let mut u = scratch::take(XI * m * c_in);
+    let up = u.as_mut_ptr() as usize;
+    (0..m).into_par_iter().for_each(|o| {
+        // SAFETY: as for the function; row o of each position is this task's own.
+        unsafe { filter_row(src, o, m, c_in, up as *mut f32) }
+    });
+    u
+}
+
+/// Row `o` of [`filter_transform`]'s `U` (every position `xi`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f32) {
+    let plane = m * c_in;
+    // The taps of input channels c..c + 8 as vectors, where nine contiguous floats hold
+    // each channel's kernel (`rev`: in reverse order).
+    let taps8 = |c: usize| -> Option<[__m256; 9]> {
+        let (base, stride, rev) = match *src {
+            WeightSrc::Mat { ptr, rs, cs: 1 } => (ptr.offset(o as isize * rs).add(9 * c), 9, false),
+            WeightSrc::Flipped { ptr, m, kk: 9 } => (ptr.add((c * m + o) * 9), 9 * m, true),
+            _ => return None,
+        };
+        let rows: [__m256; 8] = std::array::from_fn(|j| _mm256_loadu_ps(base.add(j * stride)));
+        let t = crate::shift_gemm_t::transpose8(rows);
+        let last: [f32; 8] = std::array::from_fn(|j| *base.add(j * stride + 8));
+        let mut g = [_mm256_setzero_ps(); 9];
+        for (tap, v) in t
+            .into_iter()
+            .chain([_mm256_loadu_ps(last.as_ptr())])
+            .enumerate()
+        {
+            g[if rev { 8 - tap } else { tap }] = v;
+        }
+        Some(g)
+    };
+    let half = _mm256_set1_ps(0.5);
+    let mut c = 0;
+    while c + 8 <= c_in {
+        let Some(g) = taps8(c) else { break };
+        for (xi, v) in transform_kernel(
+            &g,
+            |a, b| _mm256_add_ps(a, b),
+            |a, b| _mm256_sub_ps(a, b),
+            |a| _mm256_mul_ps(a, half),
+        )
+        .into_iter()
+        .enumerate()
+        {
+            _mm256_storeu_ps(u.add(xi * plane + o * c_in + c), v);
+        }
+        c += 8;
+    }
+    for c in c..c_in {
+        let g: [f32; 9] = std::array::from_fn(|t| weight_at(src, o, 9 * c + t));
+        for (xi, v) in transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
+            .into_iter()
+            .enumerate()
+        {
+            *u.add(xi * plane + o * c_in + c) = v;
+        }
+    }
+}
+
+/// `G g G^T` of a 3x3 kernel (its taps row by row), over any values with an add, a
+/// subtract and a halving.
+#[inline(always)]
+fn transform_kernel<V: Copy>(
+    g: &[V; 9],
+    add: impl Fn(V, V) -> V,
+    sub: impl Fn(V, V) -> V,
+    half: impl Fn(V) -> V,
+) -> [V; XI] {
+    // G applied to three values: a, (a + b + d) / 2, (a - b + d) / 2, d.
+    let g3 = |a: V, b: V, d: V| {
+        let ad = add(a, d);
+        [a, half(add(ad, b)), half(sub(ad, b)), d]
+    };
+    // G g: its four rows over the kernel's columns.
+    let cols: [[V; 4]; 3] = std::array::from_fn(|kx| g3(g[kx], g[3 + kx], g[6 + kx]));
+    let mut out = [g[0]; XI];
+    for r in 0..4 {
+        let row = g3(cols[0][r], cols[1][r], cols[2][r]);
+        out[4 * r..4 * r + 4].copy_from_slice(&row);
+    }
+    out
+}
+
+/// A run of `n` tiles from tile `t`, in image `b` at tile row `ty` from tile column `tx`.
+#[derive(Clone, Copy, Debug)]
+struct Segment {
+    t: usize,
+    b: usize,
+    ty: usize,
+    tx: usize,
+    n: usize,
+}
+
+/// The input of the convolution and its tiling.
+#[derive(Clone, Copy)]
+struct Tiling {
+    x: *const f32,
+    c: usize,
+    h: usize,
+    w: usize,
+    /// Tiles per row and per column of an image.
+    tx: usize,
+    ty: usize,
+}
+
+// SAFETY: the input is only read, and the caller keeps it alive for the call.
+unsafe impl Send for Tiling {}
+unsafe impl Sync for Tiling {}
+
+impl Tiling {
+    /// Image, tile row and tile column of tile `t`.
+    fn at(&self, t: usize) -> (usize, usize, usize) {
+        let per = self.tx * self.ty;
+        let (b, r) = (t / per, t % per);
+        (b, r / self.tx, r % self.tx)
+    }
+
+    /// The runs of tiles `t0..t1` that share an image's tile row and a group of 8 tiles
+    /// (from `t0`).
+    fn segments(&self, t0: usize, t1: usize, out: &mut Vec<Segment>) {
+        out.clear();
+        let mut t = t0;
+        while t < t1 {
+            let (b, ty, tx) = self.at(t);
+            let n = (self.tx - tx).min(8 - (t - t0) % 8).min(t1 - t);
+            out.push(Segment { t, b, ty, tx, n });
+            t += n;
+        }
+    }
+}
+
+/// `V[xi][c][t - t0] = (B^T d B)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`]) of
+/// `inp`, with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`; `v` is
+/// `16 x c x NT`, its lanes past the last tile zero.
+///
+/// Eight tiles (a group of lanes) at a time: for each patch row, the even and odd columns of
+/// each segment's 18 input columns are split into vectors (masked loads at the borders) and
+/// blended into the group's lanes, so each of the 16 positions is a few vector adds and one
+/// store.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32) {
+    let (c, h, w) = (inp.c, inp.h, inp.w);
+    let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let in_range = |lo: isize, hi: isize| {
+        // Lanes j with lo <= j < hi.
+        let j = idx;
+        _mm256_andnot_si256(
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), j),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), j),
+        )
+    };
+    let mut s = 0;
+    for t8 in (0..NT).step_by(8) {
+        let g1 = t0 + t8 + 8;
+        let first = s;
+        while s < segs.len() && segs[s].t < g1 {
+            s += 1;
+        }
+        let group = &segs[first..s];
+        for ci in 0..c {
+            // Per patch row: the tiles' columns d0, d1, d2, d3 (even, odd, even + 1, odd + 1).
+            let mut d = [[_mm256_setzero_ps(); 4]; 4];
+            for sg in group {
+                let lane = (sg.t - (t0 + t8)) as isize;
+                let whole = lane == 0 && sg.n == 8;
+                let lanes = _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize));
+                // Patch column 0 of lane j is input column x0 + 2 j.
+                let x0 = 2 * sg.tx as isize - 1 - 2 * lane;
+                let interior = x0 >= 0 && x0 + 18 <= w as isize;
+                let plane = inp.x.add((sg.b * c + ci) * h * w);
+                for (a, da) in d.iter_mut().enumerate() {
+                    let iy = 2 * sg.ty as isize - 1 + a as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    let r = plane.add(iy as usize * w).wrapping_offset(x0);
+                    let load = |q: isize| {
+                        if interior {
+                            _mm256_loadu_ps(r.wrapping_offset(q))
+                        } else {
+                            let m = in_range(-(x0 + q), w as isize - (x0 + q));
+                            _mm256_maskload_ps(r.wrapping_offset(q), m)
+                        }
+                    };
+                    let (e, o) = split_even_odd(load(0), load(8));
+                    let (e1, o1) = split_even_odd(load(2), load(10));
+                    if whole {
+                        *da = [e, o, e1, o1];
+                    } else {
+                        for (acc, new) in da.iter_mut().zip([e, o, e1, o1]) {
+                            *acc = _mm256_blendv_ps(*acc, new, lanes);
+                        }
+                    }
+                }
+            }
+            // d B per patch row: d0 - d2, d1 + d2, d2 - d1, d1 - d3.
+            let cols: [[__m256; 4]; 4] = std::array::from_fn(|a| {
+                let [e, o, e1, o1] = d[a];
+                [
+                    _mm256_sub_ps(e, e1),
+                    _mm256_add_ps(o, e1),
+                    _mm256_sub_ps(e1, o),
+                    _mm256_sub_ps(o, o1),
+                ]
+            });
+            let [c0, c1, c2, c3] = cols;
+            for (k, (((r0, r1), r2), r3)) in c0.into_iter().zip(c1).zip(c2).zip(c3).enumerate() {
+                let rows = [
+                    _mm256_sub_ps(r0, r2),
+                    _mm256_add_ps(r1, r2),
+                    _mm256_sub_ps(r2, r1),
+                    _mm256_sub_ps(r1, r3),
+                ];
+                for (r, val) in rows.into_iter().enumerate() {
+                    _mm256_storeu_ps(v.add(((4 * r + k) * c + ci) * NT + t8), val);
+                }
+            }
+        }
+    }
+}
+
+/// The even and odd elements of the 16 floats `a, b`, in order.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn split_even_odd(a: __m256, b: __m256) -> (__m256, __m256) {
+    // Per 128-bit lane: a's evens then b's evens (a0 a2 b0 b2 | a4 a6 b4 b6).
+    let e = _mm256_shuffle_ps::<0x88>(a, b);
+    let o = _mm256_shuffle_ps::<0xDD>(a, b);
+    // Lanes of 64 bits in the order 0 2 1 3: a0 a2 a4 a6 b0 b2 b4 b6.
+    let fix = |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(v)));
+    (fix(e), fix(o))
+}
+
+/// Everything a thread needs to run its blocks.
+struct Problem<'a> {
+    inp: Tiling,
+    /// The transformed weights, `16 x m x c`.
+    u: *const f32,
+    m: usize,
+    bias: Option<&'a [f32]>,
+    /// Total tiles.
+    tiles: usize,
+    y: *mut f32,
+}
+
+// SAFETY: `u` and the input are only read; each thread writes the output pixels of its own
+// tiles only.
+unsafe impl Send for Problem<'_> {}
+unsafe impl Sync for Problem<'_> {}
+
+/// Blocks `b0..b1` of [`NT`] tiles: input transform, the 16 products, output transform.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_blocks(pb: &Problem, (b0, b1): (usize, usize)) {
+    let (c, m) = (pb.inp.c, pb.m);
+    let ogs = m.div_ceil(OG);
+    let mut v = scratch::take(XI * c * NT);
+    let mut acc = scratch::take(XI * ogs * OG * NT);
+    // The kernel's depth offsets (input channel p of a row of U) and, per position, the six
+    // output channels' rows of U (the last channel repeated past m).
+    let offs: Vec<usize> = (0..c).collect();
+    let srcs: Vec<usize> = (0..XI * ogs * OG)
+        .map(|i| {
+            let (xi, o) = (i / (ogs * OG), (i % (ogs * OG)).min(m - 1));
+            (xi * m + o) * c
+        })
+        .collect();
+    let mut segs = Vec::new();
+    for blk in b0..b1 {
+        let (t0, t1) = (blk * NT, ((blk + 1) * NT).min(pb.tiles));
+        pb.inp.segments(t0, t1, &mut segs);
+        input_transform(&pb.inp, &segs, t0, v.as_mut_ptr());
+        for xi in 0..XI {
+            for pc in (0..c).step_by(TKC) {
+                let kc = TKC.min(c - pc);
+                let panel = v.as_ptr().add((xi * c + pc) * NT);
+                for og in 0..ogs {
+                    let ct = acc.as_mut_ptr().add((xi * ogs + og) * OG * NT);
+                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+                        kc,
+                        pb.u,
+                        srcs.as_ptr().add((xi * ogs + og) * OG),
+                        offs.as_ptr().add(pc),
+                        std::ptr::null(),
+                        panel,
+                        ct,
+                        pc == 0,
+                    );
+                }
+            }
+        }
+        output_transform(pb, &segs, t0, acc.as_ptr(), ogs);
+    }
+    scratch::give(v);
+    scratch::give(acc);
+}
+
+/// `y = A^T M A (+ bias)` for the block's tiles (from `t0`), written into the NCHW output,
+/// with `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; `acc` holds `M[xi][og][6][NT]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *const f32, ogs: usize) {
+    let (h, w, m) = (pb.inp.h, pb.inp.w, pb.m);
+    let mut rows = [[0.0f32; 16]; 2];
+    for o in 0..m {
+        let (og, i) = (o / OG, o % OG);
+        let bias = _mm256_set1_ps(pb.bias.map_or(0.0, |b| b[o]));
+        let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
+        let mut s = 0;
+        for t8 in (0..NT).step_by(8) {
+            let group_end = t0 + t8 + 8;
+            if s >= segs.len() || segs[s].t >= group_end {
+                continue;
+            }
+            let mv: [__m256; XI] = std::array::from_fn(|xi| _mm256_load_ps(at(xi, t8)));
+            // A^T over the rows, then over the columns.
+            let row = |r: usize| {
+                let (a, b, c, d) = (mv[4 * r], mv[4 * r + 1], mv[4 * r + 2], mv[4 * r + 3]);
+                (
+                    _mm256_add_ps(_mm256_add_ps(a, b), c),
+                    _mm256_sub_ps(_mm256_sub_ps(b, c), d),
+                )
+            };
+            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+            let y00 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r0.0, r1.0), r2.0), bias);
+            let y01 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r0.1, r1.1), r2.1), bias);
+            let y10 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r1.0, r2.0), r3.0), bias);
+            let y11 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r1.1, r2.1), r3.1), bias);
+            // Interleaved: each output row's 16 pixels of the eight tiles.
+            let inter = |e: __m256, o: __m256| {
+                let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
+                (
+                    _mm256_permute2f128_ps::<0x20>(lo, hi),
+                    _mm256_permute2f128_ps::<0x31>(lo, hi),
+                )
+            };
+            let (a0, a1) = inter(y00, y01);
+            let (b0, b1) = inter(y10, y11);
+            while s < segs.len() && segs[s].t < group_end {
+                let Segment { t, b, ty, tx, n } = segs[s];
+                let lane = t - (t0 + t8);
+                let (oy, ox) = (2 * ty, 2 * tx);
+                let plane = pb.y.add((b * m + o) * h * w);
+                let width = (2 * n).min(w - ox);
+                if lane == 0 && width == 16 && oy + 1 < h {
+                    let (d0, d1) = (plane.add(oy * w + ox), plane.add((oy + 1) * w + ox));
+                    _mm256_storeu_ps(d0, a0);
+                    _mm256_storeu_ps(d0.add(8), a1);
+                    _mm256_storeu_ps(d1, b0);
+                    _mm256_storeu_ps(d1.add(8), b1);
+                } else {
+                    _mm256_storeu_ps(rows[0].as_mut_ptr(), a0);
+                    _mm256_storeu_ps(rows[0].as_mut_ptr().add(8), a1);
+                    _mm256_storeu_ps(rows[1].as_mut_ptr(), b0);
+                    _mm256_storeu_ps(rows[1].as_mut_ptr().add(8), b1);
+                    for (dy, r) in rows.iter().enumerate().take(h - oy) {
+                        let d = plane.add((oy + dy) * w + ox);
+                        std::ptr::copy_nonoverlapping(r.as_ptr().add(2 * lane), d, width);
+                    }
+                }
+                s += 1;
+            }
+        }
+    }
+}
+
+/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 and padding 1 for the
+/// `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
+/// `n x c_out x h x w` output `y`, by F(2x2, 3x3).
+///
+/// # Safety
+/// [`ok`] holds for `g` on this CPU; `x`, `src` and `y` hold what `g` describes.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn conv3x3_s1(
+    x: &[f32],
+    src: WeightSrc,
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    y: &mut [f32],
+) {
+    let (c, m) = (g.c_in, g.c_out);
+    let u = filter_transform(&src, m, c);
+    let inp = Tiling {
+        x: x.as_ptr(),
+        c,
+        h: g.h,
+        w: g.w,
+        tx: g.w.div_ceil(2),
+        ty: g.h.div_ceil(2),
+    };
+    let tiles = g.n * inp.tx * inp.ty;
+    let pb = Problem {
+        inp,
+        u: u.as_ptr(),
+        m,
+        bias,
+        tiles,
+        y: y.as_mut_ptr(),
+    };
+    let blocks = tiles.div_ceil(NT);
+    let threads = rayon::current_num_threads().max(1).min(blocks);
+    let per = blocks.div_ceil(threads);
+    (0..threads).into_par_iter().for_each(|t| {
+        let (b0, b1) = (t * per, ((t + 1) * per).min(blocks));
+        if b0 < b1 {
+            // SAFETY: ok held (AVX2 and FMA present); blocks b0..b1 own their tiles' pixels.
+            unsafe { run_blocks(&pb, (b0, b1)) }
+        }
+    });
+    scratch::give(u);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::conv2d_forward_naive;
+
+    fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+        move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        }
+    }
+
+    /// The F(2x2, 3x3) convolution against the direct one in f64, forward (with and without
+    /// bias, row-major and transposed weights) and as a flipped input-gradient kernel.
+    fn check(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let g = Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        };
+        let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64);
+        let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
+        let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
+        let bias: Vec<f32> = (0..c_out).map(|_| r()).collect();
+        let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        let k = 9 * c_in;
+        let compare = |got: &[f32], want: &[f64], what: &str| {
+            let scale = (k as f64).sqrt() * 0.25;
+            for (i, (&a, &b)) in got.iter().zip(want).enumerate() {
+                assert!(
+                    (a as f64 - b).abs() <= 1e-5 * scale.max(1.0) + 1e-5 * b.abs(),
+                    "{what} {g:?}: element {i}: {a} against {b}"
+                );
+            }
+        };
+        // Forward, row-major weights, with bias.
+        let w64: Vec<f64> = wt.iter().map(|&v| v as f64).collect();
+        let b64: Vec<f64> = bias.iter().map(|&v| v as f64).collect();
+        let mut want = vec![0.0f64; g.y_len()];
+        conv2d_forward_naive(&x64, &w64, Some(&b64), &g, &mut want);
+        let mut y = vec![f32::NAN; g.y_len()];
+        let src = WeightSrc::Mat {
+            ptr: wt.as_ptr(),
+            rs: k as isize,
+            cs: 1,
+        };
+        unsafe { conv3x3_s1(&x, src, Some(&bias), &g, &mut y) };
+        compare(&y, &want, "forward");
+        // Transposed weights (stored [9 c_in, c_out]), no bias.
+        let wtr: Vec<f32> = (0..k * c_out)
+            .map(|i| wt[(i % c_out) * k + i / c_out])
+            .collect();
+        conv2d_forward_naive(&x64, &w64, None, &g, &mut want);
+        let src = WeightSrc::Mat {
+            ptr: wtr.as_ptr(),
+            rs: 1,
+            cs: c_out as isize,
+        };
+        y.fill(f32::NAN);
+        unsafe { conv3x3_s1(&x, src, None, &g, &mut y) };
+        compare(&y, &want, "transposed weights");
+        // The flipped kernel of an input gradient: weights [c_in (its outputs), c_out, 3, 3]
+        // read as w[o, 9 c + t] = wf[c, o, 8 - t].
+        let wf: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
+        let flipped: Vec<f64> = (0..c_out * k)
+            .map(|i| {
+                let (o, p) = (i / k, i % k);
+                wf[((p / 9) * c_out + o) * 9 + 8 - p % 9] as f64
+            })
+            .collect();
+        conv2d_forward_naive(&x64, &flipped, None, &g, &mut want);
+        let src = WeightSrc::Flipped {
+            ptr: wf.as_ptr(),
+            m: c_out,
+            kk: 9,
+        };
+        y.fill(f32::NAN);
+        unsafe { conv3x3_s1(&x, src, None, &g, &mut y) };
+        compare(&y, &want, "flipped");
+    }
+
+    #[test]
+    fn matches_the_direct_convolution() {
+        // Odd and even sizes, one image and several, channel counts off the 6-channel groups
+        // and the 96-deep blocks, tile rows of 1-11 tiles, blocks that end mid-row.
+        check(1, 1, 1, 1, 16);
+        check(1, 3, 5, 7, 17);
+        check(2, 8, 6, 9, 20);
+        check(1, 100, 7, 10, 64);
+        check(3, 16, 13, 22, 23);
+        check(2, 5, 17, 3, 16);
+        check(1, 200, 4, 5, 40);
+    }
+
+    #[test]
+    fn split_even_odd_matches_the_scalar_rule() {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let v: Vec<f32> = (0..16).map(|i| i as f32).collect();
+        let (mut e, mut o) = ([0.0f32; 8], [0.0f32; 8]);
+        unsafe {
+            let (a, b) = split_even_odd(
+                _mm256_loadu_ps(v.as_ptr()),
+                _mm256_loadu_ps(v.as_ptr().add(8)),
+            );
+            _mm256_storeu_ps(e.as_mut_ptr(), a);
+            _mm256_storeu_ps(o.as_mut_ptr(), b);
+        }
+        assert_eq!(e, std::array::from_fn(|i| (2 * i) as f32));
+        assert_eq!(o, std::array::from_fn(|i| (2 * i + 1) as f32));
+    }
+}
