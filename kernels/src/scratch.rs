@@ -58,7 +58,9 @@ pub(crate) fn take(len: usize) -> Buf {
     #[cfg(test)]
     let b = {
         let mut b = b;
-        b.fill(f32::NAN);
+        if std::env::var_os("NO_POISON").is_none() {
+            b.fill(f32::NAN);
+        }
         b
     };
     b

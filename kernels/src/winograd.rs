@@ -221,8 +221,8 @@ impl Tiling {
 }
 
 /// `V[xi][c][t - t0] = (B^T d B)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`]) of
-/// `inp`, with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`; `v` is
-/// `16 x c x NT`, its lanes past the last tile zero.
+/// `inp`, with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`; position
+/// `xi` starts at `xi * plane` of `v` ([`v_plane`]), its lanes past the last tile zero.
 ///
 /// Eight tiles (a group of lanes) at a time: for each patch row, the even and odd columns of
 /// each segment's 18 input columns are split into vectors (masked loads at the borders) and
@@ -230,85 +230,157 @@ impl Tiling {
 /// store.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32) {
+unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // Lanes j with lo <= j < hi.
     let in_range = |lo: isize, hi: isize| {
-        // Lanes j with lo <= j < hi.
-        let j = idx;
         _mm256_andnot_si256(
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), j),
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), j),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), idx),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), idx),
         )
     };
+    // Per group of 8 lanes, each of its segments: where its lanes read (per patch row, the
+    // row's offset in the channel plane, or None for the padding), and the masks of its four
+    // loads at the borders.
+    let mut groups: Vec<Vec<SegPlan>> = Vec::with_capacity(NT / 8);
     let mut s = 0;
     for t8 in (0..NT).step_by(8) {
         let g1 = t0 + t8 + 8;
-        let first = s;
+        let mut plans = Vec::new();
         while s < segs.len() && segs[s].t < g1 {
+            let sg = segs[s];
+            let lane = (sg.t - (t0 + t8)) as isize;
+            // Patch column 0 of lane j is input column x0 + 2 j.
+            let x0 = 2 * sg.tx as isize - 1 - 2 * lane;
+            let interior = x0 >= 0 && x0 + 18 <= w as isize;
+            let masks: [__m256i; 4] =
+                std::array::from_fn(|q| in_range(-(x0 + LOADS[q]), w as isize - (x0 + LOADS[q])));
+            let rows: [Option<isize>; 4] = std::array::from_fn(|a| {
+                let iy = 2 * sg.ty as isize - 1 + a as isize;
+                (0..h as isize)
+                    .contains(&iy)
+                    .then_some(iy * w as isize + x0)
+            });
+            plans.push(SegPlan {
+                img: sg.b,
+                whole: lane == 0 && sg.n == 8,
+                lanes: _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize)),
+                interior,
+                masks,
+                rows,
+            });
             s += 1;
         }
-        let group = &segs[first..s];
-        for ci in 0..c {
-            // Per patch row: the tiles' columns d0, d1, d2, d3 (even, odd, even + 1, odd + 1).
-            let mut d = [[_mm256_setzero_ps(); 4]; 4];
-            for sg in group {
-                let lane = (sg.t - (t0 + t8)) as isize;
-                let whole = lane == 0 && sg.n == 8;
-                let lanes = _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize));
-                // Patch column 0 of lane j is input column x0 + 2 j.
-                let x0 = 2 * sg.tx as isize - 1 - 2 * lane;
-                let interior = x0 >= 0 && x0 + 18 <= w as isize;
-                let plane = inp.x.add((sg.b * c + ci) * h * w);
-                for (a, da) in d.iter_mut().enumerate() {
-                    let iy = 2 * sg.ty as isize - 1 + a as isize;
-                    if iy < 0 || iy >= h as isize {
-                        continue;
-                    }
-                    let r = plane.add(iy as usize * w).wrapping_offset(x0);
-                    let load = |q: isize| {
-                        if interior {
-                            _mm256_loadu_ps(r.wrapping_offset(q))
-                        } else {
-                            let m = in_range(-(x0 + q), w as isize - (x0 + q));
-                            _mm256_maskload_ps(r.wrapping_offset(q), m)
-                        }
-                    };
-                    let (e, o) = split_even_odd(load(0), load(8));
-                    let (e1, o1) = split_even_odd(load(2), load(10));
-                    if whole {
-                        *da = [e, o, e1, o1];
-                    } else {
-                        for (acc, new) in da.iter_mut().zip([e, o, e1, o1]) {
-                            *acc = _mm256_blendv_ps(*acc, new, lanes);
-                        }
+        groups.push(plans);
+    }
+    // Channel by channel, so that the reads follow each channel's rows (group by group,
+    // each group's 4 rows of every channel were streams too many to prefetch). Against the
+    // channel-vector product, A/B pair medians of 6, this (with two patch rows live at a
+    // time instead of four, and the planes of V a line off 4 KiB multiples) took the
+    // 64->64 56x80 input gradient from 1.24x to 1.50x and the 256->256 14x20 forward from
+    // 1.27x to 1.44x (the 64->64 32x40 forward 1.55x and 1.46x: noise).
+    for ci in 0..c {
+        // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
+        // channels ahead within +-1 % of 2).
+        if ci + PREFETCH_CHANNELS < c {
+            for plans in &groups {
+                for pl in plans {
+                    let chan = inp
+                        .x
+                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
+                    for off in pl.rows.into_iter().flatten() {
+                        let r = chan.wrapping_offset(off);
+                        _mm_prefetch::<_MM_HINT_T0>(r as *const i8);
+                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(17) as *const i8);
                     }
                 }
             }
-            // d B per patch row: d0 - d2, d1 + d2, d2 - d1, d1 - d3.
-            let cols: [[__m256; 4]; 4] = std::array::from_fn(|a| {
-                let [e, o, e1, o1] = d[a];
+        }
+        for (gi, plans) in groups.iter().enumerate() {
+            let t8 = 8 * gi;
+            // Patch row a's d B (d0 - d2, d1 + d2, d2 - d1, d1 - d3 of each lane's columns
+            // d0..d3), its segments' lanes blended.
+            let row = |a: usize| {
+                let mut d = [_mm256_setzero_ps(); 4];
+                for pl in plans {
+                    let Some(off) = pl.rows[a] else { continue };
+                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
+                    let load = |q: usize| {
+                        let p = r.wrapping_offset(LOADS[q]);
+                        if pl.interior {
+                            _mm256_loadu_ps(p)
+                        } else {
+                            _mm256_maskload_ps(p, pl.masks[q])
+                        }
+                    };
+                    let (e, o) = split_even_odd(load(0), load(1));
+                    let (e1, o1) = split_even_odd(load(2), load(3));
+                    if pl.whole {
+                        d = [e, o, e1, o1];
+                    } else {
+                        for (acc, new) in d.iter_mut().zip([e, o, e1, o1]) {
+                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+                        }
+                    }
+                }
+                let [e, o, e1, o1] = d;
                 [
                     _mm256_sub_ps(e, e1),
                     _mm256_add_ps(o, e1),
                     _mm256_sub_ps(e1, o),
                     _mm256_sub_ps(o, o1),
                 ]
-            });
-            let [c0, c1, c2, c3] = cols;
-            for (k, (((r0, r1), r2), r3)) in c0.into_iter().zip(c1).zip(c2).zip(c3).enumerate() {
-                let rows = [
-                    _mm256_sub_ps(r0, r2),
-                    _mm256_add_ps(r1, r2),
-                    _mm256_sub_ps(r2, r1),
-                    _mm256_sub_ps(r1, r3),
-                ];
-                for (r, val) in rows.into_iter().enumerate() {
-                    _mm256_storeu_ps(v.add(((4 * r + k) * c + ci) * NT + t8), val);
+            };
+            let dst = v.add(ci * NT + t8);
+            let put = |r: usize, vals: [__m256; 4]| {
+                for (k, val) in vals.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add((4 * r + k) * plane), val);
                 }
-            }
+            };
+            let sub =
+                |a: [__m256; 4], b: [__m256; 4]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            // B^T over the patch rows, two rows live at a time: V0 = r0 - r2, V1 = r1 + r2,
+            // V2 = r2 - r1, V3 = r1 - r3.
+            let (r0, r2) = (row(0), row(2));
+            put(0, sub(r0, r2));
+            let r1 = row(1);
+            put(1, std::array::from_fn(|k| _mm256_add_ps(r1[k], r2[k])));
+            put(2, sub(r2, r1));
+            put(3, sub(r1, row(3)));
         }
     }
+}
+
+/// Channels ahead whose patch rows [`input_transform`] prefetches.
+const PREFETCH_CHANNELS: usize = 2;
+
+/// Offsets (floats from patch column 0 of lane 0) of the four loads of a patch row: the
+/// even and odd columns from 0, then from 2.
+const LOADS: [isize; 4] = [0, 8, 2, 10];
+
+/// How a segment's lanes read a patch row ([`input_transform`]).
+#[cfg(target_arch = "x86_64")]
+struct SegPlan {
+    img: usize,
+    /// The segment fills the group (no blend).
+    whole: bool,
+    /// Its lanes.
+    lanes: __m256,
+    /// Its 18 columns lie inside the rows (no masks).
+    interior: bool,
+    /// Per load ([`LOADS`]), its lanes inside the row.
+    masks: [__m256i; 4],
+    /// Per patch row, its offset in the channel plane (from patch column 0 of lane 0), or
+    /// `None` in the padding.
+    rows: [Option<isize>; 4],
+}
+
+/// Floats from one position's `V` to the next: `c x NT`, plus one cache line so that the 16
+/// stores of a tile group's channel do not all fall into one L1 set (the planes were
+/// multiples of 4 KiB apart).
+fn v_plane(c: usize) -> usize {
+    c * NT + 16
 }
 
 /// The even and odd elements of the 16 floats `a, b`, in order.
@@ -347,7 +419,8 @@ unsafe impl Sync for Problem<'_> {}
 unsafe fn run_blocks(pb: &Problem, (b0, b1): (usize, usize)) {
     let (c, m) = (pb.inp.c, pb.m);
     let ogs = m.div_ceil(OG);
-    let mut v = scratch::take(XI * c * NT);
+    let plane = v_plane(c);
+    let mut v = scratch::take(XI * plane);
     let mut acc = scratch::take(XI * ogs * OG * NT);
     // The kernel's depth offsets (input channel p of a row of U) and, per position, the six
     // output channels' rows of U (the last channel repeated past m).
@@ -362,11 +435,11 @@ unsafe fn run_blocks(pb: &Problem, (b0, b1): (usize, usize)) {
     for blk in b0..b1 {
         let (t0, t1) = (blk * NT, ((blk + 1) * NT).min(pb.tiles));
         pb.inp.segments(t0, t1, &mut segs);
-        input_transform(&pb.inp, &segs, t0, v.as_mut_ptr());
+        input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         for xi in 0..XI {
             for pc in (0..c).step_by(TKC) {
                 let kc = TKC.min(c - pc);
-                let panel = v.as_ptr().add((xi * c + pc) * NT);
+                let panel = v.as_ptr().add(xi * plane + pc * NT);
                 for og in 0..ogs {
                     let ct = acc.as_mut_ptr().add((xi * ogs + og) * OG * NT);
                     crate::shift_gemm_t::kernel_t_avx2::<4, false>(
