@@ -403,8 +403,6 @@ struct Problem<'a> {
     u: *const f32,
     m: usize,
     bias: Option<&'a [f32]>,
-    /// Total tiles.
-    tiles: usize,
     y: *mut f32,
 }
 
@@ -413,10 +411,11 @@ struct Problem<'a> {
 unsafe impl Send for Problem<'_> {}
 unsafe impl Sync for Problem<'_> {}
 
-/// Blocks `b0..b1` of [`NT`] tiles: input transform, the 16 products, output transform.
+/// Tiles `t0..t1` in blocks of up to [`NT`]: input transform, the 16 products, output
+/// transform.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn run_blocks(pb: &Problem, (b0, b1): (usize, usize)) {
+unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
     let (c, m) = (pb.inp.c, pb.m);
     let ogs = m.div_ceil(OG);
     let plane = v_plane(c);
@@ -432,8 +431,8 @@ unsafe fn run_blocks(pb: &Problem, (b0, b1): (usize, usize)) {
         })
         .collect();
     let mut segs = Vec::new();
-    for blk in b0..b1 {
-        let (t0, t1) = (blk * NT, ((blk + 1) * NT).min(pb.tiles));
+    for b0 in (t0..t1).step_by(NT) {
+        let (t0, t1) = (b0, (b0 + NT).min(t1));
         pb.inp.segments(t0, t1, &mut segs);
         input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         for xi in 0..XI {
@@ -478,20 +477,24 @@ unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *cons
             if s >= segs.len() || segs[s].t >= group_end {
                 continue;
             }
-            let mv: [__m256; XI] = std::array::from_fn(|xi| _mm256_load_ps(at(xi, t8)));
-            // A^T over the rows, then over the columns.
+            // A^T over the rows (m0 + m1 + m2, m1 - m2 - m3 of each), then over the columns,
+            // loading one row at a time (the 16 loads at once spilled registers).
             let row = |r: usize| {
-                let (a, b, c, d) = (mv[4 * r], mv[4 * r + 1], mv[4 * r + 2], mv[4 * r + 3]);
+                let m: [__m256; 4] = std::array::from_fn(|k| _mm256_load_ps(at(4 * r + k, t8)));
                 (
-                    _mm256_add_ps(_mm256_add_ps(a, b), c),
-                    _mm256_sub_ps(_mm256_sub_ps(b, c), d),
+                    _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]),
+                    _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]),
                 )
             };
-            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-            let y00 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r0.0, r1.0), r2.0), bias);
-            let y01 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(r0.1, r1.1), r2.1), bias);
-            let y10 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r1.0, r2.0), r3.0), bias);
-            let y11 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(r1.1, r2.1), r3.1), bias);
+            let (r1, r2) = (row(1), row(2));
+            let sum = (_mm256_add_ps(r1.0, r2.0), _mm256_add_ps(r1.1, r2.1));
+            let dif = (_mm256_sub_ps(r1.0, r2.0), _mm256_sub_ps(r1.1, r2.1));
+            let r0 = row(0);
+            let y00 = _mm256_add_ps(_mm256_add_ps(r0.0, sum.0), bias);
+            let y01 = _mm256_add_ps(_mm256_add_ps(r0.1, sum.1), bias);
+            let r3 = row(3);
+            let y10 = _mm256_add_ps(_mm256_sub_ps(dif.0, r3.0), bias);
+            let y11 = _mm256_add_ps(_mm256_sub_ps(dif.1, r3.1), bias);
             // Interleaved: each output row's 16 pixels of the eight tiles.
             let inter = |e: __m256, o: __m256| {
                 let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
@@ -510,6 +513,9 @@ unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *cons
                 let width = (2 * n).min(w - ox);
                 if lane == 0 && width == 16 && oy + 1 < h {
                     let (d0, d1) = (plane.add(oy * w + ox), plane.add((oy + 1) * w + ox));
+                    // (Streamed past the caches where a thread's share is 8 MiB or more, as
+                    // the channel-vector product's are: A/B 1.00x on the 192->64 56x80 input
+                    // gradient, so not.)
                     _mm256_storeu_ps(d0, a0);
                     _mm256_storeu_ps(d0.add(8), a1);
                     _mm256_storeu_ps(d1, b0);
@@ -560,17 +566,16 @@ pub(crate) unsafe fn conv3x3_s1(
         u: u.as_ptr(),
         m,
         bias,
-        tiles,
         y: y.as_mut_ptr(),
     };
-    let blocks = tiles.div_ceil(NT);
-    let threads = rayon::current_num_threads().max(1).min(blocks);
-    let per = blocks.div_ceil(threads);
+    // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
+    // 14x20 maps' 350 tiles split 192 / 158).
+    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
     (0..threads).into_par_iter().for_each(|t| {
-        let (b0, b1) = (t * per, ((t + 1) * per).min(blocks));
-        if b0 < b1 {
-            // SAFETY: ok held (AVX2 and FMA present); blocks b0..b1 own their tiles' pixels.
-            unsafe { run_blocks(&pb, (b0, b1)) }
+        let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+        if t0 < t1 {
+            // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their output pixels.
+            unsafe { run_tiles(&pb, (t0, t1)) }
         }
     });
     scratch::give(u);
