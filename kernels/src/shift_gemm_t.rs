@@ -178,6 +178,10 @@ unsafe impl Sync for WeightSrc {}
 /// same on every set.
 #[cfg(target_arch = "x86_64")]
 trait Isa {
+    /// Whether the channel split prefetches the next depth block's weights spread over the
+    /// kernel calls ([`weight_lines`]) rather than in one burst per column before packing
+    /// ([`prefetch_weights`]).
+    const SPREAD_WEIGHT_PREFETCH: bool;
     /// The tile kernel ([`kernel_t`]).
     #[allow(clippy::too_many_arguments)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
@@ -229,6 +233,7 @@ struct Avx512;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx512 {
+    const SPREAD_WEIGHT_PREFETCH: bool = false;
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -294,6 +299,9 @@ struct Avx2;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx2 {
+    /// A/B against the burst on a 2-core EPYC: +1.4-5 % on the 4x5 and 7x10 layers'
+    /// forwards and input gradients, 0 % on the 768->256 8x10 one.
+    const SPREAD_WEIGHT_PREFETCH: bool = true;
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -405,8 +413,12 @@ unsafe fn pack_vector_avx2(
     (pc, kc): (usize, usize),
     dst: *mut f32,
 ) {
-    for p in 0..kc {
-        std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
+    // (A zero-length memset call per depth step on whole columns was 2.5 % of the 4x5
+    // layers' samples: A/B skipping it +1-5 % there.)
+    if rows < 16 {
+        for p in 0..kc {
+            std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
+        }
     }
     // Lanes 0..n of a maskload.
     let lanes = |n: usize| {
@@ -722,6 +734,32 @@ unsafe fn pack_vector(
     }
 }
 
+/// The cache lines of what [`pack_vector`] reads for channels `o..o + rows` at depth
+/// `pc..pc + kc`, pushed onto `out`.
+fn weight_lines(
+    src: &WeightSrc,
+    o: usize,
+    rows: usize,
+    (pc, kc): (usize, usize),
+    out: &mut Vec<usize>,
+) {
+    match *src {
+        WeightSrc::Mat { ptr, rs, cs: 1 } => {
+            for j in 0..rows {
+                let r = ptr.wrapping_offset((o + j) as isize * rs + pc as isize) as usize;
+                crate::gemm_avx512::push_lines(out, r, r + 4 * kc);
+            }
+        }
+        WeightSrc::Flipped { ptr, m, kk } => {
+            for co in pc / kk..(pc + kc).div_ceil(kk) {
+                let r = ptr.wrapping_add((co * m + o) * kk) as usize;
+                crate::gemm_avx512::push_lines(out, r, r + 4 * rows * kk);
+            }
+        }
+        WeightSrc::Mat { .. } => {}
+    }
+}
+
 /// Prefetches (into L2) what [`pack_vector`] reads for channels `o..o + rows` at depth
 /// `pc..pc + kc`: pieces of rows far apart (512 bytes of each weight row, or each input
 /// channel's taps of the flipped kernel), which the hardware prefetchers do not follow.
@@ -914,6 +952,18 @@ unsafe fn run_with<I: Isa>(
             if npc < k {
                 inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
             }
+            // On AVX2, the weights of the next depth block too (the channel split's packing
+            // reads them from memory), spread over this block's kernel calls with the input
+            // rows ([`Isa::SPREAD_WEIGHT_PREFETCH`]).
+            if I::SPREAD_WEIGHT_PREFETCH && npc < k {
+                if let Weights::Src { src, o0 } = wts {
+                    for q in 0..panels * NR / 16 {
+                        let (jp, j0, rows) = column(q, m);
+                        let blk = (npc, tkc.min(k - npc));
+                        weight_lines(&src, o0 + jp * NR + j0, rows, blk, &mut source.lines);
+                    }
+                }
+            }
             source.reset(tiles * panels);
             let block = match wts {
                 Weights::Packed(pw) => pw.panel(pc, kc, 0),
@@ -922,14 +972,14 @@ unsafe fn run_with<I: Isa>(
                     for q in 0..panels * NR / 16 {
                         let (jp, j0, rows) = column(q, m);
                         let o = o0 + jp * NR + j0;
-                        if pc + kc < k {
+                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
+                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
+                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
+                        if !I::SPREAD_WEIGHT_PREFETCH && pc + kc < k {
                             // This column's next depth block, into L2 while this one
                             // computes (A/B +3-7 % on six of seven deep-layer rows).
                             prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
                         }
-                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
-                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
-                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
                         let d = dst.add(jp * kc * NR + j0);
                         I::pack_vector(&src, o, rows, (pc, kc), d, true);
                     }
