@@ -37,7 +37,8 @@ const NT: usize = 64;
 const OG: usize = 6;
 
 /// Input channels per depth block: the block's `TKC x 64` panel of `V` stays in L1 while
-/// the kernel passes over all the output channels.
+/// the kernel passes over all the output channels. (A/B on five 14x20-56x80 layers: 64, 128
+/// and 192 within +-2 % of 96, 48 -1 to -9 %.)
 const TKC: usize = 96;
 
 /// Positions of a transformed 4x4 tile.
@@ -73,7 +74,7 @@ unsafe fn weight_at(src: &WeightSrc, o: usize, p: usize) -> f32 {
     }
 }
 
-/// `U[xi][o][c] = (G g G^T)[xi]` for every output channel `o < m` and input channel `c < c_in`
+/// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
 /// of the 3x3 kernels `g[ky][kx] = w[o, 9 c + 3 ky + kx]`, with
 /// `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`.
 ///
@@ -98,7 +99,6 @@ unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize) -> scratch::B
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f32) {
-    let plane = m * c_in;
     // The taps of input channels c..c + 8 as vectors, where nine contiguous floats hold
     // each channel's kernel (`rev`: in reverse order).
     let taps8 = |c: usize| -> Option<[__m256; 9]> {
@@ -133,7 +133,7 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f
         .into_iter()
         .enumerate()
         {
-            _mm256_storeu_ps(u.add(xi * plane + o * c_in + c), v);
+            _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
         }
         c += 8;
     }
@@ -143,9 +143,21 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f
             .into_iter()
             .enumerate()
         {
-            *u.add(xi * plane + o * c_in + c) = v;
+            *u.add(u_index(xi, o, c, m, c_in)) = v;
         }
     }
+}
+
+/// Where `U[xi][o][c]` lies in [`filter_transform`]'s buffer: per position, per depth block of
+/// [`TKC`] input channels, the block's `m` rows one after another, so that each kernel call
+/// reads six consecutive rows and the calls of a block one stream. (Rows of all `c_in`
+/// channels, read 384 bytes at a time 1 KiB apart, were short streams the prefetchers did
+/// not follow: against the channel-vector product, A/B pair medians of 6, the 256->256 14x20
+/// forward went from 1.25-1.44x to 2.05x, the 768->256 14x20 input gradient from 1.34-1.49x
+/// to 1.89x, the 256->256 8x10 forward from 1.10x to 1.36x.)
+fn u_index(xi: usize, o: usize, c: usize, m: usize, c_in: usize) -> usize {
+    let pc = c / TKC * TKC;
+    xi * m * c_in + pc * m + o * TKC.min(c_in - pc) + c - pc
 }
 
 /// `G g G^T` of a 3x3 kernel (its taps row by row), over any values with an add, a
@@ -421,15 +433,8 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
     let plane = v_plane(c);
     let mut v = scratch::take(XI * plane);
     let mut acc = scratch::take(XI * ogs * OG * NT);
-    // The kernel's depth offsets (input channel p of a row of U) and, per position, the six
-    // output channels' rows of U (the last channel repeated past m).
-    let offs: Vec<usize> = (0..c).collect();
-    let srcs: Vec<usize> = (0..XI * ogs * OG)
-        .map(|i| {
-            let (xi, o) = (i / (ogs * OG), (i % (ogs * OG)).min(m - 1));
-            (xi * m + o) * c
-        })
-        .collect();
+    // The kernel's depth offsets (input channel p of a depth block's row of U).
+    let offs: Vec<usize> = (0..TKC.min(c)).collect();
     let mut segs = Vec::new();
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
@@ -441,11 +446,14 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
                 let panel = v.as_ptr().add(xi * plane + pc * NT);
                 for og in 0..ogs {
                     let ct = acc.as_mut_ptr().add((xi * ogs + og) * OG * NT);
+                    // The six output channels' rows of U (the last channel repeated past m).
+                    let src: [usize; OG] =
+                        std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
                     crate::shift_gemm_t::kernel_t_avx2::<4, false>(
                         kc,
                         pb.u,
-                        srcs.as_ptr().add((xi * ogs + og) * OG),
-                        offs.as_ptr().add(pc),
+                        src.as_ptr(),
+                        offs.as_ptr(),
                         std::ptr::null(),
                         panel,
                         ct,
