@@ -3,7 +3,8 @@
 
 use crate::tensor::{Aligned, Tensor};
 use furrow_kernels::conv::{
-    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+    conv2d_algorithm, conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+    ConvDirection,
 };
 use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward, batch_norm_stats};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_scatter, Pool2dGeom};
@@ -27,6 +28,9 @@ pub struct BenchRecord {
     pub gflops: Option<f64>,
     /// Peak resident memory in MiB where measured.
     pub peak_rss_mib: Option<f64>,
+    /// How a conv computes (`direct` or `winograd_f2x2_3x3`, whose GFLOP/s are effective:
+    /// the direct count over the time).
+    pub algo: Option<&'static str>,
 }
 
 /// Times `f`: `warm` untimed calls, then at least `min_reps` calls and at least `min_time`
@@ -144,8 +148,11 @@ pub struct KernelRun {
     pub op: String,
     /// Input shape, as in [`BenchRecord::shape`].
     pub shape: String,
-    /// Floating-point operations per call (convs only).
+    /// Floating-point operations per call (convs only: the direct count, whatever the
+    /// algorithm).
     pub flops: Option<f64>,
+    /// The conv's algorithm ([`BenchRecord::algo`]).
+    pub algo: Option<&'static str>,
     /// Runs the kernel once.
     pub run: Box<dyn FnMut()>,
 }
@@ -197,8 +204,10 @@ impl KernelCase {
             op: op.into(),
             shape: shape.into(),
             flops,
+            algo: None,
             run,
         };
+        let algo = |g: &Conv2dGeom, dir| Some(conv2d_algorithm::<f32>(g, dir).name());
         match self.0 {
             Case::Conv { g, bias } => {
                 let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
@@ -213,7 +222,7 @@ impl KernelCase {
                 let mut y = Aligned::filled(g.y_len(), 0.0f32, 1 << 14);
                 let mut gx = Aligned::filled(g.x_len(), 0.0f32, 1 << 14);
                 let mut gw = Aligned::filled(g.w_len(), 0.0f32, 1 << 14);
-                vec![
+                let runs = vec![
                     k(
                         &format!("{base}_fwd"),
                         &shape,
@@ -234,7 +243,19 @@ impl KernelCase {
                         fl,
                         Box::new(move || conv2d_backward_weight(&x3, &g3, &g, gw.as_mut_slice())),
                     ),
-                ]
+                ];
+                let dirs = [
+                    ConvDirection::Forward,
+                    ConvDirection::BackwardInput,
+                    ConvDirection::BackwardWeight,
+                ];
+                runs.into_iter()
+                    .zip(dirs)
+                    .map(|(r, d)| KernelRun {
+                        algo: algo(&g, d),
+                        ..r
+                    })
+                    .collect()
             }
             Case::MaxPool(s) => {
                 let g = Pool2dGeom {
@@ -423,6 +444,7 @@ pub fn kernel_bench(
                     reps,
                     gflops: r.flops.map(|fl| fl / median_s / 1e9),
                     peak_rss_mib: None,
+                    algo: r.algo,
                 };
                 out[i] = Some(match out[i].take() {
                     Some((old, n)) if old.median_s <= new.median_s => (old, n + 1),
@@ -472,6 +494,7 @@ pub fn forward_bench(
         reps,
         gflops: None,
         peak_rss_mib: peak_rss_mib(),
+        algo: None,
     })
 }
 
@@ -590,5 +613,6 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         reps: times.len(),
         gflops: None,
         peak_rss_mib: peak_rss_mib(),
+        algo: None,
     })
 }

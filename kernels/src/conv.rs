@@ -21,7 +21,8 @@
 //!
 //! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward
 //! and stride-1 input gradients as channel-vector products (`channel_vectors_ok`,
-//! `stem_channel_vectors_ok`); weight gradients of kernels over 1x1 on the shifted path
+//! `stem_channel_vectors_ok`), of which the 3x3 stride-1 padding-1 ones with a block of 64
+//! 2x2 tiles per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight gradients of kernels over 1x1 on the shifted path
 //! where `shifted_weight_level` allows (wide maps, the stems, 16x20 maps with at most 128
 //! output channels); everything else portable, the wide maps' other weight gradients in
 //! pixel chunks (`backward_weight_chunked`).
@@ -1253,7 +1254,7 @@ fn forward_channel_vectors(
     // and 256->512 14x20; on 256->512 8x10 first -7 %, +10 % once the rows were copied with
     // their padding zeroed once per super-block).
     #[cfg(target_arch = "x86_64")]
-    if crate::winograd::ok(g, level) {
+    if winograd_ok(g, level) {
         // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
         // n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x h x w.
         return unsafe { crate::winograd::conv3x3_s1(x, w, bias, g, y) };
@@ -1283,6 +1284,101 @@ fn forward_channel_vectors(
             crate::gemm_avx512::STREAM_MIN_BYTES,
         )
     };
+}
+
+/// True when the input gradient of `g` is a forward convolution of `gy`
+/// ([`flipped_geometry`]): stride 1, a square kernel over 1x1, padding below the kernel.
+fn is_flippable(g: &Conv2dGeom) -> bool {
+    g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise()
+}
+
+/// The forward convolution whose output is the stride-1 input gradient of `g`: over `gy`
+/// (`c_out` channels, the output's size) with the flipped, channel-transposed kernel and
+/// padding `kh - 1 - pad`.
+fn flipped_geometry(g: &Conv2dGeom) -> Conv2dGeom {
+    Conv2dGeom {
+        n: g.n,
+        c_in: g.c_out,
+        h: g.out_h(),
+        w: g.out_w(),
+        c_out: g.c_in,
+        kh: g.kh,
+        kw: g.kw,
+        stride: 1,
+        pad: g.kh.saturating_sub(1 + g.pad),
+    }
+}
+
+/// The instruction set at which the input gradient of `g` runs as a channel-vector product
+/// of `gy` ([`flipped_geometry`]), if it does: stride 1, a square kernel over 1x1.
+fn input_gradient_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
+    channel_level::<T>()
+        .filter(|_| is_flippable(g) && channel_vectors_ok(&flipped_geometry(g), true))
+}
+
+/// True when the channel-vector product of `g` at `level` runs by Winograd's F(2x2, 3x3).
+fn winograd_ok(g: &Conv2dGeom, level: Level) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        crate::winograd::ok(g, level)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, level);
+        false
+    }
+}
+
+/// How a convolution call is computed ([`conv2d_algorithm`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvAlgorithm {
+    /// The direct sum over the kernel's taps (im2col, channel-vector or row-pointer products).
+    Direct,
+    /// Winograd's F(2x2, 3x3): 2.25x fewer multiplications than the direct sum, so GFLOP/s
+    /// computed from the direct count are effective rates, not the machine's.
+    WinogradF2x2,
+}
+
+impl ConvAlgorithm {
+    /// A short name for reports: `direct` or `winograd_f2x2_3x3`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvAlgorithm::Direct => "direct",
+            ConvAlgorithm::WinogradF2x2 => "winograd_f2x2_3x3",
+        }
+    }
+}
+
+/// A convolution call's direction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvDirection {
+    /// [`conv2d_forward`].
+    Forward,
+    /// [`conv2d_backward_input`].
+    BackwardInput,
+    /// [`conv2d_backward_weight`].
+    BackwardWeight,
+}
+
+/// The algorithm by which `conv2d_*::<T>` computes `g` in direction `dir` on this CPU (the
+/// same decisions the calls make).
+pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlgorithm {
+    let winograd = match dir {
+        ConvDirection::Forward => channel_level::<T>()
+            .filter(|&l| forward_channel_vectors_ok(g, l))
+            .is_some_and(|l| winograd_ok(g, l)),
+        ConvDirection::BackwardInput => {
+            g.y_len() > 0
+                && input_gradient_channel_level::<T>(g)
+                    .is_some_and(|l| winograd_ok(&flipped_geometry(g), l))
+        }
+        ConvDirection::BackwardWeight => false,
+    };
+    if winograd && g.k_len() > 0 {
+        ConvAlgorithm::WinogradF2x2
+    } else {
+        ConvAlgorithm::Direct
+    }
 }
 
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
@@ -1874,21 +1970,10 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
     // Stride 1: the transposed convolution is a forward convolution of gy with the spatially
     // flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
-    let flippable = g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise();
-    let gt = Conv2dGeom {
-        n: g.n,
-        c_in: g.c_out,
-        h: g.out_h(),
-        w: g.out_w(),
-        c_out: g.c_in,
-        kh: g.kh,
-        kw: g.kw,
-        stride: 1,
-        pad: g.kh.saturating_sub(1 + g.pad),
-    };
+    let flippable = is_flippable(g);
+    let gt = flipped_geometry(g);
     let kk = g.kh * g.kw;
-    let channel = channel_level::<T>().filter(|_| flippable && channel_vectors_ok(&gt, true));
-    if let Some(level) = channel {
+    if let Some(level) = input_gradient_channel_level::<T>(g) {
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         // The channel-vector product packs its panels straight from w, flipping and
         // transposing on the way: no flipped copy of the weights, which is why the tiny
@@ -2746,6 +2831,70 @@ mod tests {
         for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
             assert!((a - *b as f64).abs() < 1e-4, "element {i}: {a} vs {b}");
         }
+    }
+
+    /// Winograd's rounding on a layer of the net's size: its largest error against the f64
+    /// direct sum at most 3x the direct f32 channel-vector product's (on AVX2 with FMA, where
+    /// it runs).
+    #[test]
+    fn winograd_rounding_stays_near_the_direct_products() {
+        let g = square(1, 64, 56, 80, 64, 3, 1, 1);
+        #[cfg(target_arch = "x86_64")]
+        if channel_level::<f32>() == Some(Level::Avx2Fma) {
+            assert_eq!(
+                conv2d_algorithm::<f32>(&g, ConvDirection::Forward),
+                ConvAlgorithm::WinogradF2x2
+            );
+            let x = rnd(g.x_len(), 81);
+            let w = rnd(g.w_len(), 82);
+            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+            let (x32, w32) = (f(&x), f(&w));
+            let mut want = vec![0.0; g.y_len()];
+            conv2d_forward(&x, &w, None, &g, &mut want);
+            let mut wino = vec![f32::NAN; g.y_len()];
+            conv2d_forward(&x32, &w32, None, &g, &mut wino);
+            // The direct product, called past the Winograd dispatch.
+            let mut direct = vec![f32::NAN; g.y_len()];
+            let inp = JitInput {
+                x: x32.as_ptr(),
+                c: g.c_in,
+                h: g.h,
+                w: g.w,
+                kh: 3,
+                kw: 3,
+                pad: 1,
+                stride: 1,
+            };
+            let src = WeightSrc::Mat {
+                ptr: w32.as_ptr(),
+                rs: g.k_len() as isize,
+                cs: 1,
+            };
+            // SAFETY: AVX2 and FMA present; the buffers hold what g describes.
+            unsafe {
+                shift_gemm_t(
+                    Level::Avx2Fma,
+                    g.c_out,
+                    g.k_len(),
+                    src,
+                    &inp,
+                    g.n,
+                    None,
+                    direct.as_mut_ptr(),
+                    usize::MAX,
+                )
+            };
+            let err = |got: &[f32]| {
+                got.iter()
+                    .zip(&want)
+                    .map(|(&a, &b)| (a as f64 - b).abs())
+                    .fold(0.0f64, f64::max)
+            };
+            let (ew, ed) = (err(&wino), err(&direct));
+            assert!(ed > 0.0 && ew <= 3.0 * ed, "Winograd {ew:e}, direct {ed:e}");
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = g;
     }
 
     /// 3x3 stride-1 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA, else the

@@ -16,10 +16,12 @@
 //! six channels, the 64 tiles along the vectors, which is the layout the output transform
 //! needs to write the NCHW rows.
 //!
-//! Only f32 on AVX2 with FMA takes this path ([`ok`]); the transforms are exact in
-//! binary (coefficients 0, +-1 and 1/2), and the rounding differs from the direct sum by a
-//! few units in the last place of the inputs' magnitude (tested against an f64 direct
-//! convolution).
+//! Only f32 on AVX2 with FMA takes this path ([`ok`]). The transforms' coefficients (0, +-1,
+//! +-1/2) are exact in binary; the adds they take round, and on a 64->64 56x80 layer the
+//! largest error against an f64 direct sum is 1.5x the direct f32 product's (1.4e-5 against
+//! 9.3e-6 for inputs and weights in [-1, 1); the conv tests hold it under 3x). Benchmarks
+//! count a Winograd call's GFLOP/s by the direct convolution's flops, as effective rates
+//! ([`crate::conv::ConvAlgorithm`]).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;

@@ -150,6 +150,9 @@ fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
     if let Some(p) = r.peak_rss_mib {
         m.insert("peak_rss_mib".into(), serde_json::json!(p.round()));
     }
+    if let Some(a) = r.algo {
+        m.insert("algo".into(), a.into());
+    }
     m.insert("min_s".into(), serde_json::json!(r.min_s));
     m.insert("reps".into(), r.reps.into());
     m.insert("impl".into(), "furrow".into());
