@@ -51,10 +51,11 @@ const XI: usize = 16;
 /// at least one whole block of [`NT`] tiles per thread's share.
 ///
 /// A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
-/// medians of 6: 1.27-1.77x as fast on the 56x80, 32x40 and 28x40 layers' forwards and input
-/// gradients, 1.23-1.43x on the 16x20 and 14x20 ones, 1.10-1.16x on the 8x10 ones and
-/// 1.02x on the 512->512 7x10 forward; 2.2-2.5x slower on the 512->512 4x5 ones (30 tiles,
-/// one block, and 16 MB of transformed weights for 0.47 GFLOP), which keep the product.
+/// medians of 6 (commit 2b7692c): 1.58-1.97x as fast on the 56x80, 32x40 and 28x40 layers'
+/// forwards and input gradients, 1.18-1.78x on the 16x20 and 14x20 ones, 1.23-1.35x on the
+/// 8x10 ones, 1.35x and 1.07x on the 512->512 7x10 forward and input gradient; 2x slower on
+/// the 512->512 4x5 ones (30 tiles, one block for one thread, and 16 MB of transformed
+/// weights for 0.47 GFLOP), which keep the product.
 pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
     level == Level::Avx2Fma
