@@ -1614,11 +1614,11 @@ unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_by
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Uniform values in [-0.5, 0.5) from `seed` (a linear congruential generator).
-    fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+    pub(crate) fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
         move || {
             seed = seed
                 .wrapping_mul(6364136223846793005)

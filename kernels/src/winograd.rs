@@ -596,15 +596,7 @@ pub(crate) unsafe fn conv3x3_s1(
 mod tests {
     use super::*;
     use crate::conv::conv2d_forward_naive;
-
-    fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
-        move || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-        }
-    }
+    use crate::shift_gemm_t::tests::uniform;
 
     /// The F(2x2, 3x3) convolution against the direct one in f64, forward (with and without
     /// bias, row-major and transposed weights) and as a flipped input-gradient kernel.
