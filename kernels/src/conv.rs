@@ -2899,7 +2899,8 @@ mod tests {
 
     /// 3x3 stride-1 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA, else the
     /// channel-vector product) against the generic f64 path: forward with bias and input
-    /// gradient, odd sizes, channel counts off the 6-channel groups, depth past one block.
+    /// gradient, odd sizes, channel counts off the 6-channel groups, depth past one block;
+    /// and the algorithm each call reports.
     #[test]
     fn winograd_layers_match_f64() {
         let g = square;
@@ -2912,7 +2913,27 @@ mod tests {
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
             for geom in &cases {
                 assert!(crate::winograd::ok(geom, Level::Avx2Fma), "{geom:?}");
+                let algo = |dir| conv2d_algorithm::<f32>(geom, dir);
+                assert_eq!(algo(ConvDirection::Forward), ConvAlgorithm::WinogradF2x2);
+                // The input gradient's product has c_in output channels (7 in the second
+                // case: under the 16 that Winograd and the channel-vector product need).
+                let input_grad = if geom.c_in >= 16 {
+                    ConvAlgorithm::WinogradF2x2
+                } else {
+                    ConvAlgorithm::Direct
+                };
+                assert_eq!(algo(ConvDirection::BackwardInput), input_grad);
+                assert_eq!(algo(ConvDirection::BackwardWeight), ConvAlgorithm::Direct);
+                assert_eq!(
+                    conv2d_algorithm::<f64>(geom, ConvDirection::Forward),
+                    ConvAlgorithm::Direct
+                );
             }
+            let tiny = g(5, 512, 4, 5, 512, 3, 1, 1);
+            assert_eq!(
+                conv2d_algorithm::<f32>(&tiny, ConvDirection::BackwardInput),
+                ConvAlgorithm::Direct
+            );
             assert!(!crate::winograd::ok(
                 &g(5, 512, 4, 5, 512, 3, 1, 1),
                 Level::Avx2Fma
