@@ -58,9 +58,7 @@ pub(crate) fn take(len: usize) -> Buf {
     #[cfg(test)]
     let b = {
         let mut b = b;
-        if std::env::var_os("NO_POISON").is_none() {
-            b.fill(f32::NAN);
-        }
+        b.fill(f32::NAN);
         b
     };
     b
