@@ -972,14 +972,14 @@ unsafe fn run_with<I: Isa>(
                     for q in 0..panels * NR / 16 {
                         let (jp, j0, rows) = column(q, m);
                         let o = o0 + jp * NR + j0;
-                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
-                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
-                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
                         if !I::SPREAD_WEIGHT_PREFETCH && pc + kc < k {
                             // This column's next depth block, into L2 while this one
                             // computes (A/B +3-7 % on six of seven deep-layer rows).
                             prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
                         }
+                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
+                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
+                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
                         let d = dst.add(jp * kc * NR + j0);
                         I::pack_vector(&src, o, rows, (pc, kc), d, true);
                     }
