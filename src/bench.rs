@@ -207,7 +207,6 @@ impl KernelCase {
             algo: None,
             run,
         };
-        let algo = |g: &Conv2dGeom, dir| Some(conv2d_algorithm::<f32>(g, dir).name());
         match self.0 {
             Case::Conv { g, bias } => {
                 let base = format!("conv{}x{}_s{}", g.kh, g.kw, g.stride);
@@ -222,40 +221,30 @@ impl KernelCase {
                 let mut y = Aligned::filled(g.y_len(), 0.0f32, 1 << 14);
                 let mut gx = Aligned::filled(g.x_len(), 0.0f32, 1 << 14);
                 let mut gw = Aligned::filled(g.w_len(), 0.0f32, 1 << 14);
-                let runs = vec![
-                    k(
-                        &format!("{base}_fwd"),
-                        &shape,
-                        fl,
+                // One direction's call, with the algorithm it runs by.
+                let conv = |dir: &str, d: ConvDirection, run: Box<dyn FnMut()>| KernelRun {
+                    algo: Some(conv2d_algorithm::<f32>(&g, d).name()),
+                    ..k(&format!("{base}{dir}"), &shape, fl, run)
+                };
+                vec![
+                    conv(
+                        "_fwd",
+                        ConvDirection::Forward,
                         Box::new(move || {
                             conv2d_forward(&x1, &w1, b.as_deref(), &g, y.as_mut_slice())
                         }),
                     ),
-                    k(
-                        &format!("{base}_bwd_input"),
-                        &shape,
-                        fl,
+                    conv(
+                        "_bwd_input",
+                        ConvDirection::BackwardInput,
                         Box::new(move || conv2d_backward_input(&g2, &w2, &g, gx.as_mut_slice())),
                     ),
-                    k(
-                        &format!("{base}_bwd_weight"),
-                        &shape,
-                        fl,
+                    conv(
+                        "_bwd_weight",
+                        ConvDirection::BackwardWeight,
                         Box::new(move || conv2d_backward_weight(&x3, &g3, &g, gw.as_mut_slice())),
                     ),
-                ];
-                let dirs = [
-                    ConvDirection::Forward,
-                    ConvDirection::BackwardInput,
-                    ConvDirection::BackwardWeight,
-                ];
-                runs.into_iter()
-                    .zip(dirs)
-                    .map(|(r, d)| KernelRun {
-                        algo: algo(&g, d),
-                        ..r
-                    })
-                    .collect()
+                ]
             }
             Case::MaxPool(s) => {
                 let g = Pool2dGeom {

@@ -1309,6 +1309,12 @@ fn flipped_geometry(g: &Conv2dGeom) -> Conv2dGeom {
     }
 }
 
+/// The instruction set at which the forward convolution `g` runs as a channel-vector product
+/// ([`forward_channel_vectors`]), if it does.
+fn forward_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
+    channel_level::<T>().filter(|&level| forward_channel_vectors_ok(g, level))
+}
+
 /// The instruction set at which the input gradient of `g` runs as a channel-vector product
 /// of `gy` ([`flipped_geometry`]), if it does: stride 1, a square kernel over 1x1.
 fn input_gradient_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
@@ -1363,18 +1369,14 @@ pub enum ConvDirection {
 /// The algorithm by which `conv2d_*::<T>` computes `g` in direction `dir` on this CPU (the
 /// same decisions the calls make).
 pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlgorithm {
+    // (Empty shapes fail winograd_ok: no tiles or no channels.)
     let winograd = match dir {
-        ConvDirection::Forward => channel_level::<T>()
-            .filter(|&l| forward_channel_vectors_ok(g, l))
-            .is_some_and(|l| winograd_ok(g, l)),
-        ConvDirection::BackwardInput => {
-            g.y_len() > 0
-                && input_gradient_channel_level::<T>(g)
-                    .is_some_and(|l| winograd_ok(&flipped_geometry(g), l))
-        }
+        ConvDirection::Forward => forward_channel_level::<T>(g).is_some_and(|l| winograd_ok(g, l)),
+        ConvDirection::BackwardInput => input_gradient_channel_level::<T>(g)
+            .is_some_and(|l| winograd_ok(&flipped_geometry(g), l)),
         ConvDirection::BackwardWeight => false,
     };
-    if winograd && g.k_len() > 0 {
+    if winograd {
         ConvAlgorithm::WinogradF2x2
     } else {
         ConvAlgorithm::Direct
@@ -1443,7 +1445,7 @@ fn forward_impl<T: Float>(
         None => m.fill(T::ZERO),
     };
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    let channel = channel_level::<T>().filter(|&level| forward_channel_vectors_ok(g, level));
+    let channel = forward_channel_level::<T>(g);
     if let Some(level) = channel {
         let src = if w_trans {
             WeightSrc::Mat {

@@ -299,8 +299,8 @@ struct Avx2;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx2 {
-    /// A/B against the burst on a 2-core EPYC: +1.4-5 % on the 4x5 and 7x10 layers'
-    /// forwards and input gradients, 0 % on the 768->256 8x10 one.
+    /// A/B against the burst on a 2-core EPYC: +1.8 % and +4.9 % on the 512->512 4x5
+    /// forward and input gradient.
     const SPREAD_WEIGHT_PREFETCH: bool = true;
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
@@ -414,7 +414,8 @@ unsafe fn pack_vector_avx2(
     dst: *mut f32,
 ) {
     // (A zero-length memset call per depth step on whole columns was 2.5 % of the 4x5
-    // layers' samples: A/B skipping it +1-5 % there.)
+    // layers' samples: A/B skipping it +3.1 % and +5.1 % on their forward and input
+    // gradient.)
     if rows < 16 {
         for p in 0..kc {
             std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
@@ -734,56 +735,50 @@ unsafe fn pack_vector(
     }
 }
 
-/// The cache lines of what [`pack_vector`] reads for channels `o..o + rows` at depth
-/// `pc..pc + kc`, pushed onto `out`.
-fn weight_lines(
+/// The byte ranges `(lo, hi)` that [`pack_vector`] reads for channels `o..o + rows` at depth
+/// `pc..pc + kc`, each given to `f`: pieces of rows far apart (up to 384 bytes of each weight
+/// row, or each input channel's taps of the flipped kernel), which the hardware prefetchers
+/// do not follow. (Other layouts: none.)
+fn weight_ranges(
     src: &WeightSrc,
     o: usize,
     rows: usize,
     (pc, kc): (usize, usize),
-    out: &mut Vec<usize>,
+    mut f: impl FnMut(usize, usize),
 ) {
     match *src {
         WeightSrc::Mat { ptr, rs, cs: 1 } => {
             for j in 0..rows {
                 let r = ptr.wrapping_offset((o + j) as isize * rs + pc as isize) as usize;
-                crate::gemm_avx512::push_lines(out, r, r + 4 * kc);
+                f(r, r + 4 * kc);
             }
         }
         WeightSrc::Flipped { ptr, m, kk } => {
             for co in pc / kk..(pc + kc).div_ceil(kk) {
                 let r = ptr.wrapping_add((co * m + o) * kk) as usize;
-                crate::gemm_avx512::push_lines(out, r, r + 4 * rows * kk);
+                f(r, r + 4 * rows * kk);
             }
         }
         WeightSrc::Mat { .. } => {}
     }
 }
 
-/// Prefetches (into L2) what [`pack_vector`] reads for channels `o..o + rows` at depth
-/// `pc..pc + kc`: pieces of rows far apart (512 bytes of each weight row, or each input
-/// channel's taps of the flipped kernel), which the hardware prefetchers do not follow.
+/// The cache lines of [`weight_ranges`], pushed onto `out` (for [`crate::gemm_avx512::Prefetch`]).
+fn weight_lines(src: &WeightSrc, o: usize, rows: usize, blk: (usize, usize), out: &mut Vec<usize>) {
+    weight_ranges(src, o, rows, blk, |lo, hi| {
+        crate::gemm_avx512::push_lines(out, lo, hi)
+    });
+}
+
+/// Prefetches (into L2) the cache lines of [`weight_ranges`] at once.
 #[cfg(target_arch = "x86_64")]
-unsafe fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, (pc, kc): (usize, usize)) {
-    match *src {
-        WeightSrc::Mat { ptr, rs, cs: 1 } => {
-            for j in 0..rows {
-                let r = ptr.offset((o + j) as isize * rs + pc as isize);
-                for c in (0..kc).step_by(16) {
-                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
-                }
-            }
+fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, blk: (usize, usize)) {
+    weight_ranges(src, o, rows, blk, |lo, hi| {
+        for line in lo / 64..hi.div_ceil(64) {
+            // SAFETY: prefetches never fault; the address is only a hint.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>((line * 64) as *const i8) };
         }
-        WeightSrc::Flipped { ptr, m, kk } => {
-            for co in pc / kk..(pc + kc).div_ceil(kk) {
-                let r = ptr.add((co * m + o) * kk);
-                for c in (0..rows * kk + 15).step_by(16) {
-                    _mm_prefetch::<_MM_HINT_T1>(r.add(c) as *const i8);
-                }
-            }
-        }
-        WeightSrc::Mat { .. } => {}
-    }
+    });
 }
 
 /// `ct[i, 0..16 NV] (+)= sum_p x[src[i] + offs[p]] panel[p, 0..16 NV]` for the tile's six

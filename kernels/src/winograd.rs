@@ -40,7 +40,7 @@ const OG: usize = 6;
 
 /// Input channels per depth block: the block's `TKC x 64` panel of `V` stays in L1 while
 /// the kernel passes over all the output channels. (A/B on five 14x20-56x80 layers: 64, 128
-/// and 192 within +-2 % of 96, 48 -1 to -9 %.)
+/// and 192 -3.2 to +3.1 % against 96, 48 -8.3 to +1.1 %.)
 const TKC: usize = 96;
 
 /// Positions of a transformed 4x4 tile.
@@ -291,13 +291,12 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
     }
     // Channel by channel, so that the reads follow each channel's rows (group by group,
     // each group's 4 rows of every channel were streams too many to prefetch). Against the
-    // channel-vector product, A/B pair medians of 6, this (with two patch rows live at a
-    // time instead of four, and the planes of V a line off 4 KiB multiples) took the
-    // 64->64 56x80 input gradient from 1.24x to 1.50x and the 256->256 14x20 forward from
-    // 1.27x to 1.44x (the 64->64 32x40 forward 1.55x and 1.46x: noise).
+    // channel-vector product, A/B pair medians of 6, group by group and channel by channel
+    // in otherwise the same code: the 64->64 56x80 input gradient 1.24x and 1.50x, the
+    // 256->256 14x20 forward 1.27x and 1.44x.
     for ci in 0..c {
         // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
-        // channels ahead within +-1 % of 2).
+        // channels ahead -0.6 to +1.4 % against 2).
         if ci + PREFETCH_CHANNELS < c {
             for plans in &groups {
                 for pl in plans {
