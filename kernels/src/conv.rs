@@ -89,7 +89,7 @@ impl Conv2dGeom {
         self.n * self.c_out * self.out_h() * self.out_w()
     }
     /// Rows of the im2col matrix, `c_in kh kw`.
-    fn k_len(&self) -> usize {
+    pub(crate) fn k_len(&self) -> usize {
         self.c_in * self.kh * self.kw
     }
     /// True when the convolution is a plain matrix product per image.
@@ -1215,7 +1215,8 @@ fn avx2_weight_max_widen(g: &Conv2dGeom) -> usize {
 }
 
 /// True when the forward convolution `g` is a 7x7 stride-2 stem (ResNet's first layer) with
-/// 16-512 output channels, which on AVX2+FMA runs as a channel-vector product too.
+/// 16-512 output channels, which on AVX2+FMA runs as a channel-vector product too (and with
+/// at most four input channels, the net's three, by [`crate::stem`] instead).
 ///
 /// Without AVX-512 the pixel-vector (im2col) path reached only ~50 GFLOP/s here, its
 /// 147-deep products too short for the packing to pay. Alternating A/B runs on a 2-core EPYC
@@ -1253,6 +1254,14 @@ fn forward_channel_vectors(
     // the 384->128 28x40 one; at stride 2 +4-9 % on 64->128 56x80, 128->256 28x40 and 16x20
     // and 256->512 14x20; on 256->512 8x10 first -7 %, +10 % once the rows were copied with
     // their padding zeroed once per super-block).
+    // The stem's few input channels: output pixels along the vectors instead (A/B in
+    // crate::stem).
+    #[cfg(target_arch = "x86_64")]
+    if crate::stem::ok(g, level) {
+        // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
+        // n x c_in x h x w, w describes c_out x c_in kh kw, y is n x c_out x oh x ow.
+        return unsafe { crate::stem::conv(x, w, bias, g, y) };
+    }
     #[cfg(target_arch = "x86_64")]
     if winograd_ok(g, level) {
         // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
@@ -3009,14 +3018,15 @@ mod tests {
         }
     }
 
-    /// The 7x7 stride-2 stem in f32 (a channel-vector product where AVX2+FMA is the best
-    /// level, implicit im2col on AVX-512) against the generic f64 path: odd and even sizes, 64 and 20 output channels
-    /// (a partial 16-channel vector), with and without bias.
+    /// The 7x7 stride-2 stem in f32 against the generic f64 path: odd and even sizes, 64
+    /// and 20 output channels (a partial 16-channel vector), with and without bias. Where
+    /// AVX2+FMA is the best level, three input channels run by [`crate::stem`] and eight as
+    /// a channel-vector product; on AVX-512 both by implicit im2col.
     #[test]
     fn stem_channel_vectors_match_f64() {
         let stem = |n, h, w, c_out| Conv2dGeom {
             n,
-            c_in: 3,
+            c_in: if c_out == 33 { 8 } else { 3 },
             h,
             w,
             c_out,
@@ -3034,6 +3044,11 @@ mod tests {
             Level::Avx2Fma
         ));
         assert!(!stem_channel_vectors_ok(&stem(1, 8, 8, 64), Level::Avx512));
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert!(crate::stem::ok(&stem(1, 8, 8, 64), Level::Avx2Fma));
+            assert!(!crate::stem::ok(&stem(3, 9, 14, 33), Level::Avx2Fma));
+        }
         let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
         for (i, g) in [stem(2, 37, 45, 64), stem(1, 64, 80, 20), stem(3, 9, 14, 33)]
             .iter()

@@ -168,6 +168,21 @@ pub(crate) enum WeightSrc {
     },
 }
 
+impl WeightSrc {
+    /// Element `w[o, p]`.
+    ///
+    /// # Safety
+    /// The matrix holds `(o, p)`.
+    pub(crate) unsafe fn at(&self, o: usize, p: usize) -> f32 {
+        match *self {
+            WeightSrc::Mat { ptr, rs, cs } => *ptr.offset(o as isize * rs + p as isize * cs),
+            WeightSrc::Flipped { ptr, m, kk } => {
+                *ptr.add(((p / kk) * m + o) * kk + kk - 1 - p % kk)
+            }
+        }
+    }
+}
+
 // SAFETY: the pointers are only read, and callers keep the data alive for the call.
 unsafe impl Send for WeightSrc {}
 unsafe impl Sync for WeightSrc {}

@@ -66,17 +66,6 @@ pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
         && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1)
 }
 
-/// Element `w[o, p]` of a weight matrix (depth `p = 9 c + 3 ky + kx`).
-///
-/// # Safety
-/// `src` describes a matrix holding `(o, p)`.
-unsafe fn weight_at(src: &WeightSrc, o: usize, p: usize) -> f32 {
-    match *src {
-        WeightSrc::Mat { ptr, rs, cs } => *ptr.offset(o as isize * rs + p as isize * cs),
-        WeightSrc::Flipped { ptr, m, kk } => *ptr.add(((p / kk) * m + o) * kk + kk - 1 - p % kk),
-    }
-}
-
 /// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
 /// of the 3x3 kernels `g[ky][kx] = w[o, 9 c + 3 ky + kx]`, with
 /// `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`.
@@ -141,7 +130,7 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f
         c += 8;
     }
     for c in c..c_in {
-        let g: [f32; 9] = std::array::from_fn(|t| weight_at(src, o, 9 * c + t));
+        let g: [f32; 9] = std::array::from_fn(|t| src.at(o, 9 * c + t));
         for (xi, v) in transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
             .into_iter()
             .enumerate()
