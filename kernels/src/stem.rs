@@ -132,6 +132,11 @@ pub(crate) unsafe fn conv(
         g,
         pl,
         taps: pl.taps(g),
+        rows7: if g.kw == 7 {
+            pl.taps(g).chunks(7).flat_map(|t| [t[0], t[1]]).collect()
+        } else {
+            Vec::new()
+        },
         wp: &wp,
         bp: &bp,
         y: y.as_mut_ptr() as usize,
@@ -149,6 +154,8 @@ struct Job<'a> {
     g: &'a Conv2dGeom,
     pl: Planes,
     taps: Vec<usize>,
+    /// For 7-wide kernels, each kernel row's first two tap offsets ([`tile7`]); else empty.
+    rows7: Vec<usize>,
     /// The packed weights (see [`conv`]) and the bias, zero past `c_out`.
     wp: &'a [f32],
     bp: &'a [f32],
@@ -190,7 +197,12 @@ impl Job<'_> {
             let xs: [*const f32; NV] = std::array::from_fn(|i| xp.add(tv[i.min(tv.len() - 1)].0));
             for grp in 0..groups {
                 let wt = self.wp.as_ptr().add(grp * k * NO);
-                let acc = tile(&self.taps, xs, wt, self.bp.as_ptr().add(grp * NO));
+                let bt = self.bp.as_ptr().add(grp * NO);
+                let acc = if self.rows7.is_empty() {
+                    tile(&self.taps, xs, wt, bt)
+                } else {
+                    tile7(&self.rows7, xs, wt, bt)
+                };
                 let valid = (g.c_out - grp * NO).min(NO);
                 for (o, row) in acc.iter().enumerate().take(valid) {
                     let plane = (self.y as *mut f32).add((b * g.c_out + grp * NO + o) * oh * ow);
@@ -307,6 +319,205 @@ unsafe fn tile(
         w = inout(reg) w => _,
         k = inout(reg) taps.len() => _,
         o = out(reg) _,
+        x0 = in(reg) xs[0],
+        x1 = in(reg) xs[1],
+        x2 = in(reg) xs[2],
+        a0 = inout(ymm_reg) a0,
+        a1 = inout(ymm_reg) a1,
+        a2 = inout(ymm_reg) a2,
+        a3 = inout(ymm_reg) a3,
+        a4 = inout(ymm_reg) a4,
+        a5 = inout(ymm_reg) a5,
+        a6 = inout(ymm_reg) a6,
+        a7 = inout(ymm_reg) a7,
+        a8 = inout(ymm_reg) a8,
+        a9 = inout(ymm_reg) a9,
+        a10 = inout(ymm_reg) a10,
+        a11 = inout(ymm_reg) a11,
+        out("ymm12") _,
+        out("ymm13") _,
+        out("ymm14") _,
+        out("ymm15") _,
+        options(nostack, readonly),
+    );
+    [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]
+}
+
+/// [`tile`] for kernels 7 wide (the stem's), one loop step per kernel row: `rows[2 q]` and
+/// `rows[2 q + 1]` are the offsets of row `q`'s taps 0 and 1 (its even and odd phase planes),
+/// and tap `kx` reads the plane of its parity `kx / 2` floats further, a constant
+/// displacement. (No tap offset loaded per tap, one loop step per seven taps: A/B against
+/// [`tile`] on a 2-core EPYC, pair medians of 16 in two runs, +6 % and +17 % on the
+/// 5x3x128x160->64 stem, +7 % and +29 % on the 5x3x224x320->64 one.)
+///
+/// # Safety
+/// As for [`tile`]; `rows` is not empty and holds whole pairs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn tile7(
+    rows: &[usize],
+    xs: [*const f32; NV],
+    w: *const f32,
+    bias: *const f32,
+) -> [[__m256; NV]; NO] {
+    let b: [__m256; NO] = [
+        _mm256_broadcast_ss(&*bias),
+        _mm256_broadcast_ss(&*bias.add(1)),
+        _mm256_broadcast_ss(&*bias.add(2)),
+        _mm256_broadcast_ss(&*bias.add(3)),
+    ];
+    let [mut a0, mut a1, mut a2] = [b[0]; NV];
+    let [mut a3, mut a4, mut a5] = [b[1]; NV];
+    let [mut a6, mut a7, mut a8] = [b[2]; NV];
+    let [mut a9, mut a10, mut a11] = [b[3]; NV];
+    debug_assert!(!rows.is_empty() && rows.len() % 2 == 0);
+    std::arch::asm!(
+        "2:",
+        "mov {e}, qword ptr [{rows}]",
+        "mov {d}, qword ptr [{rows} + 8]",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{e}]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{e}]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{e}]",
+        "vbroadcastss ymm15, dword ptr [{w}]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 4]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 8]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 12]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{d}]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{d}]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{d}]",
+        "vbroadcastss ymm15, dword ptr [{w} + 16]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 20]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 24]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 28]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 4]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 4]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 4]",
+        "vbroadcastss ymm15, dword ptr [{w} + 32]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 36]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 40]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 44]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 4]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 4]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 4]",
+        "vbroadcastss ymm15, dword ptr [{w} + 48]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 52]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 56]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 60]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 8]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 8]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 8]",
+        "vbroadcastss ymm15, dword ptr [{w} + 64]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 68]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 72]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 76]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 8]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 8]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 8]",
+        "vbroadcastss ymm15, dword ptr [{w} + 80]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 84]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 88]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 92]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 12]",
+        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 12]",
+        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 12]",
+        "vbroadcastss ymm15, dword ptr [{w} + 96]",
+        "vfmadd231ps {a0}, ymm15, ymm12",
+        "vfmadd231ps {a1}, ymm15, ymm13",
+        "vfmadd231ps {a2}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 100]",
+        "vfmadd231ps {a3}, ymm15, ymm12",
+        "vfmadd231ps {a4}, ymm15, ymm13",
+        "vfmadd231ps {a5}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 104]",
+        "vfmadd231ps {a6}, ymm15, ymm12",
+        "vfmadd231ps {a7}, ymm15, ymm13",
+        "vfmadd231ps {a8}, ymm15, ymm14",
+        "vbroadcastss ymm15, dword ptr [{w} + 108]",
+        "vfmadd231ps {a9}, ymm15, ymm12",
+        "vfmadd231ps {a10}, ymm15, ymm13",
+        "vfmadd231ps {a11}, ymm15, ymm14",
+        "add {rows}, 16",
+        "add {w}, 112",
+        "dec {k}",
+        "jnz 2b",
+        rows = inout(reg) rows.as_ptr() => _,
+        w = inout(reg) w => _,
+        k = inout(reg) rows.len() / 2 => _,
+        e = out(reg) _,
+        d = out(reg) _,
         x0 = in(reg) xs[0],
         x1 = in(reg) xs[1],
         x2 = in(reg) xs[2],
