@@ -371,7 +371,7 @@ unsafe fn tile7(
     let [mut a3, mut a4, mut a5] = [b[1]; NV];
     let [mut a6, mut a7, mut a8] = [b[2]; NV];
     let [mut a9, mut a10, mut a11] = [b[3]; NV];
-    debug_assert!(!rows.is_empty() && rows.len() % 2 == 0);
+    debug_assert!(!rows.is_empty() && rows.len().is_multiple_of(2));
     std::arch::asm!(
         "2:",
         "mov {e}, qword ptr [{rows}]",
