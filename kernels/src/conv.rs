@@ -1331,6 +1331,19 @@ fn input_gradient_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
         .filter(|_| is_flippable(g) && channel_vectors_ok(&flipped_geometry(g), true))
 }
 
+/// True when the weight gradient of `g` runs by Winograd's F(2x2, 3x3).
+fn winograd_weight_gradient_ok<T: Float>(g: &Conv2dGeom) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        channel_level::<T>().is_some_and(|l| crate::winograd::weight_gradient_ok(g, l))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = g;
+        false
+    }
+}
+
 /// True when the channel-vector product of `g` at `level` runs by Winograd's F(2x2, 3x3).
 fn winograd_ok(g: &Conv2dGeom, level: Level) -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -1383,7 +1396,7 @@ pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlg
         ConvDirection::Forward => forward_channel_level::<T>(g).is_some_and(|l| winograd_ok(g, l)),
         ConvDirection::BackwardInput => input_gradient_channel_level::<T>(g)
             .is_some_and(|l| winograd_ok(&flipped_geometry(g), l)),
-        ConvDirection::BackwardWeight => false,
+        ConvDirection::BackwardWeight => winograd_weight_gradient_ok::<T>(g),
     };
     if winograd {
         ConvAlgorithm::WinogradF2x2
@@ -2154,6 +2167,14 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         }
         return backward_weight_shifted(x, gy, g, gw, Level::Avx512);
     }
+    #[cfg(target_arch = "x86_64")]
+    if winograd_weight_gradient_ok::<T>(g) {
+        // SAFETY: checked the level (the CPU supports it) and the geometry; the slices hold
+        // what g describes (asserted above).
+        return unsafe {
+            crate::winograd::conv3x3_s1_weight_gradient(as_f32(x), as_f32(gy), g, as_f32_mut(gw))
+        };
+    }
     if let Some(level) = shifted_weight_level::<T>(g) {
         return backward_weight_shifted(x, gy, g, gw, level);
     }
@@ -2909,9 +2930,9 @@ mod tests {
     }
 
     /// 3x3 stride-1 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA, else the
-    /// channel-vector product) against the generic f64 path: forward with bias and input
-    /// gradient, odd sizes, channel counts off the 6-channel groups, depth past one block;
-    /// and the algorithm each call reports.
+    /// channel-vector product and the direct weight gradients) against the generic f64 path:
+    /// forward with bias, input and weight gradients, odd sizes, channel counts off the
+    /// 6-channel groups, depth past one block; and the algorithm each call reports.
     #[test]
     fn winograd_layers_match_f64() {
         let g = square;
@@ -2919,6 +2940,7 @@ mod tests {
             g(1, 20, 17, 30, 24, 3, 1, 1),
             g(3, 7, 11, 25, 17, 3, 1, 1),
             g(2, 130, 14, 20, 40, 3, 1, 1),
+            g(2, 24, 33, 34, 20, 3, 1, 1),
         ];
         #[cfg(target_arch = "x86_64")]
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
@@ -2934,7 +2956,15 @@ mod tests {
                     ConvAlgorithm::Direct
                 };
                 assert_eq!(algo(ConvDirection::BackwardInput), input_grad);
-                assert_eq!(algo(ConvDirection::BackwardWeight), ConvAlgorithm::Direct);
+                // The weight gradient needs 16 input channels too, and 128 tiles per thread.
+                let tiles = geom.n * geom.h.div_ceil(2) * geom.w.div_ceil(2);
+                let weight_grad = if geom.c_in >= 16 && tiles >= 128 * rayon::current_num_threads()
+                {
+                    ConvAlgorithm::WinogradF2x2
+                } else {
+                    ConvAlgorithm::Direct
+                };
+                assert_eq!(algo(ConvDirection::BackwardWeight), weight_grad);
                 assert_eq!(
                     conv2d_algorithm::<f64>(geom, ConvDirection::Forward),
                     ConvAlgorithm::Direct
@@ -2972,6 +3002,17 @@ mod tests {
             let tol = 2e-6 * ((9 * geom.c_in.max(geom.c_out)) as f64).sqrt();
             for (i, (a, b)) in y.iter().chain(&gx).zip(y32.iter().chain(&gx32)).enumerate() {
                 assert!((a - *b as f64).abs() < tol, "{geom:?} [{i}]: {a} vs {b}");
+            }
+            let mut gw = vec![0.0; geom.w_len()];
+            let mut gw32 = vec![f32::NAN; geom.w_len()];
+            conv2d_backward_weight(&x, &gy, geom, &mut gw);
+            conv2d_backward_weight(&f(&x), &f(&gy), geom, &mut gw32);
+            let tol = 2e-6 * ((geom.n * geom.h * geom.w) as f64).sqrt();
+            for (i, (a, b)) in gw.iter().zip(&gw32).enumerate() {
+                assert!(
+                    (a - *b as f64).abs() < tol * (1.0 + a.abs()),
+                    "{geom:?} gw [{i}]: {a} vs {b}"
+                );
             }
         }
     }

@@ -580,6 +580,259 @@ pub(crate) unsafe fn conv3x3_s1(
     scratch::give(u);
 }
 
+/// `Mg[xi][o][t - t0] = (A dy A^T)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`])
+/// of the output gradient `out` (its tiling's `c` output channels, `dy` each tile's 2x2
+/// pixels, zero past the image), with `A^T` as in [`output_transform`]: the adjoint of the
+/// output transform. Position `xi` starts at `xi * plane` of `mg`, its lanes past the last
+/// tile zero.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_gradient_transform(
+    out: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    mg: *mut f32,
+    plane: usize,
+) {
+    let (m, h, w) = (out.c, out.h, out.w);
+    let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let in_range = |lo: isize, hi: isize| {
+        _mm256_andnot_si256(
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), idx),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), idx),
+        )
+    };
+    // Per group of 8 lanes, each segment: its image, lanes, whether its 16 columns lie in
+    // the rows, the masks of its two loads, and per tile row (2) its offset or None.
+    struct Plan {
+        img: usize,
+        whole: bool,
+        lanes: __m256,
+        interior: bool,
+        masks: [__m256i; 2],
+        rows: [Option<isize>; 2],
+    }
+    let mut groups: Vec<Vec<Plan>> = Vec::with_capacity(NT / 8);
+    let mut s = 0;
+    for t8 in (0..NT).step_by(8) {
+        let g1 = t0 + t8 + 8;
+        let mut plans = Vec::new();
+        while s < segs.len() && segs[s].t < g1 {
+            let sg = segs[s];
+            let lane = (sg.t - (t0 + t8)) as isize;
+            // Column 0 of lane j's tile is output column x0 + 2 j.
+            let x0 = 2 * sg.tx as isize - 2 * lane;
+            plans.push(Plan {
+                img: sg.b,
+                whole: lane == 0 && sg.n == 8,
+                lanes: _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize)),
+                interior: x0 >= 0 && x0 + 16 <= w as isize,
+                masks: std::array::from_fn(|q| {
+                    let at = x0 + 8 * q as isize;
+                    in_range(-at, w as isize - at)
+                }),
+                rows: std::array::from_fn(|a| {
+                    let oy = 2 * sg.ty + a;
+                    (oy < h).then_some((oy * w) as isize + x0)
+                }),
+            });
+            s += 1;
+        }
+        groups.push(plans);
+    }
+    for o in 0..m {
+        for (gi, plans) in groups.iter().enumerate() {
+            // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
+            let row = |a: usize| {
+                let mut d = [_mm256_setzero_ps(); 2];
+                for pl in plans {
+                    let Some(off) = pl.rows[a] else { continue };
+                    let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
+                    let load = |q: usize| {
+                        let p = r.wrapping_add(8 * q);
+                        if pl.interior {
+                            _mm256_loadu_ps(p)
+                        } else {
+                            _mm256_maskload_ps(p, pl.masks[q])
+                        }
+                    };
+                    let (e, od) = split_even_odd(load(0), load(1));
+                    if pl.whole {
+                        d = [e, od];
+                    } else {
+                        d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
+                        d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
+                    }
+                }
+                d
+            };
+            let ([p, q], [r, t]) = (row(0), row(1));
+            // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times
+            // A^T: u, u + v, u - v, -v.
+            let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
+            let rows4 = [
+                (p, q),
+                (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
+                (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
+                (neg(r), neg(t)),
+            ];
+            let dst = mg.add(o * NT + 8 * gi);
+            for (i, (u, v)) in rows4.into_iter().enumerate() {
+                let vals = [u, _mm256_add_ps(u, v), _mm256_sub_ps(u, v), neg(v)];
+                for (j, val) in vals.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add((4 * i + j) * plane), val);
+                }
+            }
+        }
+    }
+}
+
+/// True when the f32 weight gradient of `g` runs here by F(2x2, 3x3) at `level`: as for
+/// [`ok`], with at least 16 input channels too and two blocks of [`NT`] tiles per thread.
+///
+/// A/B against the direct weight gradients on a 2-core EPYC (Zen 3, AVX2), in-process pair
+/// medians of 6: 2.03x as fast on the 192->64 56x80 layer, 1.66x and 1.51x on the 384->128
+/// 28x40 and 768->256 14x20 ones, 1.36-1.59x on the 128->128 28x40, 256->256 14x20, 192->64
+/// 32x40 and 384->128 16x20 ones, 1.18-1.23x on the 64->64 56x80 and 32x40 and the 128->128
+/// 16x20 ones. With 100 tiles (50 per thread, one partial block each) it lost: 0.88x on the
+/// 256->256 8x10 layer, 1.01x on the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose
+/// per-thread sums of 4.2M floats cost more than the 50 tiles' products.
+pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
+    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
+    ok(g, level) && g.c_in >= 16 && tiles >= 2 * NT * rayon::current_num_threads().max(1)
+}
+
+/// `gw[o, c] = sum_b conv3x3 weight gradient of x[b, c] and gy[b, o]` at stride 1 and padding
+/// 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3): per block of [`NT`] tiles, the
+/// input transform `V` and the output gradient's `Mg` ([`output_gradient_transform`]), then
+/// per position `xi` the product `dU[xi] += Mg[xi] V[xi]^T` (`c_out x c_in`, the block's tiles
+/// the depth), each thread into its own `dU`; the threads' sums added, and
+/// `gw = G^T dU G` per channel pair.
+///
+/// # Safety
+/// [`weight_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn conv3x3_s1_weight_gradient(
+    x: &[f32],
+    gy: &[f32],
+    g: &Conv2dGeom,
+    gw: &mut [f32],
+) {
+    let (c, m) = (g.c_in, g.c_out);
+    let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
+    let inp = Tiling {
+        x: x.as_ptr(),
+        c,
+        h: g.h,
+        w: g.w,
+        tx,
+        ty,
+    };
+    let out = Tiling {
+        x: gy.as_ptr(),
+        c: m,
+        ..inp
+    };
+    let tiles = g.n * tx * ty;
+    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+    let du_len = XI * m * c;
+    let mut parts: Vec<scratch::Buf> = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+            // SAFETY: as for the function; each thread's dU is its own.
+            unsafe { weight_gradient_tiles(&inp, &out, (t0, t1), du_len) }
+        })
+        .collect();
+    let (first, rest) = parts.split_first_mut().expect("at least one thread");
+    if !rest.is_empty() {
+        first
+            .par_chunks_mut(1 << 14)
+            .enumerate()
+            .for_each(|(i, chunk)| {
+                for part in rest.iter() {
+                    let src = &part[i << 14..][..chunk.len()];
+                    chunk.iter_mut().zip(src).for_each(|(a, b)| *a += b);
+                }
+            });
+    }
+    let du = &*first;
+    gw.par_chunks_mut(9 * c).enumerate().for_each(|(o, row)| {
+        for (ci, k) in row.chunks_mut(9).enumerate() {
+            let d: [f32; XI] = std::array::from_fn(|xi| du[(xi * m + o) * c + ci]);
+            k.copy_from_slice(&transform_kernel_adjoint(&d));
+        }
+    });
+    for part in parts {
+        scratch::give(part);
+    }
+}
+
+/// One thread's `dU` (`16 x m x c`, see [`conv3x3_s1_weight_gradient`]) over tiles `t0..t1`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weight_gradient_tiles(
+    inp: &Tiling,
+    out: &Tiling,
+    (t0, t1): (usize, usize),
+    du_len: usize,
+) -> scratch::Buf {
+    let (c, m) = (inp.c, out.c);
+    let (pc, pm) = (v_plane(c), v_plane(m));
+    let mut du = scratch::take(du_len);
+    du.fill(0.0);
+    let mut v = scratch::take(XI * pc);
+    let mut mg = scratch::take(XI * pm);
+    let mut segs = Vec::new();
+    for b0 in (t0..t1).step_by(NT) {
+        let (t0, t1) = (b0, (b0 + NT).min(t1));
+        inp.segments(t0, t1, &mut segs);
+        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
+        output_gradient_transform(out, &segs, t0, mg.as_mut_ptr(), pm);
+        for xi in 0..XI {
+            // dU[xi] (m x c) += Mg[xi] (m x NT) V[xi]^T (NT x c).
+            matrixmultiply::sgemm(
+                m,
+                NT,
+                c,
+                1.0,
+                mg.as_ptr().add(xi * pm),
+                NT as isize,
+                1,
+                v.as_ptr().add(xi * pc),
+                1,
+                NT as isize,
+                1.0,
+                du.as_mut_ptr().add(xi * m * c),
+                c as isize,
+                1,
+            );
+        }
+    }
+    scratch::give(v);
+    scratch::give(mg);
+    du
+}
+
+/// `G^T d G` of a transformed 4x4 tile `d` (row by row): the 3x3 kernel whose transform
+/// [`transform_kernel`] is adjoint to, with `G^T = [[1, 1/2, 1/2, 0], [0, 1/2, -1/2, 0],
+/// [0, 1/2, 1/2, 1]]`.
+fn transform_kernel_adjoint(d: &[f32; XI]) -> [f32; 9] {
+    // G^T applied to four values: a + (b + e) / 2, (b - e) / 2, (b + e) / 2 + f.
+    let gt = |a: f32, b: f32, e: f32, f: f32| {
+        let s = 0.5 * (b + e);
+        [a + s, 0.5 * (b - e), s + f]
+    };
+    // G^T d: three rows over the tile's four columns.
+    let cols: [[f32; 3]; 4] = std::array::from_fn(|j| gt(d[j], d[4 + j], d[8 + j], d[12 + j]));
+    let mut k = [0.0f32; 9];
+    for r in 0..3 {
+        let row = gt(cols[0][r], cols[1][r], cols[2][r], cols[3][r]);
+        k[3 * r..3 * r + 3].copy_from_slice(&row);
+    }
+    k
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -675,6 +928,53 @@ mod tests {
         check(3, 16, 13, 22, 23);
         check(2, 5, 17, 3, 16);
         check(1, 200, 4, 5, 40);
+    }
+
+    /// The F(2x2, 3x3) weight gradient against the generic path's in f64.
+    fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let g = Conv2dGeom {
+            n,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        };
+        let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 7);
+        let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
+        let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
+        let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        let gy64: Vec<f64> = gy.iter().map(|&v| v as f64).collect();
+        let mut want = vec![0.0f64; g.w_len()];
+        crate::conv::conv2d_backward_weight(&x64, &gy64, &g, &mut want);
+        let mut gw = vec![f32::NAN; g.w_len()];
+        unsafe { conv3x3_s1_weight_gradient(&x, &gy, &g, &mut gw) };
+        // Sums of n h w products of values in [-1, 1).
+        let tol = 2e-5 * ((n * h * w) as f64).sqrt();
+        for (i, (&a, &b)) in gw.iter().zip(&want).enumerate() {
+            assert!(
+                (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
+                "{g:?}: element {i}: {a} against {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn weight_gradient_matches_the_direct_one() {
+        // Odd and even sizes, one image and several, tile rows of 1-11 tiles, blocks that end
+        // mid-row, channel counts off the vector widths.
+        check_weight_gradient(1, 16, 1, 1, 16);
+        check_weight_gradient(1, 17, 5, 7, 19);
+        check_weight_gradient(2, 24, 6, 9, 20);
+        check_weight_gradient(3, 16, 13, 22, 23);
+        check_weight_gradient(2, 40, 17, 3, 16);
+        check_weight_gradient(1, 100, 16, 21, 64);
     }
 
     #[test]
