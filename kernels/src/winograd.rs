@@ -16,7 +16,13 @@
 //! six channels, the 64 tiles along the vectors, which is the layout the output transform
 //! needs to write the NCHW rows.
 //!
-//! Only f32 on AVX2 with FMA takes this path ([`ok`]). The transforms' coefficients (0, +-1,
+//! The weight gradient is the adjoint of that: `dU[xi][o][c] = sum_t Mg[xi][o][t]
+//! V[xi][c][t]` with `Mg = A dy A^T` the transformed output gradient of each tile, and
+//! `gw = G^T dU G` per channel pair ([`conv3x3_s1_weight_gradient`]). Its 16 products per
+//! block of tiles (the tiles their depth) run on `matrixmultiply`, each thread into its own
+//! `dU`.
+//!
+//! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The transforms' coefficients (0, +-1,
 //! +-1/2) are exact in binary; the adds they take round, and on a 64->64 56x80 layer the
 //! largest error against an f64 direct sum is 1.5x the direct f32 product's (1.4e-5 against
 //! 9.3e-6 for inputs and weights in [-1, 1); the conv tests hold it under 3x). Benchmarks
