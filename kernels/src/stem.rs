@@ -190,8 +190,8 @@ impl Job<'_> {
         // Tile by tile, every output channel of a tile while its input stays in L1 (the
         // weights, 37 KB for the stem, come from L2 in sequence). The results go straight
         // into the output: through a buffer of the task's rows (written out once each row
-        // was done, streamed on the 224x320 stem) it was 7 % slower on the 128x160 stem and
-        // 3 % on the 224x320 one.
+        // was done, streamed on the 224x320 stem) it was 8-18 % slower on the 128x160 stem
+        // (two runs) and 3 % on the 224x320 one.
         for tv in vecs.chunks(NV) {
             // A short last tile repeats its last vector (computed, not stored).
             let xs: [*const f32; NV] = std::array::from_fn(|i| xp.add(tv[i.min(tv.len() - 1)].0));
