@@ -1,5 +1,5 @@
-//! Stride-2 convolutions over a few input channels (ResNet's 7x7 stem), forward, on AVX2
-//! with FMA, with the output pixels along the vectors.
+//! 7x7 stride-2 convolutions over a few input channels (ResNet's stem), forward, on AVX2 with
+//! FMA, with the output pixels along the vectors.
 //!
 //! With three input channels the stem's depth is only `3 x 7 x 7 = 147`. The channel-vector
 //! product ([`crate::shift_gemm_t`]) ran it at about 70 % of the FMA peak: its tiles'
@@ -45,14 +45,11 @@ const ROWS: usize = 8;
 /// The most input channels (each adds four phase planes to a task's copy).
 const MAX_C_IN: usize = 4;
 
-/// True when the f32 forward convolution `g` runs here at `level`: stride 2, a kernel of at
-/// least 3x3, 1-[`MAX_C_IN`] input channels and at least 16 output channels, on AVX2 with
-/// FMA.
+/// True when the f32 forward convolution `g` runs here at `level`: stride 2, a 7x7 kernel,
+/// 1-[`MAX_C_IN`] input channels and at least 16 output channels, on AVX2 with FMA.
 pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
     level == Level::Avx2Fma
-        && g.stride == 2
-        && g.kh >= 3
-        && g.kw >= 3
+        && (g.kh, g.kw, g.stride) == (7, 7, 2)
         && (1..=MAX_C_IN).contains(&g.c_in)
         && g.c_out >= 16
         && g.n * g.out_h() * g.out_w() > 0
@@ -131,12 +128,7 @@ pub(crate) unsafe fn conv(
         x,
         g,
         pl,
-        taps: pl.taps(g),
-        rows7: if g.kw == 7 {
-            pl.taps(g).chunks(7).flat_map(|t| [t[0], t[1]]).collect()
-        } else {
-            Vec::new()
-        },
+        rows: pl.taps(g).chunks(7).flat_map(|t| [t[0], t[1]]).collect(),
         wp: &wp,
         bp: &bp,
         y: y.as_mut_ptr() as usize,
@@ -153,9 +145,8 @@ struct Job<'a> {
     x: &'a [f32],
     g: &'a Conv2dGeom,
     pl: Planes,
-    taps: Vec<usize>,
-    /// For 7-wide kernels, each kernel row's first two tap offsets ([`tile7`]); else empty.
-    rows7: Vec<usize>,
+    /// Each kernel row's first two tap offsets ([`tile`]).
+    rows: Vec<usize>,
     /// The packed weights (see [`conv`]) and the bias, zero past `c_out`.
     wp: &'a [f32],
     bp: &'a [f32],
@@ -198,11 +189,7 @@ impl Job<'_> {
             for grp in 0..groups {
                 let wt = self.wp.as_ptr().add(grp * k * NO);
                 let bt = self.bp.as_ptr().add(grp * NO);
-                let acc = if self.rows7.is_empty() {
-                    tile(&self.taps, xs, wt, bt)
-                } else {
-                    tile7(&self.rows7, xs, wt, bt)
-                };
+                let acc = tile(&self.rows, xs, wt, bt);
                 let valid = (g.c_out - grp * NO).min(NO);
                 for (o, row) in acc.iter().enumerate().take(valid) {
                     let plane = (self.y as *mut f32).add((b * g.c_out + grp * NO + o) * oh * ow);
@@ -258,104 +245,26 @@ unsafe fn split_phases(
     }
 }
 
-/// One tile: [`NO`] output channels (weights `w[r NO + o]`, starting from `bias[o]`) times
-/// [`NV`] vectors of output pixels, vector `v` read at `xs[v] + taps[r]`, summed over every
-/// tap `r`.
+/// One tile: [`NO`] output channels (weights `w[r NO + o]` for depth `r`, starting from
+/// `bias[o]`) times [`NV`] vectors of output pixels (vector `v` from `xs[v]`), summed over the
+/// whole kernel, one loop step per kernel row: `rows[2 q]` and `rows[2 q + 1]` are the
+/// offsets of row `q`'s taps 0 and 1 (its even and odd phase planes), and tap `kx` reads the
+/// plane of its parity `kx / 2` floats further, a constant displacement.
 ///
 /// Written in assembly for its registers: twelve accumulators, the three input vectors and
 /// one broadcast weight are all sixteen. (With intrinsics, LLVM loaded the three vectors and
 /// two broadcasts ahead and kept one accumulator on the stack, its store and reload in the
-/// loop's dependency chain: 60 GFLOP/s.)
+/// loop's dependency chain: 60 GFLOP/s.) A/B against one loop step per tap (the tap's offset
+/// loaded from a list) on a 2-core EPYC, pair medians of 16 in two runs: +6 % and +17 % on
+/// the 5x3x128x160->64 stem, +7 % and +29 % on the 5x3x224x320->64 one.
 ///
 /// # Safety
-/// AVX2 and FMA are present; `taps` is not empty; the pointers cover what they are read at.
+/// AVX2 and FMA are present; `rows` is not empty and holds whole pairs; the pointers cover
+/// what they are read at.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn tile(
-    taps: &[usize],
-    xs: [*const f32; NV],
-    w: *const f32,
-    bias: *const f32,
-) -> [[__m256; NV]; NO] {
-    let b: [__m256; NO] = [
-        _mm256_broadcast_ss(&*bias),
-        _mm256_broadcast_ss(&*bias.add(1)),
-        _mm256_broadcast_ss(&*bias.add(2)),
-        _mm256_broadcast_ss(&*bias.add(3)),
-    ];
-    let [mut a0, mut a1, mut a2] = [b[0]; NV];
-    let [mut a3, mut a4, mut a5] = [b[1]; NV];
-    let [mut a6, mut a7, mut a8] = [b[2]; NV];
-    let [mut a9, mut a10, mut a11] = [b[3]; NV];
-    debug_assert!(!taps.is_empty());
-    std::arch::asm!(
-        "2:",
-        "mov {o}, qword ptr [{taps}]",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{o}]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{o}]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{o}]",
-        "vbroadcastss ymm15, dword ptr [{w}]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 4]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 8]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 12]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "add {taps}, 8",
-        "add {w}, 16",
-        "dec {k}",
-        "jnz 2b",
-        taps = inout(reg) taps.as_ptr() => _,
-        w = inout(reg) w => _,
-        k = inout(reg) taps.len() => _,
-        o = out(reg) _,
-        x0 = in(reg) xs[0],
-        x1 = in(reg) xs[1],
-        x2 = in(reg) xs[2],
-        a0 = inout(ymm_reg) a0,
-        a1 = inout(ymm_reg) a1,
-        a2 = inout(ymm_reg) a2,
-        a3 = inout(ymm_reg) a3,
-        a4 = inout(ymm_reg) a4,
-        a5 = inout(ymm_reg) a5,
-        a6 = inout(ymm_reg) a6,
-        a7 = inout(ymm_reg) a7,
-        a8 = inout(ymm_reg) a8,
-        a9 = inout(ymm_reg) a9,
-        a10 = inout(ymm_reg) a10,
-        a11 = inout(ymm_reg) a11,
-        out("ymm12") _,
-        out("ymm13") _,
-        out("ymm14") _,
-        out("ymm15") _,
-        options(nostack, readonly),
-    );
-    [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]
-}
-
-/// [`tile`] for kernels 7 wide (the stem's), one loop step per kernel row: `rows[2 q]` and
-/// `rows[2 q + 1]` are the offsets of row `q`'s taps 0 and 1 (its even and odd phase planes),
-/// and tap `kx` reads the plane of its parity `kx / 2` floats further, a constant
-/// displacement. (No tap offset loaded per tap, one loop step per seven taps: A/B against
-/// [`tile`] on a 2-core EPYC, pair medians of 16 in two runs, +6 % and +17 % on the
-/// 5x3x128x160->64 stem, +7 % and +29 % on the 5x3x224x320->64 one.)
-///
-/// # Safety
-/// As for [`tile`]; `rows` is not empty and holds whole pairs.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn tile7(
     rows: &[usize],
     xs: [*const f32; NV],
     w: *const f32,
@@ -621,12 +530,12 @@ mod tests {
     fn matches_the_direct_convolution() {
         // The stem's own geometry, odd sizes, batch 1, one input channel, output rows off the
         // tiles' widths (1-3 vectors and a partial one) and the tasks' row blocks, channel
-        // counts off the tiles' groups of 4, other kernels and paddings.
+        // counts off the tiles' groups of 4, other paddings.
         check(2, 3, (32, 40), 64, (7, 3));
         check(1, 3, (17, 23), 16, (7, 3));
         check(1, 1, (9, 50), 18, (7, 3));
-        check(3, 4, (30, 13), 21, (5, 2));
-        check(1, 2, (11, 65), 17, (3, 1));
+        check(3, 4, (30, 13), 21, (7, 2));
+        check(1, 2, (11, 65), 17, (7, 1));
         check(1, 3, (8, 8), 16, (7, 0));
         check(2, 3, (40, 97), 35, (7, 4));
     }

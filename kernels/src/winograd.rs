@@ -230,6 +230,18 @@ impl Tiling {
     }
 }
 
+/// The mask of the lanes `j` with `lo <= j < hi`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn in_range(lo: isize, hi: isize) -> __m256i {
+    let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    _mm256_andnot_si256(
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), idx),
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), idx),
+    )
+}
+
 /// `V[xi][c][t - t0] = (B^T d B)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`]) of
 /// `inp`, with `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`; position
 /// `xi` starts at `xi * plane` of `v` ([`v_plane`]), its lanes past the last tile zero.
@@ -242,48 +254,8 @@ impl Tiling {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
-    let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    // Lanes j with lo <= j < hi.
-    let in_range = |lo: isize, hi: isize| {
-        _mm256_andnot_si256(
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), idx),
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), idx),
-        )
-    };
-    // Per group of 8 lanes, each of its segments: where its lanes read (per patch row, the
-    // row's offset in the channel plane, or None for the padding), and the masks of its four
-    // loads at the borders.
-    let mut groups: Vec<Vec<SegPlan>> = Vec::with_capacity(NT / 8);
-    let mut s = 0;
-    for t8 in (0..NT).step_by(8) {
-        let g1 = t0 + t8 + 8;
-        let mut plans = Vec::new();
-        while s < segs.len() && segs[s].t < g1 {
-            let sg = segs[s];
-            let lane = (sg.t - (t0 + t8)) as isize;
-            // Patch column 0 of lane j is input column x0 + 2 j.
-            let x0 = 2 * sg.tx as isize - 1 - 2 * lane;
-            let interior = x0 >= 0 && x0 + 18 <= w as isize;
-            let masks: [__m256i; 4] =
-                std::array::from_fn(|q| in_range(-(x0 + LOADS[q]), w as isize - (x0 + LOADS[q])));
-            let rows: [Option<isize>; 4] = std::array::from_fn(|a| {
-                let iy = 2 * sg.ty as isize - 1 + a as isize;
-                (0..h as isize)
-                    .contains(&iy)
-                    .then_some(iy * w as isize + x0)
-            });
-            plans.push(SegPlan {
-                img: sg.b,
-                whole: lane == 0 && sg.n == 8,
-                lanes: _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize)),
-                interior,
-                masks,
-                rows,
-            });
-            s += 1;
-        }
-        groups.push(plans);
-    }
+    // Per group of 8 lanes, each of its segments' patch rows and four loads.
+    let groups = seg_plans::<4, 4>(inp, segs, t0, -1, LOADS, 18);
     // Channel by channel, so that the reads follow each channel's rows (group by group,
     // each group's 4 rows of every channel were streams too many to prefetch). Against the
     // channel-vector product, A/B pair medians of 6, group by group and channel by channel
@@ -361,6 +333,48 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
     }
 }
 
+/// Per group of 8 lanes of the block from tile `t0`, how each segment of `segs` reads its
+/// tiles' `R` rows (from row and column `2 ty + first`, `2 tx + first` of tile `(ty, tx)`),
+/// each with loads at the column offsets `loads` covering `span` columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn seg_plans<const L: usize, const R: usize>(
+    t: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    first: isize,
+    loads: [isize; L],
+    span: isize,
+) -> Vec<Vec<SegPlan<L, R>>> {
+    let (h, w) = (t.h as isize, t.w as isize);
+    let mut groups = Vec::with_capacity(NT / 8);
+    let mut s = 0;
+    for t8 in (0..NT).step_by(8) {
+        let g1 = t0 + t8 + 8;
+        let mut plans = Vec::new();
+        while s < segs.len() && segs[s].t < g1 {
+            let sg = segs[s];
+            let lane = (sg.t - (t0 + t8)) as isize;
+            // Column 0 of lane j is column x0 + 2 j.
+            let x0 = 2 * sg.tx as isize + first - 2 * lane;
+            plans.push(SegPlan {
+                img: sg.b,
+                whole: lane == 0 && sg.n == 8,
+                lanes: _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize)),
+                interior: x0 >= 0 && x0 + span <= w,
+                masks: std::array::from_fn(|q| in_range(-(x0 + loads[q]), w - (x0 + loads[q]))),
+                rows: std::array::from_fn(|a| {
+                    let iy = 2 * sg.ty as isize + first + a as isize;
+                    (0..h).contains(&iy).then_some(iy * w + x0)
+                }),
+            });
+            s += 1;
+        }
+        groups.push(plans);
+    }
+    groups
+}
+
 /// Channels ahead whose patch rows [`input_transform`] prefetches.
 const PREFETCH_CHANNELS: usize = 2;
 
@@ -368,21 +382,22 @@ const PREFETCH_CHANNELS: usize = 2;
 /// even and odd columns from 0, then from 2.
 const LOADS: [isize; 4] = [0, 8, 2, 10];
 
-/// How a segment's lanes read a patch row ([`input_transform`]).
+/// How a segment's lanes read a tile's rows: `R` rows by `L` vector loads each (the input
+/// transform's 4 patch rows of [`LOADS`], the output gradient's 2 rows of 16 columns).
 #[cfg(target_arch = "x86_64")]
-struct SegPlan {
+struct SegPlan<const L: usize, const R: usize> {
     img: usize,
     /// The segment fills the group (no blend).
     whole: bool,
     /// Its lanes.
     lanes: __m256,
-    /// Its 18 columns lie inside the rows (no masks).
+    /// Its columns lie inside the rows (no masks).
     interior: bool,
-    /// Per load ([`LOADS`]), its lanes inside the row.
-    masks: [__m256i; 4],
-    /// Per patch row, its offset in the channel plane (from patch column 0 of lane 0), or
-    /// `None` in the padding.
-    rows: [Option<isize>; 4],
+    /// Per load, its lanes inside the row.
+    masks: [__m256i; L],
+    /// Per row, its offset in the channel plane (from column 0 of lane 0), or `None` in the
+    /// padding (or past the image).
+    rows: [Option<isize>; R],
 }
 
 /// Floats from one position's `V` to the next: `c x NT`, plus one cache line so that the 16
@@ -601,51 +616,8 @@ unsafe fn output_gradient_transform(
     plane: usize,
 ) {
     let (m, h, w) = (out.c, out.h, out.w);
-    let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let in_range = |lo: isize, hi: isize| {
-        _mm256_andnot_si256(
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(lo as i32), idx),
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(hi as i32), idx),
-        )
-    };
-    // Per group of 8 lanes, each segment: its image, lanes, whether its 16 columns lie in
-    // the rows, the masks of its two loads, and per tile row (2) its offset or None.
-    struct Plan {
-        img: usize,
-        whole: bool,
-        lanes: __m256,
-        interior: bool,
-        masks: [__m256i; 2],
-        rows: [Option<isize>; 2],
-    }
-    let mut groups: Vec<Vec<Plan>> = Vec::with_capacity(NT / 8);
-    let mut s = 0;
-    for t8 in (0..NT).step_by(8) {
-        let g1 = t0 + t8 + 8;
-        let mut plans = Vec::new();
-        while s < segs.len() && segs[s].t < g1 {
-            let sg = segs[s];
-            let lane = (sg.t - (t0 + t8)) as isize;
-            // Column 0 of lane j's tile is output column x0 + 2 j.
-            let x0 = 2 * sg.tx as isize - 2 * lane;
-            plans.push(Plan {
-                img: sg.b,
-                whole: lane == 0 && sg.n == 8,
-                lanes: _mm256_castsi256_ps(in_range(lane, lane + sg.n as isize)),
-                interior: x0 >= 0 && x0 + 16 <= w as isize,
-                masks: std::array::from_fn(|q| {
-                    let at = x0 + 8 * q as isize;
-                    in_range(-at, w as isize - at)
-                }),
-                rows: std::array::from_fn(|a| {
-                    let oy = 2 * sg.ty + a;
-                    (oy < h).then_some((oy * w) as isize + x0)
-                }),
-            });
-            s += 1;
-        }
-        groups.push(plans);
-    }
+    // Per group of 8 lanes, each segment's two tile rows of two loads of 8 columns.
+    let groups = seg_plans::<2, 2>(out, segs, t0, 0, [0, 8], 16);
     for o in 0..m {
         for (gi, plans) in groups.iter().enumerate() {
             // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
@@ -845,13 +817,9 @@ mod tests {
     use crate::conv::conv2d_forward_naive;
     use crate::shift_gemm_t::tests::uniform;
 
-    /// The F(2x2, 3x3) convolution against the direct one in f64, forward (with and without
-    /// bias, row-major and transposed weights) and as a flipped input-gradient kernel.
-    fn check(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
-        if !Level::Avx2Fma.supported() {
-            return;
-        }
-        let g = Conv2dGeom {
+    /// The 3x3 stride-1 padding-1 geometry.
+    fn geom(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) -> Conv2dGeom {
+        Conv2dGeom {
             n,
             c_in,
             h,
@@ -861,7 +829,16 @@ mod tests {
             kw: 3,
             stride: 1,
             pad: 1,
-        };
+        }
+    }
+
+    /// The F(2x2, 3x3) convolution against the direct one in f64, forward (with and without
+    /// bias, row-major and transposed weights) and as a flipped input-gradient kernel.
+    fn check(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let g = geom(n, c_in, h, w, c_out);
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
         let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
@@ -941,17 +918,7 @@ mod tests {
         if !Level::Avx2Fma.supported() {
             return;
         }
-        let g = Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out,
-            kh: 3,
-            kw: 3,
-            stride: 1,
-            pad: 1,
-        };
+        let g = geom(n, c_in, h, w, c_out);
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 7);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
         let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
