@@ -82,13 +82,17 @@ impl Planes {
         ((c * 2 + a) * 2 + b) * self.rows * self.pitch
     }
 
-    /// Each tap's offset from a tile's first pixel, in depth order `r = (c kh + ky) kw + kx`.
-    fn taps(&self, g: &Conv2dGeom) -> Vec<usize> {
-        let kk = g.kh * g.kw;
-        (0..g.k_len())
-            .map(|r| {
-                let (c, ky, kx) = (r / kk, r % kk / g.kw, r % g.kw);
-                self.plane(c, ky % 2, kx % 2) + (ky / 2) * self.pitch + kx / 2
+    /// Per kernel row `q = c kh + ky` (depth order), the offsets from a tile's first pixel
+    /// of its taps 0 and 1: its even and odd phase planes ([`tile`]).
+    fn row_taps(&self, g: &Conv2dGeom) -> Vec<usize> {
+        (0..g.c_in * g.kh)
+            .flat_map(|q| {
+                let (c, ky) = (q / g.kh, q % g.kh);
+                let row = (ky / 2) * self.pitch;
+                [
+                    self.plane(c, ky % 2, 0) + row,
+                    self.plane(c, ky % 2, 1) + row,
+                ]
             })
             .collect()
     }
@@ -128,7 +132,7 @@ pub(crate) unsafe fn conv(
         x,
         g,
         pl,
-        rows: pl.taps(g).chunks(7).flat_map(|t| [t[0], t[1]]).collect(),
+        rows: pl.row_taps(g),
         wp: &wp,
         bp: &bp,
         y: y.as_mut_ptr() as usize,
