@@ -35,8 +35,8 @@ use rayon::prelude::*;
 /// Output channels per tile: one broadcast weight each per tap.
 const NO: usize = 4;
 
-/// Vectors of 8 output pixels (of one row) per tile: with [`NO`], 12 accumulators, the
-/// tap's vectors and a broadcast fill the 16 registers.
+/// Vectors of 8 output pixels per tile: with [`NO`], 12 accumulators, the tap's vectors and
+/// a broadcast fill the 16 registers.
 const NV: usize = 3;
 
 /// Output rows per task: the input rows they read are split into phases once per task.
