@@ -3065,9 +3065,9 @@ mod tests {
     /// a channel-vector product; on AVX-512 both by implicit im2col.
     #[test]
     fn stem_channel_vectors_match_f64() {
-        let stem = |n, h, w, c_out| Conv2dGeom {
+        let stem = |n, c_in, h, w, c_out| Conv2dGeom {
             n,
-            c_in: if c_out == 33 { 8 } else { 3 },
+            c_in,
             h,
             w,
             c_out,
@@ -3077,23 +3077,30 @@ mod tests {
             pad: 3,
         };
         assert!(forward_channel_vectors_ok(
-            &stem(1, 8, 8, 64),
+            &stem(1, 3, 8, 8, 64),
             Level::Avx2Fma
         ));
         assert!(!forward_channel_vectors_ok(
-            &stem(1, 8, 8, 8),
+            &stem(1, 3, 8, 8, 8),
             Level::Avx2Fma
         ));
-        assert!(!stem_channel_vectors_ok(&stem(1, 8, 8, 64), Level::Avx512));
+        assert!(!stem_channel_vectors_ok(
+            &stem(1, 3, 8, 8, 64),
+            Level::Avx512
+        ));
         #[cfg(target_arch = "x86_64")]
         {
-            assert!(crate::stem::ok(&stem(1, 8, 8, 64), Level::Avx2Fma));
-            assert!(!crate::stem::ok(&stem(3, 9, 14, 33), Level::Avx2Fma));
+            assert!(crate::stem::ok(&stem(1, 3, 8, 8, 64), Level::Avx2Fma));
+            assert!(!crate::stem::ok(&stem(3, 8, 9, 14, 33), Level::Avx2Fma));
         }
         let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-        for (i, g) in [stem(2, 37, 45, 64), stem(1, 64, 80, 20), stem(3, 9, 14, 33)]
-            .iter()
-            .enumerate()
+        for (i, g) in [
+            stem(2, 3, 37, 45, 64),
+            stem(1, 3, 64, 80, 20),
+            stem(3, 8, 9, 14, 33),
+        ]
+        .iter()
+        .enumerate()
         {
             let x = rnd(g.x_len(), 31 + i as u64);
             let w = rnd(g.w_len(), 41 + i as u64);

@@ -15,12 +15,12 @@
 //! weight gradient reads it in place through row pointers; strided input gradients run as
 //! one such product per phase. Narrow maps pack the im2col operand straight from the input
 //! ("implicit im2col"). On CPUs with AVX2 and FMA but no AVX-512, the channel-vector product
-//! (3x3 forwards, 7x7 stride-2 forwards and stride-1 input gradients) runs with its
-//! own AVX2 micro-kernel on the same panels and tiles (the stem's forward over three input
-//! channels with the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least a
-//! block of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16 products
-//! run on that micro-kernel; their weight gradients too, with two blocks per thread, the
-//! products on `matrixmultiply`), and the other weight gradients of the wide
+//! (3x3 forwards, 7x7 stride-2 forwards and stride-1 input gradients) runs with its own AVX2
+//! micro-kernel on the same panels and tiles (the stem's forward over three input channels
+//! with the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least
+//! a block of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16
+//! products run on that micro-kernel; their weight gradients too, with two blocks per
+//! thread, the products on `matrixmultiply`), and the other weight gradients of the wide
 //! maps (and the stems) run as the same row-pointer products as on AVX-512, with an AVX2
 //! kernel and `gy` packed straight from NCHW. Everything else (f64, other CPUs, and on AVX2
 //! the small maps' weight gradients, strided input gradients and 1x1 products) takes the

@@ -22,12 +22,12 @@
 //! block of tiles (the tiles their depth) run on `matrixmultiply`, each thread into its own
 //! `dU`.
 //!
-//! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The transforms' coefficients (0, +-1,
-//! +-1/2) are exact in binary; the adds they take round, and on a 64->64 56x80 layer the
-//! largest error against an f64 direct sum is 1.5x the direct f32 product's (1.4e-5 against
-//! 9.3e-6 for inputs and weights in [-1, 1); the conv tests hold it under 3x). Benchmarks
-//! count a Winograd call's GFLOP/s by the direct convolution's flops, as effective rates
-//! ([`crate::conv::ConvAlgorithm`]).
+//! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The
+//! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
+//! and on a 64->64 56x80 layer the largest error against an f64 direct sum is 1.5x the direct
+//! f32 product's (1.4e-5 against 9.3e-6 for inputs and weights in [-1, 1); the conv tests
+//! hold it under 3x). Benchmarks count a Winograd call's GFLOP/s by the direct convolution's
+//! flops, as effective rates ([`crate::conv::ConvAlgorithm`]).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
