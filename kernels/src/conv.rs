@@ -1265,8 +1265,8 @@ fn forward_channel_vectors(
     #[cfg(target_arch = "x86_64")]
     if winograd_ok(g, level) {
         // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
-        // n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x h x w.
-        return unsafe { crate::winograd::conv3x3_s1(x, w, bias, g, y) };
+        // n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x oh x ow.
+        return unsafe { crate::winograd::conv3x3(x, w, bias, g, y) };
     }
     let inp = JitInput {
         x: x.as_ptr(),
@@ -2929,10 +2929,10 @@ mod tests {
         let _ = g;
     }
 
-    /// 3x3 stride-1 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA, else the
-    /// channel-vector product and the direct weight gradients) against the generic f64 path:
-    /// forward with bias, input and weight gradients, odd sizes, channel counts off the
-    /// 6-channel groups, depth past one block; and the algorithm each call reports.
+    /// 3x3 stride-1 and stride-2 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA,
+    /// else the channel-vector product and the direct weight gradients) against the generic
+    /// f64 path: forward with bias, input and weight gradients, odd sizes, channel counts off
+    /// the 6-channel groups, depth past one block; and the algorithm each call reports.
     #[test]
     fn winograd_layers_match_f64() {
         let g = square;
@@ -2941,6 +2941,8 @@ mod tests {
             g(3, 7, 11, 25, 17, 3, 1, 1),
             g(2, 130, 14, 20, 40, 3, 1, 1),
             g(2, 24, 33, 34, 20, 3, 1, 1),
+            g(2, 20, 34, 66, 24, 3, 2, 1),
+            g(1, 100, 62, 70, 18, 3, 2, 1),
         ];
         #[cfg(target_arch = "x86_64")]
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
@@ -2950,7 +2952,8 @@ mod tests {
                 assert_eq!(algo(ConvDirection::Forward), ConvAlgorithm::WinogradF2x2);
                 // The input gradient's product has c_in output channels (7 in the second
                 // case: under the 16 that Winograd and the channel-vector product need).
-                let input_grad = if geom.c_in >= 16 {
+                // Only the forward at stride 2.
+                let input_grad = if geom.c_in >= 16 && geom.stride == 1 {
                     ConvAlgorithm::WinogradF2x2
                 } else {
                     ConvAlgorithm::Direct
@@ -2958,7 +2961,9 @@ mod tests {
                 assert_eq!(algo(ConvDirection::BackwardInput), input_grad);
                 // The weight gradient needs 16 input channels too, and 128 tiles per thread.
                 let tiles = geom.n * geom.h.div_ceil(2) * geom.w.div_ceil(2);
-                let weight_grad = if geom.c_in >= 16 && tiles >= 128 * rayon::current_num_threads()
+                let weight_grad = if geom.c_in >= 16
+                    && geom.stride == 1
+                    && tiles >= 128 * rayon::current_num_threads()
                 {
                     ConvAlgorithm::WinogradF2x2
                 } else {
@@ -2980,9 +2985,18 @@ mod tests {
                 Level::Avx2Fma
             ));
             assert!(!crate::winograd::ok(
-                &g(5, 64, 32, 40, 64, 3, 2, 1),
+                &g(5, 64, 32, 40, 64, 3, 2, 0),
                 Level::Avx2Fma
             ));
+            // At stride 2, two blocks of 64 tiles a thread: the 256->512 14x20 layer's 100
+            // tiles keep the product.
+            let s2 = g(5, 256, 14, 20, 512, 3, 2, 1);
+            let want = if 2 * rayon::current_num_threads() <= 2 {
+                ConvAlgorithm::WinogradF2x2
+            } else {
+                ConvAlgorithm::Direct
+            };
+            assert_eq!(conv2d_algorithm::<f32>(&s2, ConvDirection::Forward), want);
         }
         for geom in &cases {
             let x = rnd(geom.x_len(), 71);

@@ -1,4 +1,5 @@
-//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering F(2x2, 3x3).
+//! 3x3 convolutions (padding 1, stride 1 and, forward only, 2) by Winograd's minimal
+//! filtering F(2x2, 3x3).
 //!
 //! Each 2x2 block of output pixels (a *tile*) is `A^T [(G g G^T) . (B^T d B)] A` for the
 //! tile's 4x4 input patch `d` and each 3x3 kernel `g` (Lavin and Gray, "Fast Algorithms for
@@ -7,6 +8,11 @@
 //! position `xi` of the 4x4 transformed tile:
 //! `M[xi][o][t] = sum_c U[xi][o][c] V[xi][c][t]`, with `U = G g G^T` the transformed
 //! weights and `V = B^T d B` the transformed input.
+//!
+//! At stride 2 each 2x2 output tile reads a 5x5 patch, and a row's two outputs split into
+//! an F(2, 2) over the patch's odd columns and a product per even one
+//! ([`transform_kernel_s2`]): 25 products per tile where the direct convolution does 36,
+//! 1.44x fewer, with transforms of coefficients 0 and +-1 only.
 //!
 //! They run on the channel-vector product's AVX2 tile kernel
 //! ([`crate::shift_gemm_t`]) with the roles of its operands swapped: the 64 lanes of a panel
@@ -52,9 +58,21 @@ const TKC: usize = 96;
 /// Positions of a transformed 4x4 tile.
 const XI: usize = 16;
 
+/// Positions of a transformed 5x5 tile at stride 2 ([`transform_kernel_s2`]).
+const XI2: usize = 25;
+
+/// Positions of a transformed tile at `stride` (1 or 2).
+fn positions(stride: usize) -> usize {
+    if stride == 2 {
+        XI2
+    } else {
+        XI
+    }
+}
+
 /// True when the f32 convolution `g` runs here by Winograd's F(2x2, 3x3) at `level`: a 3x3
-/// kernel at stride 1 and padding 1 with at least 16 output channels, on AVX2 with FMA, and
-/// at least one whole block of [`NT`] tiles per thread's share.
+/// kernel at stride 1 or 2 and padding 1 with at least 16 output channels, on AVX2 with FMA,
+/// and at least one block of [`NT`] tiles (at stride 2, two) per thread.
 ///
 /// A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
 /// medians of 6 (commit 2b7692c): 1.58-1.97x as fast on the 56x80, 32x40 and 28x40 layers'
@@ -62,14 +80,20 @@ const XI: usize = 16;
 /// 8x10 ones, 1.35x and 1.07x on the 512->512 7x10 forward and input gradient; 2x slower on
 /// the 512->512 4x5 ones (30 tiles, one block for one thread, and 16 MB of transformed
 /// weights for 0.47 GFLOP), which keep the product.
+///
+/// At stride 2 ([`transform_kernel_s2`]), pair medians of 8 against the product: 1.26x on
+/// the 64->128 56x80 forward (1400 tiles), 1.25x on the 128->256 28x40 one (350), 1.20x on
+/// the 64->128 32x40 one (400); with 100 tiles (the 128->256 16x20 and 256->512 14x20
+/// forwards, one block a thread) 0.82x and 0.78x, so those keep the product.
 pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
-    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
+    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     level == Level::Avx2Fma
-        && (g.kh, g.kw, g.stride, g.pad) == (3, 3, 1, 1)
+        && (g.kh, g.kw, g.pad) == (3, 3, 1)
+        && (g.stride == 1 || g.stride == 2)
         && g.c_out >= 16
         && g.c_in > 0
         && tiles >= NT
-        && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1)
+        && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1) * g.stride
 }
 
 /// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
@@ -83,12 +107,12 @@ pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
 /// # Safety
 /// `src` describes an `m x 9 c_in` matrix; AVX2 and FMA are present.
 #[cfg(target_arch = "x86_64")]
-unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize) -> scratch::Buf {
-    let mut u = scratch::take(XI * m * c_in);
+unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize, stride: usize) -> scratch::Buf {
+    let mut u = scratch::take(positions(stride) * m * c_in);
     let up = u.as_mut_ptr() as usize;
     (0..m).into_par_iter().for_each(|o| {
         // SAFETY: as for the function; row o of each position is this task's own.
-        unsafe { filter_row(src, o, m, c_in, up as *mut f32) }
+        unsafe { filter_row(src, o, m, c_in, stride, up as *mut f32) }
     });
     u
 }
@@ -96,7 +120,7 @@ unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize) -> scratch::B
 /// Row `o` of [`filter_transform`]'s `U` (every position `xi`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f32) {
+unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, stride: usize, u: *mut f32) {
     // The taps of input channels c..c + 8 as vectors, where nine contiguous floats hold
     // each channel's kernel (`rev`: in reverse order).
     let taps8 = |c: usize| -> Option<[__m256; 9]> {
@@ -122,26 +146,39 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, u: *mut f
     let mut c = 0;
     while c + 8 <= c_in {
         let Some(g) = taps8(c) else { break };
-        for (xi, v) in transform_kernel(
-            &g,
-            |a, b| _mm256_add_ps(a, b),
-            |a, b| _mm256_sub_ps(a, b),
-            |a| _mm256_mul_ps(a, half),
-        )
-        .into_iter()
-        .enumerate()
-        {
-            _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
+        let add = |a, b| _mm256_add_ps(a, b);
+        let put = |(xi, v)| _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
+        if stride == 2 {
+            transform_kernel_s2(&g, add)
+                .into_iter()
+                .enumerate()
+                .for_each(put);
+        } else {
+            transform_kernel(
+                &g,
+                add,
+                |a, b| _mm256_sub_ps(a, b),
+                |a| _mm256_mul_ps(a, half),
+            )
+            .into_iter()
+            .enumerate()
+            .for_each(put);
         }
         c += 8;
     }
     for c in c..c_in {
         let g: [f32; 9] = std::array::from_fn(|t| src.at(o, 9 * c + t));
-        for (xi, v) in transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
-            .into_iter()
-            .enumerate()
-        {
-            *u.add(u_index(xi, o, c, m, c_in)) = v;
+        let put = |(xi, v)| *u.add(u_index(xi, o, c, m, c_in)) = v;
+        if stride == 2 {
+            transform_kernel_s2(&g, |a, b| a + b)
+                .into_iter()
+                .enumerate()
+                .for_each(put);
+        } else {
+            transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
+                .into_iter()
+                .enumerate()
+                .for_each(put);
         }
     }
 }
@@ -178,6 +215,27 @@ fn transform_kernel<V: Copy>(
     for r in 0..4 {
         let row = g3(cols[0][r], cols[1][r], cols[2][r]);
         out[4 * r..4 * r + 4].copy_from_slice(&row);
+    }
+    out
+}
+
+/// `G g G^T` of a 3x3 kernel (its taps row by row) for the stride-2 tile, over any values
+/// with an add, with `G = [[1, 0, 0], [1, 0, 1], [0, 0, 1], [0, 1, 0], [0, 1, 0]]`.
+///
+/// At stride 2 a row's two outputs `y0 = w0 d0 + w1 d1 + w2 d2` and `y1 = w0 d2 + w1 d3 +
+/// w2 d4` (patch columns `d0..d4`) are an F(2, 2) over the odd columns `d0, d2, d4` with taps
+/// `w0, w2` (three products) plus `w1` times each even column (two): five products where
+/// the direct sum takes six, so 25 per 2x2 tile against 36. The coefficients are 0 and 1,
+/// so the transforms round nothing but their adds.
+#[inline(always)]
+fn transform_kernel_s2<V: Copy>(g: &[V; 9], add: impl Fn(V, V) -> V) -> [V; XI2] {
+    // G applied to three values: a, a + d, d, b, b.
+    let g3 = |a: V, b: V, d: V| [a, add(a, d), d, b, b];
+    let cols: [[V; 5]; 3] = std::array::from_fn(|kx| g3(g[kx], g[3 + kx], g[6 + kx]));
+    let mut out = [g[0]; XI2];
+    for r in 0..5 {
+        let row = g3(cols[0][r], cols[1][r], cols[2][r]);
+        out[5 * r..5 * r + 5].copy_from_slice(&row);
     }
     out
 }
@@ -255,7 +313,7 @@ fn in_range(lo: isize, hi: isize) -> __m256i {
 unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     // Per group of 8 lanes, each of its segments' patch rows and four loads.
-    let groups = seg_plans::<4, 4>(inp, segs, t0, -1, LOADS, 18);
+    let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
     // Channel by channel, so that the reads follow each channel's rows (group by group,
     // each group's 4 rows of every channel were streams too many to prefetch). Against the
     // channel-vector product, A/B pair medians of 6, group by group and channel by channel
@@ -333,16 +391,122 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
     }
 }
 
+/// [`input_transform`] at stride 2: `V[xi][c][t - t0] = (B^T d B)[xi]` for each tile's 5x5
+/// input patch `d` (from row and column `4 ty - 1`, `4 tx - 1`), with
+/// `B^T = [[1, 0, -1, 0, 0], [0, 0, 1, 0, 0], [0, 0, -1, 0, 1], [0, 1, 0, 0, 0],
+/// [0, 0, 0, 1, 0]]` ([`transform_kernel_s2`]).
+///
+/// Eight tiles at a time: for each patch row, the 33 columns from lane 0's are four loads
+/// split into their columns modulo 4 ([`split_by4`]), which are the lanes' patch columns 0-3;
+/// column 4 is column 0 one lane on, its last lane from a fifth load.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
+    let (c, h, w) = (inp.c, inp.h, inp.w);
+    let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
+    let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+    for ci in 0..c {
+        // The rows two channels ahead, into L1 (as in input_transform).
+        if ci + PREFETCH_CHANNELS < c {
+            for plans in &groups {
+                for pl in plans {
+                    let chan = inp
+                        .x
+                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
+                    for off in pl.rows.into_iter().flatten() {
+                        let r = chan.wrapping_offset(off);
+                        for q in [0, 16, 32] {
+                            _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(q) as *const i8);
+                        }
+                    }
+                }
+            }
+        }
+        for (gi, plans) in groups.iter().enumerate() {
+            // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
+            // d0..d4), its segments' lanes blended.
+            let row = |a: usize| {
+                let mut d = [_mm256_setzero_ps(); 5];
+                for pl in plans {
+                    let Some(off) = pl.rows[a] else { continue };
+                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
+                    let load = |q: usize| {
+                        let p = r.wrapping_offset(LOADS_S2[q]);
+                        if pl.interior {
+                            _mm256_loadu_ps(p)
+                        } else {
+                            _mm256_maskload_ps(p, pl.masks[q])
+                        }
+                    };
+                    let [d0, d1, d2, d3] = split_by4(load(0), load(1), load(2), load(3));
+                    let d4 =
+                        _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), load(4));
+                    let new = [d0, d1, d2, d3, d4];
+                    if pl.whole {
+                        d = new;
+                    } else {
+                        for (acc, new) in d.iter_mut().zip(new) {
+                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+                        }
+                    }
+                }
+                let [d0, d1, d2, d3, d4] = d;
+                [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
+            };
+            let dst = v.add(ci * NT + 8 * gi);
+            let put = |r: usize, vals: [__m256; 5]| {
+                for (k, val) in vals.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
+                }
+            };
+            let sub =
+                |a: [__m256; 5], b: [__m256; 5]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            // B^T over the patch rows: V0 = r0 - r2, V1 = r2, V2 = r4 - r2, V3 = r1, V4 = r3.
+            let r2 = row(2);
+            put(0, sub(row(0), r2));
+            put(1, r2);
+            put(2, sub(row(4), r2));
+            put(3, row(1));
+            put(4, row(3));
+        }
+    }
+}
+
+/// Offsets (floats from patch column 0 of lane 0) of [`input_transform_s2`]'s loads of a
+/// patch row: 32 columns, then the one after them in the last lane.
+const LOADS_S2: [isize; 5] = [0, 8, 16, 24, 25];
+
+/// The 32 floats `a, b, c, e` by their index modulo 4: `out[r][j] = float 4 j + r`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn split_by4(a: __m256, b: __m256, c: __m256, e: __m256) -> [__m256; 4] {
+    // Groups of four floats 0 | 4, 1 | 5, 2 | 6, 3 | 7 in the two 128-bit lanes, then a 4x4
+    // transpose per lane.
+    let t0 = _mm256_permute2f128_ps::<0x20>(a, c);
+    let t1 = _mm256_permute2f128_ps::<0x31>(a, c);
+    let t2 = _mm256_permute2f128_ps::<0x20>(b, e);
+    let t3 = _mm256_permute2f128_ps::<0x31>(b, e);
+    let (u0, u1) = (_mm256_unpacklo_ps(t0, t1), _mm256_unpacklo_ps(t2, t3));
+    let (u2, u3) = (_mm256_unpackhi_ps(t0, t1), _mm256_unpackhi_ps(t2, t3));
+    [
+        _mm256_shuffle_ps::<0x44>(u0, u1),
+        _mm256_shuffle_ps::<0xEE>(u0, u1),
+        _mm256_shuffle_ps::<0x44>(u2, u3),
+        _mm256_shuffle_ps::<0xEE>(u2, u3),
+    ]
+}
+
 /// Per group of 8 lanes of the block from tile `t0`, how each segment of `segs` reads its
-/// tiles' `R` rows (from row and column `2 ty + first`, `2 tx + first` of tile `(ty, tx)`),
-/// each with loads at the column offsets `loads` covering `span` columns.
+/// tiles' `R` rows (from row and column `step ty + first`, `step tx + first` of tile
+/// `(ty, tx)`), each with loads at the column offsets `loads` covering `span` columns.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn seg_plans<const L: usize, const R: usize>(
     t: &Tiling,
     segs: &[Segment],
     t0: usize,
-    first: isize,
+    (first, step): (isize, isize),
     loads: [isize; L],
     span: isize,
 ) -> Vec<Vec<SegPlan<L, R>>> {
@@ -355,8 +519,8 @@ unsafe fn seg_plans<const L: usize, const R: usize>(
         while s < segs.len() && segs[s].t < g1 {
             let sg = segs[s];
             let lane = (sg.t - (t0 + t8)) as isize;
-            // Column 0 of lane j is column x0 + 2 j.
-            let x0 = 2 * sg.tx as isize + first - 2 * lane;
+            // Column 0 of lane j is column x0 + step j.
+            let x0 = step * (sg.tx as isize - lane) + first;
             plans.push(SegPlan {
                 img: sg.b,
                 whole: lane == 0 && sg.n == 8,
@@ -364,7 +528,7 @@ unsafe fn seg_plans<const L: usize, const R: usize>(
                 interior: x0 >= 0 && x0 + span <= w,
                 masks: std::array::from_fn(|q| in_range(-(x0 + loads[q]), w - (x0 + loads[q]))),
                 rows: std::array::from_fn(|a| {
-                    let iy = 2 * sg.ty as isize + first + a as isize;
+                    let iy = step * sg.ty as isize + first + a as isize;
                     (0..h).contains(&iy).then_some(iy * w + x0)
                 }),
             });
@@ -423,11 +587,15 @@ fn split_even_odd(a: __m256, b: __m256) -> (__m256, __m256) {
 /// Everything a thread needs to run its blocks.
 struct Problem<'a> {
     inp: Tiling,
-    /// The transformed weights, `16 x m x c`.
+    /// 1 or 2.
+    stride: usize,
+    /// The transformed weights, `positions(stride) x m x c`.
     u: *const f32,
     m: usize,
     bias: Option<&'a [f32]>,
     y: *mut f32,
+    /// The output's rows and columns.
+    out_hw: (usize, usize),
 }
 
 // SAFETY: `u` and the input are only read; each thread writes the output pixels of its own
@@ -435,57 +603,92 @@ struct Problem<'a> {
 unsafe impl Send for Problem<'_> {}
 unsafe impl Sync for Problem<'_> {}
 
-/// Tiles `t0..t1` in blocks of up to [`NT`]: input transform, the 16 products, output
-/// transform.
+/// Tiles `t0..t1` in blocks of up to [`NT`]: input transform, the 16 (at stride 2, 25)
+/// products, output transform.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
     let (c, m) = (pb.inp.c, pb.m);
     let ogs = m.div_ceil(OG);
     let plane = v_plane(c);
-    let mut v = scratch::take(XI * plane);
-    let mut acc = scratch::take(XI * ogs * OG * NT);
+    let xis = positions(pb.stride);
+    let mut v = scratch::take(xis * plane);
+    let mut acc = scratch::take(xis * ogs * OG * NT);
     // The kernel's depth offsets (input channel p of a depth block's row of U).
     let offs: Vec<usize> = (0..TKC.min(c)).collect();
     let mut segs = Vec::new();
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         pb.inp.segments(t0, t1, &mut segs);
-        input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
-        for xi in 0..XI {
-            for pc in (0..c).step_by(TKC) {
-                let kc = TKC.min(c - pc);
-                let panel = v.as_ptr().add(xi * plane + pc * NT);
-                for og in 0..ogs {
-                    let ct = acc.as_mut_ptr().add((xi * ogs + og) * OG * NT);
-                    // The six output channels' rows of U (the last channel repeated past m).
-                    let src: [usize; OG] =
-                        std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
-                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
-                        kc,
-                        pb.u,
-                        src.as_ptr(),
-                        offs.as_ptr(),
-                        std::ptr::null(),
-                        panel,
-                        ct,
-                        pc == 0,
-                    );
-                }
-            }
+        if pb.stride == 2 {
+            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+        } else {
+            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         }
-        output_transform(pb, &segs, t0, acc.as_ptr(), ogs);
+        // Only the 16-lane strips that hold tiles: a thread's last block is often partial
+        // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
+        let (vp, ap) = (v.as_ptr(), acc.as_mut_ptr());
+        match (t1 - t0).div_ceil(16) {
+            1 => products::<1>(pb, vp, &offs, ap),
+            2 => products::<2>(pb, vp, &offs, ap),
+            3 => products::<3>(pb, vp, &offs, ap),
+            _ => products::<4>(pb, vp, &offs, ap),
+        }
+        if pb.stride == 2 {
+            output_transform::<true>(pb, &segs, t0, acc.as_ptr(), ogs);
+        } else {
+            output_transform::<false>(pb, &segs, t0, acc.as_ptr(), ogs);
+        }
     }
     scratch::give(v);
     scratch::give(acc);
 }
 
-/// `y = A^T M A (+ bias)` for the block's tiles (from `t0`), written into the NCHW output,
-/// with `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; `acc` holds `M[xi][og][6][NT]`.
+/// A block's products `M[xi][o][t] = sum_c U[xi][o][c] V[xi][c][t]` into `acc`
+/// (`M[xi][og][6][NT]`), over the first `16 NV` tiles of the block's `V` (`v`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *const f32, ogs: usize) {
-    let (h, w, m) = (pb.inp.h, pb.inp.w, pb.m);
+#[inline(never)]
+unsafe fn products<const NV: usize>(pb: &Problem, v: *const f32, offs: &[usize], acc: *mut f32) {
+    let (c, m) = (pb.inp.c, pb.m);
+    let (ogs, plane) = (m.div_ceil(OG), v_plane(c));
+    for xi in 0..positions(pb.stride) {
+        for pc in (0..c).step_by(TKC) {
+            let kc = TKC.min(c - pc);
+            let panel = v.add(xi * plane + pc * NT);
+            for og in 0..ogs {
+                let ct = acc.add((xi * ogs + og) * OG * NT);
+                // The six output channels' rows of U (the last channel repeated past m).
+                let src: [usize; OG] =
+                    std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
+                crate::shift_gemm_t::kernel_t_avx2::<NV, false>(
+                    kc,
+                    pb.u,
+                    src.as_ptr(),
+                    offs.as_ptr(),
+                    std::ptr::null(),
+                    panel,
+                    ct,
+                    pc == 0,
+                );
+            }
+        }
+    }
+}
+
+/// `y = A^T M A (+ bias)` for the block's tiles (from `t0`), written into the NCHW output,
+/// with `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]` (`S2`: `[[1, 1, 0, 1, 0], [0, 1, 1, 0, 1]]`,
+/// [`transform_kernel_s2`]); `acc` holds `M[xi][og][6][NT]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_transform<const S2: bool>(
+    pb: &Problem,
+    segs: &[Segment],
+    t0: usize,
+    acc: *const f32,
+    ogs: usize,
+) {
+    let ((h, w), m) = (pb.out_hw, pb.m);
     let mut rows = [[0.0f32; 16]; 2];
     for o in 0..m {
         let (og, i) = (o / OG, o % OG);
@@ -497,24 +700,51 @@ unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *cons
             if s >= segs.len() || segs[s].t >= group_end {
                 continue;
             }
-            // A^T over the rows (m0 + m1 + m2, m1 - m2 - m3 of each), then over the columns,
-            // loading one row at a time (the 16 loads at once spilled registers).
-            let row = |r: usize| {
-                let m: [__m256; 4] = std::array::from_fn(|k| _mm256_load_ps(at(4 * r + k, t8)));
-                (
-                    _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]),
-                    _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]),
-                )
+            let [y00, y01, y10, y11] = if S2 {
+                // A^T over the rows (m0 + m1 + m3, m1 + m2 + m4 of each), then over the
+                // columns, one row loaded at a time.
+                let row = |r: usize| {
+                    let m: [__m256; 5] = std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
+                    (
+                        _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[3]),
+                        _mm256_add_ps(_mm256_add_ps(m[1], m[2]), m[4]),
+                    )
+                };
+                let r1 = row(1);
+                let (a0, a1) = (_mm256_add_ps(r1.0, bias), _mm256_add_ps(r1.1, bias));
+                let (r0, r3) = (row(0), row(3));
+                let y0 = (
+                    _mm256_add_ps(_mm256_add_ps(a0, r0.0), r3.0),
+                    _mm256_add_ps(_mm256_add_ps(a1, r0.1), r3.1),
+                );
+                let (r2, r4) = (row(2), row(4));
+                let y1 = (
+                    _mm256_add_ps(_mm256_add_ps(a0, r2.0), r4.0),
+                    _mm256_add_ps(_mm256_add_ps(a1, r2.1), r4.1),
+                );
+                [y0.0, y0.1, y1.0, y1.1]
+            } else {
+                // A^T over the rows (m0 + m1 + m2, m1 - m2 - m3 of each), then over the
+                // columns, loading one row at a time (the 16 loads at once spilled registers).
+                let row = |r: usize| {
+                    let m: [__m256; 4] = std::array::from_fn(|k| _mm256_load_ps(at(4 * r + k, t8)));
+                    (
+                        _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]),
+                        _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]),
+                    )
+                };
+                let (r1, r2) = (row(1), row(2));
+                let sum = (_mm256_add_ps(r1.0, r2.0), _mm256_add_ps(r1.1, r2.1));
+                let dif = (_mm256_sub_ps(r1.0, r2.0), _mm256_sub_ps(r1.1, r2.1));
+                let r0 = row(0);
+                let r3 = row(3);
+                [
+                    _mm256_add_ps(_mm256_add_ps(r0.0, sum.0), bias),
+                    _mm256_add_ps(_mm256_add_ps(r0.1, sum.1), bias),
+                    _mm256_add_ps(_mm256_sub_ps(dif.0, r3.0), bias),
+                    _mm256_add_ps(_mm256_sub_ps(dif.1, r3.1), bias),
+                ]
             };
-            let (r1, r2) = (row(1), row(2));
-            let sum = (_mm256_add_ps(r1.0, r2.0), _mm256_add_ps(r1.1, r2.1));
-            let dif = (_mm256_sub_ps(r1.0, r2.0), _mm256_sub_ps(r1.1, r2.1));
-            let r0 = row(0);
-            let y00 = _mm256_add_ps(_mm256_add_ps(r0.0, sum.0), bias);
-            let y01 = _mm256_add_ps(_mm256_add_ps(r0.1, sum.1), bias);
-            let r3 = row(3);
-            let y10 = _mm256_add_ps(_mm256_sub_ps(dif.0, r3.0), bias);
-            let y11 = _mm256_add_ps(_mm256_sub_ps(dif.1, r3.1), bias);
             // Interleaved: each output row's 16 pixels of the eight tiles.
             let inter = |e: __m256, o: __m256| {
                 let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
@@ -556,14 +786,15 @@ unsafe fn output_transform(pb: &Problem, segs: &[Segment], t0: usize, acc: *cons
     }
 }
 
-/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 and padding 1 for the
-/// `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
-/// `n x c_out x h x w` output `y`, by F(2x2, 3x3).
+/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 or 2 and padding 1
+/// for the `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
+/// `n x c_out x oh x ow` output `y`, by F(2x2, 3x3) (at stride 2, [`transform_kernel_s2`]'s
+/// 25 products per tile).
 ///
 /// # Safety
 /// [`ok`] holds for `g` on this CPU; `x`, `src` and `y` hold what `g` describes.
 #[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn conv3x3_s1(
+pub(crate) unsafe fn conv3x3(
     x: &[f32],
     src: WeightSrc,
     bias: Option<&[f32]>,
@@ -571,22 +802,25 @@ pub(crate) unsafe fn conv3x3_s1(
     y: &mut [f32],
 ) {
     let (c, m) = (g.c_in, g.c_out);
-    let u = filter_transform(&src, m, c);
+    let u = filter_transform(&src, m, c, g.stride);
+    let out_hw = (g.out_h(), g.out_w());
     let inp = Tiling {
         x: x.as_ptr(),
         c,
         h: g.h,
         w: g.w,
-        tx: g.w.div_ceil(2),
-        ty: g.h.div_ceil(2),
+        tx: out_hw.1.div_ceil(2),
+        ty: out_hw.0.div_ceil(2),
     };
     let tiles = g.n * inp.tx * inp.ty;
     let pb = Problem {
         inp,
+        stride: g.stride,
         u: u.as_ptr(),
         m,
         bias,
         y: y.as_mut_ptr(),
+        out_hw,
     };
     // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
     // 14x20 maps' 350 tiles split 192 / 158).
@@ -617,7 +851,7 @@ unsafe fn output_gradient_transform(
 ) {
     let (m, h, w) = (out.c, out.h, out.w);
     // Per group of 8 lanes, each segment's two tile rows of two loads of 8 columns.
-    let groups = seg_plans::<2, 2>(out, segs, t0, 0, [0, 8], 16);
+    let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
     for o in 0..m {
         for (gi, plans) in groups.iter().enumerate() {
             // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
@@ -677,7 +911,10 @@ unsafe fn output_gradient_transform(
 /// per-thread sums of 4.2M floats cost more than the 50 tiles' products.
 pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
-    ok(g, level) && g.c_in >= 16 && tiles >= 2 * NT * rayon::current_num_threads().max(1)
+    ok(g, level)
+        && g.stride == 1
+        && g.c_in >= 16
+        && tiles >= 2 * NT * rayon::current_num_threads().max(1)
 }
 
 /// `gw[o, c] = sum_b conv3x3 weight gradient of x[b, c] and gy[b, o]` at stride 1 and padding
@@ -832,14 +1069,18 @@ mod tests {
         }
     }
 
-    /// The F(2x2, 3x3) convolution against the direct one in f64, forward (with and without
-    /// bias, row-major and transposed weights) and as a flipped input-gradient kernel.
-    fn check(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+    /// The F(2x2, 3x3) convolution at `stride` against the direct one in f64, forward (with
+    /// and without bias, row-major and transposed weights) and as a flipped input-gradient
+    /// kernel.
+    fn check(stride: usize, n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
         if !Level::Avx2Fma.supported() {
             return;
         }
-        let g = geom(n, c_in, h, w, c_out);
-        let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64);
+        let g = Conv2dGeom {
+            stride,
+            ..geom(n, c_in, h, w, c_out)
+        };
+        let mut r = uniform((stride * 7 + n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
         let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
         let bias: Vec<f32> = (0..c_out).map(|_| r()).collect();
@@ -865,7 +1106,7 @@ mod tests {
             rs: k as isize,
             cs: 1,
         };
-        unsafe { conv3x3_s1(&x, src, Some(&bias), &g, &mut y) };
+        unsafe { conv3x3(&x, src, Some(&bias), &g, &mut y) };
         compare(&y, &want, "forward");
         // Transposed weights (stored [9 c_in, c_out]), no bias.
         let wtr: Vec<f32> = (0..k * c_out)
@@ -878,7 +1119,7 @@ mod tests {
             cs: c_out as isize,
         };
         y.fill(f32::NAN);
-        unsafe { conv3x3_s1(&x, src, None, &g, &mut y) };
+        unsafe { conv3x3(&x, src, None, &g, &mut y) };
         compare(&y, &want, "transposed weights");
         // The flipped kernel of an input gradient: weights [c_in (its outputs), c_out, 3, 3]
         // read as w[o, 9 c + t] = wf[c, o, 8 - t].
@@ -896,7 +1137,7 @@ mod tests {
             kk: 9,
         };
         y.fill(f32::NAN);
-        unsafe { conv3x3_s1(&x, src, None, &g, &mut y) };
+        unsafe { conv3x3(&x, src, None, &g, &mut y) };
         compare(&y, &want, "flipped");
     }
 
@@ -904,13 +1145,51 @@ mod tests {
     fn matches_the_direct_convolution() {
         // Odd and even sizes, one image and several, channel counts off the 6-channel groups
         // and the 96-deep blocks, tile rows of 1-11 tiles, blocks that end mid-row.
-        check(1, 1, 1, 1, 16);
-        check(1, 3, 5, 7, 17);
-        check(2, 8, 6, 9, 20);
-        check(1, 100, 7, 10, 64);
-        check(3, 16, 13, 22, 23);
-        check(2, 5, 17, 3, 16);
-        check(1, 200, 4, 5, 40);
+        check(1, 1, 1, 1, 1, 16);
+        check(1, 1, 3, 5, 7, 17);
+        check(1, 2, 8, 6, 9, 20);
+        check(1, 1, 100, 7, 10, 64);
+        check(1, 3, 16, 13, 22, 23);
+        check(1, 2, 5, 17, 3, 16);
+        check(1, 1, 200, 4, 5, 40);
+    }
+
+    #[test]
+    fn stride_2_matches_the_direct_convolution() {
+        // As above at stride 2: odd and even input sizes (an odd one has a last output row
+        // and column whose patches end in the padding), tile rows of 1-9 tiles, rows of
+        // 33 columns and more (unmasked loads), blocks ending mid-row.
+        check(2, 1, 1, 1, 1, 16);
+        check(2, 1, 3, 5, 7, 17);
+        check(2, 2, 8, 6, 9, 20);
+        check(2, 1, 100, 7, 10, 64);
+        check(2, 3, 16, 13, 22, 23);
+        check(2, 2, 5, 17, 3, 16);
+        check(2, 1, 24, 12, 70, 30);
+        check(2, 2, 9, 36, 37, 18);
+    }
+
+    #[test]
+    fn split_by4_matches_the_scalar_rule() {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let v: Vec<f32> = (0..32).map(|i| i as f32).collect();
+        let mut out = [[0.0f32; 8]; 4];
+        unsafe {
+            let p = split_by4(
+                _mm256_loadu_ps(v.as_ptr()),
+                _mm256_loadu_ps(v.as_ptr().add(8)),
+                _mm256_loadu_ps(v.as_ptr().add(16)),
+                _mm256_loadu_ps(v.as_ptr().add(24)),
+            );
+            for (o, p) in out.iter_mut().zip(p) {
+                _mm256_storeu_ps(o.as_mut_ptr(), p);
+            }
+        }
+        for (r, o) in out.iter().enumerate() {
+            assert_eq!(*o, std::array::from_fn(|j| (4 * j + r) as f32));
+        }
     }
 
     /// The F(2x2, 3x3) weight gradient against the generic path's in f64.
