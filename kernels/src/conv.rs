@@ -1331,6 +1331,19 @@ fn input_gradient_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
         .filter(|_| is_flippable(g) && channel_vectors_ok(&flipped_geometry(g), true))
 }
 
+/// True when the stride-2 input gradient of `g` runs by Winograd's F(2x2, 3x3).
+fn winograd_s2_input_gradient_ok<T: Float>(g: &Conv2dGeom) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        channel_level::<T>().is_some_and(|l| crate::winograd::s2_input_gradient_ok(g, l))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = g;
+        false
+    }
+}
+
 /// True when the weight gradient of `g` runs by Winograd's F(2x2, 3x3).
 fn winograd_weight_gradient_ok<T: Float>(g: &Conv2dGeom) -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -1394,8 +1407,11 @@ pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlg
     // (Empty shapes fail winograd_ok: no tiles or no channels.)
     let winograd = match dir {
         ConvDirection::Forward => forward_channel_level::<T>(g).is_some_and(|l| winograd_ok(g, l)),
-        ConvDirection::BackwardInput => input_gradient_channel_level::<T>(g)
-            .is_some_and(|l| winograd_ok(&flipped_geometry(g), l)),
+        ConvDirection::BackwardInput => {
+            input_gradient_channel_level::<T>(g)
+                .is_some_and(|l| winograd_ok(&flipped_geometry(g), l))
+                || (winograd_s2_input_gradient_ok::<T>(g) && !phased_ok::<T>(g))
+        }
         ConvDirection::BackwardWeight => winograd_weight_gradient_ok::<T>(g),
     };
     if winograd {
@@ -1991,6 +2007,15 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
     if g.stride > 1 && phased_ok::<T>(g) {
         return backward_input_phased(gy, w, g, gx);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if winograd_s2_input_gradient_ok::<T>(g) {
+        // SAFETY: the check found f32 on AVX2 with FMA and the geometry it takes; the sizes
+        // were checked above.
+        unsafe {
+            crate::winograd::conv3x3_s2_input_gradient(as_f32(gy), as_f32(w), g, as_f32_mut(gx))
+        };
+        return;
     }
     // Stride 1: the transposed convolution is a forward convolution of gy with the spatially
     // flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
@@ -2952,8 +2977,12 @@ mod tests {
                 assert_eq!(algo(ConvDirection::Forward), ConvAlgorithm::WinogradF2x2);
                 // The input gradient's product has c_in output channels (7 in the second
                 // case: under the 16 that Winograd and the channel-vector product need).
-                // Only the forward at stride 2.
-                let input_grad = if geom.c_in >= 16 && geom.stride == 1 {
+                // At stride 2 with two blocks of 64 4x4 input tiles a thread.
+                let s2_tiles = geom.n * geom.h.div_ceil(4) * geom.w.div_ceil(4);
+                let input_grad = if geom.c_in >= 16
+                    && (geom.stride == 1
+                        || s2_tiles.div_ceil(64) >= 2 * rayon::current_num_threads())
+                {
                     ConvAlgorithm::WinogradF2x2
                 } else {
                     ConvAlgorithm::Direct

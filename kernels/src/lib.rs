@@ -19,8 +19,8 @@
 //! micro-kernel on the same panels and tiles (the stem's forward over three input channels
 //! with the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least
 //! a block of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16
-//! products run on that micro-kernel, and stride-2 forwards with two blocks per thread by
-//! its stride-2 form (25 products); their weight gradients too, with two blocks per
+//! products run on that micro-kernel, and stride-2 forwards and input gradients with two
+//! blocks per thread by its stride-2 form (25 products); their weight gradients too, with two blocks per
 //! thread, the products on `matrixmultiply`), and the other weight gradients of the wide
 //! maps (and the stems) run as the same row-pointer products as on AVX-512, with an AVX2
 //! kernel and `gy` packed straight from NCHW. Everything else (f64, other CPUs, and on AVX2

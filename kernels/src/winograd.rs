@@ -1,5 +1,5 @@
-//! 3x3 convolutions (padding 1, stride 1 and, forward only, 2) by Winograd's minimal
-//! filtering F(2x2, 3x3).
+//! 3x3 convolutions (padding 1; stride 1, and stride 2 for the forward and the input
+//! gradient) by Winograd's minimal filtering F(2x2, 3x3).
 //!
 //! Each 2x2 block of output pixels (a *tile*) is `A^T [(G g G^T) . (B^T d B)] A` for the
 //! tile's 4x4 input patch `d` and each 3x3 kernel `g` (Lavin and Gray, "Fast Algorithms for
@@ -12,7 +12,9 @@
 //! At stride 2 each 2x2 output tile reads a 5x5 patch, and a row's two outputs split into
 //! an F(2, 2) over the patch's odd columns and a product per even one
 //! ([`transform_kernel_s2`]): 25 products per tile where the direct convolution does 36,
-//! 1.44x fewer, with transforms of coefficients 0 and +-1 only.
+//! 1.44x fewer, with transforms of coefficients 0 and +-1 only. The input gradient of a
+//! stride-2 convolution is the transpose: per 4x4 block of the input, a 3x3 patch of the
+//! output gradient and the same 25 products ([`conv3x3_s2_input_gradient`]).
 //!
 //! They run on the channel-vector product's AVX2 tile kernel
 //! ([`crate::shift_gemm_t`]) with the roles of its operands swapped: the 64 lanes of a panel
@@ -589,6 +591,9 @@ struct Problem<'a> {
     inp: Tiling,
     /// 1 or 2.
     stride: usize,
+    /// The input gradient of a stride-2 convolution ([`conv3x3_s2_input_gradient`]): `inp`
+    /// is the output gradient, tiled by 4x4 blocks of the input gradient.
+    transposed: bool,
     /// The transformed weights, `positions(stride) x m x c`.
     u: *const f32,
     m: usize,
@@ -620,7 +625,9 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         pb.inp.segments(t0, t1, &mut segs);
-        if pb.stride == 2 {
+        if pb.transposed {
+            input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+        } else if pb.stride == 2 {
             input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         } else {
             input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
@@ -634,7 +641,9 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
             3 => products::<3>(pb, vp, &offs, ap),
             _ => products::<4>(pb, vp, &offs, ap),
         }
-        if pb.stride == 2 {
+        if pb.transposed {
+            output_transform_s2t(pb, &segs, t0, acc.as_ptr(), ogs);
+        } else if pb.stride == 2 {
             output_transform::<true>(pb, &segs, t0, acc.as_ptr(), ogs);
         } else {
             output_transform::<false>(pb, &segs, t0, acc.as_ptr(), ogs);
@@ -816,6 +825,7 @@ pub(crate) unsafe fn conv3x3(
     let pb = Problem {
         inp,
         stride: g.stride,
+        transposed: false,
         u: u.as_ptr(),
         m,
         bias,
@@ -833,6 +843,264 @@ pub(crate) unsafe fn conv3x3(
         }
     });
     scratch::give(u);
+}
+
+/// True when the f32 input gradient of `g` runs here by [`conv3x3_s2_input_gradient`] at
+/// `level`: a 3x3 kernel at stride 2 and padding 1 with at least 16 input channels, on AVX2
+/// with FMA, and two blocks of [`NT`] tiles (4x4 blocks of the input) per thread.
+///
+/// A/B against the direct input gradient (the product `W^T gy` on `matrixmultiply`, then
+/// col2im) on a
+/// 2-core EPYC (Zen 3, AVX2), pair medians of 8: 1.33x on the 64->128 56x80 layer (1400
+/// tiles), 1.18x on the 128->256 28x40 one (350), 1.16x on the 64->128 32x40 one (400); with
+/// 100 tiles (the 128->256 16x20 and 256->512 14x20 layers) 0.84x and 0.77x.
+pub(crate) fn s2_input_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
+    let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
+    level == Level::Avx2Fma
+        && (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)
+        && g.c_in >= 16
+        && g.c_out > 0
+        && tiles.div_ceil(NT) >= 2 * rayon::current_num_threads().max(1)
+}
+
+/// `gx[b, c] = sum_o` the input gradient of the 3x3 stride-2 padding-1 convolution of
+/// `w[o, c]` for the output gradient `gy[b, o]` (`n x c_out x oh x ow`), into the
+/// `n x c_in x h x w` `gx` (overwritten): the transpose of [`transform_kernel_s2`]'s
+/// F(2x2, 3x3).
+///
+/// Along a row, `gx[2j] = w1 gy[j]` and `gx[2j + 1] = w0 gy[j + 1] + w2 gy[j]`: per 4 input
+/// pixels from 3 of `gy` (`e0..e2`), an F(2, 2) over `e` with taps `w2, w0` for the odd
+/// ones (three products) and `w1` times `e0`, `e1` for the even ones (two). The products'
+/// weights are [`transform_kernel_s2`] of the flipped kernel, `V = [e0 - e1, e1, e2 - e1,
+/// e0, e1]` ([`input_transform_s2t`]) and `gx = [M3, M0 + M1, M4, M1 + M2]`
+/// ([`output_transform_s2t`]), each along both axes: 25 products per 4x4 block where the
+/// direct sums take 36.
+///
+/// # Safety
+/// [`s2_input_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn conv3x3_s2_input_gradient(
+    gy: &[f32],
+    w: &[f32],
+    g: &Conv2dGeom,
+    gx: &mut [f32],
+) {
+    // The product's output channels are the convolution's inputs, its depth the outputs.
+    let (c, m) = (g.c_out, g.c_in);
+    let src = WeightSrc::Flipped {
+        ptr: w.as_ptr(),
+        m,
+        kk: 9,
+    };
+    let u = filter_transform(&src, m, c, 2);
+    let inp = Tiling {
+        x: gy.as_ptr(),
+        c,
+        h: g.out_h(),
+        w: g.out_w(),
+        tx: g.w.div_ceil(4),
+        ty: g.h.div_ceil(4),
+    };
+    let tiles = g.n * inp.tx * inp.ty;
+    let pb = Problem {
+        inp,
+        stride: 2,
+        transposed: true,
+        u: u.as_ptr(),
+        m,
+        bias: None,
+        y: gx.as_mut_ptr(),
+        out_hw: (g.h, g.w),
+    };
+    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+    (0..threads).into_par_iter().for_each(|t| {
+        let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+        if t0 < t1 {
+            // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their pixels of gx.
+            unsafe { run_tiles(&pb, (t0, t1)) }
+        }
+    });
+    scratch::give(u);
+}
+
+/// [`conv3x3_s2_input_gradient`]'s `V[xi][c][t - t0] = (B^T e B)[xi]` for each tile's 3x3
+/// patch `e` of the output gradient (from row and column `2 ty`, `2 tx`), with
+/// `B^T = [[1, -1, 0], [0, 1, 0], [0, -1, 1], [1, 0, 0], [0, 1, 0]]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_transform_s2t(
+    inp: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    v: *mut f32,
+    plane: usize,
+) {
+    let (c, h, w) = (inp.c, inp.h, inp.w);
+    // Per group of 8 lanes, each of its segments' 3 patch rows and four loads (as in
+    // input_transform, whose even and odd columns from 0 and 2 hold e0, e1 and e2).
+    let groups = seg_plans::<4, 3>(inp, segs, t0, (0, 2), LOADS, 18);
+    for ci in 0..c {
+        if ci + PREFETCH_CHANNELS < c {
+            for plans in &groups {
+                for pl in plans {
+                    let chan = inp
+                        .x
+                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
+                    for off in pl.rows.into_iter().flatten() {
+                        let r = chan.wrapping_offset(off);
+                        _mm_prefetch::<_MM_HINT_T0>(r as *const i8);
+                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(17) as *const i8);
+                    }
+                }
+            }
+        }
+        for (gi, plans) in groups.iter().enumerate() {
+            // Patch row a's e B: e0 - e1, e1, e2 - e1, e0, e1.
+            let row = |a: usize| {
+                let mut d = [_mm256_setzero_ps(); 3];
+                for pl in plans {
+                    let Some(off) = pl.rows[a] else { continue };
+                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
+                    let load = |q: usize| {
+                        let p = r.wrapping_offset(LOADS[q]);
+                        if pl.interior {
+                            _mm256_loadu_ps(p)
+                        } else {
+                            _mm256_maskload_ps(p, pl.masks[q])
+                        }
+                    };
+                    let (e0, e1) = split_even_odd(load(0), load(1));
+                    let (e2, _) = split_even_odd(load(2), load(3));
+                    if pl.whole {
+                        d = [e0, e1, e2];
+                    } else {
+                        for (acc, new) in d.iter_mut().zip([e0, e1, e2]) {
+                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+                        }
+                    }
+                }
+                let [e0, e1, e2] = d;
+                [_mm256_sub_ps(e0, e1), e1, _mm256_sub_ps(e2, e1), e0, e1]
+            };
+            let dst = v.add(ci * NT + 8 * gi);
+            let put = |r: usize, vals: [__m256; 5]| {
+                for (k, val) in vals.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
+                }
+            };
+            let sub =
+                |a: [__m256; 5], b: [__m256; 5]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            // B^T over the rows: V0 = r0 - r1, V1 = r1, V2 = r2 - r1, V3 = r0, V4 = r1.
+            let (r0, r1) = (row(0), row(1));
+            put(0, sub(r0, r1));
+            put(1, r1);
+            put(2, sub(row(2), r1));
+            put(3, r0);
+            put(4, r1);
+        }
+    }
+}
+
+/// [`conv3x3_s2_input_gradient`]'s `gx = A^T M A` for the block's tiles (from `t0`), each a
+/// 4x4 block of the NCHW `gx`, with `A^T = [[0, 0, 0, 1, 0], [1, 1, 0, 0, 0],
+/// [0, 0, 0, 0, 1], [0, 1, 1, 0, 0]]`; `acc` holds `M[xi][og][6][NT]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_transform_s2t(
+    pb: &Problem,
+    segs: &[Segment],
+    t0: usize,
+    acc: *const f32,
+    ogs: usize,
+) {
+    let ((h, w), m) = (pb.out_hw, pb.m);
+    let mut rows = [[0.0f32; 32]; 4];
+    for o in 0..m {
+        let (og, i) = (o / OG, o % OG);
+        let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
+        let mut s = 0;
+        for t8 in (0..NT).step_by(8) {
+            let group_end = t0 + t8 + 8;
+            if s >= segs.len() || segs[s].t >= group_end {
+                continue;
+            }
+            // A^T over the columns of M's row r (m3, m0 + m1, m4, m1 + m2), then over the
+            // rows; each gx row's four columns per lane interleaved into its 32 pixels.
+            let row = |r: usize| {
+                let m: [__m256; 5] = std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
+                [
+                    m[3],
+                    _mm256_add_ps(m[0], m[1]),
+                    m[4],
+                    _mm256_add_ps(m[1], m[2]),
+                ]
+            };
+            let add = |a: [__m256; 4], b: [__m256; 4]| {
+                let v: [__m256; 4] = std::array::from_fn(|k| _mm256_add_ps(a[k], b[k]));
+                join_by4(v)
+            };
+            let r1 = row(1);
+            let out = [
+                join_by4(row(3)),
+                add(row(0), r1),
+                join_by4(row(4)),
+                add(r1, row(2)),
+            ];
+            while s < segs.len() && segs[s].t < group_end {
+                let Segment { t, b, ty, tx, n } = segs[s];
+                let lane = t - (t0 + t8);
+                let (oy, ox) = (4 * ty, 4 * tx);
+                let plane = pb.y.add((b * m + o) * h * w);
+                let width = (4 * n).min(w - ox);
+                if lane == 0 && width == 32 && oy + 4 <= h {
+                    for (dy, r) in out.iter().enumerate() {
+                        let d = plane.add((oy + dy) * w + ox);
+                        for (q, v) in r.iter().enumerate() {
+                            _mm256_storeu_ps(d.add(8 * q), *v);
+                        }
+                    }
+                } else {
+                    for (buf, r) in rows.iter_mut().zip(&out) {
+                        for (q, v) in r.iter().enumerate() {
+                            _mm256_storeu_ps(buf.as_mut_ptr().add(8 * q), *v);
+                        }
+                    }
+                    for (dy, r) in rows.iter().enumerate().take(h - oy) {
+                        let d = plane.add((oy + dy) * w + ox);
+                        std::ptr::copy_nonoverlapping(r.as_ptr().add(4 * lane), d, width);
+                    }
+                }
+                s += 1;
+            }
+        }
+    }
+}
+
+/// The inverse of [`split_by4`]: the 32 floats with float `4 j + r` from `p[r][j]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn join_by4(p: [__m256; 4]) -> [__m256; 4] {
+    // A 4x4 transpose per 128-bit lane (floats 0-15 in the low lanes, 16-31 in the high),
+    // then the lanes in order.
+    let (u0, u1) = (
+        _mm256_unpacklo_ps(p[0], p[1]),
+        _mm256_unpacklo_ps(p[2], p[3]),
+    );
+    let (u2, u3) = (
+        _mm256_unpackhi_ps(p[0], p[1]),
+        _mm256_unpackhi_ps(p[2], p[3]),
+    );
+    let q0 = _mm256_shuffle_ps::<0x44>(u0, u1);
+    let q1 = _mm256_shuffle_ps::<0xEE>(u0, u1);
+    let q2 = _mm256_shuffle_ps::<0x44>(u2, u3);
+    let q3 = _mm256_shuffle_ps::<0xEE>(u2, u3);
+    [
+        _mm256_permute2f128_ps::<0x20>(q0, q1),
+        _mm256_permute2f128_ps::<0x20>(q2, q3),
+        _mm256_permute2f128_ps::<0x31>(q0, q1),
+        _mm256_permute2f128_ps::<0x31>(q2, q3),
+    ]
 }
 
 /// `Mg[xi][o][t - t0] = (A dy A^T)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`])
@@ -1167,6 +1435,65 @@ mod tests {
         check(2, 2, 5, 17, 3, 16);
         check(2, 1, 24, 12, 70, 30);
         check(2, 2, 9, 36, 37, 18);
+    }
+
+    /// The stride-2 input gradient against the generic path's in f64.
+    fn check_s2_input_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let g = Conv2dGeom {
+            stride: 2,
+            ..geom(n, c_in, h, w, c_out)
+        };
+        let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 11);
+        let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
+        let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
+        let gy64: Vec<f64> = gy.iter().map(|&v| v as f64).collect();
+        let w64: Vec<f64> = wt.iter().map(|&v| v as f64).collect();
+        let mut want = vec![0.0f64; g.x_len()];
+        crate::conv::conv2d_backward_input(&gy64, &w64, &g, &mut want);
+        let mut gx = vec![f32::NAN; g.x_len()];
+        unsafe { conv3x3_s2_input_gradient(&gy, &wt, &g, &mut gx) };
+        let tol = 1e-5 * ((4 * c_out) as f64).sqrt();
+        for (i, (&a, &b)) in gx.iter().zip(&want).enumerate() {
+            assert!(
+                (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
+                "{g:?}: element {i}: {a} against {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn s2_input_gradient_matches_the_direct_one() {
+        // Odd and even sizes (an odd one's last input row and column get one tap only),
+        // one image and several, tile rows of 1-10 tiles, blocks that end mid-row, rows of
+        // 32 pixels and more (whole stores), channel counts off the 6-channel groups.
+        check_s2_input_gradient(1, 16, 1, 1, 16);
+        check_s2_input_gradient(1, 17, 5, 7, 19);
+        check_s2_input_gradient(2, 24, 6, 9, 20);
+        check_s2_input_gradient(3, 16, 13, 22, 23);
+        check_s2_input_gradient(2, 40, 17, 3, 16);
+        check_s2_input_gradient(1, 100, 16, 21, 64);
+        check_s2_input_gradient(2, 20, 36, 40, 18);
+        check_s2_input_gradient(1, 30, 9, 70, 110);
+    }
+
+    #[test]
+    fn join_by4_inverts_split_by4() {
+        if !Level::Avx2Fma.supported() {
+            return;
+        }
+        let v: Vec<f32> = (0..32).map(|i| i as f32).collect();
+        let mut out = [0.0f32; 32];
+        unsafe {
+            let l = |q: usize| _mm256_loadu_ps(v.as_ptr().add(8 * q));
+            let back = join_by4(split_by4(l(0), l(1), l(2), l(3)));
+            for (q, b) in back.into_iter().enumerate() {
+                _mm256_storeu_ps(out.as_mut_ptr().add(8 * q), b);
+            }
+        }
+        assert_eq!(out.to_vec(), v);
     }
 
     #[test]
