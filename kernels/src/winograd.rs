@@ -850,10 +850,10 @@ pub(crate) unsafe fn conv3x3(
 /// with FMA, and two blocks of [`NT`] tiles (4x4 blocks of the input) per thread.
 ///
 /// A/B against the direct input gradient (the product `W^T gy` on `matrixmultiply`, then
-/// col2im) on a
-/// 2-core EPYC (Zen 3, AVX2), pair medians of 8: 1.33x on the 64->128 56x80 layer (1400
-/// tiles), 1.18x on the 128->256 28x40 one (350), 1.16x on the 64->128 32x40 one (400); with
-/// 100 tiles (the 128->256 16x20 and 256->512 14x20 layers) 0.84x and 0.77x.
+/// col2im) on a 2-core EPYC (Zen 3, AVX2), pair medians of 8: 1.33x on the 64->128 56x80
+/// layer (1400 tiles), 1.18x on the 128->256 28x40 one (350), 1.16x on the 64->128 32x40
+/// one (400); with 100 tiles (the 128->256 16x20 and 256->512 14x20 layers) 0.84x and
+/// 0.77x.
 pub(crate) fn s2_input_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
     level == Level::Avx2Fma
