@@ -2960,14 +2960,25 @@ mod tests {
     /// the 6-channel groups, depth past one block; and the algorithm each call reports.
     #[test]
     fn winograd_layers_match_f64() {
+        // On two threads, whatever the machine: the paths taken depend on the tiles per
+        // thread.
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("a pool of two threads")
+            .install(winograd_layers_match_f64_on_this_pool);
+    }
+
+    /// [`winograd_layers_match_f64`] on the current pool.
+    fn winograd_layers_match_f64_on_this_pool() {
         let g = square;
         let cases = [
             g(1, 20, 17, 30, 24, 3, 1, 1),
             g(3, 7, 11, 25, 17, 3, 1, 1),
             g(2, 130, 14, 20, 40, 3, 1, 1),
             g(2, 24, 33, 34, 20, 3, 1, 1),
-            g(2, 20, 34, 66, 24, 3, 2, 1),
-            g(1, 100, 62, 70, 18, 3, 2, 1),
+            g(2, 20, 58, 66, 24, 3, 2, 1),
+            g(2, 100, 62, 70, 18, 3, 2, 1),
         ];
         #[cfg(target_arch = "x86_64")]
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
