@@ -27,8 +27,10 @@
 //! The weight gradient is the adjoint of that: `dU[xi][o][c] = sum_t Mg[xi][o][t]
 //! V[xi][c][t]` with `Mg = A dy A^T` the transformed output gradient of each tile, and
 //! `gw = G^T dU G` per channel pair ([`conv3x3_s1_weight_gradient`]). Its 16 products per
-//! block of tiles (the tiles their depth) run on `matrixmultiply`, each thread into its own
-//! `dU`.
+//! block of tiles (the tiles their depth) run, each thread into its own `dU`, on the same tile
+//! kernel up to 192 input channels (the output gradient transformed tile-major, so that its
+//! 64 channels are a panel's lanes and six input channels the kernel's "pixels"), and on
+//! `matrixmultiply` above.
 //!
 //! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
@@ -312,7 +314,13 @@ fn in_range(lo: isize, hi: isize) -> __m256i {
 /// store.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
+unsafe fn input_transform(
+    inp: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    v: *mut f32,
+    (plane, cs): (usize, usize),
+) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     // Per group of 8 lanes, each of its segments' patch rows and four loads.
     let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
@@ -373,7 +381,7 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
                     _mm256_sub_ps(o, o1),
                 ]
             };
-            let dst = v.add(ci * NT + t8);
+            let dst = v.add(ci * cs + t8);
             let put = |r: usize, vals: [__m256; 4]| {
                 for (k, val) in vals.into_iter().enumerate() {
                     _mm256_storeu_ps(dst.add((4 * r + k) * plane), val);
@@ -403,7 +411,13 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
 /// column 4 is column 0 one lane on, its last lane from a fifth load.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
+unsafe fn input_transform_s2(
+    inp: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    v: *mut f32,
+    (plane, cs): (usize, usize),
+) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
     let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
@@ -455,7 +469,7 @@ unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut 
                 let [d0, d1, d2, d3, d4] = d;
                 [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
             };
-            let dst = v.add(ci * NT + 8 * gi);
+            let dst = v.add(ci * cs + 8 * gi);
             let put = |r: usize, vals: [__m256; 5]| {
                 for (k, val) in vals.into_iter().enumerate() {
                     _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
@@ -628,9 +642,9 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
         if pb.transposed {
             input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         } else if pb.stride == 2 {
-            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), (plane, NT));
         } else {
-            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), (plane, NT));
         }
         // Only the 16-lane strips that hold tiles: a thread's last block is often partial
         // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
@@ -1167,6 +1181,160 @@ unsafe fn output_gradient_transform(
     }
 }
 
+/// [`output_gradient_transform`] tile-major: `Mg[xi][o / 64][t - t0][o % 64]`, each
+/// position `plane` floats from the next and each of its 64-channel panels `64 x 64` (the tile
+/// kernel's panel layout, the tiles its depth). Per 8 channels and 8 tiles, the channels'
+/// vectors over the tiles through an 8x8 transpose.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_gradient_transform_t(
+    out: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    mg: *mut f32,
+    plane: usize,
+) {
+    let (m, h, w) = (out.c, out.h, out.w);
+    let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
+    let mut buf = [[_mm256_setzero_ps(); 8]; XI];
+    for o8 in (0..m).step_by(8) {
+        for (gi, plans) in groups.iter().enumerate() {
+            if plans.is_empty() {
+                continue;
+            }
+            for j in 0..8 {
+                let o = o8 + j;
+                if o >= m {
+                    buf.iter_mut().for_each(|b| b[j] = _mm256_setzero_ps());
+                    continue;
+                }
+                // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
+                let row = |a: usize| {
+                    let mut d = [_mm256_setzero_ps(); 2];
+                    for pl in plans {
+                        let Some(off) = pl.rows[a] else { continue };
+                        let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
+                        let load = |q: usize| {
+                            let p = r.wrapping_add(8 * q);
+                            if pl.interior {
+                                _mm256_loadu_ps(p)
+                            } else {
+                                _mm256_maskload_ps(p, pl.masks[q])
+                            }
+                        };
+                        let (e, od) = split_even_odd(load(0), load(1));
+                        if pl.whole {
+                            d = [e, od];
+                        } else {
+                            d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
+                            d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
+                        }
+                    }
+                    d
+                };
+                let ([p, q], [r, t]) = (row(0), row(1));
+                // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times
+                // A^T: u, u + v, u - v, -v.
+                let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
+                let rows4 = [
+                    (p, q),
+                    (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
+                    (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
+                    (neg(r), neg(t)),
+                ];
+                for (i, (u, v)) in rows4.into_iter().enumerate() {
+                    let vals = [u, _mm256_add_ps(u, v), _mm256_sub_ps(u, v), neg(v)];
+                    for (k, val) in vals.into_iter().enumerate() {
+                        buf[4 * i + k][j] = val;
+                    }
+                }
+            }
+            let dst = mg.add((o8 / NT) * NT * NT + 8 * gi * NT + o8 % NT);
+            for (xi, b) in buf.iter().enumerate() {
+                let t = crate::shift_gemm_t::transpose8(*b);
+                for (k, v) in t.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add(xi * plane + k * NT), v);
+                }
+            }
+        }
+    }
+}
+
+/// [`weight_gradient_tiles`] with the products on the tile kernel, into its accumulator
+/// blocks ([`du_index`]): per block, `V` and the tile-major `Mg`
+/// ([`output_gradient_transform_t`]), then per position, per 64-channel panel of `Mg` (in
+/// L1 while the kernel passes over all the input channels) and per 6 input channels (the
+/// kernel's six "pixels", each read through its row of `V`), the tile kernel over the
+/// block's tiles as its depth.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weight_gradient_tiles_on_kernel(
+    inp: &Tiling,
+    out: &Tiling,
+    (t0, t1): (usize, usize),
+) -> scratch::Buf {
+    let (c, m) = (inp.c, out.c);
+    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+    let (pc, pm) = (v_plane(c), ops * NT * NT);
+    let mut du = scratch::take(XI * cgs * ops * OG * NT);
+    let mut v = scratch::take(XI * pc);
+    // The panels' lanes past m stay zero.
+    let mut mg = scratch::take(XI * pm);
+    mg.fill(0.0);
+    let offs: Vec<usize> = (0..NT).collect();
+    let mut segs = Vec::new();
+    let mut first = true;
+    for b0 in (t0..t1).step_by(NT) {
+        let (t0, t1) = (b0, (b0 + NT).min(t1));
+        inp.segments(t0, t1, &mut segs);
+        input_transform(inp, &segs, t0, v.as_mut_ptr(), (pc, NT));
+        output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), pm);
+        for xi in 0..XI {
+            for op in 0..ops {
+                for cg in 0..cgs {
+                    // The six input channels' rows of V (the last repeated past c).
+                    let src: [usize; OG] =
+                        std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
+                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+                        t1 - t0,
+                        v.as_ptr(),
+                        src.as_ptr(),
+                        offs.as_ptr(),
+                        std::ptr::null(),
+                        mg.as_ptr().add(xi * pm + op * NT * NT),
+                        du.as_mut_ptr()
+                            .add(du_index(xi, cg * OG, op * NT, cgs, ops)),
+                        first,
+                    );
+                }
+            }
+        }
+        first = false;
+    }
+    if first {
+        du.fill(0.0);
+    }
+    scratch::give(v);
+    scratch::give(mg);
+    du
+}
+
+/// Where `dU[xi][o][c]` lies in [`weight_gradient_tiles_on_kernel`]'s buffer: per position,
+/// per 6 input channels and per 64 output channels, a `6 x 64` accumulator block.
+fn du_index(xi: usize, c: usize, o: usize, cgs: usize, ops: usize) -> usize {
+    (((xi * cgs + c / OG) * ops + o / NT) * OG + c % OG) * NT + o % NT
+}
+
+/// Input channels up to which [`conv3x3_s1_weight_gradient`]'s products run on the tile
+/// kernel ([`weight_gradient_tiles_on_kernel`]) rather than on `matrixmultiply`. A/B on a
+/// 2-core EPYC (Zen 3, AVX2), pair medians of 8, two runs: on the tile kernel 1.17-1.36x as
+/// fast on the 64->64 and 192->64 56x80 and 32x40 layers, 1.00-1.08x and 1.26-1.28x on the
+/// 128->128 28x40 and 16x20 ones; with more input channels 0.83-0.96x on the 384->128 28x40,
+/// 256->256 14x20 and 768->256 14x20 ones (their per-thread `dU` of 0.8-3.1M floats passes
+/// through the accumulator blocks once per block of tiles), 0.96x and 1.09x on the 384->128
+/// 16x20 one.
+const KERNEL_PRODUCTS_MAX_C: usize = 192;
+
 /// True when the f32 weight gradient of `g` runs here by F(2x2, 3x3) at `level`: as for
 /// [`ok`], with at least 16 input channels too and two blocks of [`NT`] tiles per thread.
 ///
@@ -1178,7 +1346,7 @@ unsafe fn output_gradient_transform(
 /// 256->256 8x10 layer, 1.01x on the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose
 /// per-thread sums of 4.2M floats cost more than the 50 tiles' products.
 pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
-    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
+    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     ok(g, level)
         && g.stride == 1
         && g.c_in >= 16
@@ -1201,6 +1369,22 @@ pub(crate) unsafe fn conv3x3_s1_weight_gradient(
     g: &Conv2dGeom,
     gw: &mut [f32],
 ) {
+    weight_gradient_by(x, gy, g, gw, g.c_in <= KERNEL_PRODUCTS_MAX_C)
+}
+
+/// [`conv3x3_s1_weight_gradient`] with its products on the tile kernel where `on_kernel`, else
+/// on `matrixmultiply`.
+///
+/// # Safety
+/// As for [`conv3x3_s1_weight_gradient`].
+#[cfg(target_arch = "x86_64")]
+unsafe fn weight_gradient_by(
+    x: &[f32],
+    gy: &[f32],
+    g: &Conv2dGeom,
+    gw: &mut [f32],
+    on_kernel: bool,
+) {
     let (c, m) = (g.c_in, g.c_out);
     let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
     let inp = Tiling {
@@ -1218,13 +1402,18 @@ pub(crate) unsafe fn conv3x3_s1_weight_gradient(
     };
     let tiles = g.n * tx * ty;
     let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    let du_len = XI * m * c;
     let mut parts: Vec<scratch::Buf> = (0..threads)
         .into_par_iter()
         .map(|t| {
             let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
             // SAFETY: as for the function; each thread's dU is its own.
-            unsafe { weight_gradient_tiles(&inp, &out, (t0, t1), du_len) }
+            unsafe {
+                if on_kernel {
+                    weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1))
+                } else {
+                    weight_gradient_tiles(&inp, &out, (t0, t1), XI * m * c)
+                }
+            }
         })
         .collect();
     let (first, rest) = parts.split_first_mut().expect("at least one thread");
@@ -1240,9 +1429,16 @@ pub(crate) unsafe fn conv3x3_s1_weight_gradient(
             });
     }
     let du = &*first;
+    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
     gw.par_chunks_mut(9 * c).enumerate().for_each(|(o, row)| {
         for (ci, k) in row.chunks_mut(9).enumerate() {
-            let d: [f32; XI] = std::array::from_fn(|xi| du[(xi * m + o) * c + ci]);
+            let d: [f32; XI] = std::array::from_fn(|xi| {
+                du[if on_kernel {
+                    du_index(xi, ci, o, cgs, ops)
+                } else {
+                    (xi * m + o) * c + ci
+                }]
+            });
             k.copy_from_slice(&transform_kernel_adjoint(&d));
         }
     });
@@ -1270,7 +1466,7 @@ unsafe fn weight_gradient_tiles(
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         inp.segments(t0, t1, &mut segs);
-        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
+        input_transform(inp, &segs, t0, v.as_mut_ptr(), (pc, NT));
         output_gradient_transform(out, &segs, t0, mg.as_mut_ptr(), pm);
         for xi in 0..XI {
             // dU[xi] (m x c) += Mg[xi] (m x NT) V[xi]^T (NT x c).
@@ -1532,28 +1728,32 @@ mod tests {
         let gy64: Vec<f64> = gy.iter().map(|&v| v as f64).collect();
         let mut want = vec![0.0f64; g.w_len()];
         crate::conv::conv2d_backward_weight(&x64, &gy64, &g, &mut want);
-        let mut gw = vec![f32::NAN; g.w_len()];
-        unsafe { conv3x3_s1_weight_gradient(&x, &gy, &g, &mut gw) };
         // Sums of n h w products of values in [-1, 1).
         let tol = 2e-5 * ((n * h * w) as f64).sqrt();
-        for (i, (&a, &b)) in gw.iter().zip(&want).enumerate() {
-            assert!(
-                (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
-                "{g:?}: element {i}: {a} against {b}"
-            );
+        // The products on the tile kernel and on matrixmultiply.
+        for on_kernel in [true, false] {
+            let mut gw = vec![f32::NAN; g.w_len()];
+            unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, on_kernel) };
+            for (i, (&a, &b)) in gw.iter().zip(&want).enumerate() {
+                assert!(
+                    (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
+                    "{g:?} (on the kernel: {on_kernel}): element {i}: {a} against {b}"
+                );
+            }
         }
     }
 
     #[test]
     fn weight_gradient_matches_the_direct_one() {
         // Odd and even sizes, one image and several, tile rows of 1-11 tiles, blocks that end
-        // mid-row, channel counts off the vector widths.
+        // mid-row, channel counts off the 6-channel groups and the 8- and 64-channel panels.
         check_weight_gradient(1, 16, 1, 1, 16);
         check_weight_gradient(1, 17, 5, 7, 19);
         check_weight_gradient(2, 24, 6, 9, 20);
         check_weight_gradient(3, 16, 13, 22, 23);
         check_weight_gradient(2, 40, 17, 3, 16);
         check_weight_gradient(1, 100, 16, 21, 64);
+        check_weight_gradient(1, 33, 40, 44, 130);
     }
 
     #[test]
