@@ -314,13 +314,7 @@ fn in_range(lo: isize, hi: isize) -> __m256i {
 /// store.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn input_transform(
-    inp: &Tiling,
-    segs: &[Segment],
-    t0: usize,
-    v: *mut f32,
-    (plane, cs): (usize, usize),
-) {
+unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     // Per group of 8 lanes, each of its segments' patch rows and four loads.
     let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
@@ -381,7 +375,7 @@ unsafe fn input_transform(
                     _mm256_sub_ps(o, o1),
                 ]
             };
-            let dst = v.add(ci * cs + t8);
+            let dst = v.add(ci * NT + t8);
             let put = |r: usize, vals: [__m256; 4]| {
                 for (k, val) in vals.into_iter().enumerate() {
                     _mm256_storeu_ps(dst.add((4 * r + k) * plane), val);
@@ -411,13 +405,7 @@ unsafe fn input_transform(
 /// column 4 is column 0 one lane on, its last lane from a fifth load.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn input_transform_s2(
-    inp: &Tiling,
-    segs: &[Segment],
-    t0: usize,
-    v: *mut f32,
-    (plane, cs): (usize, usize),
-) {
+unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
     let (c, h, w) = (inp.c, inp.h, inp.w);
     let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
     let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
@@ -469,7 +457,7 @@ unsafe fn input_transform_s2(
                 let [d0, d1, d2, d3, d4] = d;
                 [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
             };
-            let dst = v.add(ci * cs + 8 * gi);
+            let dst = v.add(ci * NT + 8 * gi);
             let put = |r: usize, vals: [__m256; 5]| {
                 for (k, val) in vals.into_iter().enumerate() {
                     _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
@@ -642,9 +630,9 @@ unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
         if pb.transposed {
             input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         } else if pb.stride == 2 {
-            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), (plane, NT));
+            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         } else {
-            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), (plane, NT));
+            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
         }
         // Only the 16-lane strips that hold tiles: a thread's last block is often partial
         // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
@@ -1287,7 +1275,7 @@ unsafe fn weight_gradient_tiles_on_kernel(
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         inp.segments(t0, t1, &mut segs);
-        input_transform(inp, &segs, t0, v.as_mut_ptr(), (pc, NT));
+        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
         output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), pm);
         for xi in 0..XI {
             for op in 0..ops {
@@ -1466,7 +1454,7 @@ unsafe fn weight_gradient_tiles(
     for b0 in (t0..t1).step_by(NT) {
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         inp.segments(t0, t1, &mut segs);
-        input_transform(inp, &segs, t0, v.as_mut_ptr(), (pc, NT));
+        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
         output_gradient_transform(out, &segs, t0, mg.as_mut_ptr(), pm);
         for xi in 0..XI {
             // dU[xi] (m x c) += Mg[xi] (m x NT) V[xi]^T (NT x c).
