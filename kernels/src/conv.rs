@@ -3028,15 +3028,12 @@ mod tests {
                 &g(5, 64, 32, 40, 64, 3, 2, 0),
                 Level::Avx2Fma
             ));
-            // At stride 2, two blocks of 64 tiles a thread: the 256->512 14x20 layer's 100
-            // tiles keep the product.
+            // At stride 2, two blocks of 64 tiles a thread: on two threads the 256->512 14x20
+            // layer's 100 tiles keep the product, both forward and for the input gradient.
             let s2 = g(5, 256, 14, 20, 512, 3, 2, 1);
-            let want = if 2 * rayon::current_num_threads() <= 2 {
-                ConvAlgorithm::WinogradF2x2
-            } else {
-                ConvAlgorithm::Direct
-            };
-            assert_eq!(conv2d_algorithm::<f32>(&s2, ConvDirection::Forward), want);
+            for dir in [ConvDirection::Forward, ConvDirection::BackwardInput] {
+                assert_eq!(conv2d_algorithm::<f32>(&s2, dir), ConvAlgorithm::Direct);
+            }
         }
         for geom in &cases {
             let x = rnd(geom.x_len(), 71);
