@@ -326,20 +326,7 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
     for ci in 0..c {
         // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
         // channels ahead -0.6 to +1.4 % against 2).
-        if ci + PREFETCH_CHANNELS < c {
-            for plans in &groups {
-                for pl in plans {
-                    let chan = inp
-                        .x
-                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
-                    for off in pl.rows.into_iter().flatten() {
-                        let r = chan.wrapping_offset(off);
-                        _mm_prefetch::<_MM_HINT_T0>(r as *const i8);
-                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(17) as *const i8);
-                    }
-                }
-            }
-        }
+        prefetch_rows(inp, &groups, ci, &[0, 17]);
         for (gi, plans) in groups.iter().enumerate() {
             let t8 = 8 * gi;
             // Patch row a's d B (d0 - d2, d1 + d2, d2 - d1, d1 - d3 of each lane's columns
@@ -411,21 +398,7 @@ unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut 
     let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
     for ci in 0..c {
         // The rows two channels ahead, into L1 (as in input_transform).
-        if ci + PREFETCH_CHANNELS < c {
-            for plans in &groups {
-                for pl in plans {
-                    let chan = inp
-                        .x
-                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
-                    for off in pl.rows.into_iter().flatten() {
-                        let r = chan.wrapping_offset(off);
-                        for q in [0, 16, 32] {
-                            _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(q) as *const i8);
-                        }
-                    }
-                }
-            }
-        }
+        prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
         for (gi, plans) in groups.iter().enumerate() {
             // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
             // d0..d4), its segments' lanes blended.
@@ -545,6 +518,33 @@ unsafe fn seg_plans<const L: usize, const R: usize>(
 
 /// Channels ahead whose patch rows [`input_transform`] prefetches.
 const PREFETCH_CHANNELS: usize = 2;
+
+/// The patch rows of channel `ci + PREFETCH_CHANNELS` that `groups` read, into L1 (the lines
+/// at the column offsets `cols` of each): the input transforms' prefetch.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn prefetch_rows<const L: usize, const R: usize>(
+    inp: &Tiling,
+    groups: &[Vec<SegPlan<L, R>>],
+    ci: usize,
+    cols: &[usize],
+) {
+    if ci + PREFETCH_CHANNELS >= inp.c {
+        return;
+    }
+    for pl in groups.iter().flatten() {
+        let chan = inp
+            .x
+            .wrapping_add((pl.img * inp.c + ci + PREFETCH_CHANNELS) * inp.h * inp.w);
+        for off in pl.rows.into_iter().flatten() {
+            let r = chan.wrapping_offset(off);
+            for &q in cols {
+                _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(q) as *const i8);
+            }
+        }
+    }
+}
 
 /// Offsets (floats from patch column 0 of lane 0) of the four loads of a patch row: the
 /// even and odd columns from 0, then from 2.
@@ -942,20 +942,7 @@ unsafe fn input_transform_s2t(
     // input_transform, whose even and odd columns from 0 and 2 hold e0, e1 and e2).
     let groups = seg_plans::<4, 3>(inp, segs, t0, (0, 2), LOADS, 18);
     for ci in 0..c {
-        if ci + PREFETCH_CHANNELS < c {
-            for plans in &groups {
-                for pl in plans {
-                    let chan = inp
-                        .x
-                        .wrapping_add((pl.img * c + ci + PREFETCH_CHANNELS) * h * w);
-                    for off in pl.rows.into_iter().flatten() {
-                        let r = chan.wrapping_offset(off);
-                        _mm_prefetch::<_MM_HINT_T0>(r as *const i8);
-                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(17) as *const i8);
-                    }
-                }
-            }
-        }
+        prefetch_rows(inp, &groups, ci, &[0, 17]);
         for (gi, plans) in groups.iter().enumerate() {
             // Patch row a's e B: e0 - e1, e1, e2 - e1, e0, e1.
             let row = |a: usize| {
@@ -1119,54 +1106,69 @@ unsafe fn output_gradient_transform(
     mg: *mut f32,
     plane: usize,
 ) {
-    let (m, h, w) = (out.c, out.h, out.w);
     // Per group of 8 lanes, each segment's two tile rows of two loads of 8 columns.
     let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
-    for o in 0..m {
+    for o in 0..out.c {
         for (gi, plans) in groups.iter().enumerate() {
-            // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
-            let row = |a: usize| {
-                let mut d = [_mm256_setzero_ps(); 2];
-                for pl in plans {
-                    let Some(off) = pl.rows[a] else { continue };
-                    let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
-                    let load = |q: usize| {
-                        let p = r.wrapping_add(8 * q);
-                        if pl.interior {
-                            _mm256_loadu_ps(p)
-                        } else {
-                            _mm256_maskload_ps(p, pl.masks[q])
-                        }
-                    };
-                    let (e, od) = split_even_odd(load(0), load(1));
-                    if pl.whole {
-                        d = [e, od];
-                    } else {
-                        d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
-                        d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
-                    }
-                }
-                d
-            };
-            let ([p, q], [r, t]) = (row(0), row(1));
-            // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times
-            // A^T: u, u + v, u - v, -v.
-            let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
-            let rows4 = [
-                (p, q),
-                (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
-                (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
-                (neg(r), neg(t)),
-            ];
             let dst = mg.add(o * NT + 8 * gi);
-            for (i, (u, v)) in rows4.into_iter().enumerate() {
-                let vals = [u, _mm256_add_ps(u, v), _mm256_sub_ps(u, v), neg(v)];
-                for (j, val) in vals.into_iter().enumerate() {
-                    _mm256_storeu_ps(dst.add((4 * i + j) * plane), val);
-                }
+            for (xi, val) in output_gradient_tile(out, plans, o).into_iter().enumerate() {
+                _mm256_storeu_ps(dst.add(xi * plane), val);
             }
         }
     }
+}
+
+/// `(A dy A^T)[xi]` of output-gradient channel `o` for the 8 lanes of a group's `plans`
+/// ([`output_gradient_transform`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn output_gradient_tile(out: &Tiling, plans: &[SegPlan<2, 2>], o: usize) -> [__m256; XI] {
+    let (m, h, w) = (out.c, out.h, out.w);
+    // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
+    let row = |a: usize| {
+        let mut d = [_mm256_setzero_ps(); 2];
+        for pl in plans {
+            let Some(off) = pl.rows[a] else { continue };
+            let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
+            let load = |q: usize| {
+                let p = r.wrapping_add(8 * q);
+                if pl.interior {
+                    _mm256_loadu_ps(p)
+                } else {
+                    _mm256_maskload_ps(p, pl.masks[q])
+                }
+            };
+            let (e, od) = split_even_odd(load(0), load(1));
+            if pl.whole {
+                d = [e, od];
+            } else {
+                d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
+                d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
+            }
+        }
+        d
+    };
+    let ([p, q], [r, t]) = (row(0), row(1));
+    // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times A^T:
+    // u, u + v, u - v, -v.
+    let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
+    let rows4 = [
+        (p, q),
+        (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
+        (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
+        (neg(r), neg(t)),
+    ];
+    let mut vals = [_mm256_setzero_ps(); XI];
+    for (i, (u, v)) in rows4.into_iter().enumerate() {
+        vals[4 * i..4 * i + 4].copy_from_slice(&[
+            u,
+            _mm256_add_ps(u, v),
+            _mm256_sub_ps(u, v),
+            neg(v),
+        ]);
+    }
+    vals
 }
 
 /// [`output_gradient_transform`] tile-major: `Mg[xi][o / 64][t - t0][o % 64]`, each
@@ -1182,8 +1184,9 @@ unsafe fn output_gradient_transform_t(
     mg: *mut f32,
     plane: usize,
 ) {
-    let (m, h, w) = (out.c, out.h, out.w);
+    let m = out.c;
     let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
+    // Per position, the 8 channels' vectors over the group's tiles.
     let mut buf = [[_mm256_setzero_ps(); 8]; XI];
     for o8 in (0..m).step_by(8) {
         for (gi, plans) in groups.iter().enumerate() {
@@ -1191,50 +1194,13 @@ unsafe fn output_gradient_transform_t(
                 continue;
             }
             for j in 0..8 {
-                let o = o8 + j;
-                if o >= m {
-                    buf.iter_mut().for_each(|b| b[j] = _mm256_setzero_ps());
-                    continue;
-                }
-                // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
-                let row = |a: usize| {
-                    let mut d = [_mm256_setzero_ps(); 2];
-                    for pl in plans {
-                        let Some(off) = pl.rows[a] else { continue };
-                        let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
-                        let load = |q: usize| {
-                            let p = r.wrapping_add(8 * q);
-                            if pl.interior {
-                                _mm256_loadu_ps(p)
-                            } else {
-                                _mm256_maskload_ps(p, pl.masks[q])
-                            }
-                        };
-                        let (e, od) = split_even_odd(load(0), load(1));
-                        if pl.whole {
-                            d = [e, od];
-                        } else {
-                            d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
-                            d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
-                        }
-                    }
-                    d
+                let vals = if o8 + j < m {
+                    output_gradient_tile(out, plans, o8 + j)
+                } else {
+                    [_mm256_setzero_ps(); XI]
                 };
-                let ([p, q], [r, t]) = (row(0), row(1));
-                // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times
-                // A^T: u, u + v, u - v, -v.
-                let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
-                let rows4 = [
-                    (p, q),
-                    (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
-                    (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
-                    (neg(r), neg(t)),
-                ];
-                for (i, (u, v)) in rows4.into_iter().enumerate() {
-                    let vals = [u, _mm256_add_ps(u, v), _mm256_sub_ps(u, v), neg(v)];
-                    for (k, val) in vals.into_iter().enumerate() {
-                        buf[4 * i + k][j] = val;
-                    }
+                for (b, v) in buf.iter_mut().zip(vals) {
+                    b[j] = v;
                 }
             }
             let dst = mg.add((o8 / NT) * NT * NT + 8 * gi * NT + o8 % NT);
