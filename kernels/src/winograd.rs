@@ -324,6 +324,7 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
     // in otherwise the same code: the 64->64 56x80 input gradient 1.24x and 1.50x, the
     // 256->256 14x20 forward 1.27x and 1.44x.
     for ci in 0..c {
+        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
         // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
         // channels ahead -0.6 to +1.4 % against 2).
         prefetch_rows(inp, &groups, ci, &[0, 17]);
@@ -332,29 +333,11 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
             // Patch row a's d B (d0 - d2, d1 + d2, d2 - d1, d1 - d3 of each lane's columns
             // d0..d3), its segments' lanes blended.
             let row = |a: usize| {
-                let mut d = [_mm256_setzero_ps(); 4];
-                for pl in plans {
-                    let Some(off) = pl.rows[a] else { continue };
-                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
-                    let load = |q: usize| {
-                        let p = r.wrapping_offset(LOADS[q]);
-                        if pl.interior {
-                            _mm256_loadu_ps(p)
-                        } else {
-                            _mm256_maskload_ps(p, pl.masks[q])
-                        }
-                    };
-                    let (e, o) = split_even_odd(load(0), load(1));
-                    let (e1, o1) = split_even_odd(load(2), load(3));
-                    if pl.whole {
-                        d = [e, o, e1, o1];
-                    } else {
-                        for (acc, new) in d.iter_mut().zip([e, o, e1, o1]) {
-                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
-                        }
-                    }
-                }
-                let [e, o, e1, o1] = d;
+                let [e, o, e1, o1] = patch_row(chan, plans, a, &LOADS, |l| {
+                    let (e, o) = split_even_odd(l[0], l[1]);
+                    let (e1, o1) = split_even_odd(l[2], l[3]);
+                    [e, o, e1, o1]
+                });
                 [
                     _mm256_sub_ps(e, e1),
                     _mm256_add_ps(o, e1),
@@ -397,37 +380,18 @@ unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut 
     let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
     let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
     for ci in 0..c {
+        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
         // The rows two channels ahead, into L1 (as in input_transform).
         prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
         for (gi, plans) in groups.iter().enumerate() {
             // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
             // d0..d4), its segments' lanes blended.
             let row = |a: usize| {
-                let mut d = [_mm256_setzero_ps(); 5];
-                for pl in plans {
-                    let Some(off) = pl.rows[a] else { continue };
-                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
-                    let load = |q: usize| {
-                        let p = r.wrapping_offset(LOADS_S2[q]);
-                        if pl.interior {
-                            _mm256_loadu_ps(p)
-                        } else {
-                            _mm256_maskload_ps(p, pl.masks[q])
-                        }
-                    };
-                    let [d0, d1, d2, d3] = split_by4(load(0), load(1), load(2), load(3));
-                    let d4 =
-                        _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), load(4));
-                    let new = [d0, d1, d2, d3, d4];
-                    if pl.whole {
-                        d = new;
-                    } else {
-                        for (acc, new) in d.iter_mut().zip(new) {
-                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
-                        }
-                    }
-                }
-                let [d0, d1, d2, d3, d4] = d;
+                let [d0, d1, d2, d3, d4] = patch_row(chan, plans, a, &LOADS_S2, |l| {
+                    let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
+                    let d4 = _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), l[4]);
+                    [d0, d1, d2, d3, d4]
+                });
                 [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
             };
             let dst = v.add(ci * NT + 8 * gi);
@@ -514,6 +478,44 @@ unsafe fn seg_plans<const L: usize, const R: usize>(
         groups.push(plans);
     }
     groups
+}
+
+/// Patch row `a` of the tiles of a group's `plans`, each segment's `L` loads at the column
+/// offsets `loads` from its row in `chan(image)` (masked at the borders, zero in the padding)
+/// taken apart by `split` into `N` vectors over its tiles, and the segments' lanes blended:
+/// what every transform reads of a row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn patch_row<const L: usize, const R: usize, const N: usize>(
+    chan: impl Fn(usize) -> *const f32,
+    plans: &[SegPlan<L, R>],
+    a: usize,
+    loads: &[isize; L],
+    split: impl Fn([__m256; L]) -> [__m256; N],
+) -> [__m256; N] {
+    let mut d = [_mm256_setzero_ps(); N];
+    for pl in plans {
+        let Some(off) = pl.rows[a] else { continue };
+        let r = chan(pl.img).wrapping_offset(off);
+        let l: [__m256; L] = std::array::from_fn(|q| {
+            let p = r.wrapping_offset(loads[q]);
+            if pl.interior {
+                _mm256_loadu_ps(p)
+            } else {
+                _mm256_maskload_ps(p, pl.masks[q])
+            }
+        });
+        let new = split(l);
+        if pl.whole {
+            d = new;
+        } else {
+            for (acc, new) in d.iter_mut().zip(new) {
+                *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+            }
+        }
+    }
+    d
 }
 
 /// Channels ahead whose patch rows [`input_transform`] prefetches.
@@ -942,33 +944,16 @@ unsafe fn input_transform_s2t(
     // input_transform, whose even and odd columns from 0 and 2 hold e0, e1 and e2).
     let groups = seg_plans::<4, 3>(inp, segs, t0, (0, 2), LOADS, 18);
     for ci in 0..c {
+        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
         prefetch_rows(inp, &groups, ci, &[0, 17]);
         for (gi, plans) in groups.iter().enumerate() {
             // Patch row a's e B: e0 - e1, e1, e2 - e1, e0, e1.
             let row = |a: usize| {
-                let mut d = [_mm256_setzero_ps(); 3];
-                for pl in plans {
-                    let Some(off) = pl.rows[a] else { continue };
-                    let r = inp.x.add((pl.img * c + ci) * h * w).wrapping_offset(off);
-                    let load = |q: usize| {
-                        let p = r.wrapping_offset(LOADS[q]);
-                        if pl.interior {
-                            _mm256_loadu_ps(p)
-                        } else {
-                            _mm256_maskload_ps(p, pl.masks[q])
-                        }
-                    };
-                    let (e0, e1) = split_even_odd(load(0), load(1));
-                    let (e2, _) = split_even_odd(load(2), load(3));
-                    if pl.whole {
-                        d = [e0, e1, e2];
-                    } else {
-                        for (acc, new) in d.iter_mut().zip([e0, e1, e2]) {
-                            *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
-                        }
-                    }
-                }
-                let [e0, e1, e2] = d;
+                let [e0, e1, e2] = patch_row(chan, plans, a, &LOADS, |l| {
+                    let (e0, e1) = split_even_odd(l[0], l[1]);
+                    let (e2, _) = split_even_odd(l[2], l[3]);
+                    [e0, e1, e2]
+                });
                 [_mm256_sub_ps(e0, e1), e1, _mm256_sub_ps(e2, e1), e0, e1]
             };
             let dst = v.add(ci * NT + 8 * gi);
@@ -1126,28 +1111,12 @@ unsafe fn output_gradient_transform(
 unsafe fn output_gradient_tile(out: &Tiling, plans: &[SegPlan<2, 2>], o: usize) -> [__m256; XI] {
     let (m, h, w) = (out.c, out.h, out.w);
     // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
+    let chan = |img: usize| out.x.add((img * m + o) * h * w);
     let row = |a: usize| {
-        let mut d = [_mm256_setzero_ps(); 2];
-        for pl in plans {
-            let Some(off) = pl.rows[a] else { continue };
-            let r = out.x.add((pl.img * m + o) * h * w).wrapping_offset(off);
-            let load = |q: usize| {
-                let p = r.wrapping_add(8 * q);
-                if pl.interior {
-                    _mm256_loadu_ps(p)
-                } else {
-                    _mm256_maskload_ps(p, pl.masks[q])
-                }
-            };
-            let (e, od) = split_even_odd(load(0), load(1));
-            if pl.whole {
-                d = [e, od];
-            } else {
-                d[0] = _mm256_blendv_ps(d[0], e, pl.lanes);
-                d[1] = _mm256_blendv_ps(d[1], od, pl.lanes);
-            }
-        }
-        d
+        patch_row(chan, plans, a, &[0, 8], |l| {
+            let (e, od) = split_even_odd(l[0], l[1]);
+            [e, od]
+        })
     };
     let ([p, q], [r, t]) = (row(0), row(1));
     // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times A^T:
@@ -1599,17 +1568,30 @@ mod tests {
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 11);
         let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
         let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
-        let gy64: Vec<f64> = gy.iter().map(|&v| v as f64).collect();
-        let w64: Vec<f64> = wt.iter().map(|&v| v as f64).collect();
         let mut want = vec![0.0f64; g.x_len()];
-        crate::conv::conv2d_backward_input(&gy64, &w64, &g, &mut want);
+        crate::conv::conv2d_backward_input(&widen(&gy), &widen(&wt), &g, &mut want);
         let mut gx = vec![f32::NAN; g.x_len()];
         unsafe { conv3x3_s2_input_gradient(&gy, &wt, &g, &mut gx) };
-        let tol = 1e-5 * ((4 * c_out) as f64).sqrt();
-        for (i, (&a, &b)) in gx.iter().zip(&want).enumerate() {
+        assert_near(
+            &gx,
+            &want,
+            1e-5 * ((4 * c_out) as f64).sqrt(),
+            &format!("{g:?}"),
+        );
+    }
+
+    /// `v` in f64.
+    fn widen(v: &[f32]) -> Vec<f64> {
+        v.iter().map(|&a| a as f64).collect()
+    }
+
+    /// Each `got[i]` within `tol (1 + |want[i]|)` of `want[i]`.
+    fn assert_near(got: &[f32], want: &[f64], tol: f64, what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (i, (&a, &b)) in got.iter().zip(want).enumerate() {
             assert!(
                 (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
-                "{g:?}: element {i}: {a} against {b}"
+                "{what}: element {i}: {a} against {b}"
             );
         }
     }
@@ -1678,22 +1660,20 @@ mod tests {
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 7);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
         let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
-        let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
-        let gy64: Vec<f64> = gy.iter().map(|&v| v as f64).collect();
         let mut want = vec![0.0f64; g.w_len()];
-        crate::conv::conv2d_backward_weight(&x64, &gy64, &g, &mut want);
+        crate::conv::conv2d_backward_weight(&widen(&x), &widen(&gy), &g, &mut want);
         // Sums of n h w products of values in [-1, 1).
         let tol = 2e-5 * ((n * h * w) as f64).sqrt();
         // The products on the tile kernel and on matrixmultiply.
         for on_kernel in [true, false] {
             let mut gw = vec![f32::NAN; g.w_len()];
             unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, on_kernel) };
-            for (i, (&a, &b)) in gw.iter().zip(&want).enumerate() {
-                assert!(
-                    (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
-                    "{g:?} (on the kernel: {on_kernel}): element {i}: {a} against {b}"
-                );
-            }
+            assert_near(
+                &gw,
+                &want,
+                tol,
+                &format!("{g:?} (on the kernel: {on_kernel})"),
+            );
         }
     }
 
