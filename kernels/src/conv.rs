@@ -22,7 +22,9 @@
 //! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward
 //! and stride-1 input gradients as channel-vector products (`channel_vectors_ok`,
 //! `stem_channel_vectors_ok`), of which the 3x3 stride-1 padding-1 ones with a block of 64
-//! 2x2 tiles per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight gradients of kernels over 1x1 on the shifted path
+//! 2x2 tiles per thread (or six tiles and a 64-channel panel per thread) and the stride-2
+//! ones with two blocks per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight
+//! gradients of kernels over 1x1 on the shifted path
 //! where `shifted_weight_level` allows (wide maps, the stems, 16x20 maps with at most 128
 //! output channels); everything else portable, the wide maps' other weight gradients in
 //! pixel chunks (`backward_weight_chunked`).
@@ -2979,6 +2981,7 @@ mod tests {
             g(2, 24, 33, 34, 20, 3, 1, 1),
             g(2, 20, 58, 66, 24, 3, 2, 1),
             g(2, 100, 62, 70, 18, 3, 2, 1),
+            g(2, 70, 4, 5, 150, 3, 1, 1),
         ];
         #[cfg(target_arch = "x86_64")]
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
@@ -3015,13 +3018,17 @@ mod tests {
                     ConvAlgorithm::Direct
                 );
             }
+            // The 4x5 maps' 30 tiles: the output channels split among the threads, a
+            // 64-channel panel each at least.
             let tiny = g(5, 512, 4, 5, 512, 3, 1, 1);
-            assert_eq!(
-                conv2d_algorithm::<f32>(&tiny, ConvDirection::BackwardInput),
-                ConvAlgorithm::Direct
-            );
+            for dir in [ConvDirection::Forward, ConvDirection::BackwardInput] {
+                assert_eq!(
+                    conv2d_algorithm::<f32>(&tiny, dir),
+                    ConvAlgorithm::WinogradF2x2
+                );
+            }
             assert!(!crate::winograd::ok(
-                &g(5, 512, 4, 5, 512, 3, 1, 1),
+                &g(5, 512, 4, 5, 64, 3, 1, 1),
                 Level::Avx2Fma
             ));
             assert!(!crate::winograd::ok(

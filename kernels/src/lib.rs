@@ -19,7 +19,8 @@
 //! micro-kernel on the same panels and tiles (the stem's forward over three input channels
 //! with the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least
 //! a block of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16
-//! products run on that micro-kernel, and stride-2 forwards and input gradients with two
+//! products run on that micro-kernel, with fewer tiles (the 4x5-8x10 maps) and a 64-channel
+//! panel per thread the output channels split among the threads instead, and stride-2 forwards and input gradients with two
 //! blocks per thread by its stride-2 form, 25 products; the stride-1 weight gradients too,
 //! with two blocks per thread, the products on the same micro-kernel up to 192 input
 //! channels and on `matrixmultiply` above), and the other weight gradients of the wide maps

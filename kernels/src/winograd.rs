@@ -24,6 +24,11 @@
 //! six channels, the 64 tiles along the vectors, which is the layout the output transform
 //! needs to write the NCHW rows.
 //!
+//! With too few tiles for a block of 64 per thread (the 4x5-8x10 maps at stride 1) the
+//! operands go the other way round, as in the direct product: the output channels split
+//! among the threads, `U` transformed a 64-channel panel at a time straight into the
+//! kernel's panel layout, six tiles the kernel's "pixels" ([`run_panels`]).
+//!
 //! The weight gradient is the adjoint of that: `dU[xi][o][c] = sum_t Mg[xi][o][t]
 //! V[xi][c][t]` with `Mg = A dy A^T` the transformed output gradient of each tile, and
 //! `gw = G^T dU G` per channel pair ([`conv3x3_s1_weight_gradient`]). Its 16 products per
@@ -76,14 +81,16 @@ fn positions(stride: usize) -> usize {
 
 /// True when the f32 convolution `g` runs here by Winograd's F(2x2, 3x3) at `level`: a 3x3
 /// kernel at stride 1 or 2 and padding 1 with at least 16 output channels, on AVX2 with FMA,
-/// and at least one block of [`NT`] tiles (at stride 2, two) per thread.
+/// and at least one block of [`NT`] tiles (at stride 2, two) per thread ([`tile_split`]) or,
+/// at stride 1, a 64-channel panel of output channels per thread ([`panel_split`]).
 ///
 /// A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
 /// medians of 6 (commit 2b7692c): 1.58-1.97x as fast on the 56x80, 32x40 and 28x40 layers'
 /// forwards and input gradients, 1.18-1.78x on the 16x20 and 14x20 ones, 1.23-1.35x on the
 /// 8x10 ones, 1.35x and 1.07x on the 512->512 7x10 forward and input gradient; 2x slower on
 /// the 512->512 4x5 ones (30 tiles, one block for one thread, and 16 MB of transformed
-/// weights for 0.47 GFLOP), which keep the product.
+/// weights for 0.47 GFLOP), which kept the product until [`run_panels`] split their output
+/// channels instead.
 ///
 /// At stride 2 ([`transform_kernel_s2`]), pair medians of 8 against the product: 1.26x on
 /// the 64->128 56x80 forward (1400 tiles), 1.25x on the 128->256 28x40 one (350), 1.20x on
@@ -96,8 +103,13 @@ pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
         && (g.stride == 1 || g.stride == 2)
         && g.c_out >= 16
         && g.c_in > 0
-        && tiles >= NT
-        && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1) * g.stride
+        && (tile_split(tiles, g.stride) || panel_split(tiles, g.c_out, g.stride))
+}
+
+/// True when [`conv3x3`] splits its `tiles` among the threads: at least a block of [`NT`]
+/// tiles per thread (at stride 2, two).
+fn tile_split(tiles: usize, stride: usize) -> bool {
+    tiles >= NT && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1) * stride
 }
 
 /// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
@@ -133,18 +145,7 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, stride: u
             WeightSrc::Flipped { ptr, m, kk: 9 } => (ptr.add((c * m + o) * 9), 9 * m, true),
             _ => return None,
         };
-        let rows: [__m256; 8] = std::array::from_fn(|j| _mm256_loadu_ps(base.add(j * stride)));
-        let t = crate::shift_gemm_t::transpose8(rows);
-        let last: [f32; 8] = std::array::from_fn(|j| *base.add(j * stride + 8));
-        let mut g = [_mm256_setzero_ps(); 9];
-        for (tap, v) in t
-            .into_iter()
-            .chain([_mm256_loadu_ps(last.as_ptr())])
-            .enumerate()
-        {
-            g[if rev { 8 - tap } else { tap }] = v;
-        }
-        Some(g)
+        Some(kernels8(base, stride as isize, rev))
     };
     let half = _mm256_set1_ps(0.5);
     let mut c = 0;
@@ -185,6 +186,31 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, stride: u
                 .for_each(put);
         }
     }
+}
+
+/// The taps of eight 3x3 kernels of nine floats each, `step` floats apart from `base`, as
+/// vectors over the eight (`rev`: each kernel's floats in reverse order, a flipped kernel):
+/// eight loads through an 8x8 transpose, and the ninth taps.
+///
+/// # Safety
+/// The eight kernels are readable; AVX2 and FMA are present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn kernels8(base: *const f32, step: isize, rev: bool) -> [__m256; 9] {
+    let rows: [__m256; 8] =
+        std::array::from_fn(|i| _mm256_loadu_ps(base.offset(i as isize * step)));
+    let t = crate::shift_gemm_t::transpose8(rows);
+    let last: [f32; 8] = std::array::from_fn(|i| *base.offset(i as isize * step + 8));
+    let mut g = [_mm256_setzero_ps(); 9];
+    for (tap, v) in t
+        .into_iter()
+        .chain([_mm256_loadu_ps(last.as_ptr())])
+        .enumerate()
+    {
+        g[if rev { 8 - tap } else { tap }] = v;
+    }
+    g
 }
 
 /// Where `U[xi][o][c]` lies in [`filter_transform`]'s buffer: per position, per depth block of
@@ -689,6 +715,257 @@ unsafe fn products<const NV: usize>(pb: &Problem, v: *const f32, offs: &[usize],
     }
 }
 
+/// Input channels per kernel call on the few-tile path ([`run_panels`]): a position's
+/// weight panel for them (`PKC x 64` floats, 16 KiB) stays in L1 while the calls pass over
+/// the tile groups.
+const PKC: usize = 64;
+
+/// Input channels ahead of the weights' transform ([`filter_panel`]) that it prefetches.
+const PF_AHEAD: isize = 16;
+
+/// True when [`conv3x3`] splits the output channels `m` among the threads rather than the
+/// `tiles` ([`run_panels`]): stride 1, fewer than two blocks of [`NT`] tiles per thread, and
+/// a 64-channel panel per thread.
+///
+/// A/B on a 2-core EPYC (Zen 3, AVX2), pair medians of 8-10 over three runs: against the
+/// direct channel-vector product (the tile split does not run with 30 tiles), the 512->512
+/// 4x5 forward 1.14-1.22x and input gradient 1.22-1.26x; against the tile split (one block
+/// per thread), the 256->256 8x10 forward 0.98-1.20x and input gradient 1.05-1.15x, the
+/// 768->256 8x10 ones 0.97-1.06x and 1.33-1.38x (two runs), the 512->512 7x10 ones
+/// 0.99-1.19x and 1.05-1.26x. At stride 2 (25 positions, 2.8x the weights' data) it lost:
+/// 0.82x on the 30-tile 256->512 8x10 forward, 0.80-0.88x on the 100-tile 256->512 14x20
+/// forward and input gradient (the 128->256 16x20 ones 0.97-1.08x).
+fn panel_split(tiles: usize, m: usize, stride: usize) -> bool {
+    let threads = rayon::current_num_threads().max(1);
+    stride == 1 && tiles >= OG && tiles.div_ceil(NT) < 2 * threads && m.div_ceil(NT) >= threads
+}
+
+/// Output channels `o0..o0 + 64` (a panel) of the stride-1 transformed weights, as the tile
+/// kernel's panels, one per position: `u[xi v_plane(c) + 64 p + j] = U[xi][o0 + j][p]`
+/// (zero past `m`). The positions' planes are a line apart from a multiple of 4 KiB, as
+/// [`v_plane`]'s: 128 KiB apart, the 16 stores of a step all fell into one L1 set (30 % of a
+/// 4x5 layer's time).
+///
+/// Eight output channels at a time where their kernels are nine floats a constant stride
+/// apart (row-major weights, and the flipped kernel of an input gradient): eight kernels
+/// through an 8x8 transpose, so that the taps are vectors over the output channels.
+///
+/// # Safety
+/// `src` describes an `m x 9 c` matrix; `u` holds `XI x v_plane(c)` floats; AVX2 and FMA are
+/// present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: usize, u: *mut f32) {
+    let half = _mm256_set1_ps(0.5);
+    // Output channels o..o + 8 of input channel p: their kernels' first float, the stride
+    // from one to the next and from one input channel to the next, reversed or not.
+    let run = |o: usize, p: usize| match *src {
+        WeightSrc::Mat { ptr, rs, cs: 1 } if o + 8 <= m => {
+            Some((ptr.offset(o as isize * rs).add(9 * p), rs, 9, false))
+        }
+        WeightSrc::Flipped { ptr, m: mf, kk: 9 } if o + 8 <= m => {
+            Some((ptr.add((p * mf + o) * 9), 9, 9 * mf as isize, true))
+        }
+        _ => None,
+    };
+    let one = |p: usize, j: usize| {
+        let o = o0 + j;
+        let g: [__m256; 9] = if let Some((base, step, next, rev)) = run(o, p) {
+            // The same kernels PF_AHEAD input channels on, into L1.
+            for i in 0..8 {
+                let ahead = base.wrapping_offset(i as isize * step + PF_AHEAD * next);
+                _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+            }
+            kernels8(base, step, rev)
+        } else {
+            // Channels past m (zero) or a layout without the constant stride.
+            std::array::from_fn(|tap| {
+                let lane: [f32; 8] = std::array::from_fn(|i| {
+                    if o + i < m {
+                        src.at(o + i, 9 * p + tap)
+                    } else {
+                        0.0
+                    }
+                });
+                _mm256_loadu_ps(lane.as_ptr())
+            })
+        };
+        let add = |a, b| _mm256_add_ps(a, b);
+        let sub = |a, b| _mm256_sub_ps(a, b);
+        let vals = transform_kernel(&g, add, sub, |a| _mm256_mul_ps(a, half));
+        for (xi, v) in vals.iter().enumerate() {
+            _mm256_store_ps(u.add(xi * v_plane(c) + p * NT + j), *v);
+        }
+    };
+    // The flipped kernels of one input channel (the convolution's output channel) are one
+    // contiguous run over the panel's channels: input channels outside. Row-major weights
+    // are read eight rows at a time along the depth: eight streams (64 at a time, one per
+    // channel of the panel, the prefetchers did not follow: 40 % of a 4x5 layer's time went
+    // to these loads). (One loop, so that `one` is inlined once: two call sites left it a
+    // call with its values spilled, 1.1-1.2x slower.)
+    let by_depth = matches!(src, WeightSrc::Flipped { .. });
+    let (outer, inner) = if by_depth { (c, NT / 8) } else { (NT / 8, c) };
+    for a in 0..outer {
+        for b in 0..inner {
+            let (p, j) = if by_depth { (a, 8 * b) } else { (b, 8 * a) };
+            one(p, j);
+        }
+    }
+}
+
+/// [`crate::shift_gemm_t::kernel_t_avx2`] for one strip count.
+#[cfg(target_arch = "x86_64")]
+type KernelFn = unsafe fn(
+    usize,
+    *const f32,
+    *const usize,
+    *const usize,
+    *const u32,
+    *const f32,
+    *mut f32,
+    bool,
+);
+
+/// [`conv3x3`] at stride 1 for the output-channel panels `jp0..jp1` (64 channels each) and
+/// all `tiles`: the products with the operands the other way round from [`run_tiles`]'s,
+/// the transformed weights along the vectors and six tiles the tile kernel's "pixels", as in
+/// the direct channel-vector product.
+///
+/// With fewer tiles than two blocks per thread (the 4x5 maps' 30, the 7x10 and 8x10 maps'
+/// 100), splitting the tiles left threads idle or each reading all of `U` for one block.
+/// Here each thread transforms the input of every tile (few tiles: cheap) and the weights of
+/// its own channels only, a panel at a time (never the whole `U` to memory and back), and
+/// reads each weight panel once per six tiles.
+///
+/// # Safety
+/// `pb` (stride 1) describes valid input and output and `src` its `m x 9 c` weights; AVX2
+/// and FMA are present; no other thread writes panels `jp0..jp1`' channels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_panels(pb: &Problem, src: &WeightSrc, tiles: usize, (jp0, jp1): (usize, usize)) {
+    debug_assert!(pb.stride == 1 && !pb.transposed);
+    if tiles == 0 {
+        return;
+    }
+    let (c, m) = (pb.inp.c, pb.m);
+    let plane = v_plane(c);
+    // Each block of NT tiles' V, one after another.
+    let blocks = tiles.div_ceil(NT);
+    let mut v = scratch::take(blocks * XI * plane);
+    let mut segs = Vec::new();
+    for blk in 0..blocks {
+        let (t0, t1) = (blk * NT, (blk * NT + NT).min(tiles));
+        pb.inp.segments(t0, t1, &mut segs);
+        input_transform(
+            &pb.inp,
+            &segs,
+            t0,
+            v.as_mut_ptr().add(blk * XI * plane),
+            plane,
+        );
+    }
+    // Tile t's lane of position 0, input channel 0 in v.
+    let lane = |t: usize| (t / NT) * XI * plane + t % NT;
+    let groups = tiles.div_ceil(OG);
+    let mut acc = scratch::take(XI * groups * OG * NT);
+    let mut u = scratch::take(XI * plane);
+    let offs: Vec<usize> = (0..PKC.min(c)).map(|p| p * NT).collect();
+    for jp in jp0..jp1 {
+        let kernel: KernelFn = match (m - jp * NT).min(NT).div_ceil(16) {
+            1 => crate::shift_gemm_t::kernel_t_avx2::<1, false>,
+            2 => crate::shift_gemm_t::kernel_t_avx2::<2, false>,
+            3 => crate::shift_gemm_t::kernel_t_avx2::<3, false>,
+            _ => crate::shift_gemm_t::kernel_t_avx2::<4, false>,
+        };
+        filter_panel(src, (jp * NT, m), c, u.as_mut_ptr());
+        for pc in (0..c).step_by(PKC) {
+            let kc = PKC.min(c - pc);
+            for xi in 0..XI {
+                let panel = u.as_ptr().add(xi * plane + pc * NT);
+                for tg in 0..groups {
+                    // The group's six tiles (the last one repeated past the end).
+                    let at: [usize; OG] = std::array::from_fn(|i| {
+                        lane((tg * OG + i).min(tiles - 1)) + xi * plane + pc * NT
+                    });
+                    let ct = acc.as_mut_ptr().add((xi * groups + tg) * OG * NT);
+                    let (vp, ap, op) = (v.as_ptr(), at.as_ptr(), offs.as_ptr());
+                    kernel(kc, vp, ap, op, std::ptr::null(), panel, ct, pc == 0);
+                }
+            }
+        }
+        output_panel(pb, jp, acc.as_ptr(), tiles);
+    }
+    scratch::give(v);
+    scratch::give(acc);
+    scratch::give(u);
+}
+
+/// [`run_panels`] over `tiles` tiles with the 64-channel output panels split evenly among
+/// the threads.
+///
+/// # Safety
+/// As for [`run_panels`], over all of `pb`'s output channels.
+#[cfg(target_arch = "x86_64")]
+unsafe fn split_panels(pb: &Problem, src: &WeightSrc, tiles: usize) {
+    let panels = pb.m.div_ceil(NT);
+    let threads = rayon::current_num_threads().max(1).min(panels);
+    (0..threads).into_par_iter().for_each(|t| {
+        let (j0, j1) = (t * panels / threads, (t + 1) * panels / threads);
+        // SAFETY: as for the function; each thread writes its own panels' channels.
+        unsafe { run_panels(pb, src, tiles, (j0, j1)) }
+    });
+}
+
+/// [`run_panels`]' output transform for panel `jp`: per tile and eight channels `y = A^T M
+/// A + bias`, `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`, from the accumulator blocks `acc`
+/// (`M[xi][group][6][64]`, the channels along the vectors) into the NCHW output.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_panel(pb: &Problem, jp: usize, acc: *const f32, tiles: usize) {
+    let ((h, w), m) = (pb.out_hw, pb.m);
+    let groups = tiles.div_ceil(OG);
+    let (add, sub) = (|a, b| _mm256_add_ps(a, b), |a, b| _mm256_sub_ps(a, b));
+    let a_t = |v: [__m256; 4]| [add(add(v[0], v[1]), v[2]), sub(sub(v[1], v[2]), v[3])];
+    let mut vals = [[0.0f32; 8]; 4];
+    for t in 0..tiles {
+        let (b, ty, tx) = pb.inp.at(t);
+        let (oy, ox) = (2 * ty, 2 * tx);
+        let (g, i) = (t / OG, t % OG);
+        for o0 in (jp * NT..m.min(jp * NT + NT)).step_by(8) {
+            let at = |xi: usize| {
+                _mm256_load_ps(acc.add(((xi * groups + g) * OG + i) * NT + o0 - jp * NT))
+            };
+            // A^T over the columns of each of M's rows, then over the rows.
+            let rows: [[__m256; 2]; 4] =
+                std::array::from_fn(|r| a_t(std::array::from_fn(|k| at(4 * r + k))));
+            let lanes = 8.min(m - o0);
+            let bias = match pb.bias {
+                Some(bv) => {
+                    let l: [f32; 8] =
+                        std::array::from_fn(|k| if k < lanes { bv[o0 + k] } else { 0.0 });
+                    _mm256_loadu_ps(l.as_ptr())
+                }
+                None => _mm256_setzero_ps(),
+            };
+            for dx in 0..2 {
+                let out = a_t(std::array::from_fn(|r| rows[r][dx]));
+                for dy in 0..2 {
+                    _mm256_storeu_ps(vals[2 * dy + dx].as_mut_ptr(), add(out[dy], bias));
+                }
+            }
+            for (px, lane_vals) in vals.iter().enumerate() {
+                let (y0, x0) = (oy + px / 2, ox + px % 2);
+                if y0 < h && x0 < w {
+                    let first = pb.y.add((b * m + o0) * h * w + y0 * w + x0);
+                    for (k, &val) in lane_vals[..lanes].iter().enumerate() {
+                        *first.add(k * h * w) = val;
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// `y = A^T M A (+ bias)` for the block's tiles (from `t0`), written into the NCHW output,
 /// with `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]` (`S2`: `[[1, 1, 0, 1, 0], [0, 1, 1, 0, 1]]`,
 /// [`transform_kernel_s2`]); `acc` holds `M[xi][og][6][NT]`.
@@ -814,8 +1091,27 @@ pub(crate) unsafe fn conv3x3(
     g: &Conv2dGeom,
     y: &mut [f32],
 ) {
+    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
+    let panels = panel_split(tiles, g.c_out, g.stride);
+    conv3x3_split(x, src, bias, g, y, panels)
+}
+
+/// [`conv3x3`] with the output channels split among the threads ([`run_panels`], stride 1)
+/// when `panels`, else the tiles.
+///
+/// # Safety
+/// As for [`conv3x3`] (with AVX2 and FMA the only condition of [`ok`] on the CPU), and
+/// stride 1 when `panels`.
+#[cfg(target_arch = "x86_64")]
+unsafe fn conv3x3_split(
+    x: &[f32],
+    src: WeightSrc,
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    y: &mut [f32],
+    panels: bool,
+) {
     let (c, m) = (g.c_in, g.c_out);
-    let u = filter_transform(&src, m, c, g.stride);
     let out_hw = (g.out_h(), g.out_w());
     let inp = Tiling {
         x: x.as_ptr(),
@@ -826,16 +1122,22 @@ pub(crate) unsafe fn conv3x3(
         ty: out_hw.0.div_ceil(2),
     };
     let tiles = g.n * inp.tx * inp.ty;
-    let pb = Problem {
+    let mut pb = Problem {
         inp,
         stride: g.stride,
         transposed: false,
-        u: u.as_ptr(),
+        u: std::ptr::null(),
         m,
         bias,
         y: y.as_mut_ptr(),
         out_hw,
     };
+    if panels {
+        assert_eq!(g.stride, 1, "conv3x3_split: the panels are for stride 1");
+        return split_panels(&pb, &src, tiles);
+    }
+    let u = filter_transform(&src, m, c, g.stride);
+    pb.u = u.as_ptr();
     // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
     // 14x20 maps' 350 tiles split 192 / 158).
     let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
@@ -864,7 +1166,7 @@ pub(crate) fn s2_input_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
         && (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)
         && g.c_in >= 16
         && g.c_out > 0
-        && tiles.div_ceil(NT) >= 2 * rayon::current_num_threads().max(1)
+        && tile_split(tiles, 2)
 }
 
 /// `gx[b, c] = sum_o` the input gradient of the 3x3 stride-2 padding-1 convolution of
@@ -896,7 +1198,6 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
         m,
         kk: 9,
     };
-    let u = filter_transform(&src, m, c, 2);
     let inp = Tiling {
         x: gy.as_ptr(),
         c,
@@ -906,6 +1207,7 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
         ty: g.h.div_ceil(4),
     };
     let tiles = g.n * inp.tx * inp.ty;
+    let u = filter_transform(&src, m, c, 2);
     let pb = Problem {
         inp,
         stride: 2,
@@ -1486,46 +1788,60 @@ mod tests {
         let w64: Vec<f64> = wt.iter().map(|&v| v as f64).collect();
         let b64: Vec<f64> = bias.iter().map(|&v| v as f64).collect();
         let mut want = vec![0.0f64; g.y_len()];
-        conv2d_forward_naive(&x64, &w64, Some(&b64), &g, &mut want);
-        let mut y = vec![f32::NAN; g.y_len()];
-        let src = WeightSrc::Mat {
-            ptr: wt.as_ptr(),
-            rs: k as isize,
-            cs: 1,
+        // Both splits at stride 1 (the tiles', the output channels'), whichever the gates
+        // would pick for this shape on this machine.
+        let splits: &[bool] = if stride == 1 {
+            &[false, true]
+        } else {
+            &[false]
         };
-        unsafe { conv3x3(&x, src, Some(&bias), &g, &mut y) };
-        compare(&y, &want, "forward");
-        // Transposed weights (stored [9 c_in, c_out]), no bias.
-        let wtr: Vec<f32> = (0..k * c_out)
-            .map(|i| wt[(i % c_out) * k + i / c_out])
-            .collect();
-        conv2d_forward_naive(&x64, &w64, None, &g, &mut want);
-        let src = WeightSrc::Mat {
-            ptr: wtr.as_ptr(),
-            rs: 1,
-            cs: c_out as isize,
-        };
-        y.fill(f32::NAN);
-        unsafe { conv3x3(&x, src, None, &g, &mut y) };
-        compare(&y, &want, "transposed weights");
-        // The flipped kernel of an input gradient: weights [c_in (its outputs), c_out, 3, 3]
-        // read as w[o, 9 c + t] = wf[c, o, 8 - t].
-        let wf: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
-        let flipped: Vec<f64> = (0..c_out * k)
-            .map(|i| {
-                let (o, p) = (i / k, i % k);
-                wf[((p / 9) * c_out + o) * 9 + 8 - p % 9] as f64
-            })
-            .collect();
-        conv2d_forward_naive(&x64, &flipped, None, &g, &mut want);
-        let src = WeightSrc::Flipped {
-            ptr: wf.as_ptr(),
-            m: c_out,
-            kk: 9,
-        };
-        y.fill(f32::NAN);
-        unsafe { conv3x3(&x, src, None, &g, &mut y) };
-        compare(&y, &want, "flipped");
+        for &panels in splits {
+            let what = |s: &str| format!("{s} (panels {panels})");
+            // SAFETY: AVX2 and FMA checked above; the slices hold what g describes.
+            let run = |x: &[f32], src, bias, g: &Conv2dGeom, y: &mut [f32]| unsafe {
+                conv3x3_split(x, src, bias, g, y, panels)
+            };
+            let mut y = vec![f32::NAN; g.y_len()];
+            let src = WeightSrc::Mat {
+                ptr: wt.as_ptr(),
+                rs: k as isize,
+                cs: 1,
+            };
+            conv2d_forward_naive(&x64, &w64, Some(&b64), &g, &mut want);
+            run(&x, src, Some(&bias), &g, &mut y);
+            compare(&y, &want, &what("forward"));
+            // Transposed weights (stored [9 c_in, c_out]), no bias.
+            let wtr: Vec<f32> = (0..k * c_out)
+                .map(|i| wt[(i % c_out) * k + i / c_out])
+                .collect();
+            conv2d_forward_naive(&x64, &w64, None, &g, &mut want);
+            let src = WeightSrc::Mat {
+                ptr: wtr.as_ptr(),
+                rs: 1,
+                cs: c_out as isize,
+            };
+            y.fill(f32::NAN);
+            run(&x, src, None, &g, &mut y);
+            compare(&y, &want, &what("transposed weights"));
+            // The flipped kernel of an input gradient: weights [c_in (its outputs), c_out, 3, 3]
+            // read as w[o, 9 c + t] = wf[c, o, 8 - t].
+            let wf: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
+            let flipped: Vec<f64> = (0..c_out * k)
+                .map(|i| {
+                    let (o, p) = (i / k, i % k);
+                    wf[((p / 9) * c_out + o) * 9 + 8 - p % 9] as f64
+                })
+                .collect();
+            conv2d_forward_naive(&x64, &flipped, None, &g, &mut want);
+            let src = WeightSrc::Flipped {
+                ptr: wf.as_ptr(),
+                m: c_out,
+                kk: 9,
+            };
+            y.fill(f32::NAN);
+            run(&x, src, None, &g, &mut y);
+            compare(&y, &want, &what("flipped"));
+        }
     }
 
     #[test]
@@ -1539,6 +1855,9 @@ mod tests {
         check(1, 3, 16, 13, 22, 23);
         check(1, 2, 5, 17, 3, 16);
         check(1, 1, 200, 4, 5, 40);
+        // Three output panels (the last of 22 channels), two depth blocks of the panels'
+        // products.
+        check(1, 2, 70, 4, 5, 150);
     }
 
     #[test]
