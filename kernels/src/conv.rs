@@ -19,10 +19,9 @@
 //!   (`backward_input_phased`), else gemm + col2im accumulated by phase;
 //! - 1x1 weight gradients with at most `FEW_OUTPUTS` outputs: dot products.
 //!
-//! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward,
-//! 1x1 stride-2 forwards and stride-1 input gradients as channel-vector products
-//! (`channel_vectors_ok`, `stem_channel_vectors_ok`, `pointwise_s2_channel_vectors_ok`), of
-//! which the 3x3 stride-1 padding-1 ones with a block of 64
+//! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward
+//! and stride-1 input gradients as channel-vector products (`channel_vectors_ok`,
+//! `stem_channel_vectors_ok`), of which the 3x3 stride-1 padding-1 ones with a block of 64
 //! 2x2 tiles per thread (or six tiles and a 64-channel panel per thread) and the stride-2
 //! ones with two blocks per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight
 //! gradients of kernels over 1x1 on the shifted path
@@ -1230,29 +1229,11 @@ fn stem_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
     level == Level::Avx2Fma && (g.kh, g.kw, g.stride) == (7, 7, 2) && (16..=512).contains(&g.c_out)
 }
 
-/// True when the forward convolution `g` is a 1x1 stride-2 unpadded one (ResNet's
-/// downsampling shortcut) with 16-512 output channels on AVX2+FMA, which then runs as a
-/// channel-vector product too (its input read through the stride-2 phase split).
-///
-/// On the portable path (a strided im2col copy, then `matrixmultiply` per group of images
-/// and the group's output unpacked) it ran at 38-90 GFLOP/s here. A/B on a 2-core EPYC
-/// (Zen 3, AVX2), pair medians of 8, two runs: 1.38-1.54x (64->128 56x80), 1.23-1.37x
-/// (128->256 28x40), 1.17-1.39x (256->512 14x20), 1.51-1.57x (64->128 32x40), 1.39-1.66x
-/// (128->256 16x20), 1.31-1.47x (256->512 8x10).
-/// (AVX-512 keeps its in-place product, measured on its own machine.)
-fn pointwise_s2_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
-    level == Level::Avx2Fma
-        && (g.kh, g.kw, g.stride, g.pad) == (1, 1, 2, 0)
-        && (16..=512).contains(&g.c_out)
-}
-
 /// True when the forward convolution `g` at `level` runs as a channel-vector product.
 fn forward_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
     !g.is_pointwise()
         && g.k_len() > 0
-        && (channel_vectors_ok(g, false)
-            || stem_channel_vectors_ok(g, level)
-            || pointwise_s2_channel_vectors_ok(g, level))
+        && (channel_vectors_ok(g, false) || stem_channel_vectors_ok(g, level))
 }
 
 /// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
@@ -2973,46 +2954,6 @@ mod tests {
         }
         #[cfg(not(target_arch = "x86_64"))]
         let _ = g;
-    }
-
-    /// 1x1 stride-2 forwards (the channel-vector product on AVX2 with FMA) against the
-    /// generic f64 path: odd and even sizes, one image and several, channel counts off the
-    /// 16-channel strips and the 64-channel panels, with and without a bias.
-    #[test]
-    fn pointwise_stride_2_forwards_match_f64() {
-        let g = square;
-        for geom in [
-            g(1, 16, 9, 11, 16, 1, 2, 0),
-            g(3, 20, 8, 13, 20, 1, 2, 0),
-            g(2, 70, 7, 64, 70, 1, 2, 0),
-            g(5, 130, 14, 20, 150, 1, 2, 0),
-        ] {
-            #[cfg(target_arch = "x86_64")]
-            if channel_level::<f32>() == Some(Level::Avx2Fma) {
-                assert_eq!(forward_channel_level::<f32>(&geom), Some(Level::Avx2Fma));
-            }
-            let (x, w, bias) = (
-                rnd(geom.x_len(), 81),
-                rnd(geom.w_len(), 82),
-                rnd(geom.c_out, 83),
-            );
-            let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-            for b in [None, Some(&bias)] {
-                let mut want = vec![0.0; geom.y_len()];
-                conv2d_forward_naive(&x, &w, b.map(|v| v.as_slice()), &geom, &mut want);
-                let mut got = vec![f32::NAN; geom.y_len()];
-                let b32 = b.map(|v| f(v));
-                conv2d_forward(&f(&x), &f(&w), b32.as_deref(), &geom, &mut got);
-                let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                for (i, (p, q)) in want.iter().zip(&got).enumerate() {
-                    assert!(
-                        (p - *q as f64).abs() <= 1e-5 * scale,
-                        "{geom:?} (bias {}): element {i}: {q} against {p}",
-                        b.is_some()
-                    );
-                }
-            }
-        }
     }
 
     /// 3x3 stride-1 and stride-2 layers in f32 (by Winograd's F(2x2, 3x3) on AVX2 with FMA,
