@@ -743,8 +743,9 @@ fn panel_split(tiles: usize, m: usize, stride: usize) -> bool {
 /// Output channels `o0..o0 + 64` (a panel) of the stride-1 transformed weights, as the tile
 /// kernel's panels, one per position: `u[xi v_plane(c) + 64 p + j] = U[xi][o0 + j][p]`
 /// (zero past `m`). The positions' planes are a line apart from a multiple of 4 KiB, as
-/// [`v_plane`]'s: 128 KiB apart, the 16 stores of a step all fell into one L1 set (30 % of a
-/// 4x5 layer's time).
+/// [`v_plane`]'s, so that the 16 stores of a step do not all fall into one L1 set (with the
+/// planes 128 KiB apart they did, and a profile put the time after the stores; the A/B
+/// difference was within the noise).
 ///
 /// Eight output channels at a time where their kernels are nine floats a constant stride
 /// apart (row-major weights, and the flipped kernel of an input gradient): eight kernels
@@ -800,9 +801,10 @@ unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: usize, u: *m
     // The flipped kernels of one input channel (the convolution's output channel) are one
     // contiguous run over the panel's channels: input channels outside. Row-major weights
     // are read eight rows at a time along the depth: eight streams (64 at a time, one per
-    // channel of the panel, the prefetchers did not follow: 40 % of a 4x5 layer's time went
-    // to these loads). (One loop, so that `one` is inlined once: two call sites left it a
-    // call with its values spilled, 1.1-1.2x slower.)
+    // channel of the panel, the prefetchers did not follow: the loads were most of the 42 %
+    // of a 4x5 layer's samples in this transform). (One loop, so that `one` is inlined
+    // once: with two call sites it stayed a call, its values spilled to the stack; A/B
+    // 1.02-1.05x.)
     let by_depth = matches!(src, WeightSrc::Flipped { .. });
     let (outer, inner) = if by_depth { (c, NT / 8) } else { (NT / 8, c) };
     for a in 0..outer {
