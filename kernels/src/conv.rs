@@ -19,15 +19,14 @@
 //!   (`backward_input_phased`), else gemm + col2im accumulated by phase;
 //! - 1x1 weight gradients with at most `FEW_OUTPUTS` outputs: dot products.
 //!
-//! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward
-//! and stride-1 input gradients as channel-vector products (`channel_vectors_ok`,
-//! `stem_channel_vectors_ok`), of which the 3x3 stride-1 padding-1 ones with a block of 64
-//! 2x2 tiles per thread (or six tiles and a 64-channel panel per thread) and the stride-2
-//! ones with two blocks per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight
-//! gradients of kernels over 1x1 on the shifted path
-//! where `shifted_weight_level` allows (wide maps, the stems, 16x20 maps with at most 128
-//! output channels); everything else portable, the wide maps' other weight gradients in
-//! pixel chunks (`backward_weight_chunked`).
+//! With AVX2 and FMA but no AVX-512 (f32): 3x3 forwards, the 7x7 stride-2 stem's forward and
+//! stride-1 input gradients as channel-vector products (`channel_vectors_ok`,
+//! `stem_channel_vectors_ok`), of which the 3x3 stride-1 padding-1 ones with a block of 64 2x2
+//! tiles per thread (or six tiles and a 64-channel panel per thread) and the stride-2 ones with
+//! two blocks per thread run by Winograd's F(2x2, 3x3) (`crate::winograd`); weight gradients of
+//! kernels over 1x1 on the shifted path where `shifted_weight_level` allows (wide maps, the
+//! stems, 16x20 maps with at most 128 output channels); everything else portable, the wide
+//! maps' other weight gradients in pixel chunks (`backward_weight_chunked`).
 //!
 //! The thresholds were set by measurement (`cargo run --release -p furrow-kernels --example
 //! conv_bench`, A/B on the keypoint net's shapes).

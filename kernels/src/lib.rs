@@ -16,19 +16,19 @@
 //! one such product per phase. Narrow maps pack the im2col operand straight from the input
 //! ("implicit im2col"). On CPUs with AVX2 and FMA but no AVX-512, the channel-vector product
 //! (3x3 forwards, 7x7 stride-2 forwards and stride-1 input gradients) runs with its own AVX2
-//! micro-kernel on the same panels and tiles (the stem's forward over three input channels
-//! with the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least
-//! a block of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16
-//! products run on that micro-kernel, with fewer tiles (the 4x5-8x10 maps) and a 64-channel
-//! panel per thread the output channels split among the threads instead, and stride-2 forwards and input gradients with two
-//! blocks per thread by its stride-2 form, 25 products; the stride-1 weight gradients too,
-//! with two blocks per thread, the products on the same micro-kernel up to 192 input
-//! channels and on `matrixmultiply` above), and the other weight gradients of the wide maps
-//! (and the stems) run as the same row-pointer products as on AVX-512, with an AVX2 kernel
-//! and `gy` packed straight from NCHW. Everything else (f64, other CPUs, and on AVX2 the
-//! small maps' weight gradients, the small maps' strided input gradients and 1x1 products)
-//! takes the portable path: explicit im2col plus `matrixmultiply` (which has its own
-//! AVX2/FMA kernels, picked at run time).
+//! micro-kernel on the same panels and tiles (the stem's forward over three input channels with
+//! the output pixels along the vectors instead, `stem`; 3x3 stride-1 ones with at least a block
+//! of 64 2x2 tiles per thread by Winograd's F(2x2, 3x3), `winograd`, whose 16 products run on
+//! that micro-kernel, with fewer tiles (the 4x5-8x10 maps) and a 64-channel panel per thread
+//! the output channels split among the threads instead, and stride-2 forwards and input
+//! gradients with two blocks per thread by its stride-2 form, 25 products; the stride-1 weight
+//! gradients too, with two blocks per thread, the products on the same micro-kernel up to 192
+//! input channels and on `matrixmultiply` above), and the other weight gradients of the wide
+//! maps (and the stems) run as the same row-pointer products as on AVX-512, with an AVX2 kernel
+//! and `gy` packed straight from NCHW. Everything else (f64, other CPUs, and on AVX2 the small
+//! maps' weight gradients, the small maps' strided input gradients and 1x1 products) takes the
+//! portable path: explicit im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels,
+//! picked at run time).
 //! Plain loops (batch norm) are built for AVX-512, AVX2+FMA and the baseline and dispatched at
 //! run time (`simd`). Every path is tested against naive scalar references or the f64 generic
 //! path.
