@@ -372,21 +372,15 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
                 ]
             };
             let dst = v.add(ci * NT + t8);
-            let put = |r: usize, vals: [__m256; 4]| {
-                for (k, val) in vals.into_iter().enumerate() {
-                    _mm256_storeu_ps(dst.add((4 * r + k) * plane), val);
-                }
-            };
-            let sub =
-                |a: [__m256; 4], b: [__m256; 4]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
             // B^T over the patch rows, two rows live at a time: V0 = r0 - r2, V1 = r1 + r2,
             // V2 = r2 - r1, V3 = r1 - r3.
             let (r0, r2) = (row(0), row(2));
-            put(0, sub(r0, r2));
+            put(0, sub_vectors(r0, r2));
             let r1 = row(1);
             put(1, std::array::from_fn(|k| _mm256_add_ps(r1[k], r2[k])));
-            put(2, sub(r2, r1));
-            put(3, sub(r1, row(3)));
+            put(2, sub_vectors(r2, r1));
+            put(3, sub_vectors(r1, row(3)));
         }
     }
 }
@@ -421,22 +415,38 @@ unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut 
                 [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
             };
             let dst = v.add(ci * NT + 8 * gi);
-            let put = |r: usize, vals: [__m256; 5]| {
-                for (k, val) in vals.into_iter().enumerate() {
-                    _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
-                }
-            };
-            let sub =
-                |a: [__m256; 5], b: [__m256; 5]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
             // B^T over the patch rows: V0 = r0 - r2, V1 = r2, V2 = r4 - r2, V3 = r1, V4 = r3.
             let r2 = row(2);
-            put(0, sub(row(0), r2));
+            put(0, sub_vectors(row(0), r2));
             put(1, r2);
-            put(2, sub(row(4), r2));
+            put(2, sub_vectors(row(4), r2));
             put(3, row(1));
             put(4, row(3));
         }
     }
+}
+
+/// Row `r` of a tile group's transformed positions, `N` of them (`vals[k]` is position
+/// `N r + k`), stored at `dst` in planes `plane` floats apart.
+///
+/// # Safety
+/// `dst` has room for the positions; AVX2 and FMA are present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn put_positions<const N: usize>(dst: *mut f32, plane: usize, r: usize, vals: [__m256; N]) {
+    for (k, val) in vals.into_iter().enumerate() {
+        _mm256_storeu_ps(dst.add((N * r + k) * plane), val);
+    }
+}
+
+/// `a - b`, vector by vector.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sub_vectors<const N: usize>(a: [__m256; N], b: [__m256; N]) -> [__m256; N] {
+    std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]))
 }
 
 /// Offsets (floats from patch column 0 of lane 0) of [`input_transform_s2`]'s loads of a
@@ -1261,18 +1271,12 @@ unsafe fn input_transform_s2t(
                 [_mm256_sub_ps(e0, e1), e1, _mm256_sub_ps(e2, e1), e0, e1]
             };
             let dst = v.add(ci * NT + 8 * gi);
-            let put = |r: usize, vals: [__m256; 5]| {
-                for (k, val) in vals.into_iter().enumerate() {
-                    _mm256_storeu_ps(dst.add((5 * r + k) * plane), val);
-                }
-            };
-            let sub =
-                |a: [__m256; 5], b: [__m256; 5]| std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]));
+            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
             // B^T over the rows: V0 = r0 - r1, V1 = r1, V2 = r2 - r1, V3 = r0, V4 = r1.
             let (r0, r1) = (row(0), row(1));
-            put(0, sub(r0, r1));
+            put(0, sub_vectors(r0, r1));
             put(1, r1);
-            put(2, sub(row(2), r1));
+            put(2, sub_vectors(row(2), r1));
             put(3, r0);
             put(4, r1);
         }
@@ -1901,6 +1905,18 @@ mod tests {
         );
     }
 
+    /// `(n, c_in, h, w, c_out)` of the gradient tests: odd and even sizes, one image and
+    /// several, tile rows of 1-11 tiles, blocks that end mid-row, channel counts off the
+    /// 6-channel groups (at least the 16 input channels both gradients need).
+    const GRADIENT_SHAPES: [(usize, usize, usize, usize, usize); 6] = [
+        (1, 16, 1, 1, 16),
+        (1, 17, 5, 7, 19),
+        (2, 24, 6, 9, 20),
+        (3, 16, 13, 22, 23),
+        (2, 40, 17, 3, 16),
+        (1, 100, 16, 21, 64),
+    ];
+
     /// `v` in f64.
     fn widen(v: &[f32]) -> Vec<f64> {
         v.iter().map(|&a| a as f64).collect()
@@ -1922,12 +1938,9 @@ mod tests {
         // Odd and even sizes (an odd one's last input row and column get one tap only),
         // one image and several, tile rows of 1-10 tiles, blocks that end mid-row, rows of
         // 32 pixels and more (whole stores), channel counts off the 6-channel groups.
-        check_s2_input_gradient(1, 16, 1, 1, 16);
-        check_s2_input_gradient(1, 17, 5, 7, 19);
-        check_s2_input_gradient(2, 24, 6, 9, 20);
-        check_s2_input_gradient(3, 16, 13, 22, 23);
-        check_s2_input_gradient(2, 40, 17, 3, 16);
-        check_s2_input_gradient(1, 100, 16, 21, 64);
+        for (n, c_in, h, w, c_out) in GRADIENT_SHAPES {
+            check_s2_input_gradient(n, c_in, h, w, c_out);
+        }
         check_s2_input_gradient(2, 20, 36, 40, 18);
         check_s2_input_gradient(1, 30, 9, 70, 110);
     }
@@ -2002,12 +2015,9 @@ mod tests {
     fn weight_gradient_matches_the_direct_one() {
         // Odd and even sizes, one image and several, tile rows of 1-11 tiles, blocks that end
         // mid-row, channel counts off the 6-channel groups and the 8- and 64-channel panels.
-        check_weight_gradient(1, 16, 1, 1, 16);
-        check_weight_gradient(1, 17, 5, 7, 19);
-        check_weight_gradient(2, 24, 6, 9, 20);
-        check_weight_gradient(3, 16, 13, 22, 23);
-        check_weight_gradient(2, 40, 17, 3, 16);
-        check_weight_gradient(1, 100, 16, 21, 64);
+        for (n, c_in, h, w, c_out) in GRADIENT_SHAPES {
+            check_weight_gradient(n, c_in, h, w, c_out);
+        }
         check_weight_gradient(1, 33, 40, 44, 130);
     }
 
