@@ -1850,16 +1850,23 @@ mod tests {
         }
     }
 
+    /// `(n, c_in, h, w, c_out)` of the forward tests: odd and even sizes, one image and
+    /// several, channel counts off the 6-channel groups and the 96-deep blocks, tile rows of
+    /// 1-11 tiles, blocks that end mid-row.
+    const FORWARD_SHAPES: [(usize, usize, usize, usize, usize); 6] = [
+        (1, 1, 1, 1, 16),
+        (1, 3, 5, 7, 17),
+        (2, 8, 6, 9, 20),
+        (1, 100, 7, 10, 64),
+        (3, 16, 13, 22, 23),
+        (2, 5, 17, 3, 16),
+    ];
+
     #[test]
     fn matches_the_direct_convolution() {
-        // Odd and even sizes, one image and several, channel counts off the 6-channel groups
-        // and the 96-deep blocks, tile rows of 1-11 tiles, blocks that end mid-row.
-        check(1, 1, 1, 1, 1, 16);
-        check(1, 1, 3, 5, 7, 17);
-        check(1, 2, 8, 6, 9, 20);
-        check(1, 1, 100, 7, 10, 64);
-        check(1, 3, 16, 13, 22, 23);
-        check(1, 2, 5, 17, 3, 16);
+        for (n, c_in, h, w, c_out) in FORWARD_SHAPES {
+            check(1, n, c_in, h, w, c_out);
+        }
         check(1, 1, 200, 4, 5, 40);
         // Three output panels (the last of 22 channels), two depth blocks of the panels'
         // products.
@@ -1868,15 +1875,12 @@ mod tests {
 
     #[test]
     fn stride_2_matches_the_direct_convolution() {
-        // As above at stride 2: odd and even input sizes (an odd one has a last output row
-        // and column whose patches end in the padding), tile rows of 1-9 tiles, rows of
-        // 33 columns and more (unmasked loads), blocks ending mid-row.
-        check(2, 1, 1, 1, 1, 16);
-        check(2, 1, 3, 5, 7, 17);
-        check(2, 2, 8, 6, 9, 20);
-        check(2, 1, 100, 7, 10, 64);
-        check(2, 3, 16, 13, 22, 23);
-        check(2, 2, 5, 17, 3, 16);
+        // The same shapes at stride 2 (an odd input size has a last output row and column
+        // whose patches end in the padding), and rows of 33 columns and more (unmasked
+        // loads).
+        for (n, c_in, h, w, c_out) in FORWARD_SHAPES {
+            check(2, n, c_in, h, w, c_out);
+        }
         check(2, 1, 24, 12, 70, 30);
         check(2, 2, 9, 36, 37, 18);
     }
