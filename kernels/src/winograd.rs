@@ -35,7 +35,9 @@
 //! block of tiles (the tiles their depth) run, each thread into its own `dU`, on the same tile
 //! kernel up to 192 input channels (the output gradient transformed tile-major, so that its
 //! 64 channels are a panel's lanes and six input channels the kernel's "pixels"), and on
-//! `matrixmultiply` above.
+//! `matrixmultiply` above. With few tiles and many channel pairs (the 8x10-16x20 maps'
+//! deeper layers) the threads split the positions of one `dU` instead, over all the tiles at
+//! once ([`weight_gradient_by_positions`]), so that no thread's `dU` is summed into another's.
 //!
 //! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
@@ -1449,9 +1451,9 @@ unsafe fn output_gradient_tile(out: &Tiling, plans: &[SegPlan<2, 2>], o: usize) 
 }
 
 /// [`output_gradient_transform`] tile-major: `Mg[xi][o / 64][t - t0][o % 64]`, each
-/// position `plane` floats from the next and each of its 64-channel panels `64 x 64` (the tile
-/// kernel's panel layout, the tiles its depth). Per 8 channels and 8 tiles, the channels'
-/// vectors over the tiles through an 8x8 transpose.
+/// position `plane` floats from the next and each of its 64-channel panels `panel` floats from
+/// the next (`64 x 64` for a block: the tile kernel's panel layout, the tiles its depth). Per 8
+/// channels and 8 tiles, the channels' vectors over the tiles through an 8x8 transpose.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_gradient_transform_t(
@@ -1459,7 +1461,7 @@ unsafe fn output_gradient_transform_t(
     segs: &[Segment],
     t0: usize,
     mg: *mut f32,
-    plane: usize,
+    (plane, panel): (usize, usize),
 ) {
     let m = out.c;
     let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
@@ -1480,7 +1482,7 @@ unsafe fn output_gradient_transform_t(
                     b[j] = v;
                 }
             }
-            let dst = mg.add((o8 / NT) * NT * NT + 8 * gi * NT + o8 % NT);
+            let dst = mg.add((o8 / NT) * panel + 8 * gi * NT + o8 % NT);
             for (xi, b) in buf.iter().enumerate() {
                 let t = crate::shift_gemm_t::transpose8(*b);
                 for (k, v) in t.into_iter().enumerate() {
@@ -1511,7 +1513,9 @@ unsafe fn weight_gradient_tiles_on_kernel(
     let mut v = scratch::take(XI * pc);
     // The panels' lanes past m stay zero.
     let mut mg = scratch::take(XI * pm);
-    mg.fill(0.0);
+    if m % NT != 0 {
+        mg.fill(0.0);
+    }
     let offs: Vec<usize> = (0..NT).collect();
     let mut segs = Vec::new();
     let mut first = true;
@@ -1519,7 +1523,7 @@ unsafe fn weight_gradient_tiles_on_kernel(
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         inp.segments(t0, t1, &mut segs);
         input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
-        output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), pm);
+        output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), (pm, NT * NT));
         for xi in 0..XI {
             for op in 0..ops {
                 for cg in 0..cgs {
@@ -1550,6 +1554,76 @@ unsafe fn weight_gradient_tiles_on_kernel(
     du
 }
 
+/// The whole `dU` ([`du_index`]'s layout) over all `tiles`, its positions split among the
+/// threads: first every block's `V` and tile-major `Mg` into buffers of all the tiles (the
+/// blocks split among the threads), then per position, per 64-channel panel of `Mg` and per
+/// 6 input channels, the tile kernel over all the tiles as its depth, each accumulator block
+/// written once. With few tiles the tile split's per-thread `dU`, passed through once per
+/// block and then summed across the threads, cost more than its products.
+#[cfg(target_arch = "x86_64")]
+unsafe fn weight_gradient_by_positions(inp: &Tiling, out: &Tiling, tiles: usize) -> scratch::Buf {
+    let (c, m) = (inp.c, out.c);
+    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+    let blocks = tiles.div_ceil(NT);
+    let pc = v_plane(c);
+    // V: per block, its 16 positions' planes; Mg: per position, per panel, all the tiles.
+    let (vb, panel) = (XI * pc, blocks * NT * NT);
+    let pm = ops * panel;
+    let mut v = scratch::take(blocks * vb);
+    let mut mg = scratch::take(XI * pm);
+    if m % NT != 0 {
+        // The last panel's lanes past m.
+        mg.fill(0.0);
+    }
+    let (vp, mp) = (v.as_mut_ptr() as usize, mg.as_mut_ptr() as usize);
+    (0..blocks)
+        .into_par_iter()
+        .for_each_init(Vec::new, |segs, b| {
+            let (t0, t1) = (b * NT, (b * NT + NT).min(tiles));
+            inp.segments(t0, t1, segs);
+            // SAFETY: AVX2 and FMA (the caller's gate); block b's planes and columns are its own.
+            unsafe {
+                input_transform(inp, segs, t0, (vp as *mut f32).add(b * vb), pc);
+                output_gradient_transform_t(
+                    out,
+                    segs,
+                    t0,
+                    (mp as *mut f32).add(b * NT * NT),
+                    (pm, panel),
+                );
+            }
+        });
+    // Tile t of channel c at position xi: xi pc + c NT (the kernel's "pixel" rows) plus
+    // offs[t], the tile's block and lane.
+    let offs: Vec<usize> = (0..tiles).map(|t| t / NT * vb + t % NT).collect();
+    let mut du = scratch::take(XI * cgs * ops * OG * NT);
+    let dp = du.as_mut_ptr() as usize;
+    (0..XI).into_par_iter().for_each(|xi| {
+        for op in 0..ops {
+            for cg in 0..cgs {
+                let src: [usize; OG] =
+                    std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
+                // SAFETY: as above; each position's accumulator blocks are its own.
+                unsafe {
+                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+                        tiles,
+                        vp as *const f32,
+                        src.as_ptr(),
+                        offs.as_ptr(),
+                        std::ptr::null(),
+                        (mp as *const f32).add(xi * pm + op * panel),
+                        (dp as *mut f32).add(du_index(xi, cg * OG, op * NT, cgs, ops)),
+                        true,
+                    )
+                };
+            }
+        }
+    });
+    scratch::give(v);
+    scratch::give(mg);
+    du
+}
+
 /// Where `dU[xi][o][c]` lies in [`weight_gradient_tiles_on_kernel`]'s buffer: per position,
 /// per 6 input channels and per 64 output channels, a `6 x 64` accumulator block.
 fn du_index(xi: usize, c: usize, o: usize, cgs: usize, ops: usize) -> usize {
@@ -1567,29 +1641,72 @@ fn du_index(xi: usize, c: usize, o: usize, cgs: usize, ops: usize) -> usize {
 const KERNEL_PRODUCTS_MAX_C: usize = 192;
 
 /// True when the f32 weight gradient of `g` runs here by F(2x2, 3x3) at `level`: as for
-/// [`ok`], with at least 16 input channels too and two blocks of [`NT`] tiles per thread.
+/// [`ok`], with at least 16 input channels too, and two blocks of [`NT`] tiles per thread or
+/// the few tiles and many channel pairs of [`by_positions`].
 ///
 /// A/B against the direct weight gradients on a 2-core EPYC (Zen 3, AVX2), in-process pair
 /// medians of 6: 2.03x as fast on the 192->64 56x80 layer, 1.66x and 1.51x on the 384->128
 /// 28x40 and 768->256 14x20 ones, 1.36-1.59x on the 128->128 28x40, 256->256 14x20, 192->64
 /// 32x40 and 384->128 16x20 ones, 1.18-1.23x on the 64->64 56x80 and 32x40 and the 128->128
-/// 16x20 ones. With 100 tiles (50 per thread, one partial block each) it lost: 0.88x on the
-/// 256->256 8x10 layer, 1.01x on the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose
-/// per-thread sums of 4.2M floats cost more than the 50 tiles' products.
+/// 16x20 ones. With 100 tiles the tile split lost (0.88x on the 256->256 8x10 layer, 1.01x on
+/// the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose per-thread sums of 4.2M floats
+/// cost more than the 50 tiles' products); the split by positions won there.
 pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     ok(g, level)
         && g.stride == 1
         && g.c_in >= 16
-        && tiles >= 2 * NT * rayon::current_num_threads().max(1)
+        && (tiles >= 2 * NT * rayon::current_num_threads().max(1)
+            || by_positions(tiles, g.c_in, g.c_out))
+}
+
+/// Most tiles and fewest channel pairs (`c_in c_out`) at which the weight gradient splits its
+/// positions among the threads ([`weight_gradient_by_positions`]) rather than its tiles.
+///
+/// A/B against the tile split (or, below two blocks per thread, the direct weight gradient)
+/// on a 2-core EPYC (Zen 3, AVX2), in-process pair medians of 8-10 over three runs: 0.70-0.78x
+/// the time on the 384->128 16x20 layer (400 tiles), 0.80-0.83x on the 768->256 14x20 one
+/// (350), 0.81-0.91x on the 256->256 14x20 one; 0.64-0.88x and 0.68-0.81x the direct one's on
+/// the 256->256 and 768->256 8x10 ones (100 tiles). It lost with few channel pairs (1.08x on
+/// the 128->128 16x20 layer, whose tile split keeps its blocks' transforms in the cache and
+/// sums a small `dU`), with many tiles (1.46-2.20x on the 28x40 and 32x40 ones: a panel of
+/// `Mg` over all the tiles no longer stays in L2 while the kernel passes over the input
+/// channels) and with the 4x5 maps' 30 tiles (1.64x the direct one's: 16.8 MB of `dU` for 30
+/// tiles' products).
+const POSITIONS_MAX_TILES: usize = 512;
+/// See [`POSITIONS_MAX_TILES`].
+const POSITIONS_MIN_PAIRS: usize = 32 * 1024;
+/// Most channel pairs of [`by_positions`]: the 768->256 layers' (12.6 MB of `dU`). With the
+/// 512->512 7x10 layer's (16.8 MB for 100 tiles) the split by positions took 0.90-1.23x the
+/// direct weight gradient's time in four runs, no gain.
+const POSITIONS_MAX_PAIRS: usize = 768 * 256;
+
+/// True when the weight gradient over `tiles` tiles of `c` input and `m` output channels
+/// splits its positions among the threads ([`POSITIONS_MAX_TILES`]).
+fn by_positions(tiles: usize, c: usize, m: usize) -> bool {
+    (NT..=POSITIONS_MAX_TILES).contains(&tiles)
+        && (POSITIONS_MIN_PAIRS..=POSITIONS_MAX_PAIRS).contains(&(c * m))
+}
+
+/// How [`weight_gradient_by`] computes the products `dU`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Products {
+    /// All the tiles at once, the positions split among the threads
+    /// ([`weight_gradient_by_positions`]).
+    ByPositions,
+    /// The tiles split among the threads, on the tile kernel
+    /// ([`weight_gradient_tiles_on_kernel`]).
+    TilesOnKernel,
+    /// The tiles split among the threads, on `matrixmultiply` ([`weight_gradient_tiles`]).
+    TilesOnMatmul,
 }
 
 /// `gw[o, c] = sum_b conv3x3 weight gradient of x[b, c] and gy[b, o]` at stride 1 and padding
 /// 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3): per block of [`NT`] tiles, the
 /// input transform `V` and the output gradient's `Mg` ([`output_gradient_transform`]), then
-/// per position `xi` the product `dU[xi] += Mg[xi] V[xi]^T` (`c_out x c_in`, the block's tiles
-/// the depth), each thread into its own `dU`; the threads' sums added, and
-/// `gw = G^T dU G` per channel pair.
+/// per position `xi` the product `dU[xi] += Mg[xi] V[xi]^T` (`c_out x c_in`, the tiles the
+/// depth), each thread into its own `dU` (or, with few tiles, its own positions of one `dU`:
+/// [`by_positions`]); the threads' sums added, and `gw = G^T dU G` per channel pair.
 ///
 /// # Safety
 /// [`weight_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
@@ -1600,11 +1717,18 @@ pub(crate) unsafe fn conv3x3_s1_weight_gradient(
     g: &Conv2dGeom,
     gw: &mut [f32],
 ) {
-    weight_gradient_by(x, gy, g, gw, g.c_in <= KERNEL_PRODUCTS_MAX_C)
+    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
+    let products = if by_positions(tiles, g.c_in, g.c_out) {
+        Products::ByPositions
+    } else if g.c_in <= KERNEL_PRODUCTS_MAX_C {
+        Products::TilesOnKernel
+    } else {
+        Products::TilesOnMatmul
+    };
+    weight_gradient_by(x, gy, g, gw, products)
 }
 
-/// [`conv3x3_s1_weight_gradient`] with its products on the tile kernel where `on_kernel`, else
-/// on `matrixmultiply`.
+/// [`conv3x3_s1_weight_gradient`] with its products computed as `products` says.
 ///
 /// # Safety
 /// As for [`conv3x3_s1_weight_gradient`].
@@ -1614,7 +1738,7 @@ unsafe fn weight_gradient_by(
     gy: &[f32],
     g: &Conv2dGeom,
     gw: &mut [f32],
-    on_kernel: bool,
+    products: Products,
 ) {
     let (c, m) = (g.c_in, g.c_out);
     let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
@@ -1632,8 +1756,15 @@ unsafe fn weight_gradient_by(
         ..inp
     };
     let tiles = g.n * tx * ty;
+    if products == Products::ByPositions {
+        let du = weight_gradient_by_positions(&inp, &out, tiles);
+        adjoint_blocks(std::slice::from_ref(&du), (c, m), gw);
+        scratch::give(du);
+        return;
+    }
+    let on_kernel = products == Products::TilesOnKernel;
     let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    let mut parts: Vec<scratch::Buf> = (0..threads)
+    let parts: Vec<scratch::Buf> = (0..threads)
         .into_par_iter()
         .map(|t| {
             let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
@@ -1647,35 +1778,77 @@ unsafe fn weight_gradient_by(
             }
         })
         .collect();
-    let (first, rest) = parts.split_first_mut().expect("at least one thread");
-    if !rest.is_empty() {
-        first
-            .par_chunks_mut(1 << 14)
-            .enumerate()
-            .for_each(|(i, chunk)| {
-                for part in rest.iter() {
-                    let src = &part[i << 14..][..chunk.len()];
-                    chunk.iter_mut().zip(src).for_each(|(a, b)| *a += b);
-                }
-            });
+    if on_kernel {
+        adjoint_blocks(&parts, (c, m), gw);
+    } else {
+        adjoint_rows(&parts, (c, m), gw);
     }
-    let du = &*first;
-    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-    gw.par_chunks_mut(9 * c).enumerate().for_each(|(o, row)| {
-        for (ci, k) in row.chunks_mut(9).enumerate() {
-            let d: [f32; XI] = std::array::from_fn(|xi| {
-                du[if on_kernel {
-                    du_index(xi, ci, o, cgs, ops)
-                } else {
-                    (xi * m + o) * c + ci
-                }]
-            });
-            k.copy_from_slice(&transform_kernel_adjoint(&d));
-        }
-    });
     for part in parts {
         scratch::give(part);
     }
+}
+
+/// `gw = G^T dU G` per channel pair, `dU` the sum of the threads' `parts` in
+/// [`weight_gradient_tiles_on_kernel`]'s layout ([`du_index`]): per block of 6 input channels
+/// and 64 output channels, whose 16 positions are 16 contiguous runs of every part, the sum
+/// gathered position by position, then each pair's kernel written into its row of `gw`.
+/// (The threads' separate sum, then a gather pair by pair with each of its 16 reads on a line
+/// of its own, took 15 % of the 128->128 16x20 layer's samples; in runs, as here, still 15 %,
+/// and the layer 0.89-1.04x the time in four A/B runs, the other tile-split layers of 128
+/// channels and more 0.92-0.98x.)
+fn adjoint_blocks(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]) {
+    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+    let gwp = gw.as_mut_ptr() as usize;
+    (0..ops * cgs).into_par_iter().for_each(|blk| {
+        let (op, cg) = (blk / cgs, blk % cgs);
+        let mut d = [[0.0f32; XI]; OG * NT];
+        for xi in 0..XI {
+            let base = du_index(xi, cg * OG, op * NT, cgs, ops);
+            for part in parts {
+                let run = &part[base..base + OG * NT];
+                for (dj, v) in d.iter_mut().zip(run) {
+                    dj[xi] += v;
+                }
+            }
+        }
+        for i in 0..OG.min(c - cg * OG) {
+            let ci = cg * OG + i;
+            for j in 0..NT.min(m - op * NT) {
+                let o = op * NT + j;
+                let k = transform_kernel_adjoint(&d[i * NT + j]);
+                // SAFETY: gw is m x 9c (the caller's geometry); each (o, ci) is this
+                // block's own.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        k.as_ptr(),
+                        (gwp as *mut f32).add(o * 9 * c + 9 * ci),
+                        9,
+                    )
+                };
+            }
+        }
+    });
+}
+
+/// [`adjoint_blocks`] for [`weight_gradient_tiles`]' layout (`dU[xi][o][c]`): per output
+/// channel, its 16 rows of every part summed as they are read.
+fn adjoint_rows(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]) {
+    let rows = gw.par_chunks_mut(9 * c).enumerate();
+    rows.for_each_init(Vec::new, |d, (o, row)| {
+        d.clear();
+        d.resize(c, [0.0f32; XI]);
+        for xi in 0..XI {
+            for part in parts {
+                let run = &part[(xi * m + o) * c..][..c];
+                for (dj, v) in d.iter_mut().zip(run) {
+                    dj[xi] += v;
+                }
+            }
+        }
+        for (k, dc) in row.chunks_mut(9).zip(d.iter()) {
+            k.copy_from_slice(&transform_kernel_adjoint(dc));
+        }
+    });
 }
 
 /// One thread's `dU` (`16 x m x c`, see [`conv3x3_s1_weight_gradient`]) over tiles `t0..t1`.
@@ -1690,11 +1863,15 @@ unsafe fn weight_gradient_tiles(
     let (c, m) = (inp.c, out.c);
     let (pc, pm) = (v_plane(c), v_plane(m));
     let mut du = scratch::take(du_len);
-    du.fill(0.0);
+    if t0 == t1 {
+        du.fill(0.0);
+    }
     let mut v = scratch::take(XI * pc);
     let mut mg = scratch::take(XI * pm);
     let mut segs = Vec::new();
     for b0 in (t0..t1).step_by(NT) {
+        // The first block's products overwrite dU (beta 0: matrixmultiply reads no c).
+        let beta = if b0 == t0 { 0.0 } else { 1.0 };
         let (t0, t1) = (b0, (b0 + NT).min(t1));
         inp.segments(t0, t1, &mut segs);
         input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
@@ -1712,7 +1889,7 @@ unsafe fn weight_gradient_tiles(
                 v.as_ptr().add(xi * pc),
                 1,
                 NT as isize,
-                1.0,
+                beta,
                 du.as_mut_ptr().add(xi * m * c),
                 c as isize,
                 1,
@@ -2002,16 +2179,16 @@ mod tests {
         crate::conv::conv2d_backward_weight(&widen(&x), &widen(&gy), &g, &mut want);
         // Sums of n h w products of values in [-1, 1).
         let tol = 2e-5 * ((n * h * w) as f64).sqrt();
-        // The products on the tile kernel and on matrixmultiply.
-        for on_kernel in [true, false] {
+        // The products split by positions, and by tiles on the tile kernel and on
+        // matrixmultiply.
+        for products in [
+            Products::ByPositions,
+            Products::TilesOnKernel,
+            Products::TilesOnMatmul,
+        ] {
             let mut gw = vec![f32::NAN; g.w_len()];
-            unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, on_kernel) };
-            assert_near(
-                &gw,
-                &want,
-                tol,
-                &format!("{g:?} (on the kernel: {on_kernel})"),
-            );
+            unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, products) };
+            assert_near(&gw, &want, tol, &format!("{g:?} ({products:?})"));
         }
     }
 
