@@ -2981,8 +2981,8 @@ mod tests {
             g(2, 20, 58, 66, 24, 3, 2, 1),
             g(2, 100, 62, 70, 18, 3, 2, 1),
             g(2, 70, 4, 5, 150, 3, 1, 1),
-            // 84 tiles and 34200 channel pairs: the weight gradient split by positions.
-            g(2, 190, 12, 14, 180, 3, 1, 1),
+            // 240 tiles and 33124 channel pairs: the weight gradient split by positions.
+            g(1, 182, 30, 31, 182, 3, 1, 1),
         ];
         #[cfg(target_arch = "x86_64")]
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
@@ -3003,14 +3003,15 @@ mod tests {
                     ConvAlgorithm::Direct
                 };
                 assert_eq!(algo(ConvDirection::BackwardInput), input_grad);
-                // The weight gradient needs 16 input channels too, and 128 tiles per thread
-                // or 64-512 tiles and 32768-196608 channel pairs.
+                // The weight gradient needs 16 input channels too, and 24-224 tiles, or up
+                // to 512 and 32768-196608 channel pairs, or 128 tiles per thread.
                 let tiles = geom.n * geom.h.div_ceil(2) * geom.w.div_ceil(2);
                 let pairs = geom.c_in * geom.c_out;
                 let weight_grad = if geom.c_in >= 16
                     && geom.stride == 1
-                    && (tiles >= 128 * rayon::current_num_threads()
-                        || ((64..=512).contains(&tiles) && (32768..=196608).contains(&pairs)))
+                    && ((24..=224).contains(&tiles)
+                        || (tiles <= 512 && (32768..=196608).contains(&pairs))
+                        || tiles >= 128 * rayon::current_num_threads())
                 {
                     ConvAlgorithm::WinogradF2x2
                 } else {

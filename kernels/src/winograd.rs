@@ -35,9 +35,11 @@
 //! block of tiles (the tiles their depth) run, each thread into its own `dU`, on the same tile
 //! kernel up to 192 input channels (the output gradient transformed tile-major, so that its
 //! 64 channels are a panel's lanes and six input channels the kernel's "pixels"), and on
-//! `matrixmultiply` above. With few tiles and many channel pairs (the 8x10-16x20 maps'
-//! deeper layers) the threads split the positions of one `dU` instead, over all the tiles at
-//! once ([`weight_gradient_by_positions`]), so that no thread's `dU` is summed into another's.
+//! `matrixmultiply` above. With few tiles (the 4x5-16x20 maps) all the tiles are transformed
+//! first and are the products' depth, so that no thread's `dU` is summed into another's: up to
+//! 224 tiles the threads split the channel groups, and each group's 16 positions go from the
+//! accumulators straight to `gw` ([`weight_gradient_fused`]); with more tiles and many channel
+//! pairs the threads split the positions of one `dU` ([`weight_gradient_by_positions`]).
 //!
 //! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
@@ -1554,74 +1556,172 @@ unsafe fn weight_gradient_tiles_on_kernel(
     du
 }
 
+/// Every block's `V` and tile-major `Mg` over all the tiles of a weight gradient, for the
+/// products that take all the tiles as their depth ([`weight_gradient_by_positions`],
+/// [`weight_gradient_fused`]).
+#[cfg(target_arch = "x86_64")]
+struct AllTiles {
+    /// Per block of [`NT`] tiles, its 16 positions' planes of `pc` floats.
+    v: scratch::Buf,
+    /// Per position (`pm` floats), per 64-channel panel (`panel` floats), all the tiles.
+    mg: scratch::Buf,
+    /// Tile `t`'s offset in `v` from its position's and channel's row in block 0.
+    offs: Vec<usize>,
+    pc: usize,
+    pm: usize,
+    panel: usize,
+    tiles: usize,
+    c: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl AllTiles {
+    /// The transforms of `inp`'s and `out`'s `tiles` tiles, the blocks split among the threads.
+    ///
+    /// # Safety
+    /// AVX2 and FMA are present; the tilings describe live buffers.
+    unsafe fn new(inp: &Tiling, out: &Tiling, tiles: usize) -> Self {
+        let (c, m) = (inp.c, out.c);
+        let blocks = tiles.div_ceil(NT);
+        let pc = v_plane(c);
+        let (vb, panel) = (XI * pc, blocks * NT * NT);
+        let pm = m.div_ceil(NT) * panel;
+        let mut v = scratch::take(blocks * vb);
+        let mut mg = scratch::take(XI * pm);
+        if m % NT != 0 {
+            // The last panel's lanes past m.
+            mg.fill(0.0);
+        }
+        let (vp, mp) = (v.as_mut_ptr() as usize, mg.as_mut_ptr() as usize);
+        (0..blocks)
+            .into_par_iter()
+            .for_each_init(Vec::new, |segs, b| {
+                let (t0, t1) = (b * NT, (b * NT + NT).min(tiles));
+                inp.segments(t0, t1, segs);
+                // SAFETY: as for the function; block b's planes and columns are its own.
+                unsafe {
+                    input_transform(inp, segs, t0, (vp as *mut f32).add(b * vb), pc);
+                    output_gradient_transform_t(
+                        out,
+                        segs,
+                        t0,
+                        (mp as *mut f32).add(b * NT * NT),
+                        (pm, panel),
+                    );
+                }
+            });
+        // Tile t of channel c at position xi: xi pc + c NT (the kernel's "pixel" rows) plus
+        // offs[t], the tile's block and lane.
+        let offs = (0..tiles).map(|t| t / NT * vb + t % NT).collect();
+        AllTiles {
+            v,
+            mg,
+            offs,
+            pc,
+            pm,
+            panel,
+            tiles,
+            c,
+        }
+    }
+
+    /// The `6 x 64` block of `dU[xi]` for input channels from `6 cg` and output channels from
+    /// `64 op`, over all the tiles, written to `acc` (32-byte aligned): one tile kernel call.
+    ///
+    /// # Safety
+    /// AVX2 and FMA are present; `acc` has room for the block.
+    #[inline]
+    unsafe fn products(&self, (xi, op, cg): (usize, usize, usize), acc: *mut f32) {
+        let c = self.c;
+        let src: [usize; OG] =
+            std::array::from_fn(|i| xi * self.pc + (cg * OG + i).min(c - 1) * NT);
+        crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+            self.tiles,
+            self.v.as_ptr(),
+            src.as_ptr(),
+            self.offs.as_ptr(),
+            std::ptr::null(),
+            self.mg.as_ptr().add(xi * self.pm + op * self.panel),
+            acc,
+            true,
+        )
+    }
+
+    /// Hands the buffers back.
+    fn give(self) {
+        scratch::give(self.v);
+        scratch::give(self.mg);
+    }
+}
+
 /// The whole `dU` ([`du_index`]'s layout) over all `tiles`, its positions split among the
-/// threads: first every block's `V` and tile-major `Mg` into buffers of all the tiles (the
-/// blocks split among the threads), then per position, per 64-channel panel of `Mg` and per
-/// 6 input channels, the tile kernel over all the tiles as its depth, each accumulator block
-/// written once. With few tiles the tile split's per-thread `dU`, passed through once per
-/// block and then summed across the threads, cost more than its products.
+/// threads: first every block's `V` and tile-major `Mg` ([`AllTiles`]), then per position, per
+/// 64-channel panel of `Mg` and per 6 input channels, the tile kernel over all the tiles as its
+/// depth, each accumulator block written once. With few tiles the tile split's per-thread
+/// `dU`, passed through once per block and then summed across the threads, cost more than its
+/// products.
 #[cfg(target_arch = "x86_64")]
 unsafe fn weight_gradient_by_positions(inp: &Tiling, out: &Tiling, tiles: usize) -> scratch::Buf {
     let (c, m) = (inp.c, out.c);
     let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-    let blocks = tiles.div_ceil(NT);
-    let pc = v_plane(c);
-    // V: per block, its 16 positions' planes; Mg: per position, per panel, all the tiles.
-    let (vb, panel) = (XI * pc, blocks * NT * NT);
-    let pm = ops * panel;
-    let mut v = scratch::take(blocks * vb);
-    let mut mg = scratch::take(XI * pm);
-    if m % NT != 0 {
-        // The last panel's lanes past m.
-        mg.fill(0.0);
-    }
-    let (vp, mp) = (v.as_mut_ptr() as usize, mg.as_mut_ptr() as usize);
-    (0..blocks)
-        .into_par_iter()
-        .for_each_init(Vec::new, |segs, b| {
-            let (t0, t1) = (b * NT, (b * NT + NT).min(tiles));
-            inp.segments(t0, t1, segs);
-            // SAFETY: AVX2 and FMA (the caller's gate); block b's planes and columns are its own.
-            unsafe {
-                input_transform(inp, segs, t0, (vp as *mut f32).add(b * vb), pc);
-                output_gradient_transform_t(
-                    out,
-                    segs,
-                    t0,
-                    (mp as *mut f32).add(b * NT * NT),
-                    (pm, panel),
-                );
-            }
-        });
-    // Tile t of channel c at position xi: xi pc + c NT (the kernel's "pixel" rows) plus
-    // offs[t], the tile's block and lane.
-    let offs: Vec<usize> = (0..tiles).map(|t| t / NT * vb + t % NT).collect();
+    let all = AllTiles::new(inp, out, tiles);
     let mut du = scratch::take(XI * cgs * ops * OG * NT);
     let dp = du.as_mut_ptr() as usize;
     (0..XI).into_par_iter().for_each(|xi| {
         for op in 0..ops {
             for cg in 0..cgs {
-                let src: [usize; OG] =
-                    std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
-                // SAFETY: as above; each position's accumulator blocks are its own.
-                unsafe {
-                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
-                        tiles,
-                        vp as *const f32,
-                        src.as_ptr(),
-                        offs.as_ptr(),
-                        std::ptr::null(),
-                        (mp as *const f32).add(xi * pm + op * panel),
-                        (dp as *mut f32).add(du_index(xi, cg * OG, op * NT, cgs, ops)),
-                        true,
-                    )
-                };
+                let acc = (dp as *mut f32).wrapping_add(du_index(xi, cg * OG, op * NT, cgs, ops));
+                // SAFETY: as for the function; each position's accumulator blocks are its own.
+                unsafe { all.products((xi, op, cg), acc) };
             }
         }
     });
-    scratch::give(v);
-    scratch::give(mg);
+    all.give();
     du
+}
+
+/// The 16 positions' accumulator blocks of one pair of channel groups ([`weight_gradient_fused`]).
+#[repr(C, align(64))]
+struct PairBlocks([f32; XI * OG * NT]);
+
+/// `gw` straight from the products, with no `dU` in memory: per 64 output channels and 6 input
+/// channels (the blocks split among the threads, in order, so that a thread's consecutive
+/// blocks share their panels of `Mg`), the 16 positions' products over all the tiles
+/// ([`AllTiles`]) into 24 KiB of accumulators, then `G^T dU G` of each channel pair.
+#[cfg(target_arch = "x86_64")]
+unsafe fn weight_gradient_fused(inp: &Tiling, out: &Tiling, tiles: usize, gw: &mut [f32]) {
+    let (c, m) = (inp.c, out.c);
+    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+    let all = AllTiles::new(inp, out, tiles);
+    let gwp = gw.as_mut_ptr() as usize;
+    (0..ops * cgs).into_par_iter().for_each_init(
+        || Box::new(PairBlocks([0.0; XI * OG * NT])),
+        |acc, blk| {
+            let (op, cg) = (blk / cgs, blk % cgs);
+            for xi in 0..XI {
+                // SAFETY: as for the function; the accumulators are this task's own.
+                unsafe { all.products((xi, op, cg), acc.0.as_mut_ptr().add(xi * OG * NT)) };
+            }
+            for i in 0..OG.min(c - cg * OG) {
+                let ci = cg * OG + i;
+                for j in 0..NT.min(m - op * NT) {
+                    let o = op * NT + j;
+                    let d: [f32; XI] = std::array::from_fn(|xi| acc.0[(xi * OG + i) * NT + j]);
+                    let k = transform_kernel_adjoint(&d);
+                    // SAFETY: gw is m x 9c (the caller's geometry); each (o, ci) is this
+                    // block's own.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            k.as_ptr(),
+                            (gwp as *mut f32).add(o * 9 * c + 9 * ci),
+                            9,
+                        )
+                    };
+                }
+            }
+        },
+    );
+    all.give();
 }
 
 /// Where `dU[xi][o][c]` lies in [`weight_gradient_tiles_on_kernel`]'s buffer: per position,
@@ -1641,8 +1741,8 @@ fn du_index(xi: usize, c: usize, o: usize, cgs: usize, ops: usize) -> usize {
 const KERNEL_PRODUCTS_MAX_C: usize = 192;
 
 /// True when the f32 weight gradient of `g` runs here by F(2x2, 3x3) at `level`: as for
-/// [`ok`], with at least 16 input channels too, and two blocks of [`NT`] tiles per thread or
-/// the few tiles and many channel pairs of [`by_positions`].
+/// [`ok`], with at least 16 input channels too, and the tiles of one of
+/// [`weight_gradient_products`]' ways.
 ///
 /// A/B against the direct weight gradients on a 2-core EPYC (Zen 3, AVX2), in-process pair
 /// medians of 6: 2.03x as fast on the 192->64 56x80 layer, 1.66x and 1.51x on the 384->128
@@ -1650,42 +1750,65 @@ const KERNEL_PRODUCTS_MAX_C: usize = 192;
 /// 32x40 and 384->128 16x20 ones, 1.18-1.23x on the 64->64 56x80 and 32x40 and the 128->128
 /// 16x20 ones. With 100 tiles the tile split lost (0.88x on the 256->256 8x10 layer, 1.01x on
 /// the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose per-thread sums of 4.2M floats
-/// cost more than the 50 tiles' products); the split by positions won there.
+/// cost more than the 50 tiles' products); [`Products::Fused`] won there.
 pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     ok(g, level)
         && g.stride == 1
         && g.c_in >= 16
-        && (tiles >= 2 * NT * rayon::current_num_threads().max(1)
-            || by_positions(tiles, g.c_in, g.c_out))
+        && weight_gradient_products(tiles, g.c_in, g.c_out).is_some()
 }
 
-/// Most tiles and fewest channel pairs (`c_in c_out`) at which the weight gradient splits its
-/// positions among the threads ([`weight_gradient_by_positions`]) rather than its tiles.
+/// Fewest and most tiles of [`Products::Fused`].
+///
+/// A/B on a 2-core EPYC (Zen 3, AVX2), in-process pair medians of 8: 0.79x and 0.91x the
+/// direct weight gradient's time on the 512->512 4x5 layer (30 tiles), 0.62x and 0.77x on the
+/// 512->512 7x10 one (100), 0.81x and 0.84x [`Products::ByPositions`]' on the 768->256 8x10
+/// one, 0.89x and 0.97x on the 256->256 8x10 one; 0.91x and 1.00x with 160 tiles (two images
+/// of the 256->256 and 768->256 16x20 layers), 0.98x with 210 (three of the 256->256 14x20
+/// one); 1.05-1.23x with 350-400 (the 14x20 and 16x20 layers), 2.9x with 1400 (128->128
+/// 28x40: every task reads its output channels' 16 panels of `Mg`, 16 x 64 floats per tile,
+/// no longer from L2). With fewer tiles than the 4x5 maps' 30 it lost to the direct weight
+/// gradient: 1.86x with 6 (one 4x5 image), 1.09x with 20 (one 512->512 7x10 image; 0.88x on
+/// one 256->256 8x10 image).
+const FUSED_TILES: std::ops::RangeInclusive<usize> = 24..=224;
+
+/// Most tiles at which the weight gradient splits its positions among the threads
+/// ([`Products::ByPositions`]), with [`POSITIONS_PAIRS`] channel pairs (`c_in c_out`).
 ///
 /// A/B against the tile split (or, below two blocks per thread, the direct weight gradient)
 /// on a 2-core EPYC (Zen 3, AVX2), in-process pair medians of 8-10 over three runs: 0.70-0.78x
 /// the time on the 384->128 16x20 layer (400 tiles), 0.80-0.83x on the 768->256 14x20 one
-/// (350), 0.81-0.91x on the 256->256 14x20 one; 0.64-0.88x and 0.68-0.81x the direct one's on
-/// the 256->256 and 768->256 8x10 ones (100 tiles). It lost with few channel pairs (1.08x on
-/// the 128->128 16x20 layer, whose tile split keeps its blocks' transforms in the cache and
-/// sums a small `dU`), with many tiles (1.46-2.20x on the 28x40 and 32x40 ones: a panel of
-/// `Mg` over all the tiles no longer stays in L2 while the kernel passes over the input
-/// channels) and with the 4x5 maps' 30 tiles (1.64x the direct one's: 16.8 MB of `dU` for 30
-/// tiles' products).
+/// (350), 0.81-0.91x on the 256->256 14x20 one. It lost with few channel pairs (1.08x on the
+/// 128->128 16x20 layer, whose tile split keeps its blocks' transforms in the cache and sums
+/// a small `dU`) and with many tiles (1.46-2.20x on the 28x40 and 32x40 ones: a panel of `Mg`
+/// over all the tiles no longer stays in L2 while the kernel passes over the input channels).
 const POSITIONS_MAX_TILES: usize = 512;
-/// See [`POSITIONS_MAX_TILES`].
-const POSITIONS_MIN_PAIRS: usize = 32 * 1024;
-/// Most channel pairs of [`by_positions`]: the 768->256 layers' (12.6 MB of `dU`). With the
-/// 512->512 7x10 layer's (16.8 MB for 100 tiles) the split by positions took 0.90-1.23x the
-/// direct weight gradient's time in four runs, no gain.
-const POSITIONS_MAX_PAIRS: usize = 768 * 256;
 
-/// True when the weight gradient over `tiles` tiles of `c` input and `m` output channels
-/// splits its positions among the threads ([`POSITIONS_MAX_TILES`]).
-fn by_positions(tiles: usize, c: usize, m: usize) -> bool {
-    (NT..=POSITIONS_MAX_TILES).contains(&tiles)
-        && (POSITIONS_MIN_PAIRS..=POSITIONS_MAX_PAIRS).contains(&(c * m))
+/// Channel pairs of [`Products::ByPositions`]: at least 32768, and at most the 768->256
+/// layers' (12.6 MB of `dU`). With the 512->512 7x10 layer's (16.8 MB for 100 tiles) it took
+/// 0.90-1.23x the direct weight gradient's time in four runs.
+const POSITIONS_PAIRS: std::ops::RangeInclusive<usize> = 32 * 1024..=768 * 256;
+
+/// How the weight gradient over `tiles` tiles of `c` input and `m` output channels computes
+/// its products ([`Products`]), or `None` where the direct weight gradient runs: all the tiles
+/// at once with few tiles ([`FUSED_TILES`]) or few tiles and many channel pairs
+/// ([`POSITIONS_MAX_TILES`]), else the tiles split among the threads, two blocks of [`NT`] a
+/// thread at least.
+fn weight_gradient_products(tiles: usize, c: usize, m: usize) -> Option<Products> {
+    if FUSED_TILES.contains(&tiles) {
+        Some(Products::Fused)
+    } else if tiles <= POSITIONS_MAX_TILES && POSITIONS_PAIRS.contains(&(c * m)) {
+        Some(Products::ByPositions)
+    } else if tiles >= 2 * NT * rayon::current_num_threads().max(1) {
+        Some(if c <= KERNEL_PRODUCTS_MAX_C {
+            Products::TilesOnKernel
+        } else {
+            Products::TilesOnMatmul
+        })
+    } else {
+        None
+    }
 }
 
 /// How [`weight_gradient_by`] computes the products `dU`.
@@ -1694,6 +1817,9 @@ enum Products {
     /// All the tiles at once, the positions split among the threads
     /// ([`weight_gradient_by_positions`]).
     ByPositions,
+    /// All the tiles at once, the channel groups split among the threads, no `dU` in memory
+    /// ([`weight_gradient_fused`]).
+    Fused,
     /// The tiles split among the threads, on the tile kernel
     /// ([`weight_gradient_tiles_on_kernel`]).
     TilesOnKernel,
@@ -1705,8 +1831,9 @@ enum Products {
 /// 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3): per block of [`NT`] tiles, the
 /// input transform `V` and the output gradient's `Mg` ([`output_gradient_transform`]), then
 /// per position `xi` the product `dU[xi] += Mg[xi] V[xi]^T` (`c_out x c_in`, the tiles the
-/// depth), each thread into its own `dU` (or, with few tiles, its own positions of one `dU`:
-/// [`by_positions`]); the threads' sums added, and `gw = G^T dU G` per channel pair.
+/// depth), each thread into its own `dU` (or, with few tiles, its own positions of one `dU`,
+/// or its own channel groups of no `dU` at all: [`weight_gradient_products`]); the threads'
+/// sums added, and `gw = G^T dU G` per channel pair.
 ///
 /// # Safety
 /// [`weight_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
@@ -1718,13 +1845,8 @@ pub(crate) unsafe fn conv3x3_s1_weight_gradient(
     gw: &mut [f32],
 ) {
     let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
-    let products = if by_positions(tiles, g.c_in, g.c_out) {
-        Products::ByPositions
-    } else if g.c_in <= KERNEL_PRODUCTS_MAX_C {
-        Products::TilesOnKernel
-    } else {
-        Products::TilesOnMatmul
-    };
+    let products = weight_gradient_products(tiles, g.c_in, g.c_out)
+        .expect("conv3x3_s1_weight_gradient: weight_gradient_ok holds");
     weight_gradient_by(x, gy, g, gw, products)
 }
 
@@ -1756,6 +1878,9 @@ unsafe fn weight_gradient_by(
         ..inp
     };
     let tiles = g.n * tx * ty;
+    if products == Products::Fused {
+        return weight_gradient_fused(&inp, &out, tiles, gw);
+    }
     if products == Products::ByPositions {
         let du = weight_gradient_by_positions(&inp, &out, tiles);
         adjoint_blocks(std::slice::from_ref(&du), (c, m), gw);
@@ -2182,6 +2307,7 @@ mod tests {
         // The products split by positions, and by tiles on the tile kernel and on
         // matrixmultiply.
         for products in [
+            Products::Fused,
             Products::ByPositions,
             Products::TilesOnKernel,
             Products::TilesOnMatmul,
