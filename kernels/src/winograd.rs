@@ -1702,23 +1702,12 @@ unsafe fn weight_gradient_fused(inp: &Tiling, out: &Tiling, tiles: usize, gw: &m
                 // SAFETY: as for the function; the accumulators are this task's own.
                 unsafe { all.products((xi, op, cg), acc.0.as_mut_ptr().add(xi * OG * NT)) };
             }
-            for i in 0..OG.min(c - cg * OG) {
-                let ci = cg * OG + i;
-                for j in 0..NT.min(m - op * NT) {
-                    let o = op * NT + j;
-                    let d: [f32; XI] = std::array::from_fn(|xi| acc.0[(xi * OG + i) * NT + j]);
-                    let k = transform_kernel_adjoint(&d);
-                    // SAFETY: gw is m x 9c (the caller's geometry); each (o, ci) is this
-                    // block's own.
-                    unsafe {
-                        std::ptr::copy_nonoverlapping(
-                            k.as_ptr(),
-                            (gwp as *mut f32).add(o * 9 * c + 9 * ci),
-                            9,
-                        )
-                    };
-                }
-            }
+            // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
+            unsafe {
+                put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| {
+                    std::array::from_fn(|xi| acc.0[(xi * OG + i) * NT + j])
+                })
+            };
         },
     );
     all.give();
@@ -1936,23 +1925,31 @@ fn adjoint_blocks(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]
                 }
             }
         }
-        for i in 0..OG.min(c - cg * OG) {
-            let ci = cg * OG + i;
-            for j in 0..NT.min(m - op * NT) {
-                let o = op * NT + j;
-                let k = transform_kernel_adjoint(&d[i * NT + j]);
-                // SAFETY: gw is m x 9c (the caller's geometry); each (o, ci) is this
-                // block's own.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        k.as_ptr(),
-                        (gwp as *mut f32).add(o * 9 * c + 9 * ci),
-                        9,
-                    )
-                };
-            }
-        }
+        // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
+        unsafe { put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| d[i * NT + j]) };
     });
+}
+
+/// `gw[o, 9 ci..9 ci + 9] = G^T dU G` for the channel pairs of one block (input channels from
+/// `6 cg`, output channels from `64 op`, cut at `c` and `m`), `du(i, j)` the 16 positions of
+/// input channel `6 cg + i` and output channel `64 op + j`.
+///
+/// # Safety
+/// `gw` holds `m x 9 c` floats, and no other thread writes this block's pairs.
+unsafe fn put_block_kernels(
+    gw: *mut f32,
+    (c, m): (usize, usize),
+    (op, cg): (usize, usize),
+    du: impl Fn(usize, usize) -> [f32; XI],
+) {
+    for i in 0..OG.min(c - cg * OG) {
+        let ci = cg * OG + i;
+        for j in 0..NT.min(m - op * NT) {
+            let o = op * NT + j;
+            let k = transform_kernel_adjoint(&du(i, j));
+            std::ptr::copy_nonoverlapping(k.as_ptr(), gw.add(o * 9 * c + 9 * ci), 9);
+        }
+    }
 }
 
 /// [`adjoint_blocks`] for [`weight_gradient_tiles`]' layout (`dU[xi][o][c]`): per output
