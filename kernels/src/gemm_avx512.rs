@@ -922,6 +922,14 @@ const RN: usize = 64;
 /// Depth per packed block of [`shift_rows_gemm`] (its `b` panel, `RKC x RN`, stays in L1).
 const RKC: usize = 128;
 
+/// Columns of a strip of the AVX2 row-pointer kernel ([`kernel_rows_avx2`]), which the AVX2
+/// packing lays out contiguously: `RKC_AVX2` rows of 16 floats. (With the strips inside
+/// 64-float panel rows, a strip's lines were 256 bytes apart and fell into a quarter of L1's
+/// sets, 128 lines for its 147-256. A/B on a 2-core EPYC, in-process pair medians of 8 and
+/// 10, both orders: 0.94x and 0.94x the time on the 128->256 28x40 stride-2 weight gradient,
+/// 0.96-1.0x on the 64->128 32x40 and 56x80 ones and the 128x160 and 224x320 stems.)
+const STRIP: usize = 16;
+
 /// [`RKC`] on AVX2: the kernels there run strip by strip over all rows, so only a strip of
 /// the panel (`RKC_AVX2 x 16` floats, 16 KiB) and a tile's six rows need to stay in L1. (A/B
 /// on a 2-core EPYC, Zen 3 with 32 KiB L1, in-process pair medians of 10: 256 against 128
@@ -974,9 +982,11 @@ unsafe fn kernel_rows(
     }
 }
 
-/// One 16-column strip of [`kernel_rows`] on AVX2 with FMA: `c[i, 0..w] += sum_p rows[i][p]
-/// * b[p * RN + 0..w]` for `i < mr`, `w <= 16` (the strip's 16 columns of `b` are read
-/// whatever `w`). Each element sums its products in the same order as AVX-512's.
+/// One 16-column strip of [`kernel_rows`] on AVX2 with FMA:
+/// `c[i, 0..w] += sum_p rows[i][p] * b[p * STRIP + 0..w]` for `i < mr`, `w <= 16` (the
+/// strip's 16 columns of `b` are read whatever `w`; `b` is the strip's own block of
+/// [`pack_rows_b_nchw_avx2`]). Each element sums its products in the same order as
+/// AVX-512's.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel_rows_avx2(
@@ -997,7 +1007,7 @@ unsafe fn kernel_rows_avx2(
             row[0] = _mm256_fmadd_ps(av, bv[0], row[0]);
             row[1] = _mm256_fmadd_ps(av, bv[1], row[1]);
         }
-        bs = bs.add(RN);
+        bs = bs.add(STRIP);
     }
     for (i, row) in acc.iter().enumerate().take(mr) {
         let p = c.add(i * ldc);
@@ -1057,9 +1067,10 @@ pub(crate) enum RowsA {
 unsafe impl Send for RowsA {}
 unsafe impl Sync for RowsA {}
 
-/// [`pack_rows_b_nchw`] on AVX2: eight rows by eight columns at a time through an 8x8
-/// register transpose where all eight columns are inside an output row, column by column
-/// elsewhere (the same values). (A/B against the scalar packing on a 2-core EPYC, pair
+/// [`pack_rows_b_nchw`] on AVX2, with each panel's four 16-column strips one after another
+/// (`rkc x STRIP` floats each, see [`STRIP`]): eight rows by eight columns at a time through
+/// an 8x8 register transpose where all eight columns are inside an output row, column by
+/// column elsewhere (the same values). (A/B against the scalar packing on a 2-core EPYC, pair
 /// medians of 10-14: +3-12 % on six 3x3 weight gradients, +17 % and +32 % on the 224x320
 /// and 128x160 stems: the scalar one, with its stores 256 bytes apart, was 10 % of the
 /// 64->64 56x80 layer's samples.)
@@ -1078,7 +1089,9 @@ unsafe fn pack_rows_b_nchw_avx2(
     );
     for i0 in (0..m_pad).step_by(8) {
         let (q, c0) = (i0 / RN, i0 % RN);
-        let panel = bp.as_mut_ptr().add(q * rkc * RN + c0);
+        let panel = bp
+            .as_mut_ptr()
+            .add(q * rkc * RN + (c0 / STRIP) * rkc * STRIP + c0 % STRIP);
         let rows = m.saturating_sub(i0).min(8);
         let mut p = 0;
         while p < kc {
@@ -1092,11 +1105,11 @@ unsafe fn pack_rows_b_nchw_avx2(
                         _mm256_loadu_ps(ptr.add((i0 + j) * l + oy * ow + x))
                     });
                     for (u, v) in crate::shift_gemm_t::transpose8(r).iter().enumerate() {
-                        _mm256_storeu_ps(panel.add((p + t + u) * RN), *v);
+                        _mm256_storeu_ps(panel.add((p + t + u) * STRIP), *v);
                     }
                     t += 8;
                 } else {
-                    let d = panel.add((p + t) * RN);
+                    let d = panel.add((p + t) * STRIP);
                     for j in 0..8 {
                         *d.add(j) = if j < rows && x < ow {
                             *ptr.add((i0 + j) * l + oy * ow + x)
@@ -1244,7 +1257,9 @@ pub(crate) unsafe fn shift_rows_gemm(
                                     let c = ct.add(rg * m + q * RN + j0);
                                     let (rp, mr) = (row_ptrs(rg), RR.min(rows - rg));
                                     if level == Level::Avx2Fma {
-                                        kernel_rows_avx2(kc, &rp, b.add(j0), c, m, mr, w);
+                                        // The strip's own rkc x 16 block.
+                                        let bs = b.add(j0 * rkc);
+                                        kernel_rows_avx2(kc, &rp, bs, c, m, mr, w);
                                     } else {
                                         kernel_rows_scalar(kc, &rp, b.add(j0), c, m, mr, w);
                                     }
