@@ -1036,7 +1036,8 @@ fn backward_weight_shifted<T: Float>(
     // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out] (unused
     // for 1x1 kernels, which accumulate into gw directly).
     // Accumulated into over the image groups.
-    let mut gwt = crate::scratch::take_zeroed(if g.kh * g.kw == 1 { 0 } else { k * g.c_out });
+    let gemm_1x1 = g.kh * g.kw == 1 && level == Level::Avx512;
+    let mut gwt = crate::scratch::take_zeroed(if gemm_1x1 { 0 } else { k * g.c_out });
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -1046,7 +1047,7 @@ fn backward_weight_shifted<T: Float>(
         // they add nothing); the other levels pack it from gy itself.
         // (A/B on a 2-core EPYC, pair medians of 10: +23.5 % on the 224x320 stem, +7 % on the
         // 128x160 one, +0.5-3 % on six 3x3 layers.)
-        let wide = level == Level::Avx512 || g.kh * g.kw == 1;
+        let wide = level == Level::Avx512;
         let mut gyw = crate::scratch::take(if wide { g.c_out * nb * ic } else { 0 });
         if wide {
             gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
@@ -1058,11 +1059,7 @@ fn backward_weight_shifted<T: Float>(
                 }
             });
         }
-        if g.kh * g.kw == 1 {
-            assert!(
-                level == Level::Avx512,
-                "1x1 shifted weight gradient needs AVX-512"
-            );
+        if gemm_1x1 {
             // 1x1 kernels have too few rows (c_in) for the row-pointer product: a packed
             // product with the view transposed (gathered into the panels).
             // SAFETY: as in forward_shifted; gw is c_out x k.
@@ -1090,7 +1087,7 @@ fn backward_weight_shifted<T: Float>(
         crate::scratch::give(gyw);
         b0 += nb;
     }
-    if g.kh * g.kw == 1 {
+    if gemm_1x1 {
         return;
     }
     // gw[co, r] = gwt[r, co], through register transposes (element by element, the strided
@@ -1195,9 +1192,24 @@ fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
 fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
     channel_level::<T>().filter(|&level| {
         level == Level::Avx2Fma
-            && g.kh * g.kw > 1
+            && (g.kh * g.kw > 1 || strided_pointwise_weight_gradient_ok(g))
             && shifted_geometry_ok(g, avx2_weight_max_widen(g))
     })
+}
+
+/// Output pixels (over the batch) from which a 1x1 stride-2 weight gradient takes the AVX2
+/// row-pointer product (the `c_in` rows of the view, read in place), not im2col and
+/// matrixmultiply. (In-process A/B pairs on a 2-core EPYC, medians of 8 and 10, both orders:
+/// 0.76-0.77x the time on 64->128 32x40 (1600 pixels), 0.83-0.88x on 64->128 56x80 (5600),
+/// 0.90x on 128->256 28x40 (1400); 0.97-1.03x on 128->256 16x20 (400) and 256->512 14x20
+/// (350), and 1.97x on 256->512 8x10 (100), whose depth split leaves too little per thread.)
+const POINTWISE_S2_ROWS_MIN_PIXELS: usize = 1024;
+
+/// True when the 1x1 stride-2 weight gradient `g` (ResNet's downsampling shortcut) runs on
+/// the AVX2 row-pointer product: enough output pixels ([`POINTWISE_S2_ROWS_MIN_PIXELS`]).
+fn strided_pointwise_weight_gradient_ok(g: &Conv2dGeom) -> bool {
+    (g.kh, g.kw, g.stride, g.pad) == (1, 1, 2, 0)
+        && g.n * g.out_h() * g.out_w() >= POINTWISE_S2_ROWS_MIN_PIXELS
 }
 
 /// The widest phase row (per mille of the output row) at which the AVX2 weight gradient of
@@ -3107,15 +3119,18 @@ mod tests {
             g(3, 4, 17, 23, 70, 3, 2, 1),
             g(1, 3, 30, 41, 16, 7, 2, 3),
             g(2, 7, 9, 300, 9, 3, 1, 0),
+            // 1x1 stride 2: odd and even sizes, partial 16- and 64-channel panels.
+            g(3, 20, 23, 31, 70, 1, 2, 0),
+            g(2, 64, 32, 40, 128, 1, 2, 0),
             // Several image groups (a copy of over half of COLS_BUDGET per image).
             g(2, 2, 363, 365, 17, 3, 1, 1),
         ];
-        assert!(shifted_group(&cases[4]) < cases[4].n, "one group");
+        assert!(shifted_group(&cases[6]) < cases[6].n, "one group");
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
             let on = |g: Conv2dGeom| shifted_weight_level::<f32>(&g).is_some();
             assert!(on(g(5, 128, 16, 20, 128, 3, 1, 1)) && on(g(5, 3, 128, 160, 64, 7, 2, 3)));
             assert!(!on(g(5, 512, 4, 5, 512, 3, 1, 1)) && on(g(5, 3, 224, 320, 64, 7, 2, 3)));
-            assert!(!on(g(5, 64, 32, 40, 128, 1, 2, 0)));
+            assert!(on(g(5, 64, 32, 40, 128, 1, 2, 0)) && !on(g(5, 256, 8, 10, 512, 1, 2, 0)));
         }
         for geom in &cases {
             let x = rnd(geom.x_len(), 61);
