@@ -1034,7 +1034,7 @@ fn backward_weight_shifted<T: Float>(
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
     // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out] (unused
-    // for 1x1 kernels, which accumulate into gw directly).
+    // for 1x1 kernels on AVX-512, which accumulate into gw directly).
     // Accumulated into over the image groups.
     let gemm_1x1 = g.kh * g.kw == 1 && level == Level::Avx512;
     let mut gwt = crate::scratch::take_zeroed(if gemm_1x1 { 0 } else { k * g.c_out });
@@ -1060,8 +1060,9 @@ fn backward_weight_shifted<T: Float>(
             });
         }
         if gemm_1x1 {
-            // 1x1 kernels have too few rows (c_in) for the row-pointer product: a packed
-            // product with the view transposed (gathered into the panels).
+            // On AVX-512, 1x1 kernels have too few rows (c_in) for the row-pointer product: a
+            // packed product with the view transposed (gathered into the panels). (On AVX2
+            // the row-pointer product, measured, see POINTWISE_S2_ROWS_MIN_PIXELS.)
             // SAFETY: as in forward_shifted; gw is c_out x k.
             unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
         } else {
