@@ -1245,23 +1245,7 @@ fn stem_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
 fn forward_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
     !g.is_pointwise()
         && g.k_len() > 0
-        && (channel_vectors_ok(g, false)
-            || stem_channel_vectors_ok(g, level)
-            || strided_pointwise_channel_vectors_ok(g, level))
-}
-
-/// True when the forward convolution `g` is a 1x1 stride-2 projection (ResNet's downsampling
-/// shortcut) that on AVX2+FMA runs as a channel-vector product, reading the input's even
-/// pixels in place of an im2col copy.
-///
-/// Without AVX-512 these ran as an im2col copy and matrixmultiply. In-process A/B pairs on a
-/// 2-core EPYC (Zen 3, AVX2; medians of 10 pairs, two runs): 0.60-0.77x and 0.63-0.81x the
-/// time on the net's six 1x1 stride-2 forwards (64->128 32x40 and 56x80, 128->256 16x20 and
-/// 28x40, 256->512 8x10 and 14x20).
-fn strided_pointwise_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
-    level == Level::Avx2Fma
-        && (g.kh, g.kw, g.stride, g.pad) == (1, 1, 2, 0)
-        && (16..=512).contains(&g.c_out)
+        && (channel_vectors_ok(g, false) || stem_channel_vectors_ok(g, level))
 }
 
 /// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
@@ -3203,63 +3187,6 @@ mod tests {
             for bias in [None, Some(&b[..])] {
                 let mut y = vec![0.0; g.y_len()];
                 conv2d_forward(&x, &w, bias, g, &mut y);
-                let mut y32 = vec![f32::NAN; g.y_len()];
-                let b32 = bias.map(f);
-                conv2d_forward(&f(&x), &f(&w), b32.as_deref(), g, &mut y32);
-                for (j, (a, c)) in y.iter().zip(&y32).enumerate() {
-                    assert!(
-                        (a - *c as f64).abs() < 1e-4,
-                        "{g:?} element {j}: {a} vs {c}"
-                    );
-                }
-            }
-        }
-    }
-
-    /// 1x1 stride-2 projections as channel-vector products (AVX2+FMA) against the generic f64
-    /// path: odd sizes (the last row and column taken), batch 1 and 3, partial panels, depth
-    /// over one block, with and without a bias.
-    #[test]
-    fn strided_pointwise_channel_vectors_match_f64() {
-        let proj = |n, c_in, h, w, c_out| Conv2dGeom {
-            n,
-            c_in,
-            h,
-            w,
-            c_out,
-            kh: 1,
-            kw: 1,
-            stride: 2,
-            pad: 0,
-        };
-        assert!(forward_channel_vectors_ok(
-            &proj(1, 64, 8, 10, 128),
-            Level::Avx2Fma
-        ));
-        assert!(!forward_channel_vectors_ok(
-            &proj(1, 64, 8, 10, 8),
-            Level::Avx2Fma
-        ));
-        assert!(!forward_channel_vectors_ok(
-            &proj(1, 64, 8, 10, 128),
-            Level::Avx512
-        ));
-        let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
-        for (i, g) in [
-            proj(3, 130, 9, 13, 20),
-            proj(1, 64, 16, 20, 128),
-            proj(2, 7, 5, 4, 70),
-            proj(5, 256, 8, 10, 512),
-        ]
-        .iter()
-        .enumerate()
-        {
-            let x = rnd(g.x_len(), 61 + i as u64);
-            let w = rnd(g.w_len(), 71 + i as u64);
-            let b = rnd(g.c_out, 81 + i as u64);
-            for bias in [None, Some(&b[..])] {
-                let mut y = vec![0.0; g.y_len()];
-                conv2d_forward_naive(&x, &w, bias, g, &mut y);
                 let mut y32 = vec![f32::NAN; g.y_len()];
                 let b32 = bias.map(f);
                 conv2d_forward(&f(&x), &f(&w), b32.as_deref(), g, &mut y32);
