@@ -1200,12 +1200,11 @@ fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
 
 /// Output pixels (over the batch) from which a 1x1 stride-2 weight gradient takes the AVX2
 /// row-pointer product (the `c_in` rows of the view, read in place), not im2col and
-/// matrixmultiply. (On a 2-core EPYC, `furrow bench kernels --filter conv1x1_s2` alternated
-/// five times with this path off and on: 0.77x, 0.78x and 0.89x the time by the fastest
-/// round, 0.70x, 0.63x and 0.67x by the median, on 64->128 32x40 (1600 pixels), 64->128 56x80
-/// (5600) and 128->256 28x40 (1400). In-process pairs on all six layers: 0.97-1.03x on
-/// 128->256 16x20 (400) and 256->512 14x20 (350), 1.97x on 256->512 8x10 (100), whose depth
-/// split leaves too little per thread.)
+/// matrixmultiply. (On a 2-core EPYC, pairs of 5-call medians alternated ten times inside the
+/// furrow binary: 0.70x, 0.88x and 1.01x the time on 64->128 32x40 (1600 pixels), 64->128
+/// 56x80 (5600) and 128->256 28x40 (1400); the kernels crate's in-process pairs 0.77x, 0.88x
+/// and 0.90x there, 0.97-1.03x on 128->256 16x20 (400) and 256->512 14x20 (350), and 1.97x on
+/// 256->512 8x10 (100), whose depth split leaves too little per thread.)
 const POINTWISE_S2_ROWS_MIN_PIXELS: usize = 1024;
 
 /// True when the 1x1 stride-2 weight gradient `g` (ResNet's downsampling shortcut) runs on

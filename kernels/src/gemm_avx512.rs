@@ -927,9 +927,10 @@ const RKC: usize = 128;
 /// 64-float panel rows, a strip's lines were 256 bytes apart and fell into a quarter of L1's
 /// sets, 128 lines for its 147-256. A/B on a 2-core EPYC, in-process pair medians of 8 and
 /// 10, both orders: 0.94x and 0.94x the time on the 128->256 28x40 stride-2 weight gradient,
-/// 0.96-1.0x on the 64->128 32x40 and 56x80 ones and the 128x160 and 224x320 stems; the
-/// builds before and after alternated five times, `furrow bench kernels --filter
-/// conv3x3_s2_bwd_weight`: 0.84x by the median on the 28x40 one, 0.91-0.92x on the others.)
+/// 0.96-1.0x on the 64->128 32x40 and 56x80 ones and the 128x160 and 224x320 stems. Pairs of
+/// 5-call medians alternated ten times inside the furrow binary, both orders: 0.88x and 0.93x
+/// on the 28x40 one, 0.94-0.95x and 0.95-0.96x on the 32x40 and 56x80 ones, 0.96-0.98x on the
+/// stems, 0.97x on the 1x1 stride-2 56x80 and 28x40 weight gradients.)
 const STRIP: usize = 16;
 
 /// [`RKC`] on AVX2: the kernels there run strip by strip over all rows, so only a strip of
