@@ -1203,7 +1203,7 @@ fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
 /// matrixmultiply. (On a 2-core EPYC, pairs of 5-call medians alternated ten times inside the
 /// furrow binary: 0.70x, 0.88x and 1.01x the time on 64->128 32x40 (1600 pixels), 64->128
 /// 56x80 (5600) and 128->256 28x40 (1400); the kernels crate's in-process pairs 0.77x, 0.88x
-/// and 0.90x there, 0.97-1.03x on 128->256 16x20 (400) and 256->512 14x20 (350), and 1.97x on
+/// and 0.90x there, 0.98-1.03x on 128->256 16x20 (400) and 256->512 14x20 (350), and 1.97x on
 /// 256->512 8x10 (100), whose depth split leaves too little per thread.)
 const POINTWISE_S2_ROWS_MIN_PIXELS: usize = 1024;
 
