@@ -2125,8 +2125,12 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
                 // panels of columns, the small gy operand packed once) and col2im reads
                 // rows of taps. A/B: +10-15 % at 4x5; at a ratio of 3-13 (16x20 stride 2,
                 // 7x10) it lost 5-7 %.
-                gemm(nb * l, g.c_out, k, T::ONE, a, true, w, false, T::ZERO, c);
-                col2im_t(c, nb, g, gxs);
+                if crate::gemm::is_portable::<T>() {
+                    transposed_input_gradient_by_channels(a, w, nb, g, gxs);
+                } else {
+                    gemm(nb * l, g.c_out, k, T::ONE, a, true, w, false, T::ZERO, c);
+                    col2im_t(c, nb, g, gxs);
+                }
             } else {
                 gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
                 col2im(c, nb, g, gxs);
@@ -2136,6 +2140,87 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
     crate::scratch::give_any(cols);
     crate::scratch::give_any(tmp);
+}
+
+/// Input-channel blocks per thread of [`transposed_input_gradient_by_channels`]: two, so
+/// that each block's tap matrix (460 KB for the 256->512 8x10 stride-2 layer with one) stays
+/// in L2, and both threads get equal shares (three blocks on two threads ran 1.3x slower).
+const TRANSPOSED_BLOCKS_PER_THREAD: usize = 2;
+
+/// The transposed product of [`conv2d_backward_input`] (`a` is `gy` as `[c_out, nb oh ow]`)
+/// and its col2im, one block of input channels per task: each task multiplies out the taps
+/// of its channels (`[nb oh ow, block kh kw]`) and sums them into their planes while they
+/// are still in its cache, where the whole product first went to memory, and after a
+/// barrier came back for col2im (A/B, pairs in the furrow binary, both orders: 0.93-0.97x
+/// the time on the 256->512 8x10 stride-2 layer, the only net layer on this path).
+fn transposed_input_gradient_by_channels<T: Float>(
+    a: &[T],
+    w: &[T],
+    nb: usize,
+    g: &Conv2dGeom,
+    gx: &mut [T],
+) {
+    let ch = g
+        .c_in
+        .div_ceil(TRANSPOSED_BLOCKS_PER_THREAD * rayon::current_num_threads());
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw, kk, k) = (oh * ow, g.h * g.w, g.kh * g.kw, g.k_len());
+    let rows = nb * l;
+    assert!(a.len() >= rows * g.c_out && w.len() >= g.c_out * k && gx.len() >= nb * g.c_in * hw);
+    let xs: Vec<(usize, usize)> = (0..g.kw)
+        .map(|kj| valid_range(ow, g.w, g.stride, kj, g.pad))
+        .collect();
+    let gxp = gx.as_mut_ptr() as usize;
+    (0..g.c_in.div_ceil(ch)).into_par_iter().for_each(|c| {
+        let ci0 = c * ch;
+        let nc = ch.min(g.c_in - ci0);
+        let cols = nc * kk;
+        let mut buf = crate::scratch::take_any::<T>(rows * cols);
+        // SAFETY: a is [c_out, rows], w [c_out, k] with columns ci0 kk.. ci0 kk + cols, buf
+        // rows x cols; lengths asserted above.
+        unsafe {
+            T::gemm_raw(
+                rows,
+                g.c_out,
+                cols,
+                T::ONE,
+                a.as_ptr(),
+                1,
+                rows as isize,
+                w.as_ptr().add(ci0 * kk),
+                k as isize,
+                1,
+                T::ZERO,
+                buf.as_mut_ptr(),
+                cols as isize,
+                1,
+            )
+        };
+        for b in 0..nb {
+            for ci in ci0..ci0 + nc {
+                // SAFETY: plane (b, ci) of gx, written by this task only (its channels).
+                let plane = unsafe {
+                    std::slice::from_raw_parts_mut((gxp as *mut T).add((b * g.c_in + ci) * hw), hw)
+                };
+                plane.fill(T::ZERO);
+                for ki in 0..g.kh {
+                    let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
+                    for oy in y0..y1 {
+                        let iy = oy * g.stride + ki - g.pad;
+                        let dst = &mut plane[iy * g.w..][..g.w];
+                        for (kj, &(x0, x1)) in xs.iter().enumerate() {
+                            let r = (ci - ci0) * kk + ki * g.kw + kj;
+                            let src = &buf[(b * l + oy * ow) * cols + r..];
+                            for ox in x0..x1 {
+                                dst[ox * g.stride + kj - g.pad] += src[ox * cols];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        crate::scratch::give_any(buf);
+    });
 }
 
 /// Output channels up to which a 1x1 weight gradient is computed as dot products (a gemm
@@ -3233,6 +3318,9 @@ mod tests {
             g(2, 3, 64, 64, 8, 7, 2, 3),
             // Pointwise with few outputs (the head): dot-product weight gradient.
             g(2, 20, 9, 40, 3, 1, 1, 0),
+            // Few output pixels, many tap rows at stride 2: the transposed input-gradient
+            // product, in blocks of input channels that do not divide 130.
+            g(2, 130, 8, 10, 24, 3, 2, 1),
         ];
         let shifted = [
             // Shifted path (wide maps, stride 1): image groups, panel edges, depth blocks.
@@ -3333,3 +3421,4 @@ mod tests {
         }
     }
 }
+

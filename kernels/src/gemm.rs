@@ -56,6 +56,13 @@ pub fn gemm<T: Float>(
     gemm_portable(m, k, n, alpha, a, trans_a, b, trans_b, beta, c)
 }
 
+/// True when [`gemm`] of `T` runs on [`gemm_portable`] (matrixmultiply), whose calls can
+/// take any operand strides, rather than this crate's AVX-512 kernel.
+pub(crate) fn is_portable<T: Float>() -> bool {
+    std::any::TypeId::of::<T>() != std::any::TypeId::of::<f32>()
+        || !crate::gemm_avx512::available()
+}
+
 /// Checks the operand lengths of a row-major `m x k` by `k x n` product and returns the
 /// (row, column) strides of `op(a)` and `op(b)`.
 #[allow(clippy::too_many_arguments)]
