@@ -162,6 +162,9 @@ pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T
     if row_len == 0 {
         return;
     }
+    if g.stride == 2 && g.kw >= 3 && std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        return im2col_stride2(as_f32(x), nb, g, as_f32_mut(cols), Level::best());
+    }
     cols.par_chunks_mut(row_len)
         .enumerate()
         .for_each(|(r, row)| {
@@ -171,6 +174,59 @@ pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T
                 im2col_row(plane, g, r, (0, l), out);
             }
         });
+}
+
+/// [`im2col`] at stride 2 (f32): each input row is split once into its two zero-padded
+/// column phases ([`split_row2`]), from which the row's `kw` im2col rows are contiguous
+/// copies (padded column `2 ox + kj` is phase `kj % 2` at `ox + kj / 2`), where the rows
+/// were gathered element by element (15 % of the 8x10 and 16x20 stride-2 weight gradients'
+/// perf samples). A/B, pairs in the furrow binary, both orders: 0.91x the time on the 256->512
+/// 8x10 stride-2 weight gradient, 0.93-0.95x on the 128->256 16x20 one, 0.98x on the 256->512
+/// 14x20 one; on 1x1 kernels (one copy per split row) 1.03-1.46x, so those keep the gather.
+fn im2col_stride2(x: &[f32], nb: usize, g: &Conv2dGeom, cols: &mut [f32], level: Level) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    let (l, hw, kw) = (oh * ow, g.h * g.w, g.kw);
+    let row_len = nb * l;
+    // Long enough for every copy (up to ox + kj / 2 = ow - 1 + (kw - 1) / 2) and every
+    // column the split writes (up to (w - 1 + pad) / 2).
+    let plen = (ow + kw / 2).max((g.w + g.pad).div_ceil(2)) + 1;
+    cols.par_chunks_mut(kw * row_len).enumerate().for_each_init(
+        || vec![0f32; 2 * plen],
+        |ph, (rk, rows)| {
+            let (ci, ki) = (rk / g.kh, rk % g.kh);
+            let (y0, y1) = valid_range(oh, g.h, 2, ki, g.pad);
+            for b in 0..nb {
+                let plane = &x[(b * g.c_in + ci) * hw..][..hw];
+                for oy in 0..oh {
+                    let at = b * l + oy * ow;
+                    if oy < y0 || oy >= y1 {
+                        for kj in 0..kw {
+                            rows[kj * row_len + at..][..ow].fill(0.0);
+                        }
+                        continue;
+                    }
+                    let iy = oy * 2 + ki - g.pad;
+                    ph.fill(0.0);
+                    let (even, odd) = ph.split_at_mut(plen);
+                    // SAFETY: the row has w elements; both phase rows hold every column the
+                    // split writes (plen above); level is supported (Level::best).
+                    unsafe {
+                        split_row2_at(
+                            level,
+                            plane[iy * g.w..][..g.w].as_ptr(),
+                            g.w,
+                            g.pad,
+                            (even.as_mut_ptr(), odd.as_mut_ptr()),
+                        )
+                    };
+                    for kj in 0..kw {
+                        let src = if kj % 2 == 0 { &even[..] } else { &odd[..] };
+                        rows[kj * row_len + at..][..ow].copy_from_slice(&src[kj / 2..][..ow]);
+                    }
+                }
+            }
+        },
+    );
 }
 
 /// The `nb x c_in` planes of `gx` tagged with their index `b c_in + ci`, channel-major: the
@@ -3421,4 +3477,3 @@ mod tests {
         }
     }
 }
-

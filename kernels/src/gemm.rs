@@ -59,8 +59,7 @@ pub fn gemm<T: Float>(
 /// True when [`gemm`] of `T` runs on [`gemm_portable`] (matrixmultiply), whose calls can
 /// take any operand strides, rather than this crate's AVX-512 kernel.
 pub(crate) fn is_portable<T: Float>() -> bool {
-    std::any::TypeId::of::<T>() != std::any::TypeId::of::<f32>()
-        || !crate::gemm_avx512::available()
+    std::any::TypeId::of::<T>() != std::any::TypeId::of::<f32>() || !crate::gemm_avx512::available()
 }
 
 /// Checks the operand lengths of a row-major `m x k` by `k x n` product and returns the
