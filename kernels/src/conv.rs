@@ -1492,6 +1492,103 @@ pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlg
     }
 }
 
+/// Output columns from which a block of one image's columns pays for its own packing of the
+/// weights in [`forward_images`]. A/B (pairs in the furrow binary, both orders, against the
+/// group buffer): 0.61-0.82x the time on the 64->128 32x40 (160-column blocks) and 56x80
+/// (560) 1x1 stride-2 forwards, 0.94x on the 128->256 28x40 one (140); 0.69-1.0x on the
+/// 128->256 16x20 one (40); 1.26x on the 256->512 14x20 one (35), 1.5-1.9x on the 8x10 one (10).
+/// (With the buffer's zero fill and beta 1 gone too, both orders: 0.63-0.81x the time on
+/// the three wide layers, 0.81-0.96x on the three narrow ones, which keep the buffer.)
+const IMAGE_BLOCK_MIN_COLUMNS: usize = 64;
+
+/// Parts per image for [`forward_images`], when it takes the group `g` of `nb` images of
+/// `l` output pixels: on matrixmultiply, with blocks of at least
+/// [`IMAGE_BLOCK_MIN_COLUMNS`] columns. The parts deal out evenly between the threads (5
+/// images on 2 threads: 10 halves).
+fn image_parts<T: Float>(g: &Conv2dGeom, nb: usize, l: usize) -> Option<usize> {
+    if !crate::gemm::is_portable::<T>() || nb == 0 {
+        return None;
+    }
+    let threads = rayon::current_num_threads();
+    let small = g.c_out * g.k_len() * nb * l < crate::gemm::PARALLEL_MIN_FLOPS;
+    let parts = if small { 1 } else { threads / gcd(nb, threads) };
+    (l.div_ceil(parts) >= IMAGE_BLOCK_MIN_COLUMNS).then_some(parts)
+}
+
+/// `y = beta y + w cols` for a group of `nb` images of `l` output pixels (`cols` is
+/// `[k, nb l]`, `y` the group's NCHW output) in `parts` blocks of columns per image, on
+/// matrixmultiply: each image's columns are a strided view of `cols` and its output a plain
+/// `[c_out, l]` matrix, so each block is multiplied straight into `y`, where the product
+/// went to a group buffer (zero filled, for a product with beta 1) and was copied out image
+/// by image.
+fn forward_images<T: Float>(
+    w: &[T],
+    w_trans: bool,
+    cols: &[T],
+    (nb, l, parts): (usize, usize, usize),
+    g: &Conv2dGeom,
+    beta: T,
+    y: &mut [T],
+) {
+    let (m, k) = (g.c_out, g.k_len());
+    assert!(
+        w.len() >= m * k && cols.len() >= k * nb * l && y.len() >= nb * m * l,
+        "forward_images: buffers too small for {nb} images of {g:?}"
+    );
+    let small = m * k * nb * l < crate::gemm::PARALLEL_MIN_FLOPS;
+    let width = l.div_ceil(parts);
+    let (rsa, csa) = if w_trans {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (wp, cp, yp) = (
+        w.as_ptr() as usize,
+        cols.as_ptr() as usize,
+        y.as_mut_ptr() as usize,
+    );
+    let block = |blk: usize| {
+        let (b, j0) = (blk / parts, (blk % parts) * width);
+        let n = width.min(l.saturating_sub(j0));
+        if n == 0 {
+            return;
+        }
+        // SAFETY: columns b l + j0 .. + n of cols (row stride nb l) and of image b's output
+        // (row stride l) exist (asserted above); blocks write disjoint parts of y.
+        unsafe {
+            T::gemm_raw(
+                m,
+                k,
+                n,
+                T::ONE,
+                wp as *const T,
+                rsa,
+                csa,
+                (cp as *const T).add(b * l + j0),
+                (nb * l) as isize,
+                1,
+                beta,
+                (yp as *mut T).add(b * m * l + j0),
+                l as isize,
+                1,
+            )
+        };
+    };
+    if small {
+        (0..nb * parts).for_each(block);
+    } else {
+        (0..nb * parts).into_par_iter().for_each(block);
+    }
+}
+
+/// Greatest common divisor.
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
 /// `y[b, c, ..] = bias[c]` over the `l`-pixel planes of NCHW `y`.
 fn init_nchw<T: Float>(y: &mut [T], l: usize, bias: Option<&[T]>) {
     if let Some(b) = bias {
@@ -1685,23 +1782,19 @@ fn forward_impl<T: Float>(
             im2col(xs, nb, g, &mut cols[..k * nb * l]);
             &cols[..k * nb * l]
         };
-        if nb == 1 {
-            init(ys, l);
-            gemm(
-                g.c_out,
-                k,
-                l,
-                T::ONE,
-                w,
-                w_trans,
-                cols_ref,
-                false,
-                T::ONE,
-                ys,
-            );
+        // Without a bias the product overwrites (beta 0): no fill, no read of the output.
+        let beta = if bias.is_some() { T::ONE } else { T::ZERO };
+        if let Some(parts) = image_parts::<T>(g, nb, l) {
+            init_nchw(ys, l, bias);
+            forward_images(w, w_trans, cols_ref, (nb, l, parts), g, beta, ys);
+        } else if nb == 1 {
+            init_nchw(ys, l, bias);
+            gemm(g.c_out, k, l, T::ONE, w, w_trans, cols_ref, false, beta, ys);
         } else {
             let t = &mut tmp[..g.c_out * nb * l];
-            init(t, nb * l);
+            if bias.is_some() {
+                init(t, nb * l);
+            }
             gemm(
                 g.c_out,
                 k,
@@ -1711,7 +1804,7 @@ fn forward_impl<T: Float>(
                 w_trans,
                 cols_ref,
                 false,
-                T::ONE,
+                beta,
                 t,
             );
             unpack_group(t, nb, g.c_out, l, ys);
@@ -2810,7 +2903,8 @@ mod tests {
             let w = rnd(g.w_len(), 2);
             let bias = rnd(g.c_out, 3);
             for bo in [None, Some(&bias[..])] {
-                let mut y = vec![7.0; g.y_len()];
+                // NaN: every path must overwrite its output (beta 0 without a bias).
+                let mut y = vec![f64::NAN; g.y_len()];
                 let mut yr = vec![0.0; g.y_len()];
                 conv2d_forward(&x, &w, bo, &g, &mut y);
                 conv2d_forward_naive(&x, &w, bo, &g, &mut yr);

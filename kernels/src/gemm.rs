@@ -4,7 +4,7 @@ use crate::Float;
 use rayon::prelude::*;
 
 /// Below this many multiply-adds a product runs on one thread: splitting costs more than it saves.
-const PARALLEL_MIN_FLOPS: usize = 1 << 18;
+pub(crate) const PARALLEL_MIN_FLOPS: usize = 1 << 18;
 
 /// `c[m,n] = alpha * op(a)[m,k] * op(b)[k,n] + beta * c`, all row-major and contiguous.
 ///
