@@ -18,6 +18,15 @@ furrow=target/release/furrow
 # furrow, torch, ...: the two sides of a row minutes apart). SKIP_KERNELS=1 keeps the kernel
 # rounds already in OUT_DIR (re-runs forward and MAML only).
 rounds=${ROUNDS:-3}
+# The machine's fp32 ceiling as the anchors' README defines it (PyTorch's sgemm at 2048x2048 on
+# 2 threads), and furrow's register-only FMA loop, before the run and after it: the issue's
+# target for the 3x3 rows is 60 % of it.
+ceiling() {
+  "$py" scripts/fp32_ceiling.py --threads 2 >> "$out/ceiling.jsonl"
+  cargo run --release -q -p furrow-kernels --example fma_peak 2>/dev/null | tail -1 | sed "s/^/fma_peak $1: /" >> "$out/machine.txt"
+}
+: > "$out/ceiling.jsonl"
+ceiling before
 if [ "${SKIP_KERNELS:-0}" != 1 ]; then
   if [ "${KERNELS:-interleaved}" = suites ]; then
     for r in $(seq "$rounds"); do
@@ -71,6 +80,23 @@ for o in sorted(t, reverse=True):
         a, b = t[o], f[o]
         print(f"| 5x3x{a['h']}x{a['w']}, 3 steps, order {o} | {a['median_s']:.2f} | {b['median_s']:.2f} | {b['median_s']/a['median_s']:.2f} | {a['peak_rss_mib']} | {b['peak_rss_mib']:.0f} |")
 PY
+ceiling after
 python3 scripts/compare.py "$out/torch_kernels.jsonl" "$out/furrow_kernels.jsonl" > "$out/kernels.md"
+python3 - "$out" > "$out/ceiling.md" <<'PY'
+import json, sys
+d = sys.argv[1]
+ceil = [json.loads(l) for l in open(f"{d}/ceiling.jsonl") if l.strip()]
+rows = [json.loads(l) for l in open(f"{d}/furrow_kernels.jsonl") if l.strip().startswith("{")]
+conv3 = [r for r in rows if r["op"].startswith("conv3x3") and r.get("gflops")]
+top = max(c["gflops"] for c in ceil)
+target = 0.6 * top
+below = [r for r in conv3 if r["gflops"] < target]
+print(f"fp32 ceiling (PyTorch sgemm 2048x2048, 2 threads, best round): "
+      + ", ".join(f"{c['gflops']} at {c['utc']}" for c in ceil)
+      + f"; 60 % of the higher: {target:.1f} GFLOP/s.")
+print(f"furrow's 3x3 rows: {len(conv3)}, {min(r['gflops'] for r in conv3):.1f}-{max(r['gflops'] for r in conv3):.1f} GFLOP/s; "
+      f"below 60 % of the ceiling: {len(below)}"
+      + "".join(f"\n- {r['op']} {r['shape']}: {r['gflops']}" for r in below))
+PY
 python3 scripts/compare.py "$out/torch_forward.jsonl" "$out/furrow_forward.jsonl" > "$out/forward.md"
-cat "$out/machine.txt" "$out/kernels.md" "$out/forward.md" "$out/maml.md"
+cat "$out/machine.txt" "$out/ceiling.md" "$out/kernels.md" "$out/forward.md" "$out/maml.md"
