@@ -2300,7 +2300,7 @@ const TRANSPOSED_BLOCKS_PER_THREAD: usize = 2;
 /// and its col2im, one block of input channels per task: each task multiplies out the taps
 /// of its channels (`[nb oh ow, block kh kw]`) and sums them into their planes while they
 /// are still in its cache, where the whole product first went to memory, and after a
-/// barrier came back for col2im (A/B, pairs in the furrow binary, both orders: 0.93-0.97x
+/// barrier came back for col2im (A/B, pairs in the furrow binary, both orders: 0.92-0.97x
 /// the time on the 256->512 8x10 stride-2 layer, the only net layer on this path).
 fn transposed_input_gradient_by_channels<T: Float>(
     a: &[T],

@@ -183,16 +183,16 @@ impl Job<'_> {
         split_phases(self.x, g, pl, (b, oy0, rows), &mut buf);
         let xp = buf.as_ptr();
         // Group by group of output channels, every tile of the task (its phase planes, 46
-        // KB for the 128x160 stem, from L2; the group's 2.3 KB of weights in L1), so that each
-        // channel's output rows are written in order. (Before, tile by tile with every group
-        // of a tile, the tile's input lines in L1 and the 37 KB of weights from L2, each
-        // tile's stores touched 64 channel planes.) A/B, pairs of 5-call medians in the furrow
-        // binary, both orders: 0.96x the time on the 128x160 stem, 0.92-0.93x on the 224x320 one (blocks
-        // of 2 or 4 groups per pass measured alike, and prefetching the next tiles' output
-        // lines for writing within 2 %). The results go straight into the output: through a
-        // buffer of the task's rows (written out once each row was done, streamed on the
-        // 224x320 stem) it was 8-18 % slower on the 128x160 stem (two runs) and 3 % on the
-        // 224x320 one.
+        // KB for the 128x160 stem, from L2; the group's 2.3 KB of weights in L1), so that
+        // each channel's output rows are written in order. (Before, tile by tile with every
+        // group of a tile, the tile's input lines in L1 and the 37 KB of weights from L2,
+        // each tile's stores touched 64 channel planes.) A/B, pairs of 5-call medians in the
+        // furrow binary, both orders: 0.96x the time on the 128x160 stem, 0.92-0.93x on the
+        // 224x320 one (blocks of 2 or 4 groups per pass measured alike, and prefetching the
+        // next tiles' output lines for writing within 2 %). The results go straight into the
+        // output: through a buffer of the task's rows (written out once each row was done,
+        // streamed on the 224x320 stem) it was 8-18 % slower on the 128x160 stem (two runs)
+        // and 3 % on the 224x320 one.
         for grp in 0..groups {
             let wt = self.wp.as_ptr().add(grp * k * NO);
             let bt = self.bp.as_ptr().add(grp * NO);
