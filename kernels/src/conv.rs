@@ -298,32 +298,55 @@ fn col2im_t<T: Float>(cols_t: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
         cols_t.len() >= nb * l * k && gx.len() >= nb * g.c_in * hw,
         "col2im_t: buffers too small for {nb} images of {g:?}"
     );
-    let (ys, xs): (Vec<_>, Vec<_>) = (
+    let (ys, xs) = tap_ranges(g);
+    let mut planes = planes_by_channel(gx, nb, g.c_in, hw);
+    planes.par_iter_mut().for_each(|(p, plane)| {
+        let (b, ci) = (*p / g.c_in, *p % g.c_in);
+        col2im_t_plane(cols_t, (k, ci * kk), b * l, g, (&ys, &xs), plane);
+    });
+}
+
+/// Valid output indices `lo..hi` per kernel row or column ([`valid_range`]).
+type Ranges = Vec<(usize, usize)>;
+
+/// The valid output rows per kernel row and output columns per kernel column of `g`.
+fn tap_ranges(g: &Conv2dGeom) -> (Ranges, Ranges) {
+    let (oh, ow) = (g.out_h(), g.out_w());
+    (
         (0..g.kh)
             .map(|ki| valid_range(oh, g.h, g.stride, ki, g.pad))
             .collect(),
         (0..g.kw)
             .map(|kj| valid_range(ow, g.w, g.stride, kj, g.pad))
             .collect(),
-    );
-    let mut planes = planes_by_channel(gx, nb, g.c_in, hw);
-    planes.par_iter_mut().for_each(|(p, plane)| {
-        let (b, ci) = (*p / g.c_in, *p % g.c_in);
-        plane.fill(T::ZERO);
-        for (ki, &(y0, y1)) in ys.iter().enumerate() {
-            for oy in y0..y1 {
-                let iy = oy * g.stride + ki - g.pad;
-                let dst = &mut plane[iy * g.w..][..g.w];
-                for (kj, &(x0, x1)) in xs.iter().enumerate() {
-                    let r = ci * kk + ki * g.kw + kj;
-                    for ox in x0..x1 {
-                        let v = cols_t[(b * l + oy * ow + ox) * k + r];
-                        dst[ox * g.stride + kj - g.pad] += v;
-                    }
+    )
+}
+
+/// One input plane of [`col2im_t`]: `plane` (overwritten) sums, for each output pixel `q`
+/// from `p0`, its taps `taps[q * pitch + r0 + (ki kw + kj)]`; `ranges` are the valid output
+/// rows per kernel row and columns per kernel column.
+fn col2im_t_plane<T: Float>(
+    taps: &[T],
+    (pitch, r0): (usize, usize),
+    p0: usize,
+    g: &Conv2dGeom,
+    (ys, xs): (&Ranges, &Ranges),
+    plane: &mut [T],
+) {
+    let ow = g.out_w();
+    plane.fill(T::ZERO);
+    for (ki, &(y0, y1)) in ys.iter().enumerate() {
+        for oy in y0..y1 {
+            let iy = oy * g.stride + ki - g.pad;
+            let dst = &mut plane[iy * g.w..][..g.w];
+            for (kj, &(x0, x1)) in xs.iter().enumerate() {
+                let r = r0 + ki * g.kw + kj;
+                for ox in x0..x1 {
+                    dst[ox * g.stride + kj - g.pad] += taps[(p0 + oy * ow + ox) * pitch + r];
                 }
             }
         }
-    });
+    }
 }
 
 /// [`col2im`] for strides above 1: each plane accumulates into its padded input split into
@@ -1497,7 +1520,7 @@ pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlg
 /// group buffer): 0.61-0.82x the time on the 64->128 32x40 (160-column blocks) and 56x80
 /// (560) 1x1 stride-2 forwards, 0.94x on the 128->256 28x40 one (140); 0.69-1.0x on the
 /// 128->256 16x20 one (40); 1.26x on the 256->512 14x20 one (35), 1.5-1.9x on the 8x10 one (10).
-/// (With the buffer's zero fill and beta 1 gone too, both orders: 0.63-0.81x the time on
+/// (With the buffer's zero fill and beta 1 gone too, both orders: 0.63-0.89x the time on
 /// the three wide layers, 0.81-0.96x on the three narrow ones, which keep the buffer.)
 const IMAGE_BLOCK_MIN_COLUMNS: usize = 64;
 
@@ -1510,8 +1533,8 @@ fn image_parts<T: Float>(g: &Conv2dGeom, nb: usize, l: usize) -> Option<usize> {
         return None;
     }
     let threads = rayon::current_num_threads();
-    let small = g.c_out * g.k_len() * nb * l < crate::gemm::PARALLEL_MIN_FLOPS;
-    let parts = if small { 1 } else { threads / gcd(nb, threads) };
+    let one = crate::gemm::runs_on_one_thread(g.c_out, g.k_len(), nb * l);
+    let parts = if one { 1 } else { threads / gcd(nb, threads) };
     (l.div_ceil(parts) >= IMAGE_BLOCK_MIN_COLUMNS).then_some(parts)
 }
 
@@ -1535,7 +1558,6 @@ fn forward_images<T: Float>(
         w.len() >= m * k && cols.len() >= k * nb * l && y.len() >= nb * m * l,
         "forward_images: buffers too small for {nb} images of {g:?}"
     );
-    let small = m * k * nb * l < crate::gemm::PARALLEL_MIN_FLOPS;
     let width = l.div_ceil(parts);
     let (rsa, csa) = if w_trans {
         (1, m as isize)
@@ -1574,7 +1596,7 @@ fn forward_images<T: Float>(
             )
         };
     };
-    if small {
+    if crate::gemm::runs_on_one_thread(m, k, nb * l) {
         (0..nb * parts).for_each(block);
     } else {
         (0..nb * parts).into_par_iter().for_each(block);
@@ -1646,9 +1668,12 @@ fn forward_impl<T: Float>(
     if y.is_empty() {
         return;
     }
-    let init = |m: &mut [T], row: usize| match bias {
-        Some(b) => m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v)),
-        None => m.fill(T::ZERO),
+    // Fills each channel's row of `row` outputs with its bias (the products then add, beta
+    // 1); without a bias they overwrite (beta 0) and nothing is filled.
+    let init = |m: &mut [T], row: usize| {
+        if let Some(b) = bias {
+            m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v));
+        }
     };
     let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
     let channel = forward_channel_level::<T>(g);
@@ -1792,9 +1817,7 @@ fn forward_impl<T: Float>(
             gemm(g.c_out, k, l, T::ONE, w, w_trans, cols_ref, false, beta, ys);
         } else {
             let t = &mut tmp[..g.c_out * nb * l];
-            if bias.is_some() {
-                init(t, nb * l);
-            }
+            init(t, nb * l);
             gemm(
                 g.c_out,
                 k,
@@ -2252,7 +2275,12 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         return;
     }
     let nbmax = g.group();
-    let (mut cols, mut tmp) = group_scratch::<T>(g, false, nbmax, k, l);
+    // Few output pixels, many (ci, tap) rows: the product runs transposed (below); on
+    // matrixmultiply by blocks of input channels with their own buffers, so no column
+    // matrix is taken (every group, at most nbmax images, is then transposed too).
+    let transposed = |nb: usize| 16 * nb * l <= k;
+    let by_channels = crate::gemm::is_portable::<T>() && transposed(nbmax);
+    let (mut cols, mut tmp) = group_scratch::<T>(g, by_channels, nbmax, k, l);
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
@@ -2266,24 +2294,23 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         };
         if g.is_pointwise() {
             gemm(k, g.c_out, l, T::ONE, w, true, a, false, T::ZERO, gxs);
+        } else if transposed(nb) {
+            // Few output pixels, many (ci, tap) rows (the 4x5 maps): the product
+            // transposed, so that its short side is the row count (whole register
+            // panels of columns, the small gy operand packed once) and col2im reads
+            // rows of taps. A/B: +10-15 % at 4x5; at a ratio of 3-13 (16x20 stride 2,
+            // 7x10) it lost 5-7 %.
+            if crate::gemm::is_portable::<T>() {
+                transposed_input_gradient_by_channels(a, w, nb, g, gxs);
+            } else {
+                let c = &mut cols[..k * nb * l];
+                gemm(nb * l, g.c_out, k, T::ONE, a, true, w, false, T::ZERO, c);
+                col2im_t(c, nb, g, gxs);
+            }
         } else {
             let c = &mut cols[..k * nb * l];
-            if 16 * nb * l <= k {
-                // Few output pixels, many (ci, tap) rows (the 4x5 maps): the product
-                // transposed, so that its short side is the row count (whole register
-                // panels of columns, the small gy operand packed once) and col2im reads
-                // rows of taps. A/B: +10-15 % at 4x5; at a ratio of 3-13 (16x20 stride 2,
-                // 7x10) it lost 5-7 %.
-                if crate::gemm::is_portable::<T>() {
-                    transposed_input_gradient_by_channels(a, w, nb, g, gxs);
-                } else {
-                    gemm(nb * l, g.c_out, k, T::ONE, a, true, w, false, T::ZERO, c);
-                    col2im_t(c, nb, g, gxs);
-                }
-            } else {
-                gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
-                col2im(c, nb, g, gxs);
-            }
+            gemm(k, g.c_out, nb * l, T::ONE, w, true, a, false, T::ZERO, c);
+            col2im(c, nb, g, gxs);
         }
         b0 += nb;
     }
@@ -2316,9 +2343,7 @@ fn transposed_input_gradient_by_channels<T: Float>(
     let (l, hw, kk, k) = (oh * ow, g.h * g.w, g.kh * g.kw, g.k_len());
     let rows = nb * l;
     assert!(a.len() >= rows * g.c_out && w.len() >= g.c_out * k && gx.len() >= nb * g.c_in * hw);
-    let xs: Vec<(usize, usize)> = (0..g.kw)
-        .map(|kj| valid_range(ow, g.w, g.stride, kj, g.pad))
-        .collect();
+    let (ys, xs) = tap_ranges(g);
     let gxp = gx.as_mut_ptr() as usize;
     (0..g.c_in.div_ceil(ch)).into_par_iter().for_each(|c| {
         let ci0 = c * ch;
@@ -2351,21 +2376,7 @@ fn transposed_input_gradient_by_channels<T: Float>(
                 let plane = unsafe {
                     std::slice::from_raw_parts_mut((gxp as *mut T).add((b * g.c_in + ci) * hw), hw)
                 };
-                plane.fill(T::ZERO);
-                for ki in 0..g.kh {
-                    let (y0, y1) = valid_range(oh, g.h, g.stride, ki, g.pad);
-                    for oy in y0..y1 {
-                        let iy = oy * g.stride + ki - g.pad;
-                        let dst = &mut plane[iy * g.w..][..g.w];
-                        for (kj, &(x0, x1)) in xs.iter().enumerate() {
-                            let r = (ci - ci0) * kk + ki * g.kw + kj;
-                            let src = &buf[(b * l + oy * ow) * cols + r..];
-                            for ox in x0..x1 {
-                                dst[ox * g.stride + kj - g.pad] += src[ox * cols];
-                            }
-                        }
-                    }
-                }
+                col2im_t_plane(&buf, (cols, (ci - ci0) * kk), b * l, g, (&ys, &xs), plane);
             }
         }
         crate::scratch::give_any(buf);

@@ -4,7 +4,7 @@ use crate::Float;
 use rayon::prelude::*;
 
 /// Below this many multiply-adds a product runs on one thread: splitting costs more than it saves.
-pub(crate) const PARALLEL_MIN_FLOPS: usize = 1 << 18;
+const PARALLEL_MIN_FLOPS: usize = 1 << 18;
 
 /// `c[m,n] = alpha * op(a)[m,k] * op(b)[k,n] + beta * c`, all row-major and contiguous.
 ///
@@ -54,6 +54,12 @@ pub fn gemm<T: Float>(
         return;
     }
     gemm_portable(m, k, n, alpha, a, trans_a, b, trans_b, beta, c)
+}
+
+/// True when an `m x k` by `k x n` product is too small to split between threads
+/// ([`PARALLEL_MIN_FLOPS`]).
+pub(crate) fn runs_on_one_thread(m: usize, k: usize, n: usize) -> bool {
+    m * n * k.max(1) < PARALLEL_MIN_FLOPS
 }
 
 /// True when [`gemm`] of `T` runs on [`gemm_portable`] (matrixmultiply), whose calls can
@@ -123,8 +129,7 @@ pub fn gemm_portable<T: Float>(
         return;
     }
     let threads = rayon::current_num_threads();
-    let flops = m * n * k.max(1);
-    if threads <= 1 || flops < PARALLEL_MIN_FLOPS || m < 2 {
+    if threads <= 1 || runs_on_one_thread(m, k, n) || m < 2 {
         // SAFETY: sizes were checked against the slice lengths above.
         unsafe {
             T::gemm_raw(
