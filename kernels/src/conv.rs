@@ -1099,8 +1099,8 @@ unsafe fn transpose_block8(src: &[f32], cols: usize, c0: usize, rows: usize, d: 
     }
 }
 
-/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` already zero for 1x1
-/// kernels, overwritten for larger ones).
+/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` is overwritten, its
+/// contents never read).
 fn backward_weight_shifted<T: Float>(
     x: &[T],
     gy: &[T],
@@ -1112,9 +1112,9 @@ fn backward_weight_shifted<T: Float>(
     let (oh, ow) = (g.out_h(), g.out_w());
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
-    // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out] (unused
-    // for 1x1 kernels on AVX-512, which accumulate into gw directly).
-    // Accumulated into over the image groups.
+    // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out], zeroed
+    // and accumulated into over the image groups (unused for 1x1 kernels on AVX-512, whose
+    // product writes gw directly: the first group overwrites it, later ones add).
     let gemm_1x1 = g.kh * g.kw == 1 && level == Level::Avx512;
     let mut gwt = crate::scratch::take_zeroed(if gemm_1x1 { 0 } else { k * g.c_out });
     let mut b0 = 0;
@@ -1142,8 +1142,11 @@ fn backward_weight_shifted<T: Float>(
             // On AVX-512, 1x1 kernels have too few rows (c_in) for the row-pointer product: a
             // packed product with the view transposed (gathered into the panels). (On AVX2
             // the row-pointer product, measured, see POINTWISE_S2_ROWS_MIN_PIXELS.)
+            // The first group overwrites gw (beta 0: gw is not read, whatever it holds),
+            // later ones add to it.
+            let beta = if b0 == 0 { 0.0 } else { 1.0 };
             // SAFETY: as in forward_shifted; gw is c_out x k.
-            unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), 1.0, gw) };
+            unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), beta, gw) };
         } else {
             let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
                 unreachable!()
@@ -2447,9 +2450,6 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
     // 1x1 kernels over few channels: the copies of the shifted path cost more than the
     // packed gathers they save (conv_bench: 64 -> 128 at 56x80 slower, 256 -> 512 faster).
     if shifted_ok::<T>(g) && (g.kh * g.kw > 1 || g.c_in >= 128) {
-        if g.kh * g.kw == 1 {
-            gw.fill(T::ZERO); // accumulated in place; larger kernels overwrite it
-        }
         return backward_weight_shifted(x, gy, g, gw, Level::Avx512);
     }
     #[cfg(target_arch = "x86_64")]
@@ -3354,10 +3354,15 @@ mod tests {
             // 1x1 stride 2: odd and even sizes, partial 16- and 64-channel panels.
             g(3, 20, 23, 31, 70, 1, 2, 0),
             g(2, 64, 32, 40, 128, 1, 2, 0),
-            // Several image groups (a copy of over half of COLS_BUDGET per image).
+            // Several image groups (a copy of over half of COLS_BUDGET per image), for a 3x3
+            // kernel and a 1x1 stride-2 one (whose AVX-512 product writes gw directly: the
+            // first group overwrites it, the second adds).
             g(2, 2, 363, 365, 17, 3, 1, 1),
+            g(2, 3, 256, 256, 130, 1, 2, 0),
         ];
-        assert!(shifted_group(&cases[6]) < cases[6].n, "one group");
+        for geom in &cases[6..] {
+            assert!(shifted_group(geom) < geom.n, "{geom:?}: one group");
+        }
         if channel_level::<f32>() == Some(Level::Avx2Fma) {
             let on = |g: Conv2dGeom| shifted_weight_level::<f32>(&g).is_some();
             assert!(on(g(5, 128, 16, 20, 128, 3, 1, 1)) && on(g(5, 3, 128, 160, 64, 7, 2, 3)));
