@@ -1,7 +1,8 @@
 //! The machine's fp32 FMA ceiling: independent FMA chains per thread (24 AVX-512 ones, or 12
 //! AVX2 ones where AVX-512 is missing), on every thread at once (`cargo run --release -p
-//! furrow-kernels --example fma_peak [threads]`, default 2). Registers only, no memory
-//! traffic: no kernel can beat this number.
+//! furrow-kernels --example fma_peak [threads]`, default 2; the level as the kernels pick
+//! it, so `FURROW_ISA=avx2` measures the AVX2 chains). Registers only, no memory traffic: no
+//! kernel can beat this number.
 
 use std::time::Instant;
 
@@ -67,13 +68,19 @@ fn one_thread_avx2() -> f64 {
 
 #[cfg(target_arch = "x86_64")]
 fn main() {
-    let (name, one_thread): (&str, fn() -> f64) = if std::is_x86_feature_detected!("avx512f") {
-        ("AVX-512", one_thread_avx512)
-    } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        ("AVX2+FMA", one_thread_avx2)
-    } else {
-        println!("neither AVX-512F nor AVX2+FMA on this CPU: no ceiling measured");
-        return;
+    use furrow_kernels::simd::Level;
+    // The kernels' level: the CPU's best, capped by FURROW_ISA.
+    let level = furrow_kernels::check_isa_env().unwrap_or_else(|e| {
+        eprintln!("fma_peak: {e}");
+        std::process::exit(2)
+    });
+    let (name, one_thread): (&str, fn() -> f64) = match level {
+        Level::Avx512 => ("AVX-512", one_thread_avx512),
+        Level::Avx2Fma => ("AVX2+FMA", one_thread_avx2),
+        Level::Scalar => {
+            println!("neither AVX-512F nor AVX2+FMA at this level ({level}): no ceiling measured");
+            return;
+        }
     };
     let threads: usize = std::env::args()
         .nth(1)

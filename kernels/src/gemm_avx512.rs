@@ -27,16 +27,9 @@ const NC: usize = NR * 12;
 /// caches.
 pub(crate) const STREAM_MIN_BYTES: usize = 8 << 20;
 
-/// True when the AVX-512 path can run on this CPU.
+/// True when the AVX-512 path can run: the CPU has AVX-512F and `FURROW_ISA` allows it.
 pub(crate) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::simd::Level::Avx512.supported()
 }
 
 /// Packs rows `0..mc` and depth `0..kc` of `a` into `MR`-row panels, zero padded.
@@ -1805,6 +1798,7 @@ pub(crate) unsafe fn sgemm_src_images(
 mod tests {
     use super::*;
     use crate::conv::Conv2dGeom;
+    use crate::simd::{testing, Level};
 
     #[test]
     fn shift_view_segments_split_at_rows_and_images() {
@@ -1852,7 +1846,7 @@ mod tests {
 
     #[test]
     fn image_blocked_products_match_a_naive_product() {
-        if !available() {
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         // Images whose pixels are not whole 48-column tiles, shares cut inside an image,
@@ -1960,7 +1954,7 @@ mod tests {
 
     #[test]
     fn transpose_matches_scalar() {
-        if !available() {
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         for kc in [1, 5, 16, 17, 40, 256] {
@@ -1978,7 +1972,7 @@ mod tests {
 
     #[test]
     fn pack_a_matches_scalar() {
-        if !available() {
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         let (m, k) = (37, 70);
@@ -2010,7 +2004,7 @@ mod tests {
     /// sides of the 16-lane vector.
     #[test]
     fn conv_view_fill_avx512_matches_im2col() {
-        if !available() {
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         let g = square;

@@ -30,8 +30,15 @@
 //! portable path: explicit im2col plus `matrixmultiply` (which has its own AVX2/FMA kernels,
 //! picked at run time).
 //! Plain loops (batch norm) are built for AVX-512, AVX2+FMA and the baseline and dispatched at
-//! run time (`simd`). Every path is tested against naive scalar references or the f64 generic
-//! path.
+//! run time ([`simd`]). Every path is tested against naive scalar references or the f64 generic
+//! path, at every level the CPU has (a level it lacks is reported as skipped: a `SKIPPED:`
+//! line on stderr naming the test and the level).
+//!
+//! `FURROW_ISA=scalar|avx2|avx512` caps the instruction-set level at run time (read once per
+//! process; a level above the CPU's runs at the CPU's best; any other value is an error, which
+//! [`check_isa_env`] returns and the first kernel call panics with), so one machine runs the
+//! lower levels' paths too: `.ci/run` runs this crate's tests once per level the machine has.
+//! See [`simd`].
 
 #![warn(missing_docs)]
 
@@ -46,7 +53,7 @@ pub mod resize;
 mod scratch;
 mod shift_gemm;
 mod shift_gemm_t;
-mod simd;
+pub mod simd;
 #[cfg(target_arch = "x86_64")]
 mod stem;
 #[cfg(target_arch = "x86_64")]
@@ -54,3 +61,4 @@ mod winograd;
 
 pub use aligned::Aligned;
 pub use float::{DType, Float};
+pub use simd::check_isa_env;
