@@ -209,7 +209,7 @@ fn im2col_stride2(x: &[f32], nb: usize, g: &Conv2dGeom, cols: &mut [f32], level:
                     ph.fill(0.0);
                     let (even, odd) = ph.split_at_mut(plen);
                     // SAFETY: the row has w elements; both phase rows hold every column the
-                    // split writes (plen above); level is supported (Level::best).
+                    // split writes (plen above); level is supported (the callers').
                     unsafe {
                         split_row2_at(
                             level,
@@ -1046,8 +1046,9 @@ unsafe fn transpose_into(src: &[f32], shape: (usize, usize), dst: &mut [f32]) {
 /// `dst[c, r] = src[r, c]` for `src` of shape `(rows, cols)`, in parallel over blocks of
 /// eight rows of `dst`, through 8x8 register transposes on AVX2 (element by element, each
 /// read a cache line of its own, the 512->512 4x5 weight gradient's 9 MB transpose took
-/// longer than its product).
-fn transpose_par(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
+/// longer than its product), at `level` (the AVX2 blocks at AVX2 and above, element by
+/// element at the scalar level).
+fn transpose_par(level: Level, src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
     assert!(
         src.len() == rows * cols && dst.len() == rows * cols,
         "transpose_par: sizes"
@@ -1056,9 +1057,12 @@ fn transpose_par(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) {
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    let avx2 = Level::Avx2Fma.supported();
+    let avx2 = level != Level::Scalar && Level::Avx2Fma.supported();
     #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
+    let avx2 = {
+        let _ = level;
+        false
+    };
     dst.par_chunks_mut(8 * rows)
         .enumerate()
         .for_each(|(cb, d)| {
@@ -1179,7 +1183,7 @@ fn backward_weight_shifted<T: Float>(
     match level {
         // SAFETY: AVX-512 is supported (the caller's level).
         Level::Avx512 => unsafe { transpose_into(&gwt[..k * g.c_out], (k, g.c_out), gw) },
-        _ => transpose_par(&gwt[..k * g.c_out], (k, g.c_out), gw),
+        _ => transpose_par(level, &gwt[..k * g.c_out], (k, g.c_out), gw),
     }
     crate::scratch::give(gwt);
 }
@@ -2702,6 +2706,7 @@ pub fn conv2d_forward_naive<T: Float>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::testing;
 
     /// A geometry with a square `k x k` kernel.
     #[allow(clippy::too_many_arguments)]
@@ -2778,10 +2783,11 @@ mod tests {
         ]
     }
 
-    /// The parallel transpose (8x8 register blocks where AVX2 is there) against the scalar
-    /// one, at sizes with and without partial blocks.
+    /// The parallel transpose (8x8 register blocks at AVX2 and above) at every supported
+    /// level against the scalar one, at sizes with and without partial blocks.
     #[test]
-    fn transpose_par_matches_the_scalar_transpose() {
+    fn transpose_par_matches_the_scalar_transpose_at_every_level() {
+        let levels = testing::every_level();
         for (rows, cols) in [
             (1, 1),
             (8, 8),
@@ -2793,10 +2799,12 @@ mod tests {
         ] {
             let src: Vec<f32> = (0..rows * cols).map(|i| i as f32 * 0.5 - 3.0).collect();
             let mut want = vec![f32::NAN; rows * cols];
-            let mut got = vec![f32::NAN; rows * cols];
             transpose_scalar(&src, (rows, cols), &mut want);
-            transpose_par(&src, (rows, cols), &mut got);
-            assert_eq!(got, want, "{rows} x {cols}");
+            for &level in &levels {
+                let mut got = vec![f32::NAN; rows * cols];
+                transpose_par(level, &src, (rows, cols), &mut got);
+                assert_eq!(got, want, "{level:?} {rows} x {cols}");
+            }
         }
     }
 
@@ -2806,7 +2814,7 @@ mod tests {
     #[test]
     fn split_row2_matches_the_scalar_rule_at_every_level() {
         let src: Vec<f32> = (0..200).map(|i| i as f32 + 1.0).collect();
-        for level in Level::all_supported() {
+        for level in testing::every_level() {
             for (w, pad) in [
                 (160usize, 1usize),
                 (161, 1),
@@ -2848,9 +2856,95 @@ mod tests {
         }
     }
 
+    /// A phase row at every supported level against the rule (`dr[q]` is input column
+    /// `s q + px - pad`, zero outside the row): strides 1-3, every phase, paddings 0-3, widths
+    /// on both sides of the 8- and 16-lane vectors, rows outside the input, and nothing
+    /// written outside the phase row.
+    #[test]
+    fn phase_row_matches_the_rule_at_every_level() {
+        let src: Vec<f32> = (0..200).map(|i| i as f32 + 1.0).collect();
+        for level in testing::every_level() {
+            for s in 1..=3 {
+                for (w, pad) in [
+                    (1, 1),
+                    (5, 0),
+                    (7, 2),
+                    (15, 1),
+                    (16, 0),
+                    (17, 3),
+                    (33, 1),
+                    (80, 1),
+                    (161, 2),
+                ] {
+                    for px in 0..s {
+                        let n = phase_len(w, pad, s);
+                        let cols = valid_range(n, w, s, px, pad);
+                        for row in [Some(&src[..w]), None] {
+                            // The phase row with a guard element either side.
+                            let mut got = vec![f32::NAN; n + 2];
+                            // SAFETY: the level is supported; cols is the row's valid range.
+                            unsafe {
+                                phase_row_at(level, &mut got[1..=n], row, (s, px, pad), cols)
+                            };
+                            let want: Vec<f32> = (0..n)
+                                .map(|q| {
+                                    (s * q + px)
+                                        .checked_sub(pad)
+                                        .filter(|&i| i < w && row.is_some())
+                                        .map_or(0.0, |i| src[i])
+                                })
+                                .collect();
+                            let what = format!(
+                                "{level:?} s {s} px {px} w {w} pad {pad} row {}",
+                                row.is_some()
+                            );
+                            assert_eq!(&got[1..=n], &want[..], "{what}");
+                            assert!(
+                                got[0].is_nan() && got[n + 1].is_nan(),
+                                "{what}: wrote outside the row"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The stride-2 im2col (rows copied from split input rows) at every supported level
+    /// against the gathered one (f64, exact): kernels 3-7, odd and even sizes and paddings,
+    /// maps narrower than the kernel's reach and rows past a vector, one image and several.
+    #[test]
+    fn stride2_im2col_matches_the_gather_at_every_level() {
+        let levels = testing::every_level();
+        let g = square;
+        for g in [
+            g(2, 3, 7, 9, 1, 3, 2, 1),
+            g(1, 2, 8, 8, 1, 3, 2, 0),
+            g(2, 2, 11, 40, 1, 3, 2, 1),
+            g(1, 1, 9, 35, 1, 5, 2, 2),
+            g(1, 2, 12, 37, 1, 7, 2, 3),
+            g(3, 1, 5, 3, 1, 3, 2, 1),
+            g(1, 1, 13, 70, 1, 4, 2, 2),
+        ] {
+            let x: Vec<f64> = (0..g.x_len()).map(|i| i as f64 + 1.0).collect();
+            let (k, len) = (g.k_len(), g.n * g.out_h() * g.out_w());
+            let mut want = vec![f64::NAN; k * len];
+            im2col(&x, g.n, &g, &mut want);
+            let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            for &level in &levels {
+                let mut got = vec![f32::NAN; k * len];
+                im2col_stride2(&x32, g.n, &g, &mut got, level);
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!(*a as f64 == *b, "{level:?} {g:?} [{i}]: {a} vs {b}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn pad_row_matches_scalar() {
-        if !crate::gemm_avx512::available() {
+        // pad_row is AVX-512 code (the other levels' is pad_row_scalar, the reference).
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         let src: Vec<f32> = (0..100).map(|i| i as f32 + 1.0).collect();
@@ -2879,7 +2973,8 @@ mod tests {
 
     #[test]
     fn flip_rows_f32_matches_scalar() {
-        if !fast_f32::<f32>() {
+        // AVX-512 code only.
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         for (c_out, c_in) in [(1, 1), (3, 17), (16, 2)] {
@@ -3131,9 +3226,7 @@ mod tests {
         assert!(shifted_group(&g) < g.n, "{g:?}: one group");
         // The input gradient's forward convolution (square channels: the same geometry).
         let gt = g;
-        if fast_f32::<f32>() {
-            assert!(channel_vectors_ok(&g, false) && channel_vectors_ok(&gt, true));
-        }
+        assert!(channel_vectors_ok(&g, false) && channel_vectors_ok(&gt, true));
         let x = rnd(g.x_len(), 21);
         let w = rnd(g.w_len(), 22);
         let gy = rnd(g.y_len(), 23);
@@ -3152,26 +3245,36 @@ mod tests {
     }
 
     /// Winograd's rounding on a layer of the net's size: its largest error against the f64
-    /// direct sum at most 3x the direct f32 channel-vector product's (on AVX2 with FMA, where
-    /// it runs).
+    /// direct sum at most 3x the direct f32 channel-vector product's (both AVX2 code, called
+    /// directly; and, where AVX2 with FMA is the best level, the layer's dispatch picks it).
     #[test]
     fn winograd_rounding_stays_near_the_direct_products() {
         let g = square(1, 64, 56, 80, 64, 3, 1, 1);
         #[cfg(target_arch = "x86_64")]
-        if channel_level::<f32>() == Some(Level::Avx2Fma) {
-            assert_eq!(
-                conv2d_algorithm::<f32>(&g, ConvDirection::Forward),
-                ConvAlgorithm::WinogradF2x2
-            );
+        if testing::runs_at(Level::Avx2Fma) {
+            if testing::part_runs_at_best(Level::Avx2Fma, "the AVX2 dispatch check") {
+                assert_eq!(
+                    conv2d_algorithm::<f32>(&g, ConvDirection::Forward),
+                    ConvAlgorithm::WinogradF2x2
+                );
+            }
+            assert!(crate::winograd::ok(&g, Level::Avx2Fma), "{g:?}");
             let x = rnd(g.x_len(), 81);
             let w = rnd(g.w_len(), 82);
             let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
             let (x32, w32) = (f(&x), f(&w));
             let mut want = vec![0.0; g.y_len()];
             conv2d_forward(&x, &w, None, &g, &mut want);
+            let src = WeightSrc::Mat {
+                ptr: w32.as_ptr(),
+                rs: g.k_len() as isize,
+                cs: 1,
+            };
             let mut wino = vec![f32::NAN; g.y_len()];
-            conv2d_forward(&x32, &w32, None, &g, &mut wino);
-            // The direct product, called past the Winograd dispatch.
+            // SAFETY: AVX2 and FMA supported, winograd::ok holds; the buffers hold what g
+            // describes.
+            unsafe { crate::winograd::conv3x3(&x32, src, None, &g, &mut wino) };
+            // The direct product.
             let mut direct = vec![f32::NAN; g.y_len()];
             let inp = JitInput {
                 x: x32.as_ptr(),
@@ -3183,12 +3286,7 @@ mod tests {
                 pad: 1,
                 stride: 1,
             };
-            let src = WeightSrc::Mat {
-                ptr: w32.as_ptr(),
-                rs: g.k_len() as isize,
-                cs: 1,
-            };
-            // SAFETY: AVX2 and FMA present; the buffers hold what g describes.
+            // SAFETY: AVX2 and FMA supported; the buffers hold what g describes.
             unsafe {
                 shift_gemm_t(
                     Level::Avx2Fma,
@@ -3221,17 +3319,21 @@ mod tests {
     /// the 6-channel groups, depth past one block; and the algorithm each call reports.
     #[test]
     fn winograd_layers_match_f64() {
+        // (Asked here, on the test's own thread, which the skip line names.)
+        let dispatch_checks =
+            testing::part_runs_at_best(Level::Avx2Fma, "the AVX2 dispatch checks");
         // On two threads, whatever the machine: the paths taken depend on the tiles per
         // thread.
         rayon::ThreadPoolBuilder::new()
             .num_threads(2)
             .build()
             .expect("a pool of two threads")
-            .install(winograd_layers_match_f64_on_this_pool);
+            .install(|| winograd_layers_match_f64_on_this_pool(dispatch_checks));
     }
 
-    /// [`winograd_layers_match_f64`] on the current pool.
-    fn winograd_layers_match_f64_on_this_pool() {
+    /// [`winograd_layers_match_f64`] on the current pool (`dispatch_checks`: AVX2 with FMA is
+    /// the best level, and the algorithms the dispatch picks there are checked too).
+    fn winograd_layers_match_f64_on_this_pool(dispatch_checks: bool) {
         let g = square;
         let cases = [
             g(1, 20, 17, 30, 24, 3, 1, 1),
@@ -3245,7 +3347,7 @@ mod tests {
             g(1, 182, 30, 31, 182, 3, 1, 1),
         ];
         #[cfg(target_arch = "x86_64")]
-        if channel_level::<f32>() == Some(Level::Avx2Fma) {
+        if dispatch_checks {
             for geom in &cases {
                 assert!(crate::winograd::ok(geom, Level::Avx2Fma), "{geom:?}");
                 let algo = |dir| conv2d_algorithm::<f32>(geom, dir);
@@ -3363,7 +3465,8 @@ mod tests {
         for geom in &cases[6..] {
             assert!(shifted_group(geom) < geom.n, "{geom:?}: one group");
         }
-        if channel_level::<f32>() == Some(Level::Avx2Fma) {
+        let levels = testing::every_level();
+        if testing::part_runs_at_best(Level::Avx2Fma, "the AVX2 dispatch checks") {
             let on = |g: Conv2dGeom| shifted_weight_level::<f32>(&g).is_some();
             assert!(on(g(5, 128, 16, 20, 128, 3, 1, 1)) && on(g(5, 3, 128, 160, 64, 7, 2, 3)));
             assert!(!on(g(5, 512, 4, 5, 512, 3, 1, 1)) && on(g(5, 3, 224, 320, 64, 7, 2, 3)));
@@ -3377,7 +3480,7 @@ mod tests {
             let (x32, gy32) = (f(&x), f(&gy));
             // f32 rounding grows with the square root of the terms per element.
             let tol = 1e-5 + 2e-6 * ((geom.n * geom.out_h() * geom.out_w()) as f64).sqrt();
-            for level in Level::all_supported() {
+            for &level in &levels {
                 let mut gw = vec![f32::NAN; geom.w_len()];
                 backward_weight_shifted(&x32, &gy32, geom, &mut gw, level);
                 for (i, (a, b)) in want.iter().zip(&gw).enumerate() {
@@ -3456,7 +3559,8 @@ mod tests {
     /// cross the packing block sizes (depth > 256, several 48-column panels, > 192 rows).
     #[test]
     fn register_transposes_match_the_scalar_transpose() {
-        if !crate::gemm_avx512::available() {
+        // AVX-512 code only.
+        if !testing::runs_at(Level::Avx512) {
             return;
         }
         // Whole 16x16 blocks, row and column tails, a single row and a single column.
@@ -3518,12 +3622,11 @@ mod tests {
             g(1, 32, 9, 100, 8, 3, 3, 1),
         ];
         let cases = implicit.iter().map(|g| (g, false));
-        if fast_f32::<f32>() {
+        let avx512 = testing::part_runs_at(Level::Avx512, "the AVX-512 dispatch checks");
+        if avx512 {
             for g in &phased {
                 assert!(phased_ok::<f32>(g), "{g:?}: phased input gradient");
             }
-        }
-        if fast_f32::<f32>() {
             let in_place: Vec<bool> = shifted.iter().map(in_place_ok).collect();
             assert!(
                 in_place[9] && !in_place[10],
@@ -3544,7 +3647,7 @@ mod tests {
         let cases = cases.chain(shifted.iter().map(|g| (g, true)));
         for (g, is_shifted) in cases.chain(phased.iter().map(|g| (g, true))) {
             let g = *g;
-            if fast_f32::<f32>() {
+            if avx512 {
                 assert_eq!(shifted_ok::<f32>(&g), is_shifted, "{g:?}: path");
             }
             let x = rnd(g.x_len(), 21);

@@ -232,6 +232,10 @@ mod tests {
 
     #[test]
     fn f32_simd_path_matches_portable() {
+        // Without AVX-512, gemm is gemm_portable: nothing to compare.
+        if !crate::simd::testing::runs_at(crate::simd::Level::Avx512) {
+            return;
+        }
         let shapes = [
             (1, 1, 1),
             (3, 5, 2),
@@ -277,6 +281,10 @@ mod tests {
     /// and without the shared prepacked `a`, balanced column blocks) on 1, 2 and 3 threads.
     #[test]
     fn f32_simd_thread_splits_match_portable() {
+        // Without AVX-512, gemm is gemm_portable: nothing to compare.
+        if !crate::simd::testing::runs_at(crate::simd::Level::Avx512) {
+            return;
+        }
         let shapes = [
             (70, 300, 1250),  // column split, prepacked a on 1 thread / 2 threads
             (200, 130, 1300), // column split, several column blocks per thread

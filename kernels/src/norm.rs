@@ -490,10 +490,11 @@ mod tests {
     /// the lane count).
     #[test]
     fn simd_levels_match_scalar() {
+        let levels = crate::simd::testing::every_level();
         for len in [1usize, 31, 32, 33, 100, 1000] {
             let a: Vec<f32> = data(len).iter().map(|v| *v as f32).collect();
             let b: Vec<f32> = data(len).iter().map(|v| (*v * 0.7 - 0.2) as f32).collect();
-            for level in Level::all_supported() {
+            for &level in &levels {
                 let close = |p: f64, q: f64| (p - q).abs() <= 1e-5 * (1.0 + p.abs());
                 let (d0, d1) = (dot_mv(Level::Scalar, &a, &b), dot_mv(level, &a, &b));
                 assert!(close(d0, d1), "{level:?} dot {d0} vs {d1}");

@@ -488,10 +488,7 @@ mod tests {
     /// indices, NaNs and ties included, at lengths around the vector widths.
     #[test]
     fn stride2_sweeps_match_the_scalar_rule() {
-        for level in [Level::Avx512, Level::Avx2Fma] {
-            if !level.supported() {
-                continue;
-            }
+        for level in crate::simd::testing::levels(&[Level::Avx512, Level::Avx2Fma]) {
             for n in [1, 7, 8, 9, 15, 16, 17, 25, 40] {
                 let row: Vec<f32> = (0..2 * n - 1)
                     .map(|i| match i % 13 {

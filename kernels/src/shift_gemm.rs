@@ -296,7 +296,7 @@ mod tests {
 
     #[test]
     fn matches_a_naive_product() {
-        if !crate::gemm_avx512::available() {
+        if !crate::simd::testing::runs_at(crate::simd::Level::Avx512) {
             return;
         }
         let mut seed = 7u64;

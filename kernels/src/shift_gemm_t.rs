@@ -1626,6 +1626,7 @@ unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_by
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::simd::testing;
 
     /// Uniform values in [-0.5, 0.5) from `seed` (a linear congruential generator).
     pub(crate) fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
@@ -1637,10 +1638,18 @@ pub(crate) mod tests {
         }
     }
 
+    /// The levels the channel-vector product has that this run can use, reporting the others
+    /// as skipped.
+    fn product_levels() -> Vec<Level> {
+        testing::levels(&[Level::Avx512, Level::Avx2Fma])
+    }
+
     /// `shift_gemm_t` of `nimg` images `x` of `c x h x w` (a `kh x kw` kernel, padding,
     /// stride) with `m` output channels, into an output that starts as garbage (NaN: every
-    /// element must be overwritten).
+    /// element must be overwritten), at each of `levels` (supported), which must all give
+    /// the same values; returns them.
     fn jit_product(
+        levels: &[Level],
         x: &[f32],
         (c, h, w): (usize, usize, usize),
         (kh, kw, pad, stride): (usize, usize, usize, usize),
@@ -1661,8 +1670,8 @@ pub(crate) mod tests {
         let (_, l, _) = inp.dims();
         let run = |level, stream_min_bytes| {
             let mut y = crate::Aligned::filled(nimg * m * l, f32::NAN, 1 << 14);
-            // SAFETY: the level is supported (the callers check level(), the loop below
-            // supported()); the sizes are the function's contract.
+            // SAFETY: the level is supported (the callers' product_levels); the sizes are the
+            // function's contract.
             unsafe {
                 shift_gemm_t(
                     level,
@@ -1678,30 +1687,30 @@ pub(crate) mod tests {
             };
             y.to_vec()
         };
-        let best = level().expect("callers check level()");
-        let y = run(best, usize::MAX);
-        // Written with non-temporal stores (wherever 16 pixels fill an aligned line): the
-        // same values.
-        assert!(
-            run(best, 0) == y,
-            "{m} x {c}x{h}x{w} k {kh}x{kw}: the streamed output differs"
-        );
-        // Every instruction set sums each element in the same order: the same values.
-        for other in [Level::Avx512, Level::Avx2Fma] {
-            if other != best && other.supported() {
+        let first = *levels.first().expect("callers pass a level");
+        let y = run(first, usize::MAX);
+        for &level in levels {
+            // Every instruction set sums each element in the same order: the same values.
+            if level != first {
                 assert!(
-                    run(other, usize::MAX) == y,
-                    "{m} x {c}x{h}x{w} k {kh}x{kw}: {other:?} differs from {best:?}"
+                    run(level, usize::MAX) == y,
+                    "{m} x {c}x{h}x{w} k {kh}x{kw}: {level:?} differs from {first:?}"
                 );
             }
+            // Written with non-temporal stores (wherever 16 pixels fill an aligned line):
+            // the same values.
+            assert!(
+                run(level, 0) == y,
+                "{m} x {c}x{h}x{w} k {kh}x{kw}: the streamed output differs at {level:?}"
+            );
         }
         y
     }
 
     /// Checks `shift_gemm_t` against a naive product for `(m, k, ow, oh, nimg)` (a 1x1
     /// convolution of `k` channels), with the weights row-major, transposed and as a flipped
-    /// kernel, with and without a bias.
-    fn check(m: usize, k: usize, ow: usize, oh: usize, nimg: usize) {
+    /// kernel, with and without a bias, at each of `levels`.
+    fn check(levels: &[Level], m: usize, k: usize, ow: usize, oh: usize, nimg: usize) {
         let mut rnd = uniform(11 + (m * 31 + k) as u64);
         let l = oh * ow;
         let x: Vec<f32> = (0..nimg * k * l).map(|_| rnd()).collect();
@@ -1741,7 +1750,7 @@ pub(crate) mod tests {
                 }
             };
             let b = with_bias.then_some(&bias[..]);
-            let y = jit_product(&x, (k, oh, ow), (1, 1, 0, 1), (m, nimg), src, b);
+            let y = jit_product(levels, &x, (k, oh, ow), (1, 1, 0, 1), (m, nimg), src, b);
             for bi in 0..nimg {
                 for o in 0..m {
                     for q in 0..l {
@@ -1762,7 +1771,8 @@ pub(crate) mod tests {
 
     #[test]
     fn matches_a_naive_product() {
-        if level().is_none() {
+        let levels = product_levels();
+        if levels.is_empty() {
             return;
         }
         // Channel tails (m % 16, m % 64), depth blocks and depth tails (k % 16), a last
@@ -1776,12 +1786,14 @@ pub(crate) mod tests {
             (128, 300, 1, 5, 1),
             (70, 400, 7, 2, 2),
         ] {
-            check(m, k, ow, oh, nimg);
+            check(&levels, m, k, ow, oh, nimg);
         }
     }
 
-    /// Checks `shift_gemm_t` against a naive convolution of `nimg` images.
+    /// Checks `shift_gemm_t` against a naive convolution of `nimg` images at each of
+    /// `levels`.
     fn check_jit(
+        levels: &[Level],
         m: usize,
         c: usize,
         (h, w): (usize, usize),
@@ -1803,7 +1815,7 @@ pub(crate) mod tests {
             cs: 1,
         };
         let geo = (kh, kw, pad, stride);
-        let y = jit_product(&x, (c, h, w), geo, (m, nimg), src, Some(&bias));
+        let y = jit_product(levels, &x, (c, h, w), geo, (m, nimg), src, Some(&bias));
         for b in 0..nimg {
             for o in 0..m {
                 for (oy, ox) in (0..oh).flat_map(|a| (0..ow).map(move |z| (a, z))) {
@@ -1908,9 +1920,11 @@ pub(crate) mod tests {
 
     #[test]
     fn just_in_time_padding_matches_a_naive_convolution() {
-        if level().is_none() {
+        let levels = product_levels();
+        if levels.is_empty() {
             return;
         }
+        let check_jit = |m, c, hw, geo, nimg| check_jit(&levels, m, c, hw, geo, nimg);
         // 3x3 with padding 1 (depth blocks ending inside a channel, a last tile short of six
         // pixels), wide rows (64-deep blocks), no padding, 5x5 with padding 2 on a map
         // narrower than the kernel's reach, one-row maps, and many images per super-block.
@@ -1982,9 +1996,11 @@ pub(crate) mod tests {
 
     #[test]
     fn channel_split_and_super_blocks_match_a_naive_product() {
-        if level().is_none() {
+        let levels = product_levels();
+        if levels.is_empty() {
             return;
         }
+        let check = |m, k, ow, oh, nimg| check(&levels, m, k, ow, oh, nimg);
         // Weights of BIG_WEIGHTS elements or more: the per-thread, per-depth-block packing
         // (when the pool has several threads).
         check(160, BIG_WEIGHTS / 160 + 7, 3, 2, 2);

@@ -485,7 +485,8 @@ mod tests {
     use crate::conv::conv2d_forward_naive;
     use crate::shift_gemm_t::tests::uniform;
 
-    /// The stem path against the direct convolution in f64, with and without bias.
+    /// The stem path against the direct convolution in f64, with and without bias (AVX2 and
+    /// FMA supported: the caller checks).
     fn check(
         n: usize,
         c_in: usize,
@@ -504,9 +505,7 @@ mod tests {
             stride: 2,
             pad,
         };
-        if !Level::Avx2Fma.supported() {
-            return;
-        }
+        assert!(Level::Avx2Fma.supported(), "the caller checks the level");
         assert!(ok(&g, Level::Avx2Fma), "{g:?} should take the stem path");
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
@@ -539,6 +538,10 @@ mod tests {
 
     #[test]
     fn matches_the_direct_convolution() {
+        // The stem is AVX2 code only.
+        if !crate::simd::testing::runs_at(Level::Avx2Fma) {
+            return;
+        }
         // The stem's own geometry, odd sizes, batch 1, one input channel, output rows off the
         // tiles' widths (1-3 vectors and a partial one) and the tasks' row blocks, channel
         // counts off the tiles' groups of 4, other paddings.

@@ -2047,6 +2047,7 @@ mod tests {
     use super::*;
     use crate::conv::conv2d_forward_naive;
     use crate::shift_gemm_t::tests::uniform;
+    use crate::simd::testing;
 
     /// The 3x3 stride-1 padding-1 geometry.
     fn geom(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) -> Conv2dGeom {
@@ -2067,9 +2068,10 @@ mod tests {
     /// and without bias, row-major and transposed weights) and as a flipped input-gradient
     /// kernel.
     fn check(stride: usize, n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
-        if !Level::Avx2Fma.supported() {
-            return;
-        }
+        assert!(
+            Level::Avx2Fma.supported(),
+            "the tests check the level first"
+        );
         let g = Conv2dGeom {
             stride,
             ..geom(n, c_in, h, w, c_out)
@@ -2163,6 +2165,10 @@ mod tests {
 
     #[test]
     fn matches_the_direct_convolution() {
+        // Winograd's kernels are AVX2 code only.
+        if !testing::runs_at(Level::Avx2Fma) {
+            return;
+        }
         for (n, c_in, h, w, c_out) in FORWARD_SHAPES {
             check(1, n, c_in, h, w, c_out);
         }
@@ -2174,6 +2180,10 @@ mod tests {
 
     #[test]
     fn stride_2_matches_the_direct_convolution() {
+        // Winograd's kernels are AVX2 code only.
+        if !testing::runs_at(Level::Avx2Fma) {
+            return;
+        }
         // The same shapes at stride 2 (an odd input size has a last output row and column
         // whose patches end in the padding), and rows of 33 columns and more (unmasked
         // loads).
@@ -2186,9 +2196,10 @@ mod tests {
 
     /// The stride-2 input gradient against the generic path's in f64.
     fn check_s2_input_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
-        if !Level::Avx2Fma.supported() {
-            return;
-        }
+        assert!(
+            Level::Avx2Fma.supported(),
+            "the tests check the level first"
+        );
         let g = Conv2dGeom {
             stride: 2,
             ..geom(n, c_in, h, w, c_out)
@@ -2238,6 +2249,10 @@ mod tests {
 
     #[test]
     fn s2_input_gradient_matches_the_direct_one() {
+        // Winograd's kernels are AVX2 code only.
+        if !testing::runs_at(Level::Avx2Fma) {
+            return;
+        }
         // Odd and even sizes (an odd one's last input row and column get one tap only),
         // one image and several, tile rows of 1-10 tiles, blocks that end mid-row, rows of
         // 32 pixels and more (whole stores), channel counts off the 6-channel groups.
@@ -2250,7 +2265,7 @@ mod tests {
 
     #[test]
     fn join_by4_inverts_split_by4() {
-        if !Level::Avx2Fma.supported() {
+        if !testing::runs_at(Level::Avx2Fma) {
             return;
         }
         let v: Vec<f32> = (0..32).map(|i| i as f32).collect();
@@ -2267,7 +2282,7 @@ mod tests {
 
     #[test]
     fn split_by4_matches_the_scalar_rule() {
-        if !Level::Avx2Fma.supported() {
+        if !testing::runs_at(Level::Avx2Fma) {
             return;
         }
         let v: Vec<f32> = (0..32).map(|i| i as f32).collect();
@@ -2290,9 +2305,10 @@ mod tests {
 
     /// The F(2x2, 3x3) weight gradient against the generic path's in f64.
     fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
-        if !Level::Avx2Fma.supported() {
-            return;
-        }
+        assert!(
+            Level::Avx2Fma.supported(),
+            "the tests check the level first"
+        );
         let g = geom(n, c_in, h, w, c_out);
         let mut r = uniform((n * 1000 + c_in * 100 + h * 10 + w + c_out) as u64 + 7);
         let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
@@ -2317,6 +2333,10 @@ mod tests {
 
     #[test]
     fn weight_gradient_matches_the_direct_one() {
+        // Winograd's kernels are AVX2 code only.
+        if !testing::runs_at(Level::Avx2Fma) {
+            return;
+        }
         // Odd and even sizes, one image and several, tile rows of 1-11 tiles, blocks that end
         // mid-row, channel counts off the 6-channel groups and the 8- and 64-channel panels.
         for (n, c_in, h, w, c_out) in GRADIENT_SHAPES {
@@ -2327,7 +2347,7 @@ mod tests {
 
     #[test]
     fn split_even_odd_matches_the_scalar_rule() {
-        if !Level::Avx2Fma.supported() {
+        if !testing::runs_at(Level::Avx2Fma) {
             return;
         }
         let v: Vec<f32> = (0..16).map(|i| i as f32).collect();
