@@ -36,7 +36,7 @@
 //!
 //! `FURROW_ISA=scalar|avx2|avx512` caps the instruction-set level at run time (read once per
 //! process; a level above the CPU's runs at the CPU's best; any other value is an error, which
-//! [`check_isa_env`] returns and the first kernel call panics with), so one machine runs the
+//! [`check_isa_env`] returns and a kernel call that picks its level panics with), so one machine runs the
 //! lower levels' paths too: `.ci/run` runs this crate's tests once per level the machine has.
 //! See [`simd`].
 

@@ -21,9 +21,9 @@
 //! A level above what the CPU has is capped at the CPU's best, with a note on stderr (so
 //! `FURROW_ISA=avx512` on an AVX2 machine runs the AVX2 paths). Case is ignored. Any other
 //! value is an error: [`check_isa_env`] returns it, for a program to report at startup, and
-//! the first kernel call panics with the same message (`FURROW_ISA=foo: expected scalar,
-//! avx2 or avx512`). The variable is read once per process, at the first kernel call or
-//! [`check_isa_env`] call; setting it later has no effect.
+//! a kernel call that picks its level panics with the same message (`FURROW_ISA=foo:
+//! expected scalar, avx2 or avx512`). The variable is read once per process, at the first
+//! such call or [`check_isa_env`] call; setting it later has no effect.
 //!
 //! `matrixmultiply` (the portable products, f64 and the CPUs without AVX-512) picks its own
 //! kernels by its own run-time detection, which `FURROW_ISA` does not reach.
@@ -178,8 +178,8 @@ fn cap() -> Level {
 /// Reads `FURROW_ISA` (once per process) and returns the level the kernels run at: the
 /// CPU's best, capped by `FURROW_ISA`; or, for a value other than `scalar`, `avx2`, `avx512`
 /// (or unset/empty), the error message (`FURROW_ISA=foo: expected scalar, avx2 or avx512`),
-/// which the first kernel call would otherwise panic with. A program calls this at startup
-/// to report a bad value as an error.
+/// which a kernel call that picks its level would otherwise panic with. A program calls this
+/// at startup to report a bad value as an error.
 pub fn check_isa_env() -> Result<Level, String> {
     cap_state().clone().map(|_| Level::best())
 }
