@@ -26,6 +26,7 @@ pub mod ops;
 pub mod optim;
 pub mod profile;
 pub mod tensor;
+pub mod train;
 pub mod verify;
 
 pub use autograd::{grad, grad_or_zeros, is_grad_enabled, no_grad, set_grad_enabled, GradOptions};

@@ -40,6 +40,27 @@ impl<T: Float> Adam<T> {
         }
     }
 
+    /// The first and second moments kept for each tensor name (for checkpoints).
+    pub fn moments(&self) -> impl Iterator<Item = (&str, &[T], &[T])> {
+        self.m
+            .iter()
+            .filter_map(|(k, m)| self.v.get(k).map(|v| (k.as_str(), m.as_slice(), v.as_slice())))
+    }
+
+    /// Restores the moments of one tensor (from a checkpoint); both must have one length.
+    pub fn set_moments(&mut self, name: &str, m: Vec<T>, v: Vec<T>) -> Result<()> {
+        if m.len() != v.len() {
+            return Err(Error::Invalid(format!(
+                "Adam: moments of `{name}` have {} and {} elements",
+                m.len(),
+                v.len()
+            )));
+        }
+        self.m.insert(name.to_string(), m);
+        self.v.insert(name.to_string(), v);
+        Ok(())
+    }
+
     /// One step: every tensor in `params` with a gradient in `grads` moves; others stay.
     pub fn step(
         &mut self,

@@ -2,7 +2,7 @@
 //! optional on-disk tensor cache (safetensors), parallel decoding, and batch assembly.
 
 use super::error::DataError;
-use super::heatmap::{grid_size, targets_into, HeatmapKind};
+use super::heatmap::{grid_size, targets_into_sigma, HeatmapKind, SIGMA};
 use super::image_io::{load_resized, normalize_into};
 use super::index::{DatasetIndex, ImageRef};
 use super::keypoints::Keypoints;
@@ -222,6 +222,11 @@ impl ImageCache {
         Ok((c, s, false))
     }
 
+    /// The model input size (W, H) the images were resized to.
+    pub fn input_size(&self) -> (u32, u32) {
+        self.input_size
+    }
+
     /// Number of cached images.
     pub fn len(&self) -> usize {
         self.refs.len()
@@ -248,6 +253,16 @@ impl ImageCache {
 
     /// Assembles a batch of cached images (normalised) with their targets.
     pub fn batch(&self, refs: &[ImageRef], kind: HeatmapKind) -> Result<Batch, DataError> {
+        self.batch_sigma(refs, kind, SIGMA)
+    }
+
+    /// [`ImageCache::batch`] with targets of another Gaussian sigma (heatmap pixels).
+    pub fn batch_sigma(
+        &self,
+        refs: &[ImageRef],
+        kind: HeatmapKind,
+        sigma: f32,
+    ) -> Result<Batch, DataError> {
         let idx: Vec<usize> = refs
             .iter()
             .map(|r| {
@@ -278,7 +293,7 @@ impl ImageCache {
                 let img = ArrayViewMut3::from_shape((3, hu, wu), img).expect("chunk shape");
                 let tgt = ArrayViewMut3::from_shape((3, gh, gw), tgt).expect("chunk shape");
                 normalize_into(&self.data[i * per..(i + 1) * per], img);
-                targets_into(&self.keypoints[i], kind, tgt);
+                targets_into_sigma(&self.keypoints[i], kind, sigma, tgt);
             });
         Ok(Batch {
             images,

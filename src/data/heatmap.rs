@@ -52,16 +52,33 @@ pub fn targets(kp: &Keypoints, input_size: (u32, u32), kind: HeatmapKind) -> Arr
 }
 
 /// Writes the targets of one image into a [3, h, w] view.
-pub fn targets_into(kp: &Keypoints, kind: HeatmapKind, mut out: ndarray::ArrayViewMut3<f32>) {
+pub fn targets_into(kp: &Keypoints, kind: HeatmapKind, out: ndarray::ArrayViewMut3<f32>) {
+    targets_into_sigma(kp, kind, SIGMA, out)
+}
+
+/// [`targets_into`] with another Gaussian sigma (heatmap pixels), for inputs smaller than the
+/// paper's, whose grids are smaller than 80x56.
+pub fn targets_into_sigma(
+    kp: &Keypoints,
+    kind: HeatmapKind,
+    sigma: f32,
+    mut out: ndarray::ArrayViewMut3<f32>,
+) {
     for (c, p) in kp.as_array().iter().enumerate() {
         heatmap_into(
             p.x,
             p.y,
-            SIGMA,
+            sigma,
             kind,
             out.index_axis_mut(ndarray::Axis(0), c),
         );
     }
+}
+
+/// The paper's sigma (10 heatmap pixels on the 80-cell-wide grid of a 320-pixel-wide input)
+/// scaled to another input width, so the target keeps its shape relative to the image.
+pub fn sigma_for_width(input_width: u32) -> f32 {
+    SIGMA * input_width as f32 / 320.0
 }
 
 /// The heatmap grid (W/4, H/4) for an input size (W, H).

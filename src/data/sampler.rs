@@ -88,17 +88,26 @@ impl TaskSampler {
 
     /// Draws the next task.
     pub fn sample(&mut self) -> Task {
-        let i = self.weights.sample(&mut self.rng);
+        let mut rng = self.rng.clone();
+        let t = self.sample_with(&mut rng);
+        self.rng = rng;
+        t
+    }
+
+    /// Draws a task with the caller's generator (the sampler's own is untouched), so a trainer
+    /// can seed each episode from (seed, episode) and resume at any episode.
+    pub fn sample_with<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> Task {
+        let i = self.weights.sample(rng);
         let day = self.days[i];
         let n = self.counts[i];
-        let draw = |rng: &mut StdRng| -> Vec<ImageRef> {
+        let mut draw = || -> Vec<ImageRef> {
             rand::seq::index::sample(rng, n, self.k)
                 .into_iter()
                 .map(|image| ImageRef { day, image })
                 .collect()
         };
-        let support = draw(&mut self.rng);
-        let query = draw(&mut self.rng);
+        let support = draw();
+        let query = draw();
         Task {
             day,
             support,

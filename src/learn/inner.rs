@@ -31,6 +31,23 @@ pub struct InnerLoop<'a> {
     pub adapt: &'a dyn Fn(&str) -> bool,
 }
 
+/// Which batch-norm running statistics the passes of an inner loop update (they always
+/// normalise with batch statistics while training).
+pub enum BnTrack<'a, T: Float> {
+    /// None: every pass normalises with batch statistics and updates nothing.
+    Nothing,
+    /// MAML++ BNRS: the support pass of step s updates `per_step[s]`; the last step's query pass
+    /// updates `query` (the model's own statistics, which test-time predictions use).
+    PerStep {
+        /// One set per inner step.
+        per_step: &'a mut [BnState<T>],
+        /// The model's own statistics, updated by the last query pass.
+        query: Option<&'a mut BnState<T>>,
+    },
+    /// Without BNRS: every support pass and the last query pass update the model's own set.
+    Shared(&'a mut BnState<T>),
+}
+
 /// The result of one inner loop.
 pub struct Adapted<T: Float> {
     /// The query loss after each inner step, `query_losses[s]` with the weights after step s+1.
@@ -51,14 +68,34 @@ impl InnerLoop<'_> {
         params: &ParamMap<T>,
         lrs: &BTreeMap<String, Tensor<T>>,
         ep: &Episode<'_, T>,
-        mut per_step_bn: Option<&mut [BnState<T>]>,
+        per_step_bn: Option<&mut [BnState<T>]>,
         query_every_step: bool,
     ) -> Result<Adapted<T>> {
-        if let Some(b) = per_step_bn.as_deref() {
-            if b.len() < self.steps {
+        let track = match per_step_bn {
+            Some(per_step) => BnTrack::PerStep {
+                per_step,
+                query: None,
+            },
+            None => BnTrack::Nothing,
+        };
+        self.run_tracked(net, params, lrs, ep, track, query_every_step)
+    }
+
+    /// [`InnerLoop::run`] with the running statistics that each pass updates given by `track`.
+    pub fn run_tracked<T: Float>(
+        &self,
+        net: &KeypointNet,
+        params: &ParamMap<T>,
+        lrs: &BTreeMap<String, Tensor<T>>,
+        ep: &Episode<'_, T>,
+        mut track: BnTrack<'_, T>,
+        query_every_step: bool,
+    ) -> Result<Adapted<T>> {
+        if let BnTrack::PerStep { per_step, .. } = &track {
+            if per_step.len() < self.steps {
                 return Err(Error::Invalid(format!(
                     "{} per-step BN states for {} steps",
-                    b.len(),
+                    per_step.len(),
                     self.steps
                 )));
             }
@@ -74,9 +111,10 @@ impl InnerLoop<'_> {
         let mut fast = params.clone();
         let mut query_losses = Vec::with_capacity(self.steps);
         for s in 0..self.steps {
-            let bn = match per_step_bn.as_deref_mut() {
-                Some(states) => BnMode::Train(Some(&mut states[s])),
-                None => BnMode::Train(None),
+            let bn = match &mut track {
+                BnTrack::Nothing => BnMode::Train(None),
+                BnTrack::PerStep { per_step, .. } => BnMode::Train(Some(&mut per_step[s])),
+                BnTrack::Shared(b) => BnMode::Train(Some(&mut **b)),
             };
             let ls = kl_div_batchmean(&net.forward(&fast, ep.support_x, bn)?, ep.support_t)?;
             if !ls.all_finite() {
@@ -100,17 +138,33 @@ impl InnerLoop<'_> {
             )?;
             for ((n, x), g) in names.iter().zip(&xs).zip(gs) {
                 let Some(g) = g else { continue };
+                if !g.all_finite() {
+                    return Err(Error::Numeric(format!(
+                        "the inner gradient of `{n}` is not finite at inner step {s}"
+                    )));
+                }
                 let lr = lrs
                     .get(n)
                     .ok_or_else(|| Error::Invalid(format!("no inner learning rate for `{n}`")))?
                     .narrow(0, s, 1)?;
                 fast.insert(n.clone(), x.sub(&g.mul(&lr)?)?);
             }
-            if query_every_step || s + 1 == self.steps {
-                let lq = kl_div_batchmean(
-                    &net.forward(&fast, ep.query_x, BnMode::Train(None))?,
-                    ep.query_t,
-                )?;
+            let last = s + 1 == self.steps;
+            if query_every_step || last {
+                let bn = match &mut track {
+                    BnTrack::PerStep {
+                        query: Some(q), ..
+                    } if last => BnMode::Train(Some(&mut **q)),
+                    BnTrack::Shared(b) if last => BnMode::Train(Some(&mut **b)),
+                    _ => BnMode::Train(None),
+                };
+                let lq = kl_div_batchmean(&net.forward(&fast, ep.query_x, bn)?, ep.query_t)?;
+                if !lq.all_finite() {
+                    return Err(Error::Numeric(format!(
+                        "query loss is {} after inner step {s}",
+                        lq.item()?
+                    )));
+                }
                 query_losses.push(lq);
             }
         }

@@ -1,7 +1,7 @@
 //! The MAML / MAML++ meta-gradient over a meta-batch of tasks, and MAML++'s schedules
 //! (MSL weights, derivative-order annealing, cosine annealing of the outer learning rate).
 
-use super::inner::{Episode, InnerLoop};
+use super::inner::{BnTrack, Episode, InnerLoop};
 use crate::autograd::{grad, GradOptions};
 use crate::error::{Error, Result};
 use crate::model::{BnState, KeypointNet, ParamMap};
@@ -67,7 +67,24 @@ pub fn meta_gradient<T: Float>(
     tasks: &[Episode<'_, T>],
     inner: &InnerLoop<'_>,
     msl: &[f64],
+    per_step_bn: Option<&mut [BnState<T>]>,
+) -> Result<MetaGrads<T>> {
+    meta_gradient_tracked(net, params, lrs, tasks, inner, msl, per_step_bn, None)
+}
+
+/// [`meta_gradient`] that also keeps the model's own running statistics (`model_bn`): with
+/// `per_step_bn` (BNRS) the last query pass of each task updates them, without it every
+/// support pass and the last query pass do (see [`BnTrack`]).
+#[allow(clippy::too_many_arguments)]
+pub fn meta_gradient_tracked<T: Float>(
+    net: &KeypointNet,
+    params: &ParamMap<T>,
+    lrs: &BTreeMap<String, Tensor<T>>,
+    tasks: &[Episode<'_, T>],
+    inner: &InnerLoop<'_>,
+    msl: &[f64],
     mut per_step_bn: Option<&mut [BnState<T>]>,
+    mut model_bn: Option<&mut BnState<T>>,
 ) -> Result<MetaGrads<T>> {
     if msl.len() != inner.steps {
         return Err(Error::Invalid(format!(
@@ -95,8 +112,15 @@ pub fn meta_gradient<T: Float>(
         params: BTreeMap::new(),
         lrs: BTreeMap::new(),
     };
-    for ep in tasks {
-        let adapted_run = inner.run(net, params, lrs, ep, per_step_bn.as_deref_mut(), true)?;
+    for (task, ep) in tasks.iter().enumerate() {
+        let track = match (per_step_bn.as_deref_mut(), model_bn.as_deref_mut()) {
+            (Some(per_step), query) => BnTrack::PerStep { per_step, query },
+            (None, Some(b)) => BnTrack::Shared(b),
+            (None, None) => BnTrack::Nothing,
+        };
+        let adapted_run = inner
+            .run_tracked(net, params, lrs, ep, track, true)
+            .map_err(|e| in_task(e, task))?;
         let mut loss: Option<Tensor<T>> = None;
         for (s, q) in adapted_run.query_losses.iter().enumerate() {
             out.query_losses[s] += q.item()?.to_f64();
@@ -111,7 +135,7 @@ pub fn meta_gradient<T: Float>(
         let loss = loss.ok_or_else(|| Error::Invalid("every MSL weight is zero".into()))?;
         let lv = loss.item()?.to_f64();
         if !lv.is_finite() {
-            return Err(Error::Numeric(format!("meta-loss is {lv}")));
+            return Err(Error::Numeric(format!("task {task}: meta-loss is {lv}")));
         }
         out.loss += lv;
         let gs = grad(
@@ -137,6 +161,14 @@ pub fn meta_gradient<T: Float>(
         }
     }
     Ok(out)
+}
+
+/// Prefixes a numeric error with the task it happened in.
+fn in_task(e: Error, task: usize) -> Error {
+    match e {
+        Error::Numeric(m) => Error::Numeric(format!("task {task}: {m}")),
+        e => e,
+    }
 }
 
 #[cfg(test)]

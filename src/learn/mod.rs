@@ -3,5 +3,7 @@
 pub mod inner;
 pub mod maml;
 
-pub use inner::{Adapted, Episode, InnerLoop};
-pub use maml::{cosine_lr, meta_gradient, msl_weights, second_order_at, MetaGrads};
+pub use inner::{Adapted, BnTrack, Episode, InnerLoop};
+pub use maml::{
+    cosine_lr, meta_gradient, meta_gradient_tracked, msl_weights, second_order_at, MetaGrads,
+};
