@@ -15,6 +15,15 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train one method (non-maml, maml, maml++, anil++) on a split, with validation,
+    /// checkpoints (best, last), metrics.csv and curves.png; --resume continues a run.
+    Train(Box<cli::train::TrainArgs>),
+    /// The paper's evaluation protocol on a trained run: k-shot adaptation on each test day,
+    /// the keypoint metric per season over seeds; eval.json and eval.md.
+    Eval(cli::eval::EvalArgs),
+    /// The paper's Table 2 for a split in one command: train non-MAML, MAML++ and ANIL++,
+    /// evaluate each; results.md, results.json, results.png.
+    Experiment(Box<cli::experiment::ExperimentArgs>),
     /// MAML on sine-wave regression: second- against first-order meta-gradients.
     Demo(cli::demo::DemoArgs),
     /// Write a fresh keypoint-net checkpoint, optionally with a torchvision ResNet-18 encoder.
@@ -42,6 +51,9 @@ fn main() -> ExitCode {
     }
     let cli = Cli::parse();
     let run = || match &cli.command {
+        Command::Train(a) => cli::train::run(a),
+        Command::Eval(a) => cli::eval::run(a),
+        Command::Experiment(a) => cli::experiment::run(a),
         Command::Demo(a) => cli::demo::run(a),
         Command::Init(a) => cli::init::run(a),
         Command::Synth(a) => cli::synth::run(a),

@@ -88,6 +88,44 @@ enum What {
         #[arg(long, default_value_t = 64)]
         width: usize,
     },
+    /// Second- against first-order meta-gradients on the same tasks: time, peak RSS, and per
+    /// parameter group cosine similarity and norm ratio (JSON lines, then a table on stderr).
+    Meta {
+        /// Compare the two orders (the only mode).
+        #[arg(long)]
+        compare: bool,
+        /// Input height.
+        #[arg(long, default_value_t = 128)]
+        h: usize,
+        /// Input width.
+        #[arg(long, default_value_t = 160)]
+        w: usize,
+        /// Images in the support (and the query) set.
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// Inner steps (a --checkpoint keeps its own).
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Encoder base width (a --checkpoint keeps its own).
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+        /// Tasks in the meta-batch.
+        #[arg(long, default_value_t = 1)]
+        tasks: usize,
+        /// Seed of the random model and data.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A trained run checkpoint instead of a random model.
+        #[arg(long)]
+        checkpoint: Option<std::path::PathBuf>,
+        /// Draw the tasks from this dataset's training split (the checkpoint's) instead of
+        /// random data.
+        #[arg(long)]
+        data: Option<std::path::PathBuf>,
+        /// Timed repetitions per order (median).
+        #[arg(long, default_value_t = 1)]
+        iters: usize,
+    },
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>, String> {
@@ -167,6 +205,71 @@ fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
 /// Runs the chosen benchmark, printing JSON lines on stdout.
 pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     match &args.what {
+        What::Meta {
+            compare,
+            h,
+            w,
+            k,
+            steps,
+            width,
+            tasks,
+            seed,
+            checkpoint,
+            data,
+            iters,
+        } => {
+            if !compare {
+                return Err("`furrow bench meta` needs --compare".into());
+            }
+            parse_sizes(&format!("{h}x{w}"))?;
+            if *k == 0 || *tasks == 0 || *steps == 0 || *width == 0 {
+                return Err("--k, --tasks, --steps and --width must be at least 1".into());
+            }
+            let o = furrow::train::compare::CompareOptions {
+                h: *h,
+                w: *w,
+                k: *k,
+                steps: *steps,
+                width: *width,
+                tasks: *tasks,
+                seed: *seed,
+                checkpoint: checkpoint.clone(),
+                data: data.clone(),
+                iters: *iters,
+            };
+            let (costs, groups) = furrow::train::compare::compare_orders(&o)?;
+            let threads = rayon::current_num_threads();
+            for c in &costs {
+                println!(
+                    "{}",
+                    serde_json::json!({"op": "meta_gradient", "order": c.order,
+                        "shape": format!("{k}x3x{h}x{w}"), "tasks": tasks, "threads": threads,
+                        "median_s": c.seconds, "peak_rss_mib": c.peak_rss_mib})
+                );
+            }
+            for g in &groups {
+                println!(
+                    "{}",
+                    serde_json::json!({"op": "order_compare", "group": g.group,
+                        "cosine": g.cosine, "norm_ratio_first_over_second": g.norm_ratio})
+                );
+            }
+            eprintln!("| order | seconds | peak RSS MiB |\n|---|---:|---:|");
+            for c in &costs {
+                eprintln!(
+                    "| {} | {:.3} | {} |",
+                    c.order,
+                    c.seconds,
+                    c.peak_rss_mib
+                        .map(|v| format!("{v:.0}"))
+                        .unwrap_or("-".into())
+                );
+            }
+            eprintln!("\n| group | cosine(1st, 2nd) | norm 1st / 2nd |\n|---|---:|---:|");
+            for g in &groups {
+                eprintln!("| {} | {:.4} | {:.4} |", g.group, g.cosine, g.norm_ratio);
+            }
+        }
         What::Maml {
             h,
             w,

@@ -2,7 +2,12 @@
 
 pub mod bench;
 pub mod demo;
+pub mod eval;
+pub mod experiment;
 pub mod init;
 pub mod inspect;
+pub mod plots;
+pub mod progress;
 pub mod synth;
+pub mod train;
 pub mod verify;

@@ -99,12 +99,16 @@ pub fn meta_gradient_tracked<T: Float>(
         .iter()
         .map(|n| params.get(n).cloned())
         .collect::<Result<_>>()?;
+    let mut learned = Vec::with_capacity(adapted.len());
     for n in &adapted {
-        wrt.push(
-            lrs.get(n)
-                .ok_or_else(|| Error::Invalid(format!("no inner learning rate for `{n}`")))?
-                .clone(),
-        );
+        let lr = lrs
+            .get(n)
+            .ok_or_else(|| Error::Invalid(format!("no inner learning rate for `{n}`")))?;
+        // Fixed rates (no LSLR, plain MAML) are constants: no meta-gradient for them.
+        if lr.requires_grad() {
+            wrt.push(lr.clone());
+            learned.push(n.clone());
+        }
     }
     let mut out = MetaGrads {
         loss: 0.0,
@@ -151,7 +155,7 @@ pub fn meta_gradient_tracked<T: Float>(
             let (map, name) = if i < names.len() {
                 (&mut out.params, &names[i])
             } else {
-                (&mut out.lrs, &adapted[i - names.len()])
+                (&mut out.lrs, &learned[i - names.len()])
             };
             let v = match map.remove(name) {
                 Some(prev) => prev.add(&g)?,

@@ -52,14 +52,29 @@ pub fn adapt(
         Adaptation::Sgd { lr, steps } => {
             let names = fast.names();
             for s in 0..steps {
-                let loss = kl_div_batchmean(&net.forward(&fast, x, BnMode::Train(Some(&mut bn)))?, t)?;
-                let xs: Vec<Tensor<f32>> = names.iter().map(|n| fast.get(n).cloned()).collect::<Result<_>>()?;
-                let gs = grad(&[loss.clone()], &xs, GradOptions { allow_unused: true, ..Default::default() })?;
+                let loss =
+                    kl_div_batchmean(&net.forward(&fast, x, BnMode::Train(Some(&mut bn)))?, t)?;
+                let xs: Vec<Tensor<f32>> = names
+                    .iter()
+                    .map(|n| fast.get(n).cloned())
+                    .collect::<Result<_>>()?;
+                let gs = grad(
+                    &[loss.clone()],
+                    &xs,
+                    GradOptions {
+                        allow_unused: true,
+                        ..Default::default()
+                    },
+                )?;
                 step(&mut fast, &names, &xs, gs, |_| Ok(lr as f32), s, &loss)?;
             }
         }
         Adaptation::Learned => {
-            let names: Vec<String> = fast.names().into_iter().filter(|n| state.lrs.contains_key(n)).collect();
+            let names: Vec<String> = fast
+                .names()
+                .into_iter()
+                .filter(|n| state.lrs.contains_key(n))
+                .collect();
             if names.is_empty() {
                 return Err(Error::Invalid(
                     "this checkpoint has no inner learning rates: it was not meta-trained".into(),
@@ -71,8 +86,18 @@ pub fn adapt(
                     None => BnMode::Eval(&state.bn),
                 };
                 let loss = kl_div_batchmean(&net.forward(&fast, x, mode)?, t)?;
-                let xs: Vec<Tensor<f32>> = names.iter().map(|n| fast.get(n).cloned()).collect::<Result<_>>()?;
-                let gs = grad(&[loss.clone()], &xs, GradOptions { allow_unused: true, ..Default::default() })?;
+                let xs: Vec<Tensor<f32>> = names
+                    .iter()
+                    .map(|n| fast.get(n).cloned())
+                    .collect::<Result<_>>()?;
+                let gs = grad(
+                    &[loss.clone()],
+                    &xs,
+                    GradOptions {
+                        allow_unused: true,
+                        ..Default::default()
+                    },
+                )?;
                 let lr_of = |n: &str| -> Result<f32> { state.lrs[n].get(&[s]) };
                 step(&mut fast, &names, &xs, gs, lr_of, s, &loss)?;
             }
@@ -154,7 +179,11 @@ pub fn measure(
     let mut out = Measured::default();
     for chunk in refs.chunks(MEASURE_CHUNK) {
         let (x, t) = batch_tensors(cache, chunk, state.config.sigma)?;
-        let logits = crate::no_grad(|| state.net.forward(&model.params, &x, BnMode::Eval(&model.bn)))?;
+        let logits = crate::no_grad(|| {
+            state
+                .net
+                .forward(&model.params, &x, BnMode::Eval(&model.bn))
+        })?;
         let loss = kl_div_batchmean(&logits, &t)?.item()? as f64;
         if !loss.is_finite() {
             return Err(Error::Numeric(format!("prediction loss is {loss}")));
@@ -175,5 +204,8 @@ pub fn batch_tensors(
     let b = cache
         .batch_sigma(refs, HeatmapKind::Softmax, sigma as f32)
         .map_err(|e| Error::Invalid(e.to_string()))?;
-    Ok((Tensor::from_ndarray(&b.images), Tensor::from_ndarray(&b.targets)))
+    Ok((
+        Tensor::from_ndarray(&b.images),
+        Tensor::from_ndarray(&b.targets),
+    ))
 }

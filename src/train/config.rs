@@ -353,7 +353,11 @@ impl TrainConfig {
         if self.val_every == 0 {
             return bad("val_every", "must be at least 1");
         }
-        if self.finetune_lrs.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+        if self
+            .finetune_lrs
+            .iter()
+            .any(|v| !(v.is_finite() && *v >= 0.0))
+        {
             return bad("finetune_lrs", "must be finite numbers >= 0");
         }
         Ok(())
@@ -422,7 +426,9 @@ impl TrainConfig {
             match v {
                 "true" => Ok(true),
                 "false" => Ok(false),
-                _ => Err(Error::Invalid(format!("{k} = {v:?}: expected true or false"))),
+                _ => Err(Error::Invalid(format!(
+                    "{k} = {v:?}: expected true or false"
+                ))),
             }
         };
         match key {

@@ -12,6 +12,7 @@
 //! ```
 
 pub mod adapt;
+pub mod compare;
 pub mod config;
 pub mod data;
 pub mod eval;

@@ -88,10 +88,20 @@ impl MetricsRow {
             format!("{:.6e}", self.loss),
         ];
         for s in 0..steps {
-            f.push(self.query_losses.get(s).map(|v| format!("{v:.6e}")).unwrap_or_default());
+            f.push(
+                self.query_losses
+                    .get(s)
+                    .map(|v| format!("{v:.6e}"))
+                    .unwrap_or_default(),
+            );
         }
         for s in 0..steps {
-            f.push(self.msl.get(s).map(|v| format!("{v:.4}")).unwrap_or_default());
+            f.push(
+                self.msl
+                    .get(s)
+                    .map(|v| format!("{v:.4}"))
+                    .unwrap_or_default(),
+            );
         }
         f.push(self.order.to_string());
         f.push(o(self.val_loss));
@@ -99,7 +109,11 @@ impl MetricsRow {
         f.push(o(self.probe_cos));
         f.push(o(self.probe_norm_ratio));
         f.push(format!("{:.3}", self.seconds));
-        f.push(self.peak_rss_mib.map(|v| format!("{v:.1}")).unwrap_or_default());
+        f.push(
+            self.peak_rss_mib
+                .map(|v| format!("{v:.1}"))
+                .unwrap_or_default(),
+        );
         f.join(",")
     }
 }
@@ -180,7 +194,10 @@ pub fn draw_support(
     rng: &mut StdRng,
 ) -> (Vec<ImageRef>, Vec<ImageRef>) {
     let picked = rand::seq::index::sample(rng, n, k.min(n)).into_vec();
-    let support: Vec<ImageRef> = picked.iter().map(|&image| ImageRef { day, image }).collect();
+    let support: Vec<ImageRef> = picked
+        .iter()
+        .map(|&image| ImageRef { day, image })
+        .collect();
     let rest = (0..n)
         .filter(|i| !picked.contains(i))
         .map(|image| ImageRef { day, image })
@@ -220,6 +237,7 @@ pub fn train(
         }
         .map_err(|e| at_unit(e, state.config.method, unit))?;
         state.done += 1;
+        let mut checkpoint = None;
         if state.done % state.config.val_every == 0 || state.done == total {
             let v = validate(state, data).map_err(|e| {
                 at_unit(
@@ -235,6 +253,21 @@ pub fn train(
             if better {
                 state.best = Some((v.loss(), state.done));
             }
+            checkpoint = Some((v, better));
+        }
+        row.seconds = start.elapsed().as_secs_f64();
+        row.peak_rss_mib = crate::bench::peak_rss_mib();
+        // The row goes out before the checkpoint: a kill between the two leaves a row that a
+        // resumed run drops and writes again, never a checkpoint without its row.
+        writeln!(metrics, "{}", row.csv(state.config.steps)).map_err(|e| Error::Io {
+            path: files.metrics(),
+            source: e,
+        })?;
+        metrics.flush().map_err(|e| Error::Io {
+            path: files.metrics(),
+            source: e,
+        })?;
+        if let Some((v, better)) = checkpoint {
             state.save(&files.last())?;
             if better {
                 state.save(&files.best())?;
@@ -248,16 +281,6 @@ pub fn train(
                 if better { " (best so far)" } else { "" }
             ));
         }
-        row.seconds = start.elapsed().as_secs_f64();
-        row.peak_rss_mib = crate::bench::peak_rss_mib();
-        writeln!(metrics, "{}", row.csv(state.config.steps)).map_err(|e| Error::Io {
-            path: files.metrics(),
-            source: e,
-        })?;
-        metrics.flush().map_err(|e| Error::Io {
-            path: files.metrics(),
-            source: e,
-        })?;
         obs.row(&row);
         obs.progress(state.done as f64, total, row.loss, last_val);
     }
@@ -310,7 +333,10 @@ fn open_metrics(path: &Path, steps: usize, done: usize) -> Result<std::fs::File>
     let mut text = keep.join("\n");
     text.push('\n');
     crate::io::safetensors_file::write_atomic(path, text.as_bytes())?;
-    std::fs::OpenOptions::new().append(true).open(path).map_err(io)
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .map_err(io)
 }
 
 /// The tasks of episode `e`: day, support and query images, as tensors.

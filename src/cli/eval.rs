@@ -1,0 +1,171 @@
+//! `furrow eval`: the paper's evaluation protocol on a trained run, `eval.json` and `eval.md`.
+
+use super::progress::Progress;
+use furrow::data::Season;
+use furrow::train::data::{load, Need};
+use furrow::train::eval::{evaluate, markdown_table, EvalOptions, EvalRow};
+use furrow::train::RunState;
+use std::path::{Path, PathBuf};
+
+type Res<T> = Result<T, Box<dyn std::error::Error>>;
+
+/// Arguments of `furrow eval`.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// A run folder (its best.safetensors is evaluated) or a run checkpoint file.
+    pub run: PathBuf,
+    /// The dataset folder with the test days.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Seeds of the k-shot draw [paper: 3].
+    #[arg(long, default_value_t = 3)]
+    pub seeds: usize,
+    /// Adaptation images per test day [default: the run's k; paper: 5].
+    #[arg(long)]
+    pub k: Option<usize>,
+    /// Base seed of the draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where to write eval.json and eval.md [default: the run folder].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace an existing eval.json.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// The checkpoint a run argument names.
+pub fn checkpoint_of(run: &Path) -> Res<PathBuf> {
+    if run.is_dir() {
+        let best = run.join("best.safetensors");
+        if best.is_file() {
+            return Ok(best);
+        }
+        let last = run.join("last.safetensors");
+        if last.is_file() {
+            return Err(format!(
+                "{} has no best.safetensors yet (no validation ran); evaluate {} explicitly",
+                run.display(),
+                last.display()
+            )
+            .into());
+        }
+        return Err(format!("{} holds no furrow run", run.display()).into());
+    }
+    if run.is_file() {
+        return Ok(run.to_path_buf());
+    }
+    Err(format!("{}: no such run folder or checkpoint", run.display()).into())
+}
+
+/// Evaluates a checkpoint and returns its rows.
+pub fn eval_checkpoint(
+    ck: &Path,
+    data_dir: &Path,
+    seeds: usize,
+    k: Option<usize>,
+    seed: u64,
+) -> Res<(RunState, Vec<EvalRow>)> {
+    let mut state = RunState::load(ck)?;
+    if let Some(k) = k {
+        state.config.k = k;
+    }
+    if seeds == 0 {
+        return Err("--seeds must be at least 1".into());
+    }
+    let data = load(data_dir, &state.config, Need::Test, &|_, _| {})?;
+    let mut bar = Progress::new(&format!("eval {}", state.config.method));
+    let opts = EvalOptions {
+        seeds,
+        k: state.config.k,
+        seed,
+    };
+    let rows = evaluate(&state, &data, &opts, &mut |d, t| {
+        bar.update(d as f64, t, f64::NAN, None)
+    })?;
+    bar.finish();
+    Ok((state, rows))
+}
+
+/// The rows as JSON: per row and season mean, std, per-seed values; per day results.
+pub fn rows_json(rows: &[EvalRow]) -> serde_json::Value {
+    let rows: Vec<serde_json::Value> = rows
+        .iter()
+        .map(|r| {
+            let seasons: serde_json::Map<String, serde_json::Value> = r
+                .per_seed
+                .iter()
+                .map(|(s, v)| {
+                    let (m, sd) = r.stats(*s).unwrap_or((f64::NAN, f64::NAN));
+                    (
+                        s.as_str().to_string(),
+                        serde_json::json!({"mean": m, "std": sd, "per_seed": v}),
+                    )
+                })
+                .collect();
+            let days: Vec<serde_json::Value> = r
+                .days
+                .iter()
+                .map(|d| {
+                    serde_json::json!({
+                        "day": d.day, "season": d.season.as_str(), "seed": d.seed,
+                        "images": d.measured.images, "metric": d.measured.metric(),
+                        "loss": d.measured.loss(),
+                    })
+                })
+                .collect();
+            serde_json::json!({"label": r.label, "seasons": seasons, "days": days})
+        })
+        .collect();
+    serde_json::Value::Array(rows)
+}
+
+/// Refuses to replace `path` unless `force`.
+pub fn refuse_overwrite(path: &Path, force: bool) -> Res<()> {
+    if path.exists() && !force {
+        return Err(format!("{} exists; --force replaces it", path.display()).into());
+    }
+    Ok(())
+}
+
+/// Runs `furrow eval`.
+pub fn run(a: &EvalArgs) -> Res<()> {
+    let ck = checkpoint_of(&a.run)?;
+    let out = match &a.out {
+        Some(o) => o.clone(),
+        None if a.run.is_dir() => a.run.clone(),
+        None => ck.parent().unwrap_or(Path::new(".")).to_path_buf(),
+    };
+    refuse_overwrite(&out.join("eval.json"), a.force)?;
+    let (state, rows) = eval_checkpoint(&ck, &a.data, a.seeds, a.k, a.seed)?;
+    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let json = serde_json::json!({
+        "checkpoint": ck.display().to_string(),
+        "method": state.config.method.as_str(),
+        "split": state.config.split,
+        "k": state.config.k,
+        "seeds": a.seeds,
+        "metric": "argmax L1 summed over VP, LL, LR, heatmap pixels; days weighted by image count",
+        "rows": rows_json(&rows),
+    });
+    let text = serde_json::to_string_pretty(&json)?;
+    furrow::io::write_atomic(&out.join("eval.json"), text.as_bytes())?;
+    let md = format!(
+        "# {} on {} ({}), k = {}, {} seeds\n\n{}",
+        state.config.method,
+        state.config.split,
+        ck.display(),
+        state.config.k,
+        a.seeds,
+        markdown_table(&rows)
+    );
+    furrow::io::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+    print!("{md}");
+    println!(
+        "wrote {} and {}",
+        out.join("eval.json").display(),
+        out.join("eval.md").display()
+    );
+    let _ = Season::ALL;
+    Ok(())
+}
