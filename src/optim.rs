@@ -42,9 +42,11 @@ impl<T: Float> Adam<T> {
 
     /// The first and second moments kept for each tensor name (for checkpoints).
     pub fn moments(&self) -> impl Iterator<Item = (&str, &[T], &[T])> {
-        self.m
-            .iter()
-            .filter_map(|(k, m)| self.v.get(k).map(|v| (k.as_str(), m.as_slice(), v.as_slice())))
+        self.m.iter().filter_map(|(k, m)| {
+            self.v
+                .get(k)
+                .map(|v| (k.as_str(), m.as_slice(), v.as_slice()))
+        })
     }
 
     /// Restores the moments of one tensor (from a checkpoint); both must have one length.

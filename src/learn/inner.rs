@@ -152,9 +152,9 @@ impl InnerLoop<'_> {
             let last = s + 1 == self.steps;
             if query_every_step || last {
                 let bn = match &mut track {
-                    BnTrack::PerStep {
-                        query: Some(q), ..
-                    } if last => BnMode::Train(Some(&mut **q)),
+                    BnTrack::PerStep { query: Some(q), .. } if last => {
+                        BnMode::Train(Some(&mut **q))
+                    }
                     BnTrack::Shared(b) if last => BnMode::Train(Some(&mut **b)),
                     _ => BnMode::Train(None),
                 };
