@@ -155,15 +155,15 @@ fn cap_state() -> &'static Result<Level, String> {
                 ))
             }
         };
-        let cap = parse_isa(value.as_deref())?.unwrap_or(Level::Avx512);
+        let requested = parse_isa(value.as_deref())?;
         let cpu = Level::cpu_best();
-        if value.is_some() && cap.rank() > cpu.rank() {
+        if let Some(cap) = requested.filter(|l| l.rank() > cpu.rank()) {
             eprintln!(
                 "furrow-kernels: FURROW_ISA={cap}, but this CPU's best level is {cpu}: \
                  the kernels run at {cpu}"
             );
         }
-        Ok(cap)
+        Ok(requested.unwrap_or(Level::Avx512))
     })
 }
 
