@@ -2,11 +2,17 @@
 # furrow against PyTorch on the same machine in one run: kernels and the full forward pass.
 # Usage: scripts/bench_side_by_side.sh [OUT_DIR]   (needs the anchor venv, see scripts/README.md)
 # Run on a quiet machine: nothing else compiling. Writes the JSONL files (per round and merged)
-# and the tables. ROUNDS=3 by default.
+# and the tables into OUT_DIR (default bench-out/, ignored by git; docs/benchmarks.md says how
+# to publish a run into docs/bench/<cpu-kind>/). ROUNDS=3 by default.
+# FURROW_TORCH_PY: the venv's python (default ~/.cache/furrow-anchor-venv/bin/python).
+# FURROW_ANCHORS: the PyTorch anchors' folder (default ../shared/anchors/pytorch, from the
+# repository root).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-bench-out}
 py=${FURROW_TORCH_PY:-$HOME/.cache/furrow-anchor-venv/bin/python}
+anchors=${FURROW_ANCHORS:-../shared/anchors/pytorch}
+[ -f "$anchors/maml_step.py" ] || { echo "$anchors/maml_step.py not found: set FURROW_ANCHORS to the PyTorch anchors folder" >&2; exit 1; }
 mkdir -p "$out"
 cargo build --release -q
 furrow=target/release/furrow
@@ -46,7 +52,7 @@ for r in $(seq "$rounds"); do
   RAYON_NUM_THREADS=2 "$furrow" bench forward > "$out/furrow_forward.r$r.jsonl"
   : > "$out/torch_maml.r$r.jsonl"; : > "$out/furrow_maml.r$r.jsonl"
   for order in 2 1; do
-    "$py" /work/shared/anchors/pytorch/maml_step.py --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --threads 2 --iters 3 >> "$out/torch_maml.r$r.jsonl" || true
+    "$py" "$anchors/maml_step.py" --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --threads 2 --iters 3 >> "$out/torch_maml.r$r.jsonl" || true
     RAYON_NUM_THREADS=2 "$furrow" bench maml --h 128 --w 160 --k 5 --steps 3 --tasks 1 --order $order --iters 3 >> "$out/furrow_maml.r$r.jsonl"
   done
 done

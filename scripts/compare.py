@@ -1,7 +1,7 @@
 """Join two bench JSONL files on (op, shape) and print a markdown comparison table.
 
 usage: python3 scripts/compare.py BASE.jsonl OTHER.jsonl [--sort order|ratio|op] [--all]
-   e.g. python3 scripts/compare.py docs/torch_kernels_2threads.jsonl furrow_kernels.jsonl
+   e.g. python3 scripts/compare.py bench-out/torch_kernels.jsonl bench-out/furrow_kernels.jsonl
 
 BASE is normally the torch anchor and OTHER furrow (`furrow bench kernels` prints the same fields
 with "impl": "furrow"). The ratio column is OTHER median_s / BASE median_s: above 1 means OTHER is

@@ -18,7 +18,7 @@ peak_rss_mib - init_rss_mib is roughly what the forward itself adds.
 Weights are random (seed 0), float32, NCHW contiguous; BN uses its running statistics (eval mode).
 
 usage: ~/.cache/furrow-anchor-venv/bin/python scripts/torch_forward_bench.py [--threads 2]
-           [--configs 128x160:1,128x160:5,224x320:1,224x320:5] > docs/torch_forward_2threads.jsonl
+           [--configs 128x160:1,128x160:5,224x320:1,224x320:5] > bench-out/torch_forward.jsonl
 """
 import argparse, json, os, resource, subprocess, sys, time
 sys.dont_write_bytecode = True  # no __pycache__ in the repository
@@ -27,7 +27,7 @@ from benchutil import timeit, wait_quiet, sig, loadavg1, keep_best
 import torch, torch.nn as nn, torch.nn.functional as F
 
 
-# ---- copied verbatim from /work/shared/anchors/pytorch/oracle.py (parameter names = torchvision's) ----
+# ---- copied verbatim from ../shared/anchors/pytorch/oracle.py (parameter names = torchvision's) ----
 class BasicBlock(nn.Module):
     def __init__(self, cin, cout, stride):
         super().__init__()

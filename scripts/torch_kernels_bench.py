@@ -20,7 +20,7 @@ attempt with the lowest median. median_s is thus the median of the repeats in th
 Rows still flagged noisy at the end deserve little trust; compare.py marks them with `*`.
 `--keep-best PREV.jsonl` merges with an earlier run (per row the lower median wins, `runs` counts the
 runs), so quiet moments of several runs on a shared machine add up:
-    python scripts/torch_kernels_bench.py --keep-best docs/torch_kernels_2threads.jsonl > /tmp/k && mv /tmp/k docs/torch_kernels_2threads.jsonl
+    python scripts/torch_kernels_bench.py --keep-best bench-out/torch_kernels.jsonl > /tmp/k && mv /tmp/k bench-out/torch_kernels.jsonl
 
 Backward is timed through `torch.ops.aten.convolution_backward` with an `output_mask` that asks for
 only one gradient. That is the kernel autograd's ConvolutionBackward0 node calls in training (and what
@@ -32,7 +32,7 @@ native_batch_norm (training=True, momentum 0.1, eps 1e-5) (+ native_batch_norm_b
 
 usage: ~/.cache/furrow-anchor-venv/bin/python scripts/torch_kernels_bench.py [--threads 2] [--batch 5]
            [--sizes 128x160,224x320] [--min-time 0.4] [--min-reps 7] [--quiet-wait 1]
-           [--retries 3] [--budget 150] > docs/torch_kernels_2threads.jsonl
+           [--retries 3] [--budget 150] > bench-out/torch_kernels.jsonl
 """
 import argparse, json, os, sys, time
 sys.dont_write_bytecode = True  # no __pycache__ in the repository
