@@ -2,8 +2,8 @@
 //!
 //! The allocator aligns to 16 bytes; a packed panel or an output that starts 16 bytes into a
 //! line makes every vector access of it split two lines (A/B: 4-11 % of a matrix product).
-//! The kernels' pooled scratch buffers ([`crate::scratch`]) and the engine's convolution
-//! outputs are both of this type.
+//! The kernels' pooled scratch buffers (the private `scratch` module) and the engine's
+//! convolution outputs are both of this type.
 
 use rayon::prelude::*;
 
