@@ -487,7 +487,7 @@ pub fn forward_bench(
     })
 }
 
-/// Settings of one MAML++ meta-iteration benchmark (the work of `shared/anchors/pytorch/maml_step.py`).
+/// Settings of one MAML++ meta-iteration benchmark (the work of `../shared/anchors/pytorch/maml_step.py`).
 #[derive(Clone, Debug)]
 pub struct MamlBench {
     /// Input height.

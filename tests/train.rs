@@ -118,7 +118,10 @@ fn da_order_ca_lr_lslr_and_bnrs_follow_the_recipe() {
     for (a, b) in st.step_bn.iter().zip(&back.step_bn) {
         assert_eq!(a.layers[layer].var, b.layers[layer].var);
     }
-    // ... and used at test time: other per-step statistics, another adapted model.
+    // ... and used at test time (test_bn = running): other per-step statistics, another
+    // adapted model.
+    let mut st = st;
+    st.config.test_bn = furrow::train::config::TestBn::Running;
     let d = data(&c, Need::Test);
     let refs = d.index.refs_of(&d.test_days[..1]);
     let (x, t) = batch_tensors(&d.cache, &refs[..2], c.sigma).unwrap();
@@ -176,9 +179,12 @@ fn anil_adapts_only_the_head() {
     let refs = d.index.refs_of(&d.test_days[..1]);
     let (x, t) = batch_tensors(&d.cache, &refs[..2], c.sigma).unwrap();
     let a = adapt(&st, Adaptation::Learned, &x, &t).unwrap();
-    // head.bias has no gradient (a per-channel shift does not change a softmax), so of the
-    // head only its weight moves.
+    // head.bias's gradient is zero up to rounding (a per-channel shift does not change a
+    // softmax), so whether it moves by a rounding error is not asserted.
     for (n, p) in &st.params.tensors {
+        if n == "head.bias" {
+            continue;
+        }
         let same = a.params.get(n).unwrap().to_vec() == p.to_vec();
         assert_eq!(same, n != "head.weight", "{n}");
     }

@@ -58,7 +58,7 @@ enum What {
         one: Option<String>,
     },
     /// One MAML++ meta-iteration of the full net (LSLR inner steps, multi-step loss, Adam), the
-    /// work of shared/anchors/pytorch/maml_step.py; peak RSS is this process's.
+    /// work of ../shared/anchors/pytorch/maml_step.py; peak RSS is this process's.
     Maml {
         /// Input height.
         #[arg(long, default_value_t = 128)]
@@ -126,6 +126,9 @@ enum What {
         #[arg(long, default_value_t = 1)]
         iters: usize,
     },
+    /// Deployment latency: single-image predict and one adaptation on k images (N steps), per
+    /// thread count, each in a fresh process (median, peak RSS; JSON lines, then a table).
+    Predict(super::predict::BenchPredictArgs),
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>, String> {
@@ -205,6 +208,7 @@ fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
 /// Runs the chosen benchmark, printing JSON lines on stdout.
 pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
     match &args.what {
+        What::Predict(a) => super::predict::bench(a)?,
         What::Meta {
             compare,
             h,

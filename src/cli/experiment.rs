@@ -79,8 +79,8 @@ pub fn synthetic_data(preset: Preset) -> Res<PathBuf> {
         cfg.supersample
     );
     let dir = cache_dir().join(name);
-    let done = dir.join(".complete");
-    if done.is_file() {
+    let complete = dir.join(".complete");
+    if complete.is_file() {
         eprintln!("synthetic dataset: {} (cached)", dir.display());
         return Ok(dir);
     }
@@ -89,8 +89,19 @@ pub fn synthetic_data(preset: Preset) -> Res<PathBuf> {
     }
     let t = Instant::now();
     eprintln!("rendering the synthetic dataset into {}", dir.display());
-    let s = generate(&cfg, &dir, &|_| {})?;
-    std::fs::write(&done, b"").map_err(|e| format!("{}: {e}", done.display()))?;
+    let total = furrow::data::synth::plan_days(&cfg).len() * cfg.images_per_day;
+    let bar = std::sync::Mutex::new(super::progress::Progress::new("rendering"));
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let s = generate(&cfg, &dir, &|_| {
+        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if let Ok(mut b) = bar.lock() {
+            b.update(n as f64, total, f64::NAN, None);
+        }
+    })?;
+    if let Ok(b) = bar.lock() {
+        b.finish();
+    }
+    std::fs::write(&complete, b"").map_err(|e| format!("{}: {e}", complete.display()))?;
     eprintln!(
         "rendered {} days, {} images in {:.1} s",
         s.days,

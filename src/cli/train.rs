@@ -48,7 +48,7 @@ pub struct RecipeArgs {
     /// Tasks per meta-batch [paper: 4; quick, smoke: 2].
     #[arg(long)]
     pub meta_batch: Option<usize>,
-    /// Episodes (meta-iterations) [paper: 20000; quick: 300; smoke: 6].
+    /// Episodes (meta-iterations) [paper: 20000; quick: 500; smoke: 6].
     #[arg(long)]
     pub episodes: Option<usize>,
     /// Outer learning rate beta (Adam) [paper: 1e-3].
@@ -80,7 +80,12 @@ pub struct RecipeArgs {
     /// code) [default: sum].
     #[arg(long)]
     pub task_reduction: Option<String>,
-    /// Non-MAML: epochs [paper: 50; quick: 20; smoke: 2].
+    /// MAML family at test time: batch (adaptation passes normalise with the support batch, as
+    /// in training; predictions with statistics re-estimated on the support images) or running
+    /// (each step's BNRS statistics, predictions with the model's own) [default: batch].
+    #[arg(long)]
+    pub test_bn: Option<String>,
+    /// Non-MAML: epochs [paper: 50; quick: 30; smoke: 2].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Non-MAML: mini-batch size [default: 16; quick: 8; smoke: 4; the paper does not say].
@@ -183,6 +188,9 @@ impl RecipeArgs {
         }
         if let Some(v) = &self.task_reduction {
             c.task_reduction = TaskReduction::parse(v)?;
+        }
+        if let Some(v) = &self.test_bn {
+            c.set("test_bn", v)?;
         }
         if let Some(v) = &self.finetune_lrs {
             c.set("finetune_lrs", v)?;

@@ -2,10 +2,12 @@
 //! inner loop with its learned rates and per-step statistics, plain SGD fine-tuning, or
 //! nothing), then measure the loss and the keypoint metric on other images.
 
+use super::config::TestBn;
 use super::state::RunState;
 use crate::autograd::{grad, GradOptions};
 use crate::data::{HeatmapKind, ImageCache, ImageRef};
 use crate::error::{Error, Result};
+use crate::model::keypoint_net::BN_MOMENTUM;
 use crate::model::{keypoint_l1_per_image, kl_div_batchmean, BnMode, BnState, ParamMap};
 use crate::tensor::Tensor;
 
@@ -23,8 +25,8 @@ pub enum Adaptation {
         steps: usize,
     },
     /// The MAML family's inner loop: the learned (or fixed) per-step rates on the adapted
-    /// parameters, each step's support pass normalised with that step's BNRS statistics (or the
-    /// model's own without BNRS), first order (no graph is kept at test time).
+    /// parameters, first order (no graph is kept at test time); batch norm as the recipe's
+    /// `test_bn` says ([`crate::train::config::TestBn`]).
     Learned,
 }
 
@@ -80,10 +82,12 @@ pub fn adapt(
                     "this checkpoint has no inner learning rates: it was not meta-trained".into(),
                 ));
             }
+            let running = state.config.test_bn == TestBn::Running;
             for s in 0..state.config.steps {
-                let mode = match state.step_bn.get(s) {
-                    Some(b) => BnMode::Eval(b),
-                    None => BnMode::Eval(&state.bn),
+                let mode = match (running, state.step_bn.get(s)) {
+                    (false, _) => BnMode::Train(None),
+                    (true, Some(b)) => BnMode::Eval(b),
+                    (true, None) => BnMode::Eval(&state.bn),
                 };
                 let loss = kl_div_batchmean(&net.forward(&fast, x, mode)?, t)?;
                 let xs: Vec<Tensor<f32>> = names
@@ -101,9 +105,34 @@ pub fn adapt(
                 let lr_of = |n: &str| -> Result<f32> { state.lrs[n].get(&[s]) };
                 step(&mut fast, &names, &xs, gs, lr_of, s, &loss)?;
             }
+            if !running {
+                bn = recalibrate(state, &fast, x)?;
+            }
         }
     }
     Ok(AdaptedModel { params: fast, bn })
+}
+
+/// Running statistics re-estimated on `x` by `params`: one training-mode pass from zeroed
+/// statistics moves them by the momentum, so dividing by it gives the batch's own statistics.
+pub fn recalibrate(
+    state: &RunState,
+    params: &ParamMap<f32>,
+    x: &Tensor<f32>,
+) -> Result<BnState<f32>> {
+    let mut bn = state.bn.clone();
+    for r in bn.layers.values_mut() {
+        r.mean.iter_mut().for_each(|v| *v = 0.0);
+        r.var.iter_mut().for_each(|v| *v = 0.0);
+    }
+    crate::no_grad(|| state.net.forward(params, x, BnMode::Train(Some(&mut bn))))?;
+    let scale = (1.0 / BN_MOMENTUM) as f32;
+    for r in bn.layers.values_mut() {
+        r.mean.iter_mut().for_each(|v| *v *= scale);
+        r.var.iter_mut().for_each(|v| *v *= scale);
+        r.num_batches_tracked -= 1;
+    }
+    Ok(bn)
 }
 
 /// One gradient step `x - lr * g` on `names`, refusing non-finite losses or results.

@@ -103,6 +103,39 @@ impl TaskReduction {
     }
 }
 
+/// Which batch-norm statistics the MAML family uses at test time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TestBn {
+    /// The spec's: each adaptation step's support pass normalises with that step's BNRS
+    /// running statistics (the model's own without BNRS), predictions with the model's own.
+    Running,
+    /// As during training: the adaptation passes normalise with the support batch's
+    /// statistics, and predictions with statistics re-estimated on the support images by the
+    /// adapted weights.
+    Batch,
+}
+
+impl TestBn {
+    /// Parses `running` or `batch`.
+    pub fn parse(s: &str) -> Result<TestBn> {
+        match s.trim() {
+            "running" => Ok(TestBn::Running),
+            "batch" => Ok(TestBn::Batch),
+            o => Err(Error::Invalid(format!(
+                "unknown test_bn `{o}`: expected running or batch"
+            ))),
+        }
+    }
+
+    /// `running` or `batch`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TestBn::Running => "running",
+            TestBn::Batch => "batch",
+        }
+    }
+}
+
 /// The named presets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Preset {
@@ -184,6 +217,8 @@ pub struct TrainConfig {
     pub ca: bool,
     /// How the meta-batch's task losses combine.
     pub task_reduction: TaskReduction,
+    /// Batch-norm statistics of the MAML family at test time.
+    pub test_bn: TestBn,
     /// Non-MAML: epochs.
     pub epochs: usize,
     /// Non-MAML: mini-batch size.
@@ -226,6 +261,7 @@ impl TrainConfig {
             lslr: true,
             ca: true,
             task_reduction: TaskReduction::Sum,
+            test_bn: TestBn::Batch,
             epochs: 50,
             batch_size: 16,
             lr: 1e-4,
@@ -254,15 +290,16 @@ impl TrainConfig {
         match preset {
             Preset::Paper => {}
             Preset::Quick => {
-                // 96x128 input, width 16: a second-order task costs ~0.6 s on 2 cores.
+                // 96x128 input, width 16: a second-order task costs ~0.6 s on 2 cores, so the three
+                // methods train in about 15 minutes.
                 c.input_h = 96;
                 c.input_w = 128;
                 c.width = 16;
                 c.sigma = 10.0 * 128.0 / 320.0;
                 c.meta_batch = 2;
-                c.episodes = 300;
+                c.episodes = 500;
                 c.val_every = 50;
-                c.epochs = 20;
+                c.epochs = 30;
                 c.batch_size = 8;
                 c.lr = 1e-3;
                 if method == Method::NonMaml {
@@ -401,6 +438,7 @@ impl TrainConfig {
             ("lslr", self.lslr.to_string()),
             ("ca", self.ca.to_string()),
             ("task_reduction", self.task_reduction.as_str().into()),
+            ("test_bn", self.test_bn.as_str().into()),
             ("epochs", self.epochs.to_string()),
             ("batch_size", self.batch_size.to_string()),
             ("lr", format!("{:?}", self.lr)),
@@ -458,6 +496,7 @@ impl TrainConfig {
             "lslr" => self.lslr = boolean(key)?,
             "ca" => self.ca = boolean(key)?,
             "task_reduction" => self.task_reduction = TaskReduction::parse(v)?,
+            "test_bn" => self.test_bn = TestBn::parse(v)?,
             "epochs" => self.epochs = int(key)?,
             "batch_size" => self.batch_size = int(key)?,
             "lr" => self.lr = num(key)?,
