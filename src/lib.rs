@@ -18,6 +18,7 @@ pub mod autograd;
 pub mod bench;
 pub mod check;
 pub mod data;
+pub mod deploy;
 pub mod error;
 pub mod io;
 pub mod learn;

@@ -7,6 +7,7 @@ pub mod experiment;
 pub mod init;
 pub mod inspect;
 pub mod plots;
+pub mod predict;
 pub mod progress;
 pub mod synth;
 pub mod train;

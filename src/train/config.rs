@@ -339,10 +339,10 @@ impl TrainConfig {
     /// Checks every value, with an error naming the key.
     pub fn validate(&self) -> Result<()> {
         let bad = |k: &str, why: &str| Err(Error::Invalid(format!("{k}: {why}")));
-        if self.input_h == 0 || self.input_h % 32 != 0 || self.input_h > 4096 {
+        if self.input_h == 0 || !self.input_h.is_multiple_of(32) || self.input_h > 4096 {
             return bad("input_h", "must be a positive multiple of 32 up to 4096");
         }
-        if self.input_w == 0 || self.input_w % 32 != 0 || self.input_w > 4096 {
+        if self.input_w == 0 || !self.input_w.is_multiple_of(32) || self.input_w > 4096 {
             return bad("input_w", "must be a positive multiple of 32 up to 4096");
         }
         if self.width == 0 || self.width > 512 {

@@ -238,7 +238,7 @@ pub fn train(
         .map_err(|e| at_unit(e, state.config.method, unit))?;
         state.done += 1;
         let mut checkpoint = None;
-        if state.done % state.config.val_every == 0 || state.done == total {
+        if state.done.is_multiple_of(state.config.val_every) || state.done == total {
             let v = validate(state, data).map_err(|e| {
                 at_unit(
                     Error::Numeric(format!("validation failed: {e}")),
@@ -462,7 +462,7 @@ fn meta_episode(
     let msl = msl_at(state, e);
     let second = second_order_at(e, c.episodes, c.first_order_fraction);
     let mut probe = (None, None);
-    if c.probe_order_every > 0 && e % c.probe_order_every == 0 {
+    if c.probe_order_every > 0 && e.is_multiple_of(c.probe_order_every) {
         let g2 = meta_grads(state, &tasks, &msl, true, false)?;
         let g1 = meta_grads(state, &tasks, &msl, false, false)?;
         let (cos, ratio) = cosine_and_ratio(&g1.params, &g2.params, |_| true);
