@@ -24,6 +24,9 @@ enum Command {
     /// The paper's Table 2 for a split in one command: train non-MAML, MAML++ and ANIL++,
     /// evaluate each; results.md, results.json, results.png.
     Experiment(Box<cli::experiment::ExperimentArgs>),
+    /// Keypoints, steering (heading, offset) and overlays for images from a trained checkpoint,
+    /// optionally adapted first on a folder of labelled images (--adapt).
+    Predict(Box<cli::predict::PredictArgs>),
     /// MAML on sine-wave regression: second- against first-order meta-gradients.
     Demo(cli::demo::DemoArgs),
     /// Write a fresh keypoint-net checkpoint, optionally with a torchvision ResNet-18 encoder.
@@ -54,6 +57,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cli::train::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Experiment(a) => cli::experiment::run(a),
+        Command::Predict(a) => cli::predict::run(a),
         Command::Demo(a) => cli::demo::run(a),
         Command::Init(a) => cli::init::run(a),
         Command::Synth(a) => cli::synth::run(a),
