@@ -36,20 +36,24 @@ fn drop_shape(shape: &[usize], axes: &[usize]) -> Vec<usize> {
         .collect()
 }
 
-/// Sum of a slice in eight interleaved partial sums (which the compiler vectorises; a single
-/// running sum is bound by the add latency, ~8x slower on long rows), combined at the end.
-fn lane_sum<T: Float>(v: &[T]) -> T {
-    let mut acc = [T::ZERO; 8];
+/// Sum of a slice, accumulated in f64 in eight interleaved partial sums (which the compiler
+/// vectorises; a single running sum is bound by the add latency, ~8x slower on long rows),
+/// combined at the end. f64 accumulation keeps an f32 sum of n terms within about one f32
+/// rounding of the exact sum, where f32 accumulation drifts by up to n/8 roundings: the
+/// batch-norm formula's means over n*h*w values and the softmax backward's lane sums feed the
+/// second-order meta-gradient.
+fn lane_sum<T: Float>(v: &[T]) -> f64 {
+    let mut acc = [0.0f64; 8];
     let chunks = v.chunks_exact(8);
     let rest = chunks.remainder();
     for c in chunks {
         for (a, &x) in acc.iter_mut().zip(c) {
-            *a += x;
+            *a += x.to_f64();
         }
     }
     let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
     for &x in rest {
-        s += x;
+        s += x.to_f64();
     }
     s
 }
@@ -59,7 +63,8 @@ impl<T: Float> Tensor<T> {
     pub fn sum(&self, axes: &[isize], keepdim: bool) -> Result<Tensor<T>> {
         let ax = norm_axes("sum", axes, self.rank())?;
         let ks = keep_shape(self.shape(), &ax);
-        let mut acc = vec![T::ZERO; numel(&ks)];
+        // Accumulated in f64 whatever T is, rounded to T once at the end.
+        let mut acc = vec![0.0f64; numel(&ks)];
         let d = self.data();
         if ax.len() == 1 && ax[0] == self.rank() - 1 {
             // The common case: contiguous rows.
@@ -80,24 +85,24 @@ impl<T: Float> Tensor<T> {
             // one adds a slice onto a row of outputs.
             let os = broadcast_strides(&ks, self.shape());
             let plan = RunPlan::new(self.shape(), &strides(self.shape()), &os);
-            let sum_range = |r0: usize, r1: usize, acc: &mut [T]| {
+            let sum_range = |r0: usize, r1: usize, acc: &mut [f64]| {
                 plan.for_range(r0, r1, |i, o, len, li, lo| match (li, lo) {
                     (1, 0) => acc[o] += lane_sum(&d[i..i + len]),
                     (1, 1) => acc[o..o + len]
                         .iter_mut()
                         .zip(&d[i..i + len])
-                        .for_each(|(a, &v)| *a += v),
-                    _ => (0..len).for_each(|j| acc[o + j * lo] += d[i + j * li]),
+                        .for_each(|(a, &v)| *a += v.to_f64()),
+                    _ => (0..len).for_each(|j| acc[o + j * lo] += d[i + j * li].to_f64()),
                 })
             };
             // Large inputs with a small result: one private result per thread, summed after.
             let parts = rayon::current_num_threads().min(plan.runs);
             if d.len() >= super::PAR_MIN && parts > 1 && acc.len() * parts <= d.len() {
                 let per = plan.runs.div_ceil(parts);
-                let partial: Vec<Vec<T>> = (0..parts)
+                let partial: Vec<Vec<f64>> = (0..parts)
                     .into_par_iter()
                     .map(|t| {
-                        let mut a = vec![T::ZERO; acc.len()];
+                        let mut a = vec![0.0f64; acc.len()];
                         sum_range(t * per, ((t + 1) * per).min(plan.runs), &mut a);
                         a
                     })
@@ -114,6 +119,7 @@ impl<T: Float> Tensor<T> {
         } else {
             drop_shape(self.shape(), &ax)
         };
+        let acc: Vec<T> = acc.into_iter().map(T::from_f64).collect();
         Ok(Tensor::from_op(
             acc,
             out_shape,

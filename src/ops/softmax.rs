@@ -14,24 +14,26 @@ fn lanes(shape: &[usize], a: usize) -> (usize, usize, usize) {
     )
 }
 
-/// Numerically stable (log-)softmax of every lane along the axis.
+/// Numerically stable (log-)softmax of every lane along the axis, computed in f64 and rounded
+/// once: in f32, `exp(x - max - log(sum))` would carry the rounding of the log-sum, relative
+/// `|log softmax|` roundings, into every output.
 fn softmax_lanes<T: Float>(d: &[T], outer: usize, len: usize, inner: usize, log: bool) -> Vec<T> {
     let mut out = super::zeros_vec(d.len());
     for o in 0..outer {
         for i in 0..inner {
             let at = |k: usize| (o * len + k) * inner + i;
-            let mut mx = T::neg_infinity();
+            let mut mx = f64::NEG_INFINITY;
             for k in 0..len {
-                mx = mx.max(d[at(k)]);
+                mx = mx.max(d[at(k)].to_f64());
             }
-            let mut s = T::ZERO;
+            let mut s = 0.0f64;
             for k in 0..len {
-                s += (d[at(k)] - mx).exp();
+                s += (d[at(k)].to_f64() - mx).exp();
             }
             let ls = s.ln();
             for k in 0..len {
-                let z = d[at(k)] - mx;
-                out[at(k)] = if log { z - ls } else { (z - ls).exp() };
+                let z = d[at(k)].to_f64() - mx;
+                out[at(k)] = T::from_f64(if log { z - ls } else { (z - ls).exp() });
             }
         }
     }
