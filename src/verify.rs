@@ -1,20 +1,35 @@
 //! Checks furrow's keypoint net, loss, gradients and meta-gradients against a PyTorch
 //! reference file written by `shared/anchors/pytorch/oracle.py`, in f64 and in f32.
+//!
+//! Every group of tensors (`logits`, `grad`, `meta_grad2`, ...) is measured by its largest
+//! per-tensor relative error (max |error| / max |reference|) against the file's float64
+//! `expect.*` truth. In f64 the bar is a fixed tolerance. In f32 the bar is float32's own
+//! error where the file says what that is: `torch32.*` holds every expectation as PyTorch
+//! computes it in float32 from the same float32-rounded inputs, and furrow's f32 error may be
+//! at most `max(F32_REL_TOL, F32_TORCH_FACTOR x PyTorch's)`, group by group, with the same error
+//! measure. A file without `torch32.*` keeps the fixed f32 tolerance (and the report says so).
+//! A NaN or infinity on either side fails its group and names the tensor; shapes must match
+//! exactly; a reference whose tensors are not all float64 is refused as a malformed file.
 
 use crate::autograd::{grad, GradOptions};
 use crate::error::{Error, Result};
-use crate::io::TensorFile;
+use crate::io::{RawData, TensorFile};
 use crate::learn::{meta_gradient, Episode, InnerLoop};
+use crate::model::keypoint_net::{BN_EPS, BN_MOMENTUM};
 use crate::model::{kl_div_batchmean, BnMode, BnState, KeypointNet, ParamMap, RunningStats};
 use crate::tensor::Tensor;
 use furrow_kernels::{DType, Float};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Tolerance on the relative error (max |error| over max |expected|) in f64.
 pub const F64_REL_TOL: f64 = 1e-7;
-/// Tolerance on the relative error in f32.
+/// Tolerance on the relative error in f32: the whole bar for a file without `torch32.*`, the
+/// least bar for one with it.
 pub const F32_REL_TOL: f64 = 2e-3;
+/// With `torch32.*` in the file, furrow's f32 error on a group may be up to this many times
+/// PyTorch's own f32 error on it (when that is above [`F32_REL_TOL`]).
+pub const F32_TORCH_FACTOR: f64 = 2.0;
 /// In f64, a reference tensor whose largest magnitude is below this fraction of its group's is
 /// measured against the group's largest magnitude (it is zero up to rounding).
 pub const F64_SCALE_FLOOR: f64 = 1e-8;
@@ -22,16 +37,36 @@ pub const F64_SCALE_FLOOR: f64 = 1e-8;
 /// measured against the group's largest magnitude: f32 rounding in a shared computation leaves absolute errors
 /// of the group's scale, which a tensor 1e5 times smaller cannot be held to relatively.
 pub const F32_SCALE_FLOOR: f64 = 1e-4;
+/// A training-mode batch-norm channel whose batch variance is below this multiple of its
+/// epsilon (1e-5) is "near zero": its normalisation, and every gradient through it, is then
+/// dominated by `1 / sqrt(var + eps)` with `var` a difference of nearly equal values, and even
+/// two float64 engines disagree (see [`Reference::warnings`]).
+pub const BN_VAR_WARN: f64 = 10.0;
+/// A training-mode batch-norm layer with at most this many values per channel (batch x height
+/// x width) normalises each value against a handful of others; with 2 values every output is
+/// +-1 up to eps and its gradient is pure cancellation.
+pub const BN_COUNT_WARN: usize = 4;
 
 /// Outcome of one tensor group.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Status {
     /// Within tolerance.
     Pass,
-    /// Outside tolerance.
+    /// Outside tolerance, or a NaN or infinity on either side.
     Fail,
     /// Not computed, with the reason.
     Skipped(String),
+}
+
+/// PyTorch's own float32 result on a group (`torch32.*`), measured like furrow's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TorchF32 {
+    /// Largest absolute error of PyTorch's float32 over the group.
+    pub max_abs: f64,
+    /// Largest per-tensor relative error (same scales and floors as furrow's).
+    pub max_rel: f64,
+    /// The tensor with PyTorch's largest relative error.
+    pub worst: String,
 }
 
 /// The comparison of one group of tensors (e.g. every `expect.grad.*`) in one dtype.
@@ -49,28 +84,85 @@ pub struct GroupReport {
     pub max_rel: f64,
     /// The tensor with the largest relative error.
     pub worst: String,
-    /// The tolerance applied to `max_rel`.
+    /// The fixed tolerance of this dtype.
     pub tol: f64,
-    /// Tensors whose reference is below the scale floor, measured against the floor.
+    /// The bar `max_rel` was held to: `tol`, or in f32 with `torch32.*`,
+    /// `max(tol, F32_TORCH_FACTOR x torch32.max_rel)`.
+    pub limit: f64,
+    /// PyTorch's float32 error on the group (f32 groups of a file with `torch32.*` only).
+    pub torch32: Option<TorchF32>,
+    /// Tensors compared against the group's scale instead of their own (below the floor).
     pub zero_refs: usize,
+    /// Tensors holding a NaN or infinity, each as `name (furrow)` or `name (reference)`, or
+    /// `name (PyTorch float32)`; any on furrow's or the reference's side fails the group.
+    pub nonfinite: Vec<String>,
+    /// For an f32 gradient group outside its bar whose forward passes cross a ReLU kink within
+    /// float32's error ([`Reference::kinks`]): furrow's error against the float64 truth on
+    /// float32's branches. The group passes if that is within `limit`.
+    pub branch: Option<BranchCheck>,
     /// Pass, fail or skipped.
     pub status: Status,
 }
 
+/// A gradient group measured against the float64 truth on float32's ReLU branches.
+#[derive(Clone, Debug)]
+pub struct BranchCheck {
+    /// The ReLUs in this group's forward passes where float32 and float64 disagree.
+    pub kinks: Vec<Kink>,
+    /// furrow's largest relative error against the truth on float32's branches.
+    pub max_rel: f64,
+    /// The tensor with that error.
+    pub worst: String,
+}
+
+/// One tensor to compare: the reference's name (`expect.grad.conv1.weight`), furrow's value,
+/// the reference's value.
+type Pair<T> = (String, Tensor<T>, Tensor<f64>);
+
+/// A compared tensor: its reference name, furrow's values, the reference's values.
+type Row = (String, Vec<f64>, Vec<f64>);
+
 /// Accumulates per-tensor errors into groups.
-struct Groups {
+struct Groups<'a> {
     dtype: DType,
     tol: f64,
     floor: f64,
+    /// The reference file, for `torch32.*` (f32 only, and only when the file has them).
+    torch32: Option<&'a TensorFile>,
+    path: PathBuf,
     out: Vec<GroupReport>,
+    /// Each group's (name, furrow's values, reference values), for the kink check.
+    kept: BTreeMap<String, Vec<Row>>,
 }
 
-impl Groups {
-    fn compare<T: Float>(
-        &mut self,
-        group: &str,
-        pairs: Vec<(String, Tensor<T>, Tensor<f64>)>,
-    ) -> Result<()> {
+/// Largest magnitude over the finite values.
+fn max_abs_finite(v: &[f64]) -> f64 {
+    v.iter()
+        .filter(|x| x.is_finite())
+        .fold(0.0f64, |m, x| m.max(x.abs()))
+}
+
+/// Largest |a - b|; NaN if any value is not finite (the caller checks finiteness first).
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).fold(0.0f64, |m, (x, y)| {
+        let d = (x - y).abs();
+        if d > m || d.is_nan() {
+            d
+        } else {
+            m
+        }
+    })
+}
+
+/// The name shown for a tensor: without `expect.<group>.`, as the README's tables write it.
+fn short_name(key: &str, group: &str) -> String {
+    key.strip_prefix(&format!("expect.{group}."))
+        .unwrap_or(key)
+        .to_string()
+}
+
+impl Groups<'_> {
+    fn compare<T: Float>(&mut self, group: &str, pairs: Vec<Pair<T>>) -> Result<()> {
         let mut r = GroupReport {
             group: group.into(),
             dtype: self.dtype,
@@ -79,49 +171,171 @@ impl Groups {
             max_rel: 0.0,
             worst: String::new(),
             tol: self.tol,
+            limit: self.tol,
+            torch32: None,
             zero_refs: 0,
+            nonfinite: Vec::new(),
+            branch: None,
             status: Status::Pass,
         };
-        let maxabs = |t: &Tensor<f64>| t.data().iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let group_scale = pairs
-            .iter()
-            .map(|(_, _, w)| maxabs(w))
-            .fold(0.0f64, f64::max);
-        for (name, got, want) in pairs {
-            if got.numel() != want.numel() {
-                return Err(Error::shape(
-                    "verify",
-                    format!(
-                        "`{name}`: computed {:?}, reference {:?}",
-                        got.shape(),
-                        want.shape()
+        let mut rows = Vec::with_capacity(pairs.len());
+        for (key, got, want) in pairs {
+            if got.shape() != want.shape() {
+                return Err(Error::Format {
+                    path: self.path.clone(),
+                    msg: format!(
+                        "`{key}` has shape {:?}, but furrow computes {:?}",
+                        want.shape(),
+                        got.shape()
                     ),
-                ));
+                });
+            }
+            let got: Vec<f64> = got.data().iter().map(|v| v.to_f64()).collect();
+            rows.push((key, got, want.to_vec()));
+        }
+        let group_scale = rows
+            .iter()
+            .map(|(_, _, w)| max_abs_finite(w))
+            .fold(0.0f64, f64::max);
+        // PyTorch's float32 values, when the file has all of this group's.
+        let torch: Option<Vec<Vec<f64>>> = self.torch32.and_then(|f| {
+            rows.iter()
+                .map(|(key, _, want)| {
+                    let name = format!("torch32.{}", key.strip_prefix("expect.")?);
+                    let t = f.tensors.get(&name)?;
+                    match &t.data {
+                        RawData::F64(v) if v.len() == want.len() => Some(v.clone()),
+                        _ => None,
+                    }
+                })
+                .collect()
+        });
+        let mut t32 = torch.as_ref().map(|_| TorchF32 {
+            max_abs: 0.0,
+            max_rel: 0.0,
+            worst: String::new(),
+        });
+        for (i, (key, got, want)) in rows.iter().enumerate() {
+            let name = short_name(key, group);
+            let bad_want = want.iter().any(|v| !v.is_finite());
+            let bad_got = got.iter().any(|v| !v.is_finite());
+            if bad_want {
+                r.nonfinite.push(format!("{key} (reference)"));
+            }
+            if bad_got {
+                r.nonfinite.push(format!("{name} (furrow)"));
             }
             // A reference that is (nearly) zero (head.bias's gradient is exactly 0, since a
             // per-channel shift does not change a softmax) has no magnitude of its own to be
             // relative to: below the floor, measure it against the group's largest magnitude.
-            let own = maxabs(&want);
+            let own = max_abs_finite(want);
             let below = own < self.floor * group_scale;
             let scale = if below { group_scale } else { own }.max(1e-300);
             r.zero_refs += usize::from(below);
-            let abs = got
-                .data()
-                .iter()
-                .zip(want.data())
-                .fold(0.0f64, |m, (a, b)| m.max((a.to_f64() - b).abs()));
-            let rel = if abs == 0.0 { 0.0 } else { abs / scale };
+            let rel_of = |a: f64| if a == 0.0 { 0.0 } else { a / scale };
+            if let (Some(t), Some(tv)) = (t32.as_mut(), torch.as_ref()) {
+                let tv = &tv[i];
+                if tv.iter().any(|v| !v.is_finite()) {
+                    r.nonfinite.push(format!("{key} (PyTorch float32)"));
+                }
+                let abs = max_abs_diff(tv, want);
+                let rel = rel_of(abs);
+                t.max_abs = t.max_abs.max(abs);
+                if rel > t.max_rel || t.worst.is_empty() || rel.is_nan() {
+                    t.max_rel = if rel.is_nan() {
+                        rel
+                    } else {
+                        rel.max(t.max_rel)
+                    };
+                    t.worst = name.clone();
+                }
+            }
+            if bad_want || bad_got {
+                continue;
+            }
+            let abs = max_abs_diff(got, want);
+            let rel = rel_of(abs);
             r.max_abs = r.max_abs.max(abs);
             if rel > r.max_rel || r.worst.is_empty() {
                 r.max_rel = rel.max(r.max_rel);
                 r.worst = name;
             }
         }
-        if r.max_rel.is_nan() || r.max_rel > self.tol {
+        if let Some(t) = &t32 {
+            // PyTorch's own error sets the bar only where it is a number.
+            if t.max_rel.is_finite() {
+                r.limit = self.tol.max(F32_TORCH_FACTOR * t.max_rel);
+            }
+        }
+        r.torch32 = t32;
+        let nonfinite_here = r
+            .nonfinite
+            .iter()
+            .any(|n| !n.ends_with("(PyTorch float32)"));
+        if nonfinite_here || r.max_rel.is_nan() || r.max_rel > r.limit {
             r.status = Status::Fail;
         }
         self.out.push(r);
+        self.kept.insert(group.into(), rows);
         Ok(())
+    }
+
+    /// Re-judges the failed gradient groups whose passes cross ReLU kinks (see
+    /// [`Reference::kinks`]) against the float64 truth on float32's branches.
+    fn judge_on_branches(&mut self, kinks: &[Kink], truth: &GroupValues) {
+        for r in self
+            .out
+            .iter_mut()
+            .filter(|r| r.status == Status::Fail && r.nonfinite.is_empty())
+        {
+            let Some(values) = truth.get(&r.group) else {
+                continue;
+            };
+            let Some(rows) = self.kept.get(&r.group) else {
+                continue;
+            };
+            let base = r.group.trim_end_matches("_lslr");
+            let mine: Vec<Kink> = kinks
+                .iter()
+                .filter(|k| k.pass.split(':').next() == Some(base))
+                .cloned()
+                .collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let group_scale = rows
+                .iter()
+                .map(|(_, _, w)| max_abs_finite(w))
+                .fold(0.0, f64::max);
+            let mut b = BranchCheck {
+                kinks: mine,
+                max_rel: 0.0,
+                worst: String::new(),
+            };
+            for (key, got, want) in rows {
+                let name = short_name(key, &r.group);
+                let Some(t) = values.get(&name).filter(|t| t.len() == got.len()) else {
+                    b.max_rel = f64::NAN;
+                    break;
+                };
+                let own = max_abs_finite(want);
+                let scale = if own < self.floor * group_scale {
+                    group_scale
+                } else {
+                    own
+                }
+                .max(1e-300);
+                let rel = max_abs_diff(got, t) / scale;
+                if rel.is_nan() || rel > b.max_rel {
+                    b.max_rel = rel;
+                    b.worst = name;
+                }
+            }
+            if b.max_rel <= r.limit {
+                r.status = Status::Pass;
+            }
+            r.branch = Some(b);
+        }
     }
 }
 
@@ -135,8 +349,25 @@ pub struct Reference {
     pub steps: usize,
 }
 
+/// Per-layer batch-norm statistics of one train-mode forward pass, in f64.
+#[derive(Clone, Debug)]
+pub struct BnHealth {
+    /// Which pass: `support` or `query`.
+    pub pass: &'static str,
+    /// Batch-norm layer name.
+    pub layer: String,
+    /// Values per channel (batch x height x width).
+    pub count: usize,
+    /// The smallest biased batch variance over the layer's channels.
+    pub min_var: f64,
+    /// The channel with that variance.
+    pub channel: usize,
+}
+
 impl Reference {
-    /// Reads and checks a reference file.
+    /// Reads and checks a reference file: the tensors oracle.py always writes must be there,
+    /// and every tensor must be float64 (oracle.py writes nothing else; an f32 tensor means
+    /// the file was converted or written by something else, and would be compared wrongly).
     pub fn read(path: impl AsRef<Path>) -> Result<Self> {
         let file = TensorFile::read(path)?;
         let width = file.meta_usize("width")?;
@@ -156,6 +387,25 @@ impl Reference {
                 });
             }
         }
+        let not_f64: Vec<String> = file
+            .tensors
+            .iter()
+            .filter(|(_, t)| !matches!(t.data, RawData::F64(_)))
+            .map(|(n, t)| format!("`{n}` ({})", t.dtype_name()))
+            .collect();
+        if !not_f64.is_empty() {
+            return Err(Error::Format {
+                path: file.path.clone(),
+                msg: format!(
+                    "{} tensor(s) are not float64: {}{}; oracle.py writes every tensor of a \
+                     reference in float64, so this file was converted or written by something \
+                     else (regenerate it with oracle.py)",
+                    not_f64.len(),
+                    not_f64[..not_f64.len().min(3)].join(", "),
+                    if not_f64.len() > 3 { ", ..." } else { "" }
+                ),
+            });
+        }
         Ok(Reference {
             file,
             net: KeypointNet::new(width),
@@ -163,12 +413,20 @@ impl Reference {
         })
     }
 
+    /// Whether the file holds PyTorch's own float32 results (`torch32.*`, oracle.py since
+    /// issue 29), which set the f32 bar.
+    pub fn has_torch32(&self) -> bool {
+        self.file.tensors.keys().any(|k| k.starts_with("torch32."))
+    }
+
+    /// The inputs as `T` (the file's f64 rounded).
     fn t<T: Float>(&self, name: &str) -> Result<Tensor<T>> {
         self.file.tensor::<T>(name, None, true)
     }
 
+    /// An expected tensor, which must be stored as f64.
     fn expected(&self, name: &str) -> Result<Tensor<f64>> {
-        self.file.tensor::<f64>(name, None, true)
+        self.file.tensor::<f64>(name, None, false)
     }
 
     fn params<T: Float>(&self) -> Result<ParamMap<T>> {
@@ -207,6 +465,94 @@ impl Reference {
         Ok(bn)
     }
 
+    /// Batch-norm statistics of the train-mode forward passes of the support and the query
+    /// images at the file's weights, in f64: per layer, the smallest channel variance.
+    pub fn bn_health(&self) -> Result<Vec<BnHealth>> {
+        let params = self.params::<f64>()?;
+        let mut out = Vec::new();
+        for (pass, x) in [("support", "input.support_x"), ("query", "input.query_x")] {
+            let Ok(x) = self.t::<f64>(x) else { continue };
+            let (n, h, w) = (x.shape()[0], x.shape()[2], x.shape()[3]);
+            // Zeroed running statistics after one update hold 0.1 x the batch statistics.
+            let mut st = BnState::default();
+            for (layer, c) in self.net.bn_layers() {
+                st.layers.insert(layer, RunningStats::zeros(c));
+            }
+            crate::autograd::no_grad(|| {
+                self.net.forward(&params, &x, BnMode::Train(Some(&mut st)))
+            })?;
+            for (layer, s) in &st.layers {
+                let count = n * (h / bn_stride(layer)) * (w / bn_stride(layer));
+                let unbias = if count > 1 {
+                    (count - 1) as f64 / count as f64
+                } else {
+                    1.0
+                };
+                let (channel, min_var) = s
+                    .var
+                    .iter()
+                    .map(|v| v / BN_MOMENTUM * unbias)
+                    .enumerate()
+                    .fold(
+                        (0, f64::INFINITY),
+                        |a, (i, v)| if v < a.1 { (i, v) } else { a },
+                    );
+                out.push(BnHealth {
+                    pass,
+                    layer: layer.clone(),
+                    count,
+                    min_var,
+                    channel,
+                });
+            }
+        }
+        Ok(out)
+    }
+
+    /// Why the comparison may be meaningless on this configuration, one line per reason
+    /// (empty for a well-posed one): batch-norm layers with near-zero batch variance
+    /// (below [`BN_VAR_WARN`] x eps) or with at most [`BN_COUNT_WARN`] values per channel.
+    /// There the loss is a near-discontinuous function of the weights (1/sqrt(var + eps) of a
+    /// variance that is a difference of nearly equal values), its gradients are cancellations,
+    /// and float64 engines disagree with each other well beyond the f64 tolerance; no f32
+    /// result can be judged against such a truth.
+    pub fn warnings(&self) -> Result<Vec<String>> {
+        let health = self.bn_health()?;
+        let mut out = Vec::new();
+        for pass in ["support", "query"] {
+            let here: Vec<&BnHealth> = health.iter().filter(|h| h.pass == pass).collect();
+            let tiny: Vec<&&BnHealth> = here
+                .iter()
+                .filter(|h| h.min_var < BN_VAR_WARN * BN_EPS)
+                .collect();
+            let few: Vec<&&BnHealth> = here.iter().filter(|h| h.count <= BN_COUNT_WARN).collect();
+            let mut parts = Vec::new();
+            if let Some(w) = tiny.iter().min_by(|a, b| a.min_var.total_cmp(&b.min_var)) {
+                parts.push(format!(
+                    "near-zero batch-norm variance in {} layer(s), below {BN_VAR_WARN} x eps \
+                     (smallest {:.1e} in `{}` channel {})",
+                    tiny.len(),
+                    w.min_var,
+                    w.layer,
+                    w.channel
+                ));
+            }
+            if let Some(w) = few.iter().min_by_key(|h| h.count) {
+                parts.push(format!(
+                    "{} layer(s) normalise only {} values per channel (`{}`{})",
+                    few.len(),
+                    w.count,
+                    w.layer,
+                    if few.len() > 1 { ", ..." } else { "" }
+                ));
+            }
+            if !parts.is_empty() {
+                out.push(format!("{pass} images: {}", parts.join("; ")));
+            }
+        }
+        Ok(out)
+    }
+
     /// Recomputes every expected group in `T` and compares.
     pub fn check<T: Float>(&self) -> Result<Vec<GroupReport>> {
         let (tol, floor) = match T::DTYPE {
@@ -217,7 +563,10 @@ impl Reference {
             dtype: T::DTYPE,
             tol,
             floor,
+            torch32: (T::DTYPE == DType::F32 && self.has_torch32()).then_some(&self.file),
+            path: self.file.path.clone(),
             out: Vec::new(),
+            kept: BTreeMap::new(),
         };
         let net = &self.net;
         let params = self.params::<T>()?;
@@ -242,15 +591,19 @@ impl Reference {
         let mut vars = Vec::new();
         for (layer, s) in &bufs.layers {
             let c = s.mean.len();
+            let (km, kv) = (
+                format!("expect.running_mean.{layer}"),
+                format!("expect.running_var.{layer}"),
+            );
             means.push((
-                layer.clone(),
+                km.clone(),
                 Tensor::from_vec(s.mean.clone(), &[c])?,
-                self.expected(&format!("expect.running_mean.{layer}"))?,
+                self.expected(&km)?,
             ));
             vars.push((
-                layer.clone(),
+                kv.clone(),
                 Tensor::from_vec(s.var.clone(), &[c])?,
-                self.expected(&format!("expect.running_var.{layer}"))?,
+                self.expected(&kv)?,
             ));
         }
         g.compare("running_mean", means)?;
@@ -285,11 +638,9 @@ impl Reference {
             .iter()
             .zip(grads)
             .map(|(n, gr)| {
-                Ok((
-                    n.clone(),
-                    gr.expect("every parameter is used"),
-                    self.expected(&format!("expect.grad.{n}"))?,
-                ))
+                let key = format!("expect.grad.{n}");
+                let want = self.expected(&key)?;
+                Ok((key, gr.expect("every parameter is used"), want))
             })
             .collect::<Result<Vec<_>>>()?;
         g.compare("grad", pairs)?;
@@ -361,7 +712,7 @@ impl Reference {
             if pname == "meta_grad2" {
                 let ql = Tensor::<T>::from_vec(
                     mg.query_losses.iter().map(|&v| T::from_f64(v)).collect(),
-                    &[self.steps],
+                    &[mg.query_losses.len()],
                 )?;
                 g.compare(
                     "query_losses",
@@ -382,19 +733,16 @@ impl Reference {
                 )?;
             }
             // An unused gradient (a parameter the loss does not reach) is zero.
-            let pick = |map: &BTreeMap<String, Tensor<T>>,
-                        group: &str,
-                        n: &String|
-             -> Result<(String, Tensor<T>, Tensor<f64>)> {
-                let want = self.expected(&format!("expect.{group}.{n}"))?;
-                Ok((
-                    n.clone(),
-                    map.get(n)
+            let pick =
+                |map: &BTreeMap<String, Tensor<T>>, group: &str, n: &String| -> Result<Pair<T>> {
+                    let key = format!("expect.{group}.{n}");
+                    let want = self.expected(&key)?;
+                    let got = map
+                        .get(n)
                         .cloned()
-                        .unwrap_or_else(|| Tensor::zeros(want.shape())),
-                    want,
-                ))
-            };
+                        .unwrap_or_else(|| Tensor::zeros(want.shape()));
+                    Ok((key, got, want))
+                };
             let pairs = names
                 .iter()
                 .map(|n| pick(&mg.params, pname, n))
@@ -409,7 +757,28 @@ impl Reference {
                 g.compare(lname, pairs)?;
             }
         }
+        // An f32 gradient group outside its bar may be so because float32 lands on the other
+        // side of a ReLU kink than float64: judge it on float32's branches too.
+        let gradient_failed = g.out.iter().any(|r| {
+            r.status == Status::Fail && (r.group == "grad" || r.group.contains("meta_grad"))
+        });
+        if T::DTYPE == DType::F32 && gradient_failed {
+            if let (kinks, Some(truth)) = self.kinks()? {
+                g.judge_on_branches(&kinks, &truth);
+            }
+        }
         Ok(g.out)
+    }
+}
+
+/// The input-to-map stride of a batch-norm layer of the keypoint net, from its name.
+fn bn_stride(layer: &str) -> usize {
+    match layer.split('.').next().unwrap_or("") {
+        "bn1" => 2,
+        "layer1" | "up3" => 4,
+        "layer2" | "up2" => 8,
+        "layer3" | "up1" => 16,
+        _ => 32,
     }
 }
 
@@ -422,7 +791,446 @@ fn skipped(group: &str, dtype: DType, tol: f64, why: &str) -> GroupReport {
         max_rel: f64::NAN,
         worst: String::new(),
         tol,
+        limit: tol,
+        torch32: None,
         zero_refs: 0,
+        nonfinite: Vec::new(),
+        branch: None,
         status: Status::Skipped(why.into()),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// ReLU kinks: where float32 lands on the other side of zero.
+//
+// A ReLU whose float64 pre-activation is closer to zero than float32's forward error is a coin
+// toss in float32: whichever side an engine's rounding lands on, its gradient through that
+// unit is exact for the side it took, and differs from the float64 truth by the whole gradient
+// there (one unit of `up2.conv.4` on issue 29's first configuration moves every gradient
+// upstream of it by 3-10 %). PyTorch's float32 draws its own tosses (on `w12_64x64_k4_s2_seed21`
+// its ANIL meta-gradient is 4.7e-2 off for this reason, furrow's 8e-6), so its error is no bar
+// for a group whose float32 value depends on one. For such groups furrow's float32 is also
+// measured against the float64 truth on float32's branches: the same computation in f64 with
+// each of those ReLUs' masks set to float32's decision, a replica of the net's forward pass and
+// of the oracle's inner loop whose ReLUs can be recorded or replaced by constant masks.
+
+/// A float64 pre-activation this close to zero, relative to the largest at its ReLU, is within
+/// float32's reach (furrow's and PyTorch's forward errors are 1e-6 to 3e-6 of the scale).
+pub const KINK_MARGIN: f64 = 1e-5;
+
+/// One ReLU that float32 puts on the other side of zero than float64.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Kink {
+    /// The forward pass (`grad: support pass`, `meta_grad2: query pass after step 1`, ...).
+    pub pass: String,
+    /// The ReLU (`up2.conv.4`, `layer3.1` for a block's output ReLU, ...).
+    pub relu: String,
+    /// Flat index of the unit in the activation.
+    pub unit: usize,
+    /// The pre-activation in float64 and in furrow's float32.
+    pub f64_value: f64,
+    /// See `f64_value`.
+    pub f32_value: f64,
+}
+
+/// ReLUs of a replica pass: record every pre-activation, or apply given masks.
+enum Relus<'a> {
+    Record(Vec<Vec<Vec<f64>>>),
+    Force(&'a [Vec<Vec<bool>>]),
+}
+
+/// The replica's state: the mode, the pass and ReLU under way, their names.
+struct Branches<'a> {
+    mode: Relus<'a>,
+    pass: usize,
+    site: usize,
+    names: Vec<(String, Vec<String>)>,
+}
+
+impl Branches<'_> {
+    fn begin(&mut self, pass: String) {
+        if let Relus::Record(p) = &mut self.mode {
+            p.push(Vec::new());
+        }
+        self.names.push((pass, Vec::new()));
+        self.pass = self.names.len() - 1;
+        self.site = 0;
+    }
+
+    fn relu<T: Float>(&mut self, name: &str, z: &Tensor<T>) -> Result<Tensor<T>> {
+        let (pass, site) = (self.pass, self.site);
+        self.site += 1;
+        self.names[pass].1.push(name.to_string());
+        match &mut self.mode {
+            Relus::Record(p) => {
+                p[pass].push(z.data().iter().map(|v| v.to_f64()).collect());
+                z.relu()
+            }
+            Relus::Force(m) => {
+                let mask = m
+                    .get(pass)
+                    .and_then(|p| p.get(site))
+                    .filter(|m| m.len() == z.numel())
+                    .ok_or_else(|| Error::Invalid(format!("no ReLU mask for {name}")))?;
+                let mask = Tensor::from_vec(
+                    mask.iter()
+                        .map(|&b| if b { T::ONE } else { T::ZERO })
+                        .collect(),
+                    z.shape(),
+                )?;
+                z.mul(&mask)
+            }
+        }
+    }
+}
+
+/// Gradient groups of the replica, by group and parameter name, as f64 values.
+type GroupValues = BTreeMap<String, BTreeMap<String, Vec<f64>>>;
+
+impl Reference {
+    /// The keypoint net's forward pass (train-mode batch norm) with its ReLUs in `br`'s hands;
+    /// the same ops as [`KeypointNet::forward`] with the batch norm and its ReLU unfused.
+    fn replica_forward<T: Float>(
+        &self,
+        p: &ParamMap<T>,
+        x: &Tensor<T>,
+        br: &mut Branches<'_>,
+    ) -> Result<Tensor<T>> {
+        let w = |n: &str| p.get(&format!("{n}.weight"));
+        let bn = |x: &Tensor<T>, n: &str| -> Result<Tensor<T>> {
+            Ok(
+                x.batch_norm_train(w(n)?, p.get(&format!("{n}.bias"))?, BN_EPS)?
+                    .0,
+            )
+        };
+        let conv = |x: &Tensor<T>, n: &str, s: usize, pad: usize| x.conv2d(w(n)?, None, s, pad);
+        let mut h = br.relu("bn1", &bn(&conv(x, "conv1", 2, 3)?, "bn1")?)?;
+        h = h.max_pool2d(3, 2, 1)?;
+        let c = self.net.width;
+        let mut skips = Vec::new();
+        for (li, (cin, cout, stride)) in [
+            (c, c, 1),
+            (c, 2 * c, 2),
+            (2 * c, 4 * c, 2),
+            (4 * c, 8 * c, 2),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            for blk in 0..2 {
+                let b = format!("layer{}.{blk}", li + 1);
+                let (s, down) = if blk == 0 {
+                    (stride, stride != 1 || cin != cout)
+                } else {
+                    (1, false)
+                };
+                let y = bn(&conv(&h, &format!("{b}.conv1"), s, 1)?, &format!("{b}.bn1"))?;
+                let y = br.relu(&format!("{b}.bn1"), &y)?;
+                let y = bn(&conv(&y, &format!("{b}.conv2"), 1, 1)?, &format!("{b}.bn2"))?;
+                let id = if down {
+                    bn(
+                        &conv(&h, &format!("{b}.downsample.0"), s, 0)?,
+                        &format!("{b}.downsample.1"),
+                    )?
+                } else {
+                    h.clone()
+                };
+                h = br.relu(&b, &y.add(&id)?)?;
+            }
+            skips.push(h.clone());
+        }
+        let mut d = skips.pop().expect("four stages");
+        for up in ["up1", "up2", "up3"] {
+            let skip = skips.pop().expect("a skip per Up block");
+            let (uh, uw) = (d.shape()[2], d.shape()[3]);
+            let u = d.upsample_bilinear2d(2 * uh, 2 * uw, true)?;
+            let cat = Tensor::concat(&[skip, u], 1)?;
+            let y = bn(
+                &conv(&cat, &format!("{up}.conv.0"), 1, 1)?,
+                &format!("{up}.conv.1"),
+            )?;
+            let y = br.relu(&format!("{up}.conv.1"), &y)?;
+            let y = bn(
+                &conv(&y, &format!("{up}.conv.3"), 1, 1)?,
+                &format!("{up}.conv.4"),
+            )?;
+            d = br.relu(&format!("{up}.conv.4"), &y)?;
+        }
+        d.conv2d(w("head")?, Some(p.get("head.bias")?), 1, 0)
+    }
+
+    /// The gradient groups (`grad` and the meta-gradients) through the replica, in `T`: the
+    /// oracle's inner loop (LSLR steps, MSL-weighted query losses, batch statistics).
+    fn replica_groups<T: Float>(&self, br: &mut Branches<'_>) -> Result<GroupValues> {
+        let params = self.params::<T>()?;
+        let names = params.names();
+        let v = |t: &Tensor<T>| t.data().iter().map(|x| x.to_f64()).collect::<Vec<f64>>();
+        let (xs, ts) = (
+            self.t::<T>("input.support_x")?,
+            self.t::<T>("input.support_t")?,
+        );
+        let (xq, tq) = (self.t::<T>("input.query_x")?, self.t::<T>("input.query_t")?);
+        let mut out = GroupValues::new();
+        br.begin("grad: support pass".into());
+        let loss = kl_div_batchmean(&self.replica_forward(&params, &xs, br)?, &ts)?;
+        let leaves: Vec<Tensor<T>> = names
+            .iter()
+            .map(|n| params.get(n).cloned())
+            .collect::<Result<_>>()?;
+        let g = grad(&[loss], &leaves, GradOptions::default())?;
+        out.insert(
+            "grad".into(),
+            names
+                .iter()
+                .zip(&g)
+                .map(|(n, g)| (n.clone(), g.as_ref().map(v).unwrap_or_default()))
+                .collect(),
+        );
+        let msl: Vec<f64> = self.t::<f64>("msl_weights")?.to_vec();
+        let lrs: BTreeMap<String, Tensor<T>> = names
+            .iter()
+            .map(|n| {
+                Ok((
+                    n.clone(),
+                    self.t::<T>(&format!("lslr.{n}"))?.requires_grad_(),
+                ))
+            })
+            .collect::<Result<_>>()?;
+        for (group, lgroup, second, anil) in [
+            ("meta_grad2", "meta_grad2_lslr", true, false),
+            ("meta_grad1", "meta_grad1_lslr", false, false),
+            ("anil_meta_grad2", "", true, true),
+        ] {
+            let adapt: Vec<String> = names
+                .iter()
+                .filter(|n| !anil || n.starts_with("head"))
+                .cloned()
+                .collect();
+            let mut fast = params.clone();
+            let mut total: Option<Tensor<T>> = None;
+            if msl.len() != self.steps {
+                return Err(Error::Invalid(format!(
+                    "{} MSL weights for {} inner steps",
+                    msl.len(),
+                    self.steps
+                )));
+            }
+            for (s, &weight) in msl.iter().enumerate() {
+                br.begin(format!("{group}: support pass of step {}", s + 1));
+                let ls = kl_div_batchmean(&self.replica_forward(&fast, &xs, br)?, &ts)?;
+                let xsv: Vec<Tensor<T>> = adapt
+                    .iter()
+                    .map(|n| fast.get(n).cloned())
+                    .collect::<Result<_>>()?;
+                let gs = grad(
+                    &[ls],
+                    &xsv,
+                    GradOptions {
+                        create_graph: second,
+                        allow_unused: true,
+                        grad_outputs: None,
+                    },
+                )?;
+                for ((n, x), g) in adapt.iter().zip(&xsv).zip(gs) {
+                    if let Some(g) = g {
+                        fast.insert(n.clone(), x.sub(&g.mul(&lrs[n].narrow(0, s, 1)?)?)?);
+                    }
+                }
+                br.begin(format!("{group}: query pass after step {}", s + 1));
+                let lq = kl_div_batchmean(&self.replica_forward(&fast, &xq, br)?, &tq)?;
+                let term = lq.mul_scalar(T::from_f64(weight))?;
+                total = Some(match total {
+                    Some(t) => t.add(&term)?,
+                    None => term,
+                });
+            }
+            let mut wrt = leaves.clone();
+            wrt.extend(adapt.iter().map(|n| lrs[n].clone()));
+            let total = total.ok_or_else(|| Error::Invalid("no inner steps".into()))?;
+            let gs = grad(
+                &[total],
+                &wrt,
+                GradOptions {
+                    allow_unused: true,
+                    ..Default::default()
+                },
+            )?;
+            let (pg, lg) = gs.split_at(names.len());
+            let zeros = |n: &String| -> Result<Vec<f64>> { Ok(vec![0.0; params.get(n)?.numel()]) };
+            let pm = names
+                .iter()
+                .zip(pg)
+                .map(|(n, g)| Ok((n.clone(), g.as_ref().map(v).map_or_else(|| zeros(n), Ok)?)))
+                .collect::<Result<_>>()?;
+            out.insert(group.into(), pm);
+            if !anil {
+                let lm = adapt
+                    .iter()
+                    .zip(lg)
+                    .map(|(n, g)| {
+                        (
+                            n.clone(),
+                            g.as_ref().map(v).unwrap_or_else(|| vec![0.0; self.steps]),
+                        )
+                    })
+                    .collect();
+                out.insert(lgroup.into(), lm);
+            }
+        }
+        Ok(out)
+    }
+
+    /// The ReLUs where furrow's float32 lands on the other side of zero than float64, within
+    /// [`KINK_MARGIN`], over every forward pass of the gradient groups, and the float64 truth
+    /// of those groups on float32's branches (`None` when there is no such ReLU).
+    pub fn kinks(&self) -> Result<(Vec<Kink>, Option<GroupValues>)> {
+        type Recorded = (Vec<Vec<Vec<f64>>>, Vec<(String, Vec<String>)>, GroupValues);
+        let record = |f32: bool| -> Result<Recorded> {
+            let mut br = Branches {
+                mode: Relus::Record(Vec::new()),
+                pass: 0,
+                site: 0,
+                names: Vec::new(),
+            };
+            let groups = if f32 {
+                self.replica_groups::<f32>(&mut br)?
+            } else {
+                self.replica_groups::<f64>(&mut br)?
+            };
+            match br.mode {
+                Relus::Record(p) => Ok((p, br.names, groups)),
+                Relus::Force(_) => unreachable!("recording"),
+            }
+        };
+        let (z32, names, _) = record(true)?;
+        let (z64, _, g64) = record(false)?;
+        // The replica must reproduce the reference's float64 groups, or its truth on float32's
+        // branches means nothing.
+        for (group, values) in &g64 {
+            let mut scale = 0.0f64;
+            let mut err = 0.0f64;
+            for (n, v) in values {
+                let want = self.expected(&format!("expect.{group}.{n}"))?.to_vec();
+                scale = scale.max(max_abs_finite(&want));
+                err = err.max(max_abs_diff(v, &want));
+            }
+            if err.is_nan() || err > 1e-9 * scale {
+                return Ok((Vec::new(), None));
+            }
+        }
+        let mut kinks = Vec::new();
+        let mut masks: Vec<Vec<Vec<bool>>> = Vec::with_capacity(z64.len());
+        for (pass, (p32, p64)) in z32.iter().zip(&z64).enumerate() {
+            let mut pm = Vec::with_capacity(p64.len());
+            for (site, (a, b)) in p32.iter().zip(p64).enumerate() {
+                let scale = max_abs_finite(b);
+                let mut m: Vec<bool> = b.iter().map(|&v| v > 0.0).collect();
+                for (unit, (&x32, &x64)) in a.iter().zip(b).enumerate() {
+                    if (x32 > 0.0) != (x64 > 0.0) && x64.abs() <= KINK_MARGIN * scale {
+                        m[unit] = x32 > 0.0;
+                        kinks.push(Kink {
+                            pass: names[pass].0.clone(),
+                            relu: names[pass].1[site].clone(),
+                            unit,
+                            f64_value: x64,
+                            f32_value: x32,
+                        });
+                    }
+                }
+                pm.push(m);
+            }
+            masks.push(pm);
+        }
+        if kinks.is_empty() {
+            return Ok((kinks, None));
+        }
+        let mut br = Branches {
+            mode: Relus::Force(&masks),
+            pass: 0,
+            site: 0,
+            names: Vec::new(),
+        };
+        let truth = self.replica_groups::<f64>(&mut br)?;
+        Ok((kinks, Some(truth)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FIXTURE: &str = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data-fixtures/oracle_w4_64x64_k2_s2.safetensors"
+    );
+
+    fn branches(mode: Relus<'_>) -> Branches<'_> {
+        Branches {
+            mode,
+            pass: 0,
+            site: 0,
+            names: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_replica_reproduces_the_reference_and_its_masks_steer_the_gradient() {
+        let r = Reference::read(FIXTURE).unwrap();
+        // No ReLU of the fixture is within float32's reach of zero.
+        let (kinks, truth) = r.kinks().unwrap();
+        assert!(kinks.is_empty() && truth.is_none(), "{kinks:?}");
+        let mut rec = branches(Relus::Record(Vec::new()));
+        let plain = r.replica_groups::<f64>(&mut rec).unwrap();
+        let Relus::Record(z) = rec.mode else {
+            unreachable!()
+        };
+        // 1 + 2 x 3 x steps passes, 23 ReLUs each.
+        assert_eq!(z.len(), 1 + 6 * r.steps);
+        assert!(z.iter().all(|p| p.len() == 23));
+        for (n, v) in &plain["grad"] {
+            let want = r.expected(&format!("expect.grad.{n}")).unwrap().to_vec();
+            let scale = max_abs_finite(&want).max(1e-300);
+            assert!(max_abs_diff(v, &want) <= 1e-12 * scale.max(1.0), "{n}");
+        }
+        // Its own decisions as masks: the same gradients.
+        let mut masks: Vec<Vec<Vec<bool>>> = z
+            .iter()
+            .map(|p| {
+                p.iter()
+                    .map(|s| s.iter().map(|&v| v > 0.0).collect())
+                    .collect()
+            })
+            .collect();
+        let same = r
+            .replica_groups::<f64>(&mut branches(Relus::Force(&masks)))
+            .unwrap();
+        for (g, values) in &plain {
+            for (n, v) in values {
+                assert!(
+                    max_abs_diff(v, &same[g][n]) <= 1e-12 * max_abs_finite(v),
+                    "{g} {n}"
+                );
+            }
+        }
+        // One unit switched on in the first pass's `up3.conv.4` ReLU: the support-loss gradient
+        // (pass 0) moves, the meta-gradients' passes are untouched.
+        let site = rec.names[0]
+            .1
+            .iter()
+            .position(|s| s == "up3.conv.4")
+            .unwrap();
+        let unit = masks[0][site].iter().position(|&b| !b).unwrap();
+        masks[0][site][unit] = true;
+        let moved = r
+            .replica_groups::<f64>(&mut branches(Relus::Force(&masks)))
+            .unwrap();
+        let diff = |g: &str| {
+            plain[g]
+                .iter()
+                .map(|(n, v)| max_abs_diff(v, &moved[g][n]))
+                .fold(0.0, f64::max)
+        };
+        assert!(diff("grad") > 0.0);
+        assert_eq!(diff("meta_grad2"), 0.0);
     }
 }
