@@ -53,6 +53,11 @@ fn main() -> ExitCode {
         keep_freed_memory();
     }
     let cli = Cli::parse();
+    // A bad FURROW_ISA is a clear error here rather than a panic at the first kernel call.
+    if let Err(e) = furrow_kernels::check_isa_env() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let run = || match &cli.command {
         Command::Train(a) => cli::train::run(a),
         Command::Eval(a) => cli::eval::run(a),
