@@ -433,7 +433,7 @@ pub struct BenchPredictArgs {
 pub fn bench(a: &BenchPredictArgs) -> Res<()> {
     use furrow::deploy::bench::{bench_predict, BenchOptions};
     if a.checkpoint.is_none() {
-        let cfg_ok = a.h > 0 && a.w > 0 && a.h % 32 == 0 && a.w % 32 == 0;
+        let cfg_ok = a.h > 0 && a.w > 0 && a.h.is_multiple_of(32) && a.w.is_multiple_of(32);
         if !cfg_ok {
             return Err(format!(
                 "size {}x{}: sides must be positive multiples of 32",
@@ -483,7 +483,7 @@ pub fn bench(a: &BenchPredictArgs) -> Res<()> {
                 .map_err(|_| format!("--threads: bad count {t:?}"))
         })
         .collect::<Result<_, _>>()?;
-    if threads.iter().any(|&t| t == 0) {
+    if threads.contains(&0) {
         return Err("--threads: counts must be at least 1".into());
     }
     let exe = std::env::current_exe()?;

@@ -548,7 +548,9 @@ impl Model {
         let mut loss = 0.0;
         for chunk in images.chunks(CHUNK) {
             for li in chunk {
-                li.label.validate()?;
+                li.label.validate().map_err(|e| {
+                    DeployError::new(ErrorKind::Labels, format!("`{}`: {}", li.name, e.message))
+                })?;
                 check_image(&li.image, &li.name)?;
             }
             let imgs: Vec<&RgbImage> = chunk.iter().map(|li| &li.image).collect();
