@@ -319,9 +319,20 @@ fn copy_dir(from: &Path, to: &Path) {
 fn an_unknown_furrow_isa_is_a_clear_error_at_start() {
     let o = bin()
         .env("FURROW_ISA", "sse9")
-        .args(["train", "--method", "maml++", "--data", &fixture(), "--out", "/nonexistent"])
+        .args([
+            "train",
+            "--method",
+            "maml++",
+            "--data",
+            &fixture(),
+            "--out",
+            "/nonexistent",
+        ])
         .output()
         .unwrap();
     let e = fails(&o);
-    assert!(e.contains("FURROW_ISA=sse9") && e.contains("scalar, avx2 or avx512"), "{e}");
+    assert!(
+        e.contains("FURROW_ISA=sse9") && e.contains("scalar, avx2 or avx512"),
+        "{e}"
+    );
 }
