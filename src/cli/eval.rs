@@ -1,7 +1,6 @@
 //! `furrow eval`: the paper's evaluation protocol on a trained run, `eval.json` and `eval.md`.
 
 use super::progress::Progress;
-use furrow::data::Season;
 use furrow::train::data::{load, Need};
 use furrow::train::eval::{evaluate, markdown_table, EvalOptions, EvalRow};
 use furrow::train::RunState;
@@ -166,6 +165,5 @@ pub fn run(a: &EvalArgs) -> Res<()> {
         out.join("eval.json").display(),
         out.join("eval.md").display()
     );
-    let _ = Season::ALL;
     Ok(())
 }

@@ -8,7 +8,7 @@ use furrow::data::synth::{generate, Layout, SynthConfig};
 use furrow::data::Season;
 use furrow::train::config::{Method, Preset, TrainConfig};
 use furrow::train::eval::{markdown_table, EvalRow};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
@@ -311,6 +311,5 @@ fn write_results(
         out.join("results.json").display(),
         out.join("results.png").display()
     );
-    let _ = Path::new("");
     Ok(())
 }

@@ -56,19 +56,7 @@ pub fn adapt(
             for s in 0..steps {
                 let loss =
                     kl_div_batchmean(&net.forward(&fast, x, BnMode::Train(Some(&mut bn)))?, t)?;
-                let xs: Vec<Tensor<f32>> = names
-                    .iter()
-                    .map(|n| fast.get(n).cloned())
-                    .collect::<Result<_>>()?;
-                let gs = grad(
-                    &[loss.clone()],
-                    &xs,
-                    GradOptions {
-                        allow_unused: true,
-                        ..Default::default()
-                    },
-                )?;
-                step(&mut fast, &names, &xs, gs, |_| Ok(lr as f32), s, &loss)?;
+                step(&mut fast, &names, |_| Ok(lr as f32), s, &loss)?;
             }
         }
         Adaptation::Learned => {
@@ -90,20 +78,8 @@ pub fn adapt(
                     (true, None) => BnMode::Eval(&state.bn),
                 };
                 let loss = kl_div_batchmean(&net.forward(&fast, x, mode)?, t)?;
-                let xs: Vec<Tensor<f32>> = names
-                    .iter()
-                    .map(|n| fast.get(n).cloned())
-                    .collect::<Result<_>>()?;
-                let gs = grad(
-                    &[loss.clone()],
-                    &xs,
-                    GradOptions {
-                        allow_unused: true,
-                        ..Default::default()
-                    },
-                )?;
                 let lr_of = |n: &str| -> Result<f32> { state.lrs[n].get(&[s]) };
-                step(&mut fast, &names, &xs, gs, lr_of, s, &loss)?;
+                step(&mut fast, &names, lr_of, s, &loss)?;
             }
             if !running {
                 bn = recalibrate(state, &fast, x)?;
@@ -135,12 +111,10 @@ pub fn recalibrate(
     Ok(bn)
 }
 
-/// One gradient step `x - lr * g` on `names`, refusing non-finite losses or results.
+/// One gradient step `x - lr * d loss / dx` on `names`, refusing non-finite losses or results.
 fn step(
     fast: &mut ParamMap<f32>,
     names: &[String],
-    xs: &[Tensor<f32>],
-    gs: Vec<Option<Tensor<f32>>>,
     lr_of: impl Fn(&str) -> Result<f32>,
     s: usize,
     loss: &Tensor<f32>,
@@ -151,7 +125,19 @@ fn step(
             loss.item()?
         )));
     }
-    for ((n, x), g) in names.iter().zip(xs).zip(gs) {
+    let xs: Vec<Tensor<f32>> = names
+        .iter()
+        .map(|n| fast.get(n).cloned())
+        .collect::<Result<_>>()?;
+    let gs = grad(
+        &[loss.clone()],
+        &xs,
+        GradOptions {
+            allow_unused: true,
+            ..Default::default()
+        },
+    )?;
+    for ((n, x), g) in names.iter().zip(&xs).zip(gs) {
         let Some(g) = g else { continue };
         let lr = lr_of(n)?;
         let nx = crate::no_grad(|| x.sub(&g.mul_scalar(lr)?))?;

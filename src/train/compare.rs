@@ -3,12 +3,11 @@
 //! first order approximates second order well early in training).
 
 use super::config::{Method, Preset, TrainConfig};
-use super::run::{cosine_and_ratio, episode_tasks, msl_at};
+use super::run::{cosine_and_ratio, episode_tasks, meta_grads, msl_at};
 use super::state::RunState;
 use crate::error::Result;
-use crate::learn::{meta_gradient_tracked, Episode, InnerLoop, MetaGrads};
+use crate::learn::MetaGrads;
 use crate::tensor::Tensor;
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -114,7 +113,7 @@ pub fn compare_orders(o: &CompareOptions) -> Result<(Vec<OrderCost>, Vec<GroupCo
         let mut last = None;
         for _ in 0..o.iters.max(1) {
             let t0 = Instant::now();
-            last = Some(one(&state, &tasks, &msl, second)?);
+            last = Some(meta_grads(&mut state, &tasks, &msl, second, false)?);
             times.push(t0.elapsed().as_secs_f64());
         }
         times.sort_by(|a, b| a.total_cmp(b));
@@ -165,48 +164,4 @@ fn random_batch(o: &CompareOptions, seed: u64) -> Result<(Tensor<f32>, Tensor<f3
         .softmax(-1)?
         .reshape(&[o.k, 3, oh, ow])?;
     Ok((x, t))
-}
-
-type TaskTensors = (Tensor<f32>, Tensor<f32>, Tensor<f32>, Tensor<f32>);
-
-/// One meta-gradient of the meta-batch at an order (running statistics untouched).
-fn one(
-    state: &RunState,
-    tasks: &[TaskTensors],
-    msl: &[f64],
-    second: bool,
-) -> Result<MetaGrads<f32>> {
-    let c = &state.config;
-    let adapt = |n: &str| c.adapts(n);
-    let inner = InnerLoop {
-        steps: c.steps,
-        second_order: second,
-        adapt: &adapt,
-    };
-    let eps: Vec<Episode<f32>> = tasks
-        .iter()
-        .map(|(sx, st, qx, qt)| Episode {
-            support_x: sx,
-            support_t: st,
-            query_x: qx,
-            query_t: qt,
-        })
-        .collect();
-    let lrs: BTreeMap<String, Tensor<f32>> = state
-        .lrs
-        .iter()
-        .map(|(n, t)| (n.clone(), t.detach().requires_grad_()))
-        .collect();
-    let mut step_bn = state.step_bn.clone();
-    let per_step = (!step_bn.is_empty()).then_some(&mut step_bn[..]);
-    meta_gradient_tracked(
-        &state.net,
-        &state.params,
-        &lrs,
-        &eps,
-        &inner,
-        msl,
-        per_step,
-        None,
-    )
 }

@@ -339,8 +339,8 @@ fn open_metrics(path: &Path, steps: usize, done: usize) -> Result<std::fs::File>
         .map_err(io)
 }
 
-/// The tasks of episode `e`: day, support and query images, as tensors.
-type TaskTensors = (Tensor<f32>, Tensor<f32>, Tensor<f32>, Tensor<f32>);
+/// One task's support images and targets, then its query images and targets.
+pub type TaskTensors = (Tensor<f32>, Tensor<f32>, Tensor<f32>, Tensor<f32>);
 
 /// Draws and assembles the meta-batch of episode `e`.
 pub fn episode_tasks(state: &RunState, data: &RunData, e: usize) -> Result<Vec<TaskTensors>> {
@@ -372,8 +372,8 @@ pub fn msl_at(state: &RunState, e: usize) -> Vec<f64> {
 }
 
 /// The meta-gradient of a meta-batch at an order, reduced over tasks as the recipe says;
-/// `track_bn` updates the run's running statistics (off for probes).
-fn meta_grads(
+/// `track_bn` updates the run's running statistics (off for probes and comparisons).
+pub fn meta_grads(
     state: &mut RunState,
     tasks: &[TaskTensors],
     msl: &[f64],
