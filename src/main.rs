@@ -53,6 +53,15 @@ fn main() -> ExitCode {
         keep_freed_memory();
     }
     let cli = Cli::parse();
+    // Under an MPI launcher (the `mpi` feature), the job's ranks; dropping it finalises MPI.
+    #[cfg(feature = "mpi")]
+    let _mpi = match cli::mpi::init() {
+        Ok(g) => g,
+        Err(e) => {
+            eprintln!("error: MPI: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     // A bad FURROW_ISA is a clear error here rather than a panic at the first kernel call.
     if let Err(e) = furrow_kernels::check_isa_env() {
         eprintln!("error: {e}");
@@ -83,6 +92,8 @@ fn main() -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            // With other ranks waiting for this one, the whole job stops here.
+            cli::ranks::fail(&e);
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }

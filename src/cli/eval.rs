@@ -1,8 +1,9 @@
 //! `furrow eval`: the paper's evaluation protocol on a trained run, `eval.json` and `eval.md`.
 
 use super::progress::Progress;
+use super::ranks;
 use furrow::train::data::{load, Need};
-use furrow::train::eval::{evaluate, markdown_table, EvalOptions, EvalRow};
+use furrow::train::eval::{evaluate_on, markdown_table, EvalOptions, EvalRow};
 use furrow::train::RunState;
 use std::path::{Path, PathBuf};
 
@@ -25,6 +26,11 @@ pub struct EvalArgs {
     /// Base seed of the draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Under mpirun: stop the job when one collective operation waits longer than this many
+    /// seconds: a rank died or hangs (docs/distributed.md).
+    #[cfg(feature = "mpi")]
+    #[arg(long, default_value_t = super::mpi::DEFAULT_TIMEOUT_S)]
+    pub mpi_timeout: u64,
     /// Where to write eval.json and eval.md [default: the run folder].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -79,9 +85,19 @@ pub fn eval_checkpoint(
         k: state.config.k,
         seed,
     };
-    let rows = evaluate(&state, &data, &opts, &mut |d, t| {
-        bar.update(d as f64, t, f64::NAN, None)
-    })?;
+    // Under mpirun each rank evaluates its share of the days and seeds; rank 0 shows its own.
+    let root = ranks::is_root();
+    let rows = evaluate_on(
+        &state,
+        &data,
+        &opts,
+        &mut |d, t| {
+            if root {
+                bar.update(d as f64, t, f64::NAN, None)
+            }
+        },
+        ranks::comm(),
+    )?;
     bar.finish();
     Ok((state, rows))
 }
@@ -129,6 +145,13 @@ pub fn refuse_overwrite(path: &Path, force: bool) -> Res<()> {
 
 /// Runs `furrow eval`.
 pub fn run(a: &EvalArgs) -> Res<()> {
+    #[cfg(feature = "mpi")]
+    ranks::set_timeout(a.mpi_timeout);
+    if !ranks::is_root() {
+        // Under mpirun the other ranks compute their share of the items; rank 0 writes.
+        eval_checkpoint(&checkpoint_of(&a.run)?, &a.data, a.seeds, a.k, a.seed)?;
+        return Ok(());
+    }
     let ck = checkpoint_of(&a.run)?;
     let out = match &a.out {
         Some(o) => o.clone(),

@@ -167,6 +167,13 @@ fn estimate(configs: &[TrainConfig]) -> Res<f64> {
 
 /// Runs `furrow experiment`.
 pub fn run(a: &ExperimentArgs) -> Res<()> {
+    if super::ranks::comm().size() > 1 {
+        return Err(
+            "furrow experiment runs in one process; under mpirun run `furrow train` \
+                    and `furrow eval` for each method (docs/distributed.md)"
+                .into(),
+        );
+    }
     let t0 = Instant::now();
     let preset = Preset::parse(&a.preset)?;
     if a.seeds == 0 {

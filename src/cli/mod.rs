@@ -6,9 +6,12 @@ pub mod eval;
 pub mod experiment;
 pub mod init;
 pub mod inspect;
+#[cfg(feature = "mpi")]
+pub mod mpi;
 pub mod plots;
 pub mod predict;
 pub mod progress;
+pub mod ranks;
 pub mod synth;
 pub mod train;
 pub mod verify;

@@ -1,9 +1,11 @@
 //! `furrow train`: one method on one split, with validation, checkpoints, metrics and curves.
 
 use super::progress::Progress;
+use super::ranks;
 use furrow::train::config::{Method, Preset, TaskReduction, TrainConfig};
 use furrow::train::data::{load, Need};
-use furrow::train::run::{train, MetricsRow, Observer, RunFiles};
+use furrow::train::dist::Parallel;
+use furrow::train::run::{train_on, MetricsRow, Observer, Quiet, RunFiles};
 use furrow::train::RunState;
 use std::path::{Path, PathBuf};
 
@@ -237,6 +239,15 @@ pub struct TrainArgs {
     /// Replace the run files of an --out folder that holds another run.
     #[arg(long)]
     pub force: bool,
+    /// Under mpirun: stop the job when one collective operation (a sum over the ranks) waits
+    /// longer than this many seconds: a rank died or hangs (docs/distributed.md).
+    #[cfg(feature = "mpi")]
+    #[arg(long, default_value_t = super::mpi::DEFAULT_TIMEOUT_S)]
+    pub mpi_timeout: u64,
+    /// Non-MAML: split each mini-batch into this many shares, batch norm over each, as that
+    /// many MPI ranks do [default: the ranks] (for comparisons with an MPI run).
+    #[arg(long, hide = true)]
+    pub batch_shares: Option<usize>,
     /// The recipe.
     #[command(flatten)]
     pub recipe: RecipeArgs,
@@ -372,6 +383,20 @@ pub fn read_metric_rows(path: &Path) -> Vec<(f64, f64, Option<f64>)> {
 
 /// Trains one run and returns its folder.
 pub fn train_one(config: TrainConfig, data_dir: &Path, dir: &Path, resume: bool) -> Res<PathBuf> {
+    train_one_with(config, data_dir, dir, resume, 0)
+}
+
+/// [`train_one`] with non-MAML mini-batches in `batch_shares` shares (0: one per rank); under
+/// mpirun every rank trains its share and rank 0 alone writes and prints.
+pub fn train_one_with(
+    config: TrainConfig,
+    data_dir: &Path,
+    dir: &Path,
+    resume: bool,
+    batch_shares: usize,
+) -> Res<PathBuf> {
+    let comm = ranks::comm();
+    let root = comm.rank() == 0;
     let files = RunFiles {
         dir: dir.to_path_buf(),
     };
@@ -392,7 +417,12 @@ pub fn train_one(config: TrainConfig, data_dir: &Path, dir: &Path, resume: bool)
     };
     let c = state.config.clone();
     let bar = Progress::new(&format!("{} {}", c.method, c.split));
-    bar.note(&format!(
+    let note = |msg: &str| {
+        if root {
+            bar.note(msg)
+        }
+    };
+    note(&format!(
         "{} on split {} ({}x{}, width {}, k {}, {} {}s{}), run folder {}",
         c.method,
         c.split,
@@ -409,12 +439,32 @@ pub fn train_one(config: TrainConfig, data_dir: &Path, dir: &Path, resume: bool)
         },
         dir.display()
     ));
+    if comm.size() > 1 {
+        note(&format!(
+            "{} MPI ranks: {}",
+            comm.size(),
+            if c.method.is_meta() {
+                format!(
+                    "task i of each meta-batch of {} on rank i mod {}{}",
+                    c.meta_batch,
+                    comm.size(),
+                    if comm.size() > c.meta_batch {
+                        " (the ranks beyond the meta-batch idle)"
+                    } else {
+                        ""
+                    }
+                )
+            } else {
+                "each mini-batch in shares, batch norm normalising over each share".into()
+            }
+        ));
+    }
     let data = load(data_dir, &c, Need::Train, &|n, t| {
-        if n == t {
+        if n == t && root {
             eprintln!("decoded {t} images");
         }
     })?;
-    bar.note(&format!(
+    note(&format!(
         "{} training days ({} images), {} validation days",
         data.train_days.len(),
         data.index.refs_of(&data.train_days).len(),
@@ -434,7 +484,12 @@ pub fn train_one(config: TrainConfig, data_dir: &Path, dir: &Path, resume: bool)
         unit: furrow::train::run::unit_name(c.method),
     };
     let t0 = std::time::Instant::now();
-    let r = train(&mut state, &data, &files, &mut obs);
+    let par = Parallel { comm, batch_shares };
+    if !root {
+        train_on(&mut state, &data, &files, &mut Quiet, par)?;
+        return Ok(dir.to_path_buf());
+    }
+    let r = train_on(&mut state, &data, &files, &mut obs, par);
     obs.draw();
     obs.bar.finish();
     r?;
@@ -454,6 +509,13 @@ pub fn train_one(config: TrainConfig, data_dir: &Path, dir: &Path, resume: bool)
 
 /// Runs `furrow train`.
 pub fn run(a: &TrainArgs) -> Res<()> {
+    #[cfg(feature = "mpi")]
+    ranks::set_timeout(a.mpi_timeout);
+    let shares = match a.batch_shares {
+        Some(0) => return Err("--batch-shares must be at least 1".into()),
+        Some(s) => s,
+        None => 0,
+    };
     let preset = Preset::parse(&a.preset)?;
     if let Some(dir) = &a.resume {
         let last = dir.join("last.safetensors");
@@ -470,7 +532,7 @@ pub fn run(a: &TrainArgs) -> Res<()> {
             }
         }
         a.recipe.apply(&mut c)?;
-        train_one(c, &a.data, dir, true)?;
+        train_one_with(c, &a.data, dir, true, shares)?;
         return Ok(());
     }
     let method = Method::parse(
@@ -486,7 +548,9 @@ pub fn run(a: &TrainArgs) -> Res<()> {
     // Data problems are reported before the folder is claimed.
     furrow::train::data::open_index(&a.data, &config)?;
     furrow::train::data::split_def(&config)?;
-    claim_out_dir(out, a.force)?;
-    train_one(config, &a.data, out, false)?;
+    if ranks::is_root() {
+        claim_out_dir(out, a.force)?;
+    }
+    train_one_with(config, &a.data, out, false, shares)?;
     Ok(())
 }

@@ -7,6 +7,7 @@
 use super::adapt::{adapt, batch_tensors, measure, Adaptation, Measured};
 use super::config::Method;
 use super::data::RunData;
+use super::dist::{gather_f64, owns, Alone, Collective};
 use super::run::draw_support;
 use super::state::RunState;
 use crate::data::sampler::mix;
@@ -103,14 +104,34 @@ pub fn evaluate(
     opts: &EvalOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Vec<EvalRow>> {
+    evaluate_on(state, data, opts, progress, &Alone)
+}
+
+/// [`evaluate`] with its (procedure, seed, day) items spread over ranks (item i on rank
+/// i mod P, in the loop order of one process) and every item's sums gathered on every rank:
+/// each item is computed as one process computes it, so the rows are one process's.
+/// `progress` counts this rank's items.
+pub fn evaluate_on(
+    state: &RunState,
+    data: &RunData,
+    opts: &EvalOptions,
+    progress: &mut dyn FnMut(usize, usize),
+    comm: &dyn Collective,
+) -> Result<Vec<EvalRow>> {
     let procs = procedures(state);
-    let total = procs.len() * opts.seeds * data.test_days.len();
+    let per_proc = opts.seeds * data.test_days.len();
+    let total = procs.len() * per_proc;
+    let mine = (0..total).filter(|&i| owns(comm, i)).count();
     let mut done = 0;
-    let mut rows = Vec::new();
-    for (label, how) in procs {
-        let mut days = Vec::new();
+    let mut own = std::collections::BTreeMap::new();
+    let mut item = 0;
+    for (label, how) in &procs {
         for seed in 0..opts.seeds {
             for &d in &data.test_days {
+                item += 1;
+                if !owns(comm, item - 1) {
+                    continue;
+                }
                 let day = &data.index.days[d];
                 let mut rng = StdRng::seed_from_u64(mix(
                     mix(opts.seed ^ EVAL_SALT, seed as u64),
@@ -118,17 +139,34 @@ pub fn evaluate(
                 ));
                 let (support, rest) = draw_support(day.images.len(), d, opts.k, &mut rng);
                 let (x, t) = batch_tensors(&data.cache, &support, state.config.sigma)?;
-                let model = adapt(state, how, &x, &t).map_err(|e| {
+                let model = adapt(state, *how, &x, &t).map_err(|e| {
                     crate::Error::Numeric(format!("{label}, test day `{}`: {e}", day.name))
                 })?;
+                let m = measure(state, &model, &data.cache, &rest)?;
+                own.insert(item - 1, vec![m.loss_sum, m.metric_sum, m.images as f64]);
+                done += 1;
+                progress(done, mine);
+            }
+        }
+    }
+    let all = gather_f64(comm, "the evaluation's gather", total, 3, &own)?;
+    let mut rows = Vec::new();
+    for (p, (label, how)) in procs.into_iter().enumerate() {
+        let mut days = Vec::new();
+        for seed in 0..opts.seeds {
+            for (j, &d) in data.test_days.iter().enumerate() {
+                let v = &all[p * per_proc + seed * data.test_days.len() + j];
+                let day = &data.index.days[d];
                 days.push(DayResult {
                     day: day.name.clone(),
                     season: day.season,
                     seed,
-                    measured: measure(state, &model, &data.cache, &rest)?,
+                    measured: Measured {
+                        loss_sum: v[0],
+                        metric_sum: v[1],
+                        images: v[2] as usize,
+                    },
                 });
-                done += 1;
-                progress(done, total);
             }
         }
         let mut per_seed = Vec::new();

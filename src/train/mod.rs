@@ -15,6 +15,7 @@ pub mod adapt;
 pub mod compare;
 pub mod config;
 pub mod data;
+pub mod dist;
 pub mod eval;
 pub mod run;
 pub mod state;

@@ -8,6 +8,9 @@
 use super::adapt::{adapt, batch_tensors, measure, Adaptation, Measured};
 use super::config::{Method, TaskReduction};
 use super::data::RunData;
+use super::dist::{
+    apply_bn_terms, gather_f64, owns, sum_grads, zeroed, Alone, Collective, Parallel,
+};
 use super::state::RunState;
 use crate::autograd::{grad, GradOptions};
 use crate::data::sampler::mix;
@@ -16,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::learn::{
     cosine_lr, meta_gradient_tracked, msl_weights, second_order_at, Episode, InnerLoop, MetaGrads,
 };
-use crate::model::{kl_div_batchmean, BnMode};
+use crate::model::{kl_div_batchmean, BnMode, BnState};
 use crate::tensor::Tensor;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -167,6 +170,12 @@ impl RunFiles {
 /// on k images of each day (drawn with the same seeded generator at every validation), measure
 /// on the day's other images; days weighted by their image counts.
 pub fn validate(state: &RunState, data: &RunData) -> Result<Measured> {
+    validate_on(state, data, &Alone)
+}
+
+/// [`validate`] with the days spread over ranks (day i on rank i mod P) and the per-day sums
+/// gathered, so every rank gets one process's result, added in the same order.
+pub fn validate_on(state: &RunState, data: &RunData, comm: &dyn Collective) -> Result<Measured> {
     let c = &state.config;
     let how = match c.method {
         Method::NonMaml => match c.finetune_lrs.first() {
@@ -175,13 +184,26 @@ pub fn validate(state: &RunState, data: &RunData) -> Result<Measured> {
         },
         _ => Adaptation::Learned,
     };
-    let mut total = Measured::default();
-    for &d in &data.val_days {
+    let mut own = BTreeMap::new();
+    for (i, &d) in data.val_days.iter().enumerate() {
+        if !owns(comm, i) {
+            continue;
+        }
         let mut rng = StdRng::seed_from_u64(mix(c.seed ^ VAL_SALT, d as u64));
         let (support, rest) = draw_support(data.index.days[d].images.len(), d, c.k, &mut rng);
         let (x, t) = batch_tensors(&data.cache, &support, c.sigma)?;
         let model = adapt(state, how, &x, &t)?;
-        total.add(&measure(state, &model, &data.cache, &rest)?);
+        let m = measure(state, &model, &data.cache, &rest)?;
+        own.insert(i, vec![m.loss_sum, m.metric_sum, m.images as f64]);
+    }
+    let days = gather_f64(comm, "validation", data.val_days.len(), 3, &own)?;
+    let mut total = Measured::default();
+    for v in days {
+        total.add(&Measured {
+            loss_sum: v[0],
+            metric_sum: v[1],
+            images: v[2] as usize,
+        });
     }
     Ok(total)
 }
@@ -215,31 +237,50 @@ pub fn train(
     files: &RunFiles,
     obs: &mut dyn Observer,
 ) -> Result<()> {
-    std::fs::create_dir_all(&files.dir).map_err(|e| Error::Io {
-        path: files.dir.clone(),
-        source: e,
-    })?;
-    let config_text = state.config.to_text();
-    crate::io::safetensors_file::write_atomic(&files.config(), config_text.as_bytes())?;
-    let mut metrics = open_metrics(&files.metrics(), state.config.steps, state.done)?;
-    if state.done == 0 && !files.last().exists() {
-        state.save(&files.last())?;
-    }
+    train_on(state, data, files, obs, Parallel::alone())
+}
+
+/// [`train`] as one of the ranks of `par`: each rank computes its share of every meta-batch
+/// (task i on rank i mod P) or mini-batch, the sums make the Adam step the same on every rank,
+/// and rank 0 alone writes the run folder (docs/distributed.md).
+pub fn train_on(
+    state: &mut RunState,
+    data: &RunData,
+    files: &RunFiles,
+    obs: &mut dyn Observer,
+    par: Parallel<'_>,
+) -> Result<()> {
+    let writer = par.comm.rank() == 0;
+    let mut metrics = if writer {
+        std::fs::create_dir_all(&files.dir).map_err(|e| Error::Io {
+            path: files.dir.clone(),
+            source: e,
+        })?;
+        let config_text = state.config.to_text();
+        crate::io::safetensors_file::write_atomic(&files.config(), config_text.as_bytes())?;
+        let m = open_metrics(&files.metrics(), state.config.steps, state.done)?;
+        if state.done == 0 && !files.last().exists() {
+            state.save(&files.last())?;
+        }
+        Some(m)
+    } else {
+        None
+    };
     let start = Instant::now();
     let mut last_val = state.best.map(|b| b.0);
     let total = state.config.units();
     while state.done < total {
         let unit = state.done;
         let mut row = if state.config.method.is_meta() {
-            meta_episode(state, data, obs, last_val)
+            meta_episode(state, data, obs, last_val, par.comm)
         } else {
-            epoch(state, data, obs, last_val)
+            epoch(state, data, obs, last_val, par)
         }
         .map_err(|e| at_unit(e, state.config.method, unit))?;
         state.done += 1;
         let mut checkpoint = None;
         if state.done.is_multiple_of(state.config.val_every) || state.done == total {
-            let v = validate(state, data).map_err(|e| {
+            let v = validate_on(state, data, par.comm).map_err(|e| {
                 at_unit(
                     Error::Numeric(format!("validation failed: {e}")),
                     state.config.method,
@@ -259,18 +300,22 @@ pub fn train(
         row.peak_rss_mib = crate::bench::peak_rss_mib();
         // The row goes out before the checkpoint: a kill between the two leaves a row that a
         // resumed run drops and writes again, never a checkpoint without its row.
-        writeln!(metrics, "{}", row.csv(state.config.steps)).map_err(|e| Error::Io {
-            path: files.metrics(),
-            source: e,
-        })?;
-        metrics.flush().map_err(|e| Error::Io {
-            path: files.metrics(),
-            source: e,
-        })?;
+        if let Some(metrics) = metrics.as_mut() {
+            writeln!(metrics, "{}", row.csv(state.config.steps)).map_err(|e| Error::Io {
+                path: files.metrics(),
+                source: e,
+            })?;
+            metrics.flush().map_err(|e| Error::Io {
+                path: files.metrics(),
+                source: e,
+            })?;
+        }
         if let Some((v, better)) = checkpoint {
-            state.save(&files.last())?;
-            if better {
-                state.save(&files.best())?;
+            if writer {
+                state.save(&files.last())?;
+                if better {
+                    state.save(&files.best())?;
+                }
             }
             obs.note(&format!(
                 "{} {}: validation loss {:.5}, metric {:.3}{}",
@@ -344,18 +389,35 @@ pub type TaskTensors = (Tensor<f32>, Tensor<f32>, Tensor<f32>, Tensor<f32>);
 
 /// Draws and assembles the meta-batch of episode `e`.
 pub fn episode_tasks(state: &RunState, data: &RunData, e: usize) -> Result<Vec<TaskTensors>> {
+    Ok(episode_tasks_on(state, data, e, &Alone)?
+        .into_iter()
+        .map(|(_, t)| t)
+        .collect())
+}
+
+/// This rank's tasks of the meta-batch of episode `e`, with their indices in it: every rank
+/// draws the whole meta-batch from the (seed, episode) generator and assembles task i where
+/// i mod P is its rank, so the ranks' tasks together are the one-process meta-batch.
+pub fn episode_tasks_on(
+    state: &RunState,
+    data: &RunData,
+    e: usize,
+    comm: &dyn Collective,
+) -> Result<Vec<(usize, TaskTensors)>> {
     let c = &state.config;
     let sampler = TaskSampler::new(&data.index, &data.train_days, c.k, c.seed)
         .map_err(|e| Error::Invalid(e.to_string()))?;
     let mut rng = StdRng::seed_from_u64(mix(c.seed ^ TRAIN_SALT, e as u64));
-    (0..c.meta_batch)
-        .map(|_| {
-            let t = sampler.sample_with(&mut rng);
+    let mut out = Vec::new();
+    for i in 0..c.meta_batch {
+        let t = sampler.sample_with(&mut rng);
+        if owns(comm, i) {
             let (sx, st) = batch_tensors(&data.cache, &t.support, c.sigma)?;
             let (qx, qt) = batch_tensors(&data.cache, &t.query, c.sigma)?;
-            Ok((sx, st, qx, qt))
-        })
-        .collect()
+            out.push((i, (sx, st, qx, qt)));
+        }
+    }
+    Ok(out)
 }
 
 /// MSL weights at episode `e` (last step only without MSL).
@@ -429,6 +491,130 @@ pub fn meta_grads(
     Ok(g)
 }
 
+/// [`meta_grads`] of a meta-batch of `total` tasks spread over ranks: `tasks` are this rank's
+/// (index in the meta-batch, tensors). Each rank sums its tasks' meta-gradients (weights and
+/// learned rates) and losses, one sum over ranks makes them the meta-batch's on every rank, and
+/// with `track_bn` the running statistics take every task's update in task order
+/// ([`apply_bn_terms`]). The result equals [`meta_grads`] up to the order of the float32 sums.
+#[allow(clippy::too_many_arguments)]
+pub fn meta_grads_across(
+    state: &mut RunState,
+    tasks: &[(usize, TaskTensors)],
+    total: usize,
+    msl: &[f64],
+    second_order: bool,
+    track_bn: bool,
+    comm: &dyn Collective,
+    what: &str,
+) -> Result<MetaGrads<f32>> {
+    let c = state.config.clone();
+    let adapt = |n: &str| c.adapts(n);
+    let inner = InnerLoop {
+        steps: c.steps,
+        second_order,
+        adapt: &adapt,
+    };
+    let mut local: BTreeMap<String, Tensor<f32>> = BTreeMap::new();
+    let mut losses = vec![0.0f64; 1 + c.steps];
+    let mut terms: BTreeMap<usize, Vec<BnState<f32>>> = BTreeMap::new();
+    for (i, (sx, st, qx, qt)) in tasks {
+        let ep = [Episode {
+            support_x: sx,
+            support_t: st,
+            query_x: qx,
+            query_t: qt,
+        }];
+        let mut step_bn: Vec<BnState<f32>> = state.step_bn.iter().map(zeroed).collect();
+        let mut bn = zeroed(&state.bn);
+        let per_step = if step_bn.is_empty() || !track_bn {
+            None
+        } else {
+            Some(&mut step_bn[..])
+        };
+        let model_bn = if track_bn { Some(&mut bn) } else { None };
+        let g = meta_gradient_tracked(
+            &state.net,
+            &state.params,
+            &state.lrs,
+            &ep,
+            &inner,
+            msl,
+            per_step,
+            model_bn,
+        )
+        .map_err(|e| match e {
+            // The one-task call numbers its task 0; the meta-batch's number is i.
+            Error::Numeric(m) => Error::Numeric(match m.strip_prefix("task 0: ") {
+                Some(rest) => format!("task {i}: {rest}"),
+                None => m,
+            }),
+            e => e,
+        })?;
+        losses[0] += g.loss;
+        for (l, q) in losses[1..].iter_mut().zip(&g.query_losses) {
+            *l += q;
+        }
+        let named = g
+            .params
+            .into_iter()
+            .chain(g.lrs.into_iter().map(|(k, v)| (format!("lslr.{k}"), v)));
+        for (n, t) in named {
+            let v = match local.remove(&n) {
+                Some(prev) => prev.add(&t)?,
+                None => t,
+            };
+            local.insert(n, v);
+        }
+        step_bn.push(bn);
+        terms.insert(*i, step_bn);
+    }
+    let mut shapes: Vec<(String, Vec<usize>)> = state
+        .params
+        .names()
+        .into_iter()
+        .map(|n| {
+            let s = state.params.get(&n).map(|t| t.shape().to_vec());
+            s.map(|s| (n, s))
+        })
+        .collect::<Result<_>>()?;
+    for (n, t) in &state.lrs {
+        if t.requires_grad() {
+            shapes.push((format!("lslr.{n}"), t.shape().to_vec()));
+        }
+    }
+    let summed = sum_grads(comm, what, &shapes, local)?;
+    comm.sum_f64(what, &mut losses)?;
+    if track_bn {
+        let RunState { step_bn, bn, .. } = state;
+        let mut sets: Vec<&mut BnState<f32>> = step_bn.iter_mut().collect();
+        sets.push(bn);
+        apply_bn_terms(comm, what, &mut sets, total, &terms, None)?;
+    }
+    let mut g = MetaGrads {
+        loss: losses[0],
+        query_losses: losses[1..].to_vec(),
+        params: BTreeMap::new(),
+        lrs: BTreeMap::new(),
+    };
+    for (n, t) in summed {
+        match n.strip_prefix("lslr.") {
+            Some(p) => g.lrs.insert(p.to_string(), t),
+            None => g.params.insert(n, t),
+        };
+    }
+    if c.task_reduction == TaskReduction::Mean {
+        let s = 1.0 / total as f32;
+        for t in g.params.values_mut().chain(g.lrs.values_mut()) {
+            *t = t.mul_scalar(s)?;
+        }
+        g.loss /= total as f64;
+    }
+    for q in &mut g.query_losses {
+        *q /= total as f64;
+    }
+    Ok(g)
+}
+
 /// Cosine similarity and norm ratio (`|a| / |b|`) of two gradient maps over their shared names.
 pub fn cosine_and_ratio(
     a: &BTreeMap<String, Tensor<f32>>,
@@ -455,20 +641,41 @@ fn meta_episode(
     data: &RunData,
     obs: &mut dyn Observer,
     last_val: Option<f64>,
+    comm: &dyn Collective,
 ) -> Result<MetricsRow> {
     let c = state.config.clone();
     let e = state.done;
-    let tasks = episode_tasks(state, data, e)?;
     let msl = msl_at(state, e);
     let second = second_order_at(e, c.episodes, c.first_order_fraction);
+    // One process keeps the one-process code (bit for bit what it always computed).
+    let alone = comm.size() == 1;
+    let tasks = episode_tasks_on(state, data, e, comm)?;
+    let what = format!("the meta-gradient sum of episode {}", e + 1);
+    let grads_at = |state: &mut RunState, second: bool, track: bool| {
+        if alone {
+            let t: Vec<TaskTensors> = tasks.iter().map(|(_, t)| t.clone()).collect();
+            meta_grads(state, &t, &msl, second, track)
+        } else {
+            meta_grads_across(
+                state,
+                &tasks,
+                c.meta_batch,
+                &msl,
+                second,
+                track,
+                comm,
+                &what,
+            )
+        }
+    };
     let mut probe = (None, None);
     if c.probe_order_every > 0 && e.is_multiple_of(c.probe_order_every) {
-        let g2 = meta_grads(state, &tasks, &msl, true, false)?;
-        let g1 = meta_grads(state, &tasks, &msl, false, false)?;
+        let g2 = grads_at(state, true, false)?;
+        let g1 = grads_at(state, false, false)?;
         let (cos, ratio) = cosine_and_ratio(&g1.params, &g2.params, |_| true);
         probe = (Some(cos), Some(ratio));
     }
-    let g = meta_grads(state, &tasks, &msl, second, true)?;
+    let g = grads_at(state, second, true)?;
     if !g.loss.is_finite() {
         return Err(Error::Numeric(format!("meta-loss is {}", g.loss)));
     }
@@ -528,40 +735,86 @@ fn epoch(
     data: &RunData,
     obs: &mut dyn Observer,
     last_val: Option<f64>,
+    par: Parallel<'_>,
 ) -> Result<MetricsRow> {
     let c = state.config.clone();
+    let comm = par.comm;
     let sampler = BatchSampler::new(&data.index, &data.train_days, c.batch_size, false, c.seed)
         .map_err(|e| Error::Invalid(e.to_string()))?;
     let batches = sampler.epoch(state.done as u64);
     let names = state.params.names();
+    let shapes: Vec<(String, Vec<usize>)> = names
+        .iter()
+        .map(|n| Ok((n.clone(), state.params.get(n)?.shape().to_vec())))
+        .collect::<Result<_>>()?;
+    // Image j of a batch is in share j mod S; share s on rank s mod P. Each share's loss is
+    // weighted by its fraction of the batch, so the summed gradient is the batch's (batch
+    // norm aside: it normalises over the share). With S = 1 this is the one-process epoch.
+    let shares = par.shares();
     let mut sum = 0.0;
     for (b, refs) in batches.iter().enumerate() {
-        let (x, t) = batch_tensors(&data.cache, refs, c.sigma)?;
-        let logits = state
-            .net
-            .forward(&state.params, &x, BnMode::Train(Some(&mut state.bn)))?;
-        let loss = kl_div_batchmean(&logits, &t)?;
-        let lv = loss.item()? as f64;
+        let n = refs.len();
+        let mut local: BTreeMap<String, Tensor<f32>> = BTreeMap::new();
+        let mut lv = [0.0f64];
+        let mut terms = BTreeMap::new();
+        let mut weights = vec![0.0f32; shares];
+        for (s, w) in weights.iter_mut().enumerate() {
+            let part: Vec<ImageRef> = refs.iter().skip(s).step_by(shares).copied().collect();
+            *w = part.len() as f32 / n as f32;
+            if !owns(comm, s) || part.is_empty() {
+                continue;
+            }
+            let (x, t) = batch_tensors(&data.cache, &part, c.sigma)?;
+            let mut bn = zeroed(&state.bn);
+            let logits = state
+                .net
+                .forward(&state.params, &x, BnMode::Train(Some(&mut bn)))?;
+            terms.insert(s, vec![bn]);
+            let mut loss = kl_div_batchmean(&logits, &t)?;
+            if shares > 1 {
+                loss = loss.mul_scalar(*w)?;
+            }
+            lv[0] += loss.item()? as f64;
+            let xs: Vec<Tensor<f32>> = names
+                .iter()
+                .map(|n| state.params.get(n).cloned())
+                .collect::<Result<_>>()?;
+            let gs = grad(
+                &[loss],
+                &xs,
+                GradOptions {
+                    allow_unused: true,
+                    ..Default::default()
+                },
+            )?;
+            for (n, g) in names.iter().zip(gs) {
+                let Some(g) = g else { continue };
+                let v = match local.remove(n) {
+                    Some(prev) => prev.add(&g)?,
+                    None => g,
+                };
+                local.insert(n.clone(), v);
+            }
+        }
+        let what = format!(
+            "the gradient sum of epoch {} batch {}",
+            state.done + 1,
+            b + 1
+        );
+        let grads = sum_grads(comm, &what, &shapes, local)?;
+        comm.sum_f64(&what, &mut lv)?;
+        let lv = lv[0];
         if !lv.is_finite() {
             return Err(Error::Numeric(format!("batch {b}: training loss is {lv}")));
         }
-        let xs: Vec<Tensor<f32>> = names
-            .iter()
-            .map(|n| state.params.get(n).cloned())
-            .collect::<Result<_>>()?;
-        let gs = grad(
-            &[loss],
-            &xs,
-            GradOptions {
-                allow_unused: true,
-                ..Default::default()
-            },
+        apply_bn_terms(
+            comm,
+            &what,
+            &mut [&mut state.bn],
+            shares,
+            &terms,
+            Some(&weights),
         )?;
-        let grads: BTreeMap<String, Tensor<f32>> = names
-            .iter()
-            .zip(gs)
-            .filter_map(|(n, g)| g.map(|g| (n.clone(), g)))
-            .collect();
         outer_step(state, &grads, c.lr).map_err(|e| match e {
             Error::Numeric(m) => Error::Numeric(format!("batch {b}: {m}")),
             e => e,
