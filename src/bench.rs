@@ -31,6 +31,8 @@ pub struct BenchRecord {
     /// How a conv computes (`direct` or `winograd_f2x2_3x3`, whose GFLOP/s are effective:
     /// the direct count over the time).
     pub algo: Option<&'static str>,
+    /// The conv's plan: the planner's algorithm (`furrow_kernels::plan::Algo::name`).
+    pub plan: Option<&'static str>,
 }
 
 /// Times `f`: `warm` untimed calls, then at least `min_reps` calls and at least `min_time`
@@ -153,6 +155,8 @@ pub struct KernelRun {
     pub flops: Option<f64>,
     /// The conv's algorithm ([`BenchRecord::algo`]).
     pub algo: Option<&'static str>,
+    /// The conv's plan ([`BenchRecord::plan`]).
+    pub plan: Option<&'static str>,
     /// Runs the kernel once.
     pub run: Box<dyn FnMut()>,
 }
@@ -174,6 +178,14 @@ pub fn kernel_cases(sizes: &[(usize, usize)], batch: usize, width: usize) -> Vec
 }
 
 impl KernelCase {
+    /// The case's convolution geometry, if it is a convolution.
+    pub fn conv_geom(&self) -> Option<Conv2dGeom> {
+        match self.0 {
+            Case::Conv { g, .. } => Some(g),
+            _ => None,
+        }
+    }
+
     /// The op names [`build`](Self::build) would give, without allocating anything.
     pub fn op_names(&self) -> Vec<String> {
         let (base, dirs): (String, &[&str]) = match self.0 {
@@ -205,6 +217,7 @@ impl KernelCase {
             shape: shape.into(),
             flops,
             algo: None,
+            plan: None,
             run,
         };
         match self.0 {
@@ -224,6 +237,7 @@ impl KernelCase {
                 // One direction's call, with the algorithm it runs by.
                 let conv = |dir: &str, d: ConvDirection, run: Box<dyn FnMut()>| KernelRun {
                     algo: Some(conv2d_algorithm::<f32>(&g, d).name()),
+                    plan: Some(furrow_kernels::plan::choose::<f32>(&g, d).name()),
                     ..k(&format!("{base}{dir}"), &shape, fl, run)
                 };
                 vec![
@@ -434,6 +448,7 @@ pub fn kernel_bench(
                     gflops: r.flops.map(|fl| fl / median_s / 1e9),
                     peak_rss_mib: None,
                     algo: r.algo,
+                    plan: r.plan,
                 };
                 out[i] = Some(match out[i].take() {
                     Some((old, n)) if old.median_s <= new.median_s => (old, n + 1),
@@ -484,6 +499,7 @@ pub fn forward_bench(
         gflops: None,
         peak_rss_mib: peak_rss_mib(),
         algo: None,
+        plan: None,
     })
 }
 
@@ -603,5 +619,6 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         gflops: None,
         peak_rss_mib: peak_rss_mib(),
         algo: None,
+        plan: None,
     })
 }

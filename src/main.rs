@@ -39,6 +39,8 @@ enum Command {
     Verify(cli::verify::VerifyArgs),
     /// Benchmarks: `kernels` (each op of the net at its real shapes) or `forward` (the full net).
     Bench(cli::bench::BenchArgs),
+    /// Time the convolution planner's candidates on the net's shapes and fill the plan file.
+    Tune(cli::tune::TuneArgs),
 }
 
 fn main() -> ExitCode {
@@ -78,6 +80,7 @@ fn main() -> ExitCode {
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Verify(a) => cli::verify::run(a),
         Command::Bench(a) => cli::bench::run(a),
+        Command::Tune(a) => cli::tune::run(a),
     };
     // The command runs on one of rayon's workers, not beside them: each parallel op then
     // starts on a thread that works on it too, instead of waking the pool from outside and

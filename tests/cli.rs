@@ -46,13 +46,12 @@ fn bench_kernels_prints_one_json_object_per_op() {
         assert!(r["shape"].as_str().unwrap().contains("->"), "{r}");
         assert!(r["median_s"].as_f64().unwrap() > 0.0);
         assert!(r["gflops"].as_f64().unwrap() > 0.0);
-        // Which algorithm ran (Winograd's GFLOP/s are effective rates); weight gradients are
-        // always direct sums.
+        // Which algorithm ran (Winograd's GFLOP/s are effective rates), and the plan.
         let algo = r["algo"].as_str().unwrap();
         assert!(["direct", "winograd_f2x2_3x3"].contains(&algo), "{r}");
-        if op.ends_with("bwd_weight") {
-            assert_eq!(algo, "direct", "{r}");
-        }
+        let plan = r["plan"].as_str().unwrap();
+        let plan = furrow_kernels::plan::Algo::from_name(plan).expect("a known plan");
+        assert_eq!(algo == "winograd_f2x2_3x3", plan.is_winograd(), "{r}");
     }
     let dirs: Vec<&str> = rows.iter().map(|r| r["op"].as_str().unwrap()).collect();
     for d in [

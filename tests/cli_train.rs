@@ -10,7 +10,10 @@ fn bin() -> Command {
     // The same thread count for every run: resumed runs are compared bit for bit.
     c.env("RAYON_NUM_THREADS", "2")
         .env("FURROW_PLAIN_PROGRESS", "1")
-        .env("FURROW_CACHE", tmp("cache"));
+        .env("FURROW_CACHE", tmp("cache"))
+        // The built-in convolution plans: runs that tune at the same time could choose
+        // different algorithms, which agree only within rounding.
+        .env("FURROW_TUNE", "0");
     c
 }
 

@@ -4,60 +4,8 @@
 //! separated by spaces (what `.ci/run` runs the tests at); `--cpu` only the CPU's name.
 //! Exits with status 2 when `FURROW_ISA` holds an unknown value.
 
+use furrow_kernels::cpu::cpu_name;
 use furrow_kernels::simd::Level;
-
-/// The CPU's brand string (CPUID leaves 0x80000002-4) with its family and model (leaf 1),
-/// (elsewhere a placeholder).
-#[allow(unused_unsafe)] // __cpuid is a safe function from Rust 1.87 on
-fn cpu_name() -> String {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::__cpuid;
-        // SAFETY: CPUID exists on every x86-64 CPU; leaf 0x80000000 gives the highest
-        // extended leaf, checked before reading the brand leaves.
-        let max = unsafe { __cpuid(0x8000_0000) }.eax;
-        let mut name = String::new();
-        if max >= 0x8000_0004 {
-            let mut bytes = Vec::with_capacity(48);
-            for leaf in 0x8000_0002u32..=0x8000_0004 {
-                // SAFETY: as above, the leaf exists.
-                let r = unsafe { __cpuid(leaf) };
-                for v in [r.eax, r.ebx, r.ecx, r.edx] {
-                    bytes.extend_from_slice(&v.to_le_bytes());
-                }
-            }
-            let brand = String::from_utf8_lossy(&bytes);
-            name = brand
-                .trim_matches(char::from(0))
-                .split_whitespace()
-                .collect::<Vec<_>>()
-                .join(" ");
-        }
-        if name.is_empty() {
-            name = "an unnamed x86-64 CPU".to_owned();
-        }
-        // SAFETY: leaf 1 exists on every x86-64 CPU.
-        let sig = unsafe { __cpuid(1) }.eax;
-        let (base_family, base_model) = ((sig >> 8) & 0xf, (sig >> 4) & 0xf);
-        let family = base_family
-            + if base_family == 0xf {
-                (sig >> 20) & 0xff
-            } else {
-                0
-            };
-        let model = base_model
-            + if base_family >= 6 {
-                ((sig >> 16) & 0xf) << 4
-            } else {
-                0
-            };
-        format!("{name} (family {family}, model {model})")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        format!("an unnamed {} CPU", std::env::consts::ARCH)
-    }
-}
 
 fn main() {
     let names = |v: &[Level]| v.iter().map(|l| l.name()).collect::<Vec<_>>().join(" ");

@@ -32,6 +32,7 @@
 //! conv_bench`, A/B on the keypoint net's shapes).
 
 use crate::gemm::gemm;
+use crate::plan::Algo;
 use crate::shift_gemm_t::{shift_gemm_t, JitInput, WeightSrc};
 use crate::simd::Level;
 use crate::Float;
@@ -41,7 +42,7 @@ use rayon::prelude::*;
 pub const COLS_BUDGET: usize = 1 << 22;
 
 /// Shape of a 2-D convolution: input `[n, c_in, h, w]`, weight `[c_out, c_in, kh, kw]`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Conv2dGeom {
     /// Batch size.
     pub n: usize,
@@ -94,7 +95,7 @@ impl Conv2dGeom {
         self.c_in * self.kh * self.kw
     }
     /// True when the convolution is a plain matrix product per image.
-    fn is_pointwise(&self) -> bool {
+    pub(crate) fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
     }
     /// Images per im2col group.
@@ -454,18 +455,8 @@ fn pack_group<T: Float>(src: &[T], nb: usize, c: usize, l: usize, dst: &mut [T])
     });
 }
 
-/// The instruction set of the channel-vector product ([`crate::shift_gemm_t`]) for `T`: f32
-/// on CPUs with AVX-512F, or with AVX2 and FMA.
-fn channel_level<T: Float>() -> Option<Level> {
-    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
-        crate::shift_gemm_t::level()
-    } else {
-        None
-    }
-}
-
 /// True when `T` is f32 and the AVX-512 implicit-im2col path can run.
-fn fast_f32<T: Float>() -> bool {
+pub(crate) fn fast_f32<T: Float>() -> bool {
     std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() && crate::gemm_avx512::available()
 }
 
@@ -482,17 +473,19 @@ unsafe fn gemm_view<T: Float>(
     beta: f32,
     c: &mut [T],
 ) {
-    assert!(
-        a.len() == m * k && c.len() == m * n,
-        "gemm_view: operand sizes for {m}x{k}x{n}"
-    );
-    let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
-    let (rsa, csa) = if a_trans {
-        (1, m as isize)
-    } else {
-        (k as isize, 1)
-    };
-    crate::gemm_avx512::sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
+    unsafe {
+        assert!(
+            a.len() == m * k && c.len() == m * n,
+            "gemm_view: operand sizes for {m}x{k}x{n}"
+        );
+        let (ap, cp) = (a.as_ptr() as *const f32, c.as_mut_ptr() as *mut f32);
+        let (rsa, csa) = if a_trans {
+            (1, m as isize)
+        } else {
+            (k as isize, 1)
+        };
+        crate::gemm_avx512::sgemm_src(m, k, n, 1.0, ap, rsa, csa, &b, beta, cp);
+    }
 }
 
 /// A pooled `[m, n]` buffer holding `a[m, k] * b` (`a` row-major, `b` a view): the "wide"
@@ -507,9 +500,11 @@ unsafe fn wide_product(
     a_trans: bool,
     b: crate::gemm_avx512::BSrc,
 ) -> crate::scratch::Buf {
-    let mut wide = crate::scratch::take(m * n);
-    gemm_view((m, k, n), a, a_trans, b, 0.0, &mut wide);
-    wide
+    unsafe {
+        let mut wide = crate::scratch::take(m * n);
+        gemm_view((m, k, n), a, a_trans, b, 0.0, &mut wide);
+        wide
+    }
 }
 
 /// The transposed implicit im2col matrix of the images at `x` (gathered while packing).
@@ -520,24 +515,14 @@ fn cols_t_view<T: Float>(x: &[T], g: &Conv2dGeom) -> crate::gemm_avx512::BSrc {
     })
 }
 
-/// Convolutions whose wide row (see [`Shifted`]) is at most this many thousandths of an
-/// output row run on the shifted path; for narrower maps the wasted columns cost more than
-/// the packing they save.
-const SHIFT_MAX_WIDEN: usize = 1060;
-
 /// Padded size `len + 2 pad` split into `stride` phases: the length of one phase.
 pub(crate) fn phase_len(len: usize, pad: usize, stride: usize) -> usize {
     (len + 2 * pad).div_ceil(stride)
 }
 
-/// True when `g` takes the shifted path.
-fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    fast_f32::<T>() && shifted_geometry_ok(g, SHIFT_MAX_WIDEN)
-}
-
 /// True when `g` has a shifted copy to read (not pointwise, some output) whose phase rows
 /// are at most `max_widen` per mille of the output rows.
-fn shifted_geometry_ok(g: &Conv2dGeom, max_widen: usize) -> bool {
+pub(crate) fn shifted_geometry_ok(g: &Conv2dGeom, max_widen: usize) -> bool {
     g.stride > 0
         && !g.is_pointwise()
         && g.k_len() > 0
@@ -716,7 +701,7 @@ pub(crate) unsafe fn phase_row(
     spp: (usize, usize, usize),
     cols: (usize, usize),
 ) {
-    phase_row_with(dr, row, spp, cols, |d, r, p| unsafe { pad_row(d, r, p) })
+    unsafe { phase_row_with(dr, row, spp, cols, |d, r, p| pad_row(d, r, p)) }
 }
 
 /// [`phase_row`] for CPUs with AVX2 and FMA (rows padded by [`pad_row_scalar`], which the
@@ -732,7 +717,7 @@ pub(crate) unsafe fn phase_row_avx2(
     spp: (usize, usize, usize),
     cols: (usize, usize),
 ) {
-    phase_row_with(dr, row, spp, cols, pad_row_scalar)
+    unsafe { phase_row_with(dr, row, spp, cols, pad_row_scalar) }
 }
 
 /// [`phase_row`] at instruction set `level`.
@@ -746,17 +731,22 @@ unsafe fn phase_row_at(
     spp: (usize, usize, usize),
     cols: (usize, usize),
 ) {
-    match level {
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx512 => phase_row(dr, row, spp, cols),
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2Fma => phase_row_avx2(dr, row, spp, cols),
-        _ => phase_row_with(dr, row, spp, cols, pad_row_scalar),
+    unsafe {
+        match level {
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => phase_row(dr, row, spp, cols),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2Fma => phase_row_avx2(dr, row, spp, cols),
+            _ => phase_row_with(dr, row, spp, cols, pad_row_scalar),
+        }
     }
 }
 
 /// The body of [`phase_row`], with the stride-1 row padding `pad_row` of the caller's
 /// instruction set.
+///
+/// # Safety
+/// As for [`phase_row`]; `pad_row` is sound to call on the caller's instruction set.
 #[inline(always)]
 unsafe fn phase_row_with(
     dr: &mut [f32],
@@ -801,24 +791,26 @@ unsafe fn phase_row_with(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
-    use std::arch::x86_64::*;
-    let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
-    let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
-    for x0 in (0..w).step_by(32) {
-        let left = w - x0;
-        // Lanes past the row are masked off: nothing outside it is read.
-        let lo = _mm512_maskz_loadu_ps(mask(left.min(16)), src.add(x0));
-        let hi = _mm512_maskz_loadu_ps(
-            mask(left.saturating_sub(16).min(16)),
-            src.wrapping_add(x0 + 16),
-        );
-        let q = x0 / 2;
-        let (ne, no) = (left.div_ceil(2).min(16), (left / 2).min(16));
-        _mm512_mask_storeu_ps(de.add(q), mask(ne), _mm512_permutex2var_ps(lo, even, hi));
-        _mm512_mask_storeu_ps(d_o.add(q), mask(no), _mm512_permutex2var_ps(lo, odd, hi));
+    unsafe {
+        use std::arch::x86_64::*;
+        let mask = |k: usize| ((1u32 << k) - 1) as __mmask16;
+        let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+        let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
+        let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
+        for x0 in (0..w).step_by(32) {
+            let left = w - x0;
+            // Lanes past the row are masked off: nothing outside it is read.
+            let lo = _mm512_maskz_loadu_ps(mask(left.min(16)), src.add(x0));
+            let hi = _mm512_maskz_loadu_ps(
+                mask(left.saturating_sub(16).min(16)),
+                src.wrapping_add(x0 + 16),
+            );
+            let q = x0 / 2;
+            let (ne, no) = (left.div_ceil(2).min(16), (left / 2).min(16));
+            _mm512_mask_storeu_ps(de.add(q), mask(ne), _mm512_permutex2var_ps(lo, even, hi));
+            _mm512_mask_storeu_ps(d_o.add(q), mask(no), _mm512_permutex2var_ps(lo, odd, hi));
+        }
     }
 }
 
@@ -832,20 +824,25 @@ pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
-    use std::arch::x86_64::*;
-    let n = dst.len();
-    let (lo, hi) = (pad.min(n), (pad + src.len()).min(n));
-    // Lanes outside lo..hi are masked off, so base never reads outside src.
-    let base = src.as_ptr().wrapping_sub(pad);
-    for c in (0..n).step_by(16) {
-        let lane_mask = |e: usize| -> u32 { (1u32 << e.saturating_sub(c).min(16)) - 1 };
-        let valid = (lane_mask(hi) & !lane_mask(lo)) as __mmask16;
-        let v = _mm512_maskz_loadu_ps(valid, base.wrapping_add(c));
-        _mm512_mask_storeu_ps(dst.as_mut_ptr().add(c), lane_mask(n) as __mmask16, v);
+    unsafe {
+        use std::arch::x86_64::*;
+        let n = dst.len();
+        let (lo, hi) = (pad.min(n), (pad + src.len()).min(n));
+        // Lanes outside lo..hi are masked off, so base never reads outside src.
+        let base = src.as_ptr().wrapping_sub(pad);
+        for c in (0..n).step_by(16) {
+            let lane_mask = |e: usize| -> u32 { (1u32 << e.saturating_sub(c).min(16)) - 1 };
+            let valid = (lane_mask(hi) & !lane_mask(lo)) as __mmask16;
+            let v = _mm512_maskz_loadu_ps(valid, base.wrapping_add(c));
+            _mm512_mask_storeu_ps(dst.as_mut_ptr().add(c), lane_mask(n) as __mmask16, v);
+        }
     }
 }
 
 /// [`pad_row`] where AVX-512 is not compiled in (never called: the shifted path needs it).
+///
+/// # Safety
+/// Never sound to call: it exists only so that the callers compile off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn pad_row(dst: &mut [f32], src: &[f32], pad: usize) {
     pad_row_scalar(dst, src, pad)
@@ -914,24 +911,26 @@ pub(crate) unsafe fn split_row2_avx2(
     pad: usize,
     d: (*mut f32, *mut f32),
 ) {
-    use std::arch::x86_64::*;
-    // Input column ix goes to phase (ix + pad) % 2 at (ix + pad) / 2: the even columns to
-    // `de`, the odd ones to `d_o`, each at ix / 2.
-    let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
-    let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
-    let split = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
-    let mut x0 = 0;
-    while x0 + 16 <= w {
-        // a = e0..e3 o0..o3, b = e4..e7 o4..o7.
-        let a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0)), split);
-        let b = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0 + 8)), split);
-        _mm256_storeu_ps(de.add(x0 / 2), _mm256_permute2f128_ps::<0x20>(a, b));
-        _mm256_storeu_ps(d_o.add(x0 / 2), _mm256_permute2f128_ps::<0x31>(a, b));
-        x0 += 16;
-    }
-    for ix in x0..w {
-        let dst = if ix.is_multiple_of(2) { de } else { d_o };
-        *dst.add(ix / 2) = *src.add(ix);
+    unsafe {
+        use std::arch::x86_64::*;
+        // Input column ix goes to phase (ix + pad) % 2 at (ix + pad) / 2: the even columns to
+        // `de`, the odd ones to `d_o`, each at ix / 2.
+        let (de, d_o) = if pad.is_multiple_of(2) { d } else { (d.1, d.0) };
+        let (de, d_o) = (de.add(pad / 2), d_o.add(pad.div_ceil(2)));
+        let split = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+        let mut x0 = 0;
+        while x0 + 16 <= w {
+            // a = e0..e3 o0..o3, b = e4..e7 o4..o7.
+            let a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0)), split);
+            let b = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x0 + 8)), split);
+            _mm256_storeu_ps(de.add(x0 / 2), _mm256_permute2f128_ps::<0x20>(a, b));
+            _mm256_storeu_ps(d_o.add(x0 / 2), _mm256_permute2f128_ps::<0x31>(a, b));
+            x0 += 16;
+        }
+        for ix in x0..w {
+            let dst = if ix.is_multiple_of(2) { de } else { d_o };
+            *dst.add(ix / 2) = *src.add(ix);
+        }
     }
 }
 
@@ -946,15 +945,20 @@ unsafe fn split_row2_at(
     pad: usize,
     d: (*mut f32, *mut f32),
 ) {
-    match level {
-        Level::Avx512 => split_row2(src, w, pad, d),
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2Fma => split_row2_avx2(src, w, pad, d),
-        _ => split_row2_scalar(src, w, pad, d),
+    unsafe {
+        match level {
+            Level::Avx512 => split_row2(src, w, pad, d),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2Fma => split_row2_avx2(src, w, pad, d),
+            _ => split_row2_scalar(src, w, pad, d),
+        }
     }
 }
 
 /// [`split_row2`] where AVX-512 is not compiled in (never called: the shifted path needs it).
+///
+/// # Safety
+/// Never sound to call: it exists only so that the callers compile off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
     split_row2_scalar(src, w, pad, d)
@@ -971,13 +975,15 @@ pub(crate) unsafe fn split_row2_scalar(
     pad: usize,
     d: (*mut f32, *mut f32),
 ) {
-    for ix in 0..w {
-        let dst = if (ix + pad).is_multiple_of(2) {
-            d.0
-        } else {
-            d.1
-        };
-        *dst.add((ix + pad) / 2) = *src.add(ix);
+    unsafe {
+        for ix in 0..w {
+            let dst = if (ix + pad).is_multiple_of(2) {
+                d.0
+            } else {
+                d.1
+            };
+            *dst.add((ix + pad) / 2) = *src.add(ix);
+        }
     }
 }
 
@@ -1038,6 +1044,9 @@ fn transpose_scalar(src: &[f32], (rows, cols): (usize, usize), dst: &mut [f32]) 
 }
 
 /// [`transpose_into`] where AVX-512 is not compiled in (the shifted path never runs there).
+///
+/// # Safety
+/// Never sound to call: it exists only so that the callers compile off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn transpose_into(src: &[f32], shape: (usize, usize), dst: &mut [f32]) {
     transpose_scalar(src, shape, dst)
@@ -1092,13 +1101,15 @@ fn transpose_par(level: Level, src: &[f32], (rows, cols): (usize, usize), dst: &
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn transpose_block8(src: &[f32], cols: usize, c0: usize, rows: usize, d: &mut [f32]) {
-    use std::arch::x86_64::*;
-    assert!(c0 + 8 <= cols && d.len() >= 8 * rows && src.len() >= rows * cols);
-    for r0 in (0..rows / 8 * 8).step_by(8) {
-        let v: [__m256; 8] =
-            std::array::from_fn(|j| _mm256_loadu_ps(src.as_ptr().add((r0 + j) * cols + c0)));
-        for (c, t) in crate::shift_gemm_t::transpose8(v).iter().enumerate() {
-            _mm256_storeu_ps(d.as_mut_ptr().add(c * rows + r0), *t);
+    unsafe {
+        use std::arch::x86_64::*;
+        assert!(c0 + 8 <= cols && d.len() >= 8 * rows && src.len() >= rows * cols);
+        for r0 in (0..rows / 8 * 8).step_by(8) {
+            let v: [__m256; 8] =
+                std::array::from_fn(|j| _mm256_loadu_ps(src.as_ptr().add((r0 + j) * cols + c0)));
+            for (c, t) in crate::shift_gemm_t::transpose8(v).iter().enumerate() {
+                _mm256_storeu_ps(d.as_mut_ptr().add(c * rows + r0), *t);
+            }
         }
     }
 }
@@ -1211,134 +1222,10 @@ fn group_scratch<T: Float>(
     (cols, tmp)
 }
 
-/// Output channels (rows of the product) up to which a forward convolution reads its
-/// shifted copy in place ([`crate::shift_gemm`]): with few rows a packed panel serves few
-/// kernel calls, so its copy costs more than the in-place kernel's unaligned loads and
-/// garbage columns. Alternating A/B runs against the packed product (300+ pairs each):
-/// +4-12 % at 64 rows (56x80, 32x40) and at 128 rows with depth 576-1152; -2 to -6 % at
-/// 128-256 rows with depth 2304-3456.
-const IN_PLACE_MAX_ROWS: usize = 64;
-
-/// Larger row counts still read in place up to this depth (see [`IN_PLACE_MAX_ROWS`]).
-const IN_PLACE_WIDE_ROWS: (usize, usize) = (128, 1152);
-
-/// Phase rows at most this many thousandths of the output rows (the garbage columns the
-/// in-place kernel computes; 1100 admits the 16x20 maps' 22-wide rows).
-const IN_PLACE_MAX_WIDEN: usize = 1100;
-
-/// True when the forward convolution `g` (f32, shifted copy) reads its copy in place.
-///
-/// Kernels up to 3x3 only: the 7x7 stem at 224x320 ran at 0.66-0.73x of the packed product
-/// in place (its 147 rows reach 48 lines of twelve phase planes per tile, which no longer
-/// stay in L1 beside the weights), while 1x1 stride-2 layers gained 11-31 %.
-fn in_place_ok(g: &Conv2dGeom) -> bool {
-    let (m, k) = (g.c_out, g.k_len());
-    (m <= IN_PLACE_MAX_ROWS || (m <= IN_PLACE_WIDE_ROWS.0 && k <= IN_PLACE_WIDE_ROWS.1))
-        && g.kh <= 3
-        && g.kw <= 3
-        && phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
-}
-
-/// True when the forward convolution `g` (f32, shifted copy) runs with its output channels
-/// along the vectors ([`crate::shift_gemm_t`]) instead of its output pixels; `flipped`: it is
-/// a stride-1 input gradient, whose weights are packed from the flipped kernel on the fly.
-///
-/// 3x3 kernels. Alternating A/B runs against the pixel-vector products (pair medians):
-/// +1-8 % on nine of the net's forward layers and +2-6 % on four input gradients (64x32x40,
-/// 128x28x40, 256x14x20, 384x16x20); at depth 4608-6912 +5-6 % on the 768->256 and 512->512
-/// 4x5 forwards (+6-10 % once whole batches ran at once); on the 512->512 7x10 forward first
-/// -7 to -15 %, but +3-4 % once the big weights were gathered per thread. The 192-channel
-/// input gradient on the 56x80 map (22400 pixels): -11 to -14 %, -2 % with whole batches, and
-/// +0-1 % with 64-deep blocks on wide copies. Stride 2: the 64->128 56x80 forward (5600
-/// output pixels) +8-11 %. On the smaller maps, first between -10 and +5 %; once whole batches
-/// ran at once and the big weights were gathered, +5 % on 128->256 28x40, +14-15 % on
-/// 256->512 8x10, +1-3 % on 128->256 16x20 and +-1 % on 256->512 14x20, but still -10 to
-/// -13 % on 64->128 32x40, until its input was padded just in time and copied row by row
-/// (then +17 %).
-fn channel_vectors_ok(g: &Conv2dGeom, flipped: bool) -> bool {
-    let m = g.c_out;
-    (g.stride == 1 || (g.stride == 2 && !flipped))
-        && (g.kh, g.kw) == (3, 3)
-        && m >= 16
-        && (flipped || m <= 512)
-}
-
-/// The instruction set at which the weight gradient of `g` runs on the shifted path where
-/// AVX-512 is missing: f32 with AVX2 and FMA, kernels larger than 1x1.
-///
-/// A/B against the portable paths (im2col chunks or whole groups and matrixmultiply) on a
-/// 2-core EPYC (Zen 3, AVX2), in-process pair medians of 10-16: +11 to +37 % on the 64->64,
-/// 192->64 and 64->128 (stride 2) 32x40 layers, the 64->64, 192->64 and 384->128 56x80 and
-/// 28x40 ones and the 128->128 28x40 one (the 192->64 56x80 one +21 % over 16 pairs after
-/// -8 % over 10), +4.5 % and -2 to +4 % on the 56x80 and 28x40 stride-2 ones, +7 % on the
-/// 128x160 stem. Most layers of 16x20 maps and smaller keep the portable paths (see
-/// [`avx2_weight_max_widen`]; unchanged code, so their +-4 % in the same runs is the noise).
-/// The 224x320 stem first lost 3-6 % against the chunked path, its 23 MB wide copy of `gy`
-/// going to memory and back; packed from `gy` itself since, it gains 6 % (pair medians of
-/// 12).
-fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
-    channel_level::<T>().filter(|&level| {
-        level == Level::Avx2Fma
-            && (g.kh * g.kw > 1 || strided_pointwise_weight_gradient_ok(g))
-            && shifted_geometry_ok(g, avx2_weight_max_widen(g))
-    })
-}
-
-/// Output pixels (over the batch) from which a 1x1 stride-2 weight gradient takes the AVX2
-/// row-pointer product (the `c_in` rows of the view, read in place), not im2col and
-/// matrixmultiply. (On a 2-core EPYC, pairs of 5-call medians alternated ten times inside the
-/// furrow binary: 0.70x, 0.88x and 1.01x the time on 64->128 32x40 (1600 pixels), 64->128
-/// 56x80 (5600) and 128->256 28x40 (1400); the kernels crate's in-process pairs 0.77x, 0.88x
-/// and 0.90x there, 0.98-1.03x on 128->256 16x20 (400) and 256->512 14x20 (350), and 1.97x on
-/// 256->512 8x10 (100), whose depth split leaves too little per thread.)
-const POINTWISE_S2_ROWS_MIN_PIXELS: usize = 1024;
-
-/// True when the 1x1 stride-2 weight gradient `g` (ResNet's downsampling shortcut) runs on
-/// the AVX2 row-pointer product: enough output pixels ([`POINTWISE_S2_ROWS_MIN_PIXELS`]).
-fn strided_pointwise_weight_gradient_ok(g: &Conv2dGeom) -> bool {
-    (g.kh, g.kw, g.stride, g.pad) == (1, 1, 2, 0)
-        && g.n * g.out_h() * g.out_w() >= POINTWISE_S2_ROWS_MIN_PIXELS
-}
-
-/// The widest phase row (per mille of the output row) at which the AVX2 weight gradient of
-/// `g` takes the shifted path: [`SHIFT_MAX_WIDEN`], or 1100 (the 16x20 maps' 22 columns for
-/// 20) at stride 1 with at most 128 output channels. (A/B on a 2-core EPYC, in-process pair
-/// medians of 16: +17 % and +22 % on the 128->128 and 384->128 16x20 layers; of 10 with 1500
-/// for all: -6 to -78 % on the eight others of 4x5-16x20 maps, the worst those with 512
-/// output channels, whose per-thread partial gradients of 2.4M floats were swept once per
-/// depth block.)
-fn avx2_weight_max_widen(g: &Conv2dGeom) -> usize {
-    if g.stride == 1 && g.c_out <= 128 {
-        1100
-    } else {
-        SHIFT_MAX_WIDEN
-    }
-}
-
-/// True when the forward convolution `g` is a 7x7 stride-2 stem (ResNet's first layer) with
-/// 16-512 output channels, which on AVX2+FMA runs as a channel-vector product too (and with
-/// at most four input channels, the net's three, by [`crate::stem`] instead).
-///
-/// Without AVX-512 the pixel-vector (im2col) path reached only ~50 GFLOP/s here, its
-/// 147-deep products too short for the packing to pay. Alternating A/B runs on a 2-core EPYC
-/// (Zen 3, AVX2), `furrow bench kernels --filter conv7x7_s2_fwd`, four pairs: 5x3x128x160->64
-/// 3.4-5.1 ms against 6.8-7.9 ms, 5x3x224x320->64 13.3-16.5 ms against 20.6-27.1 ms.
-/// (AVX-512 keeps its implicit-im2col path, measured on its own machine.)
-fn stem_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
-    level == Level::Avx2Fma && (g.kh, g.kw, g.stride) == (7, 7, 2) && (16..=512).contains(&g.c_out)
-}
-
-/// True when the forward convolution `g` at `level` runs as a channel-vector product.
-fn forward_channel_vectors_ok(g: &Conv2dGeom, level: Level) -> bool {
-    !g.is_pointwise()
-        && g.k_len() > 0
-        && (channel_vectors_ok(g, false) || stem_channel_vectors_ok(g, level))
-}
-
 /// The forward convolution `g` as one channel-vector product ([`crate::shift_gemm_t`]) over
 /// the whole batch, with the weight matrix `[c_out, c_in kh kw]` read from `w`.
 fn forward_channel_vectors(
-    level: Level,
+    algo: Algo,
     x: &[f32],
     w: WeightSrc,
     bias: Option<&[f32]>,
@@ -1357,18 +1244,25 @@ fn forward_channel_vectors(
     // their padding zeroed once per super-block).
     // The stem's few input channels: output pixels along the vectors instead (A/B in
     // crate::stem).
-    #[cfg(target_arch = "x86_64")]
-    if crate::stem::ok(g, level) {
-        // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
-        // n x c_in x h x w, w describes c_out x c_in kh kw, y is n x c_out x oh x ow.
-        return unsafe { crate::stem::conv(x, w, bias, g, y) };
-    }
-    #[cfg(target_arch = "x86_64")]
-    if winograd_ok(g, level) {
-        // SAFETY: ok checked the level (the CPU supports it) and the geometry; x is
-        // n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x oh x ow.
-        return unsafe { crate::winograd::conv3x3(x, w, bias, g, y) };
-    }
+    let level = match algo {
+        Algo::ChannelVectors(level) => level,
+        #[cfg(target_arch = "x86_64")]
+        Algo::Stem => {
+            // SAFETY: the planner offers Stem only where stem::ok's geometry holds and AVX2
+            // with FMA is supported; x is n x c_in x h x w, w describes c_out x c_in kh kw,
+            // y is n x c_out x oh x ow.
+            return unsafe { crate::stem::conv(x, w, bias, g, y) };
+        }
+        #[cfg(target_arch = "x86_64")]
+        Algo::WinogradTiles | Algo::WinogradPanels => {
+            // SAFETY: the planner offers these only for 3x3 padding-1 geometries at stride 1
+            // or 2 (panels: stride 1) with AVX2 and FMA supported; x is n x c_in x h x w, w
+            // describes c_out x 9 c_in, y is n x c_out x oh x ow.
+            let panels = algo == Algo::WinogradPanels;
+            return unsafe { crate::winograd::conv3x3_split(x, w, bias, g, y, panels) };
+        }
+        _ => unreachable!("forward_channel_vectors: {algo:?} is not a channel-vector plan"),
+    };
     let inp = JitInput {
         x: x.as_ptr(),
         c: g.c_in,
@@ -1398,14 +1292,14 @@ fn forward_channel_vectors(
 
 /// True when the input gradient of `g` is a forward convolution of `gy`
 /// ([`flipped_geometry`]): stride 1, a square kernel over 1x1, padding below the kernel.
-fn is_flippable(g: &Conv2dGeom) -> bool {
+pub(crate) fn is_flippable(g: &Conv2dGeom) -> bool {
     g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !g.is_pointwise()
 }
 
 /// The forward convolution whose output is the stride-1 input gradient of `g`: over `gy`
 /// (`c_out` channels, the output's size) with the flipped, channel-transposed kernel and
 /// padding `kh - 1 - pad`.
-fn flipped_geometry(g: &Conv2dGeom) -> Conv2dGeom {
+pub(crate) fn flipped_geometry(g: &Conv2dGeom) -> Conv2dGeom {
     Conv2dGeom {
         n: g.n,
         c_in: g.c_out,
@@ -1416,58 +1310,6 @@ fn flipped_geometry(g: &Conv2dGeom) -> Conv2dGeom {
         kw: g.kw,
         stride: 1,
         pad: g.kh.saturating_sub(1 + g.pad),
-    }
-}
-
-/// The instruction set at which the forward convolution `g` runs as a channel-vector product
-/// ([`forward_channel_vectors`]), if it does.
-fn forward_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
-    channel_level::<T>().filter(|&level| forward_channel_vectors_ok(g, level))
-}
-
-/// The instruction set at which the input gradient of `g` runs as a channel-vector product
-/// of `gy` ([`flipped_geometry`]), if it does: stride 1, a square kernel over 1x1.
-fn input_gradient_channel_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
-    channel_level::<T>()
-        .filter(|_| is_flippable(g) && channel_vectors_ok(&flipped_geometry(g), true))
-}
-
-/// True when the stride-2 input gradient of `g` runs by Winograd's F(2x2, 3x3).
-fn winograd_s2_input_gradient_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        channel_level::<T>().is_some_and(|l| crate::winograd::s2_input_gradient_ok(g, l))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = g;
-        false
-    }
-}
-
-/// True when the weight gradient of `g` runs by Winograd's F(2x2, 3x3).
-fn winograd_weight_gradient_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        channel_level::<T>().is_some_and(|l| crate::winograd::weight_gradient_ok(g, l))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = g;
-        false
-    }
-}
-
-/// True when the channel-vector product of `g` at `level` runs by Winograd's F(2x2, 3x3).
-fn winograd_ok(g: &Conv2dGeom, level: Level) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        crate::winograd::ok(g, level)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (g, level);
-        false
     }
 }
 
@@ -1492,7 +1334,7 @@ impl ConvAlgorithm {
 }
 
 /// A convolution call's direction.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum ConvDirection {
     /// [`conv2d_forward`].
     Forward,
@@ -1505,17 +1347,7 @@ pub enum ConvDirection {
 /// The algorithm by which `conv2d_*::<T>` computes `g` in direction `dir` on this CPU (the
 /// same decisions the calls make).
 pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlgorithm {
-    // (Empty shapes fail winograd_ok: no tiles or no channels.)
-    let winograd = match dir {
-        ConvDirection::Forward => forward_channel_level::<T>(g).is_some_and(|l| winograd_ok(g, l)),
-        ConvDirection::BackwardInput => {
-            input_gradient_channel_level::<T>(g)
-                .is_some_and(|l| winograd_ok(&flipped_geometry(g), l))
-                || (winograd_s2_input_gradient_ok::<T>(g) && !phased_ok::<T>(g))
-        }
-        ConvDirection::BackwardWeight => winograd_weight_gradient_ok::<T>(g),
-    };
-    if winograd {
+    if crate::plan::choose::<T>(g, dir).is_winograd() {
         ConvAlgorithm::WinogradF2x2
     } else {
         ConvAlgorithm::Direct
@@ -1657,12 +1489,22 @@ pub fn conv2d_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &Conv2d
             g.c_out
         );
     }
-    forward_impl(x, w, false, bias, g, y);
+    forward_by(
+        crate::plan::choose::<T>(g, ConvDirection::Forward),
+        x,
+        w,
+        false,
+        bias,
+        g,
+        y,
+    );
 }
 
-/// [`conv2d_forward`] with the weight matrix `[c_out, c_in kh kw]` given either as is or
-/// transposed (`w_trans`: stored as `[c_in kh kw, c_out]`). Sizes are checked by the callers.
-fn forward_impl<T: Float>(
+/// [`conv2d_forward`] by the plan `algo` (one [`crate::plan::candidates`] offers for `g`),
+/// with the weight matrix `[c_out, c_in kh kw]` given either as is or transposed (`w_trans`:
+/// stored as `[c_in kh kw, c_out]`). Sizes are checked by the callers.
+pub(crate) fn forward_by<T: Float>(
+    algo: Algo,
     x: &[T],
     w: &[T],
     w_trans: bool,
@@ -1682,9 +1524,8 @@ fn forward_impl<T: Float>(
             m.chunks_mut(row).zip(b).for_each(|(r, v)| r.fill(*v));
         }
     };
-    let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    let channel = forward_channel_level::<T>(g);
-    if let Some(level) = channel {
+    let implicit = matches!(algo, Algo::ShiftedGemm | Algo::ShiftedInPlace);
+    if algo.is_channel_vector_forward() {
         let src = if w_trans {
             WeightSrc::Mat {
                 ptr: as_f32(w).as_ptr(),
@@ -1699,11 +1540,11 @@ fn forward_impl<T: Float>(
             }
         };
         let (x, y) = (as_f32(x), as_f32_mut(y));
-        return forward_channel_vectors(level, x, src, bias.map(as_f32), g, y);
+        return forward_channel_vectors(algo, x, src, bias.map(as_f32), g, y);
     }
     let nbmax = g.group();
     // The in-place product writes NCHW output directly: no group buffer to take.
-    let in_place = implicit && in_place_ok(g);
+    let in_place = algo == Algo::ShiftedInPlace;
     // Groups of images written straight into the NCHW output (no group buffer either).
     let direct = implicit && nbmax * l >= 2 * g.c_out;
     let (mut cols, mut tmp) = if in_place || direct {
@@ -1864,37 +1705,41 @@ unsafe fn flip_rows_f32(
     (ci0, rows): (usize, usize),
     dst: &mut [std::mem::MaybeUninit<f32>],
 ) {
-    use std::arch::x86_64::*;
-    let row = c_out * kk;
-    assert!(
-        w.len() >= c_out * c_in * kk && dst.len() >= rows * row && ci0 + rows <= c_in,
-        "flip_rows_f32: buffers too small"
-    );
-    let d = dst.as_mut_ptr() as *mut f32;
-    if kk > 16 {
-        for co in 0..c_out {
-            for r in 0..rows {
-                let src = &w[(co * c_in + ci0 + r) * kk..][..kk];
-                for (t, v) in src.iter().rev().enumerate() {
-                    *d.add(r * row + co * kk + t) = *v;
+    unsafe {
+        use std::arch::x86_64::*;
+        let row = c_out * kk;
+        assert!(
+            w.len() >= c_out * c_in * kk && dst.len() >= rows * row && ci0 + rows <= c_in,
+            "flip_rows_f32: buffers too small"
+        );
+        let d = dst.as_mut_ptr() as *mut f32;
+        if kk > 16 {
+            for co in 0..c_out {
+                for r in 0..rows {
+                    let src = &w[(co * c_in + ci0 + r) * kk..][..kk];
+                    for (t, v) in src.iter().rev().enumerate() {
+                        *d.add(r * row + co * kk + t) = *v;
+                    }
                 }
             }
+            return;
         }
-        return;
-    }
-    // Lane j takes source lane kk - 1 - j.
-    let rev: [i32; 16] = std::array::from_fn(|j| (kk as i32 - 1 - j as i32).max(0));
-    let rev = _mm512_loadu_si512(rev.as_ptr() as *const _);
-    let m = ((1u32 << kk) - 1) as __mmask16;
-    for co in 0..c_out {
-        let src = w.as_ptr().add((co * c_in + ci0) * kk);
-        for r in 0..rows {
-            let v = _mm512_maskz_loadu_ps(m, src.add(r * kk));
-            _mm512_mask_storeu_ps(d.add(r * row + co * kk), m, _mm512_permutexvar_ps(rev, v));
+        // Lane j takes source lane kk - 1 - j.
+        let rev: [i32; 16] = std::array::from_fn(|j| (kk as i32 - 1 - j as i32).max(0));
+        let rev = _mm512_loadu_si512(rev.as_ptr() as *const _);
+        let m = ((1u32 << kk) - 1) as __mmask16;
+        for co in 0..c_out {
+            let src = w.as_ptr().add((co * c_in + ci0) * kk);
+            for r in 0..rows {
+                let v = _mm512_maskz_loadu_ps(m, src.add(r * kk));
+                _mm512_mask_storeu_ps(d.add(r * row + co * kk), m, _mm512_permutexvar_ps(rev, v));
+            }
         }
     }
 }
 
+/// # Safety
+/// Never sound to call: it exists only so that the callers compile off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn flip_rows_f32(
     _: &[f32],
@@ -1905,25 +1750,21 @@ unsafe fn flip_rows_f32(
     unreachable!("flip_rows_f32 without AVX-512")
 }
 
-/// Strided input gradients whose wide rows (see [`backward_input_phased`]) are at most this
-/// many thousandths of the valid ones take the phased path.
-const PHASED_MAX_WIDEN: usize = 1100;
-
 /// Input-gradient geometry of one phase `(py, px)` of the padded input (see
 /// [`backward_input_phased`]): tap counts and the valid phase rows and columns.
-struct Phase {
+pub(crate) struct Phase {
     py: usize,
     px: usize,
     /// Taps `ki = py + s t` (`t < taps_y`) and `kj = px + s u` (`u < taps_x`).
-    taps_y: usize,
-    taps_x: usize,
+    pub(crate) taps_y: usize,
+    pub(crate) taps_x: usize,
     /// Phase rows `qy0..qy1` and columns `qx0..qx1` that land inside the input.
     qy: (usize, usize),
-    qx: (usize, usize),
+    pub(crate) qx: (usize, usize),
 }
 
 impl Phase {
-    fn all(g: &Conv2dGeom) -> Vec<Phase> {
+    pub(crate) fn all(g: &Conv2dGeom) -> Vec<Phase> {
         let s = g.stride;
         let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
         let mut v = Vec::with_capacity(s * s);
@@ -1945,40 +1786,13 @@ impl Phase {
 }
 
 /// Left/top padding and pitch of the padded gradient of [`backward_input_phased`].
-fn phased_dims(g: &Conv2dGeom) -> (usize, usize, usize, usize) {
+pub(crate) fn phased_dims(g: &Conv2dGeom) -> (usize, usize, usize, usize) {
     let s = g.stride;
     let (ty, tx) = (g.kh.div_ceil(s), g.kw.div_ceil(s));
     let (hq, wq) = (phase_len(g.h, g.pad, s), phase_len(g.w, g.pad, s));
     let hg = ty - 1 + g.out_h().max(hq);
     let wg = tx - 1 + g.out_w().max(wq);
     (ty - 1, tx - 1, hg, wg)
-}
-
-/// True when `g`'s input gradient takes the phased path.
-fn phased_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    // Few input channels (the 7x7 stem's 3) make the phase products too thin to pay, and
-    // kernels smaller than the stride (1x1 stride 2) leave phases without taps.
-    if !fast_f32::<T>()
-        || g.stride == 0
-        || g.c_in < 32
-        || g.kh < g.stride
-        || g.kw < g.stride
-        || g.out_h() == 0
-        || g.out_w() == 0
-    {
-        return false;
-    }
-    let (_, _, _, wg) = phased_dims(g);
-    // The narrowest valid phase row decides how many wide columns are wasted.
-    let valid = Phase::all(g)
-        .iter()
-        .filter(|p| p.taps_y * p.taps_x > 0)
-        .map(|p| p.qx.1 - p.qx.0)
-        .min()
-        .unwrap_or(0);
-    // Narrow maps make four thin products (and their scatters) instead of one: measured
-    // slower than gemm + col2im below ~32 phase columns (conv_bench, 3x3 stride 2).
-    valid >= 32 && wg * 1000 <= valid * PHASED_MAX_WIDEN
 }
 
 /// [`conv2d_backward_input`] for strided convolutions, as `stride^2` stride-1 products.
@@ -2166,9 +1980,6 @@ fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [
 /// Rows of the flipped weights built per task (see [`flip_rows_f32`]).
 const FLIP_ROWS: usize = 16;
 
-/// Smallest input map (pixels) whose stride-1 input gradient runs as a flipped forward conv.
-const FLIP_MIN_PIXELS: usize = 80;
-
 /// `gx = d<gy, conv(x,w)>/dx` (a transposed convolution); overwrites `gx` `[n,c_in,h,w]`.
 pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     g.check("conv2d_backward_input");
@@ -2190,22 +2001,35 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         "conv2d_backward_input: gx has {} elements, geometry {g:?}",
         gx.len()
     );
-    let l = g.out_h() * g.out_w();
-    let (k, hw) = (g.k_len(), g.h * g.w);
     if gx.is_empty() {
         return;
     }
-    if l == 0 || g.c_out == 0 {
+    if g.out_h() * g.out_w() == 0 || g.c_out == 0 {
         gx.fill(T::ZERO);
         return;
     }
-    if g.stride > 1 && phased_ok::<T>(g) {
+    let algo = crate::plan::choose::<T>(g, ConvDirection::BackwardInput);
+    backward_input_by(algo, gy, w, g, gx)
+}
+
+/// [`conv2d_backward_input`] by the plan `algo` (one [`crate::plan::candidates`] offers for
+/// `g`); sizes checked by the caller, `gx` not empty, some output.
+pub(crate) fn backward_input_by<T: Float>(
+    algo: Algo,
+    gy: &[T],
+    w: &[T],
+    g: &Conv2dGeom,
+    gx: &mut [T],
+) {
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    if algo == Algo::Phased {
         return backward_input_phased(gy, w, g, gx);
     }
     #[cfg(target_arch = "x86_64")]
-    if winograd_s2_input_gradient_ok::<T>(g) {
-        // SAFETY: the check found f32 on AVX2 with FMA and the geometry it takes; the sizes
-        // were checked above.
+    if algo == Algo::WinogradS2Input {
+        // SAFETY: the planner offers it only for f32 3x3 stride-2 padding-1 geometries with
+        // AVX2 and FMA supported; the sizes were checked by the caller.
         unsafe {
             crate::winograd::conv3x3_s2_input_gradient(as_f32(gy), as_f32(w), g, as_f32_mut(gx))
         };
@@ -2213,10 +2037,9 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
     }
     // Stride 1: the transposed convolution is a forward convolution of gy with the spatially
     // flipped, channel-transposed kernel and padding kh - 1 - pad (no col2im).
-    let flippable = is_flippable(g);
     let gt = flipped_geometry(g);
     let kk = g.kh * g.kw;
-    if let Some(level) = input_gradient_channel_level::<T>(g) {
+    if algo.is_channel_vector_forward() {
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         // The channel-vector product packs its panels straight from w, flipping and
         // transposing on the way: no flipped copy of the weights, which is why the tiny
@@ -2228,11 +2051,9 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
             m: g.c_in,
             kk,
         };
-        return forward_channel_vectors(level, as_f32(gy), src, None, &gt, as_f32_mut(gx));
+        return forward_channel_vectors(algo, as_f32(gy), src, None, &gt, as_f32_mut(gx));
     }
-    // On tiny maps (the 512-channel 4x5 and 7x10 layers) the flipped copy of the weights
-    // costs more than col2im saves; from 8x10 up the flip wins (A/B, ~12 % at 8x10).
-    if flippable && g.h * g.w >= FLIP_MIN_PIXELS {
+    if let Some(inner) = algo.flipped_forward() {
         // The forward convolution's weight matrix is wt[ci, (co, t)] = w[co, ci, kk-1-t]
         // (channels transposed, both spatial flips at once). On the f32 path it is built as
         // is (row-major: each (co, ci) block of kk taps reversed in registers; the gemm packs
@@ -2278,7 +2099,7 @@ pub fn conv2d_backward_input<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &m
         // SAFETY: the chunks cover all w.len() elements (c_in rows of c_out kk, or c_out
         // blocks of kk c_in), and each writes every one of its positions exactly once.
         unsafe { wtt.set_len(w.len()) };
-        forward_impl(gy, &wtt, !fast, None, &gt, gx);
+        forward_by(inner, gy, &wtt, !fast, None, &gt, gx);
         return;
     }
     let nbmax = g.group();
@@ -2392,7 +2213,7 @@ fn transposed_input_gradient_by_channels<T: Float>(
 
 /// Output channels up to which a 1x1 weight gradient is computed as dot products (a gemm
 /// with so few rows wastes most of its micro-kernel; the keypoint head has 3).
-const FEW_OUTPUTS: usize = 8;
+pub(crate) const FEW_OUTPUTS: usize = 8;
 
 /// [`conv2d_backward_weight`] for pointwise convolutions with at most [`FEW_OUTPUTS`] output
 /// channels: `gw[co, ci] = sum_{b, p} gy[b, co, p] x[b, ci, p]`, one input channel per task,
@@ -2441,36 +2262,60 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
         "conv2d_backward_weight: gw has {} elements, geometry {g:?}",
         gw.len()
     );
-    let l = g.out_h() * g.out_w();
-    let (k, hw) = (g.k_len(), g.h * g.w);
-    if gw.is_empty() || l == 0 || g.n == 0 {
+    if gw.is_empty() || g.out_h() * g.out_w() == 0 || g.n == 0 {
         gw.fill(T::ZERO);
         return;
     }
-    if g.is_pointwise() && g.c_out <= FEW_OUTPUTS {
-        gw.fill(T::ZERO);
-        return backward_weight_few_outputs(x, gy, g, gw);
+    let algo = crate::plan::choose::<T>(g, ConvDirection::BackwardWeight);
+    backward_weight_by(algo, x, gy, g, gw)
+}
+
+/// [`conv2d_backward_weight`] by the plan `algo` (one [`crate::plan::candidates`] offers for
+/// `g`); sizes checked by the caller, `gw` not empty, some output.
+pub(crate) fn backward_weight_by<T: Float>(
+    algo: Algo,
+    x: &[T],
+    gy: &[T],
+    g: &Conv2dGeom,
+    gw: &mut [T],
+) {
+    let l = g.out_h() * g.out_w();
+    let (k, hw) = (g.k_len(), g.h * g.w);
+    match algo {
+        Algo::FewOutputs => {
+            gw.fill(T::ZERO);
+            return backward_weight_few_outputs(x, gy, g, gw);
+        }
+        Algo::ShiftedRows(level) => return backward_weight_shifted(x, gy, g, gw, level),
+        #[cfg(target_arch = "x86_64")]
+        Algo::WinogradFused
+        | Algo::WinogradByPositions
+        | Algo::WinogradTilesKernel
+        | Algo::WinogradTilesMatmul => {
+            use crate::winograd::Products;
+            let products = match algo {
+                Algo::WinogradFused => Products::Fused,
+                Algo::WinogradByPositions => Products::ByPositions,
+                Algo::WinogradTilesKernel => Products::TilesOnKernel,
+                _ => Products::TilesOnMatmul,
+            };
+            // SAFETY: the planner offers it only for f32 3x3 stride-1 padding-1 geometries
+            // with AVX2 and FMA supported; the slices hold what g describes (checked by the
+            // caller).
+            return unsafe {
+                crate::winograd::weight_gradient_by(
+                    as_f32(x),
+                    as_f32(gy),
+                    g,
+                    as_f32_mut(gw),
+                    products,
+                )
+            };
+        }
+        Algo::Chunked => return backward_weight_chunked(x, gy, g, gw),
+        _ => {}
     }
-    // 1x1 kernels over few channels: the copies of the shifted path cost more than the
-    // packed gathers they save (conv_bench: 64 -> 128 at 56x80 slower, 256 -> 512 faster).
-    if shifted_ok::<T>(g) && (g.kh * g.kw > 1 || g.c_in >= 128) {
-        return backward_weight_shifted(x, gy, g, gw, Level::Avx512);
-    }
-    #[cfg(target_arch = "x86_64")]
-    if winograd_weight_gradient_ok::<T>(g) {
-        // SAFETY: checked the level (the CPU supports it) and the geometry; the slices hold
-        // what g describes (asserted above).
-        return unsafe {
-            crate::winograd::conv3x3_s1_weight_gradient(as_f32(x), as_f32(gy), g, as_f32_mut(gw))
-        };
-    }
-    if let Some(level) = shifted_weight_level::<T>(g) {
-        return backward_weight_shifted(x, gy, g, gw, level);
-    }
-    let implicit = fast_f32::<T>() && !g.is_pointwise() && k > 0;
-    if !implicit && chunked_weight_gradient_ok(g) {
-        return backward_weight_chunked(x, gy, g, gw);
-    }
+    let implicit = algo == Algo::ImplicitGemm;
     // The implicit path accumulates image by image when images are large enough for a
     // product each: the gradient rows then come straight from gy, with no group copy.
     let nbmax = if implicit && l >= 1024 { 1 } else { g.group() };
@@ -2529,17 +2374,6 @@ pub fn conv2d_backward_weight<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &
 /// im2col on a 2-core EPYC: with chunks of 14-113 pixels, 65536 floats, the deep layers ran
 /// 1.2-3x slower; 256 and 1024 pixels gave the same gains on the wide maps.)
 const WGRAD_CHUNK: usize = 256;
-
-/// True when the portable weight gradient of `g` runs in pixel chunks per thread
-/// ([`backward_weight_chunked`]): many output pixels and a small gradient, of which each
-/// thread keeps a whole partial. A/B against whole-group im2col and a product split over
-/// the gradient's rows or columns (2-core EPYC, pair medians of 20): +4-15 % on the 64->64
-/// 32x40 and 56x80, 128->128 28x40, 64->128 56x80 stride-2 and 192->64 56x80 layers, -3 % on
-/// the 192->64 32x40 one; with fewer pixels or bigger gradients, -3 to -68 %.
-fn chunked_weight_gradient_ok(g: &Conv2dGeom) -> bool {
-    let k = g.k_len();
-    !g.is_pointwise() && k > 0 && g.n * g.out_h() * g.out_w() >= 5000 && g.c_out * k <= 150_000
-}
 
 /// The weight gradient on the portable path: each thread takes an equal share of the batch's
 /// output pixels, and per chunk of them (within one image) fills an im2col chunk `[k, chunk]`
@@ -2706,6 +2540,10 @@ pub fn conv2d_forward_naive<T: Float>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plan::builtin::{
+        channel_vectors_ok, forward_channel_vectors_ok, in_place_ok, phased_ok, shifted_ok,
+        shifted_weight_level, stem_channel_vectors_ok, winograd_ok,
+    };
     use crate::simd::testing;
 
     /// A geometry with a square `k x k` kernel.
@@ -3258,7 +3096,7 @@ mod tests {
                     ConvAlgorithm::WinogradF2x2
                 );
             }
-            assert!(crate::winograd::ok(&g, Level::Avx2Fma), "{g:?}");
+            assert!(winograd_ok(&g, Level::Avx2Fma), "{g:?}");
             let x = rnd(g.x_len(), 81);
             let w = rnd(g.w_len(), 82);
             let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
@@ -3273,7 +3111,7 @@ mod tests {
             let mut wino = vec![f32::NAN; g.y_len()];
             // SAFETY: AVX2 and FMA supported, winograd::ok holds; the buffers hold what g
             // describes.
-            unsafe { crate::winograd::conv3x3(&x32, src, None, &g, &mut wino) };
+            unsafe { crate::winograd::conv3x3_split(&x32, src, None, &g, &mut wino, false) };
             // The direct product.
             let mut direct = vec![f32::NAN; g.y_len()];
             let inp = JitInput {
@@ -3349,7 +3187,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if dispatch_checks {
             for geom in &cases {
-                assert!(crate::winograd::ok(geom, Level::Avx2Fma), "{geom:?}");
+                assert!(winograd_ok(geom, Level::Avx2Fma), "{geom:?}");
                 let algo = |dir| conv2d_algorithm::<f32>(geom, dir);
                 assert_eq!(algo(ConvDirection::Forward), ConvAlgorithm::WinogradF2x2);
                 // The input gradient's product has c_in output channels (7 in the second
@@ -3394,14 +3232,8 @@ mod tests {
                     ConvAlgorithm::WinogradF2x2
                 );
             }
-            assert!(!crate::winograd::ok(
-                &g(5, 512, 4, 5, 64, 3, 1, 1),
-                Level::Avx2Fma
-            ));
-            assert!(!crate::winograd::ok(
-                &g(5, 64, 32, 40, 64, 3, 2, 0),
-                Level::Avx2Fma
-            ));
+            assert!(!winograd_ok(&g(5, 512, 4, 5, 64, 3, 1, 1), Level::Avx2Fma));
+            assert!(!winograd_ok(&g(5, 64, 32, 40, 64, 3, 2, 0), Level::Avx2Fma));
             // At stride 2, two blocks of 64 tiles a thread: on two threads the 256->512 14x20
             // layer's 100 tiles keep the product, both forward and for the input gradient.
             let s2 = g(5, 256, 14, 20, 512, 3, 2, 1);

@@ -160,6 +160,9 @@ macro_rules! impl_float {
             fn neg_infinity() -> Self {
                 <$t>::NEG_INFINITY
             }
+            /// # Safety
+            /// As for [`Float::gemm_raw`]: the pointers and strides describe valid `m x k`, `k
+            /// x n` and `m x n` operands, `c` aliasing neither.
             #[inline]
             unsafe fn gemm_raw(
                 m: usize,
@@ -177,7 +180,7 @@ macro_rules! impl_float {
                 rsc: isize,
                 csc: isize,
             ) {
-                $gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
+                unsafe { $gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc) }
             }
         }
     };

@@ -36,51 +36,57 @@ pub(crate) fn available() -> bool {
 ///
 /// Row-major `a` (`csa == 1`) goes through 8x16 register transposes; column-major `a`
 /// (`rsa == 1`) copies eight contiguous rows per depth step.
+///
+/// # Safety
+/// AVX-512F is available; `a` at strides `rsa`, `csa` holds `mc x kc` floats; `out` holds the
+/// panels (`mc` rounded up to `MR`, times `kc`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_a(mc: usize, kc: usize, a: *const f32, rsa: isize, csa: isize, out: &mut [f32]) {
-    const { assert!(MR == 8) };
-    for (pi, panel) in out
-        .chunks_exact_mut(kc * MR)
-        .take(mc.div_ceil(MR))
-        .enumerate()
-    {
-        let r0 = pi * MR;
-        let rows = MR.min(mc - r0);
-        let dst = panel.as_mut_ptr();
-        if csa == 1 {
-            let src = |r: usize| a.offset((r0 + r) as isize * rsa);
-            let full = kc / 16 * 16;
-            for pb in (0..full).step_by(16) {
-                let mut rv = [_mm512_setzero_ps(); MR];
-                for (r, v) in rv.iter_mut().enumerate().take(rows) {
-                    *v = _mm512_loadu_ps(src(r).add(pb));
+    unsafe {
+        const { assert!(MR == 8) };
+        for (pi, panel) in out
+            .chunks_exact_mut(kc * MR)
+            .take(mc.div_ceil(MR))
+            .enumerate()
+        {
+            let r0 = pi * MR;
+            let rows = MR.min(mc - r0);
+            let dst = panel.as_mut_ptr();
+            if csa == 1 {
+                let src = |r: usize| a.offset((r0 + r) as isize * rsa);
+                let full = kc / 16 * 16;
+                for pb in (0..full).step_by(16) {
+                    let mut rv = [_mm512_setzero_ps(); MR];
+                    for (r, v) in rv.iter_mut().enumerate().take(rows) {
+                        *v = _mm512_loadu_ps(src(r).add(pb));
+                    }
+                    let w = transpose8x16(rv);
+                    for (i, v) in w.iter().enumerate() {
+                        _mm512_storeu_ps(dst.add(pb * MR + 16 * i), *v);
+                    }
                 }
-                let w = transpose8x16(rv);
-                for (i, v) in w.iter().enumerate() {
-                    _mm512_storeu_ps(dst.add(pb * MR + 16 * i), *v);
-                }
-            }
-            for r in 0..MR {
-                for p in full..kc {
-                    *dst.add(p * MR + r) = if r < rows { *src(r).add(p) } else { 0.0 };
-                }
-            }
-        } else if rsa == 1 {
-            let m: __mmask16 = ((1u32 << rows) - 1) as __mmask16;
-            for p in 0..kc {
-                let v = _mm512_maskz_loadu_ps(m, a.offset(p as isize * csa + r0 as isize));
-                _mm512_mask_storeu_ps(dst.add(p * MR), 0xff, v);
-            }
-        } else {
-            for p in 0..kc {
-                let s = a.offset(p as isize * csa + r0 as isize * rsa);
                 for r in 0..MR {
-                    *dst.add(p * MR + r) = if r < rows {
-                        *s.offset(r as isize * rsa)
-                    } else {
-                        0.0
-                    };
+                    for p in full..kc {
+                        *dst.add(p * MR + r) = if r < rows { *src(r).add(p) } else { 0.0 };
+                    }
+                }
+            } else if rsa == 1 {
+                let m: __mmask16 = ((1u32 << rows) - 1) as __mmask16;
+                for p in 0..kc {
+                    let v = _mm512_maskz_loadu_ps(m, a.offset(p as isize * csa + r0 as isize));
+                    _mm512_mask_storeu_ps(dst.add(p * MR), 0xff, v);
+                }
+            } else {
+                for p in 0..kc {
+                    let s = a.offset(p as isize * csa + r0 as isize * rsa);
+                    for r in 0..MR {
+                        *dst.add(p * MR + r) = if r < rows {
+                            *s.offset(r as isize * rsa)
+                        } else {
+                            0.0
+                        };
+                    }
                 }
             }
         }
@@ -145,6 +151,9 @@ fn transpose8x16(r: [__m512; 8]) -> [__m512; 8] {
 }
 
 /// Scalar [`pack_a`], the reference its vector paths are tested against.
+///
+/// # Safety
+/// As for [`pack_a`], without the AVX-512 requirement.
 #[cfg(test)]
 unsafe fn pack_a_scalar(
     mc: usize,
@@ -154,35 +163,37 @@ unsafe fn pack_a_scalar(
     csa: isize,
     out: &mut [f32],
 ) {
-    for (pi, panel) in out
-        .chunks_exact_mut(kc * MR)
-        .take(mc.div_ceil(MR))
-        .enumerate()
-    {
-        let r0 = pi * MR;
-        let rows = MR.min(mc - r0);
-        if csa == 1 {
-            for r in 0..MR {
-                if r < rows {
-                    let src = a.offset((r0 + r) as isize * rsa);
-                    for p in 0..kc {
-                        panel[p * MR + r] = *src.add(p);
-                    }
-                } else {
-                    for p in 0..kc {
-                        panel[p * MR + r] = 0.0;
+    unsafe {
+        for (pi, panel) in out
+            .chunks_exact_mut(kc * MR)
+            .take(mc.div_ceil(MR))
+            .enumerate()
+        {
+            let r0 = pi * MR;
+            let rows = MR.min(mc - r0);
+            if csa == 1 {
+                for r in 0..MR {
+                    if r < rows {
+                        let src = a.offset((r0 + r) as isize * rsa);
+                        for p in 0..kc {
+                            panel[p * MR + r] = *src.add(p);
+                        }
+                    } else {
+                        for p in 0..kc {
+                            panel[p * MR + r] = 0.0;
+                        }
                     }
                 }
-            }
-        } else {
-            for p in 0..kc {
-                let src = a.offset(p as isize * csa + r0 as isize * rsa);
-                for r in 0..MR {
-                    panel[p * MR + r] = if r < rows {
-                        *src.offset(r as isize * rsa)
-                    } else {
-                        0.0
-                    };
+            } else {
+                for p in 0..kc {
+                    let src = a.offset(p as isize * csa + r0 as isize * rsa);
+                    for r in 0..MR {
+                        panel[p * MR + r] = if r < rows {
+                            *src.offset(r as isize * rsa)
+                        } else {
+                            0.0
+                        };
+                    }
                 }
             }
         }
@@ -267,14 +278,24 @@ impl ConvView {
     }
 
     /// `dst[t * ds] = cols[r, col0 + t]` for `t` in `0..len`.
+    ///
+    /// # Safety
+    /// The view's source holds every column read: `col0 + len` at most the view's columns,
+    /// `dst` valid for `len` writes `ds` apart.
     #[cfg(test)]
     unsafe fn fill(&self, r: usize, col0: usize, len: usize, dst: *mut f32, ds: usize) {
-        let mut runs = Vec::new();
-        self.runs(col0, len, &mut runs);
-        self.fill_runs(self.decode(r), &runs, &self.ranges(), dst, ds);
+        unsafe {
+            let mut runs = Vec::new();
+            self.runs(col0, len, &mut runs);
+            self.fill_runs(self.decode(r), &runs, &self.ranges(), dst, ds);
+        }
     }
 
     /// `dst[(run.t + q) * ds] = cols[(ci, ki, kj), column of run at q]` over all runs.
+    ///
+    /// # Safety
+    /// The view's source holds every run's columns, and `dst` is valid for each run's writes
+    /// `ds` apart.
     #[inline]
     unsafe fn fill_runs(
         &self,
@@ -284,45 +305,47 @@ impl ConvView {
         dst: *mut f32,
         ds: usize,
     ) {
-        let g = &self.g;
-        let (x0, x1) = rg.xs[kj];
-        let (y0, y1) = rg.ys[ki];
-        for run in runs {
-            let d = dst.add(run.t * ds);
-            let (ox, n) = (run.ox, run.len);
-            if run.oy < y0 || run.oy >= y1 {
-                for q in 0..n {
+        unsafe {
+            let g = &self.g;
+            let (x0, x1) = rg.xs[kj];
+            let (y0, y1) = rg.ys[ki];
+            for run in runs {
+                let d = dst.add(run.t * ds);
+                let (ox, n) = (run.ox, run.len);
+                if run.oy < y0 || run.oy >= y1 {
+                    for q in 0..n {
+                        *d.add(q * ds) = 0.0;
+                    }
+                    continue;
+                }
+                let iy = run.oy * g.stride + ki - g.pad;
+                let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+                let lo = x0.clamp(ox, ox + n);
+                let hi = x1.clamp(lo, ox + n);
+                for q in 0..lo - ox {
                     *d.add(q * ds) = 0.0;
                 }
-                continue;
-            }
-            let iy = run.oy * g.stride + ki - g.pad;
-            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
-            let lo = x0.clamp(ox, ox + n);
-            let hi = x1.clamp(lo, ox + n);
-            for q in 0..lo - ox {
-                *d.add(q * ds) = 0.0;
-            }
-            if hi > lo {
-                // lo >= x0 here, so the input column is in range.
-                let src = row.add(lo * g.stride + kj - g.pad);
-                if ds == 1 && g.stride == 1 {
-                    std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
-                } else if ds == 1 && g.stride == 2 {
-                    // Constant stride: the compiler turns this into vector shuffles.
-                    let out = std::slice::from_raw_parts_mut(d.add(lo - ox), hi - lo);
-                    let inp = std::slice::from_raw_parts(src, 2 * (hi - lo) - 1);
-                    for (q, o) in out.iter_mut().enumerate() {
-                        *o = inp[2 * q];
-                    }
-                } else {
-                    for q in 0..hi - lo {
-                        *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                if hi > lo {
+                    // lo >= x0 here, so the input column is in range.
+                    let src = row.add(lo * g.stride + kj - g.pad);
+                    if ds == 1 && g.stride == 1 {
+                        std::ptr::copy_nonoverlapping(src, d.add(lo - ox), hi - lo);
+                    } else if ds == 1 && g.stride == 2 {
+                        // Constant stride: the compiler turns this into vector shuffles.
+                        let out = std::slice::from_raw_parts_mut(d.add(lo - ox), hi - lo);
+                        let inp = std::slice::from_raw_parts(src, 2 * (hi - lo) - 1);
+                        for (q, o) in out.iter_mut().enumerate() {
+                            *o = inp[2 * q];
+                        }
+                    } else {
+                        for q in 0..hi - lo {
+                            *d.add((lo - ox + q) * ds) = *src.add(q * g.stride);
+                        }
                     }
                 }
-            }
-            for q in hi - ox..n {
-                *d.add(q * ds) = 0.0;
+                for q in hi - ox..n {
+                    *d.add(q * ds) = 0.0;
+                }
             }
         }
     }
@@ -330,16 +353,24 @@ impl ConvView {
 
 impl ConvView {
     /// `dst[t] = cols[r, col0 + t]` for `t` in `0..len`, through [`Self::fill_runs_avx512`].
+    ///
+    /// # Safety
+    /// As for [`Self::fill`] with `ds = 1`, and AVX-512F is available.
     #[cfg(test)]
     unsafe fn fill_avx512(&self, r: usize, col0: usize, len: usize, dst: *mut f32) {
-        let mut runs = Vec::new();
-        self.runs(col0, len, &mut runs);
-        self.fill_runs_avx512(self.decode(r), &runs, &self.ranges(), dst);
+        unsafe {
+            let mut runs = Vec::new();
+            self.runs(col0, len, &mut runs);
+            self.fill_runs_avx512(self.decode(r), &runs, &self.ranges(), dst);
+        }
     }
 
     /// [`Self::fill_runs`] with `ds = 1`, vectorised with masked loads for strides 1 and 2
     /// (other strides fall back to the scalar fill). Padding lanes are loaded as zero, so no
     /// input outside the valid range is read.
+    ///
+    /// # Safety
+    /// As for [`Self::fill_runs`] with `ds = 1`, and AVX-512F is available.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn fill_runs_avx512(
@@ -349,60 +380,66 @@ impl ConvView {
         rg: &Ranges,
         dst: *mut f32,
     ) {
-        let g = &self.g;
-        if g.stride > 2 {
-            return self.fill_runs((ci, ki, kj), runs, rg, dst, 1);
-        }
-        let (x0, x1) = rg.xs[kj];
-        let (y0, y1) = rg.ys[ki];
-        // Even source lanes 0, 2, .., 30 of two concatenated vectors.
-        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
-        let zero = _mm512_setzero_ps();
-        // Bits lo..hi of a 16-lane mask (clipped to 0..16).
-        let bits = |lo: usize, hi: usize| -> u32 {
-            let (lo, hi) = (lo.min(16), hi.min(16));
-            if hi <= lo {
-                0
-            } else {
-                ((1u32 << hi) - 1) & !((1u32 << lo) - 1)
+        unsafe {
+            let g = &self.g;
+            if g.stride > 2 {
+                return self.fill_runs((ci, ki, kj), runs, rg, dst, 1);
             }
-        };
-        for run in runs {
-            let d = dst.add(run.t);
-            let (ox, n) = (run.ox, run.len);
-            if run.oy < y0 || run.oy >= y1 {
-                for c in (0..n).step_by(16) {
-                    _mm512_mask_storeu_ps(d.add(c), bits(0, n - c) as __mmask16, zero);
-                }
-                continue;
-            }
-            let iy = run.oy * g.stride + ki - g.pad;
-            let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
-            // Valid lanes q: ox + q in x0..x1.
-            let qlo = x0.saturating_sub(ox).min(n);
-            let qhi = x1.saturating_sub(ox).min(n).max(qlo);
-            // Input column of lane q is base + q * stride (may start left of the row).
-            let base = (ox * g.stride + kj) as isize - g.pad as isize;
-            for c in (0..n).step_by(16) {
-                let sm = bits(0, n - c) as __mmask16;
-                let lm = bits(qlo.saturating_sub(c), qhi.saturating_sub(c));
-                let v = if lm == 0 {
-                    zero
-                } else if g.stride == 1 {
-                    _mm512_maskz_loadu_ps(lm as __mmask16, row.wrapping_offset(base + c as isize))
+            let (x0, x1) = rg.xs[kj];
+            let (y0, y1) = rg.ys[ki];
+            // Even source lanes 0, 2, .., 30 of two concatenated vectors.
+            let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+            let zero = _mm512_setzero_ps();
+            // Bits lo..hi of a 16-lane mask (clipped to 0..16).
+            let bits = |lo: usize, hi: usize| -> u32 {
+                let (lo, hi) = (lo.min(16), hi.min(16));
+                if hi <= lo {
+                    0
                 } else {
-                    // Spread lane bits to the even source positions of 32 inputs.
-                    let mut m = lm;
-                    m = (m | (m << 8)) & 0x00ff_00ff;
-                    m = (m | (m << 4)) & 0x0f0f_0f0f;
-                    m = (m | (m << 2)) & 0x3333_3333;
-                    m = (m | (m << 1)) & 0x5555_5555;
-                    let src = row.wrapping_offset(base + 2 * c as isize);
-                    let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
-                    let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
-                    _mm512_permutex2var_ps(lo, even, hi)
-                };
-                _mm512_mask_storeu_ps(d.add(c), sm, v);
+                    ((1u32 << hi) - 1) & !((1u32 << lo) - 1)
+                }
+            };
+            for run in runs {
+                let d = dst.add(run.t);
+                let (ox, n) = (run.ox, run.len);
+                if run.oy < y0 || run.oy >= y1 {
+                    for c in (0..n).step_by(16) {
+                        _mm512_mask_storeu_ps(d.add(c), bits(0, n - c) as __mmask16, zero);
+                    }
+                    continue;
+                }
+                let iy = run.oy * g.stride + ki - g.pad;
+                let row = self.x.add(((run.b * g.c_in + ci) * g.h + iy) * g.w);
+                // Valid lanes q: ox + q in x0..x1.
+                let qlo = x0.saturating_sub(ox).min(n);
+                let qhi = x1.saturating_sub(ox).min(n).max(qlo);
+                // Input column of lane q is base + q * stride (may start left of the row).
+                let base = (ox * g.stride + kj) as isize - g.pad as isize;
+                for c in (0..n).step_by(16) {
+                    let sm = bits(0, n - c) as __mmask16;
+                    let lm = bits(qlo.saturating_sub(c), qhi.saturating_sub(c));
+                    let v = if lm == 0 {
+                        zero
+                    } else if g.stride == 1 {
+                        _mm512_maskz_loadu_ps(
+                            lm as __mmask16,
+                            row.wrapping_offset(base + c as isize),
+                        )
+                    } else {
+                        // Spread lane bits to the even source positions of 32 inputs.
+                        let mut m = lm;
+                        m = (m | (m << 8)) & 0x00ff_00ff;
+                        m = (m | (m << 4)) & 0x0f0f_0f0f;
+                        m = (m | (m << 2)) & 0x3333_3333;
+                        m = (m | (m << 1)) & 0x5555_5555;
+                        let src = row.wrapping_offset(base + 2 * c as isize);
+                        let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
+                        let hi =
+                            _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
+                        _mm512_permutex2var_ps(lo, even, hi)
+                    };
+                    _mm512_mask_storeu_ps(d.add(c), sm, v);
+                }
             }
         }
     }
@@ -474,7 +511,12 @@ impl Prefetch {
         let end = (self.pos + self.per_call).min(self.lines.len());
         for &a in &self.lines[self.pos..end] {
             // SAFETY: prefetches never fault; the address is only a hint.
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(a as *const i8) };
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T1>(a as *const i8)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = a;
         }
         self.pos = end;
     }
@@ -551,26 +593,36 @@ impl ShiftView {
     }
 
     /// Offset of row `r`.
+    ///
+    /// # Safety
+    /// `r` is below the view's row count (`offs` holds that many offsets).
     #[inline]
     pub(crate) unsafe fn off(&self, r: usize) -> usize {
-        debug_assert!(r < self.rows);
-        *self.offs.add(r)
+        unsafe {
+            debug_assert!(r < self.rows);
+            *self.offs.add(r)
+        }
     }
 }
 
 /// `dst[0..n] = src[0..n]` in 16-lane vectors, the tail masked (nothing past `n` is touched).
+///
+/// # Safety
+/// AVX-512F is available; `src` is valid for `n` reads and `dst` for `n` writes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn copy_f32(src: *const f32, dst: *mut f32, n: usize) {
-    let mut c = 0;
-    while c + 16 <= n {
-        _mm512_storeu_ps(dst.add(c), _mm512_loadu_ps(src.add(c)));
-        c += 16;
-    }
-    if c < n {
-        let m = ((1u32 << (n - c)) - 1) as __mmask16;
-        _mm512_mask_storeu_ps(dst.add(c), m, _mm512_maskz_loadu_ps(m, src.add(c)));
+    unsafe {
+        let mut c = 0;
+        while c + 16 <= n {
+            _mm512_storeu_ps(dst.add(c), _mm512_loadu_ps(src.add(c)));
+            c += 16;
+        }
+        if c < n {
+            let m = ((1u32 << (n - c)) - 1) as __mmask16;
+            _mm512_mask_storeu_ps(dst.add(c), m, _mm512_maskz_loadu_ps(m, src.add(c)));
+        }
     }
 }
 
@@ -614,6 +666,10 @@ fn next_row(
 ///
 /// `scratch` (at least `NR * kc`) stages the rows of a transposed implicit im2col view before the
 /// register transpose.
+///
+/// # Safety
+/// AVX-512F is available; the view covers depth `pc..pc + kc` and columns `jc..jc + nc`; `out`
+/// and `scratch` hold the panels and the staged rows.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -626,104 +682,107 @@ unsafe fn pack_b(
     out: &mut [f32],
     scratch: &mut [f32],
 ) {
-    for (pj, panel) in out
-        .chunks_exact_mut(kc * NR)
-        .take(nc.div_ceil(NR))
-        .enumerate()
-    {
-        let j0 = jc + pj * NR;
-        let cols = NR.min(jc + nc - j0);
-        match *src {
-            BSrc::Mat { ptr, rs, cs } => {
-                let b = ptr.offset(pc as isize * rs + j0 as isize * cs);
-                if cs == 1 {
+    unsafe {
+        for (pj, panel) in out
+            .chunks_exact_mut(kc * NR)
+            .take(nc.div_ceil(NR))
+            .enumerate()
+        {
+            let j0 = jc + pj * NR;
+            let cols = NR.min(jc + nc - j0);
+            match *src {
+                BSrc::Mat { ptr, rs, cs } => {
+                    let b = ptr.offset(pc as isize * rs + j0 as isize * cs);
+                    if cs == 1 {
+                        for p in 0..kc {
+                            let s = b.offset(p as isize * rs);
+                            let dst = &mut panel[p * NR..p * NR + NR];
+                            dst[..cols].copy_from_slice(std::slice::from_raw_parts(s, cols));
+                            dst[cols..].fill(0.0);
+                        }
+                    } else {
+                        for j in 0..NR {
+                            if j < cols {
+                                let s = b.offset(j as isize * cs);
+                                for p in 0..kc {
+                                    panel[p * NR + j] = *s.offset(p as isize * rs);
+                                }
+                            } else {
+                                for p in 0..kc {
+                                    panel[p * NR + j] = 0.0;
+                                }
+                            }
+                        }
+                    }
+                }
+                BSrc::ColsT(v) => {
+                    let rg = v.ranges();
+                    let mut runs = Vec::new();
+                    v.runs(pc, kc, &mut runs);
+                    let mut rd = v.decode(j0);
+                    let tmp = &mut scratch[..NR * kc];
+                    for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
+                        if j < cols {
+                            v.fill_runs_avx512(rd, &runs, &rg, row.as_mut_ptr());
+                            rd = next_row(rd, &v.g);
+                        } else {
+                            row.fill(0.0);
+                        }
+                    }
+                    transpose_rows_into_panel(tmp, kc, panel);
+                }
+                BSrc::Shift(v) => {
+                    let mut segs = Vec::with_capacity(16);
+                    v.segments(j0, cols, &mut segs);
                     for p in 0..kc {
-                        let s = b.offset(p as isize * rs);
-                        let dst = &mut panel[p * NR..p * NR + NR];
-                        dst[..cols].copy_from_slice(std::slice::from_raw_parts(s, cols));
-                        dst[cols..].fill(0.0);
-                    }
-                } else {
-                    for j in 0..NR {
-                        if j < cols {
-                            let s = b.offset(j as isize * cs);
-                            for p in 0..kc {
-                                panel[p * NR + j] = *s.offset(p as isize * rs);
-                            }
-                        } else {
-                            for p in 0..kc {
-                                panel[p * NR + j] = 0.0;
-                            }
+                        let (src, dst) = (v.x.add(v.off(pc + p)), panel.as_mut_ptr().add(p * NR));
+                        for &(t, s, n) in &segs {
+                            copy_f32(src.add(s), dst.add(t), n);
                         }
+                        panel[p * NR + cols..(p + 1) * NR].fill(0.0);
                     }
                 }
-            }
-            BSrc::ColsT(v) => {
-                let rg = v.ranges();
-                let mut runs = Vec::new();
-                v.runs(pc, kc, &mut runs);
-                let mut rd = v.decode(j0);
-                let tmp = &mut scratch[..NR * kc];
-                for (j, row) in tmp.chunks_exact_mut(kc).enumerate() {
-                    if j < cols {
-                        v.fill_runs_avx512(rd, &runs, &rg, row.as_mut_ptr());
-                        rd = next_row(rd, &v.g);
-                    } else {
-                        row.fill(0.0);
-                    }
-                }
-                transpose_rows_into_panel(tmp, kc, panel);
-            }
-            BSrc::Shift(v) => {
-                let mut segs = Vec::with_capacity(16);
-                v.segments(j0, cols, &mut segs);
-                for p in 0..kc {
-                    let (src, dst) = (v.x.add(v.off(pc + p)), panel.as_mut_ptr().add(p * NR));
-                    for &(t, s, n) in &segs {
-                        copy_f32(src.add(s), dst.add(t), n);
-                    }
-                    panel[p * NR + cols..(p + 1) * NR].fill(0.0);
-                }
-            }
-            BSrc::ShiftT(v) => {
-                // panel[p][j] = x[off(j0 + j) + src(pc + p)]: one 16-row gather per vector
-                // and pixel, stored in place. (Copying the rows out and transposing them
-                // was 19 % of a 16x20 weight gradient; A/B the gathers gained 2-8 % on the
-                // 7x10-16x20 layers.)
-                let mut segs = Vec::with_capacity(16);
-                v.segments(pc, kc, &mut segs);
-                let mut idx = [_mm512_setzero_si512(); NR / 16];
-                let mut msk = [0 as __mmask16; NR / 16];
-                for q in 0..NR / 16 {
-                    let lanes: [i32; 16] = std::array::from_fn(|l| {
-                        let j = 16 * q + l;
-                        if j < cols {
-                            i32::try_from(v.off(j0 + j)).expect("pack_b: view row offset over i32")
+                BSrc::ShiftT(v) => {
+                    // panel[p][j] = x[off(j0 + j) + src(pc + p)]: one 16-row gather per vector
+                    // and pixel, stored in place. (Copying the rows out and transposing them
+                    // was 19 % of a 16x20 weight gradient; A/B the gathers gained 2-8 % on the
+                    // 7x10-16x20 layers.)
+                    let mut segs = Vec::with_capacity(16);
+                    v.segments(pc, kc, &mut segs);
+                    let mut idx = [_mm512_setzero_si512(); NR / 16];
+                    let mut msk = [0 as __mmask16; NR / 16];
+                    for q in 0..NR / 16 {
+                        let lanes: [i32; 16] = std::array::from_fn(|l| {
+                            let j = 16 * q + l;
+                            if j < cols {
+                                i32::try_from(v.off(j0 + j))
+                                    .expect("pack_b: view row offset over i32")
+                            } else {
+                                0
+                            }
+                        });
+                        idx[q] = _mm512_loadu_si512(lanes.as_ptr() as *const _);
+                        let w = cols.saturating_sub(16 * q).min(16);
+                        msk[q] = if w == 16 {
+                            0xffff
                         } else {
-                            0
-                        }
-                    });
-                    idx[q] = _mm512_loadu_si512(lanes.as_ptr() as *const _);
-                    let w = cols.saturating_sub(16 * q).min(16);
-                    msk[q] = if w == 16 {
-                        0xffff
-                    } else {
-                        ((1u32 << w) - 1) as __mmask16
-                    };
-                }
-                let dst = panel.as_mut_ptr();
-                for &(t, s0, n) in &segs {
-                    for c in 0..n {
-                        let base = v.x.add(s0 + c);
-                        let d = dst.add((t + c) * NR);
-                        for q in 0..NR / 16 {
-                            let g = _mm512_mask_i32gather_ps::<4>(
-                                _mm512_setzero_ps(),
-                                msk[q],
-                                idx[q],
-                                base,
-                            );
-                            _mm512_storeu_ps(d.add(16 * q), g);
+                            ((1u32 << w) - 1) as __mmask16
+                        };
+                    }
+                    let dst = panel.as_mut_ptr();
+                    for &(t, s0, n) in &segs {
+                        for c in 0..n {
+                            let base = v.x.add(s0 + c);
+                            let d = dst.add((t + c) * NR);
+                            for q in 0..NR / 16 {
+                                let g = _mm512_mask_i32gather_ps::<4>(
+                                    _mm512_setzero_ps(),
+                                    msk[q],
+                                    idx[q],
+                                    base,
+                                );
+                                _mm512_storeu_ps(d.add(16 * q), g);
+                            }
                         }
                     }
                 }
@@ -733,29 +792,34 @@ unsafe fn pack_b(
 }
 
 /// `panel[p * NR + j] = rows[j * kc + p]` for `j < NR`, `p < kc` (16x16 register transposes).
+///
+/// # Safety
+/// AVX-512F is available; `rows` holds `NR x kc` floats and `panel` `kc x NR`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn transpose_rows_into_panel(rows: &[f32], kc: usize, panel: &mut [f32]) {
-    assert!(
-        rows.len() >= NR * kc && panel.len() >= NR * kc,
-        "transpose_rows_into_panel: buffers too small for kc {kc}"
-    );
-    let (src, dst) = (rows.as_ptr(), panel.as_mut_ptr());
-    for jb in 0..NR / 16 {
-        for pb in (0..kc).step_by(16) {
-            let w = 16.min(kc - pb);
-            let m: __mmask16 = if w == 16 {
-                0xffff
-            } else {
-                ((1u32 << w) - 1) as __mmask16
-            };
-            let mut r = [_mm512_setzero_ps(); 16];
-            for (i, ri) in r.iter_mut().enumerate() {
-                *ri = _mm512_maskz_loadu_ps(m, src.add((jb * 16 + i) * kc + pb));
-            }
-            let r = transpose16(r);
-            for (q, rq) in r.iter().enumerate().take(w) {
-                _mm512_storeu_ps(dst.add((pb + q) * NR + jb * 16), *rq);
+    unsafe {
+        assert!(
+            rows.len() >= NR * kc && panel.len() >= NR * kc,
+            "transpose_rows_into_panel: buffers too small for kc {kc}"
+        );
+        let (src, dst) = (rows.as_ptr(), panel.as_mut_ptr());
+        for jb in 0..NR / 16 {
+            for pb in (0..kc).step_by(16) {
+                let w = 16.min(kc - pb);
+                let m: __mmask16 = if w == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << w) - 1) as __mmask16
+                };
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, ri) in r.iter_mut().enumerate() {
+                    *ri = _mm512_maskz_loadu_ps(m, src.add((jb * 16 + i) * kc + pb));
+                }
+                let r = transpose16(r);
+                for (q, rq) in r.iter().enumerate().take(w) {
+                    _mm512_storeu_ps(dst.add((pb + q) * NR + jb * 16), *rq);
+                }
             }
         }
     }
@@ -807,6 +871,10 @@ pub(crate) fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
 ///
 /// Narrow tail panels (`nr <= 32`, `nr <= 16`) run a kernel with fewer column vectors, so
 /// they do not pay for the full 48-column tile.
+///
+/// # Safety
+/// AVX-512F is available; the panels hold `kc` steps of `MR` and `NR` floats; `c` is valid for
+/// `mr x nr` elements at its strides (64-byte aligned rows where `stream`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -822,16 +890,21 @@ unsafe fn kernel(
     beta: f32,
     stream: bool,
 ) {
-    if nr > 32 {
-        kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
-    } else if nr > 16 {
-        kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
-    } else {
-        kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
+    unsafe {
+        if nr > 32 {
+            kernel_nv::<3>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
+        } else if nr > 16 {
+            kernel_nv::<2>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
+        } else {
+            kernel_nv::<1>(kc, a, b, c, rsc, mr, nr, alpha, beta, stream)
+        }
     }
 }
 
 /// [`kernel`] over the first `NV` 16-column vectors of the panel (`nr <= 16 NV`).
+///
+/// # Safety
+/// As for [`kernel`], with `nr <= 16 NV`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -848,62 +921,64 @@ unsafe fn kernel_nv<const NV: usize>(
     beta: f32,
     stream: bool,
 ) {
-    debug_assert!(nr <= 16 * NV && NV <= NR / 16);
-    // The c tile is read (beta != 0) and written after the loop: fetch its lines now, so
-    // their latency hides behind the products. Streamed tiles are neither read nor cached.
-    if !stream {
-        for i in 0..mr {
-            for v in 0..NV {
-                _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
+    unsafe {
+        debug_assert!(nr <= 16 * NV && NV <= NR / 16);
+        // The c tile is read (beta != 0) and written after the loop: fetch its lines now, so
+        // their latency hides behind the products. Streamed tiles are neither read nor cached.
+        if !stream {
+            for i in 0..mr {
+                for v in 0..NV {
+                    _mm_prefetch::<_MM_HINT_T0>(c.add(i * rsc + 16 * v) as *const i8);
+                }
             }
         }
-    }
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-    let (mut a, mut b) = (a, b);
-    for _ in 0..kc {
-        let mut bv = [_mm512_setzero_ps(); NV];
-        for (v, x) in bv.iter_mut().enumerate() {
-            *x = _mm512_loadu_ps(b.add(16 * v));
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        let (mut a, mut b) = (a, b);
+        for _ in 0..kc {
+            let mut bv = [_mm512_setzero_ps(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = _mm512_loadu_ps(b.add(16 * v));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.add(i));
+                for v in 0..NV {
+                    row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+                }
+            }
+            a = a.add(MR);
+            b = b.add(NR);
         }
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_ps(*a.add(i));
-            for v in 0..NV {
-                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
-            }
-        }
-        a = a.add(MR);
-        b = b.add(NR);
-    }
-    let alphav = _mm512_set1_ps(alpha);
-    let betav = _mm512_set1_ps(beta);
-    let mut masks = [0 as __mmask16; NV];
-    for (v, m) in masks.iter_mut().enumerate() {
-        let w = nr.saturating_sub(16 * v).min(16);
-        *m = if w == 16 {
-            0xffff
-        } else {
-            ((1u32 << w) - 1) as __mmask16
-        };
-    }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        let cr = c.add(i * rsc);
-        for v in 0..NV {
-            let m = masks[v];
-            if m == 0 {
-                continue;
-            }
-            let p = cr.add(16 * v);
-            if stream && m == 0xffff && (p as usize).is_multiple_of(64) {
-                _mm512_stream_ps(p, _mm512_mul_ps(alphav, row[v]));
-                continue;
-            }
-            let r = if beta == 0.0 {
-                _mm512_mul_ps(alphav, row[v])
+        let alphav = _mm512_set1_ps(alpha);
+        let betav = _mm512_set1_ps(beta);
+        let mut masks = [0 as __mmask16; NV];
+        for (v, m) in masks.iter_mut().enumerate() {
+            let w = nr.saturating_sub(16 * v).min(16);
+            *m = if w == 16 {
+                0xffff
             } else {
-                let old = _mm512_maskz_loadu_ps(m, p);
-                _mm512_fmadd_ps(alphav, row[v], _mm512_mul_ps(betav, old))
+                ((1u32 << w) - 1) as __mmask16
             };
-            _mm512_mask_storeu_ps(p, m, r);
+        }
+        for (i, row) in acc.iter().enumerate().take(mr) {
+            let cr = c.add(i * rsc);
+            for v in 0..NV {
+                let m = masks[v];
+                if m == 0 {
+                    continue;
+                }
+                let p = cr.add(16 * v);
+                if stream && m == 0xffff && (p as usize).is_multiple_of(64) {
+                    _mm512_stream_ps(p, _mm512_mul_ps(alphav, row[v]));
+                    continue;
+                }
+                let r = if beta == 0.0 {
+                    _mm512_mul_ps(alphav, row[v])
+                } else {
+                    let old = _mm512_maskz_loadu_ps(m, p);
+                    _mm512_fmadd_ps(alphav, row[v], _mm512_mul_ps(betav, old))
+                };
+                _mm512_mask_storeu_ps(p, m, r);
+            }
         }
     }
 }
@@ -936,6 +1011,10 @@ const RKC_AVX2: usize = 256;
 
 /// `c[i, 0..nr] += sum_p rows[i][p] * b[p * RN + 0..nr]` for `i < mr`: the `a` operand read
 /// straight from `RR` row pointers (unit stride along the depth), no packing.
+///
+/// # Safety
+/// AVX-512F is available; each of the `mr` row pointers is valid for `kc` reads, `b` for `kc x
+/// RN`, `c` for `mr x nr` at its row stride.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -948,32 +1027,34 @@ unsafe fn kernel_rows(
     mr: usize,
     nr: usize,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 4]; RR];
-    let mut b = b;
-    for p in 0..kc {
-        let bv = [
-            _mm512_loadu_ps(b),
-            _mm512_loadu_ps(b.add(16)),
-            _mm512_loadu_ps(b.add(32)),
-            _mm512_loadu_ps(b.add(48)),
-        ];
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_ps(*rows[i].add(p));
-            for v in 0..4 {
-                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); 4]; RR];
+        let mut b = b;
+        for p in 0..kc {
+            let bv = [
+                _mm512_loadu_ps(b),
+                _mm512_loadu_ps(b.add(16)),
+                _mm512_loadu_ps(b.add(32)),
+                _mm512_loadu_ps(b.add(48)),
+            ];
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*rows[i].add(p));
+                for v in 0..4 {
+                    row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+                }
             }
+            b = b.add(RN);
         }
-        b = b.add(RN);
-    }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        for (v, r) in row.iter().enumerate() {
-            let w = nr.saturating_sub(16 * v).min(16);
-            if w == 0 {
-                continue;
+        for (i, row) in acc.iter().enumerate().take(mr) {
+            for (v, r) in row.iter().enumerate() {
+                let w = nr.saturating_sub(16 * v).min(16);
+                if w == 0 {
+                    continue;
+                }
+                let m = ((1u32 << w) - 1) as __mmask16;
+                let p = c.add(i * ldc + 16 * v);
+                _mm512_mask_storeu_ps(p, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, p), *r));
             }
-            let m = ((1u32 << w) - 1) as __mmask16;
-            let p = c.add(i * ldc + 16 * v);
-            _mm512_mask_storeu_ps(p, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, p), *r));
         }
     }
 }
@@ -983,6 +1064,10 @@ unsafe fn kernel_rows(
 /// strip's 16 columns of `b` are read whatever `w`; `b` is the strip's own block of
 /// [`pack_rows_b_nchw_avx2`]). Each element sums its products in the same order as
 /// AVX-512's.
+///
+/// # Safety
+/// AVX2 and FMA are available; each of the `mr` row pointers is valid for `kc` reads, `b` for
+/// `kc x STRIP`, `c` for `mr x w` at its row stride.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn kernel_rows_avx2(
@@ -994,34 +1079,39 @@ unsafe fn kernel_rows_avx2(
     mr: usize,
     w: usize,
 ) {
-    let mut acc = [[_mm256_setzero_ps(); 2]; RR];
-    let mut bs = b;
-    for p in 0..kc {
-        let bv = [_mm256_loadu_ps(bs), _mm256_loadu_ps(bs.add(8))];
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm256_broadcast_ss(&*rows[i].add(p));
-            row[0] = _mm256_fmadd_ps(av, bv[0], row[0]);
-            row[1] = _mm256_fmadd_ps(av, bv[1], row[1]);
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; RR];
+        let mut bs = b;
+        for p in 0..kc {
+            let bv = [_mm256_loadu_ps(bs), _mm256_loadu_ps(bs.add(8))];
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*rows[i].add(p));
+                row[0] = _mm256_fmadd_ps(av, bv[0], row[0]);
+                row[1] = _mm256_fmadd_ps(av, bv[1], row[1]);
+            }
+            bs = bs.add(STRIP);
         }
-        bs = bs.add(STRIP);
-    }
-    for (i, row) in acc.iter().enumerate().take(mr) {
-        let p = c.add(i * ldc);
-        if w == 16 {
-            _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), row[0]));
-            _mm256_storeu_ps(p.add(8), _mm256_add_ps(_mm256_loadu_ps(p.add(8)), row[1]));
-        } else {
-            let mut v = [0.0f32; 16];
-            _mm256_storeu_ps(v.as_mut_ptr(), row[0]);
-            _mm256_storeu_ps(v.as_mut_ptr().add(8), row[1]);
-            for (j, x) in v.iter().enumerate().take(w) {
-                *p.add(j) += *x;
+        for (i, row) in acc.iter().enumerate().take(mr) {
+            let p = c.add(i * ldc);
+            if w == 16 {
+                _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), row[0]));
+                _mm256_storeu_ps(p.add(8), _mm256_add_ps(_mm256_loadu_ps(p.add(8)), row[1]));
+            } else {
+                let mut v = [0.0f32; 16];
+                _mm256_storeu_ps(v.as_mut_ptr(), row[0]);
+                _mm256_storeu_ps(v.as_mut_ptr().add(8), row[1]);
+                for (j, x) in v.iter().enumerate().take(w) {
+                    *p.add(j) += *x;
+                }
             }
         }
     }
 }
 
 /// [`kernel_rows`] in plain Rust (the tests' reference; the same sums in the same order).
+///
+/// # Safety
+/// As for [`kernel_rows`], without the AVX-512 requirement.
 #[cfg(target_arch = "x86_64")]
 unsafe fn kernel_rows_scalar(
     kc: usize,
@@ -1032,13 +1122,15 @@ unsafe fn kernel_rows_scalar(
     mr: usize,
     nr: usize,
 ) {
-    for (i, row) in rows.iter().enumerate().take(mr) {
-        for j in 0..nr {
-            let mut acc = 0.0f32;
-            for p in 0..kc {
-                acc = (*row.add(p)).mul_add(*b.add(p * RN + j), acc);
+    unsafe {
+        for (i, row) in rows.iter().enumerate().take(mr) {
+            for j in 0..nr {
+                let mut acc = 0.0f32;
+                for p in 0..kc {
+                    acc = (*row.add(p)).mul_add(*b.add(p * RN + j), acc);
+                }
+                *c.add(i * ldc + j) += acc;
             }
-            *c.add(i * ldc + j) += acc;
         }
     }
 }
@@ -1070,6 +1162,9 @@ unsafe impl Sync for RowsA {}
 /// medians of 10-14: +3-12 % on six 3x3 weight gradients, +17 % and +32 % on the 224x320
 /// and 128x160 stems: the scalar one, with its stores 256 bytes apart, was 10 % of the
 /// 64->64 56x80 layer's samples.)
+///
+/// # Safety
+/// As for [`pack_rows_b_nchw`], and AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pack_rows_b_nchw_avx2(
@@ -1078,45 +1173,47 @@ unsafe fn pack_rows_b_nchw_avx2(
     (pc, kc, rkc): (usize, usize, usize),
     bp: &mut [f32],
 ) {
-    let m_pad = m.next_multiple_of(RN);
-    assert!(
-        bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
-        "pack_rows_b_nchw_avx2: panel too small"
-    );
-    for i0 in (0..m_pad).step_by(8) {
-        let (q, c0) = (i0 / RN, i0 % RN);
-        let panel = bp
-            .as_mut_ptr()
-            .add(q * rkc * RN + (c0 / STRIP) * rkc * STRIP + c0 % STRIP);
-        let rows = m.saturating_sub(i0).min(8);
-        let mut p = 0;
-        while p < kc {
-            let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
-            let run = (pitch - ox).min(kc - p);
-            let mut t = 0;
-            while t < run {
-                let x = ox + t;
-                if rows == 8 && x + 8 <= ow && t + 8 <= run {
-                    let r: [__m256; 8] = std::array::from_fn(|j| {
-                        _mm256_loadu_ps(ptr.add((i0 + j) * l + oy * ow + x))
-                    });
-                    for (u, v) in crate::shift_gemm_t::transpose8(r).iter().enumerate() {
-                        _mm256_storeu_ps(panel.add((p + t + u) * STRIP), *v);
+    unsafe {
+        let m_pad = m.next_multiple_of(RN);
+        assert!(
+            bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
+            "pack_rows_b_nchw_avx2: panel too small"
+        );
+        for i0 in (0..m_pad).step_by(8) {
+            let (q, c0) = (i0 / RN, i0 % RN);
+            let panel = bp
+                .as_mut_ptr()
+                .add(q * rkc * RN + (c0 / STRIP) * rkc * STRIP + c0 % STRIP);
+            let rows = m.saturating_sub(i0).min(8);
+            let mut p = 0;
+            while p < kc {
+                let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
+                let run = (pitch - ox).min(kc - p);
+                let mut t = 0;
+                while t < run {
+                    let x = ox + t;
+                    if rows == 8 && x + 8 <= ow && t + 8 <= run {
+                        let r: [__m256; 8] = std::array::from_fn(|j| {
+                            _mm256_loadu_ps(ptr.add((i0 + j) * l + oy * ow + x))
+                        });
+                        for (u, v) in crate::shift_gemm_t::transpose8(r).iter().enumerate() {
+                            _mm256_storeu_ps(panel.add((p + t + u) * STRIP), *v);
+                        }
+                        t += 8;
+                    } else {
+                        let d = panel.add((p + t) * STRIP);
+                        for j in 0..8 {
+                            *d.add(j) = if j < rows && x < ow {
+                                *ptr.add((i0 + j) * l + oy * ow + x)
+                            } else {
+                                0.0
+                            };
+                        }
+                        t += 1;
                     }
-                    t += 8;
-                } else {
-                    let d = panel.add((p + t) * STRIP);
-                    for j in 0..8 {
-                        *d.add(j) = if j < rows && x < ow {
-                            *ptr.add((i0 + j) * l + oy * ow + x)
-                        } else {
-                            0.0
-                        };
-                    }
-                    t += 1;
                 }
+                p += run;
             }
-            p += run;
         }
     }
 }
@@ -1124,6 +1221,9 @@ unsafe fn pack_rows_b_nchw_avx2(
 /// [`pack_rows_b`] in plain Rust from an NCHW image `(ptr, l, ow, pitch)` (`[m, l]`, rows of
 /// `ow`): wide columns `pc..pc + kc` (of `pitch` per output row), zero at `ox >= ow`, in
 /// panels `rkc` deep.
+///
+/// # Safety
+/// The image holds `m` rows of `l` floats; `bp` holds the panels of `kc` wide columns.
 #[cfg(target_arch = "x86_64")]
 unsafe fn pack_rows_b_nchw(
     (ptr, l, ow, pitch): (*const f32, usize, usize, usize),
@@ -1131,28 +1231,30 @@ unsafe fn pack_rows_b_nchw(
     (pc, kc, rkc): (usize, usize, usize),
     bp: &mut [f32],
 ) {
-    let m_pad = m.next_multiple_of(RN);
-    assert!(
-        bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
-        "pack_rows_b_nchw: panel too small"
-    );
-    for i in 0..m_pad {
-        let (q, c) = (i / RN, i % RN);
-        let panel = &mut bp[q * rkc * RN..];
-        if i >= m {
-            (0..kc).for_each(|p| panel[p * RN + c] = 0.0);
-            continue;
-        }
-        let row = std::slice::from_raw_parts(ptr.add(i * l), l);
-        // Output row by output row: its ow pixels, then its pitch - ow zeros.
-        let mut p = 0;
-        while p < kc {
-            let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
-            let n = (pitch - ox).min(kc - p);
-            for (t, dst) in (p..p + n).zip(ox..) {
-                panel[t * RN + c] = if dst < ow { row[oy * ow + dst] } else { 0.0 };
+    unsafe {
+        let m_pad = m.next_multiple_of(RN);
+        assert!(
+            bp.len() >= m_pad * rkc && kc <= rkc && pitch >= ow,
+            "pack_rows_b_nchw: panel too small"
+        );
+        for i in 0..m_pad {
+            let (q, c) = (i / RN, i % RN);
+            let panel = &mut bp[q * rkc * RN..];
+            if i >= m {
+                (0..kc).for_each(|p| panel[p * RN + c] = 0.0);
+                continue;
             }
-            p += n;
+            let row = std::slice::from_raw_parts(ptr.add(i * l), l);
+            // Output row by output row: its ow pixels, then its pitch - ow zeros.
+            let mut p = 0;
+            while p < kc {
+                let (oy, ox) = ((pc + p) / pitch, (pc + p) % pitch);
+                let n = (pitch - ox).min(kc - p);
+                for (t, dst) in (p..p + n).zip(ox..) {
+                    panel[t * RN + c] = if dst < ow { row[oy * ow + dst] } else { 0.0 };
+                }
+                p += n;
+            }
         }
     }
 }
@@ -1178,101 +1280,103 @@ pub(crate) unsafe fn shift_rows_gemm(
     ct: *mut f32,
     level: crate::simd::Level,
 ) {
-    assert_eq!(
-        v.row_len, v.pitch,
-        "shift_rows_gemm: the view must be wide (contiguous image columns)"
-    );
-    #[cfg(target_arch = "x86_64")]
-    {
-        use crate::simd::Level;
-        let (rows, ic) = (v.rows, v.img_cols);
-        if rows == 0 || m == 0 || ic == 0 {
-            return;
-        }
-        let lda = nimg * ic;
-        let rkc = if level == Level::Avx512 {
-            RKC
-        } else {
-            RKC_AVX2
-        };
-        let threads = rayon::current_num_threads().clamp(1, lda.div_ceil(rkc));
-        let shares = depth_shares(nimg, ic, threads, rkc);
-        let m_pad = m.next_multiple_of(RN);
-        // Accumulated into by the kernels.
-        let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
-        let (cp, pp, vv) = (ct as usize, partial.as_mut_ptr() as usize, *v);
-        let shares = &shares;
-        assert!(
-            matches!(a, RowsA::Wide(_)) == (level == Level::Avx512),
-            "shift_rows_gemm: wide rows are for AVX-512, NCHW ones for the other levels"
+    unsafe {
+        assert_eq!(
+            v.row_len, v.pitch,
+            "shift_rows_gemm: the view must be wide (contiguous image columns)"
         );
-        (0..threads).into_par_iter().for_each(|t| {
-            // Thread 0 accumulates into ct, the others into their partial buffers.
-            let ct = if t == 0 {
-                cp as *mut f32
+        #[cfg(target_arch = "x86_64")]
+        {
+            use crate::simd::Level;
+            let (rows, ic) = (v.rows, v.img_cols);
+            if rows == 0 || m == 0 || ic == 0 {
+                return;
+            }
+            let lda = nimg * ic;
+            let rkc = if level == Level::Avx512 {
+                RKC
             } else {
-                (pp as *mut f32).add((t - 1) * rows * m)
+                RKC_AVX2
             };
-            // b panels of one depth block: [m_pad / RN][rkc][RN], a transposed, zero padded
-            // (the packing writes every element the kernels read).
-            let mut bp = scratch::take(m_pad * rkc);
-            for &(img, pc, kc) in &shares[t] {
-                match a {
-                    RowsA::Wide(a) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
-                    RowsA::Nchw { ptr, ow } => {
-                        let l = ic / vv.pitch * ow;
-                        let src = (ptr.add(img * m * l), l, ow, vv.pitch);
-                        if level == Level::Avx2Fma {
-                            pack_rows_b_nchw_avx2(src, m, (pc, kc, rkc), &mut bp)
-                        } else {
-                            pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
-                        }
-                    }
-                }
-                let base = vv.x.add(img * vv.img_stride + pc);
-                // Rows past the end repeat the last one (computed, not stored).
-                let row_ptrs = |rg: usize| -> [*const f32; RR] {
-                    std::array::from_fn(|i| base.add(vv.off((rg + i).min(rows - 1))))
+            let threads = rayon::current_num_threads().clamp(1, lda.div_ceil(rkc));
+            let shares = depth_shares(nimg, ic, threads, rkc);
+            let m_pad = m.next_multiple_of(RN);
+            // Accumulated into by the kernels.
+            let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
+            let (cp, pp, vv) = (ct as usize, partial.as_mut_ptr() as usize, *v);
+            let shares = &shares;
+            assert!(
+                matches!(a, RowsA::Wide(_)) == (level == Level::Avx512),
+                "shift_rows_gemm: wide rows are for AVX-512, NCHW ones for the other levels"
+            );
+            (0..threads).into_par_iter().for_each(|t| {
+                // Thread 0 accumulates into ct, the others into their partial buffers.
+                let ct = if t == 0 {
+                    cp as *mut f32
+                } else {
+                    (pp as *mut f32).add((t - 1) * rows * m)
                 };
-                for q in 0..m_pad / RN {
-                    let b = bp.as_ptr().add(q * rkc * RN);
-                    let nr = RN.min(m - q * RN);
-                    match level {
-                        Level::Avx512 => {
-                            for rg in (0..rows).step_by(RR) {
-                                let c = ct.add(rg * m + q * RN);
-                                kernel_rows(kc, &row_ptrs(rg), b, c, m, RR.min(rows - rg), nr);
+                // b panels of one depth block: [m_pad / RN][rkc][RN], a transposed, zero padded
+                // (the packing writes every element the kernels read).
+                let mut bp = scratch::take(m_pad * rkc);
+                for &(img, pc, kc) in &shares[t] {
+                    match a {
+                        RowsA::Wide(a) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
+                        RowsA::Nchw { ptr, ow } => {
+                            let l = ic / vv.pitch * ow;
+                            let src = (ptr.add(img * m * l), l, ow, vv.pitch);
+                            if level == Level::Avx2Fma {
+                                pack_rows_b_nchw_avx2(src, m, (pc, kc, rkc), &mut bp)
+                            } else {
+                                pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
                             }
                         }
-                        _ => {
-                            // Strip by strip over all the rows: a strip's 16 columns of the
-                            // panel (rkc lines) stay in L1.
-                            for j0 in (0..nr).step_by(16) {
-                                let w = (nr - j0).min(16);
+                    }
+                    let base = vv.x.add(img * vv.img_stride + pc);
+                    // Rows past the end repeat the last one (computed, not stored).
+                    let row_ptrs = |rg: usize| -> [*const f32; RR] {
+                        std::array::from_fn(|i| base.add(vv.off((rg + i).min(rows - 1))))
+                    };
+                    for q in 0..m_pad / RN {
+                        let b = bp.as_ptr().add(q * rkc * RN);
+                        let nr = RN.min(m - q * RN);
+                        match level {
+                            Level::Avx512 => {
                                 for rg in (0..rows).step_by(RR) {
-                                    let c = ct.add(rg * m + q * RN + j0);
-                                    let (rp, mr) = (row_ptrs(rg), RR.min(rows - rg));
-                                    if level == Level::Avx2Fma {
-                                        // The strip's own rkc x 16 block.
-                                        let bs = b.add(j0 * rkc);
-                                        kernel_rows_avx2(kc, &rp, bs, c, m, mr, w);
-                                    } else {
-                                        kernel_rows_scalar(kc, &rp, b.add(j0), c, m, mr, w);
+                                    let c = ct.add(rg * m + q * RN);
+                                    kernel_rows(kc, &row_ptrs(rg), b, c, m, RR.min(rows - rg), nr);
+                                }
+                            }
+                            _ => {
+                                // Strip by strip over all the rows: a strip's 16 columns of the
+                                // panel (rkc lines) stay in L1.
+                                for j0 in (0..nr).step_by(16) {
+                                    let w = (nr - j0).min(16);
+                                    for rg in (0..rows).step_by(RR) {
+                                        let c = ct.add(rg * m + q * RN + j0);
+                                        let (rp, mr) = (row_ptrs(rg), RR.min(rows - rg));
+                                        if level == Level::Avx2Fma {
+                                            // The strip's own rkc x 16 block.
+                                            let bs = b.add(j0 * rkc);
+                                            kernel_rows_avx2(kc, &rp, bs, c, m, mr, w);
+                                        } else {
+                                            kernel_rows_scalar(kc, &rp, b.add(j0), c, m, mr, w);
+                                        }
                                     }
                                 }
                             }
                         }
                     }
                 }
-            }
-            scratch::give(bp);
-        });
-        add_partials(std::slice::from_raw_parts_mut(ct, rows * m), partial);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (v, nimg, a, m, ct, level);
-        unreachable!("shift_rows_gemm without AVX-512");
+                scratch::give(bp);
+            });
+            add_partials(std::slice::from_raw_parts_mut(ct, rows * m), partial);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (v, nimg, a, m, ct, level);
+            unreachable!("shift_rows_gemm without AVX-512");
+        }
     }
 }
 
@@ -1310,30 +1414,36 @@ fn depth_shares(
 
 /// `bp[q][p][c] = a[(q RN + c) * lda + p]` for `p < kc` (zero for rows `>= m`): `RN`-column
 /// panels of `a^T`, through 16x16 register transposes.
+///
+/// # Safety
+/// AVX-512F is available; `a` holds `m` rows `lda` apart of at least `kc` floats; `bp` holds
+/// the panels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_rows_b(a: *const f32, lda: usize, m: usize, kc: usize, bp: &mut [f32]) {
-    let m_pad = m.next_multiple_of(RN);
-    assert!(
-        bp.len() >= m_pad * RKC && kc <= RKC,
-        "pack_rows_b: panel too small"
-    );
-    let dst = bp.as_mut_ptr();
-    for i0 in (0..m_pad).step_by(16) {
-        let (q, c0) = (i0 / RN, i0 % RN);
-        let panel = dst.add(q * RKC * RN + c0);
-        for p0 in (0..kc).step_by(16) {
-            let w = 16.min(kc - p0);
-            let lm = ((1u32 << w) - 1) as __mmask16;
-            let mut r = [_mm512_setzero_ps(); 16];
-            for (i, ri) in r.iter_mut().enumerate() {
-                if i0 + i < m {
-                    *ri = _mm512_maskz_loadu_ps(lm, a.add((i0 + i) * lda + p0));
+    unsafe {
+        let m_pad = m.next_multiple_of(RN);
+        assert!(
+            bp.len() >= m_pad * RKC && kc <= RKC,
+            "pack_rows_b: panel too small"
+        );
+        let dst = bp.as_mut_ptr();
+        for i0 in (0..m_pad).step_by(16) {
+            let (q, c0) = (i0 / RN, i0 % RN);
+            let panel = dst.add(q * RKC * RN + c0);
+            for p0 in (0..kc).step_by(16) {
+                let w = 16.min(kc - p0);
+                let lm = ((1u32 << w) - 1) as __mmask16;
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, ri) in r.iter_mut().enumerate() {
+                    if i0 + i < m {
+                        *ri = _mm512_maskz_loadu_ps(lm, a.add((i0 + i) * lda + p0));
+                    }
                 }
-            }
-            let r = transpose16(r);
-            for (p, rp) in r.iter().enumerate().take(w) {
-                _mm512_storeu_ps(panel.add((p0 + p) * RN), *rp);
+                let r = transpose16(r);
+                for (p, rp) in r.iter().enumerate().take(w) {
+                    _mm512_storeu_ps(panel.add((p0 + p) * RN), *rp);
+                }
             }
         }
     }
@@ -1355,13 +1465,22 @@ unsafe impl Sync for PackedA {}
 
 impl PackedA {
     /// Panels of rows `row..` (a multiple of `MR`) in the depth block at `pc` (depth `kc`).
+    ///
+    /// # Safety
+    /// `pc` is a depth block and `row` a row of the packed matrix (so the pointer stays inside
+    /// it).
     pub(crate) unsafe fn block(&self, pc: usize, kc: usize, row: usize) -> *const f32 {
-        debug_assert!(pc.is_multiple_of(KC) && row.is_multiple_of(MR));
-        self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
+        unsafe {
+            debug_assert!(pc.is_multiple_of(KC) && row.is_multiple_of(MR));
+            self.ptr.add(pc * self.m_pad + (row / MR) * kc * MR)
+        }
     }
 }
 
 /// Packs all of `a` (`m x k`) in the [`PackedA`] layout, in parallel over depth blocks.
+///
+/// # Safety
+/// AVX-512F is available; `a` at strides `rsa`, `csa` holds `m x k` floats.
 pub(crate) unsafe fn prepack_a(
     m: usize,
     k: usize,
@@ -1395,6 +1514,10 @@ pub(crate) unsafe fn prepack_a(
 
 /// Single-threaded `c = alpha a b + beta c` with `c` row-major (row stride `rsc`); `stream`:
 /// written with non-temporal stores where `beta` is 0 and `k` is one depth block.
+///
+/// # Safety
+/// AVX-512F is available; `a`, `b` and `c` describe valid `m x k`, `k x n` and `m x n` operands
+/// at their strides, `c` aliasing neither.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn sgemm_st(
@@ -1412,113 +1535,115 @@ unsafe fn sgemm_st(
     pre: Option<PackedA>,
     stream: bool,
 ) {
-    let (j_begin, j_end) = n;
-    let (k_begin, k_end) = k;
-    // Column blocks of (nearly) equal width, so no thin last block repeats the a packing.
-    let ncols = j_end - j_begin;
-    let nc_step = ncols
-        .div_ceil(ncols.div_ceil(NC))
-        .next_multiple_of(NR)
-        .min(NC);
-    // Packing buffers sized to the problem, so small products do not pay for full blocks.
-    let kmax = KC.min(k_end - k_begin);
-    // Pooled (dirty) buffers: the packing writes every element a kernel reads, padding
-    // included, so no zero fill is needed.
-    let mut pa = if pre.is_some() {
-        scratch::Buf::default()
-    } else {
-        scratch::take(MC.min(m.next_multiple_of(MR)) * kmax)
-    };
-    let mut pb = scratch::take(kmax * nc_step.min(ncols.next_multiple_of(NR)));
-    let mut tbuf = if matches!(b, BSrc::ColsT(_)) {
-        scratch::take(NR * kmax)
-    } else {
-        scratch::Buf::default()
-    };
-    // Steps in loop order: (jc, pc, ic); the last row block's kernels prefetch the input lines
-    // the next b block gathers.
-    let mut pf = Prefetch::new();
-    let mut b_lines = Vec::new();
-    let stream = stream && beta == 0.0 && k_end - k_begin <= KC;
-    let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
-        if pc + KC < k_end {
-            Some((jc, pc + KC))
-        } else if jc + nc_step < j_end {
-            Some((jc + nc_step, k_begin))
+    unsafe {
+        let (j_begin, j_end) = n;
+        let (k_begin, k_end) = k;
+        // Column blocks of (nearly) equal width, so no thin last block repeats the a packing.
+        let ncols = j_end - j_begin;
+        let nc_step = ncols
+            .div_ceil(ncols.div_ceil(NC))
+            .next_multiple_of(NR)
+            .min(NC);
+        // Packing buffers sized to the problem, so small products do not pay for full blocks.
+        let kmax = KC.min(k_end - k_begin);
+        // Pooled (dirty) buffers: the packing writes every element a kernel reads, padding
+        // included, so no zero fill is needed.
+        let mut pa = if pre.is_some() {
+            scratch::Buf::default()
         } else {
-            None
-        }
-    };
-    for jc in (j_begin..j_end).step_by(nc_step) {
-        let nc = nc_step.min(j_end - jc);
-        for pc in (k_begin..k_end).step_by(KC) {
-            let kc = KC.min(k_end - pc);
-            let beta_eff = if pc == k_begin { beta } else { 1.0 };
-            pack_b(b, pc, kc, jc, nc, &mut pb, &mut tbuf);
-            // Input lines of the next b block (only the im2col views gather).
-            b_lines.clear();
-            if let Some((jn, pn)) = next_b(jc, pc) {
-                let (kn, nn) = (KC.min(k_end - pn), nc_step.min(j_end - jn));
-                match *b {
-                    // Contiguous streams: the hardware prefetcher follows them.
-                    BSrc::Mat { .. } | BSrc::Shift(_) | BSrc::ShiftT(_) => {}
-                    BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
-                }
+            scratch::take(MC.min(m.next_multiple_of(MR)) * kmax)
+        };
+        let mut pb = scratch::take(kmax * nc_step.min(ncols.next_multiple_of(NR)));
+        let mut tbuf = if matches!(b, BSrc::ColsT(_)) {
+            scratch::take(NR * kmax)
+        } else {
+            scratch::Buf::default()
+        };
+        // Steps in loop order: (jc, pc, ic); the last row block's kernels prefetch the input lines
+        // the next b block gathers.
+        let mut pf = Prefetch::new();
+        let mut b_lines = Vec::new();
+        let stream = stream && beta == 0.0 && k_end - k_begin <= KC;
+        let next_b = |jc: usize, pc: usize| -> Option<(usize, usize)> {
+            if pc + KC < k_end {
+                Some((jc, pc + KC))
+            } else if jc + nc_step < j_end {
+                Some((jc + nc_step, k_begin))
+            } else {
+                None
             }
-            for ic in (0..m).step_by(MC) {
-                let mc = MC.min(m - ic);
-                // Panels of this row block: prepacked for the whole product, or packed now.
-                let pa_blk: *const f32 = match pre {
-                    Some(pk) => pk.block(pc, kc, pk.row0 + ic),
-                    None => {
-                        pack_a(
-                            mc,
-                            kc,
-                            a.offset(ic as isize * rsa + pc as isize * csa),
-                            rsa,
-                            csa,
-                            &mut pa,
-                        );
-                        pa.as_ptr()
-                    }
-                };
-                // (No hints for the next a block: A/B, dropping them gained 1-4 % on 9 of 10
-                // small-map products that packed a per block, lost 3 % on the tenth, and changed
-                // nothing elsewhere.)
-                pf.lines.clear();
-                if ic + MC >= m {
-                    pf.lines.append(&mut b_lines);
-                }
-                pf.reset(mc.div_ceil(MR) * nc.div_ceil(NR));
-                for jr in (0..nc).step_by(NR) {
-                    let bp = pb.as_ptr().add((jr / NR) * kc * NR);
-                    for ir in (0..mc).step_by(MR) {
-                        let ap = pa_blk.add((ir / MR) * kc * MR);
-                        let cp = c.add((ic + ir) * rsc + jc + jr);
-                        pf.issue();
-                        kernel(
-                            kc,
-                            ap,
-                            bp,
-                            cp,
-                            rsc,
-                            MR.min(mc - ir),
-                            NR.min(nc - jr),
-                            alpha,
-                            beta_eff,
-                            stream,
-                        );
+        };
+        for jc in (j_begin..j_end).step_by(nc_step) {
+            let nc = nc_step.min(j_end - jc);
+            for pc in (k_begin..k_end).step_by(KC) {
+                let kc = KC.min(k_end - pc);
+                let beta_eff = if pc == k_begin { beta } else { 1.0 };
+                pack_b(b, pc, kc, jc, nc, &mut pb, &mut tbuf);
+                // Input lines of the next b block (only the im2col views gather).
+                b_lines.clear();
+                if let Some((jn, pn)) = next_b(jc, pc) {
+                    let (kn, nn) = (KC.min(k_end - pn), nc_step.min(j_end - jn));
+                    match *b {
+                        // Contiguous streams: the hardware prefetcher follows them.
+                        BSrc::Mat { .. } | BSrc::Shift(_) | BSrc::ShiftT(_) => {}
+                        BSrc::ColsT(v) => v.input_lines((jn, jn + nn), (pn, pn + kn), &mut b_lines),
                     }
                 }
+                for ic in (0..m).step_by(MC) {
+                    let mc = MC.min(m - ic);
+                    // Panels of this row block: prepacked for the whole product, or packed now.
+                    let pa_blk: *const f32 = match pre {
+                        Some(pk) => pk.block(pc, kc, pk.row0 + ic),
+                        None => {
+                            pack_a(
+                                mc,
+                                kc,
+                                a.offset(ic as isize * rsa + pc as isize * csa),
+                                rsa,
+                                csa,
+                                &mut pa,
+                            );
+                            pa.as_ptr()
+                        }
+                    };
+                    // (No hints for the next a block: A/B, dropping them gained 1-4 % on 9 of 10
+                    // small-map products that packed a per block, lost 3 % on the tenth, and changed
+                    // nothing elsewhere.)
+                    pf.lines.clear();
+                    if ic + MC >= m {
+                        pf.lines.append(&mut b_lines);
+                    }
+                    pf.reset(mc.div_ceil(MR) * nc.div_ceil(NR));
+                    for jr in (0..nc).step_by(NR) {
+                        let bp = pb.as_ptr().add((jr / NR) * kc * NR);
+                        for ir in (0..mc).step_by(MR) {
+                            let ap = pa_blk.add((ir / MR) * kc * MR);
+                            let cp = c.add((ic + ir) * rsc + jc + jr);
+                            pf.issue();
+                            kernel(
+                                kc,
+                                ap,
+                                bp,
+                                cp,
+                                rsc,
+                                MR.min(mc - ir),
+                                NR.min(nc - jr),
+                                alpha,
+                                beta_eff,
+                                stream,
+                            );
+                        }
+                    }
+                }
             }
         }
+        if stream {
+            _mm_sfence();
+        }
+        scratch::give(pa);
+        scratch::give(pb);
+        scratch::give(tbuf);
     }
-    if stream {
-        _mm_sfence();
-    }
-    scratch::give(pa);
-    scratch::give(pb);
-    scratch::give(tbuf);
 }
 
 /// `c += p` for each `c.len()`-long part `p` of `partials` (threads' partial sums), in
@@ -1552,22 +1677,24 @@ pub(crate) unsafe fn sgemm(
     beta: f32,
     c: *mut f32,
 ) {
-    sgemm_src(
-        m,
-        k,
-        n,
-        alpha,
-        a,
-        rsa,
-        csa,
-        &BSrc::Mat {
-            ptr: b,
-            rs: rsb,
-            cs: csb,
-        },
-        beta,
-        c,
-    )
+    unsafe {
+        sgemm_src(
+            m,
+            k,
+            n,
+            alpha,
+            a,
+            rsa,
+            csa,
+            &BSrc::Mat {
+                ptr: b,
+                rs: rsb,
+                cs: csb,
+            },
+            beta,
+            c,
+        )
+    }
 }
 
 /// [`sgemm`] with the `b` operand given by a [`BSrc`] (a matrix or an implicit im2col view).
@@ -1587,131 +1714,133 @@ pub(crate) unsafe fn sgemm_src(
     beta: f32,
     c: *mut f32,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let threads = rayon::current_num_threads();
-        let work = m * n * k;
-        let (ap, cp) = (a as usize, c as usize);
-        // Pack a once for all threads when each of them walks several column blocks (so the
-        // per-block packing would repeat it).
-        let pre = |cols: usize, packed: &mut scratch::Buf| -> Option<PackedA> {
-            // SAFETY: a describes an m x k matrix (the caller's contract).
-            if cols > NC {
-                *packed = prepack_a(m, k, a, rsa, csa);
-                Some(PackedA {
-                    ptr: packed.as_ptr(),
-                    m_pad: m.next_multiple_of(MR),
-                    row0: 0,
-                })
-            } else {
-                None
-            }
-        };
-        let mut buf = scratch::Buf::default();
-        if threads <= 1 || work < (1 << 18) {
-            let pk = pre(n, &mut buf);
-            sgemm_st(
-                m,
-                (0, k),
-                (0, n),
-                alpha,
-                a,
-                rsa,
-                csa,
-                b,
-                beta,
-                c,
-                n,
-                pk,
-                false,
-            );
-        } else if k >= 4 * m.max(n) {
-            // Reduction-heavy (weight gradients): split the depth, each thread packs only its
-            // share of b; partial products are summed afterwards.
-            let kp = k.div_ceil(threads).next_multiple_of(KC).min(k);
-            let parts = k.div_ceil(kp);
-            // Overwritten by the beta-0 products below.
-            let mut partial = scratch::take((parts - 1) * m * n);
-            let pp = partial.as_mut_ptr() as usize;
-            (0..parts).into_par_iter().for_each(|t| {
-                let k0 = t * kp;
-                let k1 = (k0 + kp).min(k);
-                let (cc, bb) = if t == 0 {
-                    (cp as *mut f32, beta)
+    unsafe {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let threads = rayon::current_num_threads();
+            let work = m * n * k;
+            let (ap, cp) = (a as usize, c as usize);
+            // Pack a once for all threads when each of them walks several column blocks (so the
+            // per-block packing would repeat it).
+            let pre = |cols: usize, packed: &mut scratch::Buf| -> Option<PackedA> {
+                // SAFETY: a describes an m x k matrix (the caller's contract).
+                if cols > NC {
+                    *packed = prepack_a(m, k, a, rsa, csa);
+                    Some(PackedA {
+                        ptr: packed.as_ptr(),
+                        m_pad: m.next_multiple_of(MR),
+                        row0: 0,
+                    })
                 } else {
-                    ((pp as *mut f32).add((t - 1) * m * n), 0.0)
-                };
-                // SAFETY: each part writes its own output (c or its partial buffer).
-                sgemm_st(
-                    m,
-                    (k0, k1),
-                    (0, n),
-                    alpha,
-                    ap as *const f32,
-                    rsa,
-                    csa,
-                    b,
-                    bb,
-                    cc,
-                    n,
-                    None,
-                    false,
-                )
-            });
-            add_partials(std::slice::from_raw_parts_mut(c, m * n), partial);
-        } else if n >= 2 * m || m < 2 * MR {
-            let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
-            let pk = pre(cols, &mut buf);
-            (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
-                let j0 = bi * cols;
-                let j1 = (j0 + cols).min(n);
-                // SAFETY: disjoint column ranges of c.
+                    None
+                }
+            };
+            let mut buf = scratch::Buf::default();
+            if threads <= 1 || work < (1 << 18) {
+                let pk = pre(n, &mut buf);
                 sgemm_st(
                     m,
                     (0, k),
-                    (j0, j1),
+                    (0, n),
                     alpha,
-                    ap as *const f32,
+                    a,
                     rsa,
                     csa,
                     b,
                     beta,
-                    cp as *mut f32,
+                    c,
                     n,
                     pk,
                     false,
-                )
-            });
-        } else {
-            let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
-            let pk = pre(n, &mut buf);
-            (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
-                let i0 = bi * rows;
-                let mr = rows.min(m - i0);
-                // SAFETY: disjoint row ranges of c; a offset by its row stride.
-                sgemm_st(
-                    mr,
-                    (0, k),
-                    (0, n),
-                    alpha,
-                    (ap as *const f32).offset(i0 as isize * rsa),
-                    rsa,
-                    csa,
-                    b,
-                    beta,
-                    (cp as *mut f32).add(i0 * n),
-                    n,
-                    pk.map(|p| PackedA { row0: i0, ..p }),
-                    false,
-                )
-            });
+                );
+            } else if k >= 4 * m.max(n) {
+                // Reduction-heavy (weight gradients): split the depth, each thread packs only its
+                // share of b; partial products are summed afterwards.
+                let kp = k.div_ceil(threads).next_multiple_of(KC).min(k);
+                let parts = k.div_ceil(kp);
+                // Overwritten by the beta-0 products below.
+                let mut partial = scratch::take((parts - 1) * m * n);
+                let pp = partial.as_mut_ptr() as usize;
+                (0..parts).into_par_iter().for_each(|t| {
+                    let k0 = t * kp;
+                    let k1 = (k0 + kp).min(k);
+                    let (cc, bb) = if t == 0 {
+                        (cp as *mut f32, beta)
+                    } else {
+                        ((pp as *mut f32).add((t - 1) * m * n), 0.0)
+                    };
+                    // SAFETY: each part writes its own output (c or its partial buffer).
+                    sgemm_st(
+                        m,
+                        (k0, k1),
+                        (0, n),
+                        alpha,
+                        ap as *const f32,
+                        rsa,
+                        csa,
+                        b,
+                        bb,
+                        cc,
+                        n,
+                        None,
+                        false,
+                    )
+                });
+                add_partials(std::slice::from_raw_parts_mut(c, m * n), partial);
+            } else if n >= 2 * m || m < 2 * MR {
+                let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+                let pk = pre(cols, &mut buf);
+                (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
+                    let j0 = bi * cols;
+                    let j1 = (j0 + cols).min(n);
+                    // SAFETY: disjoint column ranges of c.
+                    sgemm_st(
+                        m,
+                        (0, k),
+                        (j0, j1),
+                        alpha,
+                        ap as *const f32,
+                        rsa,
+                        csa,
+                        b,
+                        beta,
+                        cp as *mut f32,
+                        n,
+                        pk,
+                        false,
+                    )
+                });
+            } else {
+                let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
+                let pk = pre(n, &mut buf);
+                (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
+                    let i0 = bi * rows;
+                    let mr = rows.min(m - i0);
+                    // SAFETY: disjoint row ranges of c; a offset by its row stride.
+                    sgemm_st(
+                        mr,
+                        (0, k),
+                        (0, n),
+                        alpha,
+                        (ap as *const f32).offset(i0 as isize * rsa),
+                        rsa,
+                        csa,
+                        b,
+                        beta,
+                        (cp as *mut f32).add(i0 * n),
+                        n,
+                        pk.map(|p| PackedA { row0: i0, ..p }),
+                        false,
+                    )
+                });
+            }
+            scratch::give(buf);
         }
-        scratch::give(buf);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, n, alpha, a, rsa, csa, b, beta, c);
-        unreachable!("sgemm_avx512 called without AVX-512");
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (m, k, n, alpha, a, rsa, csa, b, beta, c);
+            unreachable!("sgemm_avx512 called without AVX-512");
+        }
     }
 }
 
@@ -1739,58 +1868,60 @@ pub(crate) unsafe fn sgemm_src_images(
     y: *mut f32,
     stream_min_bytes: usize,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let n = nb * l;
-        if n == 0 || m == 0 {
-            return;
+    unsafe {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let n = nb * l;
+            if n == 0 || m == 0 {
+                return;
+            }
+            let threads = rayon::current_num_threads().max(1);
+            let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
+            let mut buf = scratch::Buf::default();
+            let pk = (cols > NC).then(|| {
+                buf = prepack_a(m, k, a, rsa, csa);
+                PackedA {
+                    ptr: buf.as_ptr(),
+                    m_pad: m.next_multiple_of(MR),
+                    row0: 0,
+                }
+            });
+            let (ap, yp) = (a as usize, y as usize);
+            let stream = m * cols * size_of::<f32>() >= stream_min_bytes;
+            (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
+                let (mut j, j1) = (bi * cols, ((bi + 1) * cols).min(n));
+                while j < j1 {
+                    let img = j / l;
+                    let e = j1.min((img + 1) * l);
+                    // Column j of image img lands at y[img m l + (j - img l)] of row 0: c is
+                    // placed so that c + j is there, with rows l apart.
+                    let c = (yp as *mut f32).add(img * (m - 1) * l);
+                    // SAFETY: disjoint column ranges of disjoint images' planes.
+                    sgemm_st(
+                        m,
+                        (0, k),
+                        (j, e),
+                        1.0,
+                        ap as *const f32,
+                        rsa,
+                        csa,
+                        b,
+                        beta,
+                        c,
+                        l,
+                        pk,
+                        stream,
+                    );
+                    j = e;
+                }
+            });
+            scratch::give(buf);
         }
-        let threads = rayon::current_num_threads().max(1);
-        let cols = n.div_ceil(threads).next_multiple_of(NR).min(n);
-        let mut buf = scratch::Buf::default();
-        let pk = (cols > NC).then(|| {
-            buf = prepack_a(m, k, a, rsa, csa);
-            PackedA {
-                ptr: buf.as_ptr(),
-                m_pad: m.next_multiple_of(MR),
-                row0: 0,
-            }
-        });
-        let (ap, yp) = (a as usize, y as usize);
-        let stream = m * cols * size_of::<f32>() >= stream_min_bytes;
-        (0..n.div_ceil(cols)).into_par_iter().for_each(|bi| {
-            let (mut j, j1) = (bi * cols, ((bi + 1) * cols).min(n));
-            while j < j1 {
-                let img = j / l;
-                let e = j1.min((img + 1) * l);
-                // Column j of image img lands at y[img m l + (j - img l)] of row 0: c is
-                // placed so that c + j is there, with rows l apart.
-                let c = (yp as *mut f32).add(img * (m - 1) * l);
-                // SAFETY: disjoint column ranges of disjoint images' planes.
-                sgemm_st(
-                    m,
-                    (0, k),
-                    (j, e),
-                    1.0,
-                    ap as *const f32,
-                    rsa,
-                    csa,
-                    b,
-                    beta,
-                    c,
-                    l,
-                    pk,
-                    stream,
-                );
-                j = e;
-            }
-        });
-        scratch::give(buf);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, nb, l, a, rsa, csa, b, beta, y);
-        unreachable!("sgemm_src_images called without AVX-512");
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (m, k, nb, l, a, rsa, csa, b, beta, y);
+            unreachable!("sgemm_src_images called without AVX-512");
+        }
     }
 }
 

@@ -6,6 +6,11 @@
 //! Parallelism uses the global rayon pool only (honouring `RAYON_NUM_THREADS`); the gemm
 //! calls into `matrixmultiply` are single-threaded so the two never oversubscribe the cores.
 //!
+//! Which algorithm computes a convolution is decided in one place, [`plan`]: it lists the
+//! candidates valid for a geometry and the CPU, times them on first use and keeps the fastest
+//! in a plan file (`FURROW_TUNE=0`: a built-in rule, no timing). The paths below are the
+//! candidates; the rule's choices are in docs/kernels.md.
+//!
 //! f32 products on CPUs with AVX-512 (detected at run time) use this crate's own packed 8x48
 //! micro-kernel gemm. f32 convolutions on wide maps copy the input once, zero padded and split
 //! into stride phases, so every im2col row is a contiguous stretch (the "shifted" path of
@@ -41,13 +46,16 @@
 //! See [`simd`].
 
 #![warn(missing_docs)]
+#![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod aligned;
 pub mod conv;
+pub mod cpu;
 pub mod float;
 pub mod gemm;
 mod gemm_avx512;
 pub mod norm;
+pub mod plan;
 pub mod pool;
 pub mod resize;
 mod scratch;

@@ -193,31 +193,33 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn sweep_s2_f32(best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
-    use std::arch::x86_64::*;
-    let n = best.len();
-    assert!(bi.len() >= n, "sweep_s2_f32: index slice too short");
-    let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
-    let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
-    for c in (0..n).step_by(16) {
-        let cnt = (n - c).min(16);
-        let lm = ((1u32 << cnt) - 1) & 0xffff;
-        // Spread the lane bits to the even positions of 32 inputs.
-        let mut m = lm;
-        m = (m | (m << 8)) & 0x00ff_00ff;
-        m = (m | (m << 4)) & 0x0f0f_0f0f;
-        m = (m | (m << 2)) & 0x3333_3333;
-        m = (m | (m << 1)) & 0x5555_5555;
-        let src = row.add(2 * c);
-        let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
-        let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
-        let v = _mm512_permutex2var_ps(lo, even, hi);
-        let k = lm as __mmask16;
-        let b = _mm512_maskz_loadu_ps(k, bp.add(c));
-        let take = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(k, v, b)
-            | _mm512_mask_cmp_ps_mask::<_CMP_UNORD_Q>(k, v, v);
-        _mm512_mask_storeu_ps(bp.add(c), take, v);
-        let idx = _mm512_add_epi32(_mm512_set1_epi32((idx0 + 2 * c as u32) as i32), even);
-        _mm512_mask_storeu_epi32(ip.add(c) as *mut i32, take, idx);
+    unsafe {
+        use std::arch::x86_64::*;
+        let n = best.len();
+        assert!(bi.len() >= n, "sweep_s2_f32: index slice too short");
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
+        for c in (0..n).step_by(16) {
+            let cnt = (n - c).min(16);
+            let lm = ((1u32 << cnt) - 1) & 0xffff;
+            // Spread the lane bits to the even positions of 32 inputs.
+            let mut m = lm;
+            m = (m | (m << 8)) & 0x00ff_00ff;
+            m = (m | (m << 4)) & 0x0f0f_0f0f;
+            m = (m | (m << 2)) & 0x3333_3333;
+            m = (m | (m << 1)) & 0x5555_5555;
+            let src = row.add(2 * c);
+            let lo = _mm512_maskz_loadu_ps(m as __mmask16, src);
+            let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, src.wrapping_add(16));
+            let v = _mm512_permutex2var_ps(lo, even, hi);
+            let k = lm as __mmask16;
+            let b = _mm512_maskz_loadu_ps(k, bp.add(c));
+            let take = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(k, v, b)
+                | _mm512_mask_cmp_ps_mask::<_CMP_UNORD_Q>(k, v, v);
+            _mm512_mask_storeu_ps(bp.add(c), take, v);
+            let idx = _mm512_add_epi32(_mm512_set1_epi32((idx0 + 2 * c as u32) as i32), even);
+            _mm512_mask_storeu_epi32(ip.add(c) as *mut i32, take, idx);
+        }
     }
 }
 
@@ -233,12 +235,14 @@ fn sweep_level() -> Option<Level> {
 /// # Safety
 /// The CPU supports `level` (AVX-512F or AVX2); the rest as for [`sweep_s2_f32`].
 unsafe fn sweep_s2(level: Level, best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
-    match level {
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx512 => sweep_s2_f32(best, bi, row, idx0),
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2Fma => sweep_s2_f32_avx2(best, bi, row, idx0),
-        _ => unreachable!("sweep_s2 at {level:?}"),
+    unsafe {
+        match level {
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => sweep_s2_f32(best, bi, row, idx0),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2Fma => sweep_s2_f32_avx2(best, bi, row, idx0),
+            _ => unreachable!("sweep_s2 at {level:?}"),
+        }
     }
 }
 
@@ -250,42 +254,46 @@ unsafe fn sweep_s2(level: Level, best: &mut [f32], bi: &mut [u32], row: *const f
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn sweep_s2_f32_avx2(best: &mut [f32], bi: &mut [u32], row: *const f32, idx0: u32) {
-    use std::arch::x86_64::*;
-    let n = best.len();
-    assert!(bi.len() >= n, "sweep_s2_f32_avx2: index slice too short");
-    let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
-    let even = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
-    let mut c = 0;
-    // Cells up to 2 (n - 1) are readable: a step reads 16 from 2c.
-    while c + 9 <= n {
-        let src = row.add(2 * c);
-        let (lo, hi) = (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)));
-        // Even cells: lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6, then the 64-bit pairs in order.
-        let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(
-            _mm256_shuffle_ps::<0x88>(lo, hi),
-        )));
-        let b = _mm256_loadu_ps(bp.add(c));
-        let take = _mm256_or_ps(
-            _mm256_cmp_ps::<_CMP_GT_OQ>(v, b),
-            _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),
-        );
-        _mm256_storeu_ps(bp.add(c), _mm256_blendv_ps(b, v, take));
-        let idx = _mm256_add_epi32(_mm256_set1_epi32((idx0 + 2 * c as u32) as i32), even);
-        let old = _mm256_loadu_si256(ip.add(c) as *const __m256i);
-        let new = _mm256_blendv_epi8(old, idx, _mm256_castps_si256(take));
-        _mm256_storeu_si256(ip.add(c) as *mut __m256i, new);
-        c += 8;
-    }
-    for q in c..n {
-        let v = *row.add(2 * q);
-        #[allow(clippy::eq_op)]
-        if v > best[q] || v != v {
-            best[q] = v;
-            bi[q] = idx0 + 2 * q as u32;
+    unsafe {
+        use std::arch::x86_64::*;
+        let n = best.len();
+        assert!(bi.len() >= n, "sweep_s2_f32_avx2: index slice too short");
+        let (bp, ip) = (best.as_mut_ptr(), bi.as_mut_ptr());
+        let even = _mm256_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14);
+        let mut c = 0;
+        // Cells up to 2 (n - 1) are readable: a step reads 16 from 2c.
+        while c + 9 <= n {
+            let src = row.add(2 * c);
+            let (lo, hi) = (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)));
+            // Even cells: lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6, then the 64-bit pairs in order.
+            let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(
+                _mm256_shuffle_ps::<0x88>(lo, hi),
+            )));
+            let b = _mm256_loadu_ps(bp.add(c));
+            let take = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(v, b),
+                _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),
+            );
+            _mm256_storeu_ps(bp.add(c), _mm256_blendv_ps(b, v, take));
+            let idx = _mm256_add_epi32(_mm256_set1_epi32((idx0 + 2 * c as u32) as i32), even);
+            let old = _mm256_loadu_si256(ip.add(c) as *const __m256i);
+            let new = _mm256_blendv_epi8(old, idx, _mm256_castps_si256(take));
+            _mm256_storeu_si256(ip.add(c) as *mut __m256i, new);
+            c += 8;
+        }
+        for q in c..n {
+            let v = *row.add(2 * q);
+            #[allow(clippy::eq_op)]
+            if v > best[q] || v != v {
+                best[q] = v;
+                bi[q] = idx0 + 2 * q as u32;
+            }
         }
     }
 }
 
+/// # Safety
+/// Never sound to call: it exists only so that the callers compile off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn sweep_s2_f32(_: &mut [f32], _: &mut [u32], _: *const f32, _: u32) {
     unreachable!("sweep_s2_f32 without AVX-512")

@@ -84,6 +84,11 @@ fn tiles(v: &ShiftView, nimg: usize, c_img: usize) -> Vec<Tile> {
 ///
 /// `x` points at the tile's first wide column in the copy and `offs` at the row offsets of
 /// depth `pc`; `c` at row 0, column 0 of the output block (row stride `ldc`).
+///
+/// # Safety
+/// AVX-512F is available; `x` plus every offset of `offs` and the tile's 47 columns past it
+/// stay inside the shifted copy; the panel holds `kc` steps; `c` is valid for the tile's
+/// outputs.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -99,53 +104,58 @@ unsafe fn kernel_shift<const NV: usize, const PF: bool>(
     t: &Tile,
     scale: f32,
 ) {
-    debug_assert!(NV <= 3 && NV >= t.nv);
-    for i in 0..mr {
-        for v in 0..NV {
-            _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc + t.outs[v]) as *const i8);
-        }
-    }
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-    let mut a = a;
-    for p in 0..kc {
-        let b = x.add(*offs.add(p));
-        if PF {
-            // The next tile's stretch of this row (tiles advance by TN within an image).
-            _mm_prefetch::<_MM_HINT_T0>(b.add(TN) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(b.add(TN + 32) as *const i8);
-        }
-        let mut bv = [_mm512_setzero_ps(); NV];
-        for (v, r) in bv.iter_mut().enumerate() {
-            *r = _mm512_loadu_ps(b.add(16 * v));
-        }
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_ps(*a.add(i));
+    unsafe {
+        debug_assert!(NV <= 3 && NV >= t.nv);
+        for i in 0..mr {
             for v in 0..NV {
-                row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+                _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc + t.outs[v]) as *const i8);
             }
         }
-        a = a.add(MR);
-    }
-    let scalev = _mm512_set1_ps(scale);
-    for v in 0..NV {
-        let lanes = t.masks[v];
-        if lanes == 0 {
-            continue;
-        }
-        // The valid lanes, packed to the front: consecutive outputs from outs[v].
-        let dense = ((1u32 << lanes.count_ones()) - 1) as __mmask16;
-        for (i, row) in acc.iter().enumerate().take(mr) {
-            let p = c.add(i * ldc + t.outs[v]);
-            let mut r = _mm512_maskz_compress_ps(lanes, row[v]);
-            if scale != 0.0 {
-                r = _mm512_fmadd_ps(scalev, _mm512_maskz_loadu_ps(dense, p), r);
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        let mut a = a;
+        for p in 0..kc {
+            let b = x.add(*offs.add(p));
+            if PF {
+                // The next tile's stretch of this row (tiles advance by TN within an image).
+                _mm_prefetch::<_MM_HINT_T0>(b.add(TN) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(b.add(TN + 32) as *const i8);
             }
-            _mm512_mask_storeu_ps(p, dense, r);
+            let mut bv = [_mm512_setzero_ps(); NV];
+            for (v, r) in bv.iter_mut().enumerate() {
+                *r = _mm512_loadu_ps(b.add(16 * v));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.add(i));
+                for v in 0..NV {
+                    row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+                }
+            }
+            a = a.add(MR);
+        }
+        let scalev = _mm512_set1_ps(scale);
+        for v in 0..NV {
+            let lanes = t.masks[v];
+            if lanes == 0 {
+                continue;
+            }
+            // The valid lanes, packed to the front: consecutive outputs from outs[v].
+            let dense = ((1u32 << lanes.count_ones()) - 1) as __mmask16;
+            for (i, row) in acc.iter().enumerate().take(mr) {
+                let p = c.add(i * ldc + t.outs[v]);
+                let mut r = _mm512_maskz_compress_ps(lanes, row[v]);
+                if scale != 0.0 {
+                    r = _mm512_fmadd_ps(scalev, _mm512_maskz_loadu_ps(dense, p), r);
+                }
+                _mm512_mask_storeu_ps(p, dense, r);
+            }
         }
     }
 }
 
 /// Rows `rows` of `c` over the tiles `tiles`, with `a` prepacked (`pk`).
+///
+/// # Safety
+/// As for [`shift_gemm`], `rows` within `m` and `tiles` within the view.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -159,30 +169,34 @@ unsafe fn run(
     c: *mut f32,
     ldc: usize,
 ) {
-    for block in tiles.chunks(TILES_PER_BLOCK) {
-        for pc in (0..k).step_by(KC) {
-            let kc = KC.min(k - pc);
-            let scale = if pc == 0 { beta } else { 1.0 };
-            let offs = v.offs.add(pc);
-            for ic in (r0..r1).step_by(MC) {
-                let ie = (ic + MC).min(r1);
-                for t in block {
-                    let x = v.x.add(t.src);
-                    for ir in (ic..ie).step_by(MR) {
-                        let ap = pk.block(pc, kc, ir);
-                        let (cp, mr) = (c.add(ir * ldc), MR.min(ie - ir));
-                        // The first row panel over a tile fetches the next tile's rows.
-                        match (t.nv, ir == ic) {
-                            (3, false) => {
-                                kernel_shift::<3, false>(kc, ap, x, offs, cp, ldc, mr, t, scale)
+    unsafe {
+        for block in tiles.chunks(TILES_PER_BLOCK) {
+            for pc in (0..k).step_by(KC) {
+                let kc = KC.min(k - pc);
+                let scale = if pc == 0 { beta } else { 1.0 };
+                let offs = v.offs.add(pc);
+                for ic in (r0..r1).step_by(MC) {
+                    let ie = (ic + MC).min(r1);
+                    for t in block {
+                        let x = v.x.add(t.src);
+                        for ir in (ic..ie).step_by(MR) {
+                            let ap = pk.block(pc, kc, ir);
+                            let (cp, mr) = (c.add(ir * ldc), MR.min(ie - ir));
+                            // The first row panel over a tile fetches the next tile's rows.
+                            match (t.nv, ir == ic) {
+                                (3, false) => {
+                                    kernel_shift::<3, false>(kc, ap, x, offs, cp, ldc, mr, t, scale)
+                                }
+                                (3, true) => {
+                                    kernel_shift::<3, true>(kc, ap, x, offs, cp, ldc, mr, t, scale)
+                                }
+                                (2, _) => {
+                                    kernel_shift::<2, false>(kc, ap, x, offs, cp, ldc, mr, t, scale)
+                                }
+                                _ => {
+                                    kernel_shift::<1, false>(kc, ap, x, offs, cp, ldc, mr, t, scale)
+                                }
                             }
-                            (3, true) => {
-                                kernel_shift::<3, true>(kc, ap, x, offs, cp, ldc, mr, t, scale)
-                            }
-                            (2, _) => {
-                                kernel_shift::<2, false>(kc, ap, x, offs, cp, ldc, mr, t, scale)
-                            }
-                            _ => kernel_shift::<1, false>(kc, ap, x, offs, cp, ldc, mr, t, scale),
                         }
                     }
                 }
@@ -216,46 +230,48 @@ pub(crate) unsafe fn shift_gemm(
     c: *mut f32,
     (ldc, c_img): (usize, usize),
 ) {
-    v.check_exact(k, "shift_gemm");
-    #[cfg(target_arch = "x86_64")]
-    {
-        if m == 0 || nimg * v.img_cols == 0 {
-            return;
+    unsafe {
+        v.check_exact(k, "shift_gemm");
+        #[cfg(target_arch = "x86_64")]
+        {
+            if m == 0 || nimg * v.img_cols == 0 {
+                return;
+            }
+            assert!(k > 0, "shift_gemm: depth 0");
+            let tiles = tiles(v, nimg, c_img);
+            let packed = prepack_a(m, k, a, rsa, csa);
+            let pk = PackedA {
+                ptr: packed.as_ptr(),
+                m_pad: m.next_multiple_of(MR),
+                row0: 0,
+            };
+            let threads = rayon::current_num_threads().max(1);
+            let (cp, vv) = (c as usize, *v);
+            if threads == 1 {
+                run(pk, (0, m), k, v, &tiles, beta, c, ldc);
+            } else if tiles.len() * TN >= 2 * m || m < 2 * MR {
+                // Column split: each thread its own run of tiles (whole output rows of c).
+                let per = tiles.len().div_ceil(threads);
+                tiles.par_chunks(per.max(1)).for_each(|ts| {
+                    // SAFETY: tiles write disjoint output columns.
+                    run(pk, (0, m), k, &vv, ts, beta, cp as *mut f32, ldc)
+                });
+            } else {
+                let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
+                (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
+                    let r0 = bi * rows;
+                    let r1 = (r0 + rows).min(m);
+                    // SAFETY: disjoint row ranges of c.
+                    run(pk, (r0, r1), k, &vv, &tiles, beta, cp as *mut f32, ldc)
+                });
+            }
+            scratch::give(packed);
         }
-        assert!(k > 0, "shift_gemm: depth 0");
-        let tiles = tiles(v, nimg, c_img);
-        let packed = prepack_a(m, k, a, rsa, csa);
-        let pk = PackedA {
-            ptr: packed.as_ptr(),
-            m_pad: m.next_multiple_of(MR),
-            row0: 0,
-        };
-        let threads = rayon::current_num_threads().max(1);
-        let (cp, vv) = (c as usize, *v);
-        if threads == 1 {
-            run(pk, (0, m), k, v, &tiles, beta, c, ldc);
-        } else if tiles.len() * TN >= 2 * m || m < 2 * MR {
-            // Column split: each thread its own run of tiles (whole output rows of c).
-            let per = tiles.len().div_ceil(threads);
-            tiles.par_chunks(per.max(1)).for_each(|ts| {
-                // SAFETY: tiles write disjoint output columns.
-                unsafe { run(pk, (0, m), k, &vv, ts, beta, cp as *mut f32, ldc) }
-            });
-        } else {
-            let rows = m.div_ceil(threads).next_multiple_of(MR).min(m);
-            (0..m.div_ceil(rows)).into_par_iter().for_each(|bi| {
-                let r0 = bi * rows;
-                let r1 = (r0 + rows).min(m);
-                // SAFETY: disjoint row ranges of c.
-                unsafe { run(pk, (r0, r1), k, &vv, &tiles, beta, cp as *mut f32, ldc) }
-            });
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (m, k, a, rsa, csa, v, nimg, beta, c);
+            unreachable!("shift_gemm without AVX-512");
         }
-        scratch::give(packed);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, k, a, rsa, csa, v, nimg, beta, c);
-        unreachable!("shift_gemm without AVX-512");
     }
 }
 

@@ -101,6 +101,9 @@ fn column(q: usize, m: usize) -> (usize, usize, usize) {
 #[cfg(target_arch = "x86_64")]
 impl PackedW {
     /// Packs channels `o0..o1` of `src` (in parallel over 16-channel columns when `par`).
+    ///
+    /// # Safety
+    /// The CPU supports `I`; `src` describes at least `o1` channels of the product's depth.
     unsafe fn new<I: Isa>(
         (o0, o1): (usize, usize),
         k: usize,
@@ -144,8 +147,11 @@ impl PackedW {
     }
 
     /// Panel `jp` of the depth block at `pc` (depth `kc`).
+    ///
+    /// # Safety
+    /// `pc` is a depth block and `jp` a panel of the packed weights.
     unsafe fn panel(&self, pc: usize, kc: usize, jp: usize) -> *const f32 {
-        self.buf.as_ptr().add(pc * self.m_pad + jp * kc * NR)
+        unsafe { self.buf.as_ptr().add(pc * self.m_pad + jp * kc * NR) }
     }
 }
 
@@ -174,10 +180,12 @@ impl WeightSrc {
     /// # Safety
     /// The matrix holds `(o, p)`.
     pub(crate) unsafe fn at(&self, o: usize, p: usize) -> f32 {
-        match *self {
-            WeightSrc::Mat { ptr, rs, cs } => *ptr.offset(o as isize * rs + p as isize * cs),
-            WeightSrc::Flipped { ptr, m, kk } => {
-                *ptr.add(((p / kk) * m + o) * kk + kk - 1 - p % kk)
+        unsafe {
+            match *self {
+                WeightSrc::Mat { ptr, rs, cs } => *ptr.offset(o as isize * rs + p as isize * cs),
+                WeightSrc::Flipped { ptr, m, kk } => {
+                    *ptr.add(((p / kk) * m + o) * kk + kk - 1 - p % kk)
+                }
             }
         }
     }
@@ -198,6 +206,9 @@ trait Isa {
     /// ([`prefetch_weights`]).
     const SPREAD_WEIGHT_PREFETCH: bool;
     /// The tile kernel ([`kernel_t`]).
+    ///
+    /// # Safety
+    /// As for [`kernel_t`] (the CPU supports this set).
     #[allow(clippy::too_many_arguments)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -210,6 +221,9 @@ trait Isa {
         first: bool,
     );
     /// One 16-channel column of a weight panel ([`pack_vector`]).
+    ///
+    /// # Safety
+    /// As for [`pack_vector`] (the CPU supports this set).
     unsafe fn pack_vector(
         src: &WeightSrc,
         o: usize,
@@ -219,6 +233,9 @@ trait Isa {
         gather: bool,
     );
     /// A super-block's pixels to NCHW ([`store_nchw`]).
+    ///
+    /// # Safety
+    /// As for [`store_nchw`] (the CPU supports this set).
     unsafe fn store_nchw(
         acc: &Acc,
         slots: Option<&[usize]>,
@@ -228,10 +245,19 @@ trait Isa {
         stream: bool,
     );
     /// `dst[0..n] = src[0..n]`.
+    ///
+    /// # Safety
+    /// The CPU supports this set; `src` is valid for `n` reads and `dst` for `n` writes.
     unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize);
     /// [`crate::conv::split_row2`].
+    ///
+    /// # Safety
+    /// As for [`crate::conv::split_row2`] (the CPU supports this set).
     unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32));
     /// [`crate::conv::phase_row`].
+    ///
+    /// # Safety
+    /// As for [`crate::conv::phase_row`] (the CPU supports this set).
     unsafe fn phase_row(
         dr: &mut [f32],
         row: Option<&[f32]>,
@@ -239,6 +265,9 @@ trait Isa {
         cols: (usize, usize),
     );
     /// [`run_with`] on this set.
+    ///
+    /// # Safety
+    /// As for [`run_with`] (the CPU supports this set).
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out);
 }
 
@@ -249,6 +278,8 @@ struct Avx512;
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx512 {
     const SPREAD_WEIGHT_PREFETCH: bool = false;
+    /// # Safety
+    /// As for [`kernel_t`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -260,8 +291,10 @@ impl Isa for Avx512 {
         ct: *mut f32,
         first: bool,
     ) {
-        kernel_t::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first)
+        unsafe { kernel_t::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first) }
     }
+    /// # Safety
+    /// As for [`pack_vector`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn pack_vector(
         src: &WeightSrc,
@@ -271,8 +304,10 @@ impl Isa for Avx512 {
         dst: *mut f32,
         gather: bool,
     ) {
-        pack_vector(src, o, rows, blk, dst, gather)
+        unsafe { pack_vector(src, o, rows, blk, dst, gather) }
     }
+    /// # Safety
+    /// As for [`store_nchw`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn store_nchw(
         acc: &Acc,
@@ -282,16 +317,22 @@ impl Isa for Avx512 {
         out: &Out,
         stream: bool,
     ) {
-        store_nchw(acc, slots, q, o1, out, stream)
+        unsafe { store_nchw(acc, slots, q, o1, out, stream) }
     }
+    /// # Safety
+    /// The CPU supports this set; `src` is valid for `n` reads and `dst` for `n` writes.
     #[inline(always)]
     unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize) {
-        copy_row_avx512(src, dst, n)
+        unsafe { copy_row_avx512(src, dst, n) }
     }
+    /// # Safety
+    /// As for [`crate::conv::split_row2`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
-        crate::conv::split_row2(src, w, pad, d)
+        unsafe { crate::conv::split_row2(src, w, pad, d) }
     }
+    /// # Safety
+    /// As for [`crate::conv::phase_row`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn phase_row(
         dr: &mut [f32],
@@ -299,11 +340,13 @@ impl Isa for Avx512 {
         spp: (usize, usize, usize),
         cols: (usize, usize),
     ) {
-        crate::conv::phase_row(dr, row, spp, cols)
+        unsafe { crate::conv::phase_row(dr, row, spp, cols) }
     }
+    /// # Safety
+    /// As for [`run_with`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
-        run_avx512(wts, m, k, inp, t, out)
+        unsafe { run_avx512(wts, m, k, inp, t, out) }
     }
 }
 
@@ -317,6 +360,8 @@ impl Isa for Avx2 {
     /// A/B against the burst on a 2-core EPYC: +1.8 % and +4.9 % on the 512->512 4x5
     /// forward and input gradient.
     const SPREAD_WEIGHT_PREFETCH: bool = true;
+    /// # Safety
+    /// As for [`kernel_t`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -328,8 +373,10 @@ impl Isa for Avx2 {
         ct: *mut f32,
         first: bool,
     ) {
-        kernel_t_avx2::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first)
+        unsafe { kernel_t_avx2::<NV, LIST>(kc, x, src, offs, rows, panel, ct, first) }
     }
+    /// # Safety
+    /// As for [`pack_vector`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn pack_vector(
         src: &WeightSrc,
@@ -339,8 +386,10 @@ impl Isa for Avx2 {
         dst: *mut f32,
         _gather: bool,
     ) {
-        pack_vector_avx2(src, o, rows, blk, dst)
+        unsafe { pack_vector_avx2(src, o, rows, blk, dst) }
     }
+    /// # Safety
+    /// As for [`store_nchw`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn store_nchw(
         acc: &Acc,
@@ -350,16 +399,22 @@ impl Isa for Avx2 {
         out: &Out,
         stream: bool,
     ) {
-        store_nchw_avx2(acc, slots, q, o1, out, stream)
+        unsafe { store_nchw_avx2(acc, slots, q, o1, out, stream) }
     }
+    /// # Safety
+    /// The CPU supports this set; `src` is valid for `n` reads and `dst` for `n` writes.
     #[inline(always)]
     unsafe fn copy_row(src: *const f32, dst: *mut f32, n: usize) {
-        std::ptr::copy_nonoverlapping(src, dst, n)
+        unsafe { std::ptr::copy_nonoverlapping(src, dst, n) }
     }
+    /// # Safety
+    /// As for [`crate::conv::split_row2`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut f32, *mut f32)) {
-        crate::conv::split_row2_avx2(src, w, pad, d)
+        unsafe { crate::conv::split_row2_avx2(src, w, pad, d) }
     }
+    /// # Safety
+    /// As for [`crate::conv::phase_row`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn phase_row(
         dr: &mut [f32],
@@ -367,15 +422,20 @@ impl Isa for Avx2 {
         spp: (usize, usize, usize),
         cols: (usize, usize),
     ) {
-        crate::conv::phase_row_avx2(dr, row, spp, cols)
+        unsafe { crate::conv::phase_row_avx2(dr, row, spp, cols) }
     }
+    /// # Safety
+    /// As for [`run_with`] (the CPU supports this set).
     #[inline(always)]
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
-        run_avx2(wts, m, k, inp, t, out)
+        unsafe { run_avx2(wts, m, k, inp, t, out) }
     }
 }
 
 /// [`run_with`] compiled for AVX-512F.
+///
+/// # Safety
+/// As for [`run_with`], and AVX-512F is available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn run_avx512(
@@ -386,14 +446,17 @@ unsafe fn run_avx512(
     t: (usize, usize),
     out: &Out,
 ) {
-    run_with::<Avx512>(wts, m, k, inp, t, out)
+    unsafe { run_with::<Avx512>(wts, m, k, inp, t, out) }
 }
 
 /// [`run_with`] compiled for AVX2 and FMA.
+///
+/// # Safety
+/// As for [`run_with`], and AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_avx2(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out) {
-    run_with::<Avx2>(wts, m, k, inp, t, out)
+    unsafe { run_with::<Avx2>(wts, m, k, inp, t, out) }
 }
 
 /// The instruction set the channel-vector product runs on here, if it runs at all (AVX-512F,
@@ -405,20 +468,28 @@ pub(crate) fn level() -> Option<Level> {
 }
 
 /// `dst[0..n] = src[0..n]`, one masked load and store per 16 floats (rows are short).
+///
+/// # Safety
+/// AVX-512F is available; `src` is valid for `n` reads and `dst` for `n` writes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn copy_row_avx512(src: *const f32, dst: *mut f32, n: usize) {
-    for x0 in (0..n).step_by(16) {
-        let k = ((1u32 << (n - x0).min(16)) - 1) as __mmask16;
-        let v = _mm512_maskz_loadu_ps(k, src.add(x0));
-        _mm512_mask_storeu_ps(dst.add(x0), k, v);
+    unsafe {
+        for x0 in (0..n).step_by(16) {
+            let k = ((1u32 << (n - x0).min(16)) - 1) as __mmask16;
+            let v = _mm512_maskz_loadu_ps(k, src.add(x0));
+            _mm512_mask_storeu_ps(dst.add(x0), k, v);
+        }
     }
 }
 
 /// [`pack_vector`] for AVX2: row-major weights and the flipped 3x3 kernel through 8x8
 /// register transposes (eight channels' rows of eight depth steps, or taps, at a time),
 /// other layouts element by element; zero past `rows`.
+///
+/// # Safety
+/// As for [`pack_vector`], and AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pack_vector_avx2(
@@ -428,81 +499,84 @@ unsafe fn pack_vector_avx2(
     (pc, kc): (usize, usize),
     dst: *mut f32,
 ) {
-    // (A zero-length memset call per depth step on whole columns was 2.5 % of the 4x5
-    // layers' samples: A/B skipping it +3.1 % and +5.1 % on their forward and input
-    // gradient.)
-    if rows < 16 {
-        for p in 0..kc {
-            std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
-        }
-    }
-    // Lanes 0..n of a maskload.
-    let lanes = |n: usize| {
-        let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
-    };
-    match *src {
-        WeightSrc::Mat { ptr, rs, cs: 1 } => {
-            for h in 0..rows.div_ceil(8) {
-                let n = (rows - 8 * h).min(8);
-                let w = ptr.offset((o + 8 * h) as isize * rs + pc as isize);
-                for p0 in (0..kc).step_by(8) {
-                    let depth = (kc - p0).min(8);
-                    let m = lanes(depth);
-                    let mut r = [_mm256_setzero_ps(); 8];
-                    for (j, v) in r.iter_mut().enumerate().take(n) {
-                        *v = _mm256_maskload_ps(w.offset(j as isize * rs).add(p0), m);
-                    }
-                    let t = transpose8(r);
-                    for (q, v) in t.iter().enumerate().take(depth) {
-                        _mm256_storeu_ps(dst.add((p0 + q) * NR + 8 * h), *v);
-                    }
-                }
-            }
-        }
-        WeightSrc::Flipped { ptr, m, kk: 9 } => {
-            // Depth p = 9 co + t' holds tap 8 - t' of input channel co.
-            for h in 0..rows.div_ceil(8) {
-                let n = (rows - 8 * h).min(8);
-                for co in pc / 9..(pc + kc).div_ceil(9) {
-                    let base = ptr.add((co * m + o + 8 * h) * 9);
-                    let mut r = [_mm256_setzero_ps(); 8];
-                    for (j, v) in r.iter_mut().enumerate().take(n) {
-                        *v = _mm256_loadu_ps(base.add(j * 9));
-                    }
-                    let mut last = [0.0f32; 8];
-                    for (j, v) in last.iter_mut().enumerate().take(n) {
-                        *v = *base.add(j * 9 + 8);
-                    }
-                    let t = transpose8(r);
-                    let taps = t.iter().copied().chain([_mm256_loadu_ps(last.as_ptr())]);
-                    for (tap, v) in taps.enumerate() {
-                        let Some(p) = (co * 9 + 8 - tap).checked_sub(pc).filter(|&p| p < kc) else {
-                            continue;
-                        };
-                        _mm256_storeu_ps(dst.add(p * NR + 8 * h), v);
-                    }
-                }
-            }
-        }
-        WeightSrc::Mat { ptr, rs, cs } => {
-            for j in 0..rows {
-                let row = ptr.offset((o + j) as isize * rs + pc as isize * cs);
-                for p in 0..kc {
-                    *dst.add(p * NR + j) = *row.offset(p as isize * cs);
-                }
-            }
-        }
-        WeightSrc::Flipped { ptr, m, kk } => {
-            let (mut co, mut t) = (pc / kk, pc % kk);
+    unsafe {
+        // (A zero-length memset call per depth step on whole columns was 2.5 % of the 4x5
+        // layers' samples: A/B skipping it +3.1 % and +5.1 % on their forward and input
+        // gradient.)
+        if rows < 16 {
             for p in 0..kc {
-                let base = ptr.add((co * m + o) * kk + kk - 1 - t);
-                for j in 0..rows {
-                    *dst.add(p * NR + j) = *base.add(j * kk);
+                std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
+            }
+        }
+        // Lanes 0..n of a maskload.
+        let lanes = |n: usize| {
+            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
+        };
+        match *src {
+            WeightSrc::Mat { ptr, rs, cs: 1 } => {
+                for h in 0..rows.div_ceil(8) {
+                    let n = (rows - 8 * h).min(8);
+                    let w = ptr.offset((o + 8 * h) as isize * rs + pc as isize);
+                    for p0 in (0..kc).step_by(8) {
+                        let depth = (kc - p0).min(8);
+                        let m = lanes(depth);
+                        let mut r = [_mm256_setzero_ps(); 8];
+                        for (j, v) in r.iter_mut().enumerate().take(n) {
+                            *v = _mm256_maskload_ps(w.offset(j as isize * rs).add(p0), m);
+                        }
+                        let t = transpose8(r);
+                        for (q, v) in t.iter().enumerate().take(depth) {
+                            _mm256_storeu_ps(dst.add((p0 + q) * NR + 8 * h), *v);
+                        }
+                    }
                 }
-                t += 1;
-                if t == kk {
-                    (co, t) = (co + 1, 0);
+            }
+            WeightSrc::Flipped { ptr, m, kk: 9 } => {
+                // Depth p = 9 co + t' holds tap 8 - t' of input channel co.
+                for h in 0..rows.div_ceil(8) {
+                    let n = (rows - 8 * h).min(8);
+                    for co in pc / 9..(pc + kc).div_ceil(9) {
+                        let base = ptr.add((co * m + o + 8 * h) * 9);
+                        let mut r = [_mm256_setzero_ps(); 8];
+                        for (j, v) in r.iter_mut().enumerate().take(n) {
+                            *v = _mm256_loadu_ps(base.add(j * 9));
+                        }
+                        let mut last = [0.0f32; 8];
+                        for (j, v) in last.iter_mut().enumerate().take(n) {
+                            *v = *base.add(j * 9 + 8);
+                        }
+                        let t = transpose8(r);
+                        let taps = t.iter().copied().chain([_mm256_loadu_ps(last.as_ptr())]);
+                        for (tap, v) in taps.enumerate() {
+                            let Some(p) = (co * 9 + 8 - tap).checked_sub(pc).filter(|&p| p < kc)
+                            else {
+                                continue;
+                            };
+                            _mm256_storeu_ps(dst.add(p * NR + 8 * h), v);
+                        }
+                    }
+                }
+            }
+            WeightSrc::Mat { ptr, rs, cs } => {
+                for j in 0..rows {
+                    let row = ptr.offset((o + j) as isize * rs + pc as isize * cs);
+                    for p in 0..kc {
+                        *dst.add(p * NR + j) = *row.offset(p as isize * cs);
+                    }
+                }
+            }
+            WeightSrc::Flipped { ptr, m, kk } => {
+                let (mut co, mut t) = (pc / kk, pc % kk);
+                for p in 0..kc {
+                    let base = ptr.add((co * m + o) * kk + kk - 1 - t);
+                    for j in 0..rows {
+                        *dst.add(p * NR + j) = *base.add(j * kk);
+                    }
+                    t += 1;
+                    if t == kk {
+                        (co, t) = (co + 1, 0);
+                    }
                 }
             }
         }
@@ -550,6 +624,9 @@ pub(crate) fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
 /// by two 8-lane vectors, each strip a pass over the depth steps (the pixels' broadcasts are
 /// repeated per strip; 12 accumulators, two weight vectors and a broadcast fill 15 of the 16
 /// registers).
+///
+/// # Safety
+/// As for [`kernel_t`], and AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -564,37 +641,39 @@ pub(crate) unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
     ct: *mut f32,
     first: bool,
 ) {
-    let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
-    for v in 0..NV {
-        let col = 16 * v;
-        let mut acc = [[_mm256_setzero_ps(); 2]; MR];
-        let mut w = panel.add(col);
-        for p in 0..kc {
-            let (o, wp) = if LIST {
-                let r = *rows.add(p) as usize;
-                (*offs.add(r), panel.add(r * NR + col))
-            } else {
-                (*offs.add(p), w)
-            };
-            let w0 = _mm256_load_ps(wp);
-            let w1 = _mm256_load_ps(wp.add(8));
-            for (i, row) in acc.iter_mut().enumerate() {
-                let s = _mm256_broadcast_ss(&*bases[i].add(o));
-                row[0] = _mm256_fmadd_ps(s, w0, row[0]);
-                row[1] = _mm256_fmadd_ps(s, w1, row[1]);
-            }
-            w = w.add(NR);
-        }
-        for (i, row) in acc.iter().enumerate() {
-            let r = ct.add(i * NR + col);
-            for (h, a) in row.iter().enumerate() {
-                let p = r.add(8 * h);
-                let out = if first {
-                    *a
+    unsafe {
+        let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
+        for v in 0..NV {
+            let col = 16 * v;
+            let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+            let mut w = panel.add(col);
+            for p in 0..kc {
+                let (o, wp) = if LIST {
+                    let r = *rows.add(p) as usize;
+                    (*offs.add(r), panel.add(r * NR + col))
                 } else {
-                    _mm256_add_ps(_mm256_load_ps(p), *a)
+                    (*offs.add(p), w)
                 };
-                _mm256_store_ps(p, out);
+                let w0 = _mm256_load_ps(wp);
+                let w1 = _mm256_load_ps(wp.add(8));
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let s = _mm256_broadcast_ss(&*bases[i].add(o));
+                    row[0] = _mm256_fmadd_ps(s, w0, row[0]);
+                    row[1] = _mm256_fmadd_ps(s, w1, row[1]);
+                }
+                w = w.add(NR);
+            }
+            for (i, row) in acc.iter().enumerate() {
+                let r = ct.add(i * NR + col);
+                for (h, a) in row.iter().enumerate() {
+                    let p = r.add(8 * h);
+                    let out = if first {
+                        *a
+                    } else {
+                        _mm256_add_ps(_mm256_load_ps(p), *a)
+                    };
+                    _mm256_store_ps(p, out);
+                }
             }
         }
     }
@@ -607,6 +686,9 @@ pub(crate) unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
 /// of 10, the transposes are +14-17 % on both stems' forwards and +3-6 % on the 64-channel
 /// 32x40 and 56x80 forwards and input gradient; streaming adds +1-2 % on the two products
 /// that stream, the 224x320 stem and the 192->64 56x80 input gradient.)
+///
+/// # Safety
+/// As for [`store_nchw`], and AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn store_nchw_avx2(
@@ -617,48 +699,50 @@ unsafe fn store_nchw_avx2(
     out: &Out,
     stream: bool,
 ) {
-    let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
-    let (l, m) = (out.l, out.m);
-    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let lane = |n: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
-    let mut q = q0;
-    while q < q1 {
-        let b = q / l;
-        let end = ((b + 1) * l).min(q1);
-        for c0 in (out.o0..o1).step_by(8) {
-            let oc = (o1 - c0).min(8);
-            let bv: [__m256; 8] = std::array::from_fn(|c| match out.bias {
-                Some(bs) if c < oc => _mm256_set1_ps(bs[c0 + c]),
-                _ => _mm256_setzero_ps(),
-            });
-            let mut p = q;
-            while p < end {
-                let n = (end - p).min(8);
-                // Rows past n stay zero; channels past oc are read (inside the panel's
-                // block) but never stored.
-                let mut r = [_mm256_setzero_ps(); 8];
-                for (j, v) in r.iter_mut().enumerate().take(n) {
-                    *v = _mm256_loadu_ps(acc.at(slot(p + j), c0 - out.o0));
-                }
-                let t = transpose8(r);
-                let mask = lane(n);
-                for c in 0..oc {
-                    let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
-                    let v = _mm256_add_ps(t[c], bv[c]);
-                    if n == 8 {
-                        if stream && (dst as usize).is_multiple_of(32) {
-                            _mm256_stream_ps(dst, v);
-                        } else {
-                            _mm256_storeu_ps(dst, v);
-                        }
-                    } else {
-                        _mm256_maskstore_ps(dst, mask, v);
+    unsafe {
+        let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
+        let (l, m) = (out.l, out.m);
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let lane = |n: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
+        let mut q = q0;
+        while q < q1 {
+            let b = q / l;
+            let end = ((b + 1) * l).min(q1);
+            for c0 in (out.o0..o1).step_by(8) {
+                let oc = (o1 - c0).min(8);
+                let bv: [__m256; 8] = std::array::from_fn(|c| match out.bias {
+                    Some(bs) if c < oc => _mm256_set1_ps(bs[c0 + c]),
+                    _ => _mm256_setzero_ps(),
+                });
+                let mut p = q;
+                while p < end {
+                    let n = (end - p).min(8);
+                    // Rows past n stay zero; channels past oc are read (inside the panel's
+                    // block) but never stored.
+                    let mut r = [_mm256_setzero_ps(); 8];
+                    for (j, v) in r.iter_mut().enumerate().take(n) {
+                        *v = _mm256_loadu_ps(acc.at(slot(p + j), c0 - out.o0));
                     }
+                    let t = transpose8(r);
+                    let mask = lane(n);
+                    for c in 0..oc {
+                        let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
+                        let v = _mm256_add_ps(t[c], bv[c]);
+                        if n == 8 {
+                            if stream && (dst as usize).is_multiple_of(32) {
+                                _mm256_stream_ps(dst, v);
+                            } else {
+                                _mm256_storeu_ps(dst, v);
+                            }
+                        } else {
+                            _mm256_maskstore_ps(dst, mask, v);
+                        }
+                    }
+                    p += n;
                 }
-                p += n;
             }
+            q = end;
         }
-        q = end;
     }
 }
 
@@ -669,6 +753,10 @@ unsafe fn store_nchw_avx2(
 /// 16-row gather per depth step; column-major `w` (`rs == 1`) copies 16 channels per vector,
 /// and the flipped kernel gathers the 16 channels' tap per depth step (no flipped copy of the
 /// weights is made).
+///
+/// # Safety
+/// AVX-512F is available (the AVX2 variant: [`pack_vector_avx2`]); `src` describes channels
+/// `o..o + rows` over the depth block `blk`; `dst` holds `16 x kc` floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_vector(
@@ -679,71 +767,73 @@ unsafe fn pack_vector(
     dst: *mut f32,
     gather: bool,
 ) {
-    let cm = ((1u32 << rows) - 1) as __mmask16;
-    match *src {
-        _ if rows == 0 => {
-            for p in 0..kc {
-                _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
-            }
-        }
-        // (Row strides past i32 range, which a gather's indices cannot hold, transpose.)
-        WeightSrc::Mat { ptr, rs, cs: 1 } if gather && rs <= (i32::MAX / 16) as isize => {
-            let idx = _mm512_mullo_epi32(
-                _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
-                _mm512_set1_epi32(rs as i32),
-            );
-            let w = ptr.offset(o as isize * rs + pc as isize);
-            for p in 0..kc {
-                let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, w.add(p));
-                _mm512_storeu_ps(dst.add(p * NR), v);
-            }
-        }
-        WeightSrc::Mat { ptr, rs, cs: 1 } => {
-            let w = ptr.offset(o as isize * rs + pc as isize);
-            for p0 in (0..kc).step_by(16) {
-                let depth = (kc - p0).min(16);
-                let dm = ((1u32 << depth) - 1) as __mmask16;
-                let mut r = [_mm512_setzero_ps(); 16];
-                for (j, v) in r.iter_mut().enumerate().take(rows) {
-                    *v = _mm512_maskz_loadu_ps(dm, w.offset(j as isize * rs).add(p0));
-                }
-                let t = crate::gemm_avx512::transpose16(r);
-                for (q, v) in t.iter().enumerate().take(depth) {
-                    _mm512_storeu_ps(dst.add((p0 + q) * NR), *v);
+    unsafe {
+        let cm = ((1u32 << rows) - 1) as __mmask16;
+        match *src {
+            _ if rows == 0 => {
+                for p in 0..kc {
+                    _mm512_storeu_ps(dst.add(p * NR), _mm512_setzero_ps());
                 }
             }
-        }
-        WeightSrc::Mat { ptr, rs: 1, cs } => {
-            let w = ptr.offset(o as isize + pc as isize * cs);
-            for p in 0..kc {
-                let v = _mm512_maskz_loadu_ps(cm, w.offset(p as isize * cs));
-                _mm512_storeu_ps(dst.add(p * NR), v);
-            }
-        }
-        WeightSrc::Mat { ptr, rs, cs } => {
-            for p in 0..kc {
-                for j in 0..16 {
-                    *dst.add(p * NR + j) = if j < rows {
-                        *ptr.offset((o + j) as isize * rs + (pc + p) as isize * cs)
-                    } else {
-                        0.0
-                    };
+            // (Row strides past i32 range, which a gather's indices cannot hold, transpose.)
+            WeightSrc::Mat { ptr, rs, cs: 1 } if gather && rs <= (i32::MAX / 16) as isize => {
+                let idx = _mm512_mullo_epi32(
+                    _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                    _mm512_set1_epi32(rs as i32),
+                );
+                let w = ptr.offset(o as isize * rs + pc as isize);
+                for p in 0..kc {
+                    let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, w.add(p));
+                    _mm512_storeu_ps(dst.add(p * NR), v);
                 }
             }
-        }
-        WeightSrc::Flipped { ptr, m, kk } => {
-            let idx = _mm512_mullo_epi32(
-                _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
-                _mm512_set1_epi32(kk as i32),
-            );
-            let (mut co, mut t) = (pc / kk, pc % kk);
-            for p in 0..kc {
-                let base = ptr.add((co * m + o) * kk + kk - 1 - t);
-                let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, base);
-                _mm512_storeu_ps(dst.add(p * NR), v);
-                t += 1;
-                if t == kk {
-                    (co, t) = (co + 1, 0);
+            WeightSrc::Mat { ptr, rs, cs: 1 } => {
+                let w = ptr.offset(o as isize * rs + pc as isize);
+                for p0 in (0..kc).step_by(16) {
+                    let depth = (kc - p0).min(16);
+                    let dm = ((1u32 << depth) - 1) as __mmask16;
+                    let mut r = [_mm512_setzero_ps(); 16];
+                    for (j, v) in r.iter_mut().enumerate().take(rows) {
+                        *v = _mm512_maskz_loadu_ps(dm, w.offset(j as isize * rs).add(p0));
+                    }
+                    let t = crate::gemm_avx512::transpose16(r);
+                    for (q, v) in t.iter().enumerate().take(depth) {
+                        _mm512_storeu_ps(dst.add((p0 + q) * NR), *v);
+                    }
+                }
+            }
+            WeightSrc::Mat { ptr, rs: 1, cs } => {
+                let w = ptr.offset(o as isize + pc as isize * cs);
+                for p in 0..kc {
+                    let v = _mm512_maskz_loadu_ps(cm, w.offset(p as isize * cs));
+                    _mm512_storeu_ps(dst.add(p * NR), v);
+                }
+            }
+            WeightSrc::Mat { ptr, rs, cs } => {
+                for p in 0..kc {
+                    for j in 0..16 {
+                        *dst.add(p * NR + j) = if j < rows {
+                            *ptr.offset((o + j) as isize * rs + (pc + p) as isize * cs)
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+            WeightSrc::Flipped { ptr, m, kk } => {
+                let idx = _mm512_mullo_epi32(
+                    _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                    _mm512_set1_epi32(kk as i32),
+                );
+                let (mut co, mut t) = (pc / kk, pc % kk);
+                for p in 0..kc {
+                    let base = ptr.add((co * m + o) * kk + kk - 1 - t);
+                    let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), cm, idx, base);
+                    _mm512_storeu_ps(dst.add(p * NR), v);
+                    t += 1;
+                    if t == kk {
+                        (co, t) = (co + 1, 0);
+                    }
                 }
             }
         }
@@ -800,6 +890,10 @@ fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, blk: (usize, usize))
 /// pixels `i` (`first`: overwrite, else accumulate); `ct` is the tile's block of
 /// [`Acc`], rows `NR` apart. With `LIST`, the `kc` steps run the depth rows `rows[0..kc]`
 /// (`p` above): those a border tile's pixels do not read from the padding ([`Borders`]).
+///
+/// # Safety
+/// AVX-512F is available; every `x + src[i] + offs[p]` (and `rows` where `LIST`) is inside the
+/// padded input; `panel` holds `kc x 16 NV` floats; `ct` the tile's accumulator block.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -814,45 +908,47 @@ unsafe fn kernel_t<const NV: usize, const LIST: bool>(
     ct: *mut f32,
     first: bool,
 ) {
-    let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
-    if !first {
-        for i in 0..MR {
-            for v in 0..NV {
-                _mm_prefetch::<_MM_HINT_T0>(ct.add(i * NR + 16 * v) as *const i8);
+    unsafe {
+        let bases: [*const f32; MR] = std::array::from_fn(|i| x.add(*src.add(i)));
+        if !first {
+            for i in 0..MR {
+                for v in 0..NV {
+                    _mm_prefetch::<_MM_HINT_T0>(ct.add(i * NR + 16 * v) as *const i8);
+                }
             }
         }
-    }
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-    let mut w = panel;
-    for p in 0..kc {
-        let (o, wp) = if LIST {
-            let r = *rows.add(p) as usize;
-            (*offs.add(r), panel.add(r * NR))
-        } else {
-            (*offs.add(p), w)
-        };
-        let mut wv = [_mm512_setzero_ps(); NV];
-        for (v, r) in wv.iter_mut().enumerate() {
-            *r = _mm512_load_ps(wp.add(16 * v));
-        }
-        for (i, row) in acc.iter_mut().enumerate() {
-            let s = _mm512_set1_ps(*bases[i].add(o));
-            for v in 0..NV {
-                row[v] = _mm512_fmadd_ps(s, wv[v], row[v]);
-            }
-        }
-        w = w.add(NR);
-    }
-    for (i, row) in acc.iter().enumerate() {
-        let r = ct.add(i * NR);
-        for (v, a) in row.iter().enumerate() {
-            let p = r.add(16 * v);
-            let out = if first {
-                *a
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        let mut w = panel;
+        for p in 0..kc {
+            let (o, wp) = if LIST {
+                let r = *rows.add(p) as usize;
+                (*offs.add(r), panel.add(r * NR))
             } else {
-                _mm512_add_ps(_mm512_load_ps(p), *a)
+                (*offs.add(p), w)
             };
-            _mm512_store_ps(p, out);
+            let mut wv = [_mm512_setzero_ps(); NV];
+            for (v, r) in wv.iter_mut().enumerate() {
+                *r = _mm512_load_ps(wp.add(16 * v));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let s = _mm512_set1_ps(*bases[i].add(o));
+                for v in 0..NV {
+                    row[v] = _mm512_fmadd_ps(s, wv[v], row[v]);
+                }
+            }
+            w = w.add(NR);
+        }
+        for (i, row) in acc.iter().enumerate() {
+            let r = ct.add(i * NR);
+            for (v, a) in row.iter().enumerate() {
+                let p = r.add(16 * v);
+                let out = if first {
+                    *a
+                } else {
+                    _mm512_add_ps(_mm512_load_ps(p), *a)
+                };
+                _mm512_store_ps(p, out);
+            }
         }
     }
 }
@@ -881,7 +977,7 @@ impl Acc {
     /// # Safety
     /// `jp < panels`, and the buffer holds tile `t`.
     unsafe fn block(&self, t: usize, jp: usize) -> *mut f32 {
-        self.ptr.add((t * self.panels + jp) * MR * NR)
+        unsafe { self.ptr.add((t * self.panels + jp) * MR * NR) }
     }
 
     /// The accumulator of the tile pixel `slot` (`tile * MR + row`) from the run's channel
@@ -890,12 +986,17 @@ impl Acc {
     /// # Safety
     /// As for [`Self::block`], for the slot's tile and channel `c`'s panel.
     unsafe fn at(&self, slot: usize, c: usize) -> *const f32 {
-        self.block(slot / MR, c / NR).add(slot % MR * NR + c % NR)
+        unsafe { self.block(slot / MR, c / NR).add(slot % MR * NR + c % NR) }
     }
 }
 
 /// Tiles `t0..t1` of the product for the packed channels of `pw` (`m` of them), on the
 /// instruction set `I` (inlined into its [`Isa::run`], which enables its features).
+///
+/// # Safety
+/// The CPU supports `I` (inlined into a function that enables it); `wts` holds the packed
+/// channels of `m`, `inp` and `out` describe the product's input and output, tiles `t0..t1`
+/// within them.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn run_with<I: Isa>(
@@ -906,147 +1007,157 @@ unsafe fn run_with<I: Isa>(
     (t0, t1): (usize, usize),
     out: &Out,
 ) {
-    let (panels, tkc) = (m.div_ceil(NR), TKC);
-    // The super-block's accumulator (every element read back is written by the first depth
-    // block).
-    let mut abuf = scratch::Buf::default();
-    // Just-in-time packing: this depth block's panels only (they stay in L2).
-    let mut local = match wts {
-        Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
-        Weights::Packed(_) => scratch::Buf::default(),
-    };
-    // Tiles whose accumulator blocks stay in L2 while every depth block passes over them
-    // (sized by all the channels, not the run's own, the channel split's super-blocks came
-    // out twice as many, each repacking the weights; A/B +6-7 % on the 768->256 8x10 input
-    // gradient, +1 % at 14x20, forwards within +-0.5 %).
-    let per_super =
-        (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
-    let per_block = if inp.dims().2 >= WIDE_PITCH {
-        TILES_PER_BLOCK_WIDE
-    } else {
-        TILES_PER_BLOCK
-    };
-    // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
-    let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
-    let mut source = crate::gemm_avx512::Prefetch::new();
-    // A share that cannot stay in the caches for the next op goes past them (see
-    // STREAM_MIN_BYTES).
-    let stream = (t1 - t0) * MR * m * size_of::<f32>() >= out.stream_min_bytes;
-    for s0 in (t0..t1).step_by(per_super) {
-        let s1 = (s0 + per_super).min(t1);
-        let (q0, q1) = (s0 * MR, (s1 * MR).min(out.total));
-        let sb = inp.super_block((q0, q1), (s1 - s0) * MR, tkc, &mut jbuf, &mut jat);
-        // The border pixels in tiles of their own, where that skips enough of the padding.
-        let borders = inp.borders((q0, q1), tkc);
-        if let Some(b) = &borders {
-            jat = b.pixel.iter().map(|&q| jat[q]).collect();
-        }
-        let tiles = borders.as_ref().map_or(s1 - s0, |b| b.group.len());
-        if abuf.len() < Acc::len(tiles, panels) {
-            scratch::give(std::mem::take(&mut abuf));
-            abuf = scratch::take(Acc::len(tiles, panels));
-        }
-        let acc = Acc {
-            ptr: abuf.as_mut_ptr(),
-            panels,
+    unsafe {
+        let (panels, tkc) = (m.div_ceil(NR), TKC);
+        // The super-block's accumulator (every element read back is written by the first depth
+        // block).
+        let mut abuf = scratch::Buf::default();
+        // Just-in-time packing: this depth block's panels only (they stay in L2).
+        let mut local = match wts {
+            Weights::Src { .. } => scratch::take(panels * NR * tkc.min(k)),
+            Weights::Packed(_) => scratch::Buf::default(),
         };
-        for pc in (0..k).step_by(tkc) {
-            let kc = tkc.min(k - pc);
-            inp.depth_block::<I>(&sb, (pc, kc), &mut jbuf, &mut joffs);
-            let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
-            // The input rows of the next depth block, into L2 while this one computes, for
-            // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
-            // maps, and -2 to +2 % as one burst per block).
-            let npc = pc + kc;
-            source.lines.clear();
-            if npc < k {
-                inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
+        // Tiles whose accumulator blocks stay in L2 while every depth block passes over them
+        // (sized by all the channels, not the run's own, the channel split's super-blocks came
+        // out twice as many, each repacking the weights; A/B +6-7 % on the 768->256 8x10 input
+        // gradient, +1 % at 14x20, forwards within +-0.5 %).
+        let per_super =
+            (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
+        let per_block = if inp.dims().2 >= WIDE_PITCH {
+            TILES_PER_BLOCK_WIDE
+        } else {
+            TILES_PER_BLOCK
+        };
+        // The just-in-time input's per-super-block copy, pixel sources and depth-block offsets.
+        let (mut jbuf, mut jat, mut joffs) = (scratch::Buf::default(), Vec::new(), Vec::new());
+        let mut source = crate::gemm_avx512::Prefetch::new();
+        // A share that cannot stay in the caches for the next op goes past them (see
+        // STREAM_MIN_BYTES).
+        let stream = (t1 - t0) * MR * m * size_of::<f32>() >= out.stream_min_bytes;
+        for s0 in (t0..t1).step_by(per_super) {
+            let s1 = (s0 + per_super).min(t1);
+            let (q0, q1) = (s0 * MR, (s1 * MR).min(out.total));
+            let sb = inp.super_block((q0, q1), (s1 - s0) * MR, tkc, &mut jbuf, &mut jat);
+            // The border pixels in tiles of their own, where that skips enough of the padding.
+            let borders = inp.borders((q0, q1), tkc);
+            if let Some(b) = &borders {
+                jat = b.pixel.iter().map(|&q| jat[q]).collect();
             }
-            // On AVX2, the weights of the next depth block too (the channel split's packing
-            // reads them from memory), spread over this block's kernel calls with the input
-            // rows ([`Isa::SPREAD_WEIGHT_PREFETCH`]).
-            if I::SPREAD_WEIGHT_PREFETCH && npc < k {
-                if let Weights::Src { src, o0 } = wts {
-                    for q in 0..panels * NR / 16 {
-                        let (jp, j0, rows) = column(q, m);
-                        let blk = (npc, tkc.min(k - npc));
-                        weight_lines(&src, o0 + jp * NR + j0, rows, blk, &mut source.lines);
-                    }
-                }
+            let tiles = borders.as_ref().map_or(s1 - s0, |b| b.group.len());
+            if abuf.len() < Acc::len(tiles, panels) {
+                scratch::give(std::mem::take(&mut abuf));
+                abuf = scratch::take(Acc::len(tiles, panels));
             }
-            source.reset(tiles * panels);
-            let block = match wts {
-                Weights::Packed(pw) => pw.panel(pc, kc, 0),
-                Weights::Src { src, o0 } => {
-                    let dst = local.as_mut_ptr();
-                    for q in 0..panels * NR / 16 {
-                        let (jp, j0, rows) = column(q, m);
-                        let o = o0 + jp * NR + j0;
-                        if !I::SPREAD_WEIGHT_PREFETCH && pc + kc < k {
-                            // This column's next depth block, into L2 while this one
-                            // computes (A/B +3-7 % on six of seven deep-layer rows).
-                            prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
-                        }
-                        // Gathers rather than transposes here: A/B +1-8 % on the 512->512
-                        // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
-                        // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
-                        let d = dst.add(jp * kc * NR + j0);
-                        I::pack_vector(&src, o, rows, (pc, kc), d, true);
-                    }
-                    local.as_ptr()
-                }
+            let acc = Acc {
+                ptr: abuf.as_mut_ptr(),
+                panels,
             };
-            for b0 in (0..tiles).step_by(per_block) {
-                let b1 = (b0 + per_block).min(tiles);
-                for jp in 0..panels {
-                    let wp = block.add(jp * kc * NR);
-                    let nv = (m - jp * NR).min(NR).div_ceil(16);
-                    for t in b0..b1 {
-                        let (src, c) = (srcs.add(t * MR), acc.block(t, jp));
-                        // A border tile runs the depth rows its pixels read, if any (with
-                        // none in the first block it still zeroes its accumulator).
-                        let list = borders.as_ref().and_then(|b| b.rows(t, pc, kc));
-                        let (n, rows) = match list {
-                            Some([]) if pc > 0 => continue,
-                            Some(l) => (l.len(), l.as_ptr()),
-                            None => (kc, std::ptr::null()),
-                        };
-                        source.issue();
-                        let first = pc == 0;
-                        match (nv, list.is_some()) {
-                            (4, false) => {
-                                I::kernel::<4, false>(n, x, src, offs, rows, wp, c, first)
+            for pc in (0..k).step_by(tkc) {
+                let kc = tkc.min(k - pc);
+                inp.depth_block::<I>(&sb, (pc, kc), &mut jbuf, &mut joffs);
+                let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
+                // The input rows of the next depth block, into L2 while this one computes, for
+                // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
+                // maps, and -2 to +2 % as one burst per block).
+                let npc = pc + kc;
+                source.lines.clear();
+                if npc < k {
+                    inp.source_lines(&sb, (npc, tkc.min(k - npc)), &mut source.lines);
+                }
+                // On AVX2, the weights of the next depth block too (the channel split's packing
+                // reads them from memory), spread over this block's kernel calls with the input
+                // rows ([`Isa::SPREAD_WEIGHT_PREFETCH`]).
+                if I::SPREAD_WEIGHT_PREFETCH && npc < k {
+                    if let Weights::Src { src, o0 } = wts {
+                        for q in 0..panels * NR / 16 {
+                            let (jp, j0, rows) = column(q, m);
+                            let blk = (npc, tkc.min(k - npc));
+                            weight_lines(&src, o0 + jp * NR + j0, rows, blk, &mut source.lines);
+                        }
+                    }
+                }
+                source.reset(tiles * panels);
+                let block = match wts {
+                    Weights::Packed(pw) => pw.panel(pc, kc, 0),
+                    Weights::Src { src, o0 } => {
+                        let dst = local.as_mut_ptr();
+                        for q in 0..panels * NR / 16 {
+                            let (jp, j0, rows) = column(q, m);
+                            let o = o0 + jp * NR + j0;
+                            if !I::SPREAD_WEIGHT_PREFETCH && pc + kc < k {
+                                // This column's next depth block, into L2 while this one
+                                // computes (A/B +3-7 % on six of seven deep-layer rows).
+                                prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
                             }
-                            (3, false) => {
-                                I::kernel::<3, false>(n, x, src, offs, rows, wp, c, first)
+                            // Gathers rather than transposes here: A/B +1-8 % on the 512->512
+                            // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
+                            // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
+                            let d = dst.add(jp * kc * NR + j0);
+                            I::pack_vector(&src, o, rows, (pc, kc), d, true);
+                        }
+                        local.as_ptr()
+                    }
+                };
+                for b0 in (0..tiles).step_by(per_block) {
+                    let b1 = (b0 + per_block).min(tiles);
+                    for jp in 0..panels {
+                        let wp = block.add(jp * kc * NR);
+                        let nv = (m - jp * NR).min(NR).div_ceil(16);
+                        for t in b0..b1 {
+                            let (src, c) = (srcs.add(t * MR), acc.block(t, jp));
+                            // A border tile runs the depth rows its pixels read, if any (with
+                            // none in the first block it still zeroes its accumulator).
+                            let list = borders.as_ref().and_then(|b| b.rows(t, pc, kc));
+                            let (n, rows) = match list {
+                                Some([]) if pc > 0 => continue,
+                                Some(l) => (l.len(), l.as_ptr()),
+                                None => (kc, std::ptr::null()),
+                            };
+                            source.issue();
+                            let first = pc == 0;
+                            match (nv, list.is_some()) {
+                                (4, false) => {
+                                    I::kernel::<4, false>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (3, false) => {
+                                    I::kernel::<3, false>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (2, false) => {
+                                    I::kernel::<2, false>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (_, false) => {
+                                    I::kernel::<1, false>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (4, true) => {
+                                    I::kernel::<4, true>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (3, true) => {
+                                    I::kernel::<3, true>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (2, true) => {
+                                    I::kernel::<2, true>(n, x, src, offs, rows, wp, c, first)
+                                }
+                                (_, true) => {
+                                    I::kernel::<1, true>(n, x, src, offs, rows, wp, c, first)
+                                }
                             }
-                            (2, false) => {
-                                I::kernel::<2, false>(n, x, src, offs, rows, wp, c, first)
-                            }
-                            (_, false) => {
-                                I::kernel::<1, false>(n, x, src, offs, rows, wp, c, first)
-                            }
-                            (4, true) => I::kernel::<4, true>(n, x, src, offs, rows, wp, c, first),
-                            (3, true) => I::kernel::<3, true>(n, x, src, offs, rows, wp, c, first),
-                            (2, true) => I::kernel::<2, true>(n, x, src, offs, rows, wp, c, first),
-                            (_, true) => I::kernel::<1, true>(n, x, src, offs, rows, wp, c, first),
                         }
                     }
                 }
             }
+            // The super-block's pixels are done: to NCHW while their blocks are in L2 (a
+            // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
+            // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
+            let slots = borders.as_ref().map(|b| b.slot.as_slice());
+            I::store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
         }
-        // The super-block's pixels are done: to NCHW while their blocks are in L2 (a
-        // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
-        // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
-        let slots = borders.as_ref().map(|b| b.slot.as_slice());
-        I::store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
+        if stream {
+            _mm_sfence();
+        }
+        scratch::give(local);
+        scratch::give(abuf);
+        scratch::give(jbuf);
     }
-    if stream {
-        _mm_sfence();
-    }
-    scratch::give(local);
-    scratch::give(abuf);
-    scratch::give(jbuf);
 }
 
 /// A super-block's output pixels grouped by the kernel taps that read the input rather than
@@ -1342,23 +1453,25 @@ impl JitInput {
     /// `I`'s features; `x` holds every image the super-block touches.
     #[inline(always)]
     unsafe fn copy_rows<I: Isa>(&self, sb: &SuperBlock, (c0, c1): (usize, usize), buf: &mut [f32]) {
-        let (_, _, wq) = self.dims();
-        let (s, pad, w) = (self.stride, self.pad, self.w);
-        let dst = buf.as_mut_ptr();
-        for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
-            let (iy0, iy1) = self.input_rows(ya, yb);
-            for ci in c0..c1 {
-                let plane = self.x.add((b * self.c + ci) * self.h * w);
-                let slot = j * sb.seg + (ci - c0) * s * s * sb.plane;
-                for iy in iy0..iy1 {
-                    let (py, rr) = ((iy + pad) % s, (iy + pad) / s - ya);
-                    let src = plane.add(iy * w);
-                    if s == 1 {
-                        I::copy_row(src, dst.add(slot + rr * wq + pad), w);
-                        continue;
+        unsafe {
+            let (_, _, wq) = self.dims();
+            let (s, pad, w) = (self.stride, self.pad, self.w);
+            let dst = buf.as_mut_ptr();
+            for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
+                let (iy0, iy1) = self.input_rows(ya, yb);
+                for ci in c0..c1 {
+                    let plane = self.x.add((b * self.c + ci) * self.h * w);
+                    let slot = j * sb.seg + (ci - c0) * s * s * sb.plane;
+                    for iy in iy0..iy1 {
+                        let (py, rr) = ((iy + pad) % s, (iy + pad) / s - ya);
+                        let src = plane.add(iy * w);
+                        if s == 1 {
+                            I::copy_row(src, dst.add(slot + rr * wq + pad), w);
+                            continue;
+                        }
+                        let row = |px: usize| dst.add(slot + (py * 2 + px) * sb.plane + rr * wq);
+                        I::split_row2(src, w, pad, (row(0), row(1)));
                     }
-                    let row = |px: usize| dst.add(slot + (py * 2 + px) * sb.plane + rr * wq);
-                    I::split_row2(src, w, pad, (row(0), row(1)));
                 }
             }
         }
@@ -1377,46 +1490,49 @@ impl JitInput {
         buf: &mut scratch::Buf,
         offs: &mut Vec<usize>,
     ) {
-        let (_, _, wq) = self.dims();
-        let (s, (sy, sx)) = (self.stride, self.phases());
-        let kk = self.kh * self.kw;
-        let (c0, c1) = self.depth_channels(pc, kc);
-        if s <= 2 && sy == s && sx == s {
-            // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
-            // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
-            // one call each (with their padding), which were 5-11 % of the samples.
-            self.copy_rows::<I>(sb, (c0, c1), buf);
-        } else {
-            let reach = (self.kh - 1) / s + 1;
-            for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
-                for ci in c0..c1 {
-                    let src = std::slice::from_raw_parts(
-                        self.x.add((b * self.c + ci) * self.h * self.w),
-                        self.h * self.w,
-                    );
-                    for ph in 0..sy * sx {
-                        let (py, px) = (ph / sx, ph % sx);
-                        let at = j * sb.seg + ((ci - c0) * sy * sx + ph) * sb.plane;
-                        let cols = crate::conv::valid_range(wq, self.w, s, px, self.pad);
-                        for (rr, dr) in buf[at..at + sb.plane].chunks_exact_mut(wq).enumerate() {
-                            // Phase row rr is padded row s (ya + rr) + py, input row that - pad.
-                            let iy = (s * (ya + rr) + py)
-                                .checked_sub(self.pad)
-                                .filter(|&iy| iy < self.h && rr < yb - ya + reach);
-                            let row = iy.map(|iy| &src[iy * self.w..][..self.w]);
-                            I::phase_row(dr, row, (s, px, self.pad), cols);
+        unsafe {
+            let (_, _, wq) = self.dims();
+            let (s, (sy, sx)) = (self.stride, self.phases());
+            let kk = self.kh * self.kw;
+            let (c0, c1) = self.depth_channels(pc, kc);
+            if s <= 2 && sy == s && sx == s {
+                // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
+                // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
+                // one call each (with their padding), which were 5-11 % of the samples.
+                self.copy_rows::<I>(sb, (c0, c1), buf);
+            } else {
+                let reach = (self.kh - 1) / s + 1;
+                for (j, &(b, ya, yb)) in sb.segs.iter().enumerate() {
+                    for ci in c0..c1 {
+                        let src = std::slice::from_raw_parts(
+                            self.x.add((b * self.c + ci) * self.h * self.w),
+                            self.h * self.w,
+                        );
+                        for ph in 0..sy * sx {
+                            let (py, px) = (ph / sx, ph % sx);
+                            let at = j * sb.seg + ((ci - c0) * sy * sx + ph) * sb.plane;
+                            let cols = crate::conv::valid_range(wq, self.w, s, px, self.pad);
+                            for (rr, dr) in buf[at..at + sb.plane].chunks_exact_mut(wq).enumerate()
+                            {
+                                // Phase row rr is padded row s (ya + rr) + py, input row that - pad.
+                                let iy = (s * (ya + rr) + py)
+                                    .checked_sub(self.pad)
+                                    .filter(|&iy| iy < self.h && rr < yb - ya + reach);
+                                let row = iy.map(|iy| &src[iy * self.w..][..self.w]);
+                                I::phase_row(dr, row, (s, px, self.pad), cols);
+                            }
                         }
                     }
                 }
             }
+            offs.clear();
+            offs.extend((pc..pc + kc).map(|r| {
+                let (ci, t) = (r / kk, r % kk);
+                let (ky, kx) = (t / self.kw, t % self.kw);
+                let ph = (ky % s) * sx + kx % s;
+                ((ci - c0) * sy * sx + ph) * sb.plane + (ky / s) * wq + kx / s
+            }));
         }
-        offs.clear();
-        offs.extend((pc..pc + kc).map(|r| {
-            let (ci, t) = (r / kk, r % kk);
-            let (ky, kx) = (t / self.kw, t % self.kw);
-            let ph = (ky % s) * sx + kx % s;
-            ((ci - c0) * sy * sx + ph) * sb.plane + (ky / s) * wq + kx / s
-        }));
     }
 }
 
@@ -1450,6 +1566,10 @@ struct Out<'a> {
 /// is channel `out.o0`), through 16x16 transposes of 16 pixels that start a cache line
 /// where the planes allow (whole lines; `stream`: written with non-temporal stores, which
 /// the caller fences).
+///
+/// # Safety
+/// AVX-512F is available; `acc` holds the super-block's pixels `q0..q1`, `out` describes the
+/// NCHW output those pixels and channels `..o1` are written to.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn store_nchw(
@@ -1460,40 +1580,42 @@ unsafe fn store_nchw(
     out: &Out,
     stream: bool,
 ) {
-    let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
-    let (l, m) = (out.l, out.m);
-    let mut q = q0;
-    while q < q1 {
-        let b = q / l;
-        let end = ((b + 1) * l).min(q1);
-        for c0 in (out.o0..o1).step_by(16) {
-            let oc = (o1 - c0).min(16);
-            let cm = ((1u32 << oc) - 1) as __mmask16;
-            let bv: [__m512; 16] = std::array::from_fn(|c| match out.bias {
-                Some(bs) if c < oc => _mm512_set1_ps(bs[c0 + c]),
-                _ => _mm512_setzero_ps(),
-            });
-            let mut p = q;
-            while p < end {
-                let n = (end - p).min(16 - (p - b * l) % 16);
-                let mut r = [_mm512_setzero_ps(); 16];
-                for (j, v) in r.iter_mut().enumerate().take(n) {
-                    *v = _mm512_maskz_loadu_ps(cm, acc.at(slot(p + j), c0 - out.o0));
-                }
-                let t = crate::gemm_avx512::transpose16(r);
-                let qm = ((1u32 << n) - 1) as __mmask16;
-                for c in 0..oc {
-                    let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
-                    if stream && n == 16 && (dst as usize).is_multiple_of(64) {
-                        _mm512_stream_ps(dst, _mm512_add_ps(t[c], bv[c]));
-                    } else {
-                        _mm512_mask_storeu_ps(dst, qm, _mm512_add_ps(t[c], bv[c]));
+    unsafe {
+        let slot = |q: usize| slots.map_or(q - q0, |s| s[q - q0]);
+        let (l, m) = (out.l, out.m);
+        let mut q = q0;
+        while q < q1 {
+            let b = q / l;
+            let end = ((b + 1) * l).min(q1);
+            for c0 in (out.o0..o1).step_by(16) {
+                let oc = (o1 - c0).min(16);
+                let cm = ((1u32 << oc) - 1) as __mmask16;
+                let bv: [__m512; 16] = std::array::from_fn(|c| match out.bias {
+                    Some(bs) if c < oc => _mm512_set1_ps(bs[c0 + c]),
+                    _ => _mm512_setzero_ps(),
+                });
+                let mut p = q;
+                while p < end {
+                    let n = (end - p).min(16 - (p - b * l) % 16);
+                    let mut r = [_mm512_setzero_ps(); 16];
+                    for (j, v) in r.iter_mut().enumerate().take(n) {
+                        *v = _mm512_maskz_loadu_ps(cm, acc.at(slot(p + j), c0 - out.o0));
                     }
+                    let t = crate::gemm_avx512::transpose16(r);
+                    let qm = ((1u32 << n) - 1) as __mmask16;
+                    for c in 0..oc {
+                        let dst = out.y.add((b * m + c0 + c) * l + p - b * l);
+                        if stream && n == 16 && (dst as usize).is_multiple_of(64) {
+                            _mm512_stream_ps(dst, _mm512_add_ps(t[c], bv[c]));
+                        } else {
+                            _mm512_mask_storeu_ps(dst, qm, _mm512_add_ps(t[c], bv[c]));
+                        }
+                    }
+                    p += n;
                 }
-                p += n;
             }
+            q = end;
         }
-        q = end;
     }
 }
 
@@ -1517,14 +1639,16 @@ pub(crate) unsafe fn shift_gemm_t(
     y: *mut f32,
     stream_min_bytes: usize,
 ) {
-    assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
-    let args = (m, k, w, nimg, bias, y, stream_min_bytes);
-    match level {
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx512 => product::<Avx512>(inp, args),
-        #[cfg(target_arch = "x86_64")]
-        Level::Avx2Fma => product::<Avx2>(inp, args),
-        _ => unreachable!("shift_gemm_t at {level:?}: callers check `level()`"),
+    unsafe {
+        assert_eq!(k, inp.c * inp.kh * inp.kw, "shift_gemm_t: depth");
+        let args = (m, k, w, nimg, bias, y, stream_min_bytes);
+        match level {
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => product::<Avx512>(inp, args),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2Fma => product::<Avx2>(inp, args),
+            _ => unreachable!("shift_gemm_t at {level:?}: callers check `level()`"),
+        }
     }
 }
 
@@ -1541,85 +1665,91 @@ type ProductArgs<'a> = (
 );
 
 /// [`shift_gemm_t`] on the instruction set `I`.
+///
+/// # Safety
+/// As for [`shift_gemm_t`], on a CPU that supports `I`.
 #[cfg(target_arch = "x86_64")]
 unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_bytes): ProductArgs) {
-    let (_, l, _) = inp.dims();
-    let total = nimg * l;
-    if m == 0 || total == 0 {
-        return;
-    }
-    assert!(k > 0, "shift_gemm_t: depth 0");
-    let tiles = total.div_ceil(MR);
-    let threads = rayon::current_num_threads().max(1);
-    let yp = y as usize;
-    // Split the pixels unless they leave the threads less equal shares than the
-    // channels in whole panels do (the small maps' many channels), or the weights are
-    // big. With many tiles and at most two panels the pixels split anyway: by shares
-    // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
-    // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
-    // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
-    let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
-    let per_ch = m.div_ceil(threads).next_multiple_of(16);
-    let ch_share = per_ch * threads * 1000 / m;
-    let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
-    // At stride 1, equal shares of whole panels split the channels whatever the pixels:
-    // each thread's blocks of tiles then pass over one weight panel after another without
-    // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
-    // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
-    // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
-    // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
-    // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
-    // forward, three runs): with one, each thread's padding and phase split of the whole
-    // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
-    let whole_panels =
-        (inp.stride == 1 || per_ch >= 2 * NR) && per_ch.is_multiple_of(NR) && per_ch * threads == m;
-    if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
-        // Pixel split: weights packed once for all.
-        let pw = PackedW::new::<I>((0, m), k, TKC, w, threads > 1);
-        let per = tiles.div_ceil(threads);
-        (0..threads).into_par_iter().for_each(|t| {
-            let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
-            if t0 < t1 {
+    unsafe {
+        let (_, l, _) = inp.dims();
+        let total = nimg * l;
+        if m == 0 || total == 0 {
+            return;
+        }
+        assert!(k > 0, "shift_gemm_t: depth 0");
+        let tiles = total.div_ceil(MR);
+        let threads = rayon::current_num_threads().max(1);
+        let yp = y as usize;
+        // Split the pixels unless they leave the threads less equal shares than the
+        // channels in whole panels do (the small maps' many channels), or the weights are
+        // big. With many tiles and at most two panels the pixels split anyway: by shares
+        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
+        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
+        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
+        let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
+        let per_ch = m.div_ceil(threads).next_multiple_of(16);
+        let ch_share = per_ch * threads * 1000 / m;
+        let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
+        // At stride 1, equal shares of whole panels split the channels whatever the pixels:
+        // each thread's blocks of tiles then pass over one weight panel after another without
+        // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
+        // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
+        // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
+        // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
+        // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
+        // forward, three runs): with one, each thread's padding and phase split of the whole
+        // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
+        let whole_panels = (inp.stride == 1 || per_ch >= 2 * NR)
+            && per_ch.is_multiple_of(NR)
+            && per_ch * threads == m;
+        if threads == 1 || per_ch < NR || (pixels_even && m * k < BIG_WEIGHTS && !whole_panels) {
+            // Pixel split: weights packed once for all.
+            let pw = PackedW::new::<I>((0, m), k, TKC, w, threads > 1);
+            let per = tiles.div_ceil(threads);
+            (0..threads).into_par_iter().for_each(|t| {
+                let (t0, t1) = (t * per, ((t + 1) * per).min(tiles));
+                if t0 < t1 {
+                    let out = Out {
+                        y: yp as *mut f32,
+                        m,
+                        l,
+                        total,
+                        o0: 0,
+                        bias,
+                        stream_min_bytes,
+                    };
+                    // SAFETY: tiles t0..t1 own their pixels of y.
+                    I::run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out)
+                }
+            });
+            scratch::give(pw.buf);
+        } else {
+            // Channel split (few pixels): each thread packs and computes its own channels.
+            let per = per_ch;
+            (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
+                let (o0, o1) = (t * per, ((t + 1) * per).min(m));
                 let out = Out {
                     y: yp as *mut f32,
                     m,
                     l,
                     total,
-                    o0: 0,
+                    o0,
                     bias,
                     stream_min_bytes,
                 };
-                // SAFETY: tiles t0..t1 own their pixels of y.
-                unsafe { I::run(Weights::Packed(&pw), m, k, inp, (t0, t1), &out) }
-            }
-        });
-        scratch::give(pw.buf);
-    } else {
-        // Channel split (few pixels): each thread packs and computes its own channels.
-        let per = per_ch;
-        (0..m.div_ceil(per)).into_par_iter().for_each(|t| {
-            let (o0, o1) = (t * per, ((t + 1) * per).min(m));
-            let out = Out {
-                y: yp as *mut f32,
-                m,
-                l,
-                total,
-                o0,
-                bias,
-                stream_min_bytes,
-            };
-            // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
-            unsafe {
-                I::run(
-                    Weights::Src { src: w, o0 },
-                    o1 - o0,
-                    k,
-                    inp,
-                    (0, tiles),
-                    &out,
-                );
-            }
-        });
+                // SAFETY: w has rows o0..o1; this thread owns channels o0..o1 of y.
+                {
+                    I::run(
+                        Weights::Src { src: w, o0 },
+                        o1 - o0,
+                        k,
+                        inp,
+                        (0, tiles),
+                        &out,
+                    );
+                }
+            });
+        }
     }
 }
 

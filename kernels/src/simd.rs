@@ -194,11 +194,15 @@ macro_rules! multiversion {
         fn $name<$T: crate::Float>(level: crate::simd::Level, $($a: $t),*) -> $r {
             #[cfg(target_arch = "x86_64")]
             {
+                /// # Safety
+                /// AVX-512F is available.
                 #[target_feature(enable = "avx512f")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v512<$T: crate::Float>($($a: $t),*) -> $r {
                     $inner($($a),*)
                 }
+                /// # Safety
+                /// AVX2 and FMA are available.
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v2<$T: crate::Float>($($a: $t),*) -> $r {

@@ -111,37 +111,39 @@ pub(crate) unsafe fn conv(
     g: &Conv2dGeom,
     y: &mut [f32],
 ) {
-    let k = g.k_len();
-    debug_assert_eq!((x.len(), y.len()), (g.x_len(), g.y_len()));
-    let groups = g.c_out.div_ceil(NO);
-    // wp[(grp k + r) NO + o] = w[grp NO + o, r], zero past c_out: a tap's NO weights are
-    // adjacent.
-    let mut wp = vec![0.0f32; groups * k * NO];
-    for (i, v) in wp.iter_mut().enumerate() {
-        let (grp, r, o) = (i / (k * NO), i / NO % k, i % NO);
-        if grp * NO + o < g.c_out {
-            *v = w.at(grp * NO + o, r);
+    unsafe {
+        let k = g.k_len();
+        debug_assert_eq!((x.len(), y.len()), (g.x_len(), g.y_len()));
+        let groups = g.c_out.div_ceil(NO);
+        // wp[(grp k + r) NO + o] = w[grp NO + o, r], zero past c_out: a tap's NO weights are
+        // adjacent.
+        let mut wp = vec![0.0f32; groups * k * NO];
+        for (i, v) in wp.iter_mut().enumerate() {
+            let (grp, r, o) = (i / (k * NO), i / NO % k, i % NO);
+            if grp * NO + o < g.c_out {
+                *v = w.at(grp * NO + o, r);
+            }
         }
+        let mut bp = vec![0.0f32; groups * NO];
+        if let Some(b) = bias {
+            bp[..g.c_out].copy_from_slice(b);
+        }
+        let pl = Planes::new(g);
+        let job = Job {
+            x,
+            g,
+            pl,
+            rows: pl.row_taps(g),
+            wp: &wp,
+            bp: &bp,
+            y: y.as_mut_ptr() as usize,
+        };
+        let blocks = g.out_h().div_ceil(ROWS);
+        (0..g.n * blocks).into_par_iter().for_each(|t| {
+            // SAFETY: ok held (AVX2 and FMA present); task t writes its own output rows.
+            job.task(t / blocks, t % blocks * ROWS)
+        });
     }
-    let mut bp = vec![0.0f32; groups * NO];
-    if let Some(b) = bias {
-        bp[..g.c_out].copy_from_slice(b);
-    }
-    let pl = Planes::new(g);
-    let job = Job {
-        x,
-        g,
-        pl,
-        rows: pl.row_taps(g),
-        wp: &wp,
-        bp: &bp,
-        y: y.as_mut_ptr() as usize,
-    };
-    let blocks = g.out_h().div_ceil(ROWS);
-    (0..g.n * blocks).into_par_iter().for_each(|t| {
-        // SAFETY: ok held (AVX2 and FMA present); task t writes its own output rows.
-        unsafe { job.task(t / blocks, t % blocks * ROWS) }
-    });
 }
 
 /// What every task of a [`conv`] call reads.
@@ -166,51 +168,54 @@ impl Job<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn task(&self, b: usize, oy0: usize) {
-        let (g, pl) = (self.g, &self.pl);
-        let (oh, ow, k) = (g.out_h(), g.out_w(), g.k_len());
-        let rows = (oh - oy0).min(ROWS);
-        let groups = g.c_out.div_ceil(NO);
-        let vecs_per_row = ow.div_ceil(8);
-        let mut buf = scratch::take(4 * g.c_in * pl.rows * pl.pitch);
-        // The task's output vectors, row by row: (offset in the planes, offset in an output
-        // channel, lanes that exist).
-        let vecs: Vec<(usize, usize, usize)> = (0..rows * vecs_per_row)
-            .map(|i| {
-                let (r, v) = (i / vecs_per_row, 8 * (i % vecs_per_row));
-                (r * pl.pitch + v, (oy0 + r) * ow + v, (ow - v).min(8))
-            })
-            .collect();
-        split_phases(self.x, g, pl, (b, oy0, rows), &mut buf);
-        let xp = buf.as_ptr();
-        // Group by group of output channels, every tile of the task (its phase planes, 46
-        // KB for the 128x160 stem, from L2; the group's 2.3 KB of weights in L1), so that
-        // each channel's output rows are written in order. (Before, tile by tile with every
-        // group of a tile, the tile's input lines in L1 and the 37 KB of weights from L2,
-        // each tile's stores touched 64 channel planes.) A/B, pairs of 5-call medians in the
-        // furrow binary, both orders: 0.96x the time on the 128x160 stem, 0.92-0.93x on the
-        // 224x320 one (blocks of 2 or 4 groups per pass measured alike, and prefetching the
-        // next tiles' output lines for writing within 2 %). The results go straight into the
-        // output: through a buffer of the task's rows (written out once each row was done,
-        // streamed on the 224x320 stem) it was 8-18 % slower on the 128x160 stem (two runs)
-        // and 3 % on the 224x320 one.
-        for grp in 0..groups {
-            let wt = self.wp.as_ptr().add(grp * k * NO);
-            let bt = self.bp.as_ptr().add(grp * NO);
-            for tv in vecs.chunks(NV) {
-                // A short last tile repeats its last vector (computed, not stored).
-                let xs: [*const f32; NV] =
-                    std::array::from_fn(|i| xp.add(tv[i.min(tv.len() - 1)].0));
-                let acc = tile(&self.rows, xs, wt, bt);
-                let valid = (g.c_out - grp * NO).min(NO);
-                for (o, row) in acc.iter().enumerate().take(valid) {
-                    let plane = (self.y as *mut f32).add((b * g.c_out + grp * NO + o) * oh * ow);
-                    for (&(_, at, lanes), a) in tv.iter().zip(row) {
-                        store(plane.add(at), *a, lanes);
+        unsafe {
+            let (g, pl) = (self.g, &self.pl);
+            let (oh, ow, k) = (g.out_h(), g.out_w(), g.k_len());
+            let rows = (oh - oy0).min(ROWS);
+            let groups = g.c_out.div_ceil(NO);
+            let vecs_per_row = ow.div_ceil(8);
+            let mut buf = scratch::take(4 * g.c_in * pl.rows * pl.pitch);
+            // The task's output vectors, row by row: (offset in the planes, offset in an output
+            // channel, lanes that exist).
+            let vecs: Vec<(usize, usize, usize)> = (0..rows * vecs_per_row)
+                .map(|i| {
+                    let (r, v) = (i / vecs_per_row, 8 * (i % vecs_per_row));
+                    (r * pl.pitch + v, (oy0 + r) * ow + v, (ow - v).min(8))
+                })
+                .collect();
+            split_phases(self.x, g, pl, (b, oy0, rows), &mut buf);
+            let xp = buf.as_ptr();
+            // Group by group of output channels, every tile of the task (its phase planes, 46
+            // KB for the 128x160 stem, from L2; the group's 2.3 KB of weights in L1), so that
+            // each channel's output rows are written in order. (Before, tile by tile with every
+            // group of a tile, the tile's input lines in L1 and the 37 KB of weights from L2,
+            // each tile's stores touched 64 channel planes.) A/B, pairs of 5-call medians in the
+            // furrow binary, both orders: 0.96x the time on the 128x160 stem, 0.92-0.93x on the
+            // 224x320 one (blocks of 2 or 4 groups per pass measured alike, and prefetching the
+            // next tiles' output lines for writing within 2 %). The results go straight into the
+            // output: through a buffer of the task's rows (written out once each row was done,
+            // streamed on the 224x320 stem) it was 8-18 % slower on the 128x160 stem (two runs)
+            // and 3 % on the 224x320 one.
+            for grp in 0..groups {
+                let wt = self.wp.as_ptr().add(grp * k * NO);
+                let bt = self.bp.as_ptr().add(grp * NO);
+                for tv in vecs.chunks(NV) {
+                    // A short last tile repeats its last vector (computed, not stored).
+                    let xs: [*const f32; NV] =
+                        std::array::from_fn(|i| xp.add(tv[i.min(tv.len() - 1)].0));
+                    let acc = tile(&self.rows, xs, wt, bt);
+                    let valid = (g.c_out - grp * NO).min(NO);
+                    for (o, row) in acc.iter().enumerate().take(valid) {
+                        let plane =
+                            (self.y as *mut f32).add((b * g.c_out + grp * NO + o) * oh * ow);
+                        for (&(_, at, lanes), a) in tv.iter().zip(row) {
+                            store(plane.add(at), *a, lanes);
+                        }
                     }
                 }
             }
+            scratch::give(buf);
         }
-        scratch::give(buf);
     }
 }
 
@@ -228,29 +233,31 @@ unsafe fn split_phases(
     (b, oy0, rows): (usize, usize, usize),
     buf: &mut [f32],
 ) {
-    buf.fill(0.0);
-    let d = buf.as_mut_ptr();
-    for c in 0..g.c_in {
-        let img = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
-        for a in 0..2 {
-            for i in 0..rows + (g.kh - 1) / 2 {
-                // Padded row 2 (oy0 + i) + a is input row 2 (oy0 + i) + a - pad.
-                let Some(iy) = (2 * (oy0 + i) + a).checked_sub(g.pad) else {
-                    continue;
-                };
-                if iy >= g.h {
-                    break;
+    unsafe {
+        buf.fill(0.0);
+        let d = buf.as_mut_ptr();
+        for c in 0..g.c_in {
+            let img = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
+            for a in 0..2 {
+                for i in 0..rows + (g.kh - 1) / 2 {
+                    // Padded row 2 (oy0 + i) + a is input row 2 (oy0 + i) + a - pad.
+                    let Some(iy) = (2 * (oy0 + i) + a).checked_sub(g.pad) else {
+                        continue;
+                    };
+                    if iy >= g.h {
+                        break;
+                    }
+                    let row = i * pl.pitch;
+                    crate::conv::split_row2_avx2(
+                        img[iy * g.w..].as_ptr(),
+                        g.w,
+                        g.pad,
+                        (
+                            d.add(pl.plane(c, a, 0) + row),
+                            d.add(pl.plane(c, a, 1) + row),
+                        ),
+                    );
                 }
-                let row = i * pl.pitch;
-                crate::conv::split_row2_avx2(
-                    img[iy * g.w..].as_ptr(),
-                    g.w,
-                    g.pad,
-                    (
-                        d.add(pl.plane(c, a, 0) + row),
-                        d.add(pl.plane(c, a, 1) + row),
-                    ),
-                );
             }
         }
     }
@@ -281,185 +288,187 @@ unsafe fn tile(
     w: *const f32,
     bias: *const f32,
 ) -> [[__m256; NV]; NO] {
-    let b: [__m256; NO] = [
-        _mm256_broadcast_ss(&*bias),
-        _mm256_broadcast_ss(&*bias.add(1)),
-        _mm256_broadcast_ss(&*bias.add(2)),
-        _mm256_broadcast_ss(&*bias.add(3)),
-    ];
-    let [mut a0, mut a1, mut a2] = [b[0]; NV];
-    let [mut a3, mut a4, mut a5] = [b[1]; NV];
-    let [mut a6, mut a7, mut a8] = [b[2]; NV];
-    let [mut a9, mut a10, mut a11] = [b[3]; NV];
-    debug_assert!(!rows.is_empty() && rows.len().is_multiple_of(2));
-    std::arch::asm!(
-        "2:",
-        "mov {e}, qword ptr [{rows}]",
-        "mov {d}, qword ptr [{rows} + 8]",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{e}]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{e}]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{e}]",
-        "vbroadcastss ymm15, dword ptr [{w}]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 4]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 8]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 12]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{d}]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{d}]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{d}]",
-        "vbroadcastss ymm15, dword ptr [{w} + 16]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 20]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 24]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 28]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 4]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 4]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 4]",
-        "vbroadcastss ymm15, dword ptr [{w} + 32]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 36]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 40]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 44]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 4]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 4]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 4]",
-        "vbroadcastss ymm15, dword ptr [{w} + 48]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 52]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 56]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 60]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 8]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 8]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 8]",
-        "vbroadcastss ymm15, dword ptr [{w} + 64]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 68]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 72]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 76]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 8]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 8]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 8]",
-        "vbroadcastss ymm15, dword ptr [{w} + 80]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 84]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 88]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 92]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 12]",
-        "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 12]",
-        "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 12]",
-        "vbroadcastss ymm15, dword ptr [{w} + 96]",
-        "vfmadd231ps {a0}, ymm15, ymm12",
-        "vfmadd231ps {a1}, ymm15, ymm13",
-        "vfmadd231ps {a2}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 100]",
-        "vfmadd231ps {a3}, ymm15, ymm12",
-        "vfmadd231ps {a4}, ymm15, ymm13",
-        "vfmadd231ps {a5}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 104]",
-        "vfmadd231ps {a6}, ymm15, ymm12",
-        "vfmadd231ps {a7}, ymm15, ymm13",
-        "vfmadd231ps {a8}, ymm15, ymm14",
-        "vbroadcastss ymm15, dword ptr [{w} + 108]",
-        "vfmadd231ps {a9}, ymm15, ymm12",
-        "vfmadd231ps {a10}, ymm15, ymm13",
-        "vfmadd231ps {a11}, ymm15, ymm14",
-        "add {rows}, 16",
-        "add {w}, 112",
-        "dec {k}",
-        "jnz 2b",
-        rows = inout(reg) rows.as_ptr() => _,
-        w = inout(reg) w => _,
-        k = inout(reg) rows.len() / 2 => _,
-        e = out(reg) _,
-        d = out(reg) _,
-        x0 = in(reg) xs[0],
-        x1 = in(reg) xs[1],
-        x2 = in(reg) xs[2],
-        a0 = inout(ymm_reg) a0,
-        a1 = inout(ymm_reg) a1,
-        a2 = inout(ymm_reg) a2,
-        a3 = inout(ymm_reg) a3,
-        a4 = inout(ymm_reg) a4,
-        a5 = inout(ymm_reg) a5,
-        a6 = inout(ymm_reg) a6,
-        a7 = inout(ymm_reg) a7,
-        a8 = inout(ymm_reg) a8,
-        a9 = inout(ymm_reg) a9,
-        a10 = inout(ymm_reg) a10,
-        a11 = inout(ymm_reg) a11,
-        out("ymm12") _,
-        out("ymm13") _,
-        out("ymm14") _,
-        out("ymm15") _,
-        options(nostack, readonly),
-    );
-    [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]
+    unsafe {
+        let b: [__m256; NO] = [
+            _mm256_broadcast_ss(&*bias),
+            _mm256_broadcast_ss(&*bias.add(1)),
+            _mm256_broadcast_ss(&*bias.add(2)),
+            _mm256_broadcast_ss(&*bias.add(3)),
+        ];
+        let [mut a0, mut a1, mut a2] = [b[0]; NV];
+        let [mut a3, mut a4, mut a5] = [b[1]; NV];
+        let [mut a6, mut a7, mut a8] = [b[2]; NV];
+        let [mut a9, mut a10, mut a11] = [b[3]; NV];
+        debug_assert!(!rows.is_empty() && rows.len().is_multiple_of(2));
+        std::arch::asm!(
+            "2:",
+            "mov {e}, qword ptr [{rows}]",
+            "mov {d}, qword ptr [{rows} + 8]",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{e}]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{e}]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{e}]",
+            "vbroadcastss ymm15, dword ptr [{w}]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 4]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 8]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 12]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{d}]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{d}]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{d}]",
+            "vbroadcastss ymm15, dword ptr [{w} + 16]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 20]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 24]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 28]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 4]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 4]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 4]",
+            "vbroadcastss ymm15, dword ptr [{w} + 32]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 36]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 40]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 44]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 4]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 4]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 4]",
+            "vbroadcastss ymm15, dword ptr [{w} + 48]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 52]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 56]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 60]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 8]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 8]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 8]",
+            "vbroadcastss ymm15, dword ptr [{w} + 64]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 68]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 72]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 76]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{d} + 8]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{d} + 8]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{d} + 8]",
+            "vbroadcastss ymm15, dword ptr [{w} + 80]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 84]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 88]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 92]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "vmovups ymm12, ymmword ptr [{x0} + 4*{e} + 12]",
+            "vmovups ymm13, ymmword ptr [{x1} + 4*{e} + 12]",
+            "vmovups ymm14, ymmword ptr [{x2} + 4*{e} + 12]",
+            "vbroadcastss ymm15, dword ptr [{w} + 96]",
+            "vfmadd231ps {a0}, ymm15, ymm12",
+            "vfmadd231ps {a1}, ymm15, ymm13",
+            "vfmadd231ps {a2}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 100]",
+            "vfmadd231ps {a3}, ymm15, ymm12",
+            "vfmadd231ps {a4}, ymm15, ymm13",
+            "vfmadd231ps {a5}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 104]",
+            "vfmadd231ps {a6}, ymm15, ymm12",
+            "vfmadd231ps {a7}, ymm15, ymm13",
+            "vfmadd231ps {a8}, ymm15, ymm14",
+            "vbroadcastss ymm15, dword ptr [{w} + 108]",
+            "vfmadd231ps {a9}, ymm15, ymm12",
+            "vfmadd231ps {a10}, ymm15, ymm13",
+            "vfmadd231ps {a11}, ymm15, ymm14",
+            "add {rows}, 16",
+            "add {w}, 112",
+            "dec {k}",
+            "jnz 2b",
+            rows = inout(reg) rows.as_ptr() => _,
+            w = inout(reg) w => _,
+            k = inout(reg) rows.len() / 2 => _,
+            e = out(reg) _,
+            d = out(reg) _,
+            x0 = in(reg) xs[0],
+            x1 = in(reg) xs[1],
+            x2 = in(reg) xs[2],
+            a0 = inout(ymm_reg) a0,
+            a1 = inout(ymm_reg) a1,
+            a2 = inout(ymm_reg) a2,
+            a3 = inout(ymm_reg) a3,
+            a4 = inout(ymm_reg) a4,
+            a5 = inout(ymm_reg) a5,
+            a6 = inout(ymm_reg) a6,
+            a7 = inout(ymm_reg) a7,
+            a8 = inout(ymm_reg) a8,
+            a9 = inout(ymm_reg) a9,
+            a10 = inout(ymm_reg) a10,
+            a11 = inout(ymm_reg) a11,
+            out("ymm12") _,
+            out("ymm13") _,
+            out("ymm14") _,
+            out("ymm15") _,
+            options(nostack, readonly),
+        );
+        [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8], [a9, a10, a11]]
+    }
 }
 
 /// Stores the first `lanes` lanes of `a` at `p`.
@@ -470,12 +479,14 @@ unsafe fn tile(
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn store(p: *mut f32, a: __m256, lanes: usize) {
-    if lanes == 8 {
-        _mm256_storeu_ps(p, a);
-    } else {
-        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes as i32), lane);
-        _mm256_maskstore_ps(p, mask, a);
+    unsafe {
+        if lanes == 8 {
+            _mm256_storeu_ps(p, a);
+        } else {
+            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes as i32), lane);
+            _mm256_maskstore_ps(p, mask, a);
+        }
     }
 }
 

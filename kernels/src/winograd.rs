@@ -54,14 +54,13 @@ use std::arch::x86_64::*;
 use crate::conv::Conv2dGeom;
 use crate::scratch;
 use crate::shift_gemm_t::WeightSrc;
-use crate::simd::Level;
 use rayon::prelude::*;
 
 /// Tiles per block: the width of one panel of the tile kernel (four 16-lane columns).
-const NT: usize = 64;
+pub(crate) const NT: usize = 64;
 
 /// Output channels per kernel call (the tile kernel's six "pixels").
-const OG: usize = 6;
+pub(crate) const OG: usize = 6;
 
 /// Input channels per depth block: the block's `TKC x 64` panel of `V` stays in L1 while
 /// the kernel passes over all the output channels. (A/B on five 14x20-56x80 layers: 64, 128
@@ -81,39 +80,6 @@ fn positions(stride: usize) -> usize {
     } else {
         XI
     }
-}
-
-/// True when the f32 convolution `g` runs here by Winograd's F(2x2, 3x3) at `level`: a 3x3
-/// kernel at stride 1 or 2 and padding 1 with at least 16 output channels, on AVX2 with FMA,
-/// and at least one block of [`NT`] tiles (at stride 2, two) per thread ([`tile_split`]) or,
-/// at stride 1, a 64-channel panel of output channels per thread ([`panel_split`]).
-///
-/// A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
-/// medians of 6 (commit 2b7692c): 1.58-1.97x as fast on the 56x80, 32x40 and 28x40 layers'
-/// forwards and input gradients, 1.18-1.78x on the 16x20 and 14x20 ones, 1.23-1.35x on the
-/// 8x10 ones, 1.35x and 1.07x on the 512->512 7x10 forward and input gradient; 2x slower on
-/// the 512->512 4x5 ones (30 tiles, one block for one thread, and 16 MB of transformed
-/// weights for 0.47 GFLOP), which kept the product until [`run_panels`] split their output
-/// channels instead.
-///
-/// At stride 2 ([`transform_kernel_s2`]), pair medians of 8 against the product: 1.26x on
-/// the 64->128 56x80 forward (1400 tiles), 1.25x on the 128->256 28x40 one (350), 1.20x on
-/// the 64->128 32x40 one (400); with 100 tiles (the 128->256 16x20 and 256->512 14x20
-/// forwards, one block a thread) 0.82x and 0.78x, so those keep the product.
-pub(crate) fn ok(g: &Conv2dGeom, level: Level) -> bool {
-    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
-    level == Level::Avx2Fma
-        && (g.kh, g.kw, g.pad) == (3, 3, 1)
-        && (g.stride == 1 || g.stride == 2)
-        && g.c_out >= 16
-        && g.c_in > 0
-        && (tile_split(tiles, g.stride) || panel_split(tiles, g.c_out, g.stride))
-}
-
-/// True when [`conv3x3`] splits its `tiles` among the threads: at least a block of [`NT`]
-/// tiles per thread (at stride 2, two).
-fn tile_split(tiles: usize, stride: usize) -> bool {
-    tiles >= NT && tiles.div_ceil(NT) >= rayon::current_num_threads().max(1) * stride
 }
 
 /// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
@@ -138,56 +104,64 @@ unsafe fn filter_transform(src: &WeightSrc, m: usize, c_in: usize, stride: usize
 }
 
 /// Row `o` of [`filter_transform`]'s `U` (every position `xi`).
+///
+/// # Safety
+/// AVX2 and FMA are available; `src` describes an `m x 9 c_in` matrix and `o < m`; `u` holds
+/// the transformed weights' positions.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, stride: usize, u: *mut f32) {
-    // The taps of input channels c..c + 8 as vectors, where nine contiguous floats hold
-    // each channel's kernel (`rev`: in reverse order).
-    let taps8 = |c: usize| -> Option<[__m256; 9]> {
-        let (base, stride, rev) = match *src {
-            WeightSrc::Mat { ptr, rs, cs: 1 } => (ptr.offset(o as isize * rs).add(9 * c), 9, false),
-            WeightSrc::Flipped { ptr, m, kk: 9 } => (ptr.add((c * m + o) * 9), 9 * m, true),
-            _ => return None,
+    unsafe {
+        // The taps of input channels c..c + 8 as vectors, where nine contiguous floats hold
+        // each channel's kernel (`rev`: in reverse order).
+        let taps8 = |c: usize| -> Option<[__m256; 9]> {
+            let (base, stride, rev) = match *src {
+                WeightSrc::Mat { ptr, rs, cs: 1 } => {
+                    (ptr.offset(o as isize * rs).add(9 * c), 9, false)
+                }
+                WeightSrc::Flipped { ptr, m, kk: 9 } => (ptr.add((c * m + o) * 9), 9 * m, true),
+                _ => return None,
+            };
+            Some(kernels8(base, stride as isize, rev))
         };
-        Some(kernels8(base, stride as isize, rev))
-    };
-    let half = _mm256_set1_ps(0.5);
-    let mut c = 0;
-    while c + 8 <= c_in {
-        let Some(g) = taps8(c) else { break };
-        let add = |a, b| _mm256_add_ps(a, b);
-        let put = |(xi, v)| _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
-        if stride == 2 {
-            transform_kernel_s2(&g, add)
+        let half = _mm256_set1_ps(0.5);
+        let mut c = 0;
+        while c + 8 <= c_in {
+            let Some(g) = taps8(c) else { break };
+            let add = |a, b| _mm256_add_ps(a, b);
+            let put = |(xi, v)| _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
+            if stride == 2 {
+                transform_kernel_s2(&g, add)
+                    .into_iter()
+                    .enumerate()
+                    .for_each(put);
+            } else {
+                transform_kernel(
+                    &g,
+                    add,
+                    |a, b| _mm256_sub_ps(a, b),
+                    |a| _mm256_mul_ps(a, half),
+                )
                 .into_iter()
                 .enumerate()
                 .for_each(put);
-        } else {
-            transform_kernel(
-                &g,
-                add,
-                |a, b| _mm256_sub_ps(a, b),
-                |a| _mm256_mul_ps(a, half),
-            )
-            .into_iter()
-            .enumerate()
-            .for_each(put);
+            }
+            c += 8;
         }
-        c += 8;
-    }
-    for c in c..c_in {
-        let g: [f32; 9] = std::array::from_fn(|t| src.at(o, 9 * c + t));
-        let put = |(xi, v)| *u.add(u_index(xi, o, c, m, c_in)) = v;
-        if stride == 2 {
-            transform_kernel_s2(&g, |a, b| a + b)
-                .into_iter()
-                .enumerate()
-                .for_each(put);
-        } else {
-            transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
-                .into_iter()
-                .enumerate()
-                .for_each(put);
+        for c in c..c_in {
+            let g: [f32; 9] = std::array::from_fn(|t| src.at(o, 9 * c + t));
+            let put = |(xi, v)| *u.add(u_index(xi, o, c, m, c_in)) = v;
+            if stride == 2 {
+                transform_kernel_s2(&g, |a, b| a + b)
+                    .into_iter()
+                    .enumerate()
+                    .for_each(put);
+            } else {
+                transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
+                    .into_iter()
+                    .enumerate()
+                    .for_each(put);
+            }
         }
     }
 }
@@ -202,19 +176,21 @@ unsafe fn filter_row(src: &WeightSrc, o: usize, m: usize, c_in: usize, stride: u
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn kernels8(base: *const f32, step: isize, rev: bool) -> [__m256; 9] {
-    let rows: [__m256; 8] =
-        std::array::from_fn(|i| _mm256_loadu_ps(base.offset(i as isize * step)));
-    let t = crate::shift_gemm_t::transpose8(rows);
-    let last: [f32; 8] = std::array::from_fn(|i| *base.offset(i as isize * step + 8));
-    let mut g = [_mm256_setzero_ps(); 9];
-    for (tap, v) in t
-        .into_iter()
-        .chain([_mm256_loadu_ps(last.as_ptr())])
-        .enumerate()
-    {
-        g[if rev { 8 - tap } else { tap }] = v;
+    unsafe {
+        let rows: [__m256; 8] =
+            std::array::from_fn(|i| _mm256_loadu_ps(base.offset(i as isize * step)));
+        let t = crate::shift_gemm_t::transpose8(rows);
+        let last: [f32; 8] = std::array::from_fn(|i| *base.offset(i as isize * step + 8));
+        let mut g = [_mm256_setzero_ps(); 9];
+        for (tap, v) in t
+            .into_iter()
+            .chain([_mm256_loadu_ps(last.as_ptr())])
+            .enumerate()
+        {
+            g[if rev { 8 - tap } else { tap }] = v;
+        }
+        g
     }
-    g
 }
 
 /// Where `U[xi][o][c]` lies in [`filter_transform`]'s buffer: per position, per depth block of
@@ -342,49 +318,55 @@ fn in_range(lo: isize, hi: isize) -> __m256i {
 /// each segment's 18 input columns are split into vectors (masked loads at the borders) and
 /// blended into the group's lanes, so each of the 16 positions is a few vector adds and one
 /// store.
+///
+/// # Safety
+/// AVX2 and FMA are available; `inp` describes the input; `segs` are tiles of it from `t0`; `v`
+/// holds 16 planes of `plane` floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
-    let (c, h, w) = (inp.c, inp.h, inp.w);
-    // Per group of 8 lanes, each of its segments' patch rows and four loads.
-    let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
-    // Channel by channel, so that the reads follow each channel's rows (group by group,
-    // each group's 4 rows of every channel were streams too many to prefetch). Against the
-    // channel-vector product, A/B pair medians of 6, group by group and channel by channel
-    // in otherwise the same code: the 64->64 56x80 input gradient 1.24x and 1.50x, the
-    // 256->256 14x20 forward 1.27x and 1.44x.
-    for ci in 0..c {
-        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
-        // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
-        // channels ahead -0.6 to +1.4 % against 2).
-        prefetch_rows(inp, &groups, ci, &[0, 17]);
-        for (gi, plans) in groups.iter().enumerate() {
-            let t8 = 8 * gi;
-            // Patch row a's d B (d0 - d2, d1 + d2, d2 - d1, d1 - d3 of each lane's columns
-            // d0..d3), its segments' lanes blended.
-            let row = |a: usize| {
-                let [e, o, e1, o1] = patch_row(chan, plans, a, &LOADS, |l| {
-                    let (e, o) = split_even_odd(l[0], l[1]);
-                    let (e1, o1) = split_even_odd(l[2], l[3]);
-                    [e, o, e1, o1]
-                });
-                [
-                    _mm256_sub_ps(e, e1),
-                    _mm256_add_ps(o, e1),
-                    _mm256_sub_ps(e1, o),
-                    _mm256_sub_ps(o, o1),
-                ]
-            };
-            let dst = v.add(ci * NT + t8);
-            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
-            // B^T over the patch rows, two rows live at a time: V0 = r0 - r2, V1 = r1 + r2,
-            // V2 = r2 - r1, V3 = r1 - r3.
-            let (r0, r2) = (row(0), row(2));
-            put(0, sub_vectors(r0, r2));
-            let r1 = row(1);
-            put(1, std::array::from_fn(|k| _mm256_add_ps(r1[k], r2[k])));
-            put(2, sub_vectors(r2, r1));
-            put(3, sub_vectors(r1, row(3)));
+    unsafe {
+        let (c, h, w) = (inp.c, inp.h, inp.w);
+        // Per group of 8 lanes, each of its segments' patch rows and four loads.
+        let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
+        // Channel by channel, so that the reads follow each channel's rows (group by group,
+        // each group's 4 rows of every channel were streams too many to prefetch). Against the
+        // channel-vector product, A/B pair medians of 6, group by group and channel by channel
+        // in otherwise the same code: the 64->64 56x80 input gradient 1.24x and 1.50x, the
+        // 256->256 14x20 forward 1.27x and 1.44x.
+        for ci in 0..c {
+            let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
+            // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
+            // channels ahead -0.6 to +1.4 % against 2).
+            prefetch_rows(inp, &groups, ci, &[0, 17]);
+            for (gi, plans) in groups.iter().enumerate() {
+                let t8 = 8 * gi;
+                // Patch row a's d B (d0 - d2, d1 + d2, d2 - d1, d1 - d3 of each lane's columns
+                // d0..d3), its segments' lanes blended.
+                let row = |a: usize| {
+                    let [e, o, e1, o1] = patch_row(chan, plans, a, &LOADS, |l| {
+                        let (e, o) = split_even_odd(l[0], l[1]);
+                        let (e1, o1) = split_even_odd(l[2], l[3]);
+                        [e, o, e1, o1]
+                    });
+                    [
+                        _mm256_sub_ps(e, e1),
+                        _mm256_add_ps(o, e1),
+                        _mm256_sub_ps(e1, o),
+                        _mm256_sub_ps(o, o1),
+                    ]
+                };
+                let dst = v.add(ci * NT + t8);
+                let put = |r: usize, vals| put_positions(dst, plane, r, vals);
+                // B^T over the patch rows, two rows live at a time: V0 = r0 - r2, V1 = r1 + r2,
+                // V2 = r2 - r1, V3 = r1 - r3.
+                let (r0, r2) = (row(0), row(2));
+                put(0, sub_vectors(r0, r2));
+                let r1 = row(1);
+                put(1, std::array::from_fn(|k| _mm256_add_ps(r1[k], r2[k])));
+                put(2, sub_vectors(r2, r1));
+                put(3, sub_vectors(r1, row(3)));
+            }
         }
     }
 }
@@ -397,36 +379,42 @@ unsafe fn input_transform(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32
 /// Eight tiles at a time: for each patch row, the 33 columns from lane 0's are four loads
 /// split into their columns modulo 4 ([`split_by4`]), which are the lanes' patch columns 0-3;
 /// column 4 is column 0 one lane on, its last lane from a fifth load.
+///
+/// # Safety
+/// As for [`input_transform`], with 25 planes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut f32, plane: usize) {
-    let (c, h, w) = (inp.c, inp.h, inp.w);
-    let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
-    let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
-    for ci in 0..c {
-        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
-        // The rows two channels ahead, into L1 (as in input_transform).
-        prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
-        for (gi, plans) in groups.iter().enumerate() {
-            // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
-            // d0..d4), its segments' lanes blended.
-            let row = |a: usize| {
-                let [d0, d1, d2, d3, d4] = patch_row(chan, plans, a, &LOADS_S2, |l| {
-                    let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
-                    let d4 = _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), l[4]);
-                    [d0, d1, d2, d3, d4]
-                });
-                [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
-            };
-            let dst = v.add(ci * NT + 8 * gi);
-            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
-            // B^T over the patch rows: V0 = r0 - r2, V1 = r2, V2 = r4 - r2, V3 = r1, V4 = r3.
-            let r2 = row(2);
-            put(0, sub_vectors(row(0), r2));
-            put(1, r2);
-            put(2, sub_vectors(row(4), r2));
-            put(3, row(1));
-            put(4, row(3));
+    unsafe {
+        let (c, h, w) = (inp.c, inp.h, inp.w);
+        let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
+        let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+        for ci in 0..c {
+            let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
+            // The rows two channels ahead, into L1 (as in input_transform).
+            prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
+            for (gi, plans) in groups.iter().enumerate() {
+                // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
+                // d0..d4), its segments' lanes blended.
+                let row = |a: usize| {
+                    let [d0, d1, d2, d3, d4] = patch_row(chan, plans, a, &LOADS_S2, |l| {
+                        let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
+                        let d4 =
+                            _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), l[4]);
+                        [d0, d1, d2, d3, d4]
+                    });
+                    [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
+                };
+                let dst = v.add(ci * NT + 8 * gi);
+                let put = |r: usize, vals| put_positions(dst, plane, r, vals);
+                // B^T over the patch rows: V0 = r0 - r2, V1 = r2, V2 = r4 - r2, V3 = r1, V4 = r3.
+                let r2 = row(2);
+                put(0, sub_vectors(row(0), r2));
+                put(1, r2);
+                put(2, sub_vectors(row(4), r2));
+                put(3, row(1));
+                put(4, row(3));
+            }
         }
     }
 }
@@ -440,8 +428,10 @@ unsafe fn input_transform_s2(inp: &Tiling, segs: &[Segment], t0: usize, v: *mut 
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn put_positions<const N: usize>(dst: *mut f32, plane: usize, r: usize, vals: [__m256; N]) {
-    for (k, val) in vals.into_iter().enumerate() {
-        _mm256_storeu_ps(dst.add((N * r + k) * plane), val);
+    unsafe {
+        for (k, val) in vals.into_iter().enumerate() {
+            _mm256_storeu_ps(dst.add((N * r + k) * plane), val);
+        }
     }
 }
 
@@ -481,6 +471,9 @@ fn split_by4(a: __m256, b: __m256, c: __m256, e: __m256) -> [__m256; 4] {
 /// Per group of 8 lanes of the block from tile `t0`, how each segment of `segs` reads its
 /// tiles' `R` rows (from row and column `step ty + first`, `step tx + first` of tile
 /// `(ty, tx)`), each with loads at the column offsets `loads` covering `span` columns.
+///
+/// # Safety
+/// AVX2 and FMA are available; `segs` are tiles of `inp` from `t0`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn seg_plans<const L: usize, const R: usize>(
@@ -524,6 +517,9 @@ unsafe fn seg_plans<const L: usize, const R: usize>(
 /// offsets `loads` from its row in `chan(image)` (masked at the borders, zero in the padding)
 /// taken apart by `split` into `N` vectors over its tiles, and the segments' lanes blended:
 /// what every transform reads of a row.
+///
+/// # Safety
+/// AVX2 and FMA are available; `plans` come from [`seg_plans`] of the tiling `chan` reads.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -534,28 +530,30 @@ unsafe fn patch_row<const L: usize, const R: usize, const N: usize>(
     loads: &[isize; L],
     split: impl Fn([__m256; L]) -> [__m256; N],
 ) -> [__m256; N] {
-    let mut d = [_mm256_setzero_ps(); N];
-    for pl in plans {
-        let Some(off) = pl.rows[a] else { continue };
-        let r = chan(pl.img).wrapping_offset(off);
-        let l: [__m256; L] = std::array::from_fn(|q| {
-            let p = r.wrapping_offset(loads[q]);
-            if pl.interior {
-                _mm256_loadu_ps(p)
+    unsafe {
+        let mut d = [_mm256_setzero_ps(); N];
+        for pl in plans {
+            let Some(off) = pl.rows[a] else { continue };
+            let r = chan(pl.img).wrapping_offset(off);
+            let l: [__m256; L] = std::array::from_fn(|q| {
+                let p = r.wrapping_offset(loads[q]);
+                if pl.interior {
+                    _mm256_loadu_ps(p)
+                } else {
+                    _mm256_maskload_ps(p, pl.masks[q])
+                }
+            });
+            let new = split(l);
+            if pl.whole {
+                d = new;
             } else {
-                _mm256_maskload_ps(p, pl.masks[q])
-            }
-        });
-        let new = split(l);
-        if pl.whole {
-            d = new;
-        } else {
-            for (acc, new) in d.iter_mut().zip(new) {
-                *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+                for (acc, new) in d.iter_mut().zip(new) {
+                    *acc = _mm256_blendv_ps(*acc, new, pl.lanes);
+                }
             }
         }
+        d
     }
-    d
 }
 
 /// Channels ahead whose patch rows [`input_transform`] prefetches.
@@ -563,6 +561,10 @@ const PREFETCH_CHANNELS: usize = 2;
 
 /// The patch rows of channel `ci + PREFETCH_CHANNELS` that `groups` read, into L1 (the lines
 /// at the column offsets `cols` of each): the input transforms' prefetch.
+///
+/// # Safety
+/// AVX2 is available (prefetches never fault; the addresses are computed in bounds of the
+/// tiling).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -654,76 +656,87 @@ unsafe impl Sync for Problem<'_> {}
 
 /// Tiles `t0..t1` in blocks of up to [`NT`]: input transform, the 16 (at stride 2, 25)
 /// products, output transform.
+///
+/// # Safety
+/// AVX2 and FMA are available; `pb` describes the convolution's buffers and `t0..t1` its tiles.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
-    let (c, m) = (pb.inp.c, pb.m);
-    let ogs = m.div_ceil(OG);
-    let plane = v_plane(c);
-    let xis = positions(pb.stride);
-    let mut v = scratch::take(xis * plane);
-    let mut acc = scratch::take(xis * ogs * OG * NT);
-    // The kernel's depth offsets (input channel p of a depth block's row of U).
-    let offs: Vec<usize> = (0..TKC.min(c)).collect();
-    let mut segs = Vec::new();
-    for b0 in (t0..t1).step_by(NT) {
-        let (t0, t1) = (b0, (b0 + NT).min(t1));
-        pb.inp.segments(t0, t1, &mut segs);
-        if pb.transposed {
-            input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
-        } else if pb.stride == 2 {
-            input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
-        } else {
-            input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+    unsafe {
+        let (c, m) = (pb.inp.c, pb.m);
+        let ogs = m.div_ceil(OG);
+        let plane = v_plane(c);
+        let xis = positions(pb.stride);
+        let mut v = scratch::take(xis * plane);
+        let mut acc = scratch::take(xis * ogs * OG * NT);
+        // The kernel's depth offsets (input channel p of a depth block's row of U).
+        let offs: Vec<usize> = (0..TKC.min(c)).collect();
+        let mut segs = Vec::new();
+        for b0 in (t0..t1).step_by(NT) {
+            let (t0, t1) = (b0, (b0 + NT).min(t1));
+            pb.inp.segments(t0, t1, &mut segs);
+            if pb.transposed {
+                input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            } else if pb.stride == 2 {
+                input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            } else {
+                input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            }
+            // Only the 16-lane strips that hold tiles: a thread's last block is often partial
+            // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
+            let (vp, ap) = (v.as_ptr(), acc.as_mut_ptr());
+            match (t1 - t0).div_ceil(16) {
+                1 => products::<1>(pb, vp, &offs, ap),
+                2 => products::<2>(pb, vp, &offs, ap),
+                3 => products::<3>(pb, vp, &offs, ap),
+                _ => products::<4>(pb, vp, &offs, ap),
+            }
+            if pb.transposed {
+                output_transform_s2t(pb, &segs, t0, acc.as_ptr(), ogs);
+            } else if pb.stride == 2 {
+                output_transform::<true>(pb, &segs, t0, acc.as_ptr(), ogs);
+            } else {
+                output_transform::<false>(pb, &segs, t0, acc.as_ptr(), ogs);
+            }
         }
-        // Only the 16-lane strips that hold tiles: a thread's last block is often partial
-        // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
-        let (vp, ap) = (v.as_ptr(), acc.as_mut_ptr());
-        match (t1 - t0).div_ceil(16) {
-            1 => products::<1>(pb, vp, &offs, ap),
-            2 => products::<2>(pb, vp, &offs, ap),
-            3 => products::<3>(pb, vp, &offs, ap),
-            _ => products::<4>(pb, vp, &offs, ap),
-        }
-        if pb.transposed {
-            output_transform_s2t(pb, &segs, t0, acc.as_ptr(), ogs);
-        } else if pb.stride == 2 {
-            output_transform::<true>(pb, &segs, t0, acc.as_ptr(), ogs);
-        } else {
-            output_transform::<false>(pb, &segs, t0, acc.as_ptr(), ogs);
-        }
+        scratch::give(v);
+        scratch::give(acc);
     }
-    scratch::give(v);
-    scratch::give(acc);
 }
 
 /// A block's products `M[xi][o][t] = sum_c U[xi][o][c] V[xi][c][t]` into `acc`
 /// (`M[xi][og][6][NT]`), over the first `16 NV` tiles of the block's `V` (`v`).
+///
+/// # Safety
+/// AVX2 and FMA are available; `v` holds the block's transformed input, `offs` its rows, `acc`
+/// the block's accumulators.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
 unsafe fn products<const NV: usize>(pb: &Problem, v: *const f32, offs: &[usize], acc: *mut f32) {
-    let (c, m) = (pb.inp.c, pb.m);
-    let (ogs, plane) = (m.div_ceil(OG), v_plane(c));
-    for xi in 0..positions(pb.stride) {
-        for pc in (0..c).step_by(TKC) {
-            let kc = TKC.min(c - pc);
-            let panel = v.add(xi * plane + pc * NT);
-            for og in 0..ogs {
-                let ct = acc.add((xi * ogs + og) * OG * NT);
-                // The six output channels' rows of U (the last channel repeated past m).
-                let src: [usize; OG] =
-                    std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
-                crate::shift_gemm_t::kernel_t_avx2::<NV, false>(
-                    kc,
-                    pb.u,
-                    src.as_ptr(),
-                    offs.as_ptr(),
-                    std::ptr::null(),
-                    panel,
-                    ct,
-                    pc == 0,
-                );
+    unsafe {
+        let (c, m) = (pb.inp.c, pb.m);
+        let (ogs, plane) = (m.div_ceil(OG), v_plane(c));
+        for xi in 0..positions(pb.stride) {
+            for pc in (0..c).step_by(TKC) {
+                let kc = TKC.min(c - pc);
+                let panel = v.add(xi * plane + pc * NT);
+                for og in 0..ogs {
+                    let ct = acc.add((xi * ogs + og) * OG * NT);
+                    // The six output channels' rows of U (the last channel repeated past m).
+                    let src: [usize; OG] =
+                        std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
+                    crate::shift_gemm_t::kernel_t_avx2::<NV, false>(
+                        kc,
+                        pb.u,
+                        src.as_ptr(),
+                        offs.as_ptr(),
+                        std::ptr::null(),
+                        panel,
+                        ct,
+                        pc == 0,
+                    );
+                }
             }
         }
     }
@@ -736,23 +749,6 @@ const PKC: usize = 64;
 
 /// Input channels ahead of the weights' transform ([`filter_panel`]) that it prefetches.
 const PF_AHEAD: isize = 16;
-
-/// True when [`conv3x3`] splits the output channels `m` among the threads rather than the
-/// `tiles` ([`run_panels`]): stride 1, fewer than two blocks of [`NT`] tiles per thread, and
-/// a 64-channel panel per thread.
-///
-/// A/B on a 2-core EPYC (Zen 3, AVX2), pair medians of 8-10 over three runs: against the
-/// direct channel-vector product (the tile split does not run with 30 tiles), the 512->512
-/// 4x5 forward 1.14-1.22x and input gradient 1.22-1.26x; against the tile split (one block
-/// per thread), the 256->256 8x10 forward 0.98-1.20x and input gradient 1.05-1.15x, the
-/// 768->256 8x10 ones 0.97-1.06x and 1.33-1.38x (two runs), the 512->512 7x10 ones
-/// 0.99-1.19x and 1.05-1.26x. At stride 2 (25 positions, 2.8x the weights' data) it lost:
-/// 0.82x on the 30-tile 256->512 8x10 forward, 0.80-0.88x on the 100-tile 256->512 14x20
-/// forward and input gradient (the 128->256 16x20 ones 0.97-1.08x).
-fn panel_split(tiles: usize, m: usize, stride: usize) -> bool {
-    let threads = rayon::current_num_threads().max(1);
-    stride == 1 && tiles >= OG && tiles.div_ceil(NT) < 2 * threads && m.div_ceil(NT) >= threads
-}
 
 /// Output channels `o0..o0 + 64` (a panel) of the stride-1 transformed weights, as the tile
 /// kernel's panels, one per position: `u[xi v_plane(c) + 64 p + j] = U[xi][o0 + j][p]`
@@ -771,60 +767,62 @@ fn panel_split(tiles: usize, m: usize, stride: usize) -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: usize, u: *mut f32) {
-    let half = _mm256_set1_ps(0.5);
-    // Output channels o..o + 8 of input channel p: their kernels' first float, the stride
-    // from one to the next and from one input channel to the next, reversed or not.
-    let run = |o: usize, p: usize| match *src {
-        WeightSrc::Mat { ptr, rs, cs: 1 } if o + 8 <= m => {
-            Some((ptr.offset(o as isize * rs).add(9 * p), rs, 9, false))
-        }
-        WeightSrc::Flipped { ptr, m: mf, kk: 9 } if o + 8 <= m => {
-            Some((ptr.add((p * mf + o) * 9), 9, 9 * mf as isize, true))
-        }
-        _ => None,
-    };
-    let one = |p: usize, j: usize| {
-        let o = o0 + j;
-        let g: [__m256; 9] = if let Some((base, step, next, rev)) = run(o, p) {
-            // The same kernels PF_AHEAD input channels on, into L1.
-            for i in 0..8 {
-                let ahead = base.wrapping_offset(i as isize * step + PF_AHEAD * next);
-                _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+    unsafe {
+        let half = _mm256_set1_ps(0.5);
+        // Output channels o..o + 8 of input channel p: their kernels' first float, the stride
+        // from one to the next and from one input channel to the next, reversed or not.
+        let run = |o: usize, p: usize| match *src {
+            WeightSrc::Mat { ptr, rs, cs: 1 } if o + 8 <= m => {
+                Some((ptr.offset(o as isize * rs).add(9 * p), rs, 9, false))
             }
-            kernels8(base, step, rev)
-        } else {
-            // Channels past m (zero) or a layout without the constant stride.
-            std::array::from_fn(|tap| {
-                let lane: [f32; 8] = std::array::from_fn(|i| {
-                    if o + i < m {
-                        src.at(o + i, 9 * p + tap)
-                    } else {
-                        0.0
-                    }
-                });
-                _mm256_loadu_ps(lane.as_ptr())
-            })
+            WeightSrc::Flipped { ptr, m: mf, kk: 9 } if o + 8 <= m => {
+                Some((ptr.add((p * mf + o) * 9), 9, 9 * mf as isize, true))
+            }
+            _ => None,
         };
-        let add = |a, b| _mm256_add_ps(a, b);
-        let sub = |a, b| _mm256_sub_ps(a, b);
-        let vals = transform_kernel(&g, add, sub, |a| _mm256_mul_ps(a, half));
-        for (xi, v) in vals.iter().enumerate() {
-            _mm256_store_ps(u.add(xi * v_plane(c) + p * NT + j), *v);
-        }
-    };
-    // The flipped kernels of one input channel (the convolution's output channel) are one
-    // contiguous run over the panel's channels: input channels outside. Row-major weights
-    // are read eight rows at a time along the depth: eight streams (64 at a time, one per
-    // channel of the panel, the prefetchers did not follow: the loads were most of the 42 %
-    // of a 4x5 layer's samples in this transform). (One loop, so that `one` is inlined
-    // once: with two call sites it stayed a call, its values spilled to the stack; A/B
-    // 1.02-1.05x.)
-    let by_depth = matches!(src, WeightSrc::Flipped { .. });
-    let (outer, inner) = if by_depth { (c, NT / 8) } else { (NT / 8, c) };
-    for a in 0..outer {
-        for b in 0..inner {
-            let (p, j) = if by_depth { (a, 8 * b) } else { (b, 8 * a) };
-            one(p, j);
+        let one = |p: usize, j: usize| {
+            let o = o0 + j;
+            let g: [__m256; 9] = if let Some((base, step, next, rev)) = run(o, p) {
+                // The same kernels PF_AHEAD input channels on, into L1.
+                for i in 0..8 {
+                    let ahead = base.wrapping_offset(i as isize * step + PF_AHEAD * next);
+                    _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+                }
+                kernels8(base, step, rev)
+            } else {
+                // Channels past m (zero) or a layout without the constant stride.
+                std::array::from_fn(|tap| {
+                    let lane: [f32; 8] = std::array::from_fn(|i| {
+                        if o + i < m {
+                            src.at(o + i, 9 * p + tap)
+                        } else {
+                            0.0
+                        }
+                    });
+                    _mm256_loadu_ps(lane.as_ptr())
+                })
+            };
+            let add = |a, b| _mm256_add_ps(a, b);
+            let sub = |a, b| _mm256_sub_ps(a, b);
+            let vals = transform_kernel(&g, add, sub, |a| _mm256_mul_ps(a, half));
+            for (xi, v) in vals.iter().enumerate() {
+                _mm256_store_ps(u.add(xi * v_plane(c) + p * NT + j), *v);
+            }
+        };
+        // The flipped kernels of one input channel (the convolution's output channel) are one
+        // contiguous run over the panel's channels: input channels outside. Row-major weights
+        // are read eight rows at a time along the depth: eight streams (64 at a time, one per
+        // channel of the panel, the prefetchers did not follow: the loads were most of the 42 %
+        // of a 4x5 layer's samples in this transform). (One loop, so that `one` is inlined
+        // once: with two call sites it stayed a call, its values spilled to the stack; A/B
+        // 1.02-1.05x.)
+        let by_depth = matches!(src, WeightSrc::Flipped { .. });
+        let (outer, inner) = if by_depth { (c, NT / 8) } else { (NT / 8, c) };
+        for a in 0..outer {
+            for b in 0..inner {
+                let (p, j) = if by_depth { (a, 8 * b) } else { (b, 8 * a) };
+                one(p, j);
+            }
         }
     }
 }
@@ -859,61 +857,63 @@ type KernelFn = unsafe fn(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_panels(pb: &Problem, src: &WeightSrc, tiles: usize, (jp0, jp1): (usize, usize)) {
-    debug_assert!(pb.stride == 1 && !pb.transposed);
-    if tiles == 0 {
-        return;
-    }
-    let (c, m) = (pb.inp.c, pb.m);
-    let plane = v_plane(c);
-    // Each block of NT tiles' V, one after another.
-    let blocks = tiles.div_ceil(NT);
-    let mut v = scratch::take(blocks * XI * plane);
-    let mut segs = Vec::new();
-    for blk in 0..blocks {
-        let (t0, t1) = (blk * NT, (blk * NT + NT).min(tiles));
-        pb.inp.segments(t0, t1, &mut segs);
-        input_transform(
-            &pb.inp,
-            &segs,
-            t0,
-            v.as_mut_ptr().add(blk * XI * plane),
-            plane,
-        );
-    }
-    // Tile t's lane of position 0, input channel 0 in v.
-    let lane = |t: usize| (t / NT) * XI * plane + t % NT;
-    let groups = tiles.div_ceil(OG);
-    let mut acc = scratch::take(XI * groups * OG * NT);
-    let mut u = scratch::take(XI * plane);
-    let offs: Vec<usize> = (0..PKC.min(c)).map(|p| p * NT).collect();
-    for jp in jp0..jp1 {
-        let kernel: KernelFn = match (m - jp * NT).min(NT).div_ceil(16) {
-            1 => crate::shift_gemm_t::kernel_t_avx2::<1, false>,
-            2 => crate::shift_gemm_t::kernel_t_avx2::<2, false>,
-            3 => crate::shift_gemm_t::kernel_t_avx2::<3, false>,
-            _ => crate::shift_gemm_t::kernel_t_avx2::<4, false>,
-        };
-        filter_panel(src, (jp * NT, m), c, u.as_mut_ptr());
-        for pc in (0..c).step_by(PKC) {
-            let kc = PKC.min(c - pc);
-            for xi in 0..XI {
-                let panel = u.as_ptr().add(xi * plane + pc * NT);
-                for tg in 0..groups {
-                    // The group's six tiles (the last one repeated past the end).
-                    let at: [usize; OG] = std::array::from_fn(|i| {
-                        lane((tg * OG + i).min(tiles - 1)) + xi * plane + pc * NT
-                    });
-                    let ct = acc.as_mut_ptr().add((xi * groups + tg) * OG * NT);
-                    let (vp, ap, op) = (v.as_ptr(), at.as_ptr(), offs.as_ptr());
-                    kernel(kc, vp, ap, op, std::ptr::null(), panel, ct, pc == 0);
+    unsafe {
+        debug_assert!(pb.stride == 1 && !pb.transposed);
+        if tiles == 0 {
+            return;
+        }
+        let (c, m) = (pb.inp.c, pb.m);
+        let plane = v_plane(c);
+        // Each block of NT tiles' V, one after another.
+        let blocks = tiles.div_ceil(NT);
+        let mut v = scratch::take(blocks * XI * plane);
+        let mut segs = Vec::new();
+        for blk in 0..blocks {
+            let (t0, t1) = (blk * NT, (blk * NT + NT).min(tiles));
+            pb.inp.segments(t0, t1, &mut segs);
+            input_transform(
+                &pb.inp,
+                &segs,
+                t0,
+                v.as_mut_ptr().add(blk * XI * plane),
+                plane,
+            );
+        }
+        // Tile t's lane of position 0, input channel 0 in v.
+        let lane = |t: usize| (t / NT) * XI * plane + t % NT;
+        let groups = tiles.div_ceil(OG);
+        let mut acc = scratch::take(XI * groups * OG * NT);
+        let mut u = scratch::take(XI * plane);
+        let offs: Vec<usize> = (0..PKC.min(c)).map(|p| p * NT).collect();
+        for jp in jp0..jp1 {
+            let kernel: KernelFn = match (m - jp * NT).min(NT).div_ceil(16) {
+                1 => crate::shift_gemm_t::kernel_t_avx2::<1, false>,
+                2 => crate::shift_gemm_t::kernel_t_avx2::<2, false>,
+                3 => crate::shift_gemm_t::kernel_t_avx2::<3, false>,
+                _ => crate::shift_gemm_t::kernel_t_avx2::<4, false>,
+            };
+            filter_panel(src, (jp * NT, m), c, u.as_mut_ptr());
+            for pc in (0..c).step_by(PKC) {
+                let kc = PKC.min(c - pc);
+                for xi in 0..XI {
+                    let panel = u.as_ptr().add(xi * plane + pc * NT);
+                    for tg in 0..groups {
+                        // The group's six tiles (the last one repeated past the end).
+                        let at: [usize; OG] = std::array::from_fn(|i| {
+                            lane((tg * OG + i).min(tiles - 1)) + xi * plane + pc * NT
+                        });
+                        let ct = acc.as_mut_ptr().add((xi * groups + tg) * OG * NT);
+                        let (vp, ap, op) = (v.as_ptr(), at.as_ptr(), offs.as_ptr());
+                        kernel(kc, vp, ap, op, std::ptr::null(), panel, ct, pc == 0);
+                    }
                 }
             }
+            output_panel(pb, jp, acc.as_ptr(), tiles);
         }
-        output_panel(pb, jp, acc.as_ptr(), tiles);
+        scratch::give(v);
+        scratch::give(acc);
+        scratch::give(u);
     }
-    scratch::give(v);
-    scratch::give(acc);
-    scratch::give(u);
 }
 
 /// [`run_panels`] over `tiles` tiles with the 64-channel output panels split evenly among
@@ -935,46 +935,52 @@ unsafe fn split_panels(pb: &Problem, src: &WeightSrc, tiles: usize) {
 /// [`run_panels`]' output transform for panel `jp`: per tile and eight channels `y = A^T M
 /// A + bias`, `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`, from the accumulator blocks `acc`
 /// (`M[xi][group][6][64]`, the channels along the vectors) into the NCHW output.
+///
+/// # Safety
+/// AVX2 and FMA are available; `acc` holds panel `jp`'s products over `tiles`, and `pb`'s
+/// output what it describes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_panel(pb: &Problem, jp: usize, acc: *const f32, tiles: usize) {
-    let ((h, w), m) = (pb.out_hw, pb.m);
-    let groups = tiles.div_ceil(OG);
-    let (add, sub) = (|a, b| _mm256_add_ps(a, b), |a, b| _mm256_sub_ps(a, b));
-    let a_t = |v: [__m256; 4]| [add(add(v[0], v[1]), v[2]), sub(sub(v[1], v[2]), v[3])];
-    let mut vals = [[0.0f32; 8]; 4];
-    for t in 0..tiles {
-        let (b, ty, tx) = pb.inp.at(t);
-        let (oy, ox) = (2 * ty, 2 * tx);
-        let (g, i) = (t / OG, t % OG);
-        for o0 in (jp * NT..m.min(jp * NT + NT)).step_by(8) {
-            let at = |xi: usize| {
-                _mm256_load_ps(acc.add(((xi * groups + g) * OG + i) * NT + o0 - jp * NT))
-            };
-            // A^T over the columns of each of M's rows, then over the rows.
-            let rows: [[__m256; 2]; 4] =
-                std::array::from_fn(|r| a_t(std::array::from_fn(|k| at(4 * r + k))));
-            let lanes = 8.min(m - o0);
-            let bias = match pb.bias {
-                Some(bv) => {
-                    let l: [f32; 8] =
-                        std::array::from_fn(|k| if k < lanes { bv[o0 + k] } else { 0.0 });
-                    _mm256_loadu_ps(l.as_ptr())
+    unsafe {
+        let ((h, w), m) = (pb.out_hw, pb.m);
+        let groups = tiles.div_ceil(OG);
+        let (add, sub) = (|a, b| _mm256_add_ps(a, b), |a, b| _mm256_sub_ps(a, b));
+        let a_t = |v: [__m256; 4]| [add(add(v[0], v[1]), v[2]), sub(sub(v[1], v[2]), v[3])];
+        let mut vals = [[0.0f32; 8]; 4];
+        for t in 0..tiles {
+            let (b, ty, tx) = pb.inp.at(t);
+            let (oy, ox) = (2 * ty, 2 * tx);
+            let (g, i) = (t / OG, t % OG);
+            for o0 in (jp * NT..m.min(jp * NT + NT)).step_by(8) {
+                let at = |xi: usize| {
+                    _mm256_load_ps(acc.add(((xi * groups + g) * OG + i) * NT + o0 - jp * NT))
+                };
+                // A^T over the columns of each of M's rows, then over the rows.
+                let rows: [[__m256; 2]; 4] =
+                    std::array::from_fn(|r| a_t(std::array::from_fn(|k| at(4 * r + k))));
+                let lanes = 8.min(m - o0);
+                let bias = match pb.bias {
+                    Some(bv) => {
+                        let l: [f32; 8] =
+                            std::array::from_fn(|k| if k < lanes { bv[o0 + k] } else { 0.0 });
+                        _mm256_loadu_ps(l.as_ptr())
+                    }
+                    None => _mm256_setzero_ps(),
+                };
+                for dx in 0..2 {
+                    let out = a_t(std::array::from_fn(|r| rows[r][dx]));
+                    for dy in 0..2 {
+                        _mm256_storeu_ps(vals[2 * dy + dx].as_mut_ptr(), add(out[dy], bias));
+                    }
                 }
-                None => _mm256_setzero_ps(),
-            };
-            for dx in 0..2 {
-                let out = a_t(std::array::from_fn(|r| rows[r][dx]));
-                for dy in 0..2 {
-                    _mm256_storeu_ps(vals[2 * dy + dx].as_mut_ptr(), add(out[dy], bias));
-                }
-            }
-            for (px, lane_vals) in vals.iter().enumerate() {
-                let (y0, x0) = (oy + px / 2, ox + px % 2);
-                if y0 < h && x0 < w {
-                    let first = pb.y.add((b * m + o0) * h * w + y0 * w + x0);
-                    for (k, &val) in lane_vals[..lanes].iter().enumerate() {
-                        *first.add(k * h * w) = val;
+                for (px, lane_vals) in vals.iter().enumerate() {
+                    let (y0, x0) = (oy + px / 2, ox + px % 2);
+                    if y0 < h && x0 < w {
+                        let first = pb.y.add((b * m + o0) * h * w + y0 * w + x0);
+                        for (k, &val) in lane_vals[..lanes].iter().enumerate() {
+                            *first.add(k * h * w) = val;
+                        }
                     }
                 }
             }
@@ -985,6 +991,10 @@ unsafe fn output_panel(pb: &Problem, jp: usize, acc: *const f32, tiles: usize) {
 /// `y = A^T M A (+ bias)` for the block's tiles (from `t0`), written into the NCHW output,
 /// with `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]` (`S2`: `[[1, 1, 0, 1, 0], [0, 1, 1, 0, 1]]`,
 /// [`transform_kernel_s2`]); `acc` holds `M[xi][og][6][NT]`.
+///
+/// # Safety
+/// AVX2 and FMA are available; `acc` holds the block's products; `pb`'s output what it
+/// describes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_transform<const S2: bool>(
@@ -994,122 +1004,106 @@ unsafe fn output_transform<const S2: bool>(
     acc: *const f32,
     ogs: usize,
 ) {
-    let ((h, w), m) = (pb.out_hw, pb.m);
-    let mut rows = [[0.0f32; 16]; 2];
-    for o in 0..m {
-        let (og, i) = (o / OG, o % OG);
-        let bias = _mm256_set1_ps(pb.bias.map_or(0.0, |b| b[o]));
-        let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
-        let mut s = 0;
-        for t8 in (0..NT).step_by(8) {
-            let group_end = t0 + t8 + 8;
-            if s >= segs.len() || segs[s].t >= group_end {
-                continue;
-            }
-            let [y00, y01, y10, y11] = if S2 {
-                // A^T over the rows (m0 + m1 + m3, m1 + m2 + m4 of each), then over the
-                // columns, one row loaded at a time.
-                let row = |r: usize| {
-                    let m: [__m256; 5] = std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
-                    (
-                        _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[3]),
-                        _mm256_add_ps(_mm256_add_ps(m[1], m[2]), m[4]),
-                    )
-                };
-                let r1 = row(1);
-                let (a0, a1) = (_mm256_add_ps(r1.0, bias), _mm256_add_ps(r1.1, bias));
-                let (r0, r3) = (row(0), row(3));
-                let y0 = (
-                    _mm256_add_ps(_mm256_add_ps(a0, r0.0), r3.0),
-                    _mm256_add_ps(_mm256_add_ps(a1, r0.1), r3.1),
-                );
-                let (r2, r4) = (row(2), row(4));
-                let y1 = (
-                    _mm256_add_ps(_mm256_add_ps(a0, r2.0), r4.0),
-                    _mm256_add_ps(_mm256_add_ps(a1, r2.1), r4.1),
-                );
-                [y0.0, y0.1, y1.0, y1.1]
-            } else {
-                // A^T over the rows (m0 + m1 + m2, m1 - m2 - m3 of each), then over the
-                // columns, loading one row at a time (the 16 loads at once spilled registers).
-                let row = |r: usize| {
-                    let m: [__m256; 4] = std::array::from_fn(|k| _mm256_load_ps(at(4 * r + k, t8)));
-                    (
-                        _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]),
-                        _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]),
-                    )
-                };
-                let (r1, r2) = (row(1), row(2));
-                let sum = (_mm256_add_ps(r1.0, r2.0), _mm256_add_ps(r1.1, r2.1));
-                let dif = (_mm256_sub_ps(r1.0, r2.0), _mm256_sub_ps(r1.1, r2.1));
-                let r0 = row(0);
-                let r3 = row(3);
-                [
-                    _mm256_add_ps(_mm256_add_ps(r0.0, sum.0), bias),
-                    _mm256_add_ps(_mm256_add_ps(r0.1, sum.1), bias),
-                    _mm256_add_ps(_mm256_sub_ps(dif.0, r3.0), bias),
-                    _mm256_add_ps(_mm256_sub_ps(dif.1, r3.1), bias),
-                ]
-            };
-            // Interleaved: each output row's 16 pixels of the eight tiles.
-            let inter = |e: __m256, o: __m256| {
-                let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
-                (
-                    _mm256_permute2f128_ps::<0x20>(lo, hi),
-                    _mm256_permute2f128_ps::<0x31>(lo, hi),
-                )
-            };
-            let (a0, a1) = inter(y00, y01);
-            let (b0, b1) = inter(y10, y11);
-            while s < segs.len() && segs[s].t < group_end {
-                let Segment { t, b, ty, tx, n } = segs[s];
-                let lane = t - (t0 + t8);
-                let (oy, ox) = (2 * ty, 2 * tx);
-                let plane = pb.y.add((b * m + o) * h * w);
-                let width = (2 * n).min(w - ox);
-                if lane == 0 && width == 16 && oy + 1 < h {
-                    let (d0, d1) = (plane.add(oy * w + ox), plane.add((oy + 1) * w + ox));
-                    // (Streamed past the caches where a thread's share is 8 MiB or more, as
-                    // the channel-vector product's are: A/B 1.00x on the 192->64 56x80 input
-                    // gradient, so not.)
-                    _mm256_storeu_ps(d0, a0);
-                    _mm256_storeu_ps(d0.add(8), a1);
-                    _mm256_storeu_ps(d1, b0);
-                    _mm256_storeu_ps(d1.add(8), b1);
-                } else {
-                    _mm256_storeu_ps(rows[0].as_mut_ptr(), a0);
-                    _mm256_storeu_ps(rows[0].as_mut_ptr().add(8), a1);
-                    _mm256_storeu_ps(rows[1].as_mut_ptr(), b0);
-                    _mm256_storeu_ps(rows[1].as_mut_ptr().add(8), b1);
-                    for (dy, r) in rows.iter().enumerate().take(h - oy) {
-                        let d = plane.add((oy + dy) * w + ox);
-                        std::ptr::copy_nonoverlapping(r.as_ptr().add(2 * lane), d, width);
-                    }
+    unsafe {
+        let ((h, w), m) = (pb.out_hw, pb.m);
+        let mut rows = [[0.0f32; 16]; 2];
+        for o in 0..m {
+            let (og, i) = (o / OG, o % OG);
+            let bias = _mm256_set1_ps(pb.bias.map_or(0.0, |b| b[o]));
+            let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
+            let mut s = 0;
+            for t8 in (0..NT).step_by(8) {
+                let group_end = t0 + t8 + 8;
+                if s >= segs.len() || segs[s].t >= group_end {
+                    continue;
                 }
-                s += 1;
+                let [y00, y01, y10, y11] = if S2 {
+                    // A^T over the rows (m0 + m1 + m3, m1 + m2 + m4 of each), then over the
+                    // columns, one row loaded at a time.
+                    let row = |r: usize| {
+                        let m: [__m256; 5] =
+                            std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
+                        (
+                            _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[3]),
+                            _mm256_add_ps(_mm256_add_ps(m[1], m[2]), m[4]),
+                        )
+                    };
+                    let r1 = row(1);
+                    let (a0, a1) = (_mm256_add_ps(r1.0, bias), _mm256_add_ps(r1.1, bias));
+                    let (r0, r3) = (row(0), row(3));
+                    let y0 = (
+                        _mm256_add_ps(_mm256_add_ps(a0, r0.0), r3.0),
+                        _mm256_add_ps(_mm256_add_ps(a1, r0.1), r3.1),
+                    );
+                    let (r2, r4) = (row(2), row(4));
+                    let y1 = (
+                        _mm256_add_ps(_mm256_add_ps(a0, r2.0), r4.0),
+                        _mm256_add_ps(_mm256_add_ps(a1, r2.1), r4.1),
+                    );
+                    [y0.0, y0.1, y1.0, y1.1]
+                } else {
+                    // A^T over the rows (m0 + m1 + m2, m1 - m2 - m3 of each), then over the
+                    // columns, loading one row at a time (the 16 loads at once spilled registers).
+                    let row = |r: usize| {
+                        let m: [__m256; 4] =
+                            std::array::from_fn(|k| _mm256_load_ps(at(4 * r + k, t8)));
+                        (
+                            _mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]),
+                            _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3]),
+                        )
+                    };
+                    let (r1, r2) = (row(1), row(2));
+                    let sum = (_mm256_add_ps(r1.0, r2.0), _mm256_add_ps(r1.1, r2.1));
+                    let dif = (_mm256_sub_ps(r1.0, r2.0), _mm256_sub_ps(r1.1, r2.1));
+                    let r0 = row(0);
+                    let r3 = row(3);
+                    [
+                        _mm256_add_ps(_mm256_add_ps(r0.0, sum.0), bias),
+                        _mm256_add_ps(_mm256_add_ps(r0.1, sum.1), bias),
+                        _mm256_add_ps(_mm256_sub_ps(dif.0, r3.0), bias),
+                        _mm256_add_ps(_mm256_sub_ps(dif.1, r3.1), bias),
+                    ]
+                };
+                // Interleaved: each output row's 16 pixels of the eight tiles.
+                let inter = |e: __m256, o: __m256| {
+                    let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
+                    (
+                        _mm256_permute2f128_ps::<0x20>(lo, hi),
+                        _mm256_permute2f128_ps::<0x31>(lo, hi),
+                    )
+                };
+                let (a0, a1) = inter(y00, y01);
+                let (b0, b1) = inter(y10, y11);
+                while s < segs.len() && segs[s].t < group_end {
+                    let Segment { t, b, ty, tx, n } = segs[s];
+                    let lane = t - (t0 + t8);
+                    let (oy, ox) = (2 * ty, 2 * tx);
+                    let plane = pb.y.add((b * m + o) * h * w);
+                    let width = (2 * n).min(w - ox);
+                    if lane == 0 && width == 16 && oy + 1 < h {
+                        let (d0, d1) = (plane.add(oy * w + ox), plane.add((oy + 1) * w + ox));
+                        // (Streamed past the caches where a thread's share is 8 MiB or more, as
+                        // the channel-vector product's are: A/B 1.00x on the 192->64 56x80 input
+                        // gradient, so not.)
+                        _mm256_storeu_ps(d0, a0);
+                        _mm256_storeu_ps(d0.add(8), a1);
+                        _mm256_storeu_ps(d1, b0);
+                        _mm256_storeu_ps(d1.add(8), b1);
+                    } else {
+                        _mm256_storeu_ps(rows[0].as_mut_ptr(), a0);
+                        _mm256_storeu_ps(rows[0].as_mut_ptr().add(8), a1);
+                        _mm256_storeu_ps(rows[1].as_mut_ptr(), b0);
+                        _mm256_storeu_ps(rows[1].as_mut_ptr().add(8), b1);
+                        for (dy, r) in rows.iter().enumerate().take(h - oy) {
+                            let d = plane.add((oy + dy) * w + ox);
+                            std::ptr::copy_nonoverlapping(r.as_ptr().add(2 * lane), d, width);
+                        }
+                    }
+                    s += 1;
+                }
             }
         }
     }
-}
-
-/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 or 2 and padding 1
-/// for the `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
-/// `n x c_out x oh x ow` output `y`, by F(2x2, 3x3) (at stride 2, [`transform_kernel_s2`]'s
-/// 25 products per tile).
-///
-/// # Safety
-/// [`ok`] holds for `g` on this CPU; `x`, `src` and `y` hold what `g` describes.
-#[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn conv3x3(
-    x: &[f32],
-    src: WeightSrc,
-    bias: Option<&[f32]>,
-    g: &Conv2dGeom,
-    y: &mut [f32],
-) {
-    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
-    let panels = panel_split(tiles, g.c_out, g.stride);
-    conv3x3_split(x, src, bias, g, y, panels)
 }
 
 /// [`conv3x3`] with the output channels split among the threads ([`run_panels`], stride 1)
@@ -1119,7 +1113,7 @@ pub(crate) unsafe fn conv3x3(
 /// As for [`conv3x3`] (with AVX2 and FMA the only condition of [`ok`] on the CPU), and
 /// stride 1 when `panels`.
 #[cfg(target_arch = "x86_64")]
-unsafe fn conv3x3_split(
+pub(crate) unsafe fn conv3x3_split(
     x: &[f32],
     src: WeightSrc,
     bias: Option<&[f32]>,
@@ -1127,62 +1121,46 @@ unsafe fn conv3x3_split(
     y: &mut [f32],
     panels: bool,
 ) {
-    let (c, m) = (g.c_in, g.c_out);
-    let out_hw = (g.out_h(), g.out_w());
-    let inp = Tiling {
-        x: x.as_ptr(),
-        c,
-        h: g.h,
-        w: g.w,
-        tx: out_hw.1.div_ceil(2),
-        ty: out_hw.0.div_ceil(2),
-    };
-    let tiles = g.n * inp.tx * inp.ty;
-    let mut pb = Problem {
-        inp,
-        stride: g.stride,
-        transposed: false,
-        u: std::ptr::null(),
-        m,
-        bias,
-        y: y.as_mut_ptr(),
-        out_hw,
-    };
-    if panels {
-        assert_eq!(g.stride, 1, "conv3x3_split: the panels are for stride 1");
-        return split_panels(&pb, &src, tiles);
-    }
-    let u = filter_transform(&src, m, c, g.stride);
-    pb.u = u.as_ptr();
-    // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
-    // 14x20 maps' 350 tiles split 192 / 158).
-    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    (0..threads).into_par_iter().for_each(|t| {
-        let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-        if t0 < t1 {
-            // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their output pixels.
-            unsafe { run_tiles(&pb, (t0, t1)) }
+    unsafe {
+        let (c, m) = (g.c_in, g.c_out);
+        let out_hw = (g.out_h(), g.out_w());
+        let inp = Tiling {
+            x: x.as_ptr(),
+            c,
+            h: g.h,
+            w: g.w,
+            tx: out_hw.1.div_ceil(2),
+            ty: out_hw.0.div_ceil(2),
+        };
+        let tiles = g.n * inp.tx * inp.ty;
+        let mut pb = Problem {
+            inp,
+            stride: g.stride,
+            transposed: false,
+            u: std::ptr::null(),
+            m,
+            bias,
+            y: y.as_mut_ptr(),
+            out_hw,
+        };
+        if panels {
+            assert_eq!(g.stride, 1, "conv3x3_split: the panels are for stride 1");
+            return split_panels(&pb, &src, tiles);
         }
-    });
-    scratch::give(u);
-}
-
-/// True when the f32 input gradient of `g` runs here by [`conv3x3_s2_input_gradient`] at
-/// `level`: a 3x3 kernel at stride 2 and padding 1 with at least 16 input channels, on AVX2
-/// with FMA, and two blocks of [`NT`] tiles (4x4 blocks of the input) per thread.
-///
-/// A/B against the direct input gradient (the product `W^T gy` on `matrixmultiply`, then
-/// col2im) on a 2-core EPYC (Zen 3, AVX2), pair medians of 8: 1.33x on the 64->128 56x80
-/// layer (1400 tiles), 1.18x on the 128->256 28x40 one (350), 1.16x on the 64->128 32x40
-/// one (400); with 100 tiles (the 128->256 16x20 and 256->512 14x20 layers) 0.84x and
-/// 0.77x.
-pub(crate) fn s2_input_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
-    let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
-    level == Level::Avx2Fma
-        && (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)
-        && g.c_in >= 16
-        && g.c_out > 0
-        && tile_split(tiles, 2)
+        let u = filter_transform(&src, m, c, g.stride);
+        pb.u = u.as_ptr();
+        // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
+        // 14x20 maps' 350 tiles split 192 / 158).
+        let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+        (0..threads).into_par_iter().for_each(|t| {
+            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+            if t0 < t1 {
+                // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their output pixels.
+                run_tiles(&pb, (t0, t1))
+            }
+        });
+        scratch::give(u);
+    }
 }
 
 /// `gx[b, c] = sum_o` the input gradient of the 3x3 stride-2 padding-1 convolution of
@@ -1207,47 +1185,53 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
     g: &Conv2dGeom,
     gx: &mut [f32],
 ) {
-    // The product's output channels are the convolution's inputs, its depth the outputs.
-    let (c, m) = (g.c_out, g.c_in);
-    let src = WeightSrc::Flipped {
-        ptr: w.as_ptr(),
-        m,
-        kk: 9,
-    };
-    let inp = Tiling {
-        x: gy.as_ptr(),
-        c,
-        h: g.out_h(),
-        w: g.out_w(),
-        tx: g.w.div_ceil(4),
-        ty: g.h.div_ceil(4),
-    };
-    let tiles = g.n * inp.tx * inp.ty;
-    let u = filter_transform(&src, m, c, 2);
-    let pb = Problem {
-        inp,
-        stride: 2,
-        transposed: true,
-        u: u.as_ptr(),
-        m,
-        bias: None,
-        y: gx.as_mut_ptr(),
-        out_hw: (g.h, g.w),
-    };
-    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    (0..threads).into_par_iter().for_each(|t| {
-        let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-        if t0 < t1 {
-            // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their pixels of gx.
-            unsafe { run_tiles(&pb, (t0, t1)) }
-        }
-    });
-    scratch::give(u);
+    unsafe {
+        // The product's output channels are the convolution's inputs, its depth the outputs.
+        let (c, m) = (g.c_out, g.c_in);
+        let src = WeightSrc::Flipped {
+            ptr: w.as_ptr(),
+            m,
+            kk: 9,
+        };
+        let inp = Tiling {
+            x: gy.as_ptr(),
+            c,
+            h: g.out_h(),
+            w: g.out_w(),
+            tx: g.w.div_ceil(4),
+            ty: g.h.div_ceil(4),
+        };
+        let tiles = g.n * inp.tx * inp.ty;
+        let u = filter_transform(&src, m, c, 2);
+        let pb = Problem {
+            inp,
+            stride: 2,
+            transposed: true,
+            u: u.as_ptr(),
+            m,
+            bias: None,
+            y: gx.as_mut_ptr(),
+            out_hw: (g.h, g.w),
+        };
+        let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+        (0..threads).into_par_iter().for_each(|t| {
+            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+            if t0 < t1 {
+                // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their pixels of gx.
+                run_tiles(&pb, (t0, t1))
+            }
+        });
+        scratch::give(u);
+    }
 }
 
 /// [`conv3x3_s2_input_gradient`]'s `V[xi][c][t - t0] = (B^T e B)[xi]` for each tile's 3x3
 /// patch `e` of the output gradient (from row and column `2 ty`, `2 tx`), with
 /// `B^T = [[1, -1, 0], [0, 1, 0], [0, -1, 1], [1, 0, 0], [0, 1, 0]]`.
+///
+/// # Safety
+/// AVX2 and FMA are available; the tiling describes `gy`; `v` holds 25 planes of `plane`
+/// floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn input_transform_s2t(
@@ -1257,32 +1241,34 @@ unsafe fn input_transform_s2t(
     v: *mut f32,
     plane: usize,
 ) {
-    let (c, h, w) = (inp.c, inp.h, inp.w);
-    // Per group of 8 lanes, each of its segments' 3 patch rows and four loads (as in
-    // input_transform, whose even and odd columns from 0 and 2 hold e0, e1 and e2).
-    let groups = seg_plans::<4, 3>(inp, segs, t0, (0, 2), LOADS, 18);
-    for ci in 0..c {
-        let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
-        prefetch_rows(inp, &groups, ci, &[0, 17]);
-        for (gi, plans) in groups.iter().enumerate() {
-            // Patch row a's e B: e0 - e1, e1, e2 - e1, e0, e1.
-            let row = |a: usize| {
-                let [e0, e1, e2] = patch_row(chan, plans, a, &LOADS, |l| {
-                    let (e0, e1) = split_even_odd(l[0], l[1]);
-                    let (e2, _) = split_even_odd(l[2], l[3]);
-                    [e0, e1, e2]
-                });
-                [_mm256_sub_ps(e0, e1), e1, _mm256_sub_ps(e2, e1), e0, e1]
-            };
-            let dst = v.add(ci * NT + 8 * gi);
-            let put = |r: usize, vals| put_positions(dst, plane, r, vals);
-            // B^T over the rows: V0 = r0 - r1, V1 = r1, V2 = r2 - r1, V3 = r0, V4 = r1.
-            let (r0, r1) = (row(0), row(1));
-            put(0, sub_vectors(r0, r1));
-            put(1, r1);
-            put(2, sub_vectors(row(2), r1));
-            put(3, r0);
-            put(4, r1);
+    unsafe {
+        let (c, h, w) = (inp.c, inp.h, inp.w);
+        // Per group of 8 lanes, each of its segments' 3 patch rows and four loads (as in
+        // input_transform, whose even and odd columns from 0 and 2 hold e0, e1 and e2).
+        let groups = seg_plans::<4, 3>(inp, segs, t0, (0, 2), LOADS, 18);
+        for ci in 0..c {
+            let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
+            prefetch_rows(inp, &groups, ci, &[0, 17]);
+            for (gi, plans) in groups.iter().enumerate() {
+                // Patch row a's e B: e0 - e1, e1, e2 - e1, e0, e1.
+                let row = |a: usize| {
+                    let [e0, e1, e2] = patch_row(chan, plans, a, &LOADS, |l| {
+                        let (e0, e1) = split_even_odd(l[0], l[1]);
+                        let (e2, _) = split_even_odd(l[2], l[3]);
+                        [e0, e1, e2]
+                    });
+                    [_mm256_sub_ps(e0, e1), e1, _mm256_sub_ps(e2, e1), e0, e1]
+                };
+                let dst = v.add(ci * NT + 8 * gi);
+                let put = |r: usize, vals| put_positions(dst, plane, r, vals);
+                // B^T over the rows: V0 = r0 - r1, V1 = r1, V2 = r2 - r1, V3 = r0, V4 = r1.
+                let (r0, r1) = (row(0), row(1));
+                put(0, sub_vectors(r0, r1));
+                put(1, r1);
+                put(2, sub_vectors(row(2), r1));
+                put(3, r0);
+                put(4, r1);
+            }
         }
     }
 }
@@ -1290,6 +1276,10 @@ unsafe fn input_transform_s2t(
 /// [`conv3x3_s2_input_gradient`]'s `gx = A^T M A` for the block's tiles (from `t0`), each a
 /// 4x4 block of the NCHW `gx`, with `A^T = [[0, 0, 0, 1, 0], [1, 1, 0, 0, 0],
 /// [0, 0, 0, 0, 1], [0, 1, 1, 0, 0]]`; `acc` holds `M[xi][og][6][NT]`.
+///
+/// # Safety
+/// AVX2 and FMA are available; `acc` holds the block's products; `gx` what the tiling
+/// describes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_transform_s2t(
@@ -1299,64 +1289,66 @@ unsafe fn output_transform_s2t(
     acc: *const f32,
     ogs: usize,
 ) {
-    let ((h, w), m) = (pb.out_hw, pb.m);
-    let mut rows = [[0.0f32; 32]; 4];
-    for o in 0..m {
-        let (og, i) = (o / OG, o % OG);
-        let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
-        let mut s = 0;
-        for t8 in (0..NT).step_by(8) {
-            let group_end = t0 + t8 + 8;
-            if s >= segs.len() || segs[s].t >= group_end {
-                continue;
-            }
-            // A^T over the columns of M's row r (m3, m0 + m1, m4, m1 + m2), then over the
-            // rows; each gx row's four columns per lane interleaved into its 32 pixels.
-            let row = |r: usize| {
-                let m: [__m256; 5] = std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
-                [
-                    m[3],
-                    _mm256_add_ps(m[0], m[1]),
-                    m[4],
-                    _mm256_add_ps(m[1], m[2]),
-                ]
-            };
-            let add = |a: [__m256; 4], b: [__m256; 4]| {
-                let v: [__m256; 4] = std::array::from_fn(|k| _mm256_add_ps(a[k], b[k]));
-                join_by4(v)
-            };
-            let r1 = row(1);
-            let out = [
-                join_by4(row(3)),
-                add(row(0), r1),
-                join_by4(row(4)),
-                add(r1, row(2)),
-            ];
-            while s < segs.len() && segs[s].t < group_end {
-                let Segment { t, b, ty, tx, n } = segs[s];
-                let lane = t - (t0 + t8);
-                let (oy, ox) = (4 * ty, 4 * tx);
-                let plane = pb.y.add((b * m + o) * h * w);
-                let width = (4 * n).min(w - ox);
-                if lane == 0 && width == 32 && oy + 4 <= h {
-                    for (dy, r) in out.iter().enumerate() {
-                        let d = plane.add((oy + dy) * w + ox);
-                        for (q, v) in r.iter().enumerate() {
-                            _mm256_storeu_ps(d.add(8 * q), *v);
-                        }
-                    }
-                } else {
-                    for (buf, r) in rows.iter_mut().zip(&out) {
-                        for (q, v) in r.iter().enumerate() {
-                            _mm256_storeu_ps(buf.as_mut_ptr().add(8 * q), *v);
-                        }
-                    }
-                    for (dy, r) in rows.iter().enumerate().take(h - oy) {
-                        let d = plane.add((oy + dy) * w + ox);
-                        std::ptr::copy_nonoverlapping(r.as_ptr().add(4 * lane), d, width);
-                    }
+    unsafe {
+        let ((h, w), m) = (pb.out_hw, pb.m);
+        let mut rows = [[0.0f32; 32]; 4];
+        for o in 0..m {
+            let (og, i) = (o / OG, o % OG);
+            let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
+            let mut s = 0;
+            for t8 in (0..NT).step_by(8) {
+                let group_end = t0 + t8 + 8;
+                if s >= segs.len() || segs[s].t >= group_end {
+                    continue;
                 }
-                s += 1;
+                // A^T over the columns of M's row r (m3, m0 + m1, m4, m1 + m2), then over the
+                // rows; each gx row's four columns per lane interleaved into its 32 pixels.
+                let row = |r: usize| {
+                    let m: [__m256; 5] = std::array::from_fn(|k| _mm256_load_ps(at(5 * r + k, t8)));
+                    [
+                        m[3],
+                        _mm256_add_ps(m[0], m[1]),
+                        m[4],
+                        _mm256_add_ps(m[1], m[2]),
+                    ]
+                };
+                let add = |a: [__m256; 4], b: [__m256; 4]| {
+                    let v: [__m256; 4] = std::array::from_fn(|k| _mm256_add_ps(a[k], b[k]));
+                    join_by4(v)
+                };
+                let r1 = row(1);
+                let out = [
+                    join_by4(row(3)),
+                    add(row(0), r1),
+                    join_by4(row(4)),
+                    add(r1, row(2)),
+                ];
+                while s < segs.len() && segs[s].t < group_end {
+                    let Segment { t, b, ty, tx, n } = segs[s];
+                    let lane = t - (t0 + t8);
+                    let (oy, ox) = (4 * ty, 4 * tx);
+                    let plane = pb.y.add((b * m + o) * h * w);
+                    let width = (4 * n).min(w - ox);
+                    if lane == 0 && width == 32 && oy + 4 <= h {
+                        for (dy, r) in out.iter().enumerate() {
+                            let d = plane.add((oy + dy) * w + ox);
+                            for (q, v) in r.iter().enumerate() {
+                                _mm256_storeu_ps(d.add(8 * q), *v);
+                            }
+                        }
+                    } else {
+                        for (buf, r) in rows.iter_mut().zip(&out) {
+                            for (q, v) in r.iter().enumerate() {
+                                _mm256_storeu_ps(buf.as_mut_ptr().add(8 * q), *v);
+                            }
+                        }
+                        for (dy, r) in rows.iter().enumerate().take(h - oy) {
+                            let d = plane.add((oy + dy) * w + ox);
+                            std::ptr::copy_nonoverlapping(r.as_ptr().add(4 * lane), d, width);
+                        }
+                    }
+                    s += 1;
+                }
             }
         }
     }
@@ -1394,6 +1386,10 @@ fn join_by4(p: [__m256; 4]) -> [__m256; 4] {
 /// pixels, zero past the image), with `A^T` as in [`output_transform`]: the adjoint of the
 /// output transform. Position `xi` starts at `xi * plane` of `mg`, its lanes past the last
 /// tile zero.
+///
+/// # Safety
+/// AVX2 and FMA are available; `out` describes the output gradient, `segs` its tiles from `t0`;
+/// `mg` holds 16 planes of `plane` floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_gradient_transform(
@@ -1403,13 +1399,15 @@ unsafe fn output_gradient_transform(
     mg: *mut f32,
     plane: usize,
 ) {
-    // Per group of 8 lanes, each segment's two tile rows of two loads of 8 columns.
-    let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
-    for o in 0..out.c {
-        for (gi, plans) in groups.iter().enumerate() {
-            let dst = mg.add(o * NT + 8 * gi);
-            for (xi, val) in output_gradient_tile(out, plans, o).into_iter().enumerate() {
-                _mm256_storeu_ps(dst.add(xi * plane), val);
+    unsafe {
+        // Per group of 8 lanes, each segment's two tile rows of two loads of 8 columns.
+        let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
+        for o in 0..out.c {
+            for (gi, plans) in groups.iter().enumerate() {
+                let dst = mg.add(o * NT + 8 * gi);
+                for (xi, val) in output_gradient_tile(out, plans, o).into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.add(xi * plane), val);
+                }
             }
         }
     }
@@ -1417,45 +1415,54 @@ unsafe fn output_gradient_transform(
 
 /// `(A dy A^T)[xi]` of output-gradient channel `o` for the 8 lanes of a group's `plans`
 /// ([`output_gradient_transform`]).
+///
+/// # Safety
+/// AVX2 and FMA are available; `plans` come from [`seg_plans`] of `out`, `o` below its
+/// channels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn output_gradient_tile(out: &Tiling, plans: &[SegPlan<2, 2>], o: usize) -> [__m256; XI] {
-    let (m, h, w) = (out.c, out.h, out.w);
-    // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
-    let chan = |img: usize| out.x.add((img * m + o) * h * w);
-    let row = |a: usize| {
-        patch_row(chan, plans, a, &[0, 8], |l| {
-            let (e, od) = split_even_odd(l[0], l[1]);
-            [e, od]
-        })
-    };
-    let ([p, q], [r, t]) = (row(0), row(1));
-    // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times A^T:
-    // u, u + v, u - v, -v.
-    let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
-    let rows4 = [
-        (p, q),
-        (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
-        (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
-        (neg(r), neg(t)),
-    ];
-    let mut vals = [_mm256_setzero_ps(); XI];
-    for (i, (u, v)) in rows4.into_iter().enumerate() {
-        vals[4 * i..4 * i + 4].copy_from_slice(&[
-            u,
-            _mm256_add_ps(u, v),
-            _mm256_sub_ps(u, v),
-            neg(v),
-        ]);
+    unsafe {
+        let (m, h, w) = (out.c, out.h, out.w);
+        // Tile row a's pixels: its even columns (d0) and odd ones (d1) per lane.
+        let chan = |img: usize| out.x.add((img * m + o) * h * w);
+        let row = |a: usize| {
+            patch_row(chan, plans, a, &[0, 8], |l| {
+                let (e, od) = split_even_odd(l[0], l[1]);
+                [e, od]
+            })
+        };
+        let ([p, q], [r, t]) = (row(0), row(1));
+        // A dy: the rows dy0, dy0 + dy1, dy0 - dy1, -dy1; then each row (u, v) times A^T:
+        // u, u + v, u - v, -v.
+        let neg = |v: __m256| _mm256_sub_ps(_mm256_setzero_ps(), v);
+        let rows4 = [
+            (p, q),
+            (_mm256_add_ps(p, r), _mm256_add_ps(q, t)),
+            (_mm256_sub_ps(p, r), _mm256_sub_ps(q, t)),
+            (neg(r), neg(t)),
+        ];
+        let mut vals = [_mm256_setzero_ps(); XI];
+        for (i, (u, v)) in rows4.into_iter().enumerate() {
+            vals[4 * i..4 * i + 4].copy_from_slice(&[
+                u,
+                _mm256_add_ps(u, v),
+                _mm256_sub_ps(u, v),
+                neg(v),
+            ]);
+        }
+        vals
     }
-    vals
 }
 
 /// [`output_gradient_transform`] tile-major: `Mg[xi][o / 64][t - t0][o % 64]`, each
 /// position `plane` floats from the next and each of its 64-channel panels `panel` floats from
 /// the next (`64 x 64` for a block: the tile kernel's panel layout, the tiles its depth). Per 8
 /// channels and 8 tiles, the channels' vectors over the tiles through an 8x8 transpose.
+///
+/// # Safety
+/// As for [`output_gradient_transform`], `mg` in the tile-major layout.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn output_gradient_transform_t(
@@ -1465,30 +1472,32 @@ unsafe fn output_gradient_transform_t(
     mg: *mut f32,
     (plane, panel): (usize, usize),
 ) {
-    let m = out.c;
-    let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
-    // Per position, the 8 channels' vectors over the group's tiles.
-    let mut buf = [[_mm256_setzero_ps(); 8]; XI];
-    for o8 in (0..m).step_by(8) {
-        for (gi, plans) in groups.iter().enumerate() {
-            if plans.is_empty() {
-                continue;
-            }
-            for j in 0..8 {
-                let vals = if o8 + j < m {
-                    output_gradient_tile(out, plans, o8 + j)
-                } else {
-                    [_mm256_setzero_ps(); XI]
-                };
-                for (b, v) in buf.iter_mut().zip(vals) {
-                    b[j] = v;
+    unsafe {
+        let m = out.c;
+        let groups = seg_plans::<2, 2>(out, segs, t0, (0, 2), [0, 8], 16);
+        // Per position, the 8 channels' vectors over the group's tiles.
+        let mut buf = [[_mm256_setzero_ps(); 8]; XI];
+        for o8 in (0..m).step_by(8) {
+            for (gi, plans) in groups.iter().enumerate() {
+                if plans.is_empty() {
+                    continue;
                 }
-            }
-            let dst = mg.add((o8 / NT) * panel + 8 * gi * NT + o8 % NT);
-            for (xi, b) in buf.iter().enumerate() {
-                let t = crate::shift_gemm_t::transpose8(*b);
-                for (k, v) in t.into_iter().enumerate() {
-                    _mm256_storeu_ps(dst.add(xi * plane + k * NT), v);
+                for j in 0..8 {
+                    let vals = if o8 + j < m {
+                        output_gradient_tile(out, plans, o8 + j)
+                    } else {
+                        [_mm256_setzero_ps(); XI]
+                    };
+                    for (b, v) in buf.iter_mut().zip(vals) {
+                        b[j] = v;
+                    }
+                }
+                let dst = mg.add((o8 / NT) * panel + 8 * gi * NT + o8 % NT);
+                for (xi, b) in buf.iter().enumerate() {
+                    let t = crate::shift_gemm_t::transpose8(*b);
+                    for (k, v) in t.into_iter().enumerate() {
+                        _mm256_storeu_ps(dst.add(xi * plane + k * NT), v);
+                    }
                 }
             }
         }
@@ -1501,6 +1510,10 @@ unsafe fn output_gradient_transform_t(
 /// L1 while the kernel passes over all the input channels) and per 6 input channels (the
 /// kernel's six "pixels", each read through its row of `V`), the tile kernel over the
 /// block's tiles as its depth.
+///
+/// # Safety
+/// AVX2 and FMA are available; `inp` and `out` describe the input and the output gradient,
+/// `t0..t1` their tiles.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn weight_gradient_tiles_on_kernel(
@@ -1508,52 +1521,54 @@ unsafe fn weight_gradient_tiles_on_kernel(
     out: &Tiling,
     (t0, t1): (usize, usize),
 ) -> scratch::Buf {
-    let (c, m) = (inp.c, out.c);
-    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-    let (pc, pm) = (v_plane(c), ops * NT * NT);
-    let mut du = scratch::take(XI * cgs * ops * OG * NT);
-    let mut v = scratch::take(XI * pc);
-    // The panels' lanes past m stay zero.
-    let mut mg = scratch::take(XI * pm);
-    if m % NT != 0 {
-        mg.fill(0.0);
-    }
-    let offs: Vec<usize> = (0..NT).collect();
-    let mut segs = Vec::new();
-    let mut first = true;
-    for b0 in (t0..t1).step_by(NT) {
-        let (t0, t1) = (b0, (b0 + NT).min(t1));
-        inp.segments(t0, t1, &mut segs);
-        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
-        output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), (pm, NT * NT));
-        for xi in 0..XI {
-            for op in 0..ops {
-                for cg in 0..cgs {
-                    // The six input channels' rows of V (the last repeated past c).
-                    let src: [usize; OG] =
-                        std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
-                    crate::shift_gemm_t::kernel_t_avx2::<4, false>(
-                        t1 - t0,
-                        v.as_ptr(),
-                        src.as_ptr(),
-                        offs.as_ptr(),
-                        std::ptr::null(),
-                        mg.as_ptr().add(xi * pm + op * NT * NT),
-                        du.as_mut_ptr()
-                            .add(du_index(xi, cg * OG, op * NT, cgs, ops)),
-                        first,
-                    );
+    unsafe {
+        let (c, m) = (inp.c, out.c);
+        let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+        let (pc, pm) = (v_plane(c), ops * NT * NT);
+        let mut du = scratch::take(XI * cgs * ops * OG * NT);
+        let mut v = scratch::take(XI * pc);
+        // The panels' lanes past m stay zero.
+        let mut mg = scratch::take(XI * pm);
+        if m % NT != 0 {
+            mg.fill(0.0);
+        }
+        let offs: Vec<usize> = (0..NT).collect();
+        let mut segs = Vec::new();
+        let mut first = true;
+        for b0 in (t0..t1).step_by(NT) {
+            let (t0, t1) = (b0, (b0 + NT).min(t1));
+            inp.segments(t0, t1, &mut segs);
+            input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
+            output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), (pm, NT * NT));
+            for xi in 0..XI {
+                for op in 0..ops {
+                    for cg in 0..cgs {
+                        // The six input channels' rows of V (the last repeated past c).
+                        let src: [usize; OG] =
+                            std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
+                        crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+                            t1 - t0,
+                            v.as_ptr(),
+                            src.as_ptr(),
+                            offs.as_ptr(),
+                            std::ptr::null(),
+                            mg.as_ptr().add(xi * pm + op * NT * NT),
+                            du.as_mut_ptr()
+                                .add(du_index(xi, cg * OG, op * NT, cgs, ops)),
+                            first,
+                        );
+                    }
                 }
             }
+            first = false;
         }
-        first = false;
+        if first {
+            du.fill(0.0);
+        }
+        scratch::give(v);
+        scratch::give(mg);
+        du
     }
-    if first {
-        du.fill(0.0);
-    }
-    scratch::give(v);
-    scratch::give(mg);
-    du
 }
 
 /// Every block's `V` and tile-major `Mg` over all the tiles of a weight gradient, for the
@@ -1632,19 +1647,21 @@ impl AllTiles {
     /// AVX2 and FMA are present; `acc` has room for the block.
     #[inline]
     unsafe fn products(&self, (xi, op, cg): (usize, usize, usize), acc: *mut f32) {
-        let c = self.c;
-        let src: [usize; OG] =
-            std::array::from_fn(|i| xi * self.pc + (cg * OG + i).min(c - 1) * NT);
-        crate::shift_gemm_t::kernel_t_avx2::<4, false>(
-            self.tiles,
-            self.v.as_ptr(),
-            src.as_ptr(),
-            self.offs.as_ptr(),
-            std::ptr::null(),
-            self.mg.as_ptr().add(xi * self.pm + op * self.panel),
-            acc,
-            true,
-        )
+        unsafe {
+            let c = self.c;
+            let src: [usize; OG] =
+                std::array::from_fn(|i| xi * self.pc + (cg * OG + i).min(c - 1) * NT);
+            crate::shift_gemm_t::kernel_t_avx2::<4, false>(
+                self.tiles,
+                self.v.as_ptr(),
+                src.as_ptr(),
+                self.offs.as_ptr(),
+                std::ptr::null(),
+                self.mg.as_ptr().add(xi * self.pm + op * self.panel),
+                acc,
+                true,
+            )
+        }
     }
 
     /// Hands the buffers back.
@@ -1660,24 +1677,31 @@ impl AllTiles {
 /// depth, each accumulator block written once. With few tiles the tile split's per-thread
 /// `dU`, passed through once per block and then summed across the threads, cost more than its
 /// products.
+///
+/// # Safety
+/// AVX2 and FMA are available; `inp` and `out` describe the input and the output gradient over
+/// `tiles` tiles.
 #[cfg(target_arch = "x86_64")]
 unsafe fn weight_gradient_by_positions(inp: &Tiling, out: &Tiling, tiles: usize) -> scratch::Buf {
-    let (c, m) = (inp.c, out.c);
-    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-    let all = AllTiles::new(inp, out, tiles);
-    let mut du = scratch::take(XI * cgs * ops * OG * NT);
-    let dp = du.as_mut_ptr() as usize;
-    (0..XI).into_par_iter().for_each(|xi| {
-        for op in 0..ops {
-            for cg in 0..cgs {
-                let acc = (dp as *mut f32).wrapping_add(du_index(xi, cg * OG, op * NT, cgs, ops));
-                // SAFETY: as for the function; each position's accumulator blocks are its own.
-                unsafe { all.products((xi, op, cg), acc) };
+    unsafe {
+        let (c, m) = (inp.c, out.c);
+        let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+        let all = AllTiles::new(inp, out, tiles);
+        let mut du = scratch::take(XI * cgs * ops * OG * NT);
+        let dp = du.as_mut_ptr() as usize;
+        (0..XI).into_par_iter().for_each(|xi| {
+            for op in 0..ops {
+                for cg in 0..cgs {
+                    let acc =
+                        (dp as *mut f32).wrapping_add(du_index(xi, cg * OG, op * NT, cgs, ops));
+                    // SAFETY: as for the function; each position's accumulator blocks are its own.
+                    all.products((xi, op, cg), acc);
+                }
             }
-        }
-    });
-    all.give();
-    du
+        });
+        all.give();
+        du
+    }
 }
 
 /// The 16 positions' accumulator blocks of one pair of channel groups ([`weight_gradient_fused`]).
@@ -1688,29 +1712,32 @@ struct PairBlocks([f32; XI * OG * NT]);
 /// channels (the blocks split among the threads, in order, so that a thread's consecutive
 /// blocks share their panels of `Mg`), the 16 positions' products over all the tiles
 /// ([`AllTiles`]) into 24 KiB of accumulators, then `G^T dU G` of each channel pair.
+///
+/// # Safety
+/// As for [`weight_gradient_by_positions`]; `gw` holds `c_out x 9 c_in` floats.
 #[cfg(target_arch = "x86_64")]
 unsafe fn weight_gradient_fused(inp: &Tiling, out: &Tiling, tiles: usize, gw: &mut [f32]) {
-    let (c, m) = (inp.c, out.c);
-    let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-    let all = AllTiles::new(inp, out, tiles);
-    let gwp = gw.as_mut_ptr() as usize;
-    (0..ops * cgs).into_par_iter().for_each_init(
-        || Box::new(PairBlocks([0.0; XI * OG * NT])),
-        |acc, blk| {
-            let (op, cg) = (blk / cgs, blk % cgs);
-            for xi in 0..XI {
-                // SAFETY: as for the function; the accumulators are this task's own.
-                unsafe { all.products((xi, op, cg), acc.0.as_mut_ptr().add(xi * OG * NT)) };
-            }
-            // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
-            unsafe {
+    unsafe {
+        let (c, m) = (inp.c, out.c);
+        let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
+        let all = AllTiles::new(inp, out, tiles);
+        let gwp = gw.as_mut_ptr() as usize;
+        (0..ops * cgs).into_par_iter().for_each_init(
+            || Box::new(PairBlocks([0.0; XI * OG * NT])),
+            |acc, blk| {
+                let (op, cg) = (blk / cgs, blk % cgs);
+                for xi in 0..XI {
+                    // SAFETY: as for the function; the accumulators are this task's own.
+                    all.products((xi, op, cg), acc.0.as_mut_ptr().add(xi * OG * NT));
+                }
+                // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
                 put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| {
                     std::array::from_fn(|xi| acc.0[(xi * OG + i) * NT + j])
-                })
-            };
-        },
-    );
-    all.give();
+                });
+            },
+        );
+        all.give();
+    }
 }
 
 /// Where `dU[xi][o][c]` lies in [`weight_gradient_tiles_on_kernel`]'s buffer: per position,
@@ -1719,90 +1746,9 @@ fn du_index(xi: usize, c: usize, o: usize, cgs: usize, ops: usize) -> usize {
     (((xi * cgs + c / OG) * ops + o / NT) * OG + c % OG) * NT + o % NT
 }
 
-/// Input channels up to which [`conv3x3_s1_weight_gradient`]'s products run on the tile
-/// kernel ([`weight_gradient_tiles_on_kernel`]) rather than on `matrixmultiply`. A/B on a
-/// 2-core EPYC (Zen 3, AVX2), pair medians of 8, two runs: on the tile kernel 1.17-1.36x as
-/// fast on the 64->64 and 192->64 56x80 and 32x40 layers, 1.00-1.08x and 1.26-1.28x on the
-/// 128->128 28x40 and 16x20 ones; with more input channels 0.83-0.96x on the 384->128 28x40,
-/// 256->256 14x20 and 768->256 14x20 ones (their per-thread `dU` of 0.8-3.1M floats passes
-/// through the accumulator blocks once per block of tiles), 0.96x and 1.09x on the 384->128
-/// 16x20 one.
-const KERNEL_PRODUCTS_MAX_C: usize = 192;
-
-/// True when the f32 weight gradient of `g` runs here by F(2x2, 3x3) at `level`: as for
-/// [`ok`], with at least 16 input channels too, and the tiles of one of
-/// [`weight_gradient_products`]' ways.
-///
-/// A/B against the direct weight gradients on a 2-core EPYC (Zen 3, AVX2), in-process pair
-/// medians of 6: 2.03x as fast on the 192->64 56x80 layer, 1.66x and 1.51x on the 384->128
-/// 28x40 and 768->256 14x20 ones, 1.36-1.59x on the 128->128 28x40, 256->256 14x20, 192->64
-/// 32x40 and 384->128 16x20 ones, 1.18-1.23x on the 64->64 56x80 and 32x40 and the 128->128
-/// 16x20 ones. With 100 tiles the tile split lost (0.88x on the 256->256 8x10 layer, 1.01x on
-/// the 768->256 8x10 one, 0.44x on the 512->512 7x10 one, whose per-thread sums of 4.2M floats
-/// cost more than the 50 tiles' products); [`Products::Fused`] won there.
-pub(crate) fn weight_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
-    let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
-    ok(g, level)
-        && g.stride == 1
-        && g.c_in >= 16
-        && weight_gradient_products(tiles, g.c_in, g.c_out).is_some()
-}
-
-/// Fewest and most tiles of [`Products::Fused`].
-///
-/// A/B on a 2-core EPYC (Zen 3, AVX2), in-process pair medians of 8: 0.79x and 0.91x the
-/// direct weight gradient's time on the 512->512 4x5 layer (30 tiles), 0.62x and 0.77x on the
-/// 512->512 7x10 one (100), 0.81x and 0.84x [`Products::ByPositions`]' on the 768->256 8x10
-/// one, 0.89x and 0.97x on the 256->256 8x10 one; 0.91x and 1.00x with 160 tiles (two images
-/// of the 256->256 and 768->256 16x20 layers), 0.98x with 210 (three of the 256->256 14x20
-/// one); 1.05-1.23x with 350-400 (the 14x20 and 16x20 layers), 2.9x with 1400 (128->128
-/// 28x40: every task reads its output channels' 16 panels of `Mg`, 16 x 64 floats per tile,
-/// no longer from L2). With fewer tiles than the 4x5 maps' 30 it lost to the direct weight
-/// gradient: 1.86x with 6 (one 4x5 image), 1.09x with 20 (one 512->512 7x10 image; 0.88x on
-/// one 256->256 8x10 image).
-const FUSED_TILES: std::ops::RangeInclusive<usize> = 24..=224;
-
-/// Most tiles at which the weight gradient splits its positions among the threads
-/// ([`Products::ByPositions`]), with [`POSITIONS_PAIRS`] channel pairs (`c_in c_out`).
-///
-/// A/B against the tile split (or, below two blocks per thread, the direct weight gradient)
-/// on a 2-core EPYC (Zen 3, AVX2), in-process pair medians of 8-10 over three runs: 0.70-0.78x
-/// the time on the 384->128 16x20 layer (400 tiles), 0.80-0.83x on the 768->256 14x20 one
-/// (350), 0.81-0.91x on the 256->256 14x20 one. It lost with few channel pairs (1.08x on the
-/// 128->128 16x20 layer, whose tile split keeps its blocks' transforms in the cache and sums
-/// a small `dU`) and with many tiles (1.46-2.20x on the 28x40 and 32x40 ones: a panel of `Mg`
-/// over all the tiles no longer stays in L2 while the kernel passes over the input channels).
-const POSITIONS_MAX_TILES: usize = 512;
-
-/// Channel pairs of [`Products::ByPositions`]: at least 32768, and at most the 768->256
-/// layers' (12.6 MB of `dU`). With the 512->512 7x10 layer's (16.8 MB for 100 tiles) it took
-/// 0.90-1.23x the direct weight gradient's time in four runs.
-const POSITIONS_PAIRS: std::ops::RangeInclusive<usize> = 32 * 1024..=768 * 256;
-
-/// How the weight gradient over `tiles` tiles of `c` input and `m` output channels computes
-/// its products ([`Products`]), or `None` where the direct weight gradient runs: all the tiles
-/// at once with few tiles ([`FUSED_TILES`]) or few tiles and many channel pairs
-/// ([`POSITIONS_MAX_TILES`]), else the tiles split among the threads, two blocks of [`NT`] a
-/// thread at least.
-fn weight_gradient_products(tiles: usize, c: usize, m: usize) -> Option<Products> {
-    if FUSED_TILES.contains(&tiles) {
-        Some(Products::Fused)
-    } else if tiles <= POSITIONS_MAX_TILES && POSITIONS_PAIRS.contains(&(c * m)) {
-        Some(Products::ByPositions)
-    } else if tiles >= 2 * NT * rayon::current_num_threads().max(1) {
-        Some(if c <= KERNEL_PRODUCTS_MAX_C {
-            Products::TilesOnKernel
-        } else {
-            Products::TilesOnMatmul
-        })
-    } else {
-        None
-    }
-}
-
 /// How [`weight_gradient_by`] computes the products `dU`.
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Products {
+pub(crate) enum Products {
     /// All the tiles at once, the positions split among the threads
     /// ([`weight_gradient_by_positions`]).
     ByPositions,
@@ -1816,89 +1762,68 @@ enum Products {
     TilesOnMatmul,
 }
 
-/// `gw[o, c] = sum_b conv3x3 weight gradient of x[b, c] and gy[b, o]` at stride 1 and padding
-/// 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3): per block of [`NT`] tiles, the
-/// input transform `V` and the output gradient's `Mg` ([`output_gradient_transform`]), then
-/// per position `xi` the product `dU[xi] += Mg[xi] V[xi]^T` (`c_out x c_in`, the tiles the
-/// depth), each thread into its own `dU` (or, with few tiles, its own positions of one `dU`,
-/// or its own channel groups of no `dU` at all: [`weight_gradient_products`]); the threads'
-/// sums added, and `gw = G^T dU G` per channel pair.
-///
-/// # Safety
-/// [`weight_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
-#[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn conv3x3_s1_weight_gradient(
-    x: &[f32],
-    gy: &[f32],
-    g: &Conv2dGeom,
-    gw: &mut [f32],
-) {
-    let tiles = g.n * g.h.div_ceil(2) * g.w.div_ceil(2);
-    let products = weight_gradient_products(tiles, g.c_in, g.c_out)
-        .expect("conv3x3_s1_weight_gradient: weight_gradient_ok holds");
-    weight_gradient_by(x, gy, g, gw, products)
-}
-
 /// [`conv3x3_s1_weight_gradient`] with its products computed as `products` says.
 ///
 /// # Safety
 /// As for [`conv3x3_s1_weight_gradient`].
 #[cfg(target_arch = "x86_64")]
-unsafe fn weight_gradient_by(
+pub(crate) unsafe fn weight_gradient_by(
     x: &[f32],
     gy: &[f32],
     g: &Conv2dGeom,
     gw: &mut [f32],
     products: Products,
 ) {
-    let (c, m) = (g.c_in, g.c_out);
-    let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
-    let inp = Tiling {
-        x: x.as_ptr(),
-        c,
-        h: g.h,
-        w: g.w,
-        tx,
-        ty,
-    };
-    let out = Tiling {
-        x: gy.as_ptr(),
-        c: m,
-        ..inp
-    };
-    let tiles = g.n * tx * ty;
-    if products == Products::Fused {
-        return weight_gradient_fused(&inp, &out, tiles, gw);
-    }
-    if products == Products::ByPositions {
-        let du = weight_gradient_by_positions(&inp, &out, tiles);
-        adjoint_blocks(std::slice::from_ref(&du), (c, m), gw);
-        scratch::give(du);
-        return;
-    }
-    let on_kernel = products == Products::TilesOnKernel;
-    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    let parts: Vec<scratch::Buf> = (0..threads)
-        .into_par_iter()
-        .map(|t| {
-            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-            // SAFETY: as for the function; each thread's dU is its own.
-            unsafe {
-                if on_kernel {
-                    weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1))
-                } else {
-                    weight_gradient_tiles(&inp, &out, (t0, t1), XI * m * c)
+    unsafe {
+        let (c, m) = (g.c_in, g.c_out);
+        let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
+        let inp = Tiling {
+            x: x.as_ptr(),
+            c,
+            h: g.h,
+            w: g.w,
+            tx,
+            ty,
+        };
+        let out = Tiling {
+            x: gy.as_ptr(),
+            c: m,
+            ..inp
+        };
+        let tiles = g.n * tx * ty;
+        if products == Products::Fused {
+            return weight_gradient_fused(&inp, &out, tiles, gw);
+        }
+        if products == Products::ByPositions {
+            let du = weight_gradient_by_positions(&inp, &out, tiles);
+            adjoint_blocks(std::slice::from_ref(&du), (c, m), gw);
+            scratch::give(du);
+            return;
+        }
+        let on_kernel = products == Products::TilesOnKernel;
+        let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+        let parts: Vec<scratch::Buf> = (0..threads)
+            .into_par_iter()
+            .map(|t| {
+                let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+                // SAFETY: as for the function; each thread's dU is its own.
+                {
+                    if on_kernel {
+                        weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1))
+                    } else {
+                        weight_gradient_tiles(&inp, &out, (t0, t1), XI * m * c)
+                    }
                 }
-            }
-        })
-        .collect();
-    if on_kernel {
-        adjoint_blocks(&parts, (c, m), gw);
-    } else {
-        adjoint_rows(&parts, (c, m), gw);
-    }
-    for part in parts {
-        scratch::give(part);
+            })
+            .collect();
+        if on_kernel {
+            adjoint_blocks(&parts, (c, m), gw);
+        } else {
+            adjoint_rows(&parts, (c, m), gw);
+        }
+        for part in parts {
+            scratch::give(part);
+        }
     }
 }
 
@@ -1942,12 +1867,14 @@ unsafe fn put_block_kernels(
     (op, cg): (usize, usize),
     du: impl Fn(usize, usize) -> [f32; XI],
 ) {
-    for i in 0..OG.min(c - cg * OG) {
-        let ci = cg * OG + i;
-        for j in 0..NT.min(m - op * NT) {
-            let o = op * NT + j;
-            let k = transform_kernel_adjoint(&du(i, j));
-            std::ptr::copy_nonoverlapping(k.as_ptr(), gw.add(o * 9 * c + 9 * ci), 9);
+    unsafe {
+        for i in 0..OG.min(c - cg * OG) {
+            let ci = cg * OG + i;
+            for j in 0..NT.min(m - op * NT) {
+                let o = op * NT + j;
+                let k = transform_kernel_adjoint(&du(i, j));
+                std::ptr::copy_nonoverlapping(k.as_ptr(), gw.add(o * 9 * c + 9 * ci), 9);
+            }
         }
     }
 }
@@ -1974,6 +1901,9 @@ fn adjoint_rows(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]) 
 }
 
 /// One thread's `dU` (`16 x m x c`, see [`conv3x3_s1_weight_gradient`]) over tiles `t0..t1`.
+///
+/// # Safety
+/// As for [`weight_gradient_tiles_on_kernel`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn weight_gradient_tiles(
@@ -1982,45 +1912,47 @@ unsafe fn weight_gradient_tiles(
     (t0, t1): (usize, usize),
     du_len: usize,
 ) -> scratch::Buf {
-    let (c, m) = (inp.c, out.c);
-    let (pc, pm) = (v_plane(c), v_plane(m));
-    let mut du = scratch::take(du_len);
-    if t0 == t1 {
-        du.fill(0.0);
-    }
-    let mut v = scratch::take(XI * pc);
-    let mut mg = scratch::take(XI * pm);
-    let mut segs = Vec::new();
-    for b0 in (t0..t1).step_by(NT) {
-        // The first block's products overwrite dU (beta 0: matrixmultiply reads no c).
-        let beta = if b0 == t0 { 0.0 } else { 1.0 };
-        let (t0, t1) = (b0, (b0 + NT).min(t1));
-        inp.segments(t0, t1, &mut segs);
-        input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
-        output_gradient_transform(out, &segs, t0, mg.as_mut_ptr(), pm);
-        for xi in 0..XI {
-            // dU[xi] (m x c) += Mg[xi] (m x NT) V[xi]^T (NT x c).
-            matrixmultiply::sgemm(
-                m,
-                NT,
-                c,
-                1.0,
-                mg.as_ptr().add(xi * pm),
-                NT as isize,
-                1,
-                v.as_ptr().add(xi * pc),
-                1,
-                NT as isize,
-                beta,
-                du.as_mut_ptr().add(xi * m * c),
-                c as isize,
-                1,
-            );
+    unsafe {
+        let (c, m) = (inp.c, out.c);
+        let (pc, pm) = (v_plane(c), v_plane(m));
+        let mut du = scratch::take(du_len);
+        if t0 == t1 {
+            du.fill(0.0);
         }
+        let mut v = scratch::take(XI * pc);
+        let mut mg = scratch::take(XI * pm);
+        let mut segs = Vec::new();
+        for b0 in (t0..t1).step_by(NT) {
+            // The first block's products overwrite dU (beta 0: matrixmultiply reads no c).
+            let beta = if b0 == t0 { 0.0 } else { 1.0 };
+            let (t0, t1) = (b0, (b0 + NT).min(t1));
+            inp.segments(t0, t1, &mut segs);
+            input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
+            output_gradient_transform(out, &segs, t0, mg.as_mut_ptr(), pm);
+            for xi in 0..XI {
+                // dU[xi] (m x c) += Mg[xi] (m x NT) V[xi]^T (NT x c).
+                matrixmultiply::sgemm(
+                    m,
+                    NT,
+                    c,
+                    1.0,
+                    mg.as_ptr().add(xi * pm),
+                    NT as isize,
+                    1,
+                    v.as_ptr().add(xi * pc),
+                    1,
+                    NT as isize,
+                    beta,
+                    du.as_mut_ptr().add(xi * m * c),
+                    c as isize,
+                    1,
+                );
+            }
+        }
+        scratch::give(v);
+        scratch::give(mg);
+        du
     }
-    scratch::give(v);
-    scratch::give(mg);
-    du
 }
 
 /// `G^T d G` of a transformed 4x4 tile `d` (row by row): the 3x3 kernel whose transform
@@ -2048,6 +1980,7 @@ mod tests {
     use crate::conv::conv2d_forward_naive;
     use crate::shift_gemm_t::tests::uniform;
     use crate::simd::testing;
+    use crate::simd::Level;
 
     /// The 3x3 stride-1 padding-1 geometry.
     fn geom(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) -> Conv2dGeom {

@@ -12,7 +12,7 @@ pub struct BenchArgs {
 #[derive(clap::Subcommand, Debug)]
 enum What {
     /// Every conv / BN / pool / upsample of the keypoint net at its real shapes, each direction
-    /// (conv rows name their algorithm: `direct` or `winograd_f2x2_3x3`).
+    /// (conv rows name their algorithm, `direct` or `winograd_f2x2_3x3`, and their plan).
     Kernels {
         /// Input sizes HxW, comma separated.
         #[arg(long, default_value = "128x160,224x320")]
@@ -194,6 +194,9 @@ fn json(r: &BenchRecord, extra: &[(&str, serde_json::Value)]) -> String {
     }
     if let Some(a) = r.algo {
         m.insert("algo".into(), a.into());
+    }
+    if let Some(p) = r.plan {
+        m.insert("plan".into(), p.into());
     }
     m.insert("min_s".into(), serde_json::json!(r.min_s));
     m.insert("reps".into(), r.reps.into());

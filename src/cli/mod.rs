@@ -14,4 +14,5 @@ pub mod progress;
 pub mod ranks;
 pub mod synth;
 pub mod train;
+pub mod tune;
 pub mod verify;

@@ -1,0 +1,671 @@
+//! The convolution planner: which algorithm computes a convolution call.
+//!
+//! For a geometry ([`Conv2dGeom`]) and direction ([`ConvDirection`]), [`candidates`] lists the
+//! algorithms ([`Algo`]) that can compute it at this run's instruction-set levels (im2col +
+//! gemm, the AVX-512 shifted and implicit products, the channel-vector products, Winograd's
+//! F(2x2, 3x3) in its variants, the stem kernel, ...). On a geometry's first f32 call the
+//! planner times each candidate on scratch data (one warm-up call, then the best of up to three,
+//! [`measure`]) and keeps the fastest, in memory and in the plan file, so later calls and later
+//! processes run the same algorithm without timing (as FFTW's wisdom and cuDNN's benchmark mode
+//! do). `furrow tune` ([`tune`]) fills the file ahead of time.
+//!
+//! # `FURROW_TUNE` and `FURROW_PLAN`
+//!
+//! - `FURROW_TUNE=0`: no timing and no plan file; every call takes the built-in rule
+//!   ([`builtin`]), the hand-tuned choice of the kernels before the planner, deterministic.
+//!   f64 calls (gradient checks) always take it. The kernels crate's own tests default to it
+//!   (a test of the planner times explicitly).
+//! - unset or `1`: measure on first use, read and write the plan file.
+//! - `FURROW_PLAN=<path>`: the plan file; default
+//!   `$XDG_CACHE_HOME/furrow/plan-<cpu>-<level>-<threads>.txt` (or `~/.cache/furrow/...`),
+//!   keyed by the CPU's vendor, family and model, the ISA level in effect and rayon's thread
+//!   count. A malformed file is ignored with one warning naming it (then rewritten).
+//!
+//! # Determinism
+//!
+//! The algorithms agree within f32 rounding, not bit for bit. A process keeps one plan per
+//! geometry for its whole life (decided once, under a lock), and each decision is written to
+//! the plan file as it is made (atomically: a temporary file, then a rename), so a process that
+//! resumes a killed one reads the same plans and computes the same bits. Two processes tuning
+//! at the same time may choose differently; run `furrow tune` first, or set `FURROW_TUNE=0`,
+//! where bit-identical runs matter across machines or concurrent runs.
+
+pub(crate) mod builtin;
+mod file;
+
+use crate::conv::{Conv2dGeom, ConvDirection};
+use crate::simd::Level;
+use crate::Float;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+use std::time::Instant;
+
+pub(crate) use builtin::builtin;
+pub use file::{default_plan_path, PlanFile};
+
+/// An algorithm a convolution call can run by. In the input-gradient direction the
+/// channel-vector and Winograd forms run on the flipped kernel over `gy` (a stride-1 input
+/// gradient is a forward convolution).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Algo {
+    /// Explicit im2col and the gemm (`matrixmultiply`, or the AVX-512 kernel for f32).
+    Im2colGemm,
+    /// AVX-512 gemm packing the exact view of a zero-padded, phase-split copy.
+    ShiftedGemm,
+    /// AVX-512 product reading the shifted copy in place (`shift_gemm`).
+    ShiftedInPlace,
+    /// The channel-vector product (`shift_gemm_t`) at a level: output channels along vectors.
+    ChannelVectors(Level),
+    /// Winograd F(2x2, 3x3), tiles split among the threads (stride 1 or 2).
+    WinogradTiles,
+    /// Winograd F(2x2, 3x3), output channels split among the threads (stride 1).
+    WinogradPanels,
+    /// The 7x7 stride-2 stem kernel with output pixels along the vectors (AVX2).
+    Stem,
+    /// Input gradient: gemm `w^T gy`, then col2im.
+    Col2im,
+    /// Strided input gradient: one AVX-512 stride-1 product per phase.
+    Phased,
+    /// Stride-2 input gradient by the transposed stride-2 Winograd (AVX2).
+    WinogradS2Input,
+    /// Stride-1 input gradient: a flipped weight copy, then im2col + gemm.
+    FlipIm2col,
+    /// Stride-1 input gradient: a flipped weight copy, then the shifted gemm.
+    FlipShifted,
+    /// Stride-1 input gradient: a flipped weight copy, then the in-place shifted product.
+    FlipInPlace,
+    /// 1x1 weight gradient with few outputs: dot products.
+    FewOutputs,
+    /// Weight gradient: row-pointer products over the shifted copy at a level.
+    ShiftedRows(Level),
+    /// Winograd weight gradient, all tiles at once, channel groups split (no `dU` in memory).
+    WinogradFused,
+    /// Winograd weight gradient, all tiles at once, positions split among the threads.
+    WinogradByPositions,
+    /// Winograd weight gradient, tiles split, products on the tile kernel.
+    WinogradTilesKernel,
+    /// Winograd weight gradient, tiles split, products on `matrixmultiply`.
+    WinogradTilesMatmul,
+    /// Portable weight gradient in pixel chunks per thread (im2col chunks, `matrixmultiply`).
+    Chunked,
+    /// AVX-512 weight gradient over the exact view (stride 1) or implicit im2col (strided).
+    ImplicitGemm,
+}
+
+impl Algo {
+    /// Every algorithm, in the order candidates are listed.
+    pub const ALL: [Algo; 23] = [
+        Algo::Im2colGemm,
+        Algo::ShiftedGemm,
+        Algo::ShiftedInPlace,
+        Algo::ChannelVectors(Level::Avx512),
+        Algo::ChannelVectors(Level::Avx2Fma),
+        Algo::WinogradTiles,
+        Algo::WinogradPanels,
+        Algo::Stem,
+        Algo::Col2im,
+        Algo::Phased,
+        Algo::WinogradS2Input,
+        Algo::FlipIm2col,
+        Algo::FlipShifted,
+        Algo::FlipInPlace,
+        Algo::FewOutputs,
+        Algo::ShiftedRows(Level::Avx512),
+        Algo::ShiftedRows(Level::Avx2Fma),
+        Algo::WinogradFused,
+        Algo::WinogradByPositions,
+        Algo::WinogradTilesKernel,
+        Algo::WinogradTilesMatmul,
+        Algo::Chunked,
+        Algo::ImplicitGemm,
+    ];
+
+    /// The name in plan files and reports, e.g. `winograd_f2x2_tiles`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Im2colGemm => "im2col_gemm",
+            Algo::ShiftedGemm => "shifted_gemm",
+            Algo::ShiftedInPlace => "shifted_in_place",
+            Algo::ChannelVectors(Level::Avx512) => "channel_vectors_avx512",
+            Algo::ChannelVectors(_) => "channel_vectors_avx2",
+            Algo::WinogradTiles => "winograd_f2x2_tiles",
+            Algo::WinogradPanels => "winograd_f2x2_panels",
+            Algo::Stem => "stem_avx2",
+            Algo::Col2im => "gemm_col2im",
+            Algo::Phased => "phased_shifted",
+            Algo::WinogradS2Input => "winograd_f2x2_s2_input",
+            Algo::FlipIm2col => "flip_im2col_gemm",
+            Algo::FlipShifted => "flip_shifted_gemm",
+            Algo::FlipInPlace => "flip_shifted_in_place",
+            Algo::FewOutputs => "dot_products",
+            Algo::ShiftedRows(Level::Avx512) => "shifted_rows_avx512",
+            Algo::ShiftedRows(_) => "shifted_rows_avx2",
+            Algo::WinogradFused => "winograd_f2x2_fused",
+            Algo::WinogradByPositions => "winograd_f2x2_by_positions",
+            Algo::WinogradTilesKernel => "winograd_f2x2_tiles_kernel",
+            Algo::WinogradTilesMatmul => "winograd_f2x2_tiles_matmul",
+            Algo::Chunked => "chunked_im2col",
+            Algo::ImplicitGemm => "implicit_gemm",
+        }
+    }
+
+    /// The algorithm named `name` ([`Algo::name`]).
+    pub fn from_name(name: &str) -> Option<Algo> {
+        Algo::ALL.into_iter().find(|a| a.name() == name)
+    }
+
+    /// True for the Winograd forms (fewer multiplications than the direct sum, so GFLOP/s
+    /// counted from the direct sum are effective rates, and a larger rounding error).
+    pub fn is_winograd(self) -> bool {
+        self.name().starts_with("winograd")
+    }
+
+    /// True for the plans a channel-vector forward runs (the product, Winograd, the stem).
+    pub(crate) fn is_channel_vector_forward(self) -> bool {
+        matches!(
+            self,
+            Algo::ChannelVectors(_) | Algo::WinogradTiles | Algo::WinogradPanels | Algo::Stem
+        )
+    }
+
+    /// The forward plan of the flipped-copy input gradients.
+    pub(crate) fn flipped_forward(self) -> Option<Algo> {
+        match self {
+            Algo::FlipIm2col => Some(Algo::Im2colGemm),
+            Algo::FlipShifted => Some(Algo::ShiftedGemm),
+            Algo::FlipInPlace => Some(Algo::ShiftedInPlace),
+            _ => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The short name of a direction in plan files and reports: `fwd`, `bwd_input`, `bwd_weight`.
+pub fn direction_name(dir: ConvDirection) -> &'static str {
+    match dir {
+        ConvDirection::Forward => "fwd",
+        ConvDirection::BackwardInput => "bwd_input",
+        ConvDirection::BackwardWeight => "bwd_weight",
+    }
+}
+
+/// True when `g` has work: some input, output, weights and channels (degenerate calls return
+/// before any plan is needed).
+fn has_work(g: &Conv2dGeom) -> bool {
+    g.stride > 0
+        && g.n > 0
+        && g.c_in > 0
+        && g.c_out > 0
+        && g.h + 2 * g.pad >= g.kh
+        && g.w + 2 * g.pad >= g.kw
+        && g.out_h() * g.out_w() > 0
+        && g.k_len() > 0
+}
+
+/// True when Winograd F(2x2, 3x3) forwards can run on `g`: 3x3, padding 1, stride 1 or 2,
+/// at least 16 output channels.
+fn winograd_fits(g: &Conv2dGeom) -> bool {
+    (g.kh, g.kw, g.pad) == (3, 3, 1)
+        && (g.stride == 1 || g.stride == 2)
+        && g.c_out >= 16
+        && g.c_in > 0
+        && g.n * g.out_h() * g.out_w() > 0
+}
+
+/// True when the stride-2 Winograd input gradient can run on `g` (16 input channels).
+fn winograd_s2_input_fits(g: &Conv2dGeom) -> bool {
+    (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)
+        && g.c_in >= 16
+        && g.c_out > 0
+        && g.n * g.h * g.w > 0
+}
+
+/// True when the Winograd weight gradients can run on `g` (stride 1, 16 channels each way).
+fn winograd_weight_fits(g: &Conv2dGeom) -> bool {
+    winograd_fits(g) && g.stride == 1 && g.c_in >= 16
+}
+
+/// The algorithms that can compute the f32 call `g` in direction `dir` at this run's levels
+/// (`FURROW_ISA` caps them), the built-in rule's choice among them. Every one computes the
+/// same convolution within f32 rounding (the tests check each against an f64 direct sum).
+pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
+    let avx512 = Level::Avx512.supported();
+    let avx2 = cfg!(target_arch = "x86_64") && Level::Avx2Fma.supported();
+    let not_pw = !g.is_pointwise() && g.k_len() > 0;
+    let channel = |g: &Conv2dGeom| not_pw && (g.stride == 1 || g.stride == 2);
+    let mut v = Vec::new();
+    let forward_family = |v: &mut Vec<Algo>, g: &Conv2dGeom, input: bool| {
+        if !input {
+            v.push(Algo::Im2colGemm);
+        }
+        if avx512 && not_pw {
+            v.push(if input {
+                Algo::FlipShifted
+            } else {
+                Algo::ShiftedGemm
+            });
+            v.push(if input {
+                Algo::FlipInPlace
+            } else {
+                Algo::ShiftedInPlace
+            });
+        }
+        if channel(g) {
+            for l in [Level::Avx512, Level::Avx2Fma] {
+                if (l == Level::Avx512 && avx512) || (l == Level::Avx2Fma && avx2) {
+                    v.push(Algo::ChannelVectors(l));
+                }
+            }
+        }
+        if avx2 && winograd_fits(g) {
+            v.push(Algo::WinogradTiles);
+            if g.stride == 1 {
+                v.push(Algo::WinogradPanels);
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if !input && avx2 && crate::stem::ok(g, Level::Avx2Fma) {
+            v.push(Algo::Stem);
+        }
+    };
+    if !has_work(g) {
+        return vec![builtin::<f32>(g, dir)];
+    }
+    match dir {
+        ConvDirection::Forward => forward_family(&mut v, g, false),
+        ConvDirection::BackwardInput => {
+            v.push(Algo::Col2im);
+            if avx512 && builtin::phased_fits(g) {
+                v.push(Algo::Phased);
+            }
+            if avx2 && winograd_s2_input_fits(g) {
+                v.push(Algo::WinogradS2Input);
+            }
+            if crate::conv::is_flippable(g) {
+                v.push(Algo::FlipIm2col);
+                forward_family(&mut v, &crate::conv::flipped_geometry(g), true);
+            }
+        }
+        ConvDirection::BackwardWeight => {
+            v.push(Algo::Im2colGemm);
+            if g.is_pointwise() && g.c_out <= crate::conv::FEW_OUTPUTS {
+                v.push(Algo::FewOutputs);
+            }
+            if not_pw {
+                v.push(Algo::Chunked);
+                if avx512 {
+                    v.push(Algo::ImplicitGemm);
+                    v.push(Algo::ShiftedRows(Level::Avx512));
+                }
+                if avx2 {
+                    v.push(Algo::ShiftedRows(Level::Avx2Fma));
+                }
+            }
+            if avx2 && winograd_weight_fits(g) {
+                v.extend([
+                    Algo::WinogradFused,
+                    Algo::WinogradByPositions,
+                    Algo::WinogradTilesKernel,
+                    Algo::WinogradTilesMatmul,
+                ]);
+            }
+        }
+    }
+    let rule = builtin::<f32>(g, dir);
+    debug_assert!(
+        v.contains(&rule),
+        "{g:?} {dir:?}: the rule's {rule} is no candidate"
+    );
+    if !v.contains(&rule) {
+        v.push(rule);
+    }
+    v
+}
+
+/// Where a plan came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Source {
+    /// The built-in rule (`FURROW_TUNE=0`, f64, a degenerate geometry, or one candidate).
+    Builtin,
+    /// Timed in this process.
+    Measured,
+    /// Read from the plan file.
+    File,
+}
+
+/// The plan a geometry runs by, and where it came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Plan {
+    /// The algorithm.
+    pub algo: Algo,
+    /// Where it came from.
+    pub source: Source,
+}
+
+/// One candidate's timing in [`measure`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Timing {
+    /// The candidate.
+    pub algo: Algo,
+    /// Its fastest timed call, seconds.
+    pub best_s: f64,
+    /// Calls timed after the warm-up (0: cut after the warm-up, too slow to be chosen).
+    pub runs: usize,
+}
+
+/// The measured candidates of one geometry and direction, and the choice.
+#[derive(Clone, Debug)]
+pub struct Tuned {
+    /// The geometry.
+    pub geom: Conv2dGeom,
+    /// The direction.
+    pub dir: ConvDirection,
+    /// Each candidate's timing (fastest call, warm-up excluded unless cut after it).
+    pub timings: Vec<Timing>,
+    /// The fastest.
+    pub choice: Algo,
+    /// Where the choice kept by this process came from (file: read, not re-timed by [`tune`]).
+    pub source: Source,
+}
+
+/// Most timed calls per candidate after its warm-up.
+const TIMED_CALLS: usize = 3;
+
+/// A candidate whose warm-up takes over this many times the best so far is not timed again.
+const CUT_RATIO: f64 = 3.0;
+
+/// A candidate whose warm-up took over this many seconds is timed once only.
+const LONG_CALL_S: f64 = 0.05;
+
+/// Deterministic pseudo-random values in [-1, 1) (a plain LCG: the data's values do not
+/// change the timings; only NaN-free, denormal-free data matters).
+fn fill(v: &mut [f32], mut seed: u64) {
+    for x in v {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        *x = ((seed >> 40) as f32) / (1u64 << 23) as f32 - 1.0;
+    }
+}
+
+/// Scratch operands of one geometry, for timing its candidates.
+struct Operands {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    gy: Vec<f32>,
+    out: Vec<f32>,
+}
+
+impl Operands {
+    fn new(g: &Conv2dGeom, dir: ConvDirection) -> Operands {
+        let mut o = Operands {
+            x: vec![0.0; g.x_len()],
+            w: vec![0.0; g.w_len()],
+            gy: vec![0.0; g.y_len()],
+            out: vec![
+                0.0;
+                match dir {
+                    ConvDirection::Forward => g.y_len(),
+                    ConvDirection::BackwardInput => g.x_len(),
+                    ConvDirection::BackwardWeight => g.w_len(),
+                }
+            ],
+        };
+        fill(&mut o.x, 1);
+        fill(&mut o.w, 2);
+        fill(&mut o.gy, 3);
+        o
+    }
+}
+
+/// Runs `algo` once on `g` in direction `dir` (sizes as the public calls check them).
+pub(crate) fn run_f32(
+    algo: Algo,
+    g: &Conv2dGeom,
+    dir: ConvDirection,
+    (x, w, gy): (&[f32], &[f32], &[f32]),
+    out: &mut [f32],
+) {
+    match dir {
+        ConvDirection::Forward => crate::conv::forward_by(algo, x, w, false, None, g, out),
+        ConvDirection::BackwardInput => crate::conv::backward_input_by(algo, gy, w, g, out),
+        ConvDirection::BackwardWeight => crate::conv::backward_weight_by(algo, x, gy, g, out),
+    }
+}
+
+/// Times every candidate of the f32 call `g` in direction `dir` (a warm-up call, then the
+/// best of up to [`TIMED_CALLS`]; a candidate whose warm-up took over [`CUT_RATIO`] times the
+/// best so far is not timed further) and returns the timings with the fastest, without
+/// touching the cache or the plan file.
+pub fn measure(g: &Conv2dGeom, dir: ConvDirection) -> Tuned {
+    let cands = candidates(g, dir);
+    let mut timings = Vec::with_capacity(cands.len());
+    if cands.len() > 1 && has_work(g) {
+        let mut o = Operands::new(g, dir);
+        let mut best = f64::INFINITY;
+        for algo in cands {
+            let mut call = || {
+                let t = Instant::now();
+                run_f32(algo, g, dir, (&o.x, &o.w, &o.gy), &mut o.out);
+                t.elapsed().as_secs_f64()
+            };
+            let warm = call();
+            let (mut fastest, mut runs) = (warm, 0);
+            if warm <= CUT_RATIO * best {
+                let reps = if warm > LONG_CALL_S { 1 } else { TIMED_CALLS };
+                for _ in 0..reps {
+                    fastest = fastest.min(call());
+                    runs += 1;
+                }
+            }
+            best = best.min(fastest);
+            timings.push(Timing {
+                algo,
+                best_s: fastest,
+                runs,
+            });
+        }
+    }
+    let choice = timings
+        .iter()
+        .min_by(|a, b| a.best_s.total_cmp(&b.best_s))
+        .map_or_else(|| builtin::<f32>(g, dir), |t| t.algo);
+    let source = if timings.is_empty() {
+        Source::Builtin
+    } else {
+        Source::Measured
+    };
+    Tuned {
+        geom: *g,
+        dir,
+        timings,
+        choice,
+        source,
+    }
+}
+
+/// How calls choose: `FURROW_TUNE=0` takes the built-in rule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// The built-in rule, no timing, no plan file.
+    Builtin,
+    /// Measure on first use, keep the plan file.
+    Measure,
+}
+
+/// The mode `FURROW_TUNE` holds: `0` built-in, `1` measure; unset: measure (the kernels
+/// crate's own unit tests: built-in). Another value is ignored with a warning.
+pub fn parse_tune(value: Option<&str>) -> Result<Option<Mode>, String> {
+    match value.map(str::trim) {
+        None | Some("") => Ok(None),
+        Some("0") => Ok(Some(Mode::Builtin)),
+        Some("1") => Ok(Some(Mode::Measure)),
+        Some(v) => Err(format!("FURROW_TUNE={v}: expected 0 or 1")),
+    }
+}
+
+/// This process's mode (read once).
+pub fn mode() -> Mode {
+    static MODE: OnceLock<Mode> = OnceLock::new();
+    *MODE.get_or_init(|| {
+        let default = if cfg!(test) {
+            Mode::Builtin
+        } else {
+            Mode::Measure
+        };
+        match parse_tune(std::env::var("FURROW_TUNE").ok().as_deref()) {
+            Ok(m) => m.unwrap_or(default),
+            Err(e) => {
+                eprintln!("warning: {e}; measuring as if unset");
+                default
+            }
+        }
+    })
+}
+
+/// The planner's state: this process's plans and the plan file they are kept in.
+struct State {
+    plans: HashMap<(Conv2dGeom, ConvDirection), Plan>,
+    file: Option<PathBuf>,
+    loaded: bool,
+}
+
+fn state() -> &'static Mutex<State> {
+    static STATE: OnceLock<Mutex<State>> = OnceLock::new();
+    STATE.get_or_init(|| {
+        Mutex::new(State {
+            plans: HashMap::new(),
+            file: default_plan_path(),
+            loaded: false,
+        })
+    })
+}
+
+fn lock() -> std::sync::MutexGuard<'static, State> {
+    state().lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl State {
+    /// Reads the plan file once (its entries for this CPU, level and thread count).
+    fn load(&mut self) {
+        if self.loaded {
+            return;
+        }
+        self.loaded = true;
+        let Some(path) = self.file.clone() else {
+            return;
+        };
+        if let Some(f) = PlanFile::read_or_warn(&path) {
+            for ((g, dir), algo) in f.entries {
+                if candidates(&g, dir).contains(&algo) {
+                    self.plans.entry((g, dir)).or_insert(Plan {
+                        algo,
+                        source: Source::File,
+                    });
+                }
+            }
+        }
+    }
+
+    /// Writes this process's measured and read plans to the plan file (merged with what the
+    /// file holds now, for another process's entries); a failure is a warning.
+    fn save(&self) {
+        let Some(path) = &self.file else {
+            return;
+        };
+        let mut f = PlanFile::read_quiet(path).unwrap_or_default();
+        for (&key, p) in &self.plans {
+            if p.source != Source::Builtin {
+                f.entries.insert(key, p.algo);
+            }
+        }
+        if let Err(e) = f.write_atomic(path) {
+            eprintln!("warning: plan file {}: {e}", path.display());
+        }
+    }
+}
+
+/// The plan of `conv2d_*::<T>` for `g` in direction `dir`: the built-in rule for f64, under
+/// `FURROW_TUNE=0` and for degenerate shapes; else this process's plan, read from the plan
+/// file or measured now (and saved) on first use.
+pub fn choose<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> Algo {
+    if !builtin::is_f32::<T>() || mode() == Mode::Builtin || !has_work(g) {
+        return builtin::<T>(g, dir);
+    }
+    plan_f32(g, dir, false).algo
+}
+
+/// The f32 plan of `g` in `dir` in measuring mode (`retime`: measure even where the file had
+/// it). Decided under the lock, so every thread of the process runs the same plan.
+fn plan_f32(g: &Conv2dGeom, dir: ConvDirection, retime: bool) -> Plan {
+    let mut s = lock();
+    s.load();
+    if let Some(p) = s.plans.get(&(*g, dir)) {
+        if !retime || p.source == Source::Measured {
+            return *p;
+        }
+    }
+    let t = measure(g, dir);
+    let plan = Plan {
+        algo: t.choice,
+        source: t.source,
+    };
+    s.plans.insert((*g, dir), plan);
+    if plan.source == Source::Measured {
+        s.save();
+    }
+    plan
+}
+
+/// The plan `conv2d_*::<f32>` runs `g` by in direction `dir` in this process, if it has
+/// decided one (in measuring mode the first call decides; the built-in rule is known ahead).
+pub fn plan_of(g: &Conv2dGeom, dir: ConvDirection) -> Option<Plan> {
+    if mode() == Mode::Builtin || !has_work(g) {
+        return Some(Plan {
+            algo: builtin::<f32>(g, dir),
+            source: Source::Builtin,
+        });
+    }
+    lock().plans.get(&(*g, dir)).copied()
+}
+
+/// Measures every geometry and direction of `geoms` (f32) and keeps the choices, in memory
+/// and in the plan file: what `furrow tune` runs. Entries the plan file already holds are
+/// measured again and replaced. Under `FURROW_TUNE=0` nothing is kept (each result still
+/// lists its candidates' times).
+pub fn tune(geoms: &[(Conv2dGeom, ConvDirection)]) -> Vec<Tuned> {
+    let mut out = Vec::with_capacity(geoms.len());
+    for &(g, dir) in geoms {
+        let t = measure(&g, dir);
+        if mode() == Mode::Measure && t.source == Source::Measured {
+            let mut s = lock();
+            s.load();
+            s.plans.insert(
+                (g, dir),
+                Plan {
+                    algo: t.choice,
+                    source: Source::Measured,
+                },
+            );
+        }
+        out.push(t);
+    }
+    if mode() == Mode::Measure {
+        lock().save();
+    }
+    out
+}
+
+/// The plan file this process reads and writes (`FURROW_PLAN` or the default), if any.
+pub fn plan_path() -> Option<PathBuf> {
+    lock().file.clone()
+}
+
+#[cfg(test)]
+mod tests;
