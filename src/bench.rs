@@ -470,8 +470,13 @@ pub fn forward_bench(
     min_time: f64,
 ) -> crate::Result<BenchRecord> {
     use crate::model::{BnMode, KeypointNet};
-    let net = KeypointNet::new(width);
-    let (params, bn) = net.init::<f32>(0);
+    let net = KeypointNet::try_new(width)?;
+    let n = net.num_params()? as u128;
+    crate::limits::check_memory(
+        &format!("the forward of {batch}x3x{h}x{w} images through a width-{width} net"),
+        (n * 4).saturating_add(net.activation_bytes(batch, h, w, 4, false)),
+    )?;
+    let (params, bn) = net.try_init::<f32>(0)?;
     let params = params.detached();
     let x = Tensor::<f32>::randn(&[batch, 3, h, w], 0.0, 1.0, 1);
     net.forward(&params, &x, BnMode::Eval(&bn))?;
@@ -533,8 +538,9 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
     use crate::model::KeypointNet;
     use crate::optim::Adam;
     use std::collections::BTreeMap;
-    let net = KeypointNet::new(c.width);
-    let (params, _) = net.init::<f32>(0);
+    let net = KeypointNet::try_new(c.width)?;
+    maml_memory_check(&net, c.k, c.tasks, c.steps, c.h, c.w)?;
+    let (params, _) = net.try_init::<f32>(0)?;
     let mut all: BTreeMap<String, Tensor<f32>> = params.tensors.clone();
     for n in params.names() {
         all.insert(
@@ -621,4 +627,34 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         algo: None,
         plan: None,
     })
+}
+
+/// Refuses a MAML configuration whose graph cannot fit: the parameters with their LSLR
+/// rates, Adam moments and one set of fast weights per inner step, and per task the
+/// activations of `steps + 1` forward passes of `k` images kept for the meta-gradient (a lower
+/// bound).
+pub fn maml_memory_check(
+    net: &crate::model::KeypointNet,
+    k: usize,
+    tasks: usize,
+    steps: usize,
+    h: usize,
+    w: usize,
+) -> crate::Result<()> {
+    use crate::limits::product;
+    let n = net.num_params()? as u128;
+    let params = product(&[n, 4, 4 + steps as u128]);
+    let acts = product(&[
+        net.activation_bytes(k, h, w, 4, true),
+        steps as u128 + 1,
+        tasks as u128,
+    ]);
+    crate::limits::check_memory(
+        &format!(
+            "{tasks} task(s) of {k} images of {h}x{w} through {steps} inner step(s) of a \
+             width-{} net",
+            net.width
+        ),
+        params.saturating_add(acts),
+    )
 }

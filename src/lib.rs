@@ -22,6 +22,7 @@ pub mod deploy;
 pub mod error;
 pub mod io;
 pub mod learn;
+pub mod limits;
 pub mod model;
 pub mod ops;
 pub mod optim;

@@ -148,6 +148,64 @@ fn predict_bad_inputs_are_clear_errors() {
     assert_eq!(lines.len(), 2);
     assert!(lines.iter().any(|l| l.get("error").is_some()));
     assert!(lines.iter().any(|l| l.get("vp").is_some()));
+    // The folder now holds that output: a second predict into it is refused before any work
+    // and changes nothing; --force replaces it.
+    let listing = |p: &Path| {
+        let mut v: Vec<(String, Vec<u8>)> = walk(p)
+            .into_iter()
+            .map(|f| {
+                (
+                    f.display().to_string(),
+                    std::fs::read(&f).unwrap_or_default(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let before = listing(&out);
+    let again = ["predict", "--checkpoint", s(&ck), s(&img), "--out", s(&out)];
+    let o = furrow(&again);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.code() == Some(1)
+            && err.contains("holds an earlier predict")
+            && err.contains("--force"),
+        "{err}"
+    );
+    assert_eq!(before, listing(&out));
+    let o = furrow(&[&again[..], &["--force"]].concat());
+    assert!(o.status.success());
+    // The earlier run's two lines were replaced by this run's one.
+    let text = std::fs::read_to_string(out.join("predictions.jsonl")).unwrap();
+    assert_eq!(text.lines().count(), 1, "{text}");
+    // A folder furrow did not write is refused, with or without --force.
+    let foreign = d.join("foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("summary.json"), "mine").unwrap();
+    for force in [false, true] {
+        let mut a = vec![
+            "predict",
+            "--checkpoint",
+            s(&ck),
+            s(&img),
+            "--out",
+            s(&foreign),
+        ];
+        if force {
+            a.push("--force");
+        }
+        let o = furrow(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("furrow did not write it"),
+            "{err}"
+        );
+    }
+    assert_eq!(
+        std::fs::read(foreign.join("summary.json")).unwrap(),
+        b"mine"
+    );
     // Adaptation labels with a missing point.
     let lab = d.join("labels");
     std::fs::create_dir_all(&lab).unwrap();
@@ -165,7 +223,7 @@ fn predict_bad_inputs_are_clear_errors() {
         s(&lab),
         s(&img),
         "--out",
-        s(&out),
+        s(&d.join("out-adapt")),
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -210,4 +268,18 @@ fn bench_predict_prints_predict_and_adapt_rows_per_thread_count() {
         assert!(r["median_s"].as_f64().unwrap() > 0.0);
     }
     assert!(err.contains("| adapt (2 steps) |"), "{err}");
+}
+
+/// Every file under `dir`.
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            v.extend(walk(&p));
+        } else {
+            v.push(p);
+        }
+    }
+    v
 }

@@ -17,20 +17,21 @@ enum What {
         /// Input sizes HxW, comma separated.
         #[arg(long, default_value = "128x160,224x320")]
         sizes: String,
-        /// Batch size.
-        #[arg(long, default_value_t = 5)]
+        /// Batch size, 1 to 10000.
+        #[arg(long, default_value_t = 5, value_parser = super::checks::int_in(1usize, 10_000))]
         batch: usize,
-        /// Encoder base width.
-        #[arg(long, default_value_t = 64)]
+        /// Encoder base width, 1 to 512.
+        #[arg(long, default_value_t = 64, value_parser = super::checks::int_in(1usize, furrow::model::MAX_WIDTH))]
         width: usize,
-        /// Keep repeating each op for at least this many seconds.
-        #[arg(long, default_value_t = KernelBenchOpts::default().min_time)]
+        /// Keep repeating each op for at least this many seconds (0 to 3600).
+        #[arg(long, default_value_t = KernelBenchOpts::default().min_time, value_parser = super::checks::float_in(0.0, 3600.0, false))]
         min_time: f64,
-        /// Re-measure noisy rows (median over 1.5x the fastest call) up to this many times.
-        #[arg(long, default_value_t = KernelBenchOpts::default().retries)]
+        /// Re-measure noisy rows (median over 1.5x the fastest call) up to this many times
+        /// (0 to 100).
+        #[arg(long, default_value_t = KernelBenchOpts::default().retries, value_parser = super::checks::int_in(0usize, 100))]
         retries: usize,
-        /// Seconds after which no re-measurement starts.
-        #[arg(long, default_value_t = KernelBenchOpts::default().budget_s)]
+        /// Seconds after which no re-measurement starts (0 to 86400).
+        #[arg(long, default_value_t = KernelBenchOpts::default().budget_s, value_parser = super::checks::float_in(0.0, 86400.0, false))]
         budget: f64,
         /// Only ops whose name contains this.
         #[arg(long)]
@@ -47,11 +48,11 @@ enum What {
         /// Batch sizes, comma separated.
         #[arg(long, default_value = "1,5")]
         batches: String,
-        /// Encoder base width.
-        #[arg(long, default_value_t = 64)]
+        /// Encoder base width, 1 to 512.
+        #[arg(long, default_value_t = 64, value_parser = super::checks::int_in(1usize, furrow::model::MAX_WIDTH))]
         width: usize,
-        /// Keep repeating for at least this many seconds.
-        #[arg(long, default_value_t = 2.0)]
+        /// Keep repeating for at least this many seconds (0 to 3600).
+        #[arg(long, default_value_t = 2.0, value_parser = super::checks::float_in(0.0, 3600.0, false))]
         min_time: f64,
         /// Run one configuration HxWxB in this process (used by the parent to isolate peak RSS).
         #[arg(long, hide = true)]
@@ -60,32 +61,32 @@ enum What {
     /// One MAML++ meta-iteration of the full net (LSLR inner steps, multi-step loss, Adam), the
     /// work of ../shared/anchors/pytorch/maml_step.py; peak RSS is this process's.
     Maml {
-        /// Input height.
-        #[arg(long, default_value_t = 128)]
+        /// Input height, a multiple of 32 up to 4096.
+        #[arg(long, default_value_t = 128, value_parser = side)]
         h: usize,
-        /// Input width.
-        #[arg(long, default_value_t = 160)]
+        /// Input width, a multiple of 32 up to 4096.
+        #[arg(long, default_value_t = 160, value_parser = side)]
         w: usize,
-        /// Images in the support (and the query) set.
-        #[arg(long, default_value_t = 5)]
+        /// Images in the support (and the query) set, 1 to 1000.
+        #[arg(long, default_value_t = 5, value_parser = super::checks::int_in(1usize, 1000))]
         k: usize,
-        /// Inner steps.
-        #[arg(long, default_value_t = 3)]
+        /// Inner steps, 1 to 100.
+        #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 100))]
         steps: usize,
-        /// Tasks per meta-batch.
-        #[arg(long, default_value_t = 1)]
+        /// Tasks per meta-batch, 1 to 10000.
+        #[arg(long, default_value_t = 1, value_parser = super::checks::int_in(1usize, 10_000))]
         tasks: usize,
         /// Meta-gradient order: 2 (through the inner steps) or 1.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 2, value_parser = super::checks::int_in(1u8, 2))]
         order: u8,
         /// Adapt only the head in the inner loop (ANIL).
         #[arg(long)]
         anil: bool,
-        /// Timed iterations (after one warm-up).
-        #[arg(long, default_value_t = 3)]
+        /// Timed iterations (after one warm-up), 1 to 1000.
+        #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 1000))]
         iters: usize,
-        /// Encoder base width.
-        #[arg(long, default_value_t = 64)]
+        /// Encoder base width, 1 to 512.
+        #[arg(long, default_value_t = 64, value_parser = super::checks::int_in(1usize, furrow::model::MAX_WIDTH))]
         width: usize,
     },
     /// Second- against first-order meta-gradients on the same tasks: time, peak RSS, and per
@@ -94,23 +95,23 @@ enum What {
         /// Compare the two orders (the only mode).
         #[arg(long)]
         compare: bool,
-        /// Input height.
-        #[arg(long, default_value_t = 128)]
+        /// Input height, a multiple of 32 up to 4096.
+        #[arg(long, default_value_t = 128, value_parser = side)]
         h: usize,
-        /// Input width.
-        #[arg(long, default_value_t = 160)]
+        /// Input width, a multiple of 32 up to 4096.
+        #[arg(long, default_value_t = 160, value_parser = side)]
         w: usize,
-        /// Images in the support (and the query) set.
-        #[arg(long, default_value_t = 5)]
+        /// Images in the support (and the query) set, 1 to 1000.
+        #[arg(long, default_value_t = 5, value_parser = super::checks::int_in(1usize, 1000))]
         k: usize,
-        /// Inner steps (a --checkpoint keeps its own).
-        #[arg(long, default_value_t = 3)]
+        /// Inner steps, 1 to 100 (a --checkpoint keeps its own).
+        #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 100))]
         steps: usize,
-        /// Encoder base width (a --checkpoint keeps its own).
-        #[arg(long, default_value_t = 64)]
+        /// Encoder base width, 1 to 512 (a --checkpoint keeps its own).
+        #[arg(long, default_value_t = 64, value_parser = super::checks::int_in(1usize, furrow::model::MAX_WIDTH))]
         width: usize,
-        /// Tasks in the meta-batch.
-        #[arg(long, default_value_t = 1)]
+        /// Tasks in the meta-batch, 1 to 10000.
+        #[arg(long, default_value_t = 1, value_parser = super::checks::int_in(1usize, 10_000))]
         tasks: usize,
         /// Seed of the random model and data.
         #[arg(long, default_value_t = 0)]
@@ -122,8 +123,8 @@ enum What {
         /// random data.
         #[arg(long)]
         data: Option<std::path::PathBuf>,
-        /// Timed repetitions per order (median).
-        #[arg(long, default_value_t = 1)]
+        /// Timed repetitions per order (median), 1 to 1000.
+        #[arg(long, default_value_t = 1, value_parser = super::checks::int_in(1usize, 1000))]
         iters: usize,
     },
     /// Deployment latency: single-image predict and one adaptation on k images (N steps), per
@@ -132,32 +133,31 @@ enum What {
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>, String> {
-    let v: Vec<usize> = parse_numbers(s)?;
-    if v.contains(&0) {
-        return Err(format!("`{s}`: batch sizes must be at least 1"));
+    super::checks::list_in(s, 1, 10_000, "--batches")
+}
+
+/// The largest input side the benchmarks accept.
+const MAX_SIDE: usize = 4096;
+
+/// One input side: a positive multiple of 32 up to [`MAX_SIDE`].
+fn side(s: &str) -> Result<usize, String> {
+    let v = super::checks::int_in(32usize, MAX_SIDE)(s)?;
+    if v % 32 != 0 {
+        return Err(format!("{v} is not a multiple of 32 (32 to {MAX_SIDE})"));
     }
     Ok(v)
 }
 
-fn parse_numbers(s: &str) -> Result<Vec<usize>, String> {
-    s.split(',')
-        .map(|v| {
-            v.trim()
-                .parse()
-                .map_err(|_| format!("`{v}` is not a number"))
-        })
-        .collect()
-}
-
-/// Input sizes `HxW,...`, each side a positive multiple of 32 (the net's requirement).
+/// Input sizes `HxW,...`, each side a positive multiple of 32 (the net's requirement) up to
+/// 4096.
 fn parse_sizes(s: &str) -> Result<Vec<(usize, usize)>, String> {
     let v = parse_sizes_any(s)?;
-    if let Some((h, w)) = v
-        .iter()
-        .find(|(h, w)| *h == 0 || *w == 0 || h % 32 != 0 || w % 32 != 0)
-    {
+    if let Some((h, w)) = v.iter().find(|(h, w)| {
+        *h == 0 || *w == 0 || h % 32 != 0 || w % 32 != 0 || *h > MAX_SIDE || *w > MAX_SIDE
+    }) {
         return Err(format!(
-            "size {h}x{w}: the keypoint net needs sides that are positive multiples of 32"
+            "--sizes {h}x{w}: the keypoint net needs sides that are positive multiples of 32, \
+             up to {MAX_SIDE}"
         ));
     }
     Ok(v)
@@ -228,9 +228,9 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             if !compare {
                 return Err("`furrow bench meta` needs --compare".into());
             }
-            parse_sizes(&format!("{h}x{w}"))?;
-            if *k == 0 || *tasks == 0 || *steps == 0 || *width == 0 {
-                return Err("--k, --tasks, --steps and --width must be at least 1".into());
+            if checkpoint.is_none() {
+                let net = furrow::model::KeypointNet::try_new(*width)?;
+                furrow::bench::maml_memory_check(&net, *k, *tasks, *steps, *h, *w)?;
             }
             let o = furrow::train::compare::CompareOptions {
                 h: *h,
@@ -299,7 +299,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
                 tasks: *tasks,
                 second_order: *order == 2,
                 anil: *anil,
-                iters: (*iters).max(1),
+                iters: *iters,
                 width: *width,
             };
             let r = furrow::bench::maml_bench(&c)?;
@@ -326,8 +326,13 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
             shape,
         } => {
             let sizes = parse_sizes(sizes)?;
-            if *batch == 0 || *width == 0 {
-                return Err("--batch and --width must be at least 1".into());
+            let net = furrow::model::KeypointNet::try_new(*width)?;
+            for &(h, w) in &sizes {
+                let n = net.num_params()? as u128;
+                furrow::limits::check_memory(
+                    &format!("the kernels of a width-{width} net on {batch}x3x{h}x{w}"),
+                    (n * 4).saturating_add(net.activation_bytes(*batch, h, w, 4, true)),
+                )?;
             }
             let opts = KernelBenchOpts {
                 min_time: *min_time,
@@ -377,8 +382,20 @@ pub fn run(args: &BenchArgs) -> Result<(), Box<dyn std::error::Error>> {
                 return Ok(());
             }
             let exe = std::env::current_exe()?;
-            for (h, w) in parse_sizes(sizes)? {
-                for b in parse_list(batches)? {
+            let (sizes, batches) = (parse_sizes(sizes)?, parse_list(batches)?);
+            // Refused here, before any child starts.
+            let net = furrow::model::KeypointNet::try_new(*width)?;
+            for &(h, w) in &sizes {
+                for &b in &batches {
+                    let n = net.num_params()? as u128;
+                    furrow::limits::check_memory(
+                        &format!("the forward of {b}x3x{h}x{w} through a width-{width} net"),
+                        (n * 4).saturating_add(net.activation_bytes(b, h, w, 4, false)),
+                    )?;
+                }
+            }
+            for &(h, w) in &sizes {
+                for &b in &batches {
                     let out = std::process::Command::new(&exe)
                         .args([
                             "bench",

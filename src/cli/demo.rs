@@ -8,11 +8,11 @@ type T = Tensor<f32>;
 /// Arguments of `furrow demo`.
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
-    /// Meta-iterations.
-    #[arg(long, default_value_t = 3000)]
+    /// Meta-iterations, 1 to 10000000.
+    #[arg(long, default_value_t = 3000, value_parser = super::checks::int_in(1usize, 10_000_000))]
     pub iterations: usize,
-    /// Inner SGD steps per task.
-    #[arg(long, default_value_t = 1)]
+    /// Inner SGD steps per task, 1 to 100.
+    #[arg(long, default_value_t = 1, value_parser = super::checks::int_in(1usize, 100))]
     pub steps: usize,
     /// Seed for every random choice.
     #[arg(long, default_value_t = 0)]

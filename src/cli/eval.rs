@@ -17,11 +17,11 @@ pub struct EvalArgs {
     /// The dataset folder with the test days.
     #[arg(long)]
     pub data: PathBuf,
-    /// Seeds of the k-shot draw [paper: 3].
-    #[arg(long, default_value_t = 3)]
+    /// Seeds of the k-shot draw, 1 to 1000 [paper: 3].
+    #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 1000))]
     pub seeds: usize,
-    /// Adaptation images per test day [default: the run's k; paper: 5].
-    #[arg(long)]
+    /// Adaptation images per test day, 1 to 1000 [default: the run's k; paper: 5].
+    #[arg(long, value_parser = super::checks::int_in(1usize, 1000))]
     pub k: Option<usize>,
     /// Base seed of the draws.
     #[arg(long, default_value_t = 0)]
@@ -34,7 +34,7 @@ pub struct EvalArgs {
     /// Where to write eval.json and eval.md [default: the run folder].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Replace an existing eval.json.
+    /// Replace an existing eval.json and eval.md, if furrow wrote them.
     #[arg(long)]
     pub force: bool,
 }
@@ -75,8 +75,8 @@ pub fn eval_checkpoint(
     if let Some(k) = k {
         state.config.k = k;
     }
-    if seeds == 0 {
-        return Err("--seeds must be at least 1".into());
+    if !(1..=1000).contains(&seeds) {
+        return Err(format!("--seeds {seeds}: must be 1 to 1000").into());
     }
     let data = load(data_dir, &state.config, Need::Test, &|_, _| {})?;
     let mut bar = Progress::new(&format!("eval {}", state.config.method));
@@ -135,14 +135,6 @@ pub fn rows_json(rows: &[EvalRow]) -> serde_json::Value {
     serde_json::Value::Array(rows)
 }
 
-/// Refuses to replace `path` unless `force`.
-pub fn refuse_overwrite(path: &Path, force: bool) -> Res<()> {
-    if path.exists() && !force {
-        return Err(format!("{} exists; --force replaces it", path.display()).into());
-    }
-    Ok(())
-}
-
 /// Runs `furrow eval`.
 pub fn run(a: &EvalArgs) -> Res<()> {
     #[cfg(feature = "mpi")]
@@ -158,9 +150,23 @@ pub fn run(a: &EvalArgs) -> Res<()> {
         None if a.run.is_dir() => a.run.clone(),
         None => ck.parent().unwrap_or(Path::new(".")).to_path_buf(),
     };
-    refuse_overwrite(&out.join("eval.json"), a.force)?;
+    // The checkpoint is read first: a bad one is reported as such, not as an output problem.
+    RunState::load(&ck)?;
+    let flag = if a.out.is_some() {
+        "--out"
+    } else {
+        "the run folder"
+    };
+    let at = |e: std::io::Error| super::checks::at(flag, &out, e);
+    let mut dir = match &a.out {
+        Some(o) => furrow::io::output::OutDir::open(o, &["run", "eval"], "eval").map_err(at)?,
+        // The checkpoint's own folder: furrow's run (the checkpoint says so).
+        None => super::train::adopt_run(&out)?,
+    };
+    for f in ["eval.json", "eval.md"] {
+        dir.prepare(f, a.force).map_err(at)?;
+    }
     let (state, rows) = eval_checkpoint(&ck, &a.data, a.seeds, a.k, a.seed)?;
-    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     let json = serde_json::json!({
         "checkpoint": ck.display().to_string(),
         "method": state.config.method.as_str(),
@@ -171,7 +177,7 @@ pub fn run(a: &EvalArgs) -> Res<()> {
         "rows": rows_json(&rows),
     });
     let text = serde_json::to_string_pretty(&json)?;
-    furrow::io::write_atomic(&out.join("eval.json"), text.as_bytes())?;
+    dir.write("eval.json", text.as_bytes(), true).map_err(at)?;
     let md = format!(
         "# {} on {} ({}), k = {}, {} seeds\n\n{}",
         state.config.method,
@@ -181,7 +187,7 @@ pub fn run(a: &EvalArgs) -> Res<()> {
         a.seeds,
         markdown_table(&rows)
     );
-    furrow::io::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+    dir.write("eval.md", md.as_bytes(), true).map_err(at)?;
     print!("{md}");
     println!(
         "wrote {} and {}",

@@ -4,8 +4,9 @@
 
 use super::eval::{eval_checkpoint, rows_json};
 use super::train::{claim_out_dir, train_one, RecipeArgs};
-use furrow::data::synth::{generate, Layout, SynthConfig};
+use furrow::data::synth::{generate_with, Layout, SynthConfig};
 use furrow::data::Season;
+use furrow::io::output::OutDir;
 use furrow::train::config::{Method, Preset, TrainConfig};
 use furrow::train::eval::{markdown_table, EvalRow};
 use std::path::PathBuf;
@@ -27,10 +28,11 @@ pub struct ExperimentArgs {
     /// Output folder: one run folder per method, results.md, results.json, results.png.
     #[arg(long)]
     pub out: PathBuf,
-    /// Seeds of the k-shot draw at test time [paper: 3].
-    #[arg(long, default_value_t = 3)]
+    /// Seeds of the k-shot draw at test time, 1 to 1000 [paper: 3].
+    #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 1000))]
     pub seeds: usize,
-    /// Replace the results and runs of an --out folder that holds an earlier experiment.
+    /// Replace the results and runs of an --out folder that holds an earlier experiment
+    /// furrow wrote (what its markers list; a folder furrow did not write is refused).
     #[arg(long)]
     pub force: bool,
     /// The recipe for every method (flags override the preset).
@@ -84,15 +86,14 @@ pub fn synthetic_data(preset: Preset) -> Res<PathBuf> {
         eprintln!("synthetic dataset: {} (cached)", dir.display());
         return Ok(dir);
     }
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
     let t = Instant::now();
     eprintln!("rendering the synthetic dataset into {}", dir.display());
     let total = furrow::data::synth::plan_days(&cfg).len() * cfg.images_per_day;
     let bar = std::sync::Mutex::new(super::progress::Progress::new("rendering"));
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let s = generate(&cfg, &dir, &|_| {
+    // An unfinished render furrow wrote is replaced (what its marker lists); anything else in
+    // the way is refused.
+    let s = generate_with(&cfg, &dir, true, &|_| {
         let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         if let Ok(mut b) = bar.lock() {
             b.update(n as f64, total, f64::NAN, None);
@@ -101,7 +102,9 @@ pub fn synthetic_data(preset: Preset) -> Res<PathBuf> {
     if let Ok(b) = bar.lock() {
         b.finish();
     }
-    std::fs::write(&complete, b"").map_err(|e| format!("{}: {e}", complete.display()))?;
+    OutDir::open(&dir, &["dataset"], "dataset")
+        .and_then(|mut d| d.write(".complete", b"", true))
+        .map_err(|e| format!("{}: {e}", complete.display()))?;
     eprintln!(
         "rendered {} days, {} images in {:.1} s",
         s.days,
@@ -176,9 +179,6 @@ pub fn run(a: &ExperimentArgs) -> Res<()> {
     }
     let t0 = Instant::now();
     let preset = Preset::parse(&a.preset)?;
-    if a.seeds == 0 {
-        return Err("--seeds must be at least 1".into());
-    }
     let configs: Vec<TrainConfig> = METHODS
         .iter()
         .map(|m| {
@@ -208,15 +208,23 @@ pub fn run(a: &ExperimentArgs) -> Res<()> {
         furrow::train::data::open_index(&data, c)?;
         furrow::train::data::split_def(c)?;
     }
-    for f in ["results.md", "results.json", "results.png"] {
-        if a.out.join(f).exists() && !a.force {
-            return Err(format!(
-                "{} holds an earlier experiment ({f}); --force replaces it",
-                a.out.display()
-            )
-            .into());
+    let out_err = |e: std::io::Error| super::checks::at("--out", &a.out, e);
+    // The folder and each run folder in it are checked before the first is touched.
+    OutDir::check(&a.out, "experiment", a.force).map_err(out_err)?;
+    for c in &configs {
+        let dir = a.out.join(run_folder(c.method));
+        if dir.exists() {
+            OutDir::check(&dir, "run", a.force).map_err(|e| super::checks::at("--out", &dir, e))?;
         }
     }
+    let mut out = OutDir::claim(&a.out, "experiment", a.force).map_err(out_err)?;
+    super::checks::report_kept(&out);
+    let mut listed: Vec<String> = configs
+        .iter()
+        .map(|c| format!("{}/", run_folder(c.method)))
+        .collect();
+    listed.extend(["results.md", "results.json", "results.png"].map(String::from));
+    out.add(&listed).map_err(out_err)?;
     let mut all_rows: Vec<EvalRow> = Vec::new();
     let mut runs = Vec::new();
     for c in &configs {
@@ -226,7 +234,9 @@ pub fn run(a: &ExperimentArgs) -> Res<()> {
         let ck = dir.join("best.safetensors");
         let (_, rows) = eval_checkpoint(&ck, &data, a.seeds, None, 0)?;
         let md = markdown_table(&rows);
-        std::fs::write(dir.join("eval.md"), &md).map_err(|e| format!("{}: {e}", dir.display()))?;
+        super::train::adopt_run(&dir)?
+            .write("eval.md", md.as_bytes(), true)
+            .map_err(|e| super::checks::at("--out", &dir, e))?;
         runs.push((c.clone(), dir));
         all_rows.extend(rows);
     }
@@ -281,7 +291,8 @@ fn write_results(
         markdown_table(rows),
         seconds
     );
-    furrow::io::write_atomic(&out.join("results.md"), md.as_bytes())?;
+    furrow::io::output::write_atomic(&out.join("results.md"), md.as_bytes())
+        .map_err(|e| super::checks::at("--out", out, e))?;
     let json = serde_json::json!({
         "split": c.split,
         "preset": a.preset,
@@ -293,10 +304,11 @@ fn write_results(
         })).collect::<Vec<_>>(),
         "rows": rows_json(rows),
     });
-    furrow::io::write_atomic(
+    furrow::io::output::write_atomic(
         &out.join("results.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),
-    )?;
+    )
+    .map_err(|e| super::checks::at("--out", out, e))?;
     let labels: Vec<String> = rows.iter().map(|r| r.label.clone()).collect();
     let seasons: Vec<String> = Season::ALL.iter().map(|s| s.as_str().to_string()).collect();
     let values: Vec<Vec<Option<(f64, f64)>>> = rows

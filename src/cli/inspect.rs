@@ -21,15 +21,19 @@ pub struct InspectArgs {
     /// Measure loading throughput: decode + resize every image in parallel into memory.
     #[arg(long)]
     pub load: bool,
-    /// With --load: also write (or reuse) this on-disk tensor cache and time reading it back.
+    /// With --load: also write (or reuse, if fresh) this on-disk tensor cache and time reading
+    /// it back.
     #[arg(long, requires = "load")]
     pub cache: Option<PathBuf>,
-    /// Write a contact sheet of samples per season with the labelled triangle to this PNG.
+    /// Write a contact sheet of samples per season with the labelled triangle to this PNG (.png).
     #[arg(long)]
     pub preview: Option<PathBuf>,
-    /// Images per season in the preview.
-    #[arg(long, default_value_t = 4)]
+    /// Images per season in the preview, 1 to 64.
+    #[arg(long, default_value_t = 4, value_parser = super::checks::int_in(1usize, furrow::data::preview::MAX_PER_SEASON))]
     pub preview_per_season: usize,
+    /// Replace a stale --cache or an existing --preview, if furrow wrote them.
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Runs `furrow inspect`; an error (non-zero exit) where the dataset cannot be used as it is.
@@ -45,6 +49,15 @@ pub fn run(args: &InspectArgs) -> Result<(), Box<dyn std::error::Error>> {
         },
         ..ReadOptions::default()
     };
+    // Output files are checked before the (possibly long) read.
+    if let Some(p) = &args.preview {
+        super::checks::check_preview(p, args.force)?;
+    }
+    if let Some(p) = &args.cache {
+        // A fresh furrow cache is reused, a stale one needs --force; anything else is refused.
+        furrow::io::output::check_replace(p, true, furrow::io::output::is_furrow_cache)
+            .map_err(|e| super::checks::at("--cache", p, e))?;
+    }
     let index = DatasetIndex::open(&args.dir, &opts)?;
     let mut splits = builtin_splits();
     if let Some(f) = &args.splits {
@@ -53,14 +66,11 @@ pub fn run(args: &InspectArgs) -> Result<(), Box<dyn std::error::Error>> {
     print_index(&index, &splits);
 
     if args.load && index.problems.is_empty() {
-        measure_load(&index, args.cache.as_deref())?;
+        measure_load(&index, args.cache.as_deref(), args.force)?;
     }
     if let Some(p) = &args.preview {
         let img = furrow::data::preview::contact_sheet(&index, args.preview_per_season, 0)?;
-        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)?;
-        }
-        img.save(p)?;
+        super::checks::write_preview(p, &img)?;
         println!("preview: wrote {}", p.display());
     }
 
@@ -158,6 +168,7 @@ fn print_index(index: &DatasetIndex, splits: &[SplitDef]) {
 fn measure_load(
     index: &DatasetIndex,
     cache: Option<&std::path::Path>,
+    force: bool,
 ) -> Result<(), Box<dyn std::error::Error>> {
     let refs = index.all_refs();
     let threads = rayon::current_num_threads();
@@ -189,7 +200,26 @@ fn measure_load(
         n as f64 / dt.max(1e-9)
     );
     if let Some(p) = cache {
-        c.save(p, index)?;
+        if p.exists() {
+            match ImageCache::load(p, index, &refs) {
+                Ok(_) => println!(
+                    "load: {} is a fresh cache of these images: reused",
+                    p.display()
+                ),
+                Err(e) if force => {
+                    println!("load: replacing {} ({e})", p.display());
+                    c.save(p, index)?;
+                }
+                Err(e) => {
+                    return Err(format!(
+                        "--cache {e}; it is not replaced without --force (nothing was changed)"
+                    )
+                    .into())
+                }
+            }
+        } else {
+            c.save(p, index)?;
+        }
         let (_, s2) = ImageCache::load(p, index, &refs)?;
         println!(
             "load: on-disk tensor cache {} read back: {:.0} images/s",

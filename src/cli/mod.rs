@@ -1,6 +1,7 @@
 //! Subcommands of the `furrow` tool.
 
 pub mod bench;
+pub mod checks;
 pub mod demo;
 pub mod eval;
 pub mod experiment;

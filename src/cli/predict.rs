@@ -25,20 +25,26 @@ pub struct PredictArgs {
     /// (drawn on the overlays and scored).
     #[arg(required = true, value_name = "IMAGE_OR_DIR")]
     pub inputs: Vec<PathBuf>,
-    /// Output folder: predictions.jsonl, summary.json, overlays/ (files are replaced).
+    /// Output folder: predictions.jsonl, summary.json, overlays/ (a new or empty folder; with
+    /// --force, one an earlier `furrow predict` wrote).
     #[arg(long)]
     pub out: PathBuf,
-    /// The camera's horizontal field of view, degrees (for the heading).
-    #[arg(long, default_value_t = furrow::deploy::geometry::DEFAULT_HFOV_DEG)]
+    /// Replace the outputs of an earlier `furrow predict` in --out (what its .furrow-predict
+    /// marker lists; a folder furrow did not write is refused either way).
+    #[arg(long)]
+    pub force: bool,
+    /// The camera's horizontal field of view, degrees, above 0 and below 180 (for the heading).
+    #[arg(long, default_value_t = furrow::deploy::geometry::DEFAULT_HFOV_DEG, value_parser = super::checks::f32_in(0.0, 179.9, true))]
     pub hfov: f32,
     /// The principal point `X,Y` in image pixels [default: the image centre].
     #[arg(long, value_name = "X,Y")]
     pub principal: Option<String>,
-    /// The distance between the rows, metres (for the offset in metres).
-    #[arg(long, default_value_t = furrow::deploy::geometry::DEFAULT_ROW_SPACING_M)]
+    /// The distance between the rows, metres, above 0 and at most 100 (for the offset in
+    /// metres).
+    #[arg(long, default_value_t = furrow::deploy::geometry::DEFAULT_ROW_SPACING_M, value_parser = super::checks::f32_in(0.0, 100.0, true))]
     pub row_spacing: f32,
-    /// Threads [default: all cores, or RAYON_NUM_THREADS].
-    #[arg(long)]
+    /// Threads, 1 to 1024 [default: all cores, or RAYON_NUM_THREADS].
+    #[arg(long, value_parser = super::checks::int_in(1usize, 1024))]
     pub threads: Option<usize>,
     /// No overlay PNGs.
     #[arg(long)]
@@ -207,6 +213,10 @@ pub fn run(a: &PredictArgs) -> Res<()> {
         model.set_threads(t)?;
     }
     eprintln!("furrow predict: {}: {}", ck.display(), model.recipe());
+    let out_err = |e: std::io::Error| super::checks::at("--out", &a.out, e);
+    // Refused before any work; claimed (and an earlier output removed) only once the
+    // adaptation has succeeded.
+    furrow::io::output::OutDir::check(&a.out, "predict", a.force).map_err(out_err)?;
     let inputs = collect(&a.inputs)?;
     let mut adapt_set: HashSet<(usize, u64)> = HashSet::new();
     let mut report = None;
@@ -230,15 +240,16 @@ pub fn run(a: &PredictArgs) -> Res<()> {
         );
         report = Some(r);
     }
-    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    let mut dir = furrow::io::output::OutDir::claim(&a.out, "predict", a.force).map_err(out_err)?;
+    super::checks::report_kept(&dir);
     let ov_dir = a.out.join("overlays");
     if !a.no_overlays {
+        dir.add(["overlays/"]).map_err(out_err)?;
         std::fs::create_dir_all(&ov_dir).map_err(|e| format!("{}: {e}", ov_dir.display()))?;
     }
     let jsonl_path = a.out.join("predictions.jsonl");
-    let mut jsonl = std::io::BufWriter::new(
-        std::fs::File::create(&jsonl_path).map_err(|e| format!("{}: {e}", jsonl_path.display()))?,
-    );
+    // Written whole at the end (atomically); the lines go to stdout as they come.
+    let mut jsonl: Vec<u8> = Vec::new();
     let stdout = std::io::stdout();
     let mut emit = |v: Value| -> Res<()> {
         let line = v.to_string();
@@ -306,14 +317,19 @@ pub fn run(a: &PredictArgs) -> Res<()> {
             if !a.no_overlays {
                 let name = overlay_name(&inp.path, &mut used);
                 let img = overlay::draw(img, &p.keypoints(), label_kp.as_ref());
-                let f = ov_dir.join(&name);
-                img.save(&f).map_err(|e| format!("{}: {e}", f.display()))?;
+                let f = dir
+                    .prepare(&format!("overlays/{name}"), false)
+                    .map_err(out_err)?;
+                furrow::io::output::png_bytes(&img)
+                    .and_then(|b| furrow::io::output::write_new(&f, &b))
+                    .map_err(|e| format!("{}: {e}", f.display()))?;
                 o.insert("overlay".into(), json!(format!("overlays/{name}")));
             }
             emit(v)?;
         }
     }
-    jsonl.flush()?;
+    dir.write("predictions.jsonl", &jsonl, false)
+        .map_err(out_err)?;
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let summary = json!({
         "checkpoint": ck.display().to_string(),
@@ -329,9 +345,10 @@ pub fn run(a: &PredictArgs) -> Res<()> {
         "metric_mean_held_out": mean(&held),
         "metric": "argmax L1 summed over VP, LL, LR, heatmap pixels (the paper's)",
     });
-    let sp = a.out.join("summary.json");
-    std::fs::write(&sp, serde_json::to_string_pretty(&summary)? + "\n")
-        .map_err(|e| format!("{}: {e}", sp.display()))?;
+    let text = serde_json::to_string_pretty(&summary)? + "\n";
+    let sp = dir
+        .write("summary.json", text.as_bytes(), false)
+        .map_err(out_err)?;
     if resized > 0 {
         let (w, h) = model.input_size();
         eprintln!(
@@ -400,29 +417,29 @@ pub struct BenchPredictArgs {
     /// random weights at --h x --w, --width, --k, --steps].
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Input height.
-    #[arg(long, default_value_t = 224)]
+    /// Input height, 1 to 4096 (a multiple of 32 without --checkpoint).
+    #[arg(long, default_value_t = 224, value_parser = super::checks::int_in(1usize, 4096))]
     pub h: usize,
-    /// Input width.
-    #[arg(long, default_value_t = 320)]
+    /// Input width, 1 to 4096 (a multiple of 32 without --checkpoint).
+    #[arg(long, default_value_t = 320, value_parser = super::checks::int_in(1usize, 4096))]
     pub w: usize,
-    /// Encoder base width.
-    #[arg(long, default_value_t = 64)]
+    /// Encoder base width, 1 to 512.
+    #[arg(long, default_value_t = 64, value_parser = super::checks::int_in(1usize, furrow::model::MAX_WIDTH))]
     pub width: usize,
-    /// Adaptation images.
-    #[arg(long, default_value_t = 5)]
+    /// Adaptation images, 1 to 1000.
+    #[arg(long, default_value_t = 5, value_parser = super::checks::int_in(1usize, 1000))]
     pub k: usize,
-    /// Adaptation steps N.
-    #[arg(long, default_value_t = 3)]
+    /// Adaptation steps N, 1 to 100.
+    #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 100))]
     pub steps: usize,
     /// Thread counts, comma separated (each in a fresh process).
     #[arg(long, default_value = "1,2")]
     pub threads: String,
-    /// Keep timing predict for at least this many seconds.
-    #[arg(long, default_value_t = 3.0)]
+    /// Keep timing predict for at least this many seconds (0 to 3600).
+    #[arg(long, default_value_t = 3.0, value_parser = super::checks::float_in(0.0, 3600.0, false))]
     pub min_time: f64,
-    /// Timed adaptations (median).
-    #[arg(long, default_value_t = 3)]
+    /// Timed adaptations (median), 1 to 1000.
+    #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 1000))]
     pub adapt_reps: usize,
     /// Run one configuration in this process (the parent sets the thread count).
     #[arg(long, hide = true)]
@@ -441,9 +458,8 @@ pub fn bench(a: &BenchPredictArgs) -> Res<()> {
             )
             .into());
         }
-        if a.k == 0 || a.steps == 0 || a.width == 0 {
-            return Err("--k, --steps and --width must be at least 1".into());
-        }
+        let net = furrow::model::KeypointNet::try_new(a.width)?;
+        furrow::bench::maml_memory_check(&net, a.k, 1, a.steps, a.h, a.w)?;
     }
     if a.one {
         let r = bench_predict(&BenchOptions {
@@ -474,18 +490,7 @@ pub fn bench(a: &BenchPredictArgs) -> Res<()> {
         );
         return Ok(());
     }
-    let threads: Vec<usize> = a
-        .threads
-        .split(',')
-        .map(|t| {
-            t.trim()
-                .parse::<usize>()
-                .map_err(|_| format!("--threads: bad count {t:?}"))
-        })
-        .collect::<Result<_, _>>()?;
-    if threads.contains(&0) {
-        return Err("--threads: counts must be at least 1".into());
-    }
+    let threads = super::checks::list_in(&a.threads, 1, 1024, "--threads")?;
     let exe = std::env::current_exe()?;
     let mut rows = Vec::new();
     for t in threads {

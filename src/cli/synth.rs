@@ -1,6 +1,6 @@
 //! `furrow synth --out DIR`: render a synthetic under-canopy dataset.
 
-use furrow::data::synth::{generate, SynthConfig};
+use furrow::data::synth::{generate_with, SynthConfig};
 use furrow::data::{DatasetIndex, ReadOptions};
 use std::path::PathBuf;
 
@@ -13,8 +13,8 @@ pub struct SynthArgs {
     /// Master seed: same seed, same bytes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Images per day (default 20; 3 with --tiny).
-    #[arg(long)]
+    /// Images per day, 1 to 100000 (default 20; 3 with --tiny).
+    #[arg(long, value_parser = super::checks::int_in(1usize, furrow::data::synth::MAX_IMAGES_PER_DAY))]
     pub images_per_day: Option<usize>,
     /// A tiny dataset for tests: 2/2/1 train days, 1 val and 1 test day per season, 3 images a day.
     #[arg(long)]
@@ -22,15 +22,20 @@ pub struct SynthArgs {
     /// Output image size WxH (at least 320x224 recommended; the model input is 320x224).
     #[arg(long, value_parser = parse_size)]
     pub size: Option<(u32, u32)>,
-    /// Supersampling factor (default 2; 1 with --tiny).
-    #[arg(long)]
+    /// Supersampling factor, 1 to 4 (default 2; 1 with --tiny).
+    #[arg(long, value_parser = super::checks::int_in(1u32, furrow::data::synth::MAX_SUPERSAMPLE))]
     pub supersample: Option<u32>,
-    /// After generating, write a contact sheet of samples per season to this PNG.
+    /// After generating, write a contact sheet of samples per season to this PNG (.png).
     #[arg(long)]
     pub preview: Option<PathBuf>,
-    /// Images per season in the preview.
-    #[arg(long, default_value_t = 4)]
+    /// Images per season in the preview, 1 to 64.
+    #[arg(long, default_value_t = 4, value_parser = super::checks::int_in(1usize, furrow::data::preview::MAX_PER_SEASON))]
     pub preview_per_season: usize,
+    /// Replace a dataset (and a preview) furrow wrote earlier at --out: the files its
+    /// .furrow-dataset marker lists are removed first; a folder furrow did not write is
+    /// refused either way.
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Runs `furrow synth`.
@@ -42,14 +47,21 @@ pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
     };
     cfg.seed = args.seed;
     if let Some(n) = args.images_per_day {
-        cfg.images_per_day = n.max(1);
+        cfg.images_per_day = n;
     }
     if let Some(sz) = args.size {
         cfg.size = sz;
     }
     if let Some(s) = args.supersample {
-        cfg.supersample = s.clamp(1, 4);
+        cfg.supersample = s;
     }
+    cfg.validate()?;
+    // Everything that could refuse is checked before the first image is rendered.
+    if let Some(p) = &args.preview {
+        super::checks::check_preview(p, args.force)?;
+    }
+    furrow::io::output::OutDir::check(&args.out, "dataset", args.force)
+        .map_err(|e| super::checks::at("--out", &args.out, e))?;
     let days = furrow::data::synth::plan_days(&cfg);
     let total = days.len() * cfg.images_per_day;
     let pb = indicatif::ProgressBar::new(total as u64);
@@ -57,8 +69,17 @@ pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
         "rendering {bar:40} {pos}/{len} images {per_sec} eta {eta}",
     )?);
     let t = std::time::Instant::now();
-    let s = generate(&cfg, &args.out, &|_| pb.inc(1))?;
+    let s = generate_with(&cfg, &args.out, args.force, &|_| pb.inc(1))
+        .map_err(|e| format!("--out {e}"))?;
     pb.finish_and_clear();
+    if !s.kept.is_empty() {
+        eprintln!(
+            "note: {} keeps {} entries furrow did not write: {}",
+            args.out.display(),
+            s.kept.len(),
+            s.kept.join(", ")
+        );
+    }
     println!(
         "wrote {} days, {} images ({}x{}) to {} in {:.1}s",
         s.days,
@@ -71,10 +92,8 @@ pub fn run(args: &SynthArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(p) = &args.preview {
         let index = DatasetIndex::open(&args.out, &ReadOptions::default())?;
         let img = furrow::data::preview::contact_sheet(&index, args.preview_per_season, 0)?;
-        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)?;
-        }
-        img.save(p)?;
+        super::checks::check_preview(p, args.force)?;
+        super::checks::write_preview(p, &img)?;
         println!("preview: wrote {}", p.display());
     }
     Ok(())

@@ -236,7 +236,8 @@ pub struct TrainArgs {
     /// Continue the run in this folder from its last checkpoint (same recipe).
     #[arg(long, conflicts_with = "out")]
     pub resume: Option<PathBuf>,
-    /// Replace the run files of an --out folder that holds another run.
+    /// Replace an --out folder that holds another run furrow wrote (the files its
+    /// .furrow-run marker lists; a folder furrow did not write is refused either way).
     #[arg(long)]
     pub force: bool,
     /// Under mpirun: stop the job when one collective operation (a sum over the ranks) waits
@@ -253,7 +254,7 @@ pub struct TrainArgs {
     pub recipe: RecipeArgs,
 }
 
-/// The run files furrow writes into a run folder.
+/// The run files furrow writes into a run folder (listed in its `.furrow-run` marker).
 const RUN_FILES: [&str; 6] = [
     "last.safetensors",
     "best.safetensors",
@@ -263,47 +264,55 @@ const RUN_FILES: [&str; 6] = [
     "eval.json",
 ];
 
-/// Makes sure `dir` may receive a new run: missing or empty, or `force` and holding only what
-/// furrow writes (those files are removed).
+/// Makes sure `dir` may receive a new run: missing or empty, or with `force` a run folder
+/// furrow wrote (the files its `.furrow-run` marker lists are removed; nothing else is).
 pub fn claim_out_dir(dir: &Path, force: bool) -> Res<()> {
-    if let Ok(meta) = std::fs::symlink_metadata(dir) {
-        if !meta.is_dir() {
-            return Err(format!("--out {}: exists and is not a folder", dir.display()).into());
-        }
-        let entries: Vec<String> = std::fs::read_dir(dir)
-            .map_err(|e| format!("{}: {e}", dir.display()))?
-            .filter_map(|e| e.ok())
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect();
-        if !entries.is_empty() {
-            let is_run = entries.iter().any(|e| RUN_FILES.contains(&e.as_str()));
-            if !force {
-                return Err(if is_run {
-                    format!(
-                        "--out {} holds another run: `--resume {}` continues it, --force \
-                         replaces it",
-                        dir.display(),
-                        dir.display()
-                    )
-                } else {
-                    format!(
-                        "--out {} is not empty ({} entries); choose a new folder, or --force",
-                        dir.display(),
-                        entries.len()
-                    )
-                }
-                .into());
-            }
-            for f in RUN_FILES.iter().chain(&["eval.md"]) {
-                let p = dir.join(f);
-                if p.is_file() {
-                    std::fs::remove_file(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-                }
-            }
-        }
+    use furrow::io::output::{is_furrow_checkpoint, marker_name, OutDir};
+    // A marker alone is a run that failed before writing anything: not a run to protect.
+    let others = std::fs::read_dir(dir)
+        .map(|r| r.flatten().any(|e| e.file_name() != *marker_name("run")))
+        .unwrap_or(false);
+    let has_run = (dir.join(marker_name("run")).is_file() && others)
+        || is_furrow_checkpoint(&dir.join("last.safetensors"));
+    if has_run && !force {
+        return Err(format!(
+            "--out {} holds another run: `--resume {}` continues it, --force replaces it",
+            dir.display(),
+            dir.display()
+        )
+        .into());
     }
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    if has_run {
+        // A run folder from before markers existed is adopted first.
+        adopt_run(dir)?;
+    }
+    let mut out =
+        OutDir::claim(dir, "run", force).map_err(|e| super::checks::at("--out", dir, e))?;
+    super::checks::report_kept(&out);
+    out.add(&RUN_FILES[..5])
+        .map_err(|e| super::checks::at("--out", dir, e))?;
     Ok(())
+}
+
+/// Opens a run folder furrow made (one being resumed or evaluated); one from before markers
+/// existed gets a marker listing the run files it holds.
+pub fn adopt_run(dir: &Path) -> Res<furrow::io::output::OutDir> {
+    let had = dir.join(furrow::io::output::marker_name("run")).is_file();
+    let mut out = furrow::io::output::OutDir::adopt(dir, "run")
+        .map_err(|e| format!("{}: {e}", dir.display()))?;
+    if !had {
+        let present: Vec<&str> = RUN_FILES
+            .iter()
+            .chain(&["eval.md"])
+            .copied()
+            .filter(|f| {
+                std::fs::symlink_metadata(dir.join(f)).is_ok_and(|m| m.file_type().is_file())
+            })
+            .collect();
+        out.add(present)
+            .map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    Ok(out)
 }
 
 /// A run's observer: the progress bar (or log lines) and the curves after each validation.
@@ -532,6 +541,9 @@ pub fn run(a: &TrainArgs) -> Res<()> {
             }
         }
         a.recipe.apply(&mut c)?;
+        if ranks::is_root() {
+            adopt_run(dir)?.add(&RUN_FILES[..5])?;
+        }
         train_one_with(c, &a.data, dir, true, shares)?;
         return Ok(());
     }

@@ -138,7 +138,8 @@ impl ImageCache {
         }
     }
 
-    /// Writes the cache to a safetensors file (tensor `images`, u8 [N, H, W, 3]).
+    /// Writes the cache to a safetensors file (tensor `images`, u8 [N, H, W, 3]) atomically;
+    /// an existing file is replaced only if it is a furrow cache (a regular, writable file).
     pub fn save(&self, path: &Path, index: &DatasetIndex) -> Result<(), DataError> {
         let (w, h) = self.input_size;
         let view = safetensors::tensor::TensorView::new(
@@ -154,12 +155,15 @@ impl ImageCache {
             ("furrow_cache".to_string(), "1".to_string()),
             ("fingerprint".to_string(), fingerprint(index, &self.refs)),
         ]);
-        safetensors::serialize_to_file([("images", view)], Some(meta), path).map_err(|e| {
+        let bytes = safetensors::serialize([("images", view)], Some(meta)).map_err(|e| {
             DataError::Cache {
                 path: path.to_path_buf(),
                 msg: e.to_string(),
             }
-        })
+        })?;
+        // Replaces only a cache furrow wrote, atomically, keeping its permissions.
+        crate::io::output::write_file(path, &bytes, true, crate::io::output::is_furrow_cache)
+            .map_err(|e| DataError::io(path, e))
     }
 
     /// Reads a cache written by [`ImageCache::save`] for the same images; a `Cache` error if it

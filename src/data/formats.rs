@@ -37,10 +37,38 @@ pub fn v2_annotation_path(role: Role) -> PathBuf {
 
 /// Detects the format of a dataset directory.
 pub fn detect(root: &Path) -> Result<Format, DataError> {
-    if !root.is_dir() {
-        return Err(DataError::Io {
-            path: root.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, "not a directory"),
+    use std::io::{Error, ErrorKind};
+    // Each case its own message: missing, unreadable, a file, a folder without a dataset.
+    let io = |kind: ErrorKind, msg: &str| DataError::Io {
+        path: root.to_path_buf(),
+        source: Error::new(kind, msg.to_string()),
+    };
+    match std::fs::metadata(root) {
+        Err(e) if e.kind() == ErrorKind::NotFound => {
+            return Err(io(ErrorKind::NotFound, "the dataset folder does not exist"))
+        }
+        Err(e) if e.kind() == ErrorKind::PermissionDenied => {
+            return Err(io(
+                ErrorKind::PermissionDenied,
+                "permission denied (cannot read the dataset folder)",
+            ))
+        }
+        Err(e) => return Err(DataError::io(root, e)),
+        Ok(m) if !m.is_dir() => {
+            return Err(io(
+                ErrorKind::NotADirectory,
+                "not a directory (a dataset is a folder)",
+            ))
+        }
+        Ok(_) => {}
+    }
+    if let Err(e) = std::fs::read_dir(root) {
+        return Err(match e.kind() {
+            ErrorKind::PermissionDenied => io(
+                ErrorKind::PermissionDenied,
+                "permission denied (cannot list the dataset folder)",
+            ),
+            _ => DataError::io(root, e),
         });
     }
     if Role::ALL
@@ -678,7 +706,7 @@ pub fn write_manifest(root: &Path, days: &[DayInfo]) -> Result<(), DataError> {
             d.size.1
         ));
     }
-    std::fs::write(&path, s).map_err(|e| DataError::io(&path, e))
+    crate::io::output::write_atomic(&path, s.as_bytes()).map_err(|e| DataError::io(&path, e))
 }
 
 /// Writes one role's v2 annotation file (with furrow's `collection_name` column).
@@ -687,8 +715,7 @@ pub fn write_v2_annotations(root: &Path, role: Role, rows: &[V2Row]) -> Result<(
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     }
-    let f = std::fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
-    let mut w = std::io::BufWriter::new(f);
+    let mut w: Vec<u8> = Vec::new();
     let r = (|| -> std::io::Result<()> {
         writeln!(w, "image_name,collection_name,X_VAN_Cords,Y_VAN_Cords,X_line_Left,Y_line_Left,X_line_Right,Y_line_Right,Xlbottom_intercept,Ylbottom_intercept,Xrbottom_intercept,Yrbottom_intercept")?;
         for r in rows {
@@ -709,7 +736,8 @@ pub fn write_v2_annotations(root: &Path, role: Role, rows: &[V2Row]) -> Result<(
                 r.bottom.1.y
             )?;
         }
-        w.flush()
+        Ok(())
     })();
-    r.map_err(|e| DataError::io(&path, e))
+    r.and_then(|()| crate::io::output::write_atomic(&path, &w))
+        .map_err(|e| DataError::io(&path, e))
 }

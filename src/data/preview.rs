@@ -153,6 +153,9 @@ pub fn pick_samples(index: &DatasetIndex, season: Season, n: usize, seed: u64) -
     out
 }
 
+/// Most images per season a contact sheet shows.
+pub const MAX_PER_SEASON: usize = 64;
+
 /// A contact sheet: one row per season present, `per_season` thumbnails at the index's input
 /// size, each with its triangle and day name drawn on.
 pub fn contact_sheet(
@@ -160,12 +163,20 @@ pub fn contact_sheet(
     per_season: usize,
     seed: u64,
 ) -> Result<RgbImage, DataError> {
+    if !(1..=MAX_PER_SEASON).contains(&per_season) {
+        return Err(DataError::Sampler {
+            msg: format!(
+                "preview images per season (--preview-per-season) = {per_season}: must be 1 to \
+                 {MAX_PER_SEASON}"
+            ),
+        });
+    }
     let (tw, th) = index.input_size;
     let pad = 6u32;
     let head = 22u32;
     let rows: Vec<(Season, Vec<ImageRef>)> = Season::ALL
         .iter()
-        .map(|&s| (s, pick_samples(index, s, per_season.max(1), seed)))
+        .map(|&s| (s, pick_samples(index, s, per_season, seed)))
         .filter(|(_, v)| !v.is_empty())
         .collect();
     let cols = rows.iter().map(|r| r.1.len()).max().unwrap_or(1) as u32;

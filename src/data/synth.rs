@@ -81,7 +81,70 @@ impl Default for SynthConfig {
     }
 }
 
+/// Most images per day [`SynthConfig::validate`] accepts.
+pub const MAX_IMAGES_PER_DAY: usize = 100_000;
+/// Most days a layout may declare.
+pub const MAX_DAYS: usize = 10_000;
+/// Largest supersampling factor.
+pub const MAX_SUPERSAMPLE: u32 = 4;
+/// Smallest and largest image side.
+pub const SIDE_RANGE: (u32, u32) = (16, 8192);
+
 impl SynthConfig {
+    /// Checks every value against its range (named in the error), then the memory the
+    /// request implies (the labels of every image, and each render thread's supersampled
+    /// frame) against what the machine has.
+    pub fn validate(&self) -> crate::Result<()> {
+        use crate::error::Error;
+        let bad = |m: String| Err(Error::Invalid(m));
+        if !(1..=MAX_IMAGES_PER_DAY).contains(&self.images_per_day) {
+            return bad(format!(
+                "images per day (--images-per-day) = {}: must be 1 to {MAX_IMAGES_PER_DAY}",
+                self.images_per_day
+            ));
+        }
+        if !(1..=MAX_SUPERSAMPLE).contains(&self.supersample) {
+            return bad(format!(
+                "supersampling factor (--supersample) = {}: must be 1 to {MAX_SUPERSAMPLE}",
+                self.supersample
+            ));
+        }
+        let (lo, hi) = SIDE_RANGE;
+        let (w, h) = self.size;
+        if !(lo..=hi).contains(&w) || !(lo..=hi).contains(&h) {
+            return bad(format!(
+                "image size (--size) {w}x{h}: sides must be {lo} to {hi}"
+            ));
+        }
+        if !(1..=100).contains(&self.jpeg_quality) {
+            return bad(format!(
+                "JPEG quality {}: must be 1 to 100",
+                self.jpeg_quality
+            ));
+        }
+        let l = &self.layout;
+        let days: usize = [l.train, l.val, l.test]
+            .iter()
+            .flatten()
+            .fold(0usize, |a, &b| a.saturating_add(b));
+        if !(1..=MAX_DAYS).contains(&days) {
+            return bad(format!("layout of {days} days: must be 1 to {MAX_DAYS}"));
+        }
+        use crate::limits::product;
+        let images = product(&[days as u128, self.images_per_day as u128]);
+        let ss = self.supersample as u128;
+        let frame = product(&[w as u128, h as u128, ss, ss, 16]);
+        let threads = rayon::current_num_threads() as u128;
+        crate::limits::check_memory(
+            &format!(
+                "rendering {images} images of {w}x{h} (supersampling {})",
+                self.supersample
+            ),
+            // Per image: its job, label row and marker line; per thread: one frame.
+            product(&[images, 300]).saturating_add(product(&[frame, threads])),
+        )
+    }
+
     /// The `--tiny` configuration: 11 days of 3 images, no supersampling.
     pub fn tiny() -> Self {
         SynthConfig {
@@ -830,20 +893,61 @@ pub struct SynthSummary {
     pub days: usize,
     /// Images written.
     pub images: usize,
+    /// Entries a replaced `out` kept because furrow did not write them.
+    pub kept: Vec<String>,
 }
 
 /// Renders a whole dataset into `out` in furrow's format, in parallel (the bytes do not depend on
 /// thread order), calling `progress(done)` after each image.
+///
+/// `out` must be missing or empty; [`generate_with`] can replace a dataset furrow wrote.
 pub fn generate(
     cfg: &SynthConfig,
     out: &Path,
     progress: &(dyn Fn(usize) + Sync),
 ) -> Result<SynthSummary, DataError> {
+    generate_with(cfg, out, false, progress)
+}
+
+/// [`generate`]; with `replace`, a non-empty `out` that holds a dataset furrow wrote (its
+/// `.furrow-dataset` marker) is replaced: the files furrow listed there are removed first
+/// (nothing else). A folder furrow did not write is refused either way.
+pub fn generate_with(
+    cfg: &SynthConfig,
+    out: &Path,
+    replace: bool,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<SynthSummary, DataError> {
+    cfg.validate().map_err(|e| {
+        DataError::io(
+            out,
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()),
+        )
+    })?;
     let days = plan_days(cfg);
-    std::fs::create_dir_all(out).map_err(|e| DataError::io(out, e))?;
+    let mut dir = crate::io::output::OutDir::claim(out, "dataset", replace)
+        .map_err(|e| DataError::io(out, e))?;
     let jobs: Vec<(usize, usize)> = (0..days.len())
         .flat_map(|d| (0..cfg.images_per_day).map(move |i| (d, i)))
         .collect();
+    let image_rel =
+        |d: usize, i: usize| format!("{}/{}/{:05}.jpg", days[d].role.as_str(), days[d].name, i);
+    let mut listed: Vec<String> = vec![super::formats::MANIFEST.to_string()];
+    for role in Role::ALL {
+        if days.iter().any(|d| d.role == role) {
+            listed.push(format!("{}/", role.as_str()));
+            listed.push(
+                super::formats::v2_annotation_path(role)
+                    .to_string_lossy()
+                    .replace('\\', "/"),
+            );
+        }
+    }
+    for d in &days {
+        listed.push(format!("{}/{}/", d.role.as_str(), d.name));
+    }
+    listed.extend(jobs.iter().map(|&(d, i)| image_rel(d, i)));
+    dir.add(&listed).map_err(|e| DataError::io(out, e))?;
     for d in &days {
         let dir = out.join(d.role.as_str()).join(&d.name);
         std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
@@ -864,11 +968,11 @@ pub fn generate(
                 .join(days[d].role.as_str())
                 .join(&days[d].name)
                 .join(&name);
-            let f = std::fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
-            let mut wr = std::io::BufWriter::new(f);
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut wr, cfg.jpeg_quality)
+            let mut bytes = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, cfg.jpeg_quality)
                 .encode_image(&img.image)
                 .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
+            crate::io::output::write_new(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
             progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             Ok(V2Row {
                 collection: days[d].name.clone(),
@@ -893,5 +997,6 @@ pub fn generate(
     Ok(SynthSummary {
         days: days.len(),
         images: rows.len(),
+        kept: dir.kept().to_vec(),
     })
 }

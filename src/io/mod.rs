@@ -1,5 +1,6 @@
 //! Reading and writing tensors: safetensors files, keypoint-net weights and checkpoints.
 
+pub mod output;
 pub mod safetensors_file;
 pub mod weights;
 

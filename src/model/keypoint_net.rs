@@ -62,10 +62,62 @@ impl Default for KeypointNet {
     }
 }
 
+/// The widest encoder base width furrow builds (8x the paper's 64).
+pub const MAX_WIDTH: usize = 512;
+
 impl KeypointNet {
-    /// A network of the given base width.
+    /// A network of the given base width, for widths known to be in `1..=MAX_WIDTH`; a width
+    /// from user input goes through [`KeypointNet::try_new`].
     pub fn new(width: usize) -> Self {
         KeypointNet { width }
+    }
+
+    /// A network of base width `width`, or an error naming the range `1..=MAX_WIDTH`.
+    pub fn try_new(width: usize) -> Result<Self> {
+        let net = KeypointNet { width };
+        net.check_width()?;
+        Ok(net)
+    }
+
+    /// An error unless the width is in `1..=MAX_WIDTH`.
+    pub fn check_width(&self) -> Result<()> {
+        if !(1..=MAX_WIDTH).contains(&self.width) {
+            return Err(Error::Invalid(format!(
+                "keypoint net width {}: must be 1 to {MAX_WIDTH} (64 is the paper's)",
+                self.width
+            )));
+        }
+        Ok(())
+    }
+
+    /// The number of parameters (checks the width first).
+    pub fn num_params(&self) -> Result<usize> {
+        self.check_width()?;
+        Ok(self
+            .param_specs()
+            .iter()
+            .map(|s| s.shape.iter().product::<usize>())
+            .sum())
+    }
+
+    /// A lower bound on the bytes of activations one forward pass of `batch` images of
+    /// `h x w` holds at once with elements of `elem` bytes: the input and the stem's
+    /// convolution and batch-norm outputs (half resolution); with `graph` (training), about
+    /// four such feature maps per image are kept for the backward pass.
+    pub fn activation_bytes(
+        &self,
+        batch: usize,
+        h: usize,
+        w: usize,
+        elem: usize,
+        graph: bool,
+    ) -> u128 {
+        use crate::limits::product;
+        let px = product(&[batch as u128, h as u128, w as u128]);
+        let input = product(&[px, 3]);
+        let stem = product(&[px, self.width as u128]) / 2;
+        let maps = if graph { stem.saturating_mul(4) } else { stem };
+        input.saturating_add(maps).saturating_mul(elem as u128)
     }
 
     /// The encoder stages: (name, in channels, out channels, first stride).
@@ -158,7 +210,21 @@ impl KeypointNet {
 
     /// Fresh parameters with PyTorch's default initialisation for each layer, and fresh
     /// running statistics (mean 0, variance 1), all from `seed`.
+    ///
+    /// Panics if the width is outside `1..=MAX_WIDTH`; [`KeypointNet::try_init`] returns an
+    /// error instead.
     pub fn init<T: Float>(&self, seed: u64) -> (ParamMap<T>, BnState<T>) {
+        self.try_init(seed).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// [`KeypointNet::init`], with an error for a width outside `1..=MAX_WIDTH` or parameters
+    /// that do not fit in the memory available.
+    pub fn try_init<T: Float>(&self, seed: u64) -> Result<(ParamMap<T>, BnState<T>)> {
+        let n = self.num_params()?;
+        crate::limits::check_memory(
+            &format!("a width-{} keypoint net ({n} parameters)", self.width),
+            (n as u128) * std::mem::size_of::<T>() as u128,
+        )?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let mut params = ParamMap::default();
         for s in self.param_specs() {
@@ -180,7 +246,7 @@ impl KeypointNet {
                     .requires_grad_(),
             );
         }
-        (params, self.fresh_bn_state())
+        Ok((params, self.fresh_bn_state()))
     }
 
     /// Running statistics in PyTorch's initial state for every batch-norm layer.
@@ -196,6 +262,7 @@ impl KeypointNet {
 
     /// Checks an input batch: `[n, 3, h, w]` with sides multiples of 32.
     pub fn check_input<T: Float>(&self, x: &Tensor<T>) -> Result<()> {
+        self.check_width()?;
         match *x.shape() {
             [0, ..] => Err(Error::shape(
                 "KeypointNet::forward",

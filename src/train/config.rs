@@ -336,68 +336,113 @@ impl TrainConfig {
         }
     }
 
-    /// Checks every value, with an error naming the key.
+    /// Checks every value, with an error naming the key, its flag and the range.
     pub fn validate(&self) -> Result<()> {
-        let bad = |k: &str, why: &str| Err(Error::Invalid(format!("{k}: {why}")));
-        if self.input_h == 0 || !self.input_h.is_multiple_of(32) || self.input_h > 4096 {
-            return bad("input_h", "must be a positive multiple of 32 up to 4096");
-        }
-        if self.input_w == 0 || !self.input_w.is_multiple_of(32) || self.input_w > 4096 {
-            return bad("input_w", "must be a positive multiple of 32 up to 4096");
-        }
-        if self.width == 0 || self.width > 512 {
-            return bad("width", "must be 1 to 512");
-        }
-        if !(self.sigma.is_finite() && self.sigma > 0.0) {
-            return bad("sigma", "must be positive");
-        }
-        if self.k == 0 || self.k > 1000 {
-            return bad("k", "must be 1 to 1000");
-        }
-        if self.steps == 0 || self.steps > 100 {
-            return bad("steps", "must be 1 to 100");
-        }
-        for (k, v) in [
-            ("alpha", self.alpha),
-            ("beta", self.beta),
-            ("beta_min", self.beta_min),
-            ("lr", self.lr),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(k, "must be a finite number >= 0");
+        let bad = |k: &str, v: String, why: &str| {
+            let flag = match k {
+                "input_h" | "input_w" => "input".to_string(),
+                _ => k.replace('_', "-"),
+            };
+            Err(Error::Invalid(format!("{k} (--{flag}) = {v}: {why}")))
+        };
+        for (k, v) in [("input_h", self.input_h), ("input_w", self.input_w)] {
+            if v == 0 || !v.is_multiple_of(32) || v > 4096 {
+                return bad(
+                    k,
+                    v.to_string(),
+                    "must be a positive multiple of 32 up to 4096",
+                );
             }
+        }
+        let max_width = crate::model::MAX_WIDTH;
+        let ints = [
+            ("width", self.width, 1, max_width),
+            ("k", self.k, 1, 1000),
+            ("steps", self.steps, 1, 100),
+            ("meta_batch", self.meta_batch, 1, 10_000),
+            ("batch_size", self.batch_size, 1, 100_000),
+            ("val_every", self.val_every, 1, 10_000_000),
+            ("probe_order_every", self.probe_order_every, 0, 10_000_000),
+        ];
+        for (k, v, lo, hi) in ints {
+            if !(lo..=hi).contains(&v) {
+                return bad(k, v.to_string(), &format!("must be {lo} to {hi}"));
+            }
+        }
+        if self.method.is_meta() && !(1..=10_000_000).contains(&self.episodes) {
+            return bad(
+                "episodes",
+                self.episodes.to_string(),
+                "must be 1 to 10000000",
+            );
+        }
+        if !self.method.is_meta() && !(1..=100_000).contains(&self.epochs) {
+            return bad("epochs", self.epochs.to_string(), "must be 1 to 100000");
+        }
+        if !(self.sigma.is_finite() && self.sigma > 0.0 && self.sigma <= 1000.0) {
+            return bad(
+                "sigma",
+                self.sigma.to_string(),
+                "must be > 0 and at most 1000",
+            );
+        }
+        // Rates of 0 would train nothing; above 10 every step diverges.
+        for (k, v) in [("alpha", self.alpha), ("beta", self.beta), ("lr", self.lr)] {
+            if !(v.is_finite() && v > 0.0 && v <= 10.0) {
+                return bad(k, v.to_string(), "must be > 0 and at most 10");
+            }
+        }
+        if !(self.beta_min.is_finite() && (0.0..=10.0).contains(&self.beta_min)) {
+            return bad("beta_min", self.beta_min.to_string(), "must be 0 to 10");
         }
         for (k, v) in [
             ("msl_fraction", self.msl_fraction),
             ("first_order_fraction", self.first_order_fraction),
         ] {
             if !(0.0..=1.0).contains(&v) {
-                return bad(k, "must be between 0 and 1");
+                return bad(k, v.to_string(), "must be between 0 and 1");
             }
         }
-        if self.meta_batch == 0 || self.meta_batch > 10_000 {
-            return bad("meta_batch", "must be 1 to 10000");
-        }
-        if self.method.is_meta() && self.episodes == 0 {
-            return bad("episodes", "must be at least 1");
-        }
-        if !self.method.is_meta() && self.epochs == 0 {
-            return bad("epochs", "must be at least 1");
-        }
-        if self.batch_size == 0 || self.batch_size > 100_000 {
-            return bad("batch_size", "must be 1 to 100000");
-        }
-        if self.val_every == 0 {
-            return bad("val_every", "must be at least 1");
-        }
-        if self
+        if let Some(v) = self
             .finetune_lrs
             .iter()
-            .any(|v| !(v.is_finite() && *v >= 0.0))
+            .find(|v| !(v.is_finite() && (0.0..=10.0).contains(*v)))
         {
-            return bad("finetune_lrs", "must be finite numbers >= 0");
+            return bad("finetune_lrs", v.to_string(), "each must be 0 to 10");
         }
         Ok(())
+    }
+
+    /// Refuses a recipe whose training cannot fit in memory (a lower bound): the parameters
+    /// with their gradients, Adam moments, LSLR rates and fast weights, and the activations
+    /// one meta-batch (or mini-batch) keeps for its backward pass.
+    pub fn check_memory(&self) -> Result<()> {
+        let net = crate::model::KeypointNet::try_new(self.width)?;
+        if self.method.is_meta() {
+            crate::bench::maml_memory_check(
+                &net,
+                self.k,
+                self.meta_batch,
+                self.steps,
+                self.input_h,
+                self.input_w,
+            )
+        } else {
+            let n = net.num_params()? as u128;
+            crate::limits::check_memory(
+                &format!(
+                    "a mini-batch of {} images of {}x{} through a width-{} net",
+                    self.batch_size, self.input_h, self.input_w, self.width
+                ),
+                (n * 16).saturating_add(net.activation_bytes(
+                    self.batch_size,
+                    self.input_h,
+                    self.input_w,
+                    4,
+                    true,
+                )),
+            )
+        }
     }
 
     /// The `key = value` lines of this configuration (every key, in a fixed order).

@@ -136,6 +136,21 @@ pub fn load(
     };
     let refs = index.refs_of(&days);
     let total = refs.len();
+    // The decoded images are held in memory (8-bit RGB at the input size).
+    crate::limits::check_memory(
+        &format!(
+            "decoding {total} images at {}x{} for {}",
+            config.input_h,
+            config.input_w,
+            dir.display()
+        ),
+        crate::limits::product(&[
+            total as u128,
+            config.input_h as u128,
+            config.input_w as u128,
+            3,
+        ]),
+    )?;
     let (cache, _) = ImageCache::build_with_progress(&index, &refs, &|n| progress(n, total))
         .map_err(|e| Error::Invalid(e.to_string()))?;
     Ok(RunData {

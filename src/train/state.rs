@@ -46,8 +46,9 @@ impl RunState {
     /// A fresh run: weights from `config.seed` (and the encoder file, if given), rates alpha.
     pub fn new(config: &TrainConfig) -> Result<RunState> {
         config.validate()?;
-        let net = KeypointNet::new(config.width);
-        let (mut params, mut bn) = net.init::<f32>(config.seed);
+        let net = KeypointNet::try_new(config.width)?;
+        config.check_memory()?;
+        let (mut params, mut bn) = net.try_init::<f32>(config.seed)?;
         if !config.encoder.is_empty() {
             crate::io::weights::load_torchvision_encoder(
                 &config.encoder,
