@@ -421,7 +421,7 @@ impl Reference {
 
     /// The inputs as `T` (the file's f64 rounded).
     fn t<T: Float>(&self, name: &str) -> Result<Tensor<T>> {
-        self.file.tensor::<T>(name, None, true)
+        self.file.finite_tensor::<T>(name, None, true)
     }
 
     /// An expected tensor, which must be stored as f64.
@@ -435,7 +435,7 @@ impl Reference {
             p.insert(
                 s.name.clone(),
                 self.file
-                    .tensor::<T>(&format!("param.{}", s.name), Some(&s.shape), true)?
+                    .finite_tensor::<T>(&format!("param.{}", s.name), Some(&s.shape), true)?
                     .requires_grad_(),
             );
         }
@@ -447,11 +447,11 @@ impl Reference {
         for (layer, c) in self.net.bn_layers() {
             let mean = self
                 .file
-                .tensor::<T>(&format!("buffer.{layer}.running_mean"), Some(&[c]), true)?
+                .finite_tensor::<T>(&format!("buffer.{layer}.running_mean"), Some(&[c]), true)?
                 .to_vec();
             let var = self
                 .file
-                .tensor::<T>(&format!("buffer.{layer}.running_var"), Some(&[c]), true)?
+                .finite_tensor::<T>(&format!("buffer.{layer}.running_var"), Some(&[c]), true)?
                 .to_vec();
             bn.layers.insert(
                 layer,

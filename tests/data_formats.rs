@@ -7,7 +7,7 @@ use furrow::data::{DatasetIndex, Format, ReadOptions, Role, Season};
 use std::path::Path;
 
 fn open(name: &str) -> DatasetIndex {
-    DatasetIndex::open(&fixture(name), &ReadOptions::default()).unwrap()
+    DatasetIndex::open(&fixture(name), &read_opts()).unwrap()
 }
 
 #[test]
@@ -70,7 +70,7 @@ fn v2_keypoints_scaled_and_edge_rule() {
 fn v2_without_headers_uses_spec_default_sizes() {
     let opts = ReadOptions {
         check: furrow::data::ImageCheck::Exists,
-        ..ReadOptions::default()
+        ..read_opts()
     };
     let idx = DatasetIndex::open(&fixture("v2"), &opts).unwrap();
     assert_eq!(idx.days[0].images[0].source_size, (1280, 720));

@@ -232,3 +232,105 @@ fn pytorch_float32_error_sets_the_bar() {
     assert_eq!(b.limit, F32_REL_TOL);
     assert_eq!(b.status, Status::Fail);
 }
+
+#[test]
+fn reversed_dimensions_are_an_error_naming_the_tensor() {
+    // The same element count with the dimensions reversed used to pass (counts compared only).
+    let path = altered("reversed", |f| {
+        let t = f.tensors.get_mut("expect.grad.conv1.weight").unwrap();
+        t.shape.reverse();
+    });
+    let err = Reference::read(&path)
+        .unwrap()
+        .check::<f64>()
+        .expect_err("reversed dims are an error");
+    std::fs::remove_file(&path).ok();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("`expect.grad.conv1.weight` has shape [7, 7, 3, 4]")
+            && msg.contains("[4, 3, 7, 7]"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn an_f32_parameter_is_an_error_about_the_file_not_fail_groups() {
+    let path = altered("param_f32", |f| {
+        let t = f.tensors.get_mut("param.conv1.weight").unwrap();
+        let v = match &t.data {
+            RawData::F64(v) => v.clone(),
+            other => panic!("{other:?}"),
+        };
+        t.data = RawData::F32(v.iter().map(|&x| x as f32).collect());
+    });
+    let err = Reference::read(&path).err().expect("refused");
+    std::fs::remove_file(&path).ok();
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&*path.to_string_lossy())
+            && msg.contains("`param.conv1.weight` (F32)")
+            && msg.contains("not float64"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_nan_parameter_or_input_is_an_error_naming_the_tensor() {
+    // NaN inputs would surface as NaN on furrow's side and blame the engine: the file is at fault.
+    for name in ["param.layer1.0.conv1.weight", "input.query_x"] {
+        let path = altered("nan_input", |f| values(f, name)[2] = f64::NAN);
+        let err = Reference::read(&path)
+            .unwrap()
+            .check::<f64>()
+            .expect_err("a NaN input is an error");
+        std::fs::remove_file(&path).ok();
+        let msg = err.to_string();
+        assert!(
+            msg.contains(&format!("tensor `{name}` has 1 non-finite value(s)")),
+            "{msg}"
+        );
+    }
+}
+
+#[cfg(feature = "cli")]
+#[test]
+fn cli_verify_fails_on_nan_references_and_on_an_f32_parameter() {
+    let run = |p: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_furrow"))
+            .arg("verify")
+            .arg(p)
+            .output()
+            .unwrap()
+    };
+    let nan = altered("cli_nan", |f| {
+        values(f, "expect.logits")
+            .iter_mut()
+            .for_each(|x| *x = f64::NAN)
+    });
+    let out = run(&nan);
+    std::fs::remove_file(&nan).ok();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    assert!(
+        text.contains("NaN/inf in expect.logits (reference)")
+            && !text.contains("all computed groups within"),
+        "{text}"
+    );
+    let f32p = altered("cli_f32", |f| {
+        let t = f.tensors.get_mut("param.conv1.weight").unwrap();
+        let v = match &t.data {
+            RawData::F64(v) => v.clone(),
+            other => panic!("{other:?}"),
+        };
+        t.data = RawData::F32(v.iter().map(|&x| x as f32).collect());
+    });
+    let out = run(&f32p);
+    std::fs::remove_file(&f32p).ok();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&*f32p.to_string_lossy()) && err.contains("`param.conv1.weight` (F32)"),
+        "{err}"
+    );
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("FAIL"));
+}

@@ -15,6 +15,10 @@ pub struct InspectArgs {
     /// Fully decode every image (catches truncated files; slower than the default header check).
     #[arg(long)]
     pub decode: bool,
+    /// Read v2 annotation files without X_line_*/Y_line_* columns from their bottom-intercept
+    /// columns (without it, that is a missing-column error).
+    #[arg(long)]
+    pub bottom_intercepts: bool,
     /// Only check that image files exist (fastest).
     #[arg(long, conflicts_with = "decode")]
     pub quick: bool,
@@ -40,6 +44,7 @@ pub struct InspectArgs {
 pub fn run(args: &InspectArgs) -> Result<(), Box<dyn std::error::Error>> {
     let opts = ReadOptions {
         skip_bad_rows: true,
+        bottom_intercepts: args.bottom_intercepts,
         check: if args.decode {
             ImageCheck::Decode
         } else if args.quick {
@@ -83,7 +88,7 @@ pub fn run(args: &InspectArgs) -> Result<(), Box<dyn std::error::Error>> {
             println!("  [{}] {}", p.kind(), p);
         }
         Err(format!(
-            "{}: {} problem(s): the dataset cannot be used as it is (readers would fail without skip_bad_rows)",
+            "{}: {} problem(s): the dataset cannot be used as it is (train, eval and experiment refuse it unless --skip-bad-rows)",
             args.dir.display(),
             index.problems.len()
         )

@@ -21,6 +21,14 @@ pub struct RecipeArgs {
     /// A split file defining more splits (format: docs/data.md).
     #[arg(long)]
     pub split_file: Option<PathBuf>,
+    /// Skip the dataset's bad rows and images instead of refusing it; each one skipped is
+    /// reported (file and line) on stderr.
+    #[arg(long)]
+    pub skip_bad_rows: bool,
+    /// Read v2 annotation files without X_line_*/Y_line_* columns from their bottom-intercept
+    /// columns (without it, that is a missing-column error).
+    #[arg(long)]
+    pub bottom_intercepts: bool,
     /// Read the recipe from this file (`key = value` lines, as written into a run's
     /// config.txt); flags given as well override it.
     #[arg(long)]
@@ -147,6 +155,8 @@ impl RecipeArgs {
         if let Some(v) = &self.split_file {
             c.split_file = v.display().to_string();
         }
+        c.skip_bad_rows |= self.skip_bad_rows;
+        c.bottom_intercepts |= self.bottom_intercepts;
         if let Some(v) = self.seed {
             c.seed = v;
         }

@@ -77,21 +77,28 @@ impl Table {
         }
     }
 
-    /// A `Syntax` error if a record has more fields than the header (an unquoted `(x, y)`
-    /// point, a stray comma).
+    /// A `Syntax` error naming the file and line if a record has more fields than the header
+    /// (an unquoted `(x, y)` point, a stray comma) or fewer (a field left out, which would
+    /// shift every value after it into the wrong column).
     pub fn check_width(&self, rec: &Record) -> Result<(), DataError> {
-        if rec.fields.len() > self.header.len() {
-            return Err(DataError::Syntax {
-                path: self.path.clone(),
-                line: rec.line,
-                msg: format!(
-                    "{} fields but the header has {} (is a \"(x, y)\" point or a name with a comma unquoted?)",
-                    rec.fields.len(),
-                    self.header.len()
-                ),
-            });
-        }
-        Ok(())
+        let (n, want) = (rec.fields.len(), self.header.len());
+        let msg = if n > want {
+            format!(
+                "{n} fields but the header has {want} (is a \"(x, y)\" point or a name with a comma unquoted?)"
+            )
+        } else if n < want {
+            format!(
+                "{n} fields but the header has {want}: a field is missing, and the values after \
+                 it would be read into the wrong columns (leave a field empty with a comma)"
+            )
+        } else {
+            return Ok(());
+        };
+        Err(DataError::Syntax {
+            path: self.path.clone(),
+            line: rec.line,
+            msg,
+        })
     }
 
     /// A field parsed as a finite number, or a `BadNumber` / `MissingColumn` error.

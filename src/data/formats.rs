@@ -4,7 +4,8 @@
 //! `train/v2_annotations_train.csv` and `val/v2_annotations_val.csv` with one row per
 //! `image_name` and columns `X_VAN_Cords, Y_VAN_Cords, X_line_Left, Y_line_Left, X_line_Right,
 //! Y_line_Right` (the bottom-intercept columns `Xlbottom_intercept, Ylbottom_intercept,
-//! Xrbottom_intercept, Yrbottom_intercept` are used where the line columns are absent); images in
+//! Xrbottom_intercept, Yrbottom_intercept` are used where the line columns are absent only with
+//! `ReadOptions::bottom_intercepts`; otherwise that is a missing column); images in
 //! `<split>/<collection>/`. An image is found through a `collection_name` column if there is
 //! one, else an `image_name` of the form `<collection>/<file>`, else by looking for the file in
 //! every collection folder of that split.
@@ -175,6 +176,7 @@ fn manifest_row(
     c_w: Option<usize>,
     c_h: Option<usize>,
 ) -> Result<ManifestDay, DataError> {
+    t.check_width(rec)?;
     let name = t.field(rec, c_name)?.to_string();
     if name.is_empty() {
         return Err(DataError::BadValue {
@@ -369,6 +371,11 @@ fn check_image(p: &Pending, check: ImageCheck) -> Result<Option<(u32, u32)>, Dat
     match check {
         ImageCheck::Exists => Ok(None),
         ImageCheck::Header => {
+            // The file's two ends: a truncated JPEG or PNG lacks its end marker.
+            super::image_io::check_file_ends(&p.path).map_err(|e| match e {
+                DataError::CorruptImage { msg, .. } => corrupt(msg),
+                e => e,
+            })?;
             let r = image::ImageReader::open(&p.path)
                 .map_err(|e| DataError::io(&p.path, e))?
                 .with_guessed_format()
@@ -445,18 +452,38 @@ pub fn read_v2(root: &Path, opts: &ReadOptions) -> Result<DatasetIndex, DataErro
             })
         };
         let c_vp = need("X_VAN_Cords", "Y_VAN_Cords")?;
-        let c_left = match point_cols(&t, "X_line_Left", "Y_line_Left") {
-            Some(c) => c,
-            None => point_cols(&t, "Xlbottom_intercept", "Ylbottom_intercept")
-                .map(Ok)
-                .unwrap_or_else(|| need("X_line_Left", "Y_line_Left"))?,
+        // The line columns, or (only when asked for) the bottom intercepts in their place.
+        let line_or_bottom = |x: &str, y: &str, bx: &str, by: &str| {
+            if let Some(c) = point_cols(&t, x, y) {
+                return Ok(c);
+            }
+            match point_cols(&t, bx, by) {
+                Some(c) if opts.bottom_intercepts => Ok(c),
+                Some(_) => Err(DataError::Syntax {
+                    path: file.clone(),
+                    line: 1,
+                    msg: format!(
+                        "missing column `{}`; the file has the bottom-intercept columns {bx}, {by}: \
+                         to read the point from them, pass --bottom-intercepts \
+                         (ReadOptions::bottom_intercepts)",
+                        if t.col(x).is_none() { x } else { y }
+                    ),
+                }),
+                None => need(x, y),
+            }
         };
-        let c_right = match point_cols(&t, "X_line_Right", "Y_line_Right") {
-            Some(c) => c,
-            None => point_cols(&t, "Xrbottom_intercept", "Yrbottom_intercept")
-                .map(Ok)
-                .unwrap_or_else(|| need("X_line_Right", "Y_line_Right"))?,
-        };
+        let c_left = line_or_bottom(
+            "X_line_Left",
+            "Y_line_Left",
+            "Xlbottom_intercept",
+            "Ylbottom_intercept",
+        )?;
+        let c_right = line_or_bottom(
+            "X_line_Right",
+            "Y_line_Right",
+            "Xrbottom_intercept",
+            "Yrbottom_intercept",
+        )?;
         // Collections to search when a row names only a file.
         let mut search: Vec<usize> = (0..manifest.len())
             .filter(|&i| manifest[i].role == role)

@@ -11,23 +11,149 @@ pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB).
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// Decodes a JPEG or PNG file to 8-bit RGB.
+/// The most pixels an image may have (about 400 MB as RGB): larger headers are refused before
+/// anything is allocated, so a corrupt size field cannot exhaust memory.
+pub const MAX_PIXELS: u64 = 1 << 27;
+
+/// Decodes a JPEG or PNG file to 8-bit RGB; a truncated or damaged file is an error naming it
+/// (see [`decode_bytes`] for the checks).
 pub fn decode(path: &Path) -> Result<RgbImage, DataError> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    decode_bytes(&bytes, path)
+}
+
+/// Decodes JPEG or PNG bytes to 8-bit RGB; `path` names the file in errors.
+///
+/// A truncated or partly corrupt file is refused, not decoded with a grey lower half: the
+/// file must end with its end marker (JPEG `FFD9`, PNG `IEND`), a JPEG is decoded in
+/// zune-jpeg's strict mode (a scan that ends before all its MCUs, a marker inside the
+/// entropy-coded data and bad Huffman codes are errors there, warnings otherwise), and a PNG's
+/// chunk CRCs and zlib stream are checked by the png decoder. What cannot be detected is in
+/// docs/data.md.
+pub fn decode_bytes(bytes: &[u8], path: &Path) -> Result<RgbImage, DataError> {
     let corrupt = |msg: String| DataError::CorruptImage {
         image: path.to_path_buf(),
         origin: None,
         msg,
     };
-    let r = image::ImageReader::open(path)
-        .map_err(|e| DataError::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| DataError::io(path, e))?;
-    if r.format().is_none() {
-        return Err(corrupt("unknown image format".into()));
+    match check_structure(bytes) {
+        Ok(ImageKind::Jpeg) => decode_jpeg(bytes).map_err(corrupt),
+        Ok(ImageKind::Png) => {
+            let mut r = image::ImageReader::with_format(
+                std::io::Cursor::new(bytes),
+                image::ImageFormat::Png,
+            );
+            let mut limits = image::Limits::default();
+            limits.max_alloc = Some(MAX_PIXELS * 8);
+            r.limits(limits);
+            let img = r.decode().map_err(|e| corrupt(e.to_string()))?;
+            Ok(img.to_rgb8())
+        }
+        Err(msg) => Err(corrupt(msg)),
     }
-    r.decode()
-        .map(|img| img.to_rgb8())
-        .map_err(|e| corrupt(e.to_string()))
+}
+
+/// The two formats furrow reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageKind {
+    /// JPEG (`FFD8` ... `FFD9`).
+    Jpeg,
+    /// PNG (signature ... `IEND` chunk).
+    Png,
+}
+
+/// Zero bytes tolerated after a JPEG's `FFD9` (some writers pad files).
+const MAX_JPEG_PADDING: usize = 4000;
+
+/// The 12 bytes of a PNG's closing `IEND` chunk (length 0, type, CRC).
+const PNG_IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
+
+/// The format of `bytes` from its signature, and whether the file is whole: a JPEG must end
+/// with the end-of-image marker `FFD9` (up to 4,000 zero bytes of padding after it allowed), a PNG with its `IEND`
+/// chunk. Cheap enough for the header check of every image; the message says what is wrong.
+pub fn check_structure(bytes: &[u8]) -> Result<ImageKind, String> {
+    if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        let pad = bytes
+            .iter()
+            .rev()
+            .take(MAX_JPEG_PADDING)
+            .take_while(|&&b| b == 0)
+            .count();
+        let end = bytes.len() - pad;
+        if !bytes[..end].ends_with(&[0xFF, 0xD9]) {
+            return Err(format!(
+                "truncated JPEG: the file ({} bytes) does not end with the end-of-image marker FFD9",
+                bytes.len()
+            ));
+        }
+        Ok(ImageKind::Jpeg)
+    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+        if !bytes.ends_with(&PNG_IEND) {
+            return Err(format!(
+                "truncated PNG: the file ({} bytes) does not end with an IEND chunk",
+                bytes.len()
+            ));
+        }
+        Ok(ImageKind::Png)
+    } else if bytes.is_empty() {
+        Err("empty file".into())
+    } else {
+        Err("unknown image format (furrow reads JPEG and PNG)".into())
+    }
+}
+
+/// Reads the first and last bytes of an image file and runs [`check_structure`] on them
+/// (without reading the middle): the fast check behind `ImageCheck::Header`.
+pub fn check_file_ends(path: &Path) -> Result<ImageKind, DataError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let io = |e| DataError::io(path, e);
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut head = [0u8; 8];
+    let n = f.read(&mut head).map_err(io)?;
+    // Enough of the tail to skip a little zero padding after a JPEG's FFD9.
+    let tail_len = len.min(MAX_JPEG_PADDING as u64 + 96);
+    let mut tail = vec![0u8; tail_len as usize];
+    f.seek(SeekFrom::Start(len - tail_len)).map_err(io)?;
+    f.read_exact(&mut tail).map_err(io)?;
+    let mut probe = head[..n].to_vec();
+    if len > n as u64 {
+        // Whole head + tail stand for the file: only its two ends are looked at.
+        probe.extend_from_slice(&tail[tail_len.saturating_sub(len - n as u64) as usize..]);
+    }
+    check_structure(&probe).map_err(|msg| DataError::CorruptImage {
+        image: path.to_path_buf(),
+        origin: None,
+        msg,
+    })
+}
+
+fn decode_jpeg(bytes: &[u8]) -> Result<RgbImage, String> {
+    use zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions};
+    let options = DecoderOptions::default()
+        .jpeg_set_out_colorspace(ColorSpace::RGB)
+        .set_strict_mode(true);
+    let mut d = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    d.decode_headers().map_err(|e| e.to_string())?;
+    let info = d.info().ok_or("no JPEG header")?;
+    let (w, h) = (u32::from(info.width), u32::from(info.height));
+    if u64::from(w) * u64::from(h) > MAX_PIXELS {
+        return Err(format!(
+            "{w}x{h} pixels is more than furrow decodes ({MAX_PIXELS})"
+        ));
+    }
+    let px = d.decode().map_err(|e| e.to_string())?;
+    let n = w as usize * h as usize;
+    match d.output_colorspace() {
+        Some(ColorSpace::RGB) if px.len() == n * 3 => {}
+        other => {
+            return Err(format!(
+                "decoded {} bytes in {other:?} for {w}x{h} pixels, expected RGB",
+                px.len()
+            ))
+        }
+    }
+    RgbImage::from_raw(w, h, px).ok_or_else(|| "decoded buffer has the wrong size".into())
 }
 
 /// Per-output-pixel source spans and weights of an area filter along one axis.

@@ -162,6 +162,10 @@ pub struct ReadOptions {
     pub input_size: (u32, u32),
     /// How image files are checked.
     pub check: ImageCheck,
+    /// Read a v2 file's left/right points from its bottom-intercept columns where it has no
+    /// `X_line_*`/`Y_line_*` columns (the authors' validation files); without it that is a
+    /// missing-column error, never a silent switch.
+    pub bottom_intercepts: bool,
 }
 
 impl Default for ReadOptions {
@@ -170,6 +174,7 @@ impl Default for ReadOptions {
             skip_bad_rows: false,
             input_size: INPUT_SIZE,
             check: ImageCheck::Header,
+            bottom_intercepts: false,
         }
     }
 }

@@ -102,14 +102,22 @@ impl TensorFile {
             path: path.clone(),
             source,
         })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses and validates the bytes of a safetensors file; `path` names it in errors. Every
+    /// tensor's byte range must lie inside the file (an error names the tensor otherwise).
+    pub fn from_bytes(bytes: &[u8], path: PathBuf) -> Result<Self> {
         let fmt = |msg: String| Error::Format {
             path: path.clone(),
             msg,
         };
-        let st = SafeTensors::deserialize(&bytes)
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| match past_end(bytes) {
+            Some(m) => fmt(m),
+            None => fmt(format!("bad header: {e}")),
+        })?;
+        let st = SafeTensors::deserialize(bytes)
             .map_err(|e| fmt(format!("not a valid safetensors file: {e}")))?;
-        let (_, meta) =
-            SafeTensors::read_metadata(&bytes).map_err(|e| fmt(format!("bad header: {e}")))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
             let shape = view.shape().to_vec();
@@ -202,6 +210,30 @@ impl TensorFile {
         Tensor::from_vec(v, &t.shape)
     }
 
+    /// As [`TensorFile::tensor`], and every value must be finite: weights and statistics with a
+    /// NaN or an infinity (or an f64 too large for `T`) are refused, naming the tensor.
+    pub fn finite_tensor<T: Float>(
+        &self,
+        name: &str,
+        shape: Option<&[usize]>,
+        allow_cast: bool,
+    ) -> Result<Tensor<T>> {
+        let t = self.tensor::<T>(name, shape, allow_cast)?;
+        let data = t.data();
+        let bad = data.iter().filter(|v| !v.to_f64().is_finite()).count();
+        if let Some(i) = data.iter().position(|v| !v.to_f64().is_finite()) {
+            return Err(Error::Format {
+                path: self.path.clone(),
+                msg: format!(
+                    "tensor `{name}` has {bad} non-finite value(s) (the first, at flat index {i}, \
+                     is {}): weights must be finite numbers",
+                    data[i].to_f64()
+                ),
+            });
+        }
+        Ok(t)
+    }
+
     /// A metadata value parsed as a number, with an error naming the key.
     pub fn meta_usize(&self, key: &str) -> Result<usize> {
         let v = self.metadata.get(key).ok_or_else(|| Error::Format {
@@ -213,6 +245,33 @@ impl TensorFile {
             msg: format!("metadata `{key}` = {v:?} is not a number"),
         })
     }
+}
+
+/// Which tensor's byte range reaches past the end of the file, read from the JSON header
+/// (the safetensors crate's own error for this names no tensor).
+fn past_end(bytes: &[u8]) -> Option<String> {
+    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header = bytes.get(8..8usize.checked_add(n)?)?;
+    let data_len = bytes.len() - 8 - n;
+    let v: serde_json::Value = serde_json::from_slice(header).ok()?;
+    let mut worst: Option<(&str, u64, u64)> = None;
+    for (name, info) in v.as_object()? {
+        let off = info.get("data_offsets").and_then(|o| o.as_array());
+        let (Some(s), Some(e)) = (
+            off.and_then(|o| o.first()?.as_u64()),
+            off.and_then(|o| o.get(1)?.as_u64()),
+        ) else {
+            continue;
+        };
+        if e > data_len as u64 && worst.is_none_or(|w| e > w.2) {
+            worst = Some((name, s, e));
+        }
+    }
+    let (name, s, e) = worst?;
+    Some(format!(
+        "tensor `{name}` has data offsets [{s}, {e}) but the file holds only {data_len} bytes of \
+         tensor data (truncated, or a bad header)"
+    ))
 }
 
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one.

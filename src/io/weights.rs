@@ -102,7 +102,10 @@ pub fn load_checkpoint<T: Float>(
             continue;
         }
         if name.starts_with(LEARNER_PREFIX) {
-            extra.insert(name.clone(), file.tensor::<T>(name, None, allow_cast)?);
+            extra.insert(
+                name.clone(),
+                file.finite_tensor::<T>(name, None, allow_cast)?,
+            );
         } else {
             unexpected.push(name.clone());
         }
@@ -140,17 +143,17 @@ fn take_model<T: Float>(
     let mut used = BTreeSet::new();
     let mut params = ParamMap::default();
     for spec in net.param_specs().into_iter().filter(|s| select(&s.name)) {
-        let t = file.tensor::<T>(&spec.name, Some(&spec.shape), allow_cast)?;
+        let t = file.finite_tensor::<T>(&spec.name, Some(&spec.shape), allow_cast)?;
         params.insert(spec.name.clone(), t.requires_grad_());
         used.insert(spec.name);
     }
     let mut bn = BnState::default();
     for (layer, c) in net.bn_layers().into_iter().filter(|(l, _)| select(l)) {
         let mean = file
-            .tensor::<T>(&format!("{layer}.running_mean"), Some(&[c]), allow_cast)?
+            .finite_tensor::<T>(&format!("{layer}.running_mean"), Some(&[c]), allow_cast)?
             .to_vec();
         let var = file
-            .tensor::<T>(&format!("{layer}.running_var"), Some(&[c]), allow_cast)?
+            .finite_tensor::<T>(&format!("{layer}.running_var"), Some(&[c]), allow_cast)?
             .to_vec();
         let nbt_name = format!("{layer}.num_batches_tracked");
         let num_batches_tracked = match file.tensors.get(&nbt_name) {

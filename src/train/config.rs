@@ -233,6 +233,12 @@ pub struct TrainConfig {
     pub probe_order_every: usize,
     /// A torchvision ResNet-18 encoder to start from (empty: random init).
     pub encoder: String,
+    /// How the dataset is read, not part of the recipe (never written to config.txt):
+    /// skip bad rows and images, reporting each (`--skip-bad-rows`).
+    pub skip_bad_rows: bool,
+    /// Read v2 files without line columns from their bottom intercepts (`--bottom-intercepts`);
+    /// also not part of the recipe.
+    pub bottom_intercepts: bool,
 }
 
 impl TrainConfig {
@@ -269,6 +275,8 @@ impl TrainConfig {
             val_every: 500,
             probe_order_every: 0,
             encoder: String::new(),
+            skip_bad_rows: false,
+            bottom_intercepts: false,
         };
         if method == Method::Maml {
             // Finn 2017: one fixed rate, last-step loss, always second order, constant beta.

@@ -34,15 +34,30 @@ pub enum Need {
 pub fn open_index(dir: &Path, config: &TrainConfig) -> Result<DatasetIndex> {
     let opts = ReadOptions {
         input_size: (config.input_w as u32, config.input_h as u32),
+        skip_bad_rows: config.skip_bad_rows,
+        bottom_intercepts: config.bottom_intercepts,
         ..ReadOptions::default()
     };
-    DatasetIndex::open(dir, &opts).map_err(|e| {
+    let index = DatasetIndex::open(dir, &opts).map_err(|e| {
         Error::Invalid(format!(
-            "the dataset in {} has a problem (run `furrow inspect {}` for the full report): {e}",
+            "the dataset in {} has a problem (run `furrow inspect {}` for the full report; \
+             --skip-bad-rows skips bad rows and images): {e}",
             dir.display(),
             dir.display()
         ))
-    })
+    })?;
+    if !index.problems.is_empty() {
+        // Skipped with --skip-bad-rows: say how many and where, never silently.
+        eprintln!(
+            "warning: {} bad row(s) or image(s) skipped in {} (--skip-bad-rows):",
+            index.problems.len(),
+            dir.display()
+        );
+        for p in &index.problems {
+            eprintln!("  skipped [{}] {p}", p.kind());
+        }
+    }
+    Ok(index)
 }
 
 /// Resolves the recipe's split (built-in, or from its split file).

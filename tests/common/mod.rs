@@ -47,10 +47,20 @@ pub fn edit(path: &Path, from: &str, to: &str) {
     std::fs::write(path, s.replacen(from, to, 1)).unwrap();
 }
 
-/// Runs `furrow inspect DIR` and returns (exit success, stdout + stderr).
+/// The read options of these tests: the defaults, and the v2 fixture's validation file (the
+/// authors' format, bottom intercepts only) read from its bottom-intercept columns.
+pub fn read_opts() -> furrow::data::ReadOptions {
+    furrow::data::ReadOptions {
+        bottom_intercepts: true,
+        ..furrow::data::ReadOptions::default()
+    }
+}
+
+/// Runs `furrow inspect --bottom-intercepts DIR` and returns (exit success, stdout + stderr).
 pub fn inspect(dir: &Path) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_furrow"))
         .arg("inspect")
+        .arg("--bottom-intercepts")
         .arg(dir)
         .output()
         .unwrap();
