@@ -188,3 +188,16 @@ macro_rules! impl_float {
 
 impl_float!(f32, DType::F32, matrixmultiply::sgemm);
 impl_float!(f64, DType::F64, matrixmultiply::dgemm);
+/// `s` as f32 (the shifted path runs only when `T` is f32, see [`shifted_ok`]).
+pub(crate) fn as_f32<T: Float>(s: &[T]) -> &[f32] {
+    assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
+    // SAFETY: T is f32 (checked above).
+    unsafe { &*(s as *const [T] as *const [f32]) }
+}
+
+/// `s` as mutable f32 (see [`as_f32`]).
+pub(crate) fn as_f32_mut<T: Float>(s: &mut [T]) -> &mut [f32] {
+    assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
+    // SAFETY: T is f32 (checked above).
+    unsafe { &mut *(s as *mut [T] as *mut [f32]) }
+}

@@ -36,7 +36,7 @@ pub fn gemm<T: Float>(
         // SAFETY: T is f32 (checked by TypeId), so the casts are identities; sizes were checked;
         // AVX-512 availability was detected at run time.
         unsafe {
-            crate::gemm_avx512::sgemm(
+            crate::gemm_avx512::product::sgemm(
                 m,
                 k,
                 n,

@@ -48,16 +48,20 @@
 #![warn(missing_docs)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
+pub mod algo;
 pub mod aligned;
 pub mod conv;
 pub mod cpu;
 pub mod float;
 pub mod gemm;
 mod gemm_avx512;
+pub mod geom;
+mod im2col;
 pub mod norm;
 pub mod plan;
 pub mod pool;
 pub mod resize;
+mod rows;
 mod scratch;
 mod shift_gemm;
 mod shift_gemm_t;

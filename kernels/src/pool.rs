@@ -114,7 +114,7 @@ pub fn max_pool2d_forward<T: Float>(x: &[T], g: &Pool2dGeom, y: &mut [T], indice
         .collect();
     // Per window column dx, the outputs whose input column `ox*stride + dx - pad` is inside.
     let xr: Vec<(usize, usize)> = (0..g.k)
-        .map(|dx| crate::conv::valid_range(ow, g.w, g.stride, dx, g.pad))
+        .map(|dx| crate::geom::valid_range(ow, g.w, g.stride, dx, g.pad))
         .collect();
     // Stride-2 f32 windows (the network's 3x3/2 pool) sweep 16 outputs per AVX-512 step, or
     // 8 per AVX2 one.

@@ -17,7 +17,8 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use crate::gemm_avx512::{prepack_a, PackedA, ShiftView, KC, MC, MR};
+use crate::gemm_avx512::pack::{prepack_a, PackedA};
+use crate::gemm_avx512::{ShiftView, KC, MC, MR};
 use crate::scratch;
 use rayon::prelude::*;
 

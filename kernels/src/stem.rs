@@ -26,7 +26,7 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use crate::conv::Conv2dGeom;
+use crate::geom::Conv2dGeom;
 use crate::scratch;
 use crate::shift_gemm_t::WeightSrc;
 use crate::simd::Level;
@@ -248,7 +248,7 @@ unsafe fn split_phases(
                         break;
                     }
                     let row = i * pl.pitch;
-                    crate::conv::split_row2_avx2(
+                    crate::rows::split_row2_avx2(
                         img[iy * g.w..].as_ptr(),
                         g.w,
                         g.pad,

@@ -1,4 +1,5 @@
-//! The crate's layout rules, checked on its sources: every x86-64 intrinsic sits behind
+//! The crate's layout rules, checked on its sources: no import cycle among its files, none
+//! over 1,000 lines, every x86-64 intrinsic behind
 //! `#[cfg(target_arch = "x86_64")]` (so the crate compiles on aarch64, which this machine
 //! cannot build for), and every `unsafe fn` has a `# Safety` section.
 
@@ -173,4 +174,210 @@ fn every_unsafe_fn_has_a_safety_section() {
         "unsafe fns without `# Safety`:\n{}",
         bad.join("\n")
     );
+}
+
+/// The code of a file that the module graph counts: comments dropped, and an inline
+/// `#[cfg(test)] mod tests { .. }` cut off (tests may reach anywhere).
+fn graph_code(text: &str) -> String {
+    let mut out = String::new();
+    let lines: Vec<&str> = text.lines().collect();
+    for (i, l) in lines.iter().enumerate() {
+        if l.starts_with("#[cfg(test)]")
+            && lines
+                .get(i + 1)
+                .is_some_and(|n| n.ends_with("mod tests {") && !n.starts_with(' '))
+        {
+            break;
+        }
+        out.push_str(code(l));
+        out.push('\n');
+    }
+    out
+}
+
+/// Paths `a::b::c` following `prefix` (`crate::` or `super::`) in `code`.
+fn paths_after<'a>(code: &'a str, prefix: &str) -> Vec<&'a str> {
+    let mut v = Vec::new();
+    let mut rest = code;
+    while let Some(i) = rest.find(prefix) {
+        let before = rest[..i].chars().last();
+        let start = i + prefix.len();
+        let tail = &rest[start..];
+        let end = tail
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == ':'))
+            .unwrap_or(tail.len());
+        if !before.is_some_and(|c| c.is_ascii_alphanumeric() || c == '_') {
+            v.push(tail[..end].trim_end_matches(':'));
+        }
+        rest = &tail[end..];
+    }
+    v
+}
+
+/// The file-level module graph: for each source file's module, the other modules its
+/// (non-test) code names through `crate::` or `super::` paths (resolved to the longest
+/// module prefix that is a file of its own).
+fn module_graph() -> std::collections::BTreeMap<String, std::collections::BTreeSet<String>> {
+    let files = sources();
+    let mods: std::collections::BTreeSet<String> = files.iter().map(|p| module_of(p)).collect();
+    let resolve = |path: &str| -> Option<String> {
+        let parts: Vec<&str> = path.split("::").filter(|s| !s.is_empty()).collect();
+        (1..=parts.len())
+            .rev()
+            .map(|n| parts[..n].join("::"))
+            .find(|m| mods.contains(m))
+    };
+    let mut g = std::collections::BTreeMap::new();
+    for p in &files {
+        let m = module_of(p);
+        let code = graph_code(&std::fs::read_to_string(p).unwrap());
+        // `super` of `a::b` (file a/b.rs or a/b/mod.rs) is `a`.
+        let parent: Vec<&str> = m.split("::").filter(|s| !s.is_empty()).collect();
+        let parent = parent[..parent.len().saturating_sub(1)].join("::");
+        let mut deps = std::collections::BTreeSet::new();
+        let mut add = |target: Option<String>| {
+            if let Some(t) = target {
+                // A module naming itself is no edge out (its parent is: a child file using
+                // its `mod.rs`'s items depends on them).
+                if t != m {
+                    deps.insert(t);
+                }
+            }
+        };
+        for path in paths_after(&code, "crate::") {
+            add(resolve(path));
+        }
+        for path in paths_after(&code, "self::") {
+            add(resolve(&format!("{m}::{path}")));
+        }
+        // `use child::item;` in a `mod.rs` (or lib.rs): a path relative to the module.
+        for l in code.lines() {
+            let t = l.trim_start();
+            let t = t
+                .strip_prefix("pub(crate) use ")
+                .or_else(|| t.strip_prefix("pub use "))
+                .or_else(|| t.strip_prefix("use "));
+            if let Some(first) = t.and_then(|t| t.split("::").next()) {
+                let child = if m.is_empty() {
+                    first.to_owned()
+                } else {
+                    format!("{m}::{first}")
+                };
+                if mods.contains(&child) {
+                    add(Some(child));
+                }
+            }
+        }
+        for path in paths_after(&code, "super::") {
+            let full = if parent.is_empty() {
+                path.to_owned()
+            } else {
+                format!("{parent}::{path}")
+            };
+            add(resolve(&full));
+        }
+        g.insert(m, deps);
+    }
+    g
+}
+
+/// A cycle of the graph, if it has one (depth-first search).
+fn find_cycle(
+    g: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+) -> Option<Vec<String>> {
+    fn visit(
+        v: &str,
+        g: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+        state: &mut std::collections::BTreeMap<String, u8>,
+        stack: &mut Vec<String>,
+    ) -> Option<Vec<String>> {
+        state.insert(v.to_owned(), 1);
+        stack.push(v.to_owned());
+        for w in g.get(v).into_iter().flatten() {
+            match state.get(w.as_str()).copied().unwrap_or(0) {
+                1 => {
+                    let i = stack.iter().position(|s| s == w).unwrap();
+                    let mut c = stack[i..].to_vec();
+                    c.push(w.clone());
+                    return Some(c);
+                }
+                0 => {
+                    if let Some(c) = visit(w, g, state, stack) {
+                        return Some(c);
+                    }
+                }
+                _ => {}
+            }
+        }
+        stack.pop();
+        state.insert(v.to_owned(), 2);
+        None
+    }
+    let mut state = std::collections::BTreeMap::new();
+    for v in g.keys() {
+        if state.get(v.as_str()).copied().unwrap_or(0) == 0 {
+            if let Some(c) = visit(v, g, &mut state, &mut Vec::new()) {
+                return Some(c);
+            }
+        }
+    }
+    None
+}
+
+/// No import cycle among the crate's files: the leaf modules (geometry, row copies, im2col,
+/// the gemm micro-kernels) sit below the algorithm modules, the planner above them and the
+/// public convolution calls (`conv`) on top. Prints the graph.
+#[test]
+fn the_module_graph_has_no_cycle() {
+    use std::io::Write;
+    let g = module_graph();
+    let mut text = String::new();
+    for (m, deps) in &g {
+        let deps: Vec<&str> = deps.iter().map(String::as_str).collect();
+        text += &format!(
+            "MODULES: {} -> {}\n",
+            if m.is_empty() { "lib" } else { m },
+            deps.join(" ")
+        );
+    }
+    let _ = std::io::stderr().lock().write_all(text.as_bytes());
+    // The graph sees the edges that matter.
+    assert!(
+        g["conv"].contains("plan") && g["conv"].contains("conv::forward"),
+        "{text}"
+    );
+    assert!(g["winograd::forward"].contains("winograd"), "{text}");
+    assert!(g["plan"].contains("conv::forward"), "{text}");
+    let cycle = find_cycle(&g);
+    assert!(
+        cycle.is_none(),
+        "import cycle: {}",
+        cycle.unwrap().join(" -> ")
+    );
+}
+
+/// A cycle is found where there is one (the check can fail).
+#[test]
+fn the_cycle_check_finds_a_cycle() {
+    let mut g = std::collections::BTreeMap::new();
+    let set = |v: &[&str]| v.iter().map(|s| s.to_string()).collect();
+    g.insert("a".to_owned(), set(&["b"]));
+    g.insert("b".to_owned(), set(&["c"]));
+    g.insert("c".to_owned(), set(&["a"]));
+    assert_eq!(find_cycle(&g).map(|c| c.len()), Some(4));
+    g.insert("c".to_owned(), set(&[]));
+    assert_eq!(find_cycle(&g), None);
+}
+
+/// No source file is over 1,000 lines.
+#[test]
+fn no_file_is_over_1000_lines() {
+    let long: Vec<String> = sources()
+        .iter()
+        .filter_map(|p| {
+            let n = std::fs::read_to_string(p).unwrap().lines().count();
+            (n > 1000).then(|| format!("{}: {n} lines", p.display()))
+        })
+        .collect();
+    assert!(long.is_empty(), "{}", long.join("\n"));
 }

@@ -3,8 +3,9 @@
 //! deterministic and computes what earlier versions computed. The A/B measurements behind each
 //! threshold are in docs/kernels.md ("Tuning history in brief") and in git history.
 
-use super::Algo;
-use crate::conv::{self, Conv2dGeom, ConvDirection};
+use super::fits;
+use crate::algo::Algo;
+use crate::geom::{Conv2dGeom, ConvDirection};
 use crate::simd::Level;
 use crate::Float;
 
@@ -58,7 +59,7 @@ fn channel_forward(g: &Conv2dGeom, level: Level) -> Algo {
 /// A forward `g` on a gemm: AVX-512 over the shifted copy (in place with few rows), else
 /// im2col.
 fn gemm_forward<T: Float>(g: &Conv2dGeom) -> Algo {
-    if conv::fast_f32::<T>() && !g.is_pointwise() && g.k_len() > 0 {
+    if crate::conv::common::fast_f32::<T>() && !g.is_pointwise() && g.k_len() > 0 {
         if in_place_ok(g) {
             Algo::ShiftedInPlace
         } else {
@@ -76,13 +77,13 @@ fn input<T: Float>(g: &Conv2dGeom) -> Algo {
     if channel_level::<T>().is_some_and(|l| winograd_s2_input_gradient_ok(g, l)) {
         return Algo::WinogradS2Input;
     }
-    let gt = conv::flipped_geometry(g);
-    if let Some(level) =
-        channel_level::<T>().filter(|_| conv::is_flippable(g) && channel_vectors_ok(&gt, true))
+    let gt = crate::geom::flipped_geometry(g);
+    if let Some(level) = channel_level::<T>()
+        .filter(|_| crate::geom::is_flippable(g) && channel_vectors_ok(&gt, true))
     {
         return channel_forward(&gt, level);
     }
-    if conv::is_flippable(g) && g.h * g.w >= FLIP_MIN_PIXELS {
+    if crate::geom::is_flippable(g) && g.h * g.w >= FLIP_MIN_PIXELS {
         return match gemm_forward::<T>(&gt) {
             Algo::ShiftedInPlace => Algo::FlipInPlace,
             Algo::ShiftedGemm => Algo::FlipShifted,
@@ -94,7 +95,7 @@ fn input<T: Float>(g: &Conv2dGeom) -> Algo {
 
 fn weight<T: Float>(g: &Conv2dGeom) -> Algo {
     let k = g.k_len();
-    if g.is_pointwise() && g.c_out <= conv::FEW_OUTPUTS {
+    if g.is_pointwise() && g.c_out <= crate::conv::weight::FEW_OUTPUTS {
         return Algo::FewOutputs;
     }
     if shifted_ok::<T>(g) && (g.kh * g.kw > 1 || g.c_in >= SHIFTED_POINTWISE_MIN_C_IN) {
@@ -106,7 +107,7 @@ fn weight<T: Float>(g: &Conv2dGeom) -> Algo {
     if let Some(level) = shifted_weight_level::<T>(g) {
         return Algo::ShiftedRows(level);
     }
-    let implicit = conv::fast_f32::<T>() && !g.is_pointwise() && k > 0;
+    let implicit = crate::conv::common::fast_f32::<T>() && !g.is_pointwise() && k > 0;
     if !implicit && chunked_weight_gradient_ok(g) {
         return Algo::Chunked;
     }
@@ -123,7 +124,8 @@ const SHIFT_MAX_WIDEN: usize = 1060;
 
 /// True when the AVX-512 weight gradient of `g` may take the shifted rows (f32, wide maps).
 pub(crate) fn shifted_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    conv::fast_f32::<T>() && conv::shifted_geometry_ok(g, SHIFT_MAX_WIDEN)
+    crate::conv::common::fast_f32::<T>()
+        && crate::conv::shifted::shifted_geometry_ok(g, SHIFT_MAX_WIDEN)
 }
 
 /// Input channels from which a 1x1 AVX-512 weight gradient takes the shifted rows.
@@ -144,7 +146,7 @@ pub(crate) fn in_place_ok(g: &Conv2dGeom) -> bool {
     (m <= IN_PLACE_MAX_ROWS || (m <= IN_PLACE_WIDE_ROWS.0 && k <= IN_PLACE_WIDE_ROWS.1))
         && g.kh <= 3
         && g.kw <= 3
-        && conv::phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
+        && crate::geom::phase_len(g.w, g.pad, g.stride) * 1000 <= g.out_w() * IN_PLACE_MAX_WIDEN
 }
 
 /// True when `g` (3x3, 16-512 output channels; `flipped`: a stride-1 input gradient, any
@@ -163,7 +165,7 @@ pub(crate) fn shifted_weight_level<T: Float>(g: &Conv2dGeom) -> Option<Level> {
     channel_level::<T>().filter(|&level| {
         level == Level::Avx2Fma
             && (g.kh * g.kw > 1 || strided_pointwise_weight_gradient_ok(g))
-            && conv::shifted_geometry_ok(g, avx2_weight_max_widen(g))
+            && crate::conv::shifted::shifted_geometry_ok(g, avx2_weight_max_widen(g))
     })
 }
 
@@ -211,10 +213,10 @@ const PHASED_MIN_COLUMNS: usize = 32;
 
 /// True when `g`'s input gradient takes the AVX-512 phased path.
 pub(crate) fn phased_ok<T: Float>(g: &Conv2dGeom) -> bool {
-    if !conv::fast_f32::<T>() || g.c_in < PHASED_MIN_C_IN || !phased_fits(g) {
+    if !crate::conv::common::fast_f32::<T>() || g.c_in < PHASED_MIN_C_IN || !phased_fits(g) {
         return false;
     }
-    let (_, _, _, wg) = conv::phased_dims(g);
+    let (_, _, _, wg) = crate::geom::phased_dims(g);
     let valid = narrowest_phase(g);
     valid >= PHASED_MIN_COLUMNS && wg * 1000 <= valid * PHASED_MAX_WIDEN
 }
@@ -232,7 +234,7 @@ pub(crate) fn phased_fits(g: &Conv2dGeom) -> bool {
 
 /// The narrowest valid row (columns) of a phase with taps.
 fn narrowest_phase(g: &Conv2dGeom) -> usize {
-    conv::Phase::all(g)
+    crate::geom::Phase::all(g)
         .iter()
         .filter(|p| p.taps_y * p.taps_x > 0)
         .map(|p| p.qx.1 - p.qx.0)
@@ -277,7 +279,7 @@ pub(crate) fn winograd_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     cfg!(target_arch = "x86_64")
         && level == Level::Avx2Fma
-        && super::winograd_fits(g)
+        && fits::winograd_fits(g)
         && (tile_split(tiles, g.stride) || panel_split(tiles, g.c_out, g.stride))
 }
 
@@ -300,7 +302,7 @@ fn winograd_s2_input_gradient_ok(g: &Conv2dGeom, level: Level) -> bool {
     let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
     cfg!(target_arch = "x86_64")
         && level == Level::Avx2Fma
-        && super::winograd_s2_input_fits(g)
+        && fits::winograd_s2_input_fits(g)
         && tile_split(tiles, 2)
 }
 
@@ -319,7 +321,7 @@ const POSITIONS_PAIRS: std::ops::RangeInclusive<usize> = 32 * 1024..=768 * 256;
 
 /// The Winograd weight-gradient plan of `g` at `level`, if the rule takes one.
 fn winograd_weight_products(g: &Conv2dGeom, level: Level) -> Option<Algo> {
-    if !winograd_ok(g, level) || !super::winograd_weight_fits(g) {
+    if !winograd_ok(g, level) || !fits::winograd_weight_fits(g) {
         return None;
     }
     let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);

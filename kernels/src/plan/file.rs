@@ -11,8 +11,8 @@
 //! thread count; a file with another key (a `FURROW_PLAN` shared between machines) is
 //! ignored with a warning, as is a malformed one.
 
-use super::{direction_name, Algo};
-use crate::conv::{Conv2dGeom, ConvDirection};
+use crate::algo::{direction_name, Algo};
+use crate::geom::{Conv2dGeom, ConvDirection};
 use crate::simd::Level;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

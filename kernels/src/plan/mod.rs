@@ -12,7 +12,7 @@
 //! # `FURROW_TUNE` and `FURROW_PLAN`
 //!
 //! - `FURROW_TUNE=0`: no timing and no plan file; every call takes the built-in rule
-//!   ([`builtin`]), the hand-tuned choice of the kernels before the planner, deterministic.
+//!   (`plan/builtin.rs`), the hand-tuned choice of the kernels before the planner, deterministic.
 //!   f64 calls (gradient checks) always take it. The kernels crate's own tests default to it
 //!   (a test of the planner times explicitly).
 //! - unset or `1`: measure on first use, read and write the plan file.
@@ -32,8 +32,9 @@
 
 pub(crate) mod builtin;
 mod file;
+mod fits;
 
-use crate::conv::{Conv2dGeom, ConvDirection};
+use crate::geom::{Conv2dGeom, ConvDirection};
 use crate::simd::Level;
 use crate::Float;
 use std::collections::HashMap;
@@ -41,195 +42,10 @@ use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
-pub(crate) use builtin::builtin;
-pub use file::{default_plan_path, PlanFile};
-
-/// An algorithm a convolution call can run by. In the input-gradient direction the
-/// channel-vector and Winograd forms run on the flipped kernel over `gy` (a stride-1 input
-/// gradient is a forward convolution).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Algo {
-    /// Explicit im2col and the gemm (`matrixmultiply`, or the AVX-512 kernel for f32).
-    Im2colGemm,
-    /// AVX-512 gemm packing the exact view of a zero-padded, phase-split copy.
-    ShiftedGemm,
-    /// AVX-512 product reading the shifted copy in place (`shift_gemm`).
-    ShiftedInPlace,
-    /// The channel-vector product (`shift_gemm_t`) at a level: output channels along vectors.
-    ChannelVectors(Level),
-    /// Winograd F(2x2, 3x3), tiles split among the threads (stride 1 or 2).
-    WinogradTiles,
-    /// Winograd F(2x2, 3x3), output channels split among the threads (stride 1).
-    WinogradPanels,
-    /// The 7x7 stride-2 stem kernel with output pixels along the vectors (AVX2).
-    Stem,
-    /// Input gradient: gemm `w^T gy`, then col2im.
-    Col2im,
-    /// Strided input gradient: one AVX-512 stride-1 product per phase.
-    Phased,
-    /// Stride-2 input gradient by the transposed stride-2 Winograd (AVX2).
-    WinogradS2Input,
-    /// Stride-1 input gradient: a flipped weight copy, then im2col + gemm.
-    FlipIm2col,
-    /// Stride-1 input gradient: a flipped weight copy, then the shifted gemm.
-    FlipShifted,
-    /// Stride-1 input gradient: a flipped weight copy, then the in-place shifted product.
-    FlipInPlace,
-    /// 1x1 weight gradient with few outputs: dot products.
-    FewOutputs,
-    /// Weight gradient: row-pointer products over the shifted copy at a level.
-    ShiftedRows(Level),
-    /// Winograd weight gradient, all tiles at once, channel groups split (no `dU` in memory).
-    WinogradFused,
-    /// Winograd weight gradient, all tiles at once, positions split among the threads.
-    WinogradByPositions,
-    /// Winograd weight gradient, tiles split, products on the tile kernel.
-    WinogradTilesKernel,
-    /// Winograd weight gradient, tiles split, products on `matrixmultiply`.
-    WinogradTilesMatmul,
-    /// Portable weight gradient in pixel chunks per thread (im2col chunks, `matrixmultiply`).
-    Chunked,
-    /// AVX-512 weight gradient over the exact view (stride 1) or implicit im2col (strided).
-    ImplicitGemm,
-}
-
-impl Algo {
-    /// Every algorithm, in the order candidates are listed.
-    pub const ALL: [Algo; 23] = [
-        Algo::Im2colGemm,
-        Algo::ShiftedGemm,
-        Algo::ShiftedInPlace,
-        Algo::ChannelVectors(Level::Avx512),
-        Algo::ChannelVectors(Level::Avx2Fma),
-        Algo::WinogradTiles,
-        Algo::WinogradPanels,
-        Algo::Stem,
-        Algo::Col2im,
-        Algo::Phased,
-        Algo::WinogradS2Input,
-        Algo::FlipIm2col,
-        Algo::FlipShifted,
-        Algo::FlipInPlace,
-        Algo::FewOutputs,
-        Algo::ShiftedRows(Level::Avx512),
-        Algo::ShiftedRows(Level::Avx2Fma),
-        Algo::WinogradFused,
-        Algo::WinogradByPositions,
-        Algo::WinogradTilesKernel,
-        Algo::WinogradTilesMatmul,
-        Algo::Chunked,
-        Algo::ImplicitGemm,
-    ];
-
-    /// The name in plan files and reports, e.g. `winograd_f2x2_tiles`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Algo::Im2colGemm => "im2col_gemm",
-            Algo::ShiftedGemm => "shifted_gemm",
-            Algo::ShiftedInPlace => "shifted_in_place",
-            Algo::ChannelVectors(Level::Avx512) => "channel_vectors_avx512",
-            Algo::ChannelVectors(_) => "channel_vectors_avx2",
-            Algo::WinogradTiles => "winograd_f2x2_tiles",
-            Algo::WinogradPanels => "winograd_f2x2_panels",
-            Algo::Stem => "stem_avx2",
-            Algo::Col2im => "gemm_col2im",
-            Algo::Phased => "phased_shifted",
-            Algo::WinogradS2Input => "winograd_f2x2_s2_input",
-            Algo::FlipIm2col => "flip_im2col_gemm",
-            Algo::FlipShifted => "flip_shifted_gemm",
-            Algo::FlipInPlace => "flip_shifted_in_place",
-            Algo::FewOutputs => "dot_products",
-            Algo::ShiftedRows(Level::Avx512) => "shifted_rows_avx512",
-            Algo::ShiftedRows(_) => "shifted_rows_avx2",
-            Algo::WinogradFused => "winograd_f2x2_fused",
-            Algo::WinogradByPositions => "winograd_f2x2_by_positions",
-            Algo::WinogradTilesKernel => "winograd_f2x2_tiles_kernel",
-            Algo::WinogradTilesMatmul => "winograd_f2x2_tiles_matmul",
-            Algo::Chunked => "chunked_im2col",
-            Algo::ImplicitGemm => "implicit_gemm",
-        }
-    }
-
-    /// The algorithm named `name` ([`Algo::name`]).
-    pub fn from_name(name: &str) -> Option<Algo> {
-        Algo::ALL.into_iter().find(|a| a.name() == name)
-    }
-
-    /// True for the Winograd forms (fewer multiplications than the direct sum, so GFLOP/s
-    /// counted from the direct sum are effective rates, and a larger rounding error).
-    pub fn is_winograd(self) -> bool {
-        self.name().starts_with("winograd")
-    }
-
-    /// True for the plans a channel-vector forward runs (the product, Winograd, the stem).
-    pub(crate) fn is_channel_vector_forward(self) -> bool {
-        matches!(
-            self,
-            Algo::ChannelVectors(_) | Algo::WinogradTiles | Algo::WinogradPanels | Algo::Stem
-        )
-    }
-
-    /// The forward plan of the flipped-copy input gradients.
-    pub(crate) fn flipped_forward(self) -> Option<Algo> {
-        match self {
-            Algo::FlipIm2col => Some(Algo::Im2colGemm),
-            Algo::FlipShifted => Some(Algo::ShiftedGemm),
-            Algo::FlipInPlace => Some(Algo::ShiftedInPlace),
-            _ => None,
-        }
-    }
-}
-
-impl std::fmt::Display for Algo {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// The short name of a direction in plan files and reports: `fwd`, `bwd_input`, `bwd_weight`.
-pub fn direction_name(dir: ConvDirection) -> &'static str {
-    match dir {
-        ConvDirection::Forward => "fwd",
-        ConvDirection::BackwardInput => "bwd_input",
-        ConvDirection::BackwardWeight => "bwd_weight",
-    }
-}
-
-/// True when `g` has work: some input, output, weights and channels (degenerate calls return
-/// before any plan is needed).
-fn has_work(g: &Conv2dGeom) -> bool {
-    g.stride > 0
-        && g.n > 0
-        && g.c_in > 0
-        && g.c_out > 0
-        && g.h + 2 * g.pad >= g.kh
-        && g.w + 2 * g.pad >= g.kw
-        && g.out_h() * g.out_w() > 0
-        && g.k_len() > 0
-}
-
-/// True when Winograd F(2x2, 3x3) forwards can run on `g`: 3x3, padding 1, stride 1 or 2,
-/// at least 16 output channels.
-fn winograd_fits(g: &Conv2dGeom) -> bool {
-    (g.kh, g.kw, g.pad) == (3, 3, 1)
-        && (g.stride == 1 || g.stride == 2)
-        && g.c_out >= 16
-        && g.c_in > 0
-        && g.n * g.out_h() * g.out_w() > 0
-}
-
-/// True when the stride-2 Winograd input gradient can run on `g` (16 input channels).
-fn winograd_s2_input_fits(g: &Conv2dGeom) -> bool {
-    (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)
-        && g.c_in >= 16
-        && g.c_out > 0
-        && g.n * g.h * g.w > 0
-}
-
-/// True when the Winograd weight gradients can run on `g` (stride 1, 16 channels each way).
-fn winograd_weight_fits(g: &Conv2dGeom) -> bool {
-    winograd_fits(g) && g.stride == 1 && g.c_in >= 16
-}
+pub(crate) use self::builtin::builtin;
+pub use self::file::{default_plan_path, PlanFile};
+use self::fits::{has_work, winograd_fits, winograd_s2_input_fits, winograd_weight_fits};
+pub use crate::algo::{direction_name, Algo};
 
 /// The algorithms that can compute the f32 call `g` in direction `dir` at this run's levels
 /// (`FURROW_ISA` caps them), the built-in rule's choice among them. Every one computes the
@@ -287,14 +103,14 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
             if avx2 && winograd_s2_input_fits(g) {
                 v.push(Algo::WinogradS2Input);
             }
-            if crate::conv::is_flippable(g) {
+            if crate::geom::is_flippable(g) {
                 v.push(Algo::FlipIm2col);
-                forward_family(&mut v, &crate::conv::flipped_geometry(g), true);
+                forward_family(&mut v, &crate::geom::flipped_geometry(g), true);
             }
         }
         ConvDirection::BackwardWeight => {
             v.push(Algo::Im2colGemm);
-            if g.is_pointwise() && g.c_out <= crate::conv::FEW_OUTPUTS {
+            if g.is_pointwise() && g.c_out <= crate::conv::weight::FEW_OUTPUTS {
                 v.push(Algo::FewOutputs);
             }
             if not_pw {
@@ -433,14 +249,16 @@ pub(crate) fn run_f32(
     out: &mut [f32],
 ) {
     match dir {
-        ConvDirection::Forward => crate::conv::forward_by(algo, x, w, false, None, g, out),
-        ConvDirection::BackwardInput => crate::conv::backward_input_by(algo, gy, w, g, out),
-        ConvDirection::BackwardWeight => crate::conv::backward_weight_by(algo, x, gy, g, out),
+        ConvDirection::Forward => crate::conv::forward::forward_by(algo, x, w, false, None, g, out),
+        ConvDirection::BackwardInput => crate::conv::input::backward_input_by(algo, gy, w, g, out),
+        ConvDirection::BackwardWeight => {
+            crate::conv::weight::backward_weight_by(algo, x, gy, g, out)
+        }
     }
 }
 
 /// Times every candidate of the f32 call `g` in direction `dir` (a warm-up call, then the
-/// best of up to [`TIMED_CALLS`]; a candidate whose warm-up took over [`CUT_RATIO`] times the
+/// best of up to 3; a candidate whose warm-up took over 3 times the
 /// best so far is not timed further) and returns the timings with the fastest, without
 /// touching the cache or the plan file.
 pub fn measure(g: &Conv2dGeom, dir: ConvDirection) -> Tuned {

@@ -253,7 +253,7 @@ fn report(what: &str, worst: &HashMap<Algo, f64>) {
     v.sort_by_key(|(a, _)| a.name());
     let list: Vec<String> = v.iter().map(|(a, r)| format!("{a} {r:.2}")).collect();
     let line = format!(
-        "ERROR ({what}, {}): max err / (sqrt(k) u sum|ab|): {}\n",
+        "ROUNDING ({what}, {}): max err / (sqrt(k) u sum|ab|): {}\n",
         crate::simd::Level::best(),
         list.join(", ")
     );
