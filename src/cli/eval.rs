@@ -17,6 +17,9 @@ pub struct EvalArgs {
     /// The dataset folder with the test days.
     #[arg(long)]
     pub data: PathBuf,
+    /// How the dataset is read (see `furrow train --help`).
+    #[command(flatten)]
+    pub read: DataReadArgs,
     /// Seeds of the k-shot draw, 1 to 1000 [paper: 3].
     #[arg(long, default_value_t = 3, value_parser = super::checks::int_in(1usize, 1000))]
     pub seeds: usize,
@@ -63,15 +66,31 @@ pub fn checkpoint_of(run: &Path) -> Res<PathBuf> {
     Err(format!("{}: no such run folder or checkpoint", run.display()).into())
 }
 
+/// `--skip-bad-rows` and `--bottom-intercepts` for `furrow eval` (not part of a run's recipe).
+#[derive(clap::Args, Debug, Clone, Copy, Default)]
+pub struct DataReadArgs {
+    /// Skip the dataset's bad rows and images instead of refusing it; each one skipped is
+    /// reported (file and line) on stderr.
+    #[arg(long)]
+    pub skip_bad_rows: bool,
+    /// Read v2 annotation files without X_line_*/Y_line_* columns from their bottom-intercept
+    /// columns (without it, that is a missing-column error).
+    #[arg(long)]
+    pub bottom_intercepts: bool,
+}
+
 /// Evaluates a checkpoint and returns its rows.
 pub fn eval_checkpoint(
     ck: &Path,
     data_dir: &Path,
+    read: DataReadArgs,
     seeds: usize,
     k: Option<usize>,
     seed: u64,
 ) -> Res<(RunState, Vec<EvalRow>)> {
     let mut state = RunState::load(ck)?;
+    state.config.skip_bad_rows = read.skip_bad_rows;
+    state.config.bottom_intercepts = read.bottom_intercepts;
     if let Some(k) = k {
         state.config.k = k;
     }
@@ -141,7 +160,7 @@ pub fn run(a: &EvalArgs) -> Res<()> {
     ranks::set_timeout(a.mpi_timeout);
     if !ranks::is_root() {
         // Under mpirun the other ranks compute their share of the items; rank 0 writes.
-        eval_checkpoint(&checkpoint_of(&a.run)?, &a.data, a.seeds, a.k, a.seed)?;
+        eval_checkpoint(&checkpoint_of(&a.run)?, &a.data, a.read, a.seeds, a.k, a.seed)?;
         return Ok(());
     }
     let ck = checkpoint_of(&a.run)?;
@@ -166,7 +185,7 @@ pub fn run(a: &EvalArgs) -> Res<()> {
     for f in ["eval.json", "eval.md"] {
         dir.prepare(f, a.force).map_err(at)?;
     }
-    let (state, rows) = eval_checkpoint(&ck, &a.data, a.seeds, a.k, a.seed)?;
+    let (state, rows) = eval_checkpoint(&ck, &a.data, a.read, a.seeds, a.k, a.seed)?;
     let json = serde_json::json!({
         "checkpoint": ck.display().to_string(),
         "method": state.config.method.as_str(),

@@ -232,7 +232,11 @@ pub fn run(a: &ExperimentArgs) -> Res<()> {
         claim_out_dir(&dir, a.force)?;
         train_one(c.clone(), &data, &dir, false)?;
         let ck = dir.join("best.safetensors");
-        let (_, rows) = eval_checkpoint(&ck, &data, a.seeds, None, 0)?;
+        let read = super::eval::DataReadArgs {
+            skip_bad_rows: a.recipe.skip_bad_rows,
+            bottom_intercepts: a.recipe.bottom_intercepts,
+        };
+        let (_, rows) = eval_checkpoint(&ck, &data, read, a.seeds, None, 0)?;
         let md = markdown_table(&rows);
         super::train::adopt_run(&dir)?
             .write("eval.md", md.as_bytes(), true)
