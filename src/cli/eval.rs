@@ -160,7 +160,14 @@ pub fn run(a: &EvalArgs) -> Res<()> {
     ranks::set_timeout(a.mpi_timeout);
     if !ranks::is_root() {
         // Under mpirun the other ranks compute their share of the items; rank 0 writes.
-        eval_checkpoint(&checkpoint_of(&a.run)?, &a.data, a.read, a.seeds, a.k, a.seed)?;
+        eval_checkpoint(
+            &checkpoint_of(&a.run)?,
+            &a.data,
+            a.read,
+            a.seeds,
+            a.k,
+            a.seed,
+        )?;
         return Ok(());
     }
     let ck = checkpoint_of(&a.run)?;
