@@ -43,6 +43,9 @@ fn listing(dir: &Path) -> Vec<(PathBuf, String, Vec<u8>)> {
     v
 }
 
+/// A change to a configuration, and what the error must say.
+type Case<C> = (fn(&mut C), &'static str);
+
 fn small_synth() -> SynthConfig {
     SynthConfig {
         images_per_day: 1,
@@ -98,7 +101,7 @@ fn an_allocation_beyond_the_machine_is_refused_with_the_figure() {
 
 #[test]
 fn synth_config_values_out_of_range_are_errors_naming_the_flag() {
-    let cases: [(fn(&mut SynthConfig), &str); 6] = [
+    let cases: [Case<SynthConfig>; 6] = [
         (
             |c| c.images_per_day = 0,
             "--images-per-day) = 0: must be 1 to 100000",
@@ -307,7 +310,7 @@ fn preview_and_training_ranges_are_errors() {
     }
     use furrow::train::config::{Method, Preset, TrainConfig};
     let base = TrainConfig::preset(Preset::Smoke, Method::MamlPlusPlus);
-    let cases: [(fn(&mut TrainConfig), &str); 5] = [
+    let cases: [Case<TrainConfig>; 5] = [
         (|c| c.lr = 0.0, "lr (--lr) = 0: must be > 0"),
         (|c| c.beta = f64::NAN, "beta (--beta) = NaN"),
         (|c| c.k = 0, "k (--k) = 0: must be 1 to 1000"),
