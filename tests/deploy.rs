@@ -344,7 +344,8 @@ fn labels_with_missing_or_out_of_range_points_are_refused_with_file_and_line() {
     // A short row: which field is missing cannot be told, so the row is refused whole (issue 32).
     let e = bad_labels("lab-short", h, "a.png,\"(16, 8)\",\"(4, 31)\"");
     assert!(
-        e.message.contains("labels.csv:2: 3 fields but the header has 4"),
+        e.message
+            .contains("labels.csv:2: 3 fields but the header has 4"),
         "{e}"
     );
     let e = bad_labels("lab-nan", h, "a.png,\"(16, x)\",\"(4, 31)\",\"(28, 31)\"");

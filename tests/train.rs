@@ -221,16 +221,19 @@ fn nan_guard_names_the_episode_and_inner_step_and_keeps_the_last_good_checkpoint
     let mut c = smoke(Method::MamlPlusPlus);
     c.episodes = 4;
     c.val_every = 4;
-    c.beta = 1e30;
     c.ca = false;
     c.msl = false;
     let d = data(&c, Need::Train);
     let mut st = RunState::new(&c).unwrap();
+    // Finite weights whose logits overflow f32: the first support loss is not finite.
+    let w = st.params.get("head.weight").unwrap();
+    let huge = furrow::Tensor::from_vec(vec![3e38f32; w.numel()], w.shape()).unwrap();
+    st.params.insert("head.weight", huge);
     let dir = tmp("nan");
     let e = train(&mut st, &d, &RunFiles { dir: dir.clone() }, &mut Quiet)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("episode 1") && e.contains("inner step 0"), "{e}");
+    assert!(e.contains("episode 0") && e.contains("inner step 0"), "{e}");
     assert!(e.contains("last good checkpoint"), "{e}");
     let back = RunState::load(&dir.join("last.safetensors")).unwrap();
     assert_eq!(back.done, 0);

@@ -93,15 +93,13 @@ fn render(
             .map_err(|e| format!("drawing {}: {e}", path.display()))?;
     }
     ink.paint(&mut buf, (w, h));
-    image::save_buffer_with_format(
-        path,
-        &buf,
-        w,
-        h,
-        image::ExtendedColorType::Rgb8,
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| format!("writing {}: {e}", path.display()))
+    // Encoded in memory and renamed into place, so a reader (or a kill) never sees half a
+    // picture; the PNG carries furrow's marker chunk, so `--force` knows furrow wrote it.
+    let img = image::RgbImage::from_raw(w, h, buf)
+        .ok_or_else(|| format!("drawing {}: buffer size", path.display()))?;
+    furrow::io::output::png_bytes(&img)
+        .and_then(|bytes| furrow::io::output::write_atomic(path, &bytes))
+        .map_err(|e| format!("writing {}: {e}", path.display()))
 }
 
 /// Draws `curves.png`: training loss (left panel, log y if it spans > 10x) and validation metric (right panel, markers+line) against episode.
