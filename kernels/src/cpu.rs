@@ -31,21 +31,7 @@ pub fn cpu_name() -> String {
         if name.is_empty() {
             name = "an unnamed x86-64 CPU".to_owned();
         }
-        // SAFETY: leaf 1 exists on every x86-64 CPU.
-        let sig = unsafe { __cpuid(1) }.eax;
-        let (base_family, base_model) = ((sig >> 8) & 0xf, (sig >> 4) & 0xf);
-        let family = base_family
-            + if base_family == 0xf {
-                (sig >> 20) & 0xff
-            } else {
-                0
-            };
-        let model = base_model
-            + if base_family >= 6 {
-                ((sig >> 16) & 0xf) << 4
-            } else {
-                0
-            };
+        let (family, model) = family_model();
         format!("{name} (family {family}, model {model})")
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -72,25 +58,35 @@ pub fn cpu_key() -> String {
             .filter(|c| c.is_ascii_alphanumeric())
             .collect::<String>()
             .to_ascii_lowercase();
-        // SAFETY: leaf 1 exists on every x86-64 CPU.
-        let sig = unsafe { __cpuid(1) }.eax;
-        let (base_family, base_model) = ((sig >> 8) & 0xf, (sig >> 4) & 0xf);
-        let family = base_family
-            + if base_family == 0xf {
-                (sig >> 20) & 0xff
-            } else {
-                0
-            };
-        let model = base_model
-            + if base_family >= 6 {
-                ((sig >> 16) & 0xf) << 4
-            } else {
-                0
-            };
+        let (family, model) = family_model();
         format!("{vendor}-f{family}-m{model}")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         format!("{}-unknown", std::env::consts::ARCH)
     }
+}
+
+/// The display family and model from CPUID leaf 1 (extended fields folded in as the vendors
+/// specify).
+#[cfg(target_arch = "x86_64")]
+#[allow(unused_unsafe)] // __cpuid is a safe function from Rust 1.87 on
+fn family_model() -> (u32, u32) {
+    use std::arch::x86_64::__cpuid;
+    // SAFETY: leaf 1 exists on every x86-64 CPU.
+    let sig = unsafe { __cpuid(1) }.eax;
+    let (base_family, base_model) = ((sig >> 8) & 0xf, (sig >> 4) & 0xf);
+    let family = base_family
+        + if base_family == 0xf {
+            (sig >> 20) & 0xff
+        } else {
+            0
+        };
+    let model = base_model
+        + if base_family >= 6 {
+            ((sig >> 16) & 0xf) << 4
+        } else {
+            0
+        };
+    (family, model)
 }
