@@ -6,10 +6,11 @@
 //! `create_graph` the rules run in no-grad mode and the results are constants.
 
 use crate::error::{Error, Result};
-use crate::tensor::Tensor;
+use crate::tensor::{Storage, Tensor};
 use furrow_kernels::Float;
 use std::cell::Cell;
 use std::collections::{HashMap, HashSet};
+use std::sync::{Arc, Mutex};
 
 /// A backward rule: given the gradient of the output, the op's parents and its output,
 /// the gradient for each parent (`None` where the parent gets none).
@@ -23,11 +24,83 @@ impl<T: Float, F> BackwardFn<T> for F where
 {
 }
 
-/// The record of the op that made a tensor.
+/// The record of the op that made a tensor, shared by the tensor and its graph handles.
 pub(crate) struct Node<T: Float> {
     pub(crate) op: &'static str,
+    /// `None` once a [`grad`] with `release_graph` has run this node's backward.
+    pub(crate) body: Mutex<Option<NodeBody<T>>>,
+}
+
+/// What a node keeps for its backward.
+pub(crate) struct NodeBody<T: Float> {
+    /// The op's inputs: whole tensors where the backward reads their data, handles elsewhere.
     pub(crate) parents: Vec<Tensor<T>>,
     pub(crate) backward: Box<dyn BackwardFn<T>>,
+    /// The output's data, kept when the backward reads it.
+    pub(crate) out: Option<Arc<Storage<T>>>,
+}
+
+impl<T: Float> Node<T> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<NodeBody<T>>> {
+        self.body.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The parents (empty once released).
+    pub(crate) fn parents(&self) -> Vec<Tensor<T>> {
+        self.lock()
+            .as_ref()
+            .map(|b| b.parents.clone())
+            .unwrap_or_default()
+    }
+}
+
+/// Which data of an op its backward reads: the graph keeps those and holds the other parents
+/// (and the output) as handles without data, as PyTorch's saved tensors do.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Keep {
+    /// Bit `i` set: parent `i`'s data is read.
+    parents: u32,
+    /// The output's data is read.
+    pub(crate) out: bool,
+}
+
+impl Keep {
+    /// Everything (the default for an op that declares nothing).
+    pub(crate) const ALL: Keep = Keep {
+        parents: u32::MAX,
+        out: true,
+    };
+    /// Nothing: the backward needs only shapes (sums, shape ops, linear maps).
+    pub(crate) const NONE: Keep = Keep {
+        parents: 0,
+        out: false,
+    };
+
+    /// Only the parents at `idx`.
+    pub(crate) const fn parents(idx: &[usize]) -> Keep {
+        let mut bits = 0u32;
+        let mut i = 0;
+        while i < idx.len() {
+            bits |= 1 << idx[i];
+            i += 1;
+        }
+        Keep {
+            parents: bits,
+            out: false,
+        }
+    }
+
+    /// These and the output.
+    pub(crate) const fn and_out(self) -> Keep {
+        Keep {
+            parents: self.parents,
+            out: true,
+        }
+    }
+
+    pub(crate) fn parent(&self, i: usize) -> bool {
+        i < 32 && self.parents & (1 << i) != 0
+    }
 }
 
 thread_local! {
@@ -70,6 +143,9 @@ pub struct GradOptions<T: Float = f32> {
     pub allow_unused: bool,
     /// The gradient of each output (a vector-Jacobian product); `None` means ones for a scalar output.
     pub grad_outputs: Option<Vec<Tensor<T>>>,
+    /// Free each node's saved data as soon as its backward has run (PyTorch's
+    /// `retain_graph=False`): a lower peak, but the graph cannot be differentiated again.
+    pub release_graph: bool,
 }
 
 impl<T: Float> Default for GradOptions<T> {
@@ -78,6 +154,7 @@ impl<T: Float> Default for GradOptions<T> {
             create_graph: false,
             allow_unused: false,
             grad_outputs: None,
+            release_graph: false,
         }
     }
 }
@@ -148,8 +225,9 @@ pub fn grad<T: Float>(
             .collect::<Result<_>>()?,
     };
 
-    // Topological order (parents before children) of everything that requires grad.
-    let order = topo_order(outputs);
+    // Topological order (parents before children) of everything that requires grad, as
+    // handles: the order itself keeps no data alive.
+    let mut order = topo_order(outputs);
     let input_ids: HashSet<usize> = inputs.iter().map(|t| t.id()).collect();
     // A node matters only if some input is at or above it.
     let mut leads: HashSet<usize> = HashSet::new();
@@ -158,7 +236,7 @@ pub fn grad<T: Float>(
             || t.0
                 .node
                 .as_ref()
-                .is_some_and(|n| n.parents.iter().any(|p| leads.contains(&p.id())));
+                .is_some_and(|n| n.parents().iter().any(|p| leads.contains(&p.id())));
         if up {
             leads.insert(t.id());
         }
@@ -171,7 +249,8 @@ pub fn grad<T: Float>(
             accumulate(&mut grads, o.id(), s)?;
         }
     }
-    for t in order.iter().rev() {
+    let release = opts.release_graph && !opts.create_graph;
+    while let Some(t) = order.pop() {
         let Some(node) = t.0.node.as_ref() else {
             continue;
         };
@@ -186,14 +265,38 @@ pub fn grad<T: Float>(
         let Some(g) = g else { continue };
         // Accumulation and bookkeeping since the last op built.
         crate::profile::lap("autograd");
-        let pg = (node.backward)(&g, &node.parents, t)?;
-        debug_assert_eq!(
-            pg.len(),
-            node.parents.len(),
-            "backward of {} returned wrong arity",
-            node.op
-        );
-        for (p, gp) in node.parents.iter().zip(pg) {
+        let (parents, pg) = {
+            let mut body = node.lock();
+            let Some(b) = body.as_ref() else {
+                return Err(Error::Autograd(format!(
+                    "the graph through `{}` was already freed by a grad with release_graph; \
+                     differentiate it once, or leave release_graph off",
+                    node.op
+                )));
+            };
+            // An input whose parents lead to no other input: nothing to pass down.
+            if !b.parents.iter().any(|p| leads.contains(&p.id())) {
+                continue;
+            }
+            let out = match (&b.out, t.is_handle()) {
+                (Some(s), true) => t.with_storage(s.clone()),
+                _ => t.clone(),
+            };
+            let pg = (b.backward)(&g, &b.parents, &out)?;
+            debug_assert_eq!(
+                pg.len(),
+                b.parents.len(),
+                "backward of {} returned wrong arity",
+                node.op
+            );
+            let parents = if release {
+                body.take().map(|b| b.parents).unwrap_or_default()
+            } else {
+                b.parents.clone()
+            };
+            (parents, pg)
+        };
+        for (p, gp) in parents.iter().zip(pg) {
             let Some(gp) = gp else { continue };
             if !leads.contains(&p.id()) {
                 continue;
@@ -236,6 +339,7 @@ pub fn grad_or_zeros<T: Float>(
             create_graph,
             allow_unused: true,
             grad_outputs: None,
+            release_graph: false,
         },
     )?;
     Ok(g.into_iter()
@@ -268,7 +372,7 @@ fn topo_order<T: Float>(outputs: &[Tensor<T>]) -> Vec<Tensor<T>> {
         .collect();
     while let Some((t, expanded)) = stack.pop() {
         if expanded {
-            order.push(t);
+            order.push(t.handle());
             continue;
         }
         if !seen.insert(t.id()) {
@@ -276,7 +380,7 @@ fn topo_order<T: Float>(outputs: &[Tensor<T>]) -> Vec<Tensor<T>> {
         }
         stack.push((t.clone(), true));
         if let Some(n) = t.0.node.as_ref() {
-            for p in &n.parents {
+            for p in &n.parents() {
                 if p.requires_grad() && !seen.contains(&p.id()) {
                     stack.push((p.clone(), false));
                 }
@@ -284,4 +388,50 @@ fn topo_order<T: Float>(outputs: &[Tensor<T>]) -> Vec<Tensor<T>> {
         }
     }
     order
+}
+
+/// One row of [`graph_census`]: the buffers a graph keeps alive that one kind of op made.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CensusRow {
+    /// The op that made the buffers (`leaf` for tensors made outside any op).
+    pub op: &'static str,
+    /// Distinct buffers.
+    pub buffers: usize,
+    /// Their bytes.
+    pub bytes: usize,
+}
+
+/// The tensor buffers reachable from `outputs` through the graph (each counted once, by the
+/// op that made it), largest first: what a graph holds in memory, op by op. Data that backward
+/// rules capture besides their parents (small statistics, say) is not counted.
+pub fn graph_census<T: Float>(outputs: &[Tensor<T>]) -> Vec<CensusRow> {
+    let mut seen_t: HashSet<usize> = HashSet::new();
+    let mut seen_buf: HashSet<usize> = HashSet::new();
+    let mut rows: HashMap<&'static str, (usize, usize)> = HashMap::new();
+    let mut stack: Vec<Tensor<T>> = outputs.to_vec();
+    while let Some(t) = stack.pop() {
+        if !seen_t.insert(t.id()) {
+            continue;
+        }
+        let kept_out =
+            t.0.node
+                .as_ref()
+                .and_then(|n| n.lock().as_ref().and_then(|b| b.out.clone()));
+        if let Some(s) = t.0.storage.clone().or(kept_out) {
+            if seen_buf.insert(Arc::as_ptr(&s) as usize) {
+                let r = rows.entry(t.op_name().unwrap_or("leaf")).or_default();
+                r.0 += 1;
+                r.1 += t.numel() * std::mem::size_of::<T>();
+            }
+        }
+        if let Some(n) = t.0.node.as_ref() {
+            stack.extend(n.parents());
+        }
+    }
+    let mut out: Vec<CensusRow> = rows
+        .into_iter()
+        .map(|(op, (buffers, bytes))| CensusRow { op, buffers, bytes })
+        .collect();
+    out.sort_by(|a, b| b.bytes.cmp(&a.bytes).then(a.op.cmp(b.op)));
+    out
 }

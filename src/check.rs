@@ -152,6 +152,7 @@ fn vjp_fn<'a>(
                     create_graph: true,
                     allow_unused: true,
                     grad_outputs: Some(vec![v.clone()]),
+                    release_graph: false,
                 },
             )?
         } else {
@@ -202,6 +203,7 @@ fn check_jacobian(
                     create_graph: false,
                     allow_unused: true,
                     grad_outputs: Some(vec![Tensor::from_vec(e, out.shape())?]),
+                    release_graph: false,
                 },
             )?
         } else {

@@ -31,7 +31,10 @@ pub mod tensor;
 pub mod train;
 pub mod verify;
 
-pub use autograd::{grad, grad_or_zeros, is_grad_enabled, no_grad, set_grad_enabled, GradOptions};
+pub use autograd::{
+    grad, grad_or_zeros, graph_census, is_grad_enabled, no_grad, set_grad_enabled, CensusRow,
+    GradOptions,
+};
 pub use error::{Error, Result};
 pub use furrow_kernels::{DType, Float};
-pub use tensor::{live_buffers, Tensor};
+pub use tensor::{live_buffers, peak_live_bytes, reset_peak_live_bytes, Tensor};

@@ -1029,6 +1029,7 @@ impl Reference {
                         create_graph: second,
                         allow_unused: true,
                         grad_outputs: None,
+                        release_graph: false,
                     },
                 )?;
                 for ((n, x), g) in adapt.iter().zip(&xsv).zip(gs) {

@@ -272,3 +272,62 @@ fn nn_shape_errors_are_clear() {
     assert!(x.max_pool2d(3, 2, 2).is_err());
     assert!(T::zeros(&[8, 8]).upsample_bilinear2d(16, 16, true).is_err());
 }
+
+#[test]
+fn batch_norm_gradient_ops_are_differentiable_twice() {
+    for (i, s) in [&[2usize, 3, 3, 2][..], &[1, 2, 4, 3], &[3, 1, 2, 1]]
+        .iter()
+        .enumerate()
+    {
+        let c = s[1];
+        let (gy, x) = (rnd(s, 60 + i as u64), rnd(s, 70 + i as u64));
+        let gm = T::randn(&[c], 1.0, 0.2, 80 + i as u64).requires_grad_();
+        let w = T::randn(s, 0.0, 1.0, 90 + i as u64);
+        both(
+            |t| t[0].batch_norm_input_grad(&t[1], &t[2], 1e-5)?.mul(&t[3]),
+            &[gy.clone(), x.clone(), gm.clone(), w.clone()],
+        );
+        both(
+            |t| t[0].batch_norm_weight_grad(&t[1], 1e-5)?.mul(&t[2]),
+            &[gy.clone(), x.clone(), T::randn(&[c], 0.0, 1.0, 5)],
+        );
+        both(
+            |t| t[0].batch_norm_normalize(1e-5)?.mul(&t[1]),
+            &[x.clone(), w.clone()],
+        );
+        both(|t| t[0].batch_norm_invstd(1e-5)?.square(), &[x.clone()]);
+        both(|t| t[0].relu_backward(&t[1])?.mul(&t[2]), &[gy, x, w]);
+    }
+}
+
+#[test]
+fn batch_norm_third_order() {
+    let x = rnd(&[2, 2, 3, 2], 11);
+    let gm = T::randn(&[2], 1.0, 0.2, 12).requires_grad_();
+    let bt = rnd(&[2], 13);
+    let w = T::randn(&[2, 2, 3, 2], 0.0, 1.0, 14);
+    gradcheck_order(
+        |t| t[0].batch_norm_train(&t[1], &t[2], 1e-5)?.0.mul(&t[3]),
+        &[x, gm, bt, w],
+        3,
+        &CheckOptions::default(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn batch_norm_input_grad_rejects_mismatched_shapes() {
+    let e = T::ones(&[2, 3, 2, 2])
+        .batch_norm_input_grad(&T::ones(&[2, 3, 2, 1]), &T::ones(&[3]), 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("[2, 3, 2, 2]") && e.contains("[2, 3, 2, 1]"),
+        "{e}"
+    );
+    let e = T::ones(&[2, 3, 2, 2])
+        .batch_norm_input_grad(&T::ones(&[2, 3, 2, 2]), &T::ones(&[2]), 1e-5)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("[2]") && e.contains("3 channels"), "{e}");
+}

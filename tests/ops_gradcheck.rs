@@ -303,3 +303,23 @@ fn shape_errors_name_op_and_shapes() {
     assert!(e.contains("concat"), "{e}");
     assert!(a.sum(&[2], false).is_err());
 }
+
+#[test]
+fn sub_scaled_is_the_lslr_update() {
+    let (x, g) = (rnd(&[3, 4], 1), rnd(&[3, 4], 2));
+    let lr = rnd(&[1], 3);
+    // Squared so that the second derivative in lr and g is not zero.
+    both(
+        |t| t[0].sub_scaled(&t[1], &t[2])?.square(),
+        &[x.clone(), g.clone(), lr.clone()],
+    );
+    let want: Vec<f64> = x
+        .to_vec()
+        .iter()
+        .zip(g.to_vec())
+        .map(|(x, g)| x - lr.to_vec()[0] * g)
+        .collect();
+    assert_eq!(x.sub_scaled(&g, &lr).unwrap().to_vec(), want);
+    let e = x.sub_scaled(&g, &rnd(&[2], 4)).unwrap_err().to_string();
+    assert!(e.contains("[2]"), "{e}");
+}

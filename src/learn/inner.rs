@@ -134,6 +134,8 @@ impl InnerLoop<'_> {
                     create_graph: self.second_order,
                     allow_unused: true,
                     grad_outputs: None,
+                    // First order: the support graph is not needed after this gradient.
+                    release_graph: true,
                 },
             )?;
             for ((n, x), g) in names.iter().zip(&xs).zip(gs) {
@@ -147,7 +149,7 @@ impl InnerLoop<'_> {
                     .get(n)
                     .ok_or_else(|| Error::Invalid(format!("no inner learning rate for `{n}`")))?
                     .narrow(0, s, 1)?;
-                fast.insert(n.clone(), x.sub(&g.mul(&lr)?)?);
+                fast.insert(n.clone(), x.sub_scaled(&g, &lr)?);
             }
             let last = s + 1 == self.steps;
             if query_every_step || last {

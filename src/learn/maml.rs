@@ -122,11 +122,13 @@ pub fn meta_gradient_tracked<T: Float>(
             (None, Some(b)) => BnTrack::Shared(b),
             (None, None) => BnTrack::Nothing,
         };
-        let adapted_run = inner
+        // The fast weights are dropped here: the graph keeps what the meta-gradient needs.
+        let query_losses = inner
             .run_tracked(net, params, lrs, ep, track, true)
-            .map_err(|e| in_task(e, task))?;
+            .map_err(|e| in_task(e, task))?
+            .query_losses;
         let mut loss: Option<Tensor<T>> = None;
-        for (s, q) in adapted_run.query_losses.iter().enumerate() {
+        for (s, q) in query_losses.iter().enumerate() {
             out.query_losses[s] += q.item()?.to_f64();
             if msl[s] != 0.0 {
                 let term = q.mul_scalar(T::from_f64(msl[s]))?;
@@ -142,11 +144,31 @@ pub fn meta_gradient_tracked<T: Float>(
             return Err(Error::Numeric(format!("task {task}: meta-loss is {lv}")));
         }
         out.loss += lv;
+        if std::env::var_os("FURROW_CENSUS").is_some() {
+            let rows = crate::autograd::graph_census(std::slice::from_ref(&loss));
+            let total: usize = rows.iter().map(|r| r.bytes).sum();
+            eprintln!(
+                "graph census before the outer backward: {:.1} MiB in graph, {:.1} MiB live, peak {:.1} MiB",
+                total as f64 / 1048576.0,
+                crate::tensor::live_buffers().1 as f64 / 1048576.0,
+                crate::tensor::peak_live_bytes() as f64 / 1048576.0
+            );
+            for r in rows.iter().take(25) {
+                eprintln!(
+                    "  {:<28} {:>6} {:>9.1} MiB",
+                    r.op,
+                    r.buffers,
+                    r.bytes as f64 / 1048576.0
+                );
+            }
+        }
+        drop(query_losses);
         let gs = grad(
             &[loss],
             &wrt,
             GradOptions {
                 allow_unused: true,
+                release_graph: true,
                 ..Default::default()
             },
         )?;
@@ -162,6 +184,12 @@ pub fn meta_gradient_tracked<T: Float>(
                 None => g,
             };
             map.insert(name.clone(), v);
+        }
+        if std::env::var_os("FURROW_CENSUS").is_some() {
+            eprintln!(
+                "after the outer backward: peak {:.1} MiB live",
+                crate::tensor::peak_live_bytes() as f64 / 1048576.0
+            );
         }
     }
     Ok(out)

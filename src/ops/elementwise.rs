@@ -1,7 +1,8 @@
 //! Elementwise ops: arithmetic with NumPy broadcasting, scalar ops and unary functions.
 
 use super::{fill_runs, map1, map2, want};
-use crate::error::Result;
+use crate::autograd::Keep;
+use crate::error::{Error, Result};
 use crate::tensor::shape::{broadcast_shapes, broadcast_strides};
 use crate::tensor::Tensor;
 use furrow_kernels::Float;
@@ -67,44 +68,66 @@ impl<T: Float> Tensor<T> {
     /// `self + other`, broadcasting.
     pub fn add(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
         let (v, s) = broadcast_map("add", self, other, |x, y| x + y)?;
-        Ok(Tensor::from_op(v, s, "add", &[self, other], |g, ps, _| {
-            Ok(vec![
-                want(ps, 0, || g.sum_to(ps[0].shape()))?,
-                want(ps, 1, || g.sum_to(ps[1].shape()))?,
-            ])
-        }))
+        Ok(Tensor::from_op_keep(
+            v,
+            s,
+            "add",
+            &[self, other],
+            Keep::NONE,
+            |g, ps, _| {
+                Ok(vec![
+                    want(ps, 0, || g.sum_to(ps[0].shape()))?,
+                    want(ps, 1, || g.sum_to(ps[1].shape()))?,
+                ])
+            },
+        ))
     }
 
     /// `self - other`, broadcasting.
     pub fn sub(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
         let (v, s) = broadcast_map("sub", self, other, |x, y| x - y)?;
-        Ok(Tensor::from_op(v, s, "sub", &[self, other], |g, ps, _| {
-            Ok(vec![
-                want(ps, 0, || g.sum_to(ps[0].shape()))?,
-                want(ps, 1, || g.neg()?.sum_to(ps[1].shape()))?,
-            ])
-        }))
+        Ok(Tensor::from_op_keep(
+            v,
+            s,
+            "sub",
+            &[self, other],
+            Keep::NONE,
+            |g, ps, _| {
+                Ok(vec![
+                    want(ps, 0, || g.sum_to(ps[0].shape()))?,
+                    want(ps, 1, || g.neg()?.sum_to(ps[1].shape()))?,
+                ])
+            },
+        ))
     }
 
     /// `self * other` elementwise, broadcasting.
     pub fn mul(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
         let (v, s) = broadcast_map("mul", self, other, |x, y| x * y)?;
-        Ok(Tensor::from_op(v, s, "mul", &[self, other], |g, ps, _| {
-            Ok(vec![
-                want(ps, 0, || g.mul(&ps[1])?.sum_to(ps[0].shape()))?,
-                want(ps, 1, || g.mul(&ps[0])?.sum_to(ps[1].shape()))?,
-            ])
-        }))
+        Ok(Tensor::from_op_keep(
+            v,
+            s,
+            "mul",
+            &[self, other],
+            Keep::parents(&[0, 1]),
+            |g, ps, _| {
+                Ok(vec![
+                    want(ps, 0, || g.mul(&ps[1])?.sum_to(ps[0].shape()))?,
+                    want(ps, 1, || g.mul(&ps[0])?.sum_to(ps[1].shape()))?,
+                ])
+            },
+        ))
     }
 
     /// `self / other` elementwise, broadcasting.
     pub fn div(&self, other: &Tensor<T>) -> Result<Tensor<T>> {
         let (v, s) = broadcast_map("div", self, other, |x, y| x / y)?;
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             s,
             "div",
             &[self, other],
+            Keep::ALL,
             |g, ps, out| {
                 Ok(vec![
                     // d(a/b)/da = 1/b ; d(a/b)/db = -a/b^2 = -out/b
@@ -117,14 +140,50 @@ impl<T: Float> Tensor<T> {
         ))
     }
 
+    /// `self - lr * g` for a one-element `lr`, in one op: the LSLR inner update. It saves `g`
+    /// and `lr` (for their gradients) but no `lr * g` product, which a second-order graph
+    /// would otherwise keep for every parameter and step.
+    pub fn sub_scaled(&self, g: &Tensor<T>, lr: &Tensor<T>) -> Result<Tensor<T>> {
+        if self.shape() != g.shape() || lr.numel() != 1 {
+            return Err(Error::shape(
+                "sub_scaled",
+                format!(
+                    "x {:?} and g {:?} must match and lr {:?} have one element",
+                    self.shape(),
+                    g.shape(),
+                    lr.shape()
+                ),
+            ));
+        }
+        let a = lr.data()[0];
+        let v = map2(self.data(), g.data(), |x, g| x - a * g);
+        Ok(Tensor::from_op_keep(
+            v,
+            self.shape().to_vec(),
+            "sub_scaled",
+            &[self, g, lr],
+            Keep::parents(&[1, 2]),
+            |u, ps, _| {
+                Ok(vec![
+                    want(ps, 0, || Ok(u.clone()))?,
+                    want(ps, 1, || u.mul(&ps[2].neg()?))?,
+                    want(ps, 2, || {
+                        u.mul(&ps[1])?.sum_all()?.neg()?.reshape(ps[2].shape())
+                    })?,
+                ])
+            },
+        ))
+    }
+
     /// `-self`.
     pub fn neg(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| -x);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "neg",
             &[self],
+            Keep::NONE,
             |g, _, _| Ok(vec![Some(g.neg()?)]),
         ))
     }
@@ -132,11 +191,12 @@ impl<T: Float> Tensor<T> {
     /// `self + c` for a scalar `c`.
     pub fn add_scalar(&self, c: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x + c);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "add_scalar",
             &[self],
+            Keep::NONE,
             |g, _, _| Ok(vec![Some(g.clone())]),
         ))
     }
@@ -144,11 +204,12 @@ impl<T: Float> Tensor<T> {
     /// `self * c` for a scalar `c`.
     pub fn mul_scalar(&self, c: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x * c);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "mul_scalar",
             &[self],
+            Keep::NONE,
             move |g, _, _| Ok(vec![Some(g.mul_scalar(c)?)]),
         ))
     }
@@ -156,11 +217,12 @@ impl<T: Float> Tensor<T> {
     /// `e^self`.
     pub fn exp(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.exp());
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "exp",
             &[self],
+            Keep::NONE.and_out(),
             |g, _, out| Ok(vec![Some(g.mul(out)?)]),
         ))
     }
@@ -168,11 +230,12 @@ impl<T: Float> Tensor<T> {
     /// Natural logarithm.
     pub fn log(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.ln());
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "log",
             &[self],
+            Keep::parents(&[0]),
             |g, ps, _| Ok(vec![Some(g.div(&ps[0])?)]),
         ))
     }
@@ -180,11 +243,12 @@ impl<T: Float> Tensor<T> {
     /// Square root.
     pub fn sqrt(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.sqrt());
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "sqrt",
             &[self],
+            Keep::NONE.and_out(),
             |g, _, out| Ok(vec![Some(g.div(out)?.mul_scalar(T::from_f64(0.5))?)]),
         ))
     }
@@ -192,11 +256,12 @@ impl<T: Float> Tensor<T> {
     /// `self^p` for a real exponent `p`.
     pub fn powf(&self, p: T) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.powf(p));
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "powf",
             &[self],
+            Keep::parents(&[0]),
             move |g, ps, _| Ok(vec![Some(g.mul(&ps[0].powf(p - T::ONE)?)?.mul_scalar(p)?)]),
         ))
     }
@@ -209,11 +274,12 @@ impl<T: Float> Tensor<T> {
     /// Absolute value (its derivative at 0 is taken as 0).
     pub fn abs(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| x.abs());
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "abs",
             &[self],
+            Keep::parents(&[0]),
             |g, ps, _| Ok(vec![Some(g.mul(&ps[0].sign())?)]),
         ))
     }
@@ -221,12 +287,13 @@ impl<T: Float> Tensor<T> {
     /// max(self, 0).
     pub fn relu(&self) -> Result<Tensor<T>> {
         let v = map1(self.data(), |x| if x > T::ZERO { x } else { T::ZERO });
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "relu",
             &[self],
-            |g, ps, _| Ok(vec![Some(g.mul(&ps[0].gt_scalar(T::ZERO))?)]),
+            Keep::parents(&[0]),
+            |g, ps, _| Ok(vec![Some(g.relu_backward(&ps[0])?)]),
         ))
     }
 

@@ -7,6 +7,7 @@
 pub mod elementwise;
 pub mod matmul;
 pub mod nn;
+pub mod norm_grad;
 pub mod reduce;
 pub mod shape_ops;
 pub mod softmax;

@@ -4,14 +4,15 @@
 //! or the engine, so every op here is differentiable twice and more:
 //! - conv2d's input gradient and weight gradient are ops ([`Tensor::conv2d_input_grad`],
 //!   [`Tensor::conv2d_weight_grad`]) whose own derivatives are convolutions;
-//! - batch norm's backward is a formula in engine ops (with a kernel fast path when no graph is
-//!   being recorded);
+//! - batch norm's backward is three ops (input, scale and shift gradients, in `norm_grad`) whose
+//!   own backward is made of ops, with one fused kernel pass when no graph is being recorded;
 //! - max-pool's backward scatters by the saved argmax indices, and that scatter's adjoint is a
 //!   gather by the same indices (both linear in their input);
 //! - the bilinear upsample's adjoint is an op whose derivative is the upsample.
 
+use super::norm_grad::{bn_input_grad, bn_weight_grad, BnStats};
 use super::want;
-use crate::autograd::is_grad_enabled;
+use crate::autograd::{is_grad_enabled, Keep};
 use crate::error::{Error, Result};
 use crate::tensor::{Storage, Tensor};
 use furrow_kernels::conv::{
@@ -130,11 +131,12 @@ impl<T: Float> Tensor<T> {
         if let Some(b) = bias {
             parents.push(b);
         }
-        Ok(Tensor::from_op_storage(
+        Ok(Tensor::from_op_keeping(
             Arc::new(Storage::from_aligned(y)),
             shape,
             "conv2d",
             &parents,
+            Keep::parents(&[0, 1]),
             move |gy, ps, _| {
                 let gx = want(ps, 0, || gy.conv2d_input_grad(&ps[1], &g))?;
                 let gw = want(ps, 1, || ps[0].conv2d_weight_grad(gy, &g))?;
@@ -163,11 +165,12 @@ impl<T: Float> Tensor<T> {
         let mut gx = super::zeros_aligned(g.x_len());
         conv2d_backward_input(self.data(), weight.data(), g, gx.as_mut_slice());
         let g = *g;
-        Ok(Tensor::from_op_storage(
+        Ok(Tensor::from_op_keeping(
             Arc::new(Storage::from_aligned(gx)),
             vec![g.n, g.c_in, g.h, g.w],
             "conv2d_input_grad",
             &[self, weight],
+            Keep::parents(&[0, 1]),
             move |gg, ps, _| {
                 // gx = C_w^T(gy): d/dgy = C_w(gg), d/dw = weight_grad(input gg, output grad gy).
                 let dgy = want(ps, 0, || gg.conv2d(&ps[1], None, g.stride, g.pad))?;
@@ -193,11 +196,12 @@ impl<T: Float> Tensor<T> {
         let mut gw = super::zeros_aligned(g.w_len());
         conv2d_backward_weight(self.data(), gy.data(), g, gw.as_mut_slice());
         let g = *g;
-        Ok(Tensor::from_op_storage(
+        Ok(Tensor::from_op_keeping(
             Arc::new(Storage::from_aligned(gw)),
             vec![g.c_out, g.c_in, g.kh, g.kw],
             "conv2d_weight_grad",
             &[self, gy],
+            Keep::parents(&[0, 1]),
             move |gg, ps, _| {
                 // gw = <gy, C(x, .)>: d/dx = C_gg^T(gy), d/dgy = C(x, gg).
                 let dx = want(ps, 0, || ps[1].conv2d_input_grad(gg, &g))?;
@@ -264,31 +268,41 @@ impl<T: Float> Tensor<T> {
             relu,
             &mut y,
         );
-        let saved = Arc::new((mean.clone(), invstd));
+        let saved = Arc::new((mean.clone(), invstd.clone()));
+        let stats = BnStats::new(mean.clone(), invstd);
         let op = if relu {
             "batch_norm_train_relu"
         } else {
             "batch_norm_train"
         };
-        let out = Tensor::from_op(
+        let out = Tensor::from_op_keep(
             y,
             self.shape().to_vec(),
             op,
             &[self, gamma, beta],
+            if relu {
+                Keep::parents(&[0, 1]).and_out()
+            } else {
+                Keep::parents(&[0, 1])
+            },
             move |gy, ps, out| {
                 // ReLU's derivative is a constant mask (its second derivative is zero).
                 let masked;
                 let gy = if relu {
-                    masked = gy.mul(&out.gt_scalar(T::ZERO))?;
+                    masked = gy.relu_backward(out)?;
                     &masked
                 } else {
                     gy
                 };
                 if !is_grad_enabled() {
-                    // No graph is being recorded: the fused kernel path.
+                    // No graph is being recorded: one fused pass for all three gradients.
                     return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1));
                 }
-                bn_train_backward(gy, ps, eps)
+                let (x, gamma) = (&ps[0], &ps[1]);
+                let gx = want(ps, 0, || bn_input_grad(gy, x, gamma, &stats))?;
+                let gg = want(ps, 1, || bn_weight_grad(gy, x, &stats))?;
+                let gb = want(ps, 2, || gy.sum(&[0, 2, 3], false))?;
+                Ok(vec![gx, gg, gb])
             },
         );
         Ok((
@@ -368,15 +382,20 @@ impl<T: Float> Tensor<T> {
         } else {
             "batch_norm_eval"
         };
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             y,
             self.shape().to_vec(),
             op,
             &[self, gamma, beta],
+            if relu {
+                Keep::parents(&[0, 1]).and_out()
+            } else {
+                Keep::parents(&[0, 1])
+            },
             move |gy, ps, out| {
                 let masked;
                 let gy = if relu {
-                    masked = gy.mul(&out.gt_scalar(T::ZERO))?;
+                    masked = gy.relu_backward(out)?;
                     &masked
                 } else {
                     gy
@@ -414,11 +433,12 @@ impl<T: Float> Tensor<T> {
         let mut idx = vec![0u32; g.y_len()];
         max_pool2d_forward(self.data(), &g, &mut y, &mut idx);
         let idx = Arc::new(idx);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             y,
             vec![n, c, g.out_h(), g.out_w()],
             "max_pool2d",
             &[self],
+            Keep::NONE,
             move |gy, _, _| Ok(vec![Some(gy.max_pool2d_scatter(&idx, &g)?)]),
         ))
     }
@@ -434,11 +454,12 @@ impl<T: Float> Tensor<T> {
         let mut gx = super::zeros_vec(g.x_len());
         max_pool2d_scatter(self.data(), indices, g, &mut gx);
         let (idx, g) = (indices.clone(), *g);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             gx,
             vec![g.n, g.c, g.h, g.w],
             "max_pool2d_scatter",
             &[self],
+            Keep::NONE,
             move |gg, _, _| Ok(vec![Some(gg.max_pool2d_gather(&idx, &g)?)]),
         ))
     }
@@ -454,11 +475,12 @@ impl<T: Float> Tensor<T> {
         let mut y = super::zeros_vec(g.y_len());
         max_pool2d_gather(self.data(), indices, g, &mut y);
         let (idx, g) = (indices.clone(), *g);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             y,
             vec![g.n, g.c, g.out_h(), g.out_w()],
             "max_pool2d_gather",
             &[self],
+            Keep::NONE,
             move |gg, _, _| Ok(vec![Some(gg.max_pool2d_scatter(&idx, &g)?)]),
         ))
     }
@@ -479,11 +501,12 @@ impl<T: Float> Tensor<T> {
         }
         let mut y = super::zeros_vec(n * c * oh * ow);
         upsample_bilinear2d(self.data(), n * c, h, w, oh, ow, align_corners, &mut y);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             y,
             vec![n, c, oh, ow],
             "upsample_bilinear2d",
             &[self],
+            Keep::NONE,
             move |gy, _, _| {
                 Ok(vec![Some(gy.upsample_bilinear2d_adjoint(
                     h,
@@ -510,11 +533,12 @@ impl<T: Float> Tensor<T> {
         }
         let mut gx = super::zeros_vec(n * c * h * w);
         upsample_bilinear2d_adjoint(self.data(), n * c, h, w, oh, ow, align_corners, &mut gx);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             gx,
             vec![n, c, h, w],
             "upsample_bilinear2d_adjoint",
             &[self],
+            Keep::NONE,
             move |gg, _, _| Ok(vec![Some(gg.upsample_bilinear2d(oh, ow, align_corners)?)]),
         ))
     }
@@ -537,37 +561,6 @@ fn check_affine<T: Float>(
         ));
     }
     Ok(())
-}
-
-/// Training-mode batch-norm backward as a formula in engine ops, so it is itself differentiable:
-/// `dx = gamma * invstd * (gy - mean(gy) - xhat * mean(gy * xhat))`, `dgamma = sum(gy * xhat)`,
-/// `dbeta = sum(gy)`, with `xhat` recomputed from `x` (reductions over n, h, w).
-fn bn_train_backward<T: Float>(
-    gy: &Tensor<T>,
-    ps: &[Tensor<T>],
-    eps: f64,
-) -> Result<Vec<Option<Tensor<T>>>> {
-    let (x, gamma) = (&ps[0], &ps[1]);
-    let axes = [0isize, 2, 3];
-    let mu = x.mean(&axes, true)?;
-    let xc = x.sub(&mu)?;
-    let var = xc.square()?.mean(&axes, true)?;
-    let inv = var.add_scalar(T::from_f64(eps))?.powf(T::from_f64(-0.5))?;
-    let xhat = xc.mul(&inv)?;
-    // gy * xhat feeds both the input and the scale gradient: built once (one full-size pass
-    // fewer here, and fewer again when second order differentiates this formula).
-    let gyx = gy.mul(&xhat)?;
-    let gx = if x.requires_grad() {
-        let t = gy
-            .sub(&gy.mean(&axes, true)?)?
-            .sub(&xhat.mul(&gyx.mean(&axes, true)?)?)?;
-        Some(t.mul(&inv.mul(&per_channel(gamma)?)?)?)
-    } else {
-        None
-    };
-    let gg = want(ps, 1, || gyx.sum(&axes, false))?;
-    let gb = want(ps, 2, || gy.sum(&axes, false))?;
-    Ok(vec![gx, gg, gb])
 }
 
 /// Training-mode batch-norm backward with the fused reduction kernel (no graph recorded).

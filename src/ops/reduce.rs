@@ -1,5 +1,6 @@
 //! Reductions (sum, mean, max, argmax) and their adjoints (expand, sum_to).
 
+use crate::autograd::Keep;
 use crate::error::{Error, Result};
 use crate::tensor::shape::{broadcast_strides, norm_axis, numel, strides, RunPlan};
 use crate::tensor::Tensor;
@@ -120,11 +121,12 @@ impl<T: Float> Tensor<T> {
             drop_shape(self.shape(), &ax)
         };
         let acc: Vec<T> = acc.into_iter().map(T::from_f64).collect();
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             acc,
             out_shape,
             "sum",
             &[self],
+            Keep::NONE,
             move |g, ps, _| Ok(vec![Some(g.reshape(&ks)?.expand(ps[0].shape())?)]),
         ))
     }
@@ -252,11 +254,12 @@ impl<T: Float> Tensor<T> {
         }
         let st = broadcast_strides(self.shape(), shape);
         let v = super::gather_strided(self.data(), shape, &st);
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             shape.to_vec(),
             "expand",
             &[self],
+            Keep::NONE,
             |g, ps, _| Ok(vec![Some(g.sum_to(ps[0].shape())?)]),
         ))
     }

@@ -1,5 +1,6 @@
 //! Shape ops: reshape, permute/transpose, narrow and its adjoint, concat, stack.
 
+use crate::autograd::Keep;
 use crate::error::{Error, Result};
 use crate::tensor::shape::{norm_axis, numel, strides};
 use crate::tensor::Tensor;
@@ -21,11 +22,12 @@ impl<T: Float> Tensor<T> {
         if shape == self.shape() {
             return Ok(self.clone());
         }
-        Ok(Tensor::from_op_storage(
+        Ok(Tensor::from_op_keeping(
             self.storage().clone(),
             shape.to_vec(),
             "reshape",
             &[self],
+            Keep::NONE,
             |g, ps, _| Ok(vec![Some(g.reshape(ps[0].shape())?)]),
         ))
     }
@@ -76,11 +78,12 @@ impl<T: Float> Tensor<T> {
         for (i, &dd) in dims.iter().enumerate() {
             inv[dd] = i;
         }
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             out_shape,
             "permute",
             &[self],
+            Keep::NONE,
             move |g, _, _| Ok(vec![Some(g.permute(&inv)?)]),
         ))
     }
@@ -123,9 +126,14 @@ impl<T: Float> Tensor<T> {
         }
         let mut s = self.shape().to_vec();
         s[a] = len;
-        Ok(Tensor::from_op(v, s, "narrow", &[self], move |g, _, _| {
-            Ok(vec![Some(g.pad_axis(a, start, full)?)])
-        }))
+        Ok(Tensor::from_op_keep(
+            v,
+            s,
+            "narrow",
+            &[self],
+            Keep::NONE,
+            move |g, _, _| Ok(vec![Some(g.pad_axis(a, start, full)?)]),
+        ))
     }
 
     /// Places `self` at `start` along `axis` in zeros of size `full` (the adjoint of narrow).
@@ -149,11 +157,12 @@ impl<T: Float> Tensor<T> {
         }
         let mut s = self.shape().to_vec();
         s[axis] = full;
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             s,
             "pad_axis",
             &[self],
+            Keep::NONE,
             move |g, _, _| Ok(vec![Some(g.narrow(axis as isize, start, len)?)]),
         ))
     }
@@ -195,19 +204,26 @@ impl<T: Float> Tensor<T> {
         let mut s = first.shape().to_vec();
         s[a] = total;
         let refs: Vec<&Tensor<T>> = ts.iter().collect();
-        Ok(Tensor::from_op(v, s, "concat", &refs, move |g, ps, _| {
-            let mut start = 0;
-            let mut out = Vec::with_capacity(lens.len());
-            for (p, &l) in ps.iter().zip(&lens) {
-                out.push(if p.requires_grad() {
-                    Some(g.narrow(a as isize, start, l)?)
-                } else {
-                    None
-                });
-                start += l;
-            }
-            Ok(out)
-        }))
+        Ok(Tensor::from_op_keep(
+            v,
+            s,
+            "concat",
+            &refs,
+            Keep::NONE,
+            move |g, ps, _| {
+                let mut start = 0;
+                let mut out = Vec::with_capacity(lens.len());
+                for (p, &l) in ps.iter().zip(&lens) {
+                    out.push(if p.requires_grad() {
+                        Some(g.narrow(a as isize, start, l)?)
+                    } else {
+                        None
+                    });
+                    start += l;
+                }
+                Ok(out)
+            },
+        ))
     }
 
     /// Stacks equal-shaped tensors along a new axis.

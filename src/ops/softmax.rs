@@ -1,5 +1,6 @@
 //! softmax and log_softmax over one axis.
 
+use crate::autograd::Keep;
 use crate::error::Result;
 use crate::tensor::shape::norm_axis;
 use crate::tensor::Tensor;
@@ -47,11 +48,12 @@ impl<T: Float> Tensor<T> {
         let (o, l, i) = lanes(self.shape(), a);
         let v = softmax_lanes(self.data(), o, l, i, false);
         let ax = a as isize;
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "softmax",
             &[self],
+            Keep::NONE.and_out(),
             move |g, _, y| {
                 // dx = y * (g - sum(g * y))
                 let s = g.mul(y)?.sum(&[ax], true)?;
@@ -66,11 +68,12 @@ impl<T: Float> Tensor<T> {
         let (o, l, i) = lanes(self.shape(), a);
         let v = softmax_lanes(self.data(), o, l, i, true);
         let ax = a as isize;
-        Ok(Tensor::from_op(
+        Ok(Tensor::from_op_keep(
             v,
             self.shape().to_vec(),
             "log_softmax",
             &[self],
+            Keep::NONE.and_out(),
             move |g, _, y| {
                 // dx = g - softmax(x) * sum(g)
                 let s = g.sum(&[ax], true)?;

@@ -3,7 +3,7 @@
 pub mod shape;
 pub mod storage;
 
-use crate::autograd::{self, BackwardFn, Node};
+use crate::autograd::{self, BackwardFn, Keep, Node, NodeBody};
 use crate::error::{Error, Result};
 pub use furrow_kernels::Aligned;
 use furrow_kernels::Float;
@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use std::fmt;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-pub use storage::{live_buffers, Storage};
+pub use storage::{live_buffers, peak_live_bytes, reset_peak_live_bytes, Storage};
 
 static NEXT_ID: AtomicUsize = AtomicUsize::new(1);
 
@@ -25,10 +25,12 @@ pub struct Tensor<T: Float = f32>(pub(crate) Arc<Inner<T>>);
 
 pub(crate) struct Inner<T: Float> {
     pub(crate) id: usize,
-    pub(crate) storage: Arc<Storage<T>>,
+    /// `None` in a graph handle: a parent whose data its child's backward does not read (see
+    /// [`Keep`]), so the graph does not keep the buffer alive.
+    pub(crate) storage: Option<Arc<Storage<T>>>,
     pub(crate) shape: Vec<usize>,
     pub(crate) requires_grad: bool,
-    pub(crate) node: Option<Node<T>>,
+    pub(crate) node: Option<Arc<Node<T>>>,
 }
 
 impl<T: Float> Clone for Tensor<T> {
@@ -41,14 +43,24 @@ impl<T: Float> Drop for Inner<T> {
     // Long chains of ops would drop recursively and overflow the stack; unlink them iteratively.
     fn drop(&mut self) {
         let Some(node) = self.node.take() else { return };
-        let mut stack = node.parents;
-        drop(node.backward);
+        let mut stack = Vec::new();
+        unlink(node, &mut stack);
         while let Some(t) = stack.pop() {
             if let Ok(mut inner) = Arc::try_unwrap(t.0) {
                 if let Some(n) = inner.node.take() {
-                    stack.extend(n.parents);
+                    unlink(n, &mut stack);
                 }
             }
+        }
+    }
+}
+
+/// Moves the parents of a node that nothing else refers to onto `stack`.
+fn unlink<T: Float>(node: Arc<Node<T>>, stack: &mut Vec<Tensor<T>>) {
+    if let Ok(n) = Arc::try_unwrap(node) {
+        let body = n.body.into_inner().unwrap_or_else(|e| e.into_inner());
+        if let Some(b) = body {
+            stack.extend(b.parents);
         }
     }
 }
@@ -58,12 +70,12 @@ impl<T: Float> Tensor<T> {
         storage: Arc<Storage<T>>,
         shape: Vec<usize>,
         requires_grad: bool,
-        node: Option<Node<T>>,
+        node: Option<Arc<Node<T>>>,
     ) -> Self {
         debug_assert_eq!(storage.as_slice().len(), shape::numel(&shape));
         Tensor(Arc::new(Inner {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            storage,
+            storage: Some(storage),
             shape,
             requires_grad,
             node,
@@ -109,14 +121,84 @@ impl<T: Float> Tensor<T> {
         parents: &[&Tensor<T>],
         backward: impl BackwardFn<T> + 'static,
     ) -> Self {
+        Self::from_op_keeping(storage, shape, op, parents, Keep::ALL, backward)
+    }
+
+    /// [`from_op`](Self::from_op) for a backward that reads only the data `keep` names: the
+    /// graph holds the other parents (and the output) as handles without data.
+    pub(crate) fn from_op_keep(
+        data: Vec<T>,
+        shape: Vec<usize>,
+        op: &'static str,
+        parents: &[&Tensor<T>],
+        keep: Keep,
+        backward: impl BackwardFn<T> + 'static,
+    ) -> Self {
+        let storage = Arc::new(Storage::new(data));
+        Self::from_op_keeping(storage, shape, op, parents, keep, backward)
+    }
+
+    pub(crate) fn from_op_keeping(
+        storage: Arc<Storage<T>>,
+        shape: Vec<usize>,
+        op: &'static str,
+        parents: &[&Tensor<T>],
+        keep: Keep,
+        backward: impl BackwardFn<T> + 'static,
+    ) -> Self {
         crate::profile::lap(op);
         let track = autograd::is_grad_enabled() && parents.iter().any(|p| p.requires_grad());
-        let node = track.then(|| Node {
-            op,
-            parents: parents.iter().map(|p| (*p).clone()).collect(),
-            backward: Box::new(backward),
+        let node = track.then(|| {
+            Arc::new(Node {
+                op,
+                body: std::sync::Mutex::new(Some(NodeBody {
+                    parents: parents
+                        .iter()
+                        .enumerate()
+                        .map(|(i, p)| {
+                            if keep.parent(i) {
+                                (*p).clone()
+                            } else {
+                                p.handle()
+                            }
+                        })
+                        .collect(),
+                    backward: Box::new(backward),
+                    out: keep.out.then(|| storage.clone()),
+                })),
+            })
         });
         Self::build(storage, shape, track, node)
+    }
+
+    /// The graph's view of this tensor without its data: same id, shape and history.
+    pub(crate) fn handle(&self) -> Self {
+        if self.0.storage.is_none() {
+            return self.clone();
+        }
+        Tensor(Arc::new(Inner {
+            id: self.0.id,
+            storage: None,
+            shape: self.0.shape.clone(),
+            requires_grad: self.0.requires_grad,
+            node: self.0.node.clone(),
+        }))
+    }
+
+    /// This tensor with `storage` as its data (a handle made whole again).
+    pub(crate) fn with_storage(&self, storage: Arc<Storage<T>>) -> Self {
+        Tensor(Arc::new(Inner {
+            id: self.0.id,
+            storage: Some(storage),
+            shape: self.0.shape.clone(),
+            requires_grad: self.0.requires_grad,
+            node: self.0.node.clone(),
+        }))
+    }
+
+    /// True if this is a graph handle without data.
+    pub(crate) fn is_handle(&self) -> bool {
+        self.0.storage.is_none()
     }
 
     /// A scalar (rank-0) constant.
@@ -189,12 +271,12 @@ impl<T: Float> Tensor<T> {
 
     /// A leaf that requires gradients, sharing this tensor's storage (like `requires_grad_(True)`).
     pub fn requires_grad_(&self) -> Self {
-        Self::build(self.0.storage.clone(), self.0.shape.clone(), true, None)
+        Self::build(self.storage().clone(), self.0.shape.clone(), true, None)
     }
 
     /// The same values with no history: gradients do not flow through the result.
     pub fn detach(&self) -> Self {
-        Self::build(self.0.storage.clone(), self.0.shape.clone(), false, None)
+        Self::build(self.storage().clone(), self.0.shape.clone(), false, None)
     }
 
     /// True for a leaf marked with `requires_grad_` or a tensor computed from one.
@@ -229,17 +311,27 @@ impl<T: Float> Tensor<T> {
 
     /// Number of elements.
     pub fn numel(&self) -> usize {
-        self.0.storage.as_slice().len()
+        shape::numel(&self.0.shape)
     }
 
     /// The elements in row-major order.
     pub fn data(&self) -> &[T] {
-        self.0.storage.as_slice()
+        self.storage().as_slice()
     }
 
     /// The shared storage (crate use: ops that reuse a buffer).
     pub(crate) fn storage(&self) -> &Arc<Storage<T>> {
-        &self.0.storage
+        match &self.0.storage {
+            Some(s) => s,
+            // A backward rule read a parent its op declared it would not (a bug in that op's Keep).
+            None => panic!(
+                "internal error: the data of a graph handle (tensor {} of shape {:?}, made by {}) \
+                 was read; its consumer's backward must keep it",
+                self.0.id,
+                self.0.shape,
+                self.op_name().unwrap_or("a leaf")
+            ),
+        }
     }
 
     /// A copy of the elements.

@@ -5,6 +5,7 @@ use std::sync::atomic::{AtomicI64, Ordering};
 
 static LIVE_BUFFERS: AtomicI64 = AtomicI64::new(0);
 static LIVE_BYTES: AtomicI64 = AtomicI64::new(0);
+static PEAK_BYTES: AtomicI64 = AtomicI64::new(0);
 
 /// Number of tensor buffers alive now and their total bytes (process-wide).
 ///
@@ -15,6 +16,18 @@ pub fn live_buffers() -> (i64, i64) {
         LIVE_BUFFERS.load(Ordering::SeqCst),
         LIVE_BYTES.load(Ordering::SeqCst),
     )
+}
+
+/// The most bytes of tensor buffers alive at once since the last [`reset_peak_live_bytes`].
+///
+/// A measure of a graph's memory that does not depend on the allocator (unlike peak RSS).
+pub fn peak_live_bytes() -> i64 {
+    PEAK_BYTES.load(Ordering::SeqCst)
+}
+
+/// Starts a new [`peak_live_bytes`] window at the bytes alive now.
+pub fn reset_peak_live_bytes() {
+    PEAK_BYTES.store(LIVE_BYTES.load(Ordering::SeqCst), Ordering::SeqCst);
 }
 
 /// A contiguous, immutable buffer of elements; tensors share it through an `Arc`.
@@ -40,10 +53,9 @@ impl<T> Storage<T> {
 
     fn count(self) -> Self {
         LIVE_BUFFERS.fetch_add(1, Ordering::SeqCst);
-        LIVE_BYTES.fetch_add(
-            (self.len * std::mem::size_of::<T>()) as i64,
-            Ordering::SeqCst,
-        );
+        let bytes = (self.len * std::mem::size_of::<T>()) as i64;
+        let now = LIVE_BYTES.fetch_add(bytes, Ordering::SeqCst) + bytes;
+        PEAK_BYTES.fetch_max(now, Ordering::SeqCst);
         self
     }
 
