@@ -225,6 +225,11 @@ pub fn grad<T: Float>(
             .collect::<Result<_>>()?,
     };
 
+    for o in outputs {
+        if let Some(n) = o.0.node.as_ref().filter(|n| n.lock().is_none()) {
+            return Err(freed(n.op));
+        }
+    }
     // Topological order (parents before children) of everything that requires grad, as
     // handles: the order itself keeps no data alive.
     let mut order = topo_order(outputs);
@@ -268,11 +273,7 @@ pub fn grad<T: Float>(
         let (parents, pg) = {
             let mut body = node.lock();
             let Some(b) = body.as_ref() else {
-                return Err(Error::Autograd(format!(
-                    "the graph through `{}` was already freed by a grad with release_graph; \
-                     differentiate it once, or leave release_graph off",
-                    node.op
-                )));
+                return Err(freed(node.op));
             };
             // An input whose parents lead to no other input: nothing to pass down.
             if !b.parents.iter().any(|p| leads.contains(&p.id())) {
@@ -324,6 +325,13 @@ pub fn grad<T: Float>(
             ))),
         })
         .collect()
+}
+
+fn freed(op: &str) -> Error {
+    Error::Autograd(format!(
+        "the graph through `{op}` was already freed by a grad with release_graph; \
+         differentiate it once, or leave release_graph off"
+    ))
 }
 
 /// Like [`grad`] with `allow_unused`, giving zeros for unused inputs.

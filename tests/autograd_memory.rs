@@ -90,3 +90,123 @@ fn dropping_a_deep_chain_does_not_overflow_the_stack() {
     }
     assert_eq!(live_buffers().0, before);
 }
+
+fn census_ops(t: &T) -> Vec<(&'static str, usize)> {
+    let mut v: Vec<_> = furrow::graph_census(std::slice::from_ref(t))
+        .into_iter()
+        .map(|r| (r.op, r.buffers))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn a_graph_keeps_only_the_data_its_backward_rules_read() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let x = T::randn(&[4, 5], 0.0, 1.0, 1).requires_grad_();
+    // mul_scalar and add_scalar read nothing; exp reads its output; mul reads both inputs.
+    let e = x
+        .mul_scalar(2.0)
+        .unwrap()
+        .add_scalar(1.0)
+        .unwrap()
+        .exp()
+        .unwrap();
+    assert_eq!(census_ops(&e), vec![("exp", 1)]);
+    let m = e.mul(&x).unwrap().sum_all().unwrap();
+    // sum reads nothing, so the product is not held (the census counts the output itself).
+    assert_eq!(census_ops(&m), vec![("exp", 1), ("leaf", 1), ("sum", 1)]);
+    let before = furrow::live_buffers().0;
+    drop(e);
+    assert_eq!(
+        furrow::live_buffers().0,
+        before,
+        "exp's output is still held by mul's node"
+    );
+    let g = grad(
+        std::slice::from_ref(&m),
+        std::slice::from_ref(&x),
+        GradOptions::default(),
+    )
+    .unwrap();
+    let want: Vec<f64> = x
+        .to_vec()
+        .iter()
+        .map(|v| (2.0 * v + 1.0f64).exp() * (1.0 + 2.0 * v))
+        .collect();
+    for (a, b) in g[0].as_ref().unwrap().to_vec().iter().zip(&want) {
+        assert!((a - b).abs() < 1e-12 * b.abs().max(1.0));
+    }
+}
+
+#[test]
+fn release_graph_frees_the_saved_data_and_refuses_a_second_pass() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let x = T::randn(&[64, 64], 0.0, 1.0, 2).requires_grad_();
+    let loss = x.exp().unwrap().mul(&x).unwrap().sum_all().unwrap();
+    assert_eq!(census_ops(&loss), vec![("exp", 1), ("leaf", 1), ("sum", 1)]);
+    let held = furrow::live_buffers();
+    let opts = || GradOptions {
+        release_graph: true,
+        ..Default::default()
+    };
+    let g = grad(
+        std::slice::from_ref(&loss),
+        std::slice::from_ref(&x),
+        opts(),
+    )
+    .unwrap();
+    // The exp output was freed as its node ran, and the gradient was made.
+    assert_eq!(census_ops(&loss), vec![("sum", 1)]);
+    let after = furrow::live_buffers();
+    assert_eq!(
+        after, held,
+        "{held:?} -> {after:?}: one 64x64 buffer out, one in"
+    );
+    drop(g);
+    let e = grad(
+        std::slice::from_ref(&loss),
+        std::slice::from_ref(&x),
+        opts(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("already freed") && e.contains("sum"), "{e}");
+}
+
+#[test]
+fn second_order_batch_norm_keeps_two_activations_per_layer() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let x = T::randn(&[2, 3, 6, 5], 0.0, 1.0, 3);
+    let w = T::randn(&[4, 3, 3, 3], 0.0, 0.3, 4).requires_grad_();
+    let (gm, bt) = (
+        T::ones(&[4]).requires_grad_(),
+        T::zeros(&[4]).requires_grad_(),
+    );
+    let support = |w: &T| -> Result<T> {
+        let h = x.conv2d(w, None, 1, 1)?;
+        h.batch_norm_train_relu(&gm, &bt, 1e-5)?
+            .0
+            .square()?
+            .mean_all()
+    };
+    let ls = support(&w).unwrap();
+    let gw = grad(&[ls], std::slice::from_ref(&w), GradOptions::create_graph()).unwrap();
+    let lr = T::full(&[1], 0.1).requires_grad_();
+    let fast = w.sub_scaled(gw[0].as_ref().unwrap(), &lr).unwrap();
+    let lq = support(&fast).unwrap();
+    let ops: Vec<&str> = census_ops(&lq).into_iter().map(|(op, _)| op).collect();
+    // The inner backward is one op per gradient, with no elementwise formula kept.
+    for op in [
+        "batch_norm_input_grad",
+        "relu_backward",
+        "conv2d_weight_grad",
+    ] {
+        assert!(ops.contains(&op), "{op} missing from {ops:?}");
+    }
+    for op in ["add", "sub", "mul", "neg", "expand"] {
+        assert!(!ops.contains(&op), "{op} is kept: {ops:?}");
+    }
+    let mg = grad(&[lq], &[w.clone(), lr], GradOptions::default()).unwrap();
+    assert!(mg.iter().all(|g| g.as_ref().unwrap().all_finite()));
+}

@@ -331,3 +331,32 @@ fn batch_norm_input_grad_rejects_mismatched_shapes() {
         .to_string();
     assert!(e.contains("[2]") && e.contains("3 channels"), "{e}");
 }
+
+#[test]
+fn batch_norm_input_grad_fast_backward_matches_its_formula() {
+    let s = [3usize, 4, 5, 6];
+    let ps = [
+        rnd(&s, 1),
+        rnd(&s, 2),
+        T::randn(&[4], 1.0, 0.3, 3).requires_grad_(),
+    ];
+    let w = T::randn(&s, 0.0, 1.0, 4);
+    let loss = || {
+        ps[0]
+            .batch_norm_input_grad(&ps[1], &ps[2], 1e-5)
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let fast = grad(&[loss()], &ps, GradOptions::default()).unwrap();
+    let slow = grad(&[loss()], &ps, GradOptions::create_graph()).unwrap();
+    for (f, s) in fast.iter().zip(&slow) {
+        let (f, s) = (f.as_ref().unwrap().to_vec(), s.as_ref().unwrap().to_vec());
+        assert_eq!(f.len(), s.len());
+        for (a, b) in f.iter().zip(&s) {
+            assert!((a - b).abs() < 1e-10 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+    }
+}

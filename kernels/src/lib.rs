@@ -58,6 +58,7 @@ mod gemm_avx512;
 pub mod geom;
 mod im2col;
 pub mod norm;
+pub mod norm_grad;
 pub mod plan;
 pub mod pool;
 pub mod resize;

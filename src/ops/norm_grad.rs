@@ -14,10 +14,11 @@
 //!   `-gamma s (M[u sPgy] xhat + M[u xhat] sPgy + M[gy xhat] sPu)` for an upstream `u`.
 
 use super::want;
-use crate::autograd::Keep;
+use crate::autograd::{is_grad_enabled, Keep};
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 use furrow_kernels::norm::{batch_norm_backward, batch_norm_backward_sums, batch_norm_stats};
+use furrow_kernels::norm_grad::batch_norm_input_grad_backward;
 use furrow_kernels::Float;
 use std::sync::Arc;
 
@@ -166,6 +167,9 @@ pub(crate) fn bn_input_grad<T: Float>(
         &[gy, x, gamma],
         Keep::parents(&[0, 1, 2]),
         move |u, ps, _| {
+            if !is_grad_enabled() {
+                return Ok(input_grad_backward_fast(u, ps, &st));
+            }
             let (gy, x, gamma) = (&ps[0], &ps[1], &ps[2]);
             let ones = Tensor::ones(&[gamma.numel()]);
             // P is symmetric, so the adjoint in gy is the op itself.
@@ -189,6 +193,38 @@ pub(crate) fn bn_input_grad<T: Float>(
     ))
 }
 
+/// The backward of [`bn_input_grad`] when no graph is recorded: one fused kernel for the
+/// derivatives in `gy`, `x` and `gamma` (shapes were checked by the forward).
+fn input_grad_backward_fast<T: Float>(
+    u: &Tensor<T>,
+    ps: &[Tensor<T>],
+    st: &BnStats<T>,
+) -> Vec<Option<Tensor<T>>> {
+    let (gy, x, gamma) = (&ps[0], &ps[1], &ps[2]);
+    let (shape, c) = (x.shape().to_vec(), gamma.numel());
+    let (n, hw) = (shape[0], shape[2] * shape[3]);
+    let mut d_gy = gy.requires_grad().then(|| super::zeros_vec(x.numel()));
+    let mut d_x = x.requires_grad().then(|| super::zeros_vec(x.numel()));
+    let d_gamma = batch_norm_input_grad_backward(
+        x.data(),
+        gy.data(),
+        u.data(),
+        n,
+        c,
+        hw,
+        &st.mean,
+        &st.invstd,
+        gamma.data(),
+        d_x.as_deref_mut(),
+        d_gy.as_deref_mut(),
+    );
+    vec![
+        d_gy.map(|v| Tensor::raw(v, shape.clone())),
+        d_x.map(|v| Tensor::raw(v, shape.clone())),
+        gamma.requires_grad().then(|| Tensor::raw(d_gamma, vec![c])),
+    ]
+}
+
 /// `sum(gy xhat)` per channel, `[c]`; `st` are `x`'s statistics.
 pub(crate) fn bn_weight_grad<T: Float>(
     gy: &Tensor<T>,
@@ -207,10 +243,9 @@ pub(crate) fn bn_weight_grad<T: Float>(
         Keep::parents(&[0, 1]),
         move |v, ps, _| {
             let (gy, x) = (&ps[0], &ps[1]);
-            let v = per_channel(v)?;
-            let d_gy = want(ps, 0, || bn_normalize(x, &st)?.mul(&v))?;
-            let ones = Tensor::ones(&[v.numel()]);
-            let d_x = want(ps, 1, || bn_input_grad(gy, x, &ones, &st)?.mul(&v))?;
+            let d_gy = want(ps, 0, || bn_normalize(x, &st)?.mul(&per_channel(v)?))?;
+            // v s P gy is the input gradient with v as the scale: one kernel pass.
+            let d_x = want(ps, 1, || bn_input_grad(gy, x, v, &st))?;
             Ok(vec![d_gy, d_x])
         },
     ))
