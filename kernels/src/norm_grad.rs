@@ -191,7 +191,7 @@ mod tests {
     }
 
     /// The module's formula, term by term in f64 (the reference).
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, clippy::too_many_arguments)]
     fn reference(
         x: &[f64],
         gy: &[f64],
