@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One MAML++ meta-iteration, furrow against PyTorch's anchor, in alternating pairs (the host's
 # speed drifts 2-3x within a session, so only pairs measured seconds apart are compared).
-# Usage: PAIRS=5 H=128 W=160 scripts/bench_maml_pairs.sh [OUT_DIR]    (default bench-out/maml-pairs)
+# Usage: PAIRS=5 H=128 W=160 [ITERS=3] scripts/bench_maml_pairs.sh [OUT_DIR]    (default bench-out/maml-pairs)
 # Each pair runs both sides once per order (2, then 1), whichever side went second last time
-# going first; every run is a fresh process of 3 iterations (its median and peak RSS are kept).
+# going first; every run is a fresh process of ITERS timed iterations after one warm-up (its
+# median and peak RSS are kept).
 # BUSY=1 keeps one core busy with a spinning process during the runs (a robot running other
 # nodes). FURROW_TORCH_PY / FURROW_ANCHORS as in bench_side_by_side.sh.
 set -euo pipefail
@@ -11,7 +12,7 @@ cd "$(dirname "$0")/.."
 out=${1:-bench-out/maml-pairs}
 py=${FURROW_TORCH_PY:-$HOME/.cache/furrow-anchor-venv/bin/python}
 anchors=${FURROW_ANCHORS:-../shared/anchors/pytorch}
-pairs=${PAIRS:-5} h=${H:-128} w=${W:-160}
+pairs=${PAIRS:-5} h=${H:-128} w=${W:-160} iters=${ITERS:-3}
 [ -f "$anchors/maml_step.py" ] || { echo "$anchors/maml_step.py not found: set FURROW_ANCHORS" >&2; exit 1; }
 mkdir -p "$out"
 cargo build --release -q
@@ -23,8 +24,8 @@ if [ "${BUSY:-0}" = 1 ]; then
 fi
 rows="$out/pairs-${h}x${w}${spin:+-busy}.jsonl"
 : > "$rows"
-torch_run() { "$py" "$anchors/maml_step.py" --h "$h" --w "$w" --k 5 --steps 3 --tasks 1 --order "$1" --threads 2 --iters 3 | grep '^{' | tail -1; }
-furrow_run() { RAYON_NUM_THREADS=2 "$furrow" bench maml --h "$h" --w "$w" --k 5 --steps 3 --tasks 1 --order "$1" --iters 3 | grep '^{' | tail -1; }
+torch_run() { "$py" "$anchors/maml_step.py" --h "$h" --w "$w" --k 5 --steps 3 --tasks 1 --order "$1" --threads 2 --iters "$iters" | grep '^{' | tail -1; }
+furrow_run() { RAYON_NUM_THREADS=2 "$furrow" bench maml --h "$h" --w "$w" --k 5 --steps 3 --tasks 1 --order "$1" --iters "$iters" | grep '^{' | tail -1; }
 for p in $(seq "$pairs"); do
   for order in 2 1; do
     if (( p % 2 )); then t=$(torch_run $order); f=$(furrow_run $order); else f=$(furrow_run $order); t=$(torch_run $order); fi
