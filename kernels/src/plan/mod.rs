@@ -4,8 +4,8 @@
 //! algorithms ([`Algo`]) that can compute it at this run's instruction-set levels (im2col +
 //! gemm, the AVX-512 shifted and implicit products, the channel-vector products, Winograd's
 //! F(2x2, 3x3) in its variants, the stem kernel, ...). On a geometry's first f32 call the
-//! planner times each candidate on scratch data (one warm-up call, then the best of up to three,
-//! [`measure`]) and keeps the fastest, in memory and in the plan file, so later calls and later
+//! planner times each candidate on scratch data (one warm-up call, then the best of up to three
+//! calls in rounds over all candidates, [`measure`]) and keeps the fastest, in memory and in the plan file, so later calls and later
 //! processes run the same algorithm without timing (as FFTW's wisdom and cuDNN's benchmark mode
 //! do). `furrow tune` ([`tune`]) fills the file ahead of time.
 //!
@@ -193,10 +193,10 @@ pub struct Tuned {
 /// Most timed calls per candidate after its warm-up.
 const TIMED_CALLS: usize = 3;
 
-/// A candidate whose warm-up takes over this many times the best so far is not timed again.
+/// A candidate whose warm-up takes over this many times the fastest warm-up is not timed again.
 const CUT_RATIO: f64 = 3.0;
 
-/// A candidate whose warm-up took over this many seconds is timed once only.
+/// When even the fastest warm-up took over this many seconds, one timed round only.
 const LONG_CALL_S: f64 = 0.05;
 
 /// Deterministic pseudo-random values in [-1, 1) (a plain LCG: the data's values do not
@@ -257,37 +257,50 @@ pub(crate) fn run_f32(
     }
 }
 
-/// Times every candidate of the f32 call `g` in direction `dir` (a warm-up call, then the
-/// best of up to 3; a candidate whose warm-up took over 3 times the
-/// best so far is not timed further) and returns the timings with the fastest, without
-/// touching the cache or the plan file.
+/// Times every candidate of the f32 call `g` in direction `dir` (a warm-up call each, then up
+/// to 3 timed rounds over the candidates in turn, keeping each one's fastest call; a
+/// candidate whose warm-up took over 3 times the fastest warm-up is not timed further) and
+/// returns the timings with the fastest, without touching the cache or the plan file.
+///
+/// Rounds visit every candidate in turn (alternating the order), so a slow phase of a shared
+/// host that lasts a few milliseconds costs every candidate a call instead of deciding the
+/// choice.
 pub fn measure(g: &Conv2dGeom, dir: ConvDirection) -> Tuned {
     let cands = candidates(g, dir);
-    let mut timings = Vec::with_capacity(cands.len());
+    let mut timings: Vec<Timing> = Vec::with_capacity(cands.len());
     if cands.len() > 1 && has_work(g) {
         let mut o = Operands::new(g, dir);
-        let mut best = f64::INFINITY;
+        let mut call = |algo: Algo| {
+            let t = Instant::now();
+            run_f32(algo, g, dir, (&o.x, &o.w, &o.gy), &mut o.out);
+            t.elapsed().as_secs_f64()
+        };
+        let mut best_warm = f64::INFINITY;
         for algo in cands {
-            let mut call = || {
-                let t = Instant::now();
-                run_f32(algo, g, dir, (&o.x, &o.w, &o.gy), &mut o.out);
-                t.elapsed().as_secs_f64()
-            };
-            let warm = call();
-            let (mut fastest, mut runs) = (warm, 0);
-            if warm <= CUT_RATIO * best {
-                let reps = if warm > LONG_CALL_S { 1 } else { TIMED_CALLS };
-                for _ in 0..reps {
-                    fastest = fastest.min(call());
-                    runs += 1;
-                }
-            }
-            best = best.min(fastest);
+            let warm = call(algo);
+            best_warm = best_warm.min(warm);
             timings.push(Timing {
                 algo,
-                best_s: fastest,
-                runs,
+                best_s: warm,
+                runs: 0,
             });
+        }
+        let timed: Vec<usize> = (0..timings.len())
+            .filter(|&i| timings[i].best_s <= CUT_RATIO * best_warm)
+            .collect();
+        let rounds = if best_warm > LONG_CALL_S {
+            1
+        } else {
+            TIMED_CALLS
+        };
+        for r in 0..rounds {
+            for k in 0..timed.len() {
+                let i = timed[if r % 2 == 0 { k } else { timed.len() - 1 - k }];
+                let t = &mut timings[i];
+                let s = call(t.algo);
+                t.best_s = t.best_s.min(s);
+                t.runs += 1;
+            }
         }
     }
     let choice = timings

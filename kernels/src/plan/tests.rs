@@ -309,6 +309,9 @@ fn measuring_picks_the_fastest_valid_candidate() {
                 .fold(f64::INFINITY, f64::min);
             let chosen = t.timings.iter().find(|x| x.algo == t.choice).unwrap();
             assert_eq!(chosen.best_s, best);
+            // The choice was timed after its warm-up, in at most TIMED_CALLS rounds.
+            assert!((1..=3).contains(&chosen.runs), "{chosen:?}");
+            assert!(t.timings.iter().all(|x| x.runs <= 3));
             assert!(t
                 .timings
                 .iter()
