@@ -472,12 +472,15 @@ pub fn plan_of(g: &Conv2dGeom, dir: ConvDirection) -> Option<Plan> {
 /// lists its candidates' times).
 pub fn tune(geoms: &[(Conv2dGeom, ConvDirection)]) -> Vec<Tuned> {
     let mut out = Vec::with_capacity(geoms.len());
+    if mode() == Mode::Measure {
+        // Read (and warn about) the file before the first save below replaces it, even when
+        // the first geometry has a single candidate (as at FURROW_ISA=scalar).
+        lock().load();
+    }
     for &(g, dir) in geoms {
         let t = measure(&g, dir);
         if mode() == Mode::Measure && t.source == Source::Measured {
-            let mut s = lock();
-            s.load();
-            s.plans.insert(
+            lock().plans.insert(
                 (g, dir),
                 Plan {
                     algo: t.choice,
