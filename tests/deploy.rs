@@ -42,10 +42,16 @@ fn adaptation_lowers_the_loss_on_the_adaptation_images() {
     let r = m.adapt(&set).unwrap();
     eprintln!("{r:?}");
     assert_eq!((r.images, r.steps), (3, 2));
+    // The smoke recipe normalises by the images' own statistics at test time (test_bn =
+    // batch): the steps start from the base weights with those statistics, not from the
+    // base model's running ones that `loss_before` is measured with.
+    assert_eq!(m.recipe().test_bn, furrow::train::config::TestBn::Batch);
+    assert_ne!(r.loss_start, r.loss_before);
     assert!(
-        r.loss_after < r.loss_before,
-        "loss {} -> {}",
+        r.loss_after < r.loss_start,
+        "loss {} (base) / {} (its batch statistics) -> {}",
         r.loss_before,
+        r.loss_start,
         r.loss_after
     );
     // 3 images where the recipe's k is 2: all used, said so; 320x224 images resized to 64x64.

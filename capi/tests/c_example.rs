@@ -112,10 +112,13 @@ fn the_c_example_loads_adapts_and_predicts() {
     assert!(out.contains("2 of 2 adaptation images resized"), "{out}");
     let line = format!("{}: 320x224 (resized) adapted", rows[2].image.display());
     assert!(out.contains(&line), "{out}");
-    assert!(
-        out.contains("heading ") && out.contains(" m)") && out.contains("steer "),
-        "{out}"
-    );
+    // Each prediction's steering: an offset in rows and metres where its points define one.
+    // Whether the fixture's points do depends on its weights, which float32 rounding changes
+    // from one ISA level to another (the offset's arithmetic: tests/deploy.rs).
+    let headings = out.matches("  heading ").count();
+    let offsets = out.matches("  offset undefined\n").count() + out.matches(" m)\n").count();
+    assert!(headings >= 2 && offsets == headings, "{out}");
+    assert_eq!(out.matches("  steer ").count(), headings, "{out}");
     assert!(out.contains("after reset: adapted = 0\ndone"), "{out}");
 }
 

@@ -150,8 +150,9 @@ fn opt(v: Option<f32>, d: i32) -> Value {
 
 fn report_json(r: &AdaptReport) -> Value {
     json!({"images": r.images, "steps": r.steps,
-           "loss_before": r.loss_before, "loss_after": r.loss_after,
-           "metric_before": r.metric_before, "metric_after": r.metric_after,
+           "loss_before": r.loss_before, "loss_start": r.loss_start, "loss_after": r.loss_after,
+           "metric_before": r.metric_before, "metric_start": r.metric_start,
+           "metric_after": r.metric_after,
            "seconds": round(r.seconds, 3), "warnings": r.warnings})
 }
 
@@ -238,6 +239,13 @@ pub fn run(a: &PredictArgs) -> Res<()> {
             "adapted on {} images in {} steps ({:.2} s): loss {:.5} -> {:.5}, metric {:.2} -> {:.2} (on those images)",
             r.images, r.steps, r.seconds, r.loss_before, r.loss_after, r.metric_before, r.metric_after
         );
+        if r.loss_start != r.loss_before {
+            // test_bn = batch: the steps start from the images' own batch statistics.
+            eprintln!(
+                "  with the images' own batch statistics before the first step: loss {:.5}, metric {:.2}",
+                r.loss_start, r.metric_start
+            );
+        }
         report = Some(r);
     }
     let mut dir = furrow::io::output::OutDir::claim(&a.out, "predict", a.force).map_err(out_err)?;

@@ -48,7 +48,7 @@ use crate::data::keypoints::{Keypoints, Point};
 use crate::data::HeatmapKind;
 use crate::model::{keypoint_l1_per_image, kl_div_batchmean, BnMode};
 use crate::tensor::Tensor;
-use crate::train::adapt::{adapt, Adaptation, AdaptedModel};
+use crate::train::adapt::{adapt, recalibrate, Adaptation, AdaptedModel};
 use crate::train::config::{Method, TestBn};
 use crate::train::RunState;
 use ndarray::{Array2, Array4, Axis};
@@ -228,11 +228,18 @@ pub struct AdaptReport {
     pub loss_before: f64,
     /// The same with the adapted model.
     pub loss_after: f64,
+    /// The loss of the base weights under the adaptation's batch-norm rule, before its first
+    /// step: with a recipe that normalises by the images' own statistics (`test_bn = batch`)
+    /// that is the base weights with those statistics, else `loss_before`. `loss_after` below
+    /// it is what the steps did; the rest of the change from `loss_before` is the statistics'.
+    pub loss_start: f64,
     /// Mean keypoint metric (L1 of the argmax cells summed over VP, LL, LR, heatmap pixels) on
     /// the adaptation images with the base model.
     pub metric_before: f64,
     /// The same with the adapted model.
     pub metric_after: f64,
+    /// The metric at the start of the steps (see `loss_start`).
+    pub metric_start: f64,
     /// Seconds the adaptation took (not counting the two measurements).
     pub seconds: f64,
     /// Warnings (fewer images than the recipe's k, images resized).
@@ -497,6 +504,19 @@ impl Model {
         let t = self.target_tensor(images.iter().map(|li| &li.label))?;
         let how = adaptation_of(&self.state)?;
         let before = self.run(|| score_tensors(&self.state, &self.base, &x, &t))?;
+        let start =
+            if matches!(how, Adaptation::Learned) && self.state.config.test_bn == TestBn::Batch {
+                self.run(|| {
+                    let bn = recalibrate(&self.state, &self.base.params, &x)?;
+                    let m = AdaptedModel {
+                        params: self.base.params.clone(),
+                        bn,
+                    };
+                    score_tensors(&self.state, &m, &x, &t)
+                })?
+            } else {
+                before.clone()
+            };
         let t0 = std::time::Instant::now();
         let result = self.run(|| adapt(&self.state, how, &x, &t));
         let seconds = t0.elapsed().as_secs_f64();
@@ -535,8 +555,10 @@ impl Model {
             },
             loss_before: before.loss,
             loss_after: after.loss,
+            loss_start: start.loss,
             metric_before: before.metric,
             metric_after: after.metric,
+            metric_start: start.metric,
             seconds,
             warnings,
         })
