@@ -33,6 +33,19 @@ fn the_recipe_comes_from_the_checkpoint() {
 }
 
 #[test]
+fn adaptation_steps_whatever_the_callers_grad_mode() {
+    // Grad mode is per thread, and a rayon worker inside one caller's no-grad section can take
+    // another caller's adaptation (concurrent tests did): it must still take its steps.
+    let mut m = model();
+    let set = early_labels("adapt-no-grad");
+    let r = rayon::scope(|_| furrow::no_grad(|| m.adapt(&set))).unwrap();
+    let mut fresh = model();
+    let want = fresh.adapt(&set).unwrap();
+    assert!(r.loss_after < r.loss_start, "{r:?}");
+    assert_eq!(r.loss_after, want.loss_after);
+}
+
+#[test]
 fn adaptation_lowers_the_loss_on_the_adaptation_images() {
     let mut m = model();
     let set = early_labels("adapt");

@@ -86,6 +86,9 @@ pub fn meta_gradient_tracked<T: Float>(
     mut per_step_bn: Option<&mut [BnState<T>]>,
     mut model_bn: Option<&mut BnState<T>>,
 ) -> Result<MetaGrads<T>> {
+    // Gradients whatever the calling thread's grad mode: a rayon worker inside another
+    // caller's no-grad section has recording off.
+    let _grad = crate::autograd::set_grad_enabled(true);
     if msl.len() != inner.steps {
         return Err(Error::Invalid(format!(
             "{} MSL weights for {} inner steps",

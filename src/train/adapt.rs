@@ -4,7 +4,7 @@
 
 use super::config::TestBn;
 use super::state::RunState;
-use crate::autograd::{grad, GradOptions};
+use crate::autograd::{grad, set_grad_enabled, GradOptions};
 use crate::data::{HeatmapKind, ImageCache, ImageRef};
 use crate::error::{Error, Result};
 use crate::model::keypoint_net::BN_MOMENTUM;
@@ -46,6 +46,9 @@ pub fn adapt(
     x: &Tensor<f32>,
     t: &Tensor<f32>,
 ) -> Result<AdaptedModel> {
+    // Its steps need gradients whatever the calling thread's grad mode: a rayon worker that
+    // takes this job while inside another caller's no-grad section has recording off.
+    let _grad = set_grad_enabled(true);
     let net = &state.net;
     let mut fast = state.params.leaves();
     let mut bn = state.bn.clone();
@@ -137,6 +140,11 @@ fn step(
             ..Default::default()
         },
     )?;
+    if gs.iter().all(Option::is_none) {
+        return Err(Error::Invalid(format!(
+            "adaptation step {s}: no gradient reached the adapted weights"
+        )));
+    }
     for ((n, x), g) in names.iter().zip(&xs).zip(gs) {
         let Some(g) = g else { continue };
         let lr = lr_of(n)?;

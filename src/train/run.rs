@@ -737,6 +737,8 @@ fn epoch(
     last_val: Option<f64>,
     par: Parallel<'_>,
 ) -> Result<MetricsRow> {
+    // Gradients whatever the calling thread's grad mode (see `train::adapt::adapt`).
+    let _grad = crate::autograd::set_grad_enabled(true);
     let c = state.config.clone();
     let comm = par.comm;
     let sampler = BatchSampler::new(&data.index, &data.train_days, c.batch_size, false, c.seed)
