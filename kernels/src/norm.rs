@@ -210,12 +210,7 @@ pub fn batch_norm_backward<T: Float>(
         mean.len() == c && invstd.len() == c && gamma.len() == c,
         "batch_norm_backward: per-channel vectors must have {c} elements"
     );
-    /// The output, shared by the channel tasks (each writes only its own planes).
-    struct Out<T>(*mut T);
-    // SAFETY: tasks write disjoint planes.
-    unsafe impl<T> Send for Out<T> {}
-    unsafe impl<T> Sync for Out<T> {}
-    let out = gx.map(|g| Out(g.as_mut_ptr()));
+    let out = gx.map(|g| PlaneOut(g.as_mut_ptr()));
     let out = &out;
     let m_count = T::from_usize((n * hw).max(1));
     let level = Level::best();
@@ -247,6 +242,13 @@ pub fn batch_norm_backward<T: Float>(
         .collect();
     sums.into_iter().unzip()
 }
+
+/// An output buffer shared by per-channel tasks, each writing only its own planes.
+pub(crate) struct PlaneOut<T>(pub(crate) *mut T);
+// SAFETY: the tasks write disjoint planes.
+unsafe impl<T> Send for PlaneOut<T> {}
+// SAFETY: as above.
+unsafe impl<T> Sync for PlaneOut<T> {}
 
 /// Per-channel coefficients of the input gradient, `(gamma invstd, sum_gy / m, invstd *
 /// sum_gyxhat / m)`, as [`bwd_input_plane`] takes them (`k`, `mg`, `smgx`).

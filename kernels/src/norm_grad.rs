@@ -10,6 +10,7 @@
 //! All three come from five sums per channel and one pass that writes both outputs, where the
 //! same formula in elementwise ops takes about fifteen passes.
 
+use crate::norm::PlaneOut;
 use crate::simd::{multiversion, Level};
 use crate::Float;
 use rayon::prelude::*;
@@ -92,13 +93,6 @@ fn write_plane<T: Float>(
     }
 }
 
-/// The output buffers, shared by the channel tasks (each writes only its own planes).
-struct Out<T>(*mut T);
-// SAFETY: tasks write disjoint planes.
-unsafe impl<T> Send for Out<T> {}
-// SAFETY: as above.
-unsafe impl<T> Sync for Out<T> {}
-
 /// The backward of batch norm's input gradient (module notes) for the upstream gradient `u`:
 /// writes the derivatives in `x` and in `gy` where their buffers are given and returns the
 /// one in `gamma` (`[c]`). `x`, `gy`, `u` are `[n, c, hw]`; `mean` and `invstd` are `x`'s.
@@ -130,8 +124,8 @@ pub fn batch_norm_input_grad_backward<T: Float>(
         "batch_norm_input_grad_backward: per-channel vectors must have {c} elements"
     );
     let (ox, og) = (
-        d_x.map(|o| Out(o.as_mut_ptr())),
-        d_gy.map(|o| Out(o.as_mut_ptr())),
+        d_x.map(|o| PlaneOut(o.as_mut_ptr())),
+        d_gy.map(|o| PlaneOut(o.as_mut_ptr())),
     );
     let (ox, og) = (&ox, &og);
     let level = Level::best();

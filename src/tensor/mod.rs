@@ -111,17 +111,7 @@ impl<T: Float> Tensor<T> {
         parents: &[&Tensor<T>],
         backward: impl BackwardFn<T> + 'static,
     ) -> Self {
-        Self::from_op_storage(Arc::new(Storage::new(data)), shape, op, parents, backward)
-    }
-
-    pub(crate) fn from_op_storage(
-        storage: Arc<Storage<T>>,
-        shape: Vec<usize>,
-        op: &'static str,
-        parents: &[&Tensor<T>],
-        backward: impl BackwardFn<T> + 'static,
-    ) -> Self {
-        Self::from_op_keeping(storage, shape, op, parents, Keep::ALL, backward)
+        Self::from_op_keep(data, shape, op, parents, Keep::ALL, backward)
     }
 
     /// [`from_op`](Self::from_op) for a backward that reads only the data `keep` names: the
@@ -138,6 +128,7 @@ impl<T: Float> Tensor<T> {
         Self::from_op_keeping(storage, shape, op, parents, keep, backward)
     }
 
+    /// [`from_op_keep`](Self::from_op_keep) over an existing storage (views, in-place results).
     pub(crate) fn from_op_keeping(
         storage: Arc<Storage<T>>,
         shape: Vec<usize>,
