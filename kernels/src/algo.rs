@@ -17,18 +17,19 @@ pub enum Algo {
     ShiftedInPlace,
     /// The channel-vector product (`shift_gemm_t`) at a level: output channels along vectors.
     ChannelVectors(Level),
-    /// Winograd F(2x2, 3x3), tiles split among the threads (stride 1 or 2).
-    WinogradTiles,
+    /// Winograd F(2x2, 3x3), tiles split among the threads (stride 1 or 2); the level is the
+    /// tile kernel's (AVX2 strips, or AVX-512's whole 64-channel tile).
+    WinogradTiles(Level),
     /// Winograd F(2x2, 3x3), output channels split among the threads (stride 1).
-    WinogradPanels,
+    WinogradPanels(Level),
     /// The 7x7 stride-2 stem kernel with output pixels along the vectors (AVX2).
     Stem,
     /// Input gradient: gemm `w^T gy`, then col2im.
     Col2im,
     /// Strided input gradient: one AVX-512 stride-1 product per phase.
     Phased,
-    /// Stride-2 input gradient by the transposed stride-2 Winograd (AVX2).
-    WinogradS2Input,
+    /// Stride-2 input gradient by the transposed stride-2 Winograd (AVX2 transforms).
+    WinogradS2Input(Level),
     /// Stride-1 input gradient: a flipped weight copy, then im2col + gemm.
     FlipIm2col,
     /// Stride-1 input gradient: a flipped weight copy, then the shifted gemm.
@@ -40,11 +41,11 @@ pub enum Algo {
     /// Weight gradient: row-pointer products over the shifted copy at a level.
     ShiftedRows(Level),
     /// Winograd weight gradient, all tiles at once, channel groups split (no `dU` in memory).
-    WinogradFused,
+    WinogradFused(Level),
     /// Winograd weight gradient, all tiles at once, positions split among the threads.
-    WinogradByPositions,
+    WinogradByPositions(Level),
     /// Winograd weight gradient, tiles split, products on the tile kernel.
-    WinogradTilesKernel,
+    WinogradTilesKernel(Level),
     /// Winograd weight gradient, tiles split, products on `matrixmultiply`.
     WinogradTilesMatmul,
     /// Portable weight gradient in pixel chunks per thread (im2col chunks, `matrixmultiply`).
@@ -55,27 +56,33 @@ pub enum Algo {
 
 impl Algo {
     /// Every algorithm, in the order candidates are listed.
-    pub const ALL: [Algo; 23] = [
+    pub const ALL: [Algo; 29] = [
         Algo::Im2colGemm,
         Algo::ShiftedGemm,
         Algo::ShiftedInPlace,
         Algo::ChannelVectors(Level::Avx512),
         Algo::ChannelVectors(Level::Avx2Fma),
-        Algo::WinogradTiles,
-        Algo::WinogradPanels,
+        Algo::WinogradTiles(Level::Avx2Fma),
+        Algo::WinogradTiles(Level::Avx512),
+        Algo::WinogradPanels(Level::Avx2Fma),
+        Algo::WinogradPanels(Level::Avx512),
         Algo::Stem,
         Algo::Col2im,
         Algo::Phased,
-        Algo::WinogradS2Input,
+        Algo::WinogradS2Input(Level::Avx2Fma),
+        Algo::WinogradS2Input(Level::Avx512),
         Algo::FlipIm2col,
         Algo::FlipShifted,
         Algo::FlipInPlace,
         Algo::FewOutputs,
         Algo::ShiftedRows(Level::Avx512),
         Algo::ShiftedRows(Level::Avx2Fma),
-        Algo::WinogradFused,
-        Algo::WinogradByPositions,
-        Algo::WinogradTilesKernel,
+        Algo::WinogradFused(Level::Avx2Fma),
+        Algo::WinogradFused(Level::Avx512),
+        Algo::WinogradByPositions(Level::Avx2Fma),
+        Algo::WinogradByPositions(Level::Avx512),
+        Algo::WinogradTilesKernel(Level::Avx2Fma),
+        Algo::WinogradTilesKernel(Level::Avx512),
         Algo::WinogradTilesMatmul,
         Algo::Chunked,
         Algo::ImplicitGemm,
@@ -89,21 +96,27 @@ impl Algo {
             Algo::ShiftedInPlace => "shifted_in_place",
             Algo::ChannelVectors(Level::Avx512) => "channel_vectors_avx512",
             Algo::ChannelVectors(_) => "channel_vectors_avx2",
-            Algo::WinogradTiles => "winograd_f2x2_tiles",
-            Algo::WinogradPanels => "winograd_f2x2_panels",
+            Algo::WinogradTiles(Level::Avx512) => "winograd_f2x2_tiles_avx512",
+            Algo::WinogradTiles(_) => "winograd_f2x2_tiles",
+            Algo::WinogradPanels(Level::Avx512) => "winograd_f2x2_panels_avx512",
+            Algo::WinogradPanels(_) => "winograd_f2x2_panels",
             Algo::Stem => "stem_avx2",
             Algo::Col2im => "gemm_col2im",
             Algo::Phased => "phased_shifted",
-            Algo::WinogradS2Input => "winograd_f2x2_s2_input",
+            Algo::WinogradS2Input(Level::Avx512) => "winograd_f2x2_s2_input_avx512",
+            Algo::WinogradS2Input(_) => "winograd_f2x2_s2_input",
             Algo::FlipIm2col => "flip_im2col_gemm",
             Algo::FlipShifted => "flip_shifted_gemm",
             Algo::FlipInPlace => "flip_shifted_in_place",
             Algo::FewOutputs => "dot_products",
             Algo::ShiftedRows(Level::Avx512) => "shifted_rows_avx512",
             Algo::ShiftedRows(_) => "shifted_rows_avx2",
-            Algo::WinogradFused => "winograd_f2x2_fused",
-            Algo::WinogradByPositions => "winograd_f2x2_by_positions",
-            Algo::WinogradTilesKernel => "winograd_f2x2_tiles_kernel",
+            Algo::WinogradFused(Level::Avx512) => "winograd_f2x2_fused_avx512",
+            Algo::WinogradFused(_) => "winograd_f2x2_fused",
+            Algo::WinogradByPositions(Level::Avx512) => "winograd_f2x2_by_positions_avx512",
+            Algo::WinogradByPositions(_) => "winograd_f2x2_by_positions",
+            Algo::WinogradTilesKernel(Level::Avx512) => "winograd_f2x2_tiles_kernel_avx512",
+            Algo::WinogradTilesKernel(_) => "winograd_f2x2_tiles_kernel",
             Algo::WinogradTilesMatmul => "winograd_f2x2_tiles_matmul",
             Algo::Chunked => "chunked_im2col",
             Algo::ImplicitGemm => "implicit_gemm",
@@ -121,11 +134,24 @@ impl Algo {
         self.name().starts_with("winograd")
     }
 
+    /// The tile kernel's level of a Winograd form that runs on it (AVX2 or AVX-512).
+    pub(crate) fn winograd_kernel_level(self) -> Option<Level> {
+        match self {
+            Algo::WinogradTiles(l)
+            | Algo::WinogradPanels(l)
+            | Algo::WinogradS2Input(l)
+            | Algo::WinogradFused(l)
+            | Algo::WinogradByPositions(l)
+            | Algo::WinogradTilesKernel(l) => Some(l),
+            _ => None,
+        }
+    }
+
     /// True for the plans a channel-vector forward runs (the product, Winograd, the stem).
     pub(crate) fn is_channel_vector_forward(self) -> bool {
         matches!(
             self,
-            Algo::ChannelVectors(_) | Algo::WinogradTiles | Algo::WinogradPanels | Algo::Stem
+            Algo::ChannelVectors(_) | Algo::WinogradTiles(_) | Algo::WinogradPanels(_) | Algo::Stem
         )
     }
 

@@ -276,15 +276,17 @@ pub(crate) fn backward_input_by<T: Float>(
         return backward_input_phased(gy, w, g, gx);
     }
     #[cfg(target_arch = "x86_64")]
-    if algo == Algo::WinogradS2Input {
+    if let Algo::WinogradS2Input(level) = algo {
         // SAFETY: the planner offers it only for f32 3x3 stride-2 padding-1 geometries with
-        // AVX2 and FMA supported; the sizes were checked by the caller.
+        // AVX2 and FMA supported (and AVX-512 at that level); the sizes were checked by the
+        // caller.
         unsafe {
             crate::winograd::forward::conv3x3_s2_input_gradient(
                 as_f32(gy),
                 as_f32(w),
                 g,
                 as_f32_mut(gx),
+                level,
             )
         };
         return;

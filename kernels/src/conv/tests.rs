@@ -579,7 +579,16 @@ fn winograd_rounding_stays_near_the_direct_products() {
         let mut wino = vec![f32::NAN; g.y_len()];
         // SAFETY: AVX2 and FMA supported, winograd::ok holds; the buffers hold what g
         // describes.
-        unsafe { crate::winograd::forward::conv3x3_split(&x32, src, None, &g, &mut wino, false) };
+        unsafe {
+            crate::winograd::forward::conv3x3_split(
+                &x32,
+                src,
+                None,
+                &g,
+                &mut wino,
+                (false, Level::Avx2Fma),
+            )
+        };
         // The direct product.
         let mut direct = vec![f32::NAN; g.y_len()];
         let inp = JitInput {

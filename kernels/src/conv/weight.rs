@@ -158,27 +158,28 @@ pub(crate) fn backward_weight_by<T: Float>(
         }
         Algo::ShiftedRows(level) => return backward_weight_shifted(x, gy, g, gw, level),
         #[cfg(target_arch = "x86_64")]
-        Algo::WinogradFused
-        | Algo::WinogradByPositions
-        | Algo::WinogradTilesKernel
+        Algo::WinogradFused(_)
+        | Algo::WinogradByPositions(_)
+        | Algo::WinogradTilesKernel(_)
         | Algo::WinogradTilesMatmul => {
             use crate::winograd::weight::Products;
             let products = match algo {
-                Algo::WinogradFused => Products::Fused,
-                Algo::WinogradByPositions => Products::ByPositions,
-                Algo::WinogradTilesKernel => Products::TilesOnKernel,
+                Algo::WinogradFused(_) => Products::Fused,
+                Algo::WinogradByPositions(_) => Products::ByPositions,
+                Algo::WinogradTilesKernel(_) => Products::TilesOnKernel,
                 _ => Products::TilesOnMatmul,
             };
+            let level = algo.winograd_kernel_level().unwrap_or(Level::Avx2Fma);
             // SAFETY: the planner offers it only for f32 3x3 stride-1 padding-1 geometries
-            // with AVX2 and FMA supported; the slices hold what g describes (checked by the
-            // caller).
+            // with AVX2 and FMA supported (and AVX-512 at that level); the slices hold what g
+            // describes (checked by the caller).
             return unsafe {
                 crate::winograd::weight::weight_gradient_by(
                     as_f32(x),
                     as_f32(gy),
                     g,
                     as_f32_mut(gw),
-                    products,
+                    (products, level),
                 )
             };
         }

@@ -48,9 +48,9 @@ fn channel_forward(g: &Conv2dGeom, level: Level) -> Algo {
     if winograd_ok(g, level) {
         let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
         return if panel_split(tiles, g.c_out, g.stride) {
-            Algo::WinogradPanels
+            Algo::WinogradPanels(level)
         } else {
-            Algo::WinogradTiles
+            Algo::WinogradTiles(level)
         };
     }
     Algo::ChannelVectors(level)
@@ -75,7 +75,7 @@ fn input<T: Float>(g: &Conv2dGeom) -> Algo {
         return Algo::Phased;
     }
     if channel_level::<T>().is_some_and(|l| winograd_s2_input_gradient_ok(g, l)) {
-        return Algo::WinogradS2Input;
+        return Algo::WinogradS2Input(Level::Avx2Fma);
     }
     let gt = crate::geom::flipped_geometry(g);
     if let Some(level) = channel_level::<T>()
@@ -327,12 +327,12 @@ fn winograd_weight_products(g: &Conv2dGeom, level: Level) -> Option<Algo> {
     let tiles = g.n * g.out_h().div_ceil(2) * g.out_w().div_ceil(2);
     let (c, m) = (g.c_in, g.c_out);
     if FUSED_TILES.contains(&tiles) {
-        Some(Algo::WinogradFused)
+        Some(Algo::WinogradFused(level))
     } else if tiles <= POSITIONS_MAX_TILES && POSITIONS_PAIRS.contains(&(c * m)) {
-        Some(Algo::WinogradByPositions)
+        Some(Algo::WinogradByPositions(level))
     } else if tiles >= 2 * NT * rayon::current_num_threads().max(1) {
         Some(if c <= KERNEL_PRODUCTS_MAX_C {
-            Algo::WinogradTilesKernel
+            Algo::WinogradTilesKernel(level)
         } else {
             Algo::WinogradTilesMatmul
         })

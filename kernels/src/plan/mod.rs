@@ -80,9 +80,11 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
             }
         }
         if avx2 && winograd_fits(g) {
-            v.push(Algo::WinogradTiles);
-            if g.stride == 1 {
-                v.push(Algo::WinogradPanels);
+            for l in winograd_levels() {
+                v.push(Algo::WinogradTiles(l));
+                if g.stride == 1 {
+                    v.push(Algo::WinogradPanels(l));
+                }
             }
         }
         #[cfg(target_arch = "x86_64")]
@@ -101,7 +103,7 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
                 v.push(Algo::Phased);
             }
             if avx2 && winograd_s2_input_fits(g) {
-                v.push(Algo::WinogradS2Input);
+                v.extend(winograd_levels().map(Algo::WinogradS2Input));
             }
             if crate::geom::is_flippable(g) {
                 v.push(Algo::FlipIm2col);
@@ -124,12 +126,14 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
                 }
             }
             if avx2 && winograd_weight_fits(g) {
-                v.extend([
-                    Algo::WinogradFused,
-                    Algo::WinogradByPositions,
-                    Algo::WinogradTilesKernel,
-                    Algo::WinogradTilesMatmul,
-                ]);
+                for l in winograd_levels() {
+                    v.extend([
+                        Algo::WinogradFused(l),
+                        Algo::WinogradByPositions(l),
+                        Algo::WinogradTilesKernel(l),
+                    ]);
+                }
+                v.push(Algo::WinogradTilesMatmul);
             }
         }
     }
@@ -142,6 +146,14 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
         v.push(rule);
     }
     v
+}
+
+/// The tile-kernel levels the Winograd forms run at in this run: AVX2, and AVX-512 where it
+/// is in effect (their transforms are AVX2's either way).
+fn winograd_levels() -> impl Iterator<Item = Level> {
+    [Level::Avx2Fma, Level::Avx512]
+        .into_iter()
+        .filter(|l| l.supported())
 }
 
 /// Where a plan came from.

@@ -280,8 +280,14 @@ fn every_candidate_matches_the_direct_sum_on_the_nets_layers() {
     report("the net's layers", &worst);
     #[cfg(target_arch = "x86_64")]
     if testing::part_runs_at(Level::Avx2Fma, "the Winograd candidates") {
-        assert!(worst.contains_key(&Algo::WinogradTiles), "{worst:?}");
-        assert!(worst.contains_key(&Algo::WinogradFused), "{worst:?}");
+        assert!(
+            worst.contains_key(&Algo::WinogradTiles(Level::Avx2Fma)),
+            "{worst:?}"
+        );
+        assert!(
+            worst.contains_key(&Algo::WinogradFused(Level::Avx2Fma)),
+            "{worst:?}"
+        );
     }
 }
 
@@ -330,8 +336,10 @@ fn tmp(name: &str) -> PathBuf {
 fn the_plan_file_round_trips() {
     let mut f = PlanFile::default();
     let g = square(5, 64, 56, 80, 64, 3, 1);
-    f.entries
-        .insert((g, ConvDirection::Forward), Algo::WinogradTiles);
+    f.entries.insert(
+        (g, ConvDirection::Forward),
+        Algo::WinogradTiles(Level::Avx2Fma),
+    );
     f.entries.insert(
         (g, ConvDirection::BackwardWeight),
         Algo::ShiftedRows(Level::Avx2Fma),

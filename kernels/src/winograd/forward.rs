@@ -4,7 +4,9 @@
 
 use crate::geom::Conv2dGeom;
 use crate::scratch;
+use crate::shift_gemm_t::kernels::{kernel_t, kernel_t_avx2};
 use crate::shift_gemm_t::WeightSrc;
+use crate::simd::Level;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -89,16 +91,14 @@ pub(crate) unsafe fn products<const NV: usize>(
                     // The six output channels' rows of U (the last channel repeated past m).
                     let src: [usize; OG] =
                         std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
-                    crate::shift_gemm_t::kernels::kernel_t_avx2::<NV, false>(
-                        kc,
-                        pb.u,
-                        src.as_ptr(),
-                        offs.as_ptr(),
-                        std::ptr::null(),
-                        panel,
-                        ct,
-                        pc == 0,
-                    );
+                    let (sp, op, first) = (src.as_ptr(), offs.as_ptr(), pc == 0);
+                    let none = std::ptr::null();
+                    // The AVX2 kernel inlined here; AVX-512's a call (its own target).
+                    if pb.level == Level::Avx512 {
+                        kernel_t::<NV, false>(kc, pb.u, sp, op, none, panel, ct, first);
+                    } else {
+                        kernel_t_avx2::<NV, false>(kc, pb.u, sp, op, none, panel, ct, first);
+                    }
                 }
             }
         }
@@ -190,19 +190,6 @@ pub(crate) unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: u
     }
 }
 
-/// [`crate::shift_gemm_t::kernels::kernel_t_avx2`] for one strip count.
-#[cfg(target_arch = "x86_64")]
-pub(crate) type KernelFn = unsafe fn(
-    usize,
-    *const f32,
-    *const usize,
-    *const usize,
-    *const u32,
-    *const f32,
-    *mut f32,
-    bool,
-);
-
 /// [`conv3x3`] at stride 1 for the output-channel panels `jp0..jp1` (64 channels each) and
 /// all `tiles`: the products with the operands the other way round from [`run_tiles`]'s,
 /// the transformed weights along the vectors and six tiles the tile kernel's "pixels", as in
@@ -250,10 +237,10 @@ unsafe fn run_panels(pb: &Problem, src: &WeightSrc, tiles: usize, (jp0, jp1): (u
         let offs: Vec<usize> = (0..PKC.min(c)).map(|p| p * NT).collect();
         for jp in jp0..jp1 {
             let kernel: KernelFn = match (m - jp * NT).min(NT).div_ceil(16) {
-                1 => crate::shift_gemm_t::kernels::kernel_t_avx2::<1, false>,
-                2 => crate::shift_gemm_t::kernels::kernel_t_avx2::<2, false>,
-                3 => crate::shift_gemm_t::kernels::kernel_t_avx2::<3, false>,
-                _ => crate::shift_gemm_t::kernels::kernel_t_avx2::<4, false>,
+                1 => tile_kernel::<1>(pb.level),
+                2 => tile_kernel::<2>(pb.level),
+                3 => tile_kernel::<3>(pb.level),
+                _ => tile_kernel::<4>(pb.level),
             };
             filter_panel(src, (jp * NT, m), c, u.as_mut_ptr());
             for pc in (0..c).step_by(PKC) {
@@ -482,7 +469,7 @@ pub(crate) unsafe fn conv3x3_split(
     bias: Option<&[f32]>,
     g: &Conv2dGeom,
     y: &mut [f32],
-    panels: bool,
+    (panels, level): (bool, Level),
 ) {
     unsafe {
         let (c, m) = (g.c_in, g.c_out);
@@ -505,6 +492,7 @@ pub(crate) unsafe fn conv3x3_split(
             bias,
             y: y.as_mut_ptr(),
             out_hw,
+            level,
         };
         if panels {
             assert_eq!(g.stride, 1, "conv3x3_split: the panels are for stride 1");
@@ -547,6 +535,7 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
     w: &[f32],
     g: &Conv2dGeom,
     gx: &mut [f32],
+    level: Level,
 ) {
     unsafe {
         // The product's output channels are the convolution's inputs, its depth the outputs.
@@ -575,6 +564,7 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
             bias: None,
             y: gx.as_mut_ptr(),
             out_hw: (g.h, g.w),
+            level,
         };
         let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
         (0..threads).into_par_iter().for_each(|t| {

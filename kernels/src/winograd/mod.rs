@@ -56,6 +56,7 @@ pub(crate) mod weight;
 use std::arch::x86_64::*;
 
 use crate::scratch;
+use crate::simd::Level;
 
 use crate::shift_gemm_t::WeightSrc;
 
@@ -77,6 +78,34 @@ pub(crate) const XI: usize = 16;
 
 /// Positions of a transformed 5x5 tile at stride 2 ([`transform_kernel_s2`]).
 pub(crate) const XI2: usize = 25;
+
+/// The tile kernel ([`crate::shift_gemm_t::kernels::kernel_t_avx2`] or its AVX-512 form)
+/// for one strip count.
+#[cfg(target_arch = "x86_64")]
+pub(crate) type KernelFn = unsafe fn(
+    usize,
+    *const f32,
+    *const usize,
+    *const usize,
+    *const u32,
+    *const f32,
+    *mut f32,
+    bool,
+);
+
+/// The tile kernel of `NV` 16-lane strips at `level`: AVX-512's keeps the six rows' 64 lanes
+/// in 24 of its 32 registers, one pass over the depth; AVX2's makes a pass per strip.
+///
+/// Both read the panel and write the accumulators at 64-byte boundaries (every buffer here is
+/// [`scratch`]'s, and its planes and blocks are whole lines).
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn tile_kernel<const NV: usize>(level: Level) -> KernelFn {
+    use crate::shift_gemm_t::kernels::{kernel_t, kernel_t_avx2};
+    match level {
+        Level::Avx512 => kernel_t::<NV, false>,
+        _ => kernel_t_avx2::<NV, false>,
+    }
+}
 
 /// Positions of a transformed tile at `stride` (1 or 2).
 pub(crate) fn positions(stride: usize) -> usize {
@@ -682,6 +711,8 @@ pub(crate) struct Problem<'a> {
     y: *mut f32,
     /// The output's rows and columns.
     out_hw: (usize, usize),
+    /// The tile kernel's level ([`tile_kernel`]).
+    level: Level,
 }
 
 // SAFETY: `u` and the input are only read; each thread writes the output pixels of its own

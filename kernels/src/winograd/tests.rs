@@ -24,10 +24,27 @@ fn geom(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) -> Conv2dGeom {
     }
 }
 
+/// The tile-kernel levels this run can test (AVX2 always, as the callers check first;
+/// AVX-512 where the run has it, else reported skipped under `part`).
+fn kernel_levels(part: &str) -> Vec<Level> {
+    let mut v = vec![Level::Avx2Fma];
+    if testing::part_runs_at(Level::Avx512, part) {
+        v.push(Level::Avx512);
+    }
+    v
+}
+
 /// The F(2x2, 3x3) convolution at `stride` against the direct one in f64, forward (with
 /// and without bias, row-major and transposed weights) and as a flipped input-gradient
-/// kernel.
+/// kernel, on each tile kernel.
 fn check(stride: usize, n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        check_at(level, stride, n, c_in, h, w, c_out);
+    }
+}
+
+/// [`check`] on the tile kernel at `level`.
+fn check_at(level: Level, stride: usize, n: usize, c_in: usize, h: usize, w: usize, c_out: usize) {
     assert!(
         Level::Avx2Fma.supported(),
         "the tests check the level first"
@@ -63,10 +80,11 @@ fn check(stride: usize, n: usize, c_in: usize, h: usize, w: usize, c_out: usize)
         &[false]
     };
     for &panels in splits {
-        let what = |s: &str| format!("{s} (panels {panels})");
-        // SAFETY: AVX2 and FMA checked above; the slices hold what g describes.
+        let what = |s: &str| format!("{s} (panels {panels}, {level})");
+        // SAFETY: AVX2 and FMA checked above, the level by kernel_levels; the slices hold
+        // what g describes.
         let run = |x: &[f32], src, bias, g: &Conv2dGeom, y: &mut [f32]| unsafe {
-            conv3x3_split(x, src, bias, g, y, panels)
+            conv3x3_split(x, src, bias, g, y, (panels, level))
         };
         let mut y = vec![f32::NAN; g.y_len()];
         let src = WeightSrc::Mat {
@@ -125,7 +143,7 @@ const FORWARD_SHAPES: [(usize, usize, usize, usize, usize); 6] = [
 
 #[test]
 fn matches_the_direct_convolution() {
-    // Winograd's kernels are AVX2 code only.
+    // Winograd's transforms are AVX2 code (the tile kernel AVX2 or AVX-512).
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }
@@ -140,7 +158,7 @@ fn matches_the_direct_convolution() {
 
 #[test]
 fn stride_2_matches_the_direct_convolution() {
-    // Winograd's kernels are AVX2 code only.
+    // Winograd's transforms are AVX2 code (the tile kernel AVX2 or AVX-512).
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }
@@ -169,14 +187,17 @@ fn check_s2_input_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usi
     let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
     let mut want = vec![0.0f64; g.x_len()];
     crate::conv::conv2d_backward_input(&widen(&gy), &widen(&wt), &g, &mut want);
-    let mut gx = vec![f32::NAN; g.x_len()];
-    unsafe { conv3x3_s2_input_gradient(&gy, &wt, &g, &mut gx) };
-    assert_near(
-        &gx,
-        &want,
-        1e-5 * ((4 * c_out) as f64).sqrt(),
-        &format!("{g:?}"),
-    );
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        let mut gx = vec![f32::NAN; g.x_len()];
+        // SAFETY: AVX2 and FMA checked above, the level by kernel_levels.
+        unsafe { conv3x3_s2_input_gradient(&gy, &wt, &g, &mut gx, level) };
+        assert_near(
+            &gx,
+            &want,
+            1e-5 * ((4 * c_out) as f64).sqrt(),
+            &format!("{g:?} ({level})"),
+        );
+    }
 }
 
 /// `(n, c_in, h, w, c_out)` of the gradient tests: odd and even sizes, one image and
@@ -209,7 +230,7 @@ fn assert_near(got: &[f32], want: &[f64], tol: f64, what: &str) {
 
 #[test]
 fn s2_input_gradient_matches_the_direct_one() {
-    // Winograd's kernels are AVX2 code only.
+    // Winograd's transforms are AVX2 code (the tile kernel AVX2 or AVX-512).
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }
@@ -285,15 +306,18 @@ fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize
         Products::TilesOnKernel,
         Products::TilesOnMatmul,
     ] {
-        let mut gw = vec![f32::NAN; g.w_len()];
-        unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, products) };
-        assert_near(&gw, &want, tol, &format!("{g:?} ({products:?})"));
+        for level in kernel_levels("the AVX-512 tile kernel") {
+            let mut gw = vec![f32::NAN; g.w_len()];
+            // SAFETY: AVX2 and FMA checked above, the level by kernel_levels.
+            unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, (products, level)) };
+            assert_near(&gw, &want, tol, &format!("{g:?} ({products:?}, {level})"));
+        }
     }
 }
 
 #[test]
 fn weight_gradient_matches_the_direct_one() {
-    // Winograd's kernels are AVX2 code only.
+    // Winograd's transforms are AVX2 code (the tile kernel AVX2 or AVX-512).
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }

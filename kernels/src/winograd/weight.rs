@@ -152,6 +152,7 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
     inp: &Tiling,
     out: &Tiling,
     (t0, t1): (usize, usize),
+    level: Level,
 ) -> scratch::Buf {
     unsafe {
         let (c, m) = (inp.c, out.c);
@@ -165,6 +166,7 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
             mg.fill(0.0);
         }
         let offs: Vec<usize> = (0..NT).collect();
+        let kernel = tile_kernel::<4>(level);
         let mut segs = Vec::new();
         let mut first = true;
         for b0 in (t0..t1).step_by(NT) {
@@ -178,7 +180,7 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
                         // The six input channels' rows of V (the last repeated past c).
                         let src: [usize; OG] =
                             std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
-                        crate::shift_gemm_t::kernels::kernel_t_avx2::<4, false>(
+                        kernel(
                             t1 - t0,
                             v.as_ptr(),
                             src.as_ptr(),
@@ -219,6 +221,8 @@ pub(crate) struct AllTiles {
     pub(crate) panel: usize,
     pub(crate) tiles: usize,
     pub(crate) c: usize,
+    /// The tile kernel's level ([`tile_kernel`]).
+    pub(crate) level: Level,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -227,7 +231,7 @@ impl AllTiles {
     ///
     /// # Safety
     /// AVX2 and FMA are present; the tilings describe live buffers.
-    pub(crate) unsafe fn new(inp: &Tiling, out: &Tiling, tiles: usize) -> Self {
+    pub(crate) unsafe fn new(inp: &Tiling, out: &Tiling, tiles: usize, level: Level) -> Self {
         let (c, m) = (inp.c, out.c);
         let blocks = tiles.div_ceil(NT);
         let pc = v_plane(c);
@@ -269,11 +273,12 @@ impl AllTiles {
             panel,
             tiles,
             c,
+            level,
         }
     }
 
     /// The `6 x 64` block of `dU[xi]` for input channels from `6 cg` and output channels from
-    /// `64 op`, over all the tiles, written to `acc` (32-byte aligned): one tile kernel call.
+    /// `64 op`, over all the tiles, written to `acc` (64-byte aligned): one tile kernel call.
     ///
     /// # Safety
     /// AVX2 and FMA are present; `acc` has room for the block.
@@ -283,7 +288,7 @@ impl AllTiles {
             let c = self.c;
             let src: [usize; OG] =
                 std::array::from_fn(|i| xi * self.pc + (cg * OG + i).min(c - 1) * NT);
-            crate::shift_gemm_t::kernels::kernel_t_avx2::<4, false>(
+            tile_kernel::<4>(self.level)(
                 self.tiles,
                 self.v.as_ptr(),
                 src.as_ptr(),
@@ -318,11 +323,12 @@ pub(crate) unsafe fn weight_gradient_by_positions(
     inp: &Tiling,
     out: &Tiling,
     tiles: usize,
+    level: Level,
 ) -> scratch::Buf {
     unsafe {
         let (c, m) = (inp.c, out.c);
         let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-        let all = AllTiles::new(inp, out, tiles);
+        let all = AllTiles::new(inp, out, tiles, level);
         let mut du = scratch::take(XI * cgs * ops * OG * NT);
         let dp = du.as_mut_ptr() as usize;
         (0..XI).into_par_iter().for_each(|xi| {
@@ -352,11 +358,17 @@ pub(crate) struct PairBlocks([f32; XI * OG * NT]);
 /// # Safety
 /// As for [`weight_gradient_by_positions`]; `gw` holds `c_out x 9 c_in` floats.
 #[cfg(target_arch = "x86_64")]
-unsafe fn weight_gradient_fused(inp: &Tiling, out: &Tiling, tiles: usize, gw: &mut [f32]) {
+unsafe fn weight_gradient_fused(
+    inp: &Tiling,
+    out: &Tiling,
+    tiles: usize,
+    gw: &mut [f32],
+    level: Level,
+) {
     unsafe {
         let (c, m) = (inp.c, out.c);
         let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-        let all = AllTiles::new(inp, out, tiles);
+        let all = AllTiles::new(inp, out, tiles, level);
         let gwp = gw.as_mut_ptr() as usize;
         (0..ops * cgs).into_par_iter().for_each_init(
             || Box::new(PairBlocks([0.0; XI * OG * NT])),
@@ -408,7 +420,7 @@ pub(crate) unsafe fn weight_gradient_by(
     gy: &[f32],
     g: &Conv2dGeom,
     gw: &mut [f32],
-    products: Products,
+    (products, level): (Products, Level),
 ) {
     unsafe {
         let (c, m) = (g.c_in, g.c_out);
@@ -428,10 +440,10 @@ pub(crate) unsafe fn weight_gradient_by(
         };
         let tiles = g.n * tx * ty;
         if products == Products::Fused {
-            return weight_gradient_fused(&inp, &out, tiles, gw);
+            return weight_gradient_fused(&inp, &out, tiles, gw, level);
         }
         if products == Products::ByPositions {
-            let du = weight_gradient_by_positions(&inp, &out, tiles);
+            let du = weight_gradient_by_positions(&inp, &out, tiles, level);
             adjoint_blocks(std::slice::from_ref(&du), (c, m), gw);
             scratch::give(du);
             return;
@@ -445,7 +457,7 @@ pub(crate) unsafe fn weight_gradient_by(
                 // SAFETY: as for the function; each thread's dU is its own.
                 {
                     if on_kernel {
-                        weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1))
+                        weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1), level)
                     } else {
                         weight_gradient_tiles(&inp, &out, (t0, t1), XI * m * c)
                     }
