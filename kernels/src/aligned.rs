@@ -1,7 +1,7 @@
 //! Buffers whose first element sits on a 64-byte boundary (one cache line, one AVX-512 vector).
 //!
 //! The allocator aligns to 16 bytes; a packed panel or an output that starts 16 bytes into a
-//! line makes every vector access of it split two lines (A/B: 4-11 % of a matrix product).
+//! line makes every vector access of it split two lines.
 //! The kernels' pooled scratch buffers (the private `scratch` module) and the engine's
 //! convolution outputs are both of this type.
 

@@ -32,11 +32,9 @@ pub(crate) fn im2col<T: Float>(x: &[T], nb: usize, g: &Conv2dGeom, cols: &mut [T
 
 /// [`im2col`] at stride 2 (f32): each input row is split once into its two zero-padded
 /// column phases ([`split_row2`]), from which the row's `kw` im2col rows are contiguous
-/// copies (padded column `2 ox + kj` is phase `kj % 2` at `ox + kj / 2`), where the rows
-/// were gathered element by element (15 % of the 8x10 and 16x20 stride-2 weight gradients'
-/// perf samples). A/B, pairs in the furrow binary, both orders: 0.91x the time on the 256->512
-/// 8x10 stride-2 weight gradient, 0.93-0.95x on the 128->256 16x20 one, 0.98x on the 256->512
-/// 14x20 one; on 1x1 kernels (one copy per split row) 1.03-1.46x, so those keep the gather.
+/// copies (padded column `2 ox + kj` is phase `kj % 2` at `ox + kj / 2`), not gathered
+/// element by element. 1x1 kernels (one copy per split row, which does not pay) keep the
+/// gather.
 pub(crate) fn im2col_stride2(x: &[f32], nb: usize, g: &Conv2dGeom, cols: &mut [f32], level: Level) {
     let (oh, ow) = (g.out_h(), g.out_w());
     let (l, hw, kw) = (oh * ow, g.h * g.w, g.kw);

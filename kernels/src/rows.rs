@@ -136,9 +136,8 @@ pub(crate) unsafe fn split_row2(src: *const f32, w: usize, pad: usize, d: (*mut 
 }
 
 /// `dst[q] = src[q - pad]` where that is in `src`, zero elsewhere: one masked load and store
-/// per 16 elements. (The padded copy's rows are short, 7-82 elements on the net's maps: two
-/// zero fills and a copy per row through `memset` / `memcpy` calls were 4.7 % of the 384->128
-/// 16x20 forward's samples; A/B +0.3-2.4 % on nine stride-1 layers.)
+/// per 16 elements. (The padded copy's rows are short, 7-82 elements on the net's maps, too
+/// short to pay for two `memset` zero fills and a `memcpy` call each.)
 ///
 /// # Safety
 /// AVX-512F must be available.
@@ -192,9 +191,7 @@ pub(crate) fn take_strided<const S: usize>(out: &mut [f32], src: &[f32]) {
 }
 
 /// [`split_row2`] on AVX2: sixteen input columns at a time, their even and odd columns
-/// gathered by lane permutes (the same values as [`split_row2_scalar`]). (A/B against the
-/// scalar split on a 2-core EPYC, pair medians of 10: +5-6 % on three stride-2 forwards,
-/// +3-4 % on both stems' forwards and the 224x320 one's weight gradient.)
+/// gathered by lane permutes (the same values as [`split_row2_scalar`]).
 ///
 /// # Safety
 /// AVX2 and FMA must be available; the rows as for [`split_row2`].

@@ -2,7 +2,7 @@
 //! FMA, with the output pixels along the vectors.
 //!
 //! With three input channels the stem's depth is only `3 x 7 x 7 = 147`. The channel-vector
-//! product ([`crate::shift_gemm_t`]) ran it at about 70 % of the FMA peak: its tiles'
+//! product ([`crate::shift_gemm_t`]) runs it well below the FMA peak: its tiles'
 //! accumulator blocks are written per depth block and transposed into NCHW afterwards, and
 //! every depth step reads six scattered input pixels. Here each task (an image's block of
 //! [`ROWS`] output rows) first splits the input rows it reads into their four stride phases,
@@ -14,11 +14,6 @@
 //! `NO x NV` multiply-adds into registers, over the whole depth, and then one store per
 //! vector straight into the NCHW output (the bias is where the accumulators start). No
 //! accumulator buffer, no transposing pass.
-//!
-//! A/B against the channel-vector product on a 2-core EPYC (Zen 3, AVX2), in-process pair
-//! medians of 12-16: the 5x3x224x320->64 stem 1.33x as fast (15.7 against 20.8 ms), the
-//! 5x3x128x160->64 one 1.07x and 1.18x in two runs (4.52 against 4.82 ms, 4.22 against 4.99).
-//! Tasks of 2, 4 or 16 output rows instead of 8: -1 to -8 %.
 //!
 //! Only f32 on AVX2 with FMA takes this path ([`ok`]); every other case keeps the
 //! convolution's other paths.
@@ -187,15 +182,8 @@ impl Job<'_> {
             let xp = buf.as_ptr();
             // Group by group of output channels, every tile of the task (its phase planes, 46
             // KB for the 128x160 stem, from L2; the group's 2.3 KB of weights in L1), so that
-            // each channel's output rows are written in order. (Before, tile by tile with every
-            // group of a tile, the tile's input lines in L1 and the 37 KB of weights from L2,
-            // each tile's stores touched 64 channel planes.) A/B, pairs of 5-call medians in the
-            // furrow binary, both orders: 0.96x the time on the 128x160 stem, 0.92-0.93x on the
-            // 224x320 one (blocks of 2 or 4 groups per pass measured alike, and prefetching the
-            // next tiles' output lines for writing within 2 %). The results go straight into the
-            // output: through a buffer of the task's rows (written out once each row was done,
-            // streamed on the 224x320 stem) it was 8-18 % slower on the 128x160 stem (two runs)
-            // and 3 % on the 224x320 one.
+            // each channel's output rows are written in order, not every tile's stores touching
+            // all the channel planes. The results go straight into the output, with no row buffer.
             for grp in 0..groups {
                 let wt = self.wp.as_ptr().add(grp * k * NO);
                 let bt = self.bp.as_ptr().add(grp * NO);
@@ -272,9 +260,7 @@ unsafe fn split_phases(
 /// Written in assembly for its registers: twelve accumulators, the three input vectors and
 /// one broadcast weight are all sixteen. (With intrinsics, LLVM loaded the three vectors and
 /// two broadcasts ahead and kept one accumulator on the stack, its store and reload in the
-/// loop's dependency chain: 60 GFLOP/s.) A/B against one loop step per tap (the tap's offset
-/// loaded from a list) on a 2-core EPYC, pair medians of 16 in two runs: +6 % and +17 % on
-/// the 5x3x128x160->64 stem, +7 % and +29 % on the 5x3x224x320->64 one.
+/// loop's dependency chain.)
 ///
 /// # Safety
 /// AVX2 and FMA are present; `rows` is not empty and holds whole pairs; the pointers cover

@@ -59,8 +59,7 @@ impl Shifted {
         tail.fill(0.0);
         if pq > 0 && s == 2 && (sy, sx) == (2, 2) {
             // Each input row split into both column phases at once, for each image, row
-            // phase and channel (A/B +2-4.5 % on three stride-2 weight gradients, within
-            // 0.6 % on the other three and the 7x7 stem's forward and weight gradient).
+            // phase and channel.
             let dst = planes.as_mut_ptr() as usize;
             (0..nb * 2 * g.c_in).into_par_iter().for_each(|t| {
                 let (b, py, ci) = (t / (2 * g.c_in), t / g.c_in % 2, t % g.c_in);

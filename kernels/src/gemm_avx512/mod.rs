@@ -12,26 +12,26 @@ pub(crate) mod rowptr;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+/// Rows of the micro-kernel's `c` tile (rows of `a` per packed panel).
 pub(crate) const MR: usize = 8;
 
+/// Columns of the micro-kernel's `c` tile (three 16-lane vectors; columns per `b` panel).
 pub(crate) const NR: usize = 48;
 
+/// Depth per packed block of `a` and `b`.
 pub(crate) const KC: usize = 192;
 
+/// Rows of `a` per packed block.
 pub(crate) const MC: usize = 192;
 
+/// Columns of `b` per packed block (twelve [`NR`] panels).
 pub(crate) const NC: usize = NR * 12;
 
-/// A thread's share of a convolution's output from which the products write it past the
-/// caches (non-temporal stores: [`sgemm_src_images`], and the channel-vector products of
+/// Bytes of a thread's share of a convolution's output from which the products write it past
+/// the caches (non-temporal stores: [`sgemm_src_images`], and the channel-vector products of
 /// [`crate::shift_gemm_t`]). At 8 MiB, 4x a core's 2 MiB L2, the share could not stay there
-/// for the next op anyway, and the stores skip reading each line before writing it: A/B +5-10 %
-/// on the 224x320 stem's forward (11.5 MiB shares) and +6-8 % on the 192->64 56x80 input
-/// gradient (8.6 MiB), with the 224x320 first-order MAML++ iteration unchanged (3.77-4.13 s
-/// against 3.89-4.11 s). Streaming every share instead made the 56x80 layers' products
-/// +2-5 % faster but the 5x224x320 forward 7-35 % and the 128x160 MAML++ iteration 5-42 %
-/// slower (three and two runs): the next op then read those outputs from memory, not from the
-/// caches.
+/// for the next op anyway, and the stores skip reading each line before writing it; smaller
+/// shares stay cached for the next op.
 pub(crate) const STREAM_MIN_BYTES: usize = 8 << 20;
 
 /// True when the AVX-512 path can run: the CPU has AVX-512F and `FURROW_ISA` allows it.

@@ -267,9 +267,8 @@ pub(crate) unsafe fn pack_b(
                 }
                 BSrc::ShiftT(v) => {
                     // panel[p][j] = x[off(j0 + j) + src(pc + p)]: one 16-row gather per vector
-                    // and pixel, stored in place. (Copying the rows out and transposing them
-                    // was 19 % of a 16x20 weight gradient; A/B the gathers gained 2-8 % on the
-                    // 7x10-16x20 layers.)
+                    // and pixel, stored in place, rather than copying the rows out and
+                    // transposing them.
                     let mut segs = Vec::with_capacity(16);
                     v.segments(pc, kc, &mut segs);
                     let mut idx = [_mm512_setzero_si512(); NR / 16];

@@ -104,9 +104,8 @@ pub(crate) unsafe fn sgemm_st(
                             pa.as_ptr()
                         }
                     };
-                    // (No hints for the next a block: A/B, dropping them gained 1-4 % on 9 of 10
-                    // small-map products that packed a per block, lost 3 % on the tenth, and changed
-                    // nothing elsewhere.)
+                    // (No hints for the next a block: they slowed the small maps' products that
+                    // pack a per block.)
                     pf.lines.clear();
                     if ic + MC >= m {
                         pf.lines.append(&mut b_lines);

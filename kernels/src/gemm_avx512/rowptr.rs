@@ -21,22 +21,12 @@ pub(crate) const RN: usize = 64;
 pub(crate) const RKC: usize = 128;
 
 /// Columns of a strip of the AVX2 row-pointer kernel ([`kernel_rows_avx2`]), which the AVX2
-/// packing lays out contiguously: `RKC_AVX2` rows of 16 floats. (With the strips inside
-/// 64-float panel rows, a strip's lines were 256 bytes apart and fell into a quarter of L1's
-/// sets, 128 lines for its 147-256. A/B on a 2-core EPYC, in-process pair medians of 8 and
-/// 10, both orders: 0.94x and 0.94x the time on the 128->256 28x40 stride-2 weight gradient,
-/// 0.96-1.0x on the 64->128 32x40 and 56x80 ones and the 128x160 and 224x320 stems. Pairs of
-/// 5-call medians alternated ten times inside the furrow binary, both orders: 0.88x and 0.93x
-/// on the 28x40 one, 0.94-0.95x and 0.95-0.96x on the 32x40 and 56x80 ones, 0.96-0.98x on the
-/// stems, 0.97x on the 1x1 stride-2 56x80 and 28x40 weight gradients.)
+/// packing lays out contiguously: `RKC_AVX2` rows of 16 floats (inside 64-float panel rows,
+/// a strip's lines would be 256 bytes apart, in a quarter of L1's sets).
 pub(crate) const STRIP: usize = 16;
 
 /// [`RKC`] on AVX2: the kernels there run strip by strip over all rows, so only a strip of
-/// the panel (`RKC_AVX2 x 16` floats, 16 KiB) and a tile's six rows need to stay in L1. (A/B
-/// on a 2-core EPYC, Zen 3 with 32 KiB L1, in-process pair medians of 10: 256 against 128
-/// +13-28 % on the 64->64 32x40 and 56x80, 192->64 56x80 and 128->128 28x40 weight
-/// gradients, within +-4 % on six others; 384 and 512 against 256 -5 to -21 % on those
-/// four, +8-11 % on the 224x320 stem.)
+/// the panel (`RKC_AVX2 x 16` floats, 16 KiB) and a tile's six rows need to stay in L1.
 pub(crate) const RKC_AVX2: usize = 256;
 
 /// `c[i, 0..nr] += sum_p rows[i][p] * b[p * RN + 0..nr]` for `i < mr`: the `a` operand read
@@ -189,10 +179,7 @@ unsafe impl Sync for RowsA {}
 /// [`pack_rows_b_nchw`] on AVX2, with each panel's four 16-column strips one after another
 /// (`rkc x STRIP` floats each, see [`STRIP`]): eight rows by eight columns at a time through
 /// an 8x8 register transpose where all eight columns are inside an output row, column by
-/// column elsewhere (the same values). (A/B against the scalar packing on a 2-core EPYC, pair
-/// medians of 10-14: +3-12 % on six 3x3 weight gradients, +17 % and +32 % on the 224x320
-/// and 128x160 stems: the scalar one, with its stores 256 bytes apart, was 10 % of the
-/// 64->64 56x80 layer's samples.)
+/// column elsewhere (the same values), where the scalar packing's stores land 256 bytes apart.
 ///
 /// # Safety
 /// As for [`pack_rows_b_nchw`], and AVX2 and FMA are available.

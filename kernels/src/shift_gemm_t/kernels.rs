@@ -41,9 +41,8 @@ pub(crate) unsafe fn pack_vector_avx2(
     dst: *mut f32,
 ) {
     unsafe {
-        // (A zero-length memset call per depth step on whole columns was 2.5 % of the 4x5
-        // layers' samples: A/B skipping it +3.1 % and +5.1 % on their forward and input
-        // gradient.)
+        // (Only short columns: on whole ones a zero-length fill per depth step still costs a
+        // call.)
         if rows < 16 {
             for p in 0..kc {
                 std::ptr::write_bytes(dst.add(p * NR + rows), 0, 16 - rows);
@@ -186,10 +185,7 @@ pub(crate) unsafe fn kernel_t_avx2<const NV: usize, const LIST: bool>(
 /// [`store_nchw`] for AVX2: per 8 channels and up to 8 pixels of an image's plane, the
 /// pixels' channel vectors from the accumulator blocks through an 8x8 register transpose
 /// (each channel's pixels one store), with non-temporal stores where `stream` and a whole,
-/// aligned vector. (Gathered element by element before: A/B on a 2-core EPYC, pair medians
-/// of 10, the transposes are +14-17 % on both stems' forwards and +3-6 % on the 64-channel
-/// 32x40 and 56x80 forwards and input gradient; streaming adds +1-2 % on the two products
-/// that stream, the 224x320 stem and the 192->64 56x80 input gradient.)
+/// aligned vector.
 ///
 /// # Safety
 /// As for [`store_nchw`], and AVX2 and FMA are available.

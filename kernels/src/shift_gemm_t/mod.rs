@@ -42,44 +42,32 @@ pub(crate) const NR: usize = 64;
 /// Output pixels per tile.
 pub(crate) const MR: usize = 6;
 
-/// Depth per block: a panel (`TKC x 64` floats) and the copy's lines for a block of tiles
-/// stay in L1 together. (128 with the batch copy; with the just-in-time padding, A/B 96 is
-/// +0.2-4.5 % on 14 forward layers of the narrower maps, -0.4 % on the 256->512 14x20
-/// stride-2 one, and -1 to +7 % on 8 input gradients: a re-run on the 256->256 8x10 one
-/// gave -0.4 to -0.8 %.)
+/// Depth (rows of the product) per block: a panel (`TKC x 64` floats) and the copy's lines
+/// for a block of tiles stay in L1 together.
 pub(crate) const TKC: usize = 96;
 
 /// Tiles per block on copies with rows of [`WIDE_PITCH`] floats or more: a block of 24
-/// tiles there reads about 20 lines per input channel (3.8 padded rows), 16 about 16. (Their
-/// depth blocks were 64 deep until the accumulator blocks, 128 deep had overflowed L1; since,
-/// A/B 96 deep with 16 tiles per block is +1-4.7 % on the four 56x80 forwards and input
-/// gradients, 96 with 24 +0.4-3 %, 48 with 24 -1 to -3 %.)
+/// tiles there reads about 20 lines per input channel (3.8 padded rows), 16 about 16.
 pub(crate) const TILES_PER_BLOCK_WIDE: usize = 16;
 
 /// Copy pitch from which the blocks of tiles are [`TILES_PER_BLOCK_WIDE`] long.
 pub(crate) const WIDE_PITCH: usize = 64;
 
 /// Weight matrices of at least this many elements are packed one depth block at a time by
-/// each thread for its own channels (the channel split): packed whole, their panels went
-/// to memory and back, and the packing took 12 % of a 768->256 14x20 layer.
+/// each thread for its own channels (the channel split): packed whole, their panels go to
+/// memory and back.
 pub(crate) const BIG_WEIGHTS: usize = 1 << 20;
 
-/// Elements of the accumulator ([`Acc`]) per super-block of tiles (1 MiB): on the large
-/// maps the whole accumulator (up to 17 MB) went to memory and back once per depth block.
-/// (512 KiB before: A/B 1 MiB is +2.5 % on the 768->256 14x20 and 256->256 14x20 input
-/// gradients, whose channel split repacks the weights per super-block, and +1 % on three
-/// forwards; 2 MiB was no better.)
+/// Floats of the accumulator ([`Acc`]) per super-block of tiles (1 MiB), which stay in L2
+/// across the depth blocks: the whole one (up to 17 MB) would go to memory once per block.
 pub(crate) const SUPER_FLOATS: usize = 1 << 18;
 
 /// Tiles from which a product of at most two panels splits its pixels among the threads
 /// whatever their shares: a tile more for one thread is then under 1 % of its work.
 pub(crate) const PIXEL_SPLIT_MIN_TILES: usize = 128;
 
-/// The least share of a super-block's depth steps that grouping its border pixels must save:
-/// their tiles fill less well and read pixels of many rows. (A/B against no grouping: +6-13 %
-/// on the 4x5, 7x10 and 8x10 maps' forwards and input gradients (they save 12-21 % of the
-/// steps), +2-8 % on the 14x20 ones (7.5-8 %), but -3 to -4 % on the 128-channel 16x20 ones
-/// (6.2-6.9 %), which this keeps ungrouped.)
+/// The least share (0-1) of a super-block's depth steps that grouping its border pixels
+/// must save: their tiles fill less well and read pixels of many rows.
 pub(crate) const BORDER_GAIN: f64 = 0.07;
 
 /// Tiles per block: each weight panel is loaded once per block of tiles.
@@ -122,8 +110,8 @@ impl PackedW {
         let bp = buf.as_mut_ptr() as usize;
         let m = o1 - o0;
         // One task per 16 channels, each over the whole depth: the weight rows are read as
-        // long sequential streams (tasks per depth block read 512-byte pieces of every row,
-        // which the prefetchers did not follow: 3.4x slower).
+        // long sequential streams (tasks per depth block would read 512-byte pieces of every
+        // row, which the prefetchers do not follow).
         let pack = |q: usize| {
             let (jp, j0, rows) = column(q, m);
             for pc in (0..k).step_by(tkc) {
@@ -339,10 +327,8 @@ pub(crate) fn prefetch_weights(src: &WeightSrc, o: usize, rows: usize, blk: (usi
 
 /// A super-block's accumulator: per tile and weight panel, a block of the tile's six
 /// pixel rows of 64 channels, so that each kernel call reads and writes 24 consecutive
-/// lines. (Rows of all the channels, `m` floats per pixel, put every tile's rows of a panel
-/// in the same few L1 sets, 2 KiB apart for 512 channels: skipping the read-back there was
-/// +5-11 %. A/B the blocks are +4-11 % on the forwards and input gradients of the 8x10,
-/// 7x10 and 4x5 maps and the 768->256 14x20 forward, and within +-2 % with one panel.)
+/// lines. (Rows of all the channels, `m` floats per pixel, would put every tile's rows of a
+/// panel in the same few L1 sets, 2 KiB apart for 512 channels.)
 #[derive(Clone, Copy)]
 pub(crate) struct Acc {
     ptr: *mut f32,
@@ -711,9 +697,8 @@ impl JitInput {
             let kk = self.kh * self.kw;
             let (c0, c1) = self.depth_channels(pc, kc);
             if s <= 2 && sy == s && sx == s {
-                // The net's convolutions: A/B +8-23 % on four stride-2 forwards, +1.5-3 % on
-                // nine stride-1 ones and +1-7 % on twelve input gradients, against phase rows
-                // one call each (with their padding), which were 5-11 % of the samples.
+                // The net's convolutions: each input row split into its phases at once, not
+                // one call per phase row (with its padding).
                 self.copy_rows::<I>(sb, (c0, c1), buf);
             } else {
                 let reach = (self.kh - 1) / s + 1;

@@ -16,6 +16,7 @@ pub(crate) struct Avx512;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx512 {
+    /// One burst per column before packing.
     const SPREAD_WEIGHT_PREFETCH: bool = false;
     /// # Safety
     /// As for [`kernel_t`] (the CPU supports this set).
@@ -96,8 +97,7 @@ pub(crate) struct Avx2;
 
 #[cfg(target_arch = "x86_64")]
 impl Isa for Avx2 {
-    /// A/B against the burst on a 2-core EPYC: +1.8 % and +4.9 % on the 512->512 4x5
-    /// forward and input gradient.
+    /// Spread over the kernel calls: the faster of the two on AVX2.
     const SPREAD_WEIGHT_PREFETCH: bool = true;
     /// # Safety
     /// As for [`kernel_t`] (the CPU supports this set).
@@ -233,9 +233,8 @@ pub(crate) unsafe fn run_with<I: Isa>(
             Weights::Packed(_) => scratch::Buf::default(),
         };
         // Tiles whose accumulator blocks stay in L2 while every depth block passes over them
-        // (sized by all the channels, not the run's own, the channel split's super-blocks came
-        // out twice as many, each repacking the weights; A/B +6-7 % on the 768->256 8x10 input
-        // gradient, +1 % at 14x20, forwards within +-0.5 %).
+        // (sized by the run's own channels: sized by all of them, the channel split's
+        // super-blocks came out twice as many, each repacking the weights).
         let per_super =
             (SUPER_FLOATS / (MR * m.next_multiple_of(16))).next_multiple_of(TILES_PER_BLOCK);
         let per_block = if inp.dims().2 >= WIDE_PITCH {
@@ -272,8 +271,8 @@ pub(crate) unsafe fn run_with<I: Isa>(
                 inp.depth_block::<I>(&sb, (pc, kc), &mut jbuf, &mut joffs);
                 let (x, srcs, offs) = (jbuf.as_ptr(), jat.as_ptr(), joffs.as_ptr());
                 // The input rows of the next depth block, into L2 while this one computes, for
-                // the copy, which read them from memory (A/B +1-3 % on four forwards of the wide
-                // maps, and -2 to +2 % as one burst per block).
+                // the copy, which would read them from memory; spread over the kernel calls, not
+                // one burst per block.
                 let npc = pc + kc;
                 source.lines.clear();
                 if npc < k {
@@ -301,12 +300,12 @@ pub(crate) unsafe fn run_with<I: Isa>(
                             let o = o0 + jp * NR + j0;
                             if !I::SPREAD_WEIGHT_PREFETCH && pc + kc < k {
                                 // This column's next depth block, into L2 while this one
-                                // computes (A/B +3-7 % on six of seven deep-layer rows).
+                                // computes.
                                 prefetch_weights(&src, o, rows, (pc + kc, tkc.min(k - pc - kc)));
                             }
-                            // Gathers rather than transposes here: A/B +1-8 % on the 512->512
-                            // 4x5 and 7x10 and the 768->256 8x10 forwards, -1 to +1 % on the
-                            // 14x20 one (+-1.5 %, mixed, for the whole-matrix packing).
+                            // Gathers rather than transposes here: the faster for this
+                            // per-block packing (the whole-matrix one, where both ran alike,
+                            // transposes).
                             let d = dst.add(jp * kc * NR + j0);
                             I::pack_vector(&src, o, rows, (pc, kc), d, true);
                         }
@@ -360,9 +359,8 @@ pub(crate) unsafe fn run_with<I: Isa>(
                     }
                 }
             }
-            // The super-block's pixels are done: to NCHW while their blocks are in L2 (a
-            // separate parallel pass over the whole accumulator afterwards was 2.5 % of the
-            // 192->64 32x40 layer's samples; A/B this is +1.5-10 % on eight forward layers).
+            // The super-block's pixels are done: to NCHW while their blocks are in L2, not in
+            // a separate parallel pass over the whole accumulator afterwards.
             let slots = borders.as_ref().map(|b| b.slot.as_slice());
             I::store_nchw(&acc, slots, (q0, q1), out.o0 + m, out, stream);
         }
@@ -439,22 +437,16 @@ unsafe fn product<I: Isa>(inp: &JitInput, (m, k, w, nimg, bias, y, stream_min_by
         // Split the pixels unless they leave the threads less equal shares than the
         // channels in whole panels do (the small maps' many channels), or the weights are
         // big. With many tiles and at most two panels the pixels split anyway: by shares
-        // alone, the 16x20 maps' 267 tiles (one more for one thread) split 128 channels, and
-        // A/B the pixel split is +2-4 % on those forwards and +4-6 % on the 128-channel
-        // input gradient there (but -2-3 % on the 384-channel one, which keeps the rule).
+        // alone, the 16x20 maps' 267 tiles (one more for one thread) would split their 128
+        // channels, the slower split there.
         let pix_share = tiles.div_ceil(threads) * threads * 1000 / tiles;
         let per_ch = m.div_ceil(threads).next_multiple_of(16);
         let ch_share = per_ch * threads * 1000 / m;
         let pixels_even = (tiles >= PIXEL_SPLIT_MIN_TILES && m <= 2 * NR) || pix_share <= ch_share;
         // At stride 1, equal shares of whole panels split the channels whatever the pixels:
         // each thread's blocks of tiles then pass over one weight panel after another without
-        // switching back (A/B +9-10 % on the 256->256 14x20 forward and input gradient,
-        // +10-11 % on the 384->128 16x20 forward, +3-10 % on the 128->128 16x20 one, +4-5 %
-        // on the 384->128 28x40 one, +2-3 % on the 128->128 28x40 forward and input gradient;
-        // with 96 channels per thread, -4 to -5 % on the 192-channel input gradients). At
-        // stride 2 only with two panels or more per thread (+4.6-7.8 % on the 128->256 28x40
-        // forward, three runs): with one, each thread's padding and phase split of the whole
-        // input cost more (-8 to -9 % on the 64->128 56x80 forward, -6 to +1 % at 32x40).
+        // switching back. At stride 2 only with two panels or more per thread: with one, each
+        // thread's padding and phase split of the whole input cost more than the split saves.
         let whole_panels = (inp.stride == 1 || per_ch >= 2 * NR)
             && per_ch.is_multiple_of(NR)
             && per_ch * threads == m;
