@@ -3,7 +3,7 @@
 //! `c[m, nimg oh ow] = a[m, k] * cols` where row `r` of `cols` is the stretch of a zero-padded
 //! input copy at `offs[r]` ([`ShiftView`], see `conv::Shifted`). The packed gemm copies every
 //! 48-column panel of `cols` before its 8-row kernels run; with 64 output channels a panel
-//! serves only eight kernel calls, and the copy was 12-14 % of the forward convolution's time.
+//! serves only eight kernel calls, too few to pay for the copy.
 //! Here the kernel loads its three vectors per depth step straight from the copy, one row
 //! pointer per step, so nothing but `a` is packed.
 //!

@@ -25,16 +25,11 @@ pub(crate) fn forward_channel_vectors(
     y: &mut [f32],
 ) {
     // The whole batch at once, not groups bounded by an im2col matrix (none is made): with
-    // im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers ran image by image,
-    // repacking the weights each time (A/B whole batches +6-14 % on the layers that had been
-    // split into 2-5 groups, +2-4 % on three input gradients).
-    // Padded just in time, super-block by super-block, by the thread that reads it: the
-    // padded copy of the whole batch was 5-11 % of the 28x40-56x80 layers' samples (A/B
-    // +1-5.5 % on 13 of 14 stride-1 forwards, +1-7 % on 13 of 14 input gradients, -0.6 % on
-    // the 384->128 28x40 one; at stride 2 +4-9 % on 64->128 56x80, 128->256 28x40 and 16x20
-    // and 256->512 14x20; on 256->512 8x10 first -7 %, +10 % once the rows were copied with
-    // their padding zeroed once per super-block).
-    // The stem's few input channels: output pixels along the vectors instead (A/B in
+    // im2col-sized groups, the 192->64 32x40 and 384->128 28x40 layers would run image by
+    // image, repacking the weights each time.
+    // Padded just in time, super-block by super-block, by the thread that reads it (the
+    // padding zeroed once per super-block), not as a padded copy of the whole batch.
+    // The stem's few input channels: output pixels along the vectors instead (see
     // crate::stem).
     let level = match algo {
         Algo::ChannelVectors(level) => level,
@@ -85,12 +80,7 @@ pub(crate) fn forward_channel_vectors(
 }
 
 /// Output columns from which a block of one image's columns pays for its own packing of the
-/// weights in [`forward_images`]. A/B (pairs in the furrow binary, both orders, against the
-/// group buffer): 0.61-0.82x the time on the 64->128 32x40 (160-column blocks) and 56x80
-/// (560) 1x1 stride-2 forwards, 0.94x on the 128->256 28x40 one (140); 0.69-1.0x on the
-/// 128->256 16x20 one (40); 1.26x on the 256->512 14x20 one (35), 1.5-1.9x on the 8x10 one (10).
-/// (With the buffer's zero fill and beta 1 gone too, both orders: 0.63-0.89x the time on
-/// the three wide layers, 0.81-0.96x on the three narrow ones, which keep the buffer.)
+/// weights in [`forward_images`]; groups with narrower blocks go through the group buffer.
 pub(crate) const IMAGE_BLOCK_MIN_COLUMNS: usize = 64;
 
 /// Parts per image for [`forward_images`], when it takes the group `g` of `nb` images of
@@ -110,9 +100,8 @@ pub(crate) fn image_parts<T: Float>(g: &Conv2dGeom, nb: usize, l: usize) -> Opti
 /// `y = beta y + w cols` for a group of `nb` images of `l` output pixels (`cols` is
 /// `[k, nb l]`, `y` the group's NCHW output) in `parts` blocks of columns per image, on
 /// matrixmultiply: each image's columns are a strided view of `cols` and its output a plain
-/// `[c_out, l]` matrix, so each block is multiplied straight into `y`, where the product
-/// went to a group buffer (zero filled, for a product with beta 1) and was copied out image
-/// by image.
+/// `[c_out, l]` matrix, so each block is multiplied straight into `y`, not into a group
+/// buffer (zero filled, for a product with beta 1) copied out image by image.
 pub(crate) fn forward_images<T: Float>(
     w: &[T],
     w_trans: bool,
@@ -269,8 +258,8 @@ pub(crate) fn forward_by<T: Float>(
                         )
                     };
                 } else {
-                    // Packed, each thread's columns cut at image ends (the group buffer's
-                    // copy-out was 11 % of the 128x160 stem's forward; A/B +15 % there).
+                    // Packed, each thread's columns cut at image ends, so that no group buffer
+                    // is copied out.
                     // SAFETY: fast_f32 checked; the view covers k rows and the nb * l
                     // columns of the copy of xs's nb whole images; ys is nb x c_out x l.
                     unsafe {

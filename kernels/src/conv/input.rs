@@ -17,9 +17,8 @@ use rayon::prelude::*;
 /// masked load, lane reversal and store per `(co, ci)` block (kernels up to 4x4; larger ones
 /// are copied element by element).
 ///
-/// For each `co` the rows' blocks are one contiguous stretch of `w`: reading one row at a
-/// time would stride by `c_in kk` floats, which for 768 channels maps every read to four L1
-/// sets (15 % of a small-map input gradient's time in conflict misses).
+/// For each `co` the rows' blocks are one contiguous stretch of `w`: reading one row at a time
+/// would stride by `c_in kk` floats, which for 768 channels maps every read to four L1 sets.
 ///
 /// # Safety
 /// AVX-512F must be available.
@@ -176,8 +175,8 @@ pub(crate) fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom,
         });
     }
     // Stride 2 with all four phases computed: every input row interleaves two phase rows,
-    // written in one pass of paired stores (the element-wise strided scatter below was
-    // 14 % of the 56x80 layer's time).
+    // written in one pass of paired stores rather than by the element-wise strided scatter
+    // below.
     let paired = s == 2 && prods.len() == 4;
     let most_cols = prods.iter().map(|p| p.img_cols).max().unwrap_or(1);
     let nbmax = (COLS_BUDGET / (g.c_in * most_cols).max(1)).clamp(1, g.n);
@@ -299,9 +298,7 @@ pub(crate) fn backward_input_by<T: Float>(
         debug_assert_eq!((gt.out_h(), gt.out_w()), (g.h, g.w));
         // The channel-vector product packs its panels straight from w, flipping and
         // transposing on the way: no flipped copy of the weights, which is why the tiny
-        // maps take this path too. A/B (pair medians of the time) against the flipped copy
-        // on the channel-vector product: 0.90-0.97 at 8x10-16x20, 0.98-1.01 elsewhere;
-        // against col2im on the 4x5 map 0.71-0.75, on the 7x10 one 0.92-0.98.
+        // maps take this path too.
         let src = WeightSrc::Flipped {
             ptr: as_f32(w).as_ptr(),
             m: g.c_in,
@@ -382,8 +379,8 @@ pub(crate) fn backward_input_by<T: Float>(
             // Few output pixels, many (ci, tap) rows (the 4x5 maps): the product
             // transposed, so that its short side is the row count (whole register
             // panels of columns, the small gy operand packed once) and col2im reads
-            // rows of taps. A/B: +10-15 % at 4x5; at a ratio of 3-13 (16x20 stride 2,
-            // 7x10) it lost 5-7 %.
+            // rows of taps; at the lower ratios of 3-13 (16x20 stride 2, 7x10) it does
+            // not pay.
             if crate::gemm::is_portable::<T>() {
                 transposed_input_gradient_by_channels(a, w, nb, g, gxs);
             } else {
@@ -404,15 +401,14 @@ pub(crate) fn backward_input_by<T: Float>(
 
 /// Input-channel blocks per thread of [`transposed_input_gradient_by_channels`]: two, so
 /// that each block's tap matrix (460 KB for the 256->512 8x10 stride-2 layer with one) stays
-/// in L2, and both threads get equal shares (three blocks on two threads ran 1.3x slower).
+/// in L2, and both threads get equal shares (three blocks on two threads would not).
 pub(crate) const TRANSPOSED_BLOCKS_PER_THREAD: usize = 2;
 
 /// The transposed product of [`conv2d_backward_input`] (`a` is `gy` as `[c_out, nb oh ow]`)
 /// and its col2im, one block of input channels per task: each task multiplies out the taps
 /// of its channels (`[nb oh ow, block kh kw]`) and sums them into their planes while they
-/// are still in its cache, where the whole product first went to memory, and after a
-/// barrier came back for col2im (A/B, pairs in the furrow binary, both orders: 0.92-0.97x
-/// the time on the 256->512 8x10 stride-2 layer, the only net layer on this path).
+/// are still in its cache, rather than sending the whole product to memory and back, after
+/// a barrier, for col2im.
 pub(crate) fn transposed_input_gradient_by_channels<T: Float>(
     a: &[T],
     w: &[T],

@@ -37,9 +37,7 @@ pub(crate) fn backward_weight_shifted<T: Float>(
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g, level);
         let (ic, wp) = (sh.img_cols, sh.wq);
         // AVX-512 packs gy from a copy at the wide columns, zero at the garbage ones (so
-        // they add nothing); the other levels pack it from gy itself.
-        // (A/B on a 2-core EPYC, pair medians of 10: +23.5 % on the 224x320 stem, +7 % on the
-        // 128x160 one, +0.5-3 % on six 3x3 layers.)
+        // they add nothing); the other levels pack it from gy itself, with no copy.
         let wide = level == Level::Avx512;
         let mut gyw = crate::scratch::take(if wide { g.c_out * nb * ic } else { 0 });
         if wide {
@@ -94,9 +92,8 @@ pub(crate) fn backward_weight_shifted<T: Float>(
     if gemm_1x1 {
         return;
     }
-    // gw[co, r] = gwt[r, co], through register transposes (element by element, the strided
-    // reads were 4 % of the 128->256 28x40 stride-2 layer's samples; A/B +5.7 % there, +1 %
-    // on 64->128 56x80 and 128->128 28x40, within 0.3 % on five other layers).
+    // gw[co, r] = gwt[r, co], through register transposes rather than element by element
+    // with strided reads.
     match level {
         // SAFETY: AVX-512 is supported (the caller's level).
         Level::Avx512 => unsafe { transpose_into(&gwt[..k * g.c_out], (k, g.c_out), gw) },
@@ -206,8 +203,7 @@ pub(crate) fn backward_weight_by<T: Float>(
         };
         if implicit {
             // Stride 1: exact runs of a padded copy; strided maps are narrow enough (runs of a
-            // few columns) that gathering the packed panels from xs directly costs less
-            // (ab-tested on the 8x10 and 16x20 stride-2 layers).
+            // few columns) that gathering the packed panels from xs directly costs less.
             let sh = (g.stride == 1).then(|| Shifted::new(as_f32(xs), nb, g, Level::Avx512));
             let view = sh
                 .as_ref()
@@ -241,15 +237,14 @@ pub(crate) fn backward_weight_by<T: Float>(
     crate::scratch::give_any(tmp);
 }
 
-/// Output pixels per im2col chunk of [`backward_weight_chunked`]. (A/B against whole-group
-/// im2col on a 2-core EPYC: with chunks of 14-113 pixels, 65536 floats, the deep layers ran
-/// 1.2-3x slower; 256 and 1024 pixels gave the same gains on the wide maps.)
+/// Output pixels per im2col chunk of [`backward_weight_chunked`]: a count of pixels, not of
+/// floats, so that the deep layers' chunks are not a few pixels wide.
 pub(crate) const WGRAD_CHUNK: usize = 256;
 
 /// The weight gradient on the portable path: each thread takes an equal share of the batch's
 /// output pixels, and per chunk of them (within one image) fills an im2col chunk `[k, chunk]`
 /// and adds its product with the matching columns of `gy` to its own partial gradient; the
-/// partials are summed at the end. (The whole-group im2col matrix went to memory and back:
+/// partials are summed at the end. (A whole-group im2col matrix would go to memory and back:
 /// 51 MB for the 64->64 56x80 layer.)
 pub(crate) fn backward_weight_chunked<T: Float>(x: &[T], gy: &[T], g: &Conv2dGeom, gw: &mut [T]) {
     let l = g.out_h() * g.out_w();

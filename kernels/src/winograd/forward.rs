@@ -116,9 +116,8 @@ pub(crate) const PF_AHEAD: isize = 16;
 /// Output channels `o0..o0 + 64` (a panel) of the stride-1 transformed weights, as the tile
 /// kernel's panels, one per position: `u[xi v_plane(c) + 64 p + j] = U[xi][o0 + j][p]`
 /// (zero past `m`). The positions' planes are a line apart from a multiple of 4 KiB, as
-/// [`v_plane`]'s, so that the 16 stores of a step do not all fall into one L1 set (with the
-/// planes 128 KiB apart they did, and a profile put the time after the stores; the A/B
-/// difference was within the noise).
+/// [`v_plane`]'s, so that the 16 stores of a step do not all fall into one L1 set (as they
+/// would with planes 128 KiB apart).
 ///
 /// Eight output channels at a time where their kernels are nine floats a constant stride
 /// apart (row-major weights, and the flipped kernel of an input gradient): eight kernels
@@ -175,10 +174,9 @@ pub(crate) unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: u
         // The flipped kernels of one input channel (the convolution's output channel) are one
         // contiguous run over the panel's channels: input channels outside. Row-major weights
         // are read eight rows at a time along the depth: eight streams (64 at a time, one per
-        // channel of the panel, the prefetchers did not follow: the loads were most of the 42 %
-        // of a 4x5 layer's samples in this transform). (One loop, so that `one` is inlined
-        // once: with two call sites it stayed a call, its values spilled to the stack; A/B
-        // 1.02-1.05x.)
+        // channel of the panel, would be more than the prefetchers follow). (One loop, so that
+        // `one` is inlined once: with two call sites it stays a call, its values spilled to the
+        // stack.)
         let by_depth = matches!(src, WeightSrc::Flipped { .. });
         let (outer, inner) = if by_depth { (c, NT / 8) } else { (NT / 8, c) };
         for a in 0..outer {
@@ -432,9 +430,8 @@ pub(crate) unsafe fn output_transform<const S2: bool>(
                     let width = (2 * n).min(w - ox);
                     if lane == 0 && width == 16 && oy + 1 < h {
                         let (d0, d1) = (plane.add(oy * w + ox), plane.add((oy + 1) * w + ox));
-                        // (Streamed past the caches where a thread's share is 8 MiB or more, as
-                        // the channel-vector product's are: A/B 1.00x on the 192->64 56x80 input
-                        // gradient, so not.)
+                        // (Not streamed past the caches at 8 MiB shares, as the channel-vector
+                        // product's are: here that gained nothing.)
                         _mm256_storeu_ps(d0, a0);
                         _mm256_storeu_ps(d0.add(8), a1);
                         _mm256_storeu_ps(d1, b0);

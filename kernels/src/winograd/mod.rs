@@ -16,10 +16,11 @@
 //! stride-2 convolution is the transpose: per 4x4 block of the input, a 3x3 patch of the
 //! output gradient and the same 25 products ([`conv3x3_s2_input_gradient`]).
 //!
-//! They run on the channel-vector product's AVX2 tile kernel
-//! ([`crate::shift_gemm_t`]) with the roles of its operands swapped: the 64 lanes of a panel
-//! are 64 tiles (`V` is written by the input transform straight in the panel layout, one
-//! block of 64 tiles at a time), and the kernel's six "pixels" are six output channels, each
+//! They run on the channel-vector product's tile kernel ([`crate::shift_gemm_t`]; AVX2's, or
+//! AVX-512's where the plan names the `_avx512` form, [`tile_kernel`]) with the roles of its
+//! operands swapped: the 64 lanes of a panel are 64 tiles (`V` is written by the input
+//! transform straight in the panel layout, one block of 64 tiles at a time), and the
+//! kernel's six "pixels" are six output channels, each
 //! read through its own pointer into its row of `U`. The accumulator blocks then hold, for
 //! six channels, the 64 tiles along the vectors, which is the layout the output transform
 //! needs to write the NCHW rows.
@@ -41,7 +42,7 @@
 //! accumulators straight to `gw` ([`weight_gradient_fused`]); with more tiles and many channel
 //! pairs the threads split the positions of one `dU` ([`weight_gradient_by_positions`]).
 //!
-//! Only f32 on AVX2 with FMA takes this path ([`ok`], [`weight_gradient_ok`]). The
+//! Only f32 on AVX2 with FMA takes this path (the geometries `plan::fits` allows). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
 //! and on a 64->64 56x80 layer the largest error against an f64 direct sum is 1.5x the direct
 //! f32 product's (1.4e-5 against 9.3e-6 for inputs and weights in [-1, 1); the conv tests
@@ -69,8 +70,7 @@ pub(crate) const NT: usize = 64;
 pub(crate) const OG: usize = 6;
 
 /// Input channels per depth block: the block's `TKC x 64` panel of `V` stays in L1 while
-/// the kernel passes over all the output channels. (A/B on five 14x20-56x80 layers: 64, 128
-/// and 192 -3.2 to +3.1 % against 96, 48 -8.3 to +1.1 %.)
+/// the kernel passes over all the output channels.
 pub(crate) const TKC: usize = 96;
 
 /// Positions of a transformed 4x4 tile.
@@ -242,10 +242,8 @@ pub(crate) unsafe fn kernels8(base: *const f32, step: isize, rev: bool) -> [__m2
 /// Where `U[xi][o][c]` lies in [`filter_transform`]'s buffer: per position, per depth block of
 /// [`TKC`] input channels, the block's `m` rows one after another, so that each kernel call
 /// reads six consecutive rows and the calls of a block one stream. (Rows of all `c_in`
-/// channels, read 384 bytes at a time 1 KiB apart, were short streams the prefetchers did
-/// not follow: against the channel-vector product, A/B pair medians of 6, the 256->256 14x20
-/// forward went from 1.25-1.44x to 2.05x, the 768->256 14x20 input gradient from 1.34-1.49x
-/// to 1.89x, the 256->256 8x10 forward from 1.10x to 1.36x.)
+/// channels, read 384 bytes at a time 1 KiB apart, would be short streams the prefetchers do
+/// not follow.)
 pub(crate) fn u_index(xi: usize, o: usize, c: usize, m: usize, c_in: usize) -> usize {
     let pc = c / TKC * TKC;
     xi * m * c_in + pc * m + o * TKC.min(c_in - pc) + c - pc
@@ -383,14 +381,10 @@ pub(crate) unsafe fn input_transform(
         // Per group of 8 lanes, each of its segments' patch rows and four loads.
         let groups = seg_plans::<4, 4>(inp, segs, t0, (-1, 2), LOADS, 18);
         // Channel by channel, so that the reads follow each channel's rows (group by group,
-        // each group's 4 rows of every channel were streams too many to prefetch). Against the
-        // channel-vector product, A/B pair medians of 6, group by group and channel by channel
-        // in otherwise the same code: the 64->64 56x80 input gradient 1.24x and 1.50x, the
-        // 256->256 14x20 forward 1.27x and 1.44x.
+        // each group's 4 rows of every channel would be streams too many to prefetch).
         for ci in 0..c {
             let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
-            // The rows two channels ahead, into L1 (A/B +4-6 % on four layers; 1, 4 and 8
-            // channels ahead -0.6 to +1.4 % against 2).
+            // The rows PREFETCH_CHANNELS (two) channels ahead, into L1.
             prefetch_rows(inp, &groups, ci, &[0, 17]);
             for (gi, plans) in groups.iter().enumerate() {
                 let t8 = 8 * gi;

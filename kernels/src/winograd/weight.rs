@@ -478,11 +478,9 @@ pub(crate) unsafe fn weight_gradient_by(
 /// `gw = G^T dU G` per channel pair, `dU` the sum of the threads' `parts` in
 /// [`weight_gradient_tiles_on_kernel`]'s layout ([`du_index`]): per block of 6 input channels
 /// and 64 output channels, whose 16 positions are 16 contiguous runs of every part, the sum
-/// gathered position by position, then each pair's kernel written into its row of `gw`.
-/// (The threads' separate sum, then a gather pair by pair with each of its 16 reads on a line
-/// of its own, took 15 % of the 128->128 16x20 layer's samples; in runs, as here, still 15 %,
-/// and the layer 0.89-1.04x the time in four A/B runs, the other tile-split layers of 128
-/// channels and more 0.92-0.98x.)
+/// gathered position by position, then each pair's kernel written into its row of `gw`,
+/// rather than the threads' separate sum, then a gather pair by pair with each of its 16
+/// reads on a line of its own.
 pub(crate) fn adjoint_blocks(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]) {
     let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
     let gwp = gw.as_mut_ptr() as usize;
