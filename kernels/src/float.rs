@@ -188,7 +188,8 @@ macro_rules! impl_float {
 
 impl_float!(f32, DType::F32, matrixmultiply::sgemm);
 impl_float!(f64, DType::F64, matrixmultiply::dgemm);
-/// `s` as f32 (the shifted path runs only when `T` is f32, see [`shifted_ok`]).
+/// `s` as f32 (the shifted path runs only when `T` is f32, see
+/// [`crate::plan::builtin::shifted_ok`]).
 pub(crate) fn as_f32<T: Float>(s: &[T]) -> &[f32] {
     assert!(std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>());
     // SAFETY: T is f32 (checked above).

@@ -158,7 +158,7 @@ pub enum ConvDirection {
 }
 
 /// Input-gradient geometry of one phase `(py, px)` of the padded input (see
-/// [`backward_input_phased`]): tap counts and the valid phase rows and columns.
+/// [`crate::conv::input::backward_input_phased`]): tap counts and the valid phase rows and columns.
 pub(crate) struct Phase {
     pub(crate) py: usize,
     pub(crate) px: usize,
@@ -192,7 +192,8 @@ impl Phase {
     }
 }
 
-/// Left/top padding and pitch of the padded gradient of [`backward_input_phased`].
+/// Left/top padding and pitch of the padded gradient of
+/// [`crate::conv::input::backward_input_phased`].
 pub(crate) fn phased_dims(g: &Conv2dGeom) -> (usize, usize, usize, usize) {
     let s = g.stride;
     let (ty, tx) = (g.kh.div_ceil(s), g.kw.div_ceil(s));

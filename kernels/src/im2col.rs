@@ -207,8 +207,9 @@ pub(crate) fn col2im_t_plane<T: Float>(
 }
 
 /// [`col2im`] for strides above 1: each plane accumulates into its padded input split into
-/// `stride x stride` phases (see [`Shifted`]), where every im2col row lands on a contiguous
-/// stretch per output row (vectorised adds, no bounds), then one strided pass writes `gx`.
+/// `stride x stride` phases (see [`crate::conv::shifted::Shifted`]), where every im2col row
+/// lands on a contiguous stretch per output row (vectorised adds, no bounds), then one strided
+/// pass writes `gx`.
 pub(crate) fn col2im_strided<T: Float>(cols: &[T], nb: usize, g: &Conv2dGeom, gx: &mut [T]) {
     let s = g.stride;
     let (oh, ow) = (g.out_h(), g.out_w());

@@ -161,7 +161,7 @@ pub(crate) fn forward_images<T: Float>(
     }
 }
 
-/// [`conv2d_forward`] by the plan `algo` (one [`crate::plan::candidates`] offers for `g`),
+/// [`super::conv2d_forward`] by the plan `algo` (one [`crate::plan::candidates`] offers for `g`),
 /// with the weight matrix `[c_out, c_in kh kw]` given either as is or transposed (`w_trans`:
 /// stored as `[c_in kh kw, c_out]`). Sizes are checked by the callers.
 pub(crate) fn forward_by<T: Float>(

@@ -75,14 +75,15 @@ pub(crate) unsafe fn flip_rows_f32(
     unreachable!("flip_rows_f32 without AVX-512")
 }
 
-/// [`conv2d_backward_input`] for strided convolutions, as `stride^2` stride-1 products.
+/// [`super::conv2d_backward_input`] for strided convolutions, as `stride^2` stride-1 products.
 ///
 /// Input pixel `(iy, ix)` with `iy + pad = s qy + py`, `ix + pad = s qx + px` collects
 /// `gy[co, qy - t, qx - u] w[co, ci, py + s t, px + s u]`: for each phase `(py, px)` a
 /// correlation of `gy` with that phase's taps, i.e. a product of the phase's weights
-/// `[c_in, c_out taps]` with a shifted view of a zero-padded `gy` (as in [`Shifted`]; the
-/// rows of the view are `(co, t, u)`). Each input pixel is in exactly one phase, so the
-/// phases' results are scattered into `gx` with no accumulation (no col2im).
+/// `[c_in, c_out taps]` with a shifted view of a zero-padded `gy` (as in
+/// [`super::shifted::Shifted`]; the rows of the view are `(co, t, u)`). Each input pixel is in
+/// exactly one phase, so the phases' results are scattered into `gx` with no accumulation (no
+/// col2im).
 pub(crate) fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom, gx: &mut [T]) {
     let (gy, w, gx) = (as_f32(gy), as_f32(w), as_f32_mut(gx));
     let s = g.stride;
@@ -260,7 +261,7 @@ pub(crate) fn backward_input_phased<T: Float>(gy: &[T], w: &[T], g: &Conv2dGeom,
 /// Rows of the flipped weights built per task (see [`flip_rows_f32`]).
 pub(crate) const FLIP_ROWS: usize = 16;
 
-/// [`conv2d_backward_input`] by the plan `algo` (one [`crate::plan::candidates`] offers for
+/// [`super::conv2d_backward_input`] by the plan `algo` (one [`crate::plan::candidates`] offers for
 /// `g`); sizes checked by the caller, `gx` not empty, some output.
 pub(crate) fn backward_input_by<T: Float>(
     algo: Algo,
@@ -404,7 +405,7 @@ pub(crate) fn backward_input_by<T: Float>(
 /// in L2, and both threads get equal shares (three blocks on two threads would not).
 pub(crate) const TRANSPOSED_BLOCKS_PER_THREAD: usize = 2;
 
-/// The transposed product of [`conv2d_backward_input`] (`a` is `gy` as `[c_out, nb oh ow]`)
+/// The transposed product of [`super::conv2d_backward_input`] (`a` is `gy` as `[c_out, nb oh ow]`)
 /// and its col2im, one block of input channels per task: each task multiplies out the taps
 /// of its channels (`[nb oh ow, block kh kw]`) and sums them into their planes while they
 /// are still in its cache, rather than sending the whole product to memory and back, after

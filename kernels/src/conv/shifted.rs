@@ -25,7 +25,7 @@ pub(crate) fn shifted_geometry_ok(g: &Conv2dGeom, max_widen: usize) -> bool {
 /// Output rows are computed at the phase width `wq` ("wide" columns `(b, oy, 0..wq)`, of
 /// which those past `ow` are garbage and dropped), so every row of the im2col matrix is a
 /// contiguous stretch of the copy per image, which the gemm packs with plain copies instead
-/// of bounds-checked gathers (or reads in place, [`backward_weight_shifted`]).
+/// of bounds-checked gathers (or reads in place, [`super::weight::backward_weight_shifted`]).
 pub(crate) struct Shifted {
     /// `[nb, phases, c_in, hq, wq]` phase planes (the `min(s, kh) x min(s, kw)` read ones),
     /// then zeros of slack: the garbage columns of the last row read up to `(kw - 1) / s`
@@ -125,7 +125,7 @@ impl Shifted {
         }
     }
 
-    /// The view (`transposed`: its transpose) for [`gemm_view`].
+    /// The view (`transposed`: its transpose) for [`super::common::gemm_view`].
     pub(crate) fn view(&self, transposed: bool) -> crate::gemm_avx512::BSrc {
         use crate::gemm_avx512::{BSrc, ShiftView};
         let v = ShiftView {

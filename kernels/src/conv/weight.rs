@@ -13,7 +13,7 @@ use crate::simd::Level;
 use crate::Float;
 use rayon::prelude::*;
 
-/// [`conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` is overwritten, its
+/// [`super::conv2d_backward_weight`] on the shifted path (`T` is f32; `gw` is overwritten, its
 /// contents never read).
 pub(crate) fn backward_weight_shifted<T: Float>(
     x: &[T],
@@ -106,7 +106,7 @@ pub(crate) fn backward_weight_shifted<T: Float>(
 /// with so few rows wastes most of its micro-kernel; the keypoint head has 3).
 pub(crate) const FEW_OUTPUTS: usize = 8;
 
-/// [`conv2d_backward_weight`] for pointwise convolutions with at most [`FEW_OUTPUTS`] output
+/// [`super::conv2d_backward_weight`] for pointwise convolutions with at most [`FEW_OUTPUTS`] output
 /// channels: `gw[co, ci] = sum_{b, p} gy[b, co, p] x[b, ci, p]`, one input channel per task,
 /// reading each input plane once (`gw` already zero).
 pub(crate) fn backward_weight_few_outputs<T: Float>(
@@ -137,7 +137,7 @@ pub(crate) fn backward_weight_few_outputs<T: Float>(
     }
 }
 
-/// [`conv2d_backward_weight`] by the plan `algo` (one [`crate::plan::candidates`] offers for
+/// [`super::conv2d_backward_weight`] by the plan `algo` (one [`crate::plan::candidates`] offers for
 /// `g`); sizes checked by the caller, `gw` not empty, some output.
 pub(crate) fn backward_weight_by<T: Float>(
     algo: Algo,

@@ -41,10 +41,10 @@ pub(crate) unsafe fn kernel(
     }
 }
 
-/// [`kernel`] over the first `NV` 16-column vectors of the panel (`nr <= 16 NV`).
+/// [`kernel()`] over the first `NV` 16-column vectors of the panel (`nr <= 16 NV`).
 ///
 /// # Safety
-/// As for [`kernel`], with `nr <= 16 NV`.
+/// As for [`kernel()`], with `nr <= 16 NV`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]

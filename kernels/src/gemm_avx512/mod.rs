@@ -28,10 +28,10 @@ pub(crate) const MC: usize = 192;
 pub(crate) const NC: usize = NR * 12;
 
 /// Bytes of a thread's share of a convolution's output from which the products write it past
-/// the caches (non-temporal stores: [`sgemm_src_images`], and the channel-vector products of
-/// [`crate::shift_gemm_t`]). At 8 MiB, 4x a core's 2 MiB L2, the share could not stay there
-/// for the next op anyway, and the stores skip reading each line before writing it; smaller
-/// shares stay cached for the next op.
+/// the caches (non-temporal stores: [`product::sgemm_src_images`], and the channel-vector
+/// products of [`crate::shift_gemm_t`]). At 8 MiB, 4x a core's 2 MiB L2, the share could not
+/// stay there for the next op anyway, and the stores skip reading each line before writing
+/// it; smaller shares stay cached for the next op.
 pub(crate) const STREAM_MIN_BYTES: usize = 8 << 20;
 
 /// True when the AVX-512 path can run: the CPU has AVX-512F and `FURROW_ISA` allows it.

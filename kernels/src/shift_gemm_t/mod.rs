@@ -20,9 +20,9 @@
 //! the computing thread's own buffer. On small maps the border pixels get tiles of their own
 //! ([`Borders`]), which skip the depth rows of the taps that would read the padding.
 //!
-//! The driver is written once ([`run_with`]) and compiled for AVX-512F and for AVX2 with FMA
-//! ([`Isa`]); the AVX2 tile kernel computes the same tile as four strips of 16 channels, in
-//! the same order, so both give the same bits.
+//! The driver is written once ([`product::run_with`]) and compiled for AVX-512F and for AVX2
+//! with FMA ([`Isa`]); the AVX2 tile kernel computes the same tile as four strips of 16
+//! channels, in the same order, so both give the same bits.
 
 pub(crate) mod kernels;
 pub(crate) mod product;
@@ -190,7 +190,7 @@ unsafe impl Send for WeightSrc {}
 unsafe impl Sync for WeightSrc {}
 
 /// What a channel-vector product needs of an instruction set: its micro-kernel, its weight
-/// packing, its transposing store and its input row copies, and [`run_with`] compiled with
+/// packing, its transposing store and its input row copies, and [`product::run_with`] compiled with
 /// the set's features enabled ([`Isa::run`]). The panels, tiles and accumulator blocks are the
 /// same on every set.
 #[cfg(target_arch = "x86_64")]
@@ -199,10 +199,10 @@ pub(crate) trait Isa {
     /// kernel calls ([`weight_lines`]) rather than in one burst per column before packing
     /// ([`prefetch_weights`]).
     const SPREAD_WEIGHT_PREFETCH: bool;
-    /// The tile kernel ([`kernel_t`]).
+    /// The tile kernel ([`kernels::kernel_t`]).
     ///
     /// # Safety
-    /// As for [`kernel_t`] (the CPU supports this set).
+    /// As for [`kernels::kernel_t`] (the CPU supports this set).
     #[allow(clippy::too_many_arguments)]
     unsafe fn kernel<const NV: usize, const LIST: bool>(
         kc: usize,
@@ -214,10 +214,10 @@ pub(crate) trait Isa {
         ct: *mut f32,
         first: bool,
     );
-    /// One 16-channel column of a weight panel ([`pack_vector`]).
+    /// One 16-channel column of a weight panel ([`kernels::pack_vector`]).
     ///
     /// # Safety
-    /// As for [`pack_vector`] (the CPU supports this set).
+    /// As for [`kernels::pack_vector`] (the CPU supports this set).
     unsafe fn pack_vector(
         src: &WeightSrc,
         o: usize,
@@ -226,10 +226,10 @@ pub(crate) trait Isa {
         dst: *mut f32,
         gather: bool,
     );
-    /// A super-block's pixels to NCHW ([`store_nchw`]).
+    /// A super-block's pixels to NCHW ([`kernels::store_nchw`]).
     ///
     /// # Safety
-    /// As for [`store_nchw`] (the CPU supports this set).
+    /// As for [`kernels::store_nchw`] (the CPU supports this set).
     unsafe fn store_nchw(
         acc: &Acc,
         slots: Option<&[usize]>,
@@ -258,10 +258,10 @@ pub(crate) trait Isa {
         spp: (usize, usize, usize),
         cols: (usize, usize),
     );
-    /// [`run_with`] on this set.
+    /// [`product::run_with`] on this set.
     ///
     /// # Safety
-    /// As for [`run_with`] (the CPU supports this set).
+    /// As for [`product::run_with`] (the CPU supports this set).
     unsafe fn run(wts: Weights, m: usize, k: usize, inp: &JitInput, t: (usize, usize), out: &Out);
 }
 
@@ -273,10 +273,10 @@ pub(crate) fn level() -> Option<Level> {
         .find(|l| l.supported())
 }
 
-/// The byte ranges `(lo, hi)` that [`pack_vector`] reads for channels `o..o + rows` at depth
-/// `pc..pc + kc`, each given to `f`: pieces of rows far apart (up to 384 bytes of each weight
-/// row, or each input channel's taps of the flipped kernel), which the hardware prefetchers
-/// do not follow. (Other layouts: none.)
+/// The byte ranges `(lo, hi)` that [`kernels::pack_vector`] reads for channels `o..o + rows` at
+/// depth `pc..pc + kc`, each given to `f`: pieces of rows far apart (up to 384 bytes of each
+/// weight row, or each input channel's taps of the flipped kernel), which the hardware
+/// prefetchers do not follow. (Other layouts: none.)
 pub(crate) fn weight_ranges(
     src: &WeightSrc,
     o: usize,
@@ -736,7 +736,7 @@ impl JitInput {
     }
 }
 
-/// Where [`run`] finds its weight panels.
+/// Where [`Isa::run`] finds its weight panels.
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
 pub(crate) enum Weights<'a> {
@@ -746,7 +746,7 @@ pub(crate) enum Weights<'a> {
     Src { src: WeightSrc, o0: usize },
 }
 
-/// Where [`run`] writes its finished pixels: the NCHW output `[images, m, l]` of `total`
+/// Where [`Isa::run`] writes its finished pixels: the NCHW output `[images, m, l]` of `total`
 /// pixels and its bias, and the first channel of the caller's share.
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]

@@ -188,7 +188,7 @@ pub(crate) unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: u
     }
 }
 
-/// [`conv3x3`] at stride 1 for the output-channel panels `jp0..jp1` (64 channels each) and
+/// [`conv3x3_split`] at stride 1 for the output-channel panels `jp0..jp1` (64 channels each) and
 /// all `tiles`: the products with the operands the other way round from [`run_tiles`]'s,
 /// the transformed weights along the vectors and six tiles the tile kernel's "pixels", as in
 /// the direct channel-vector product.
@@ -453,12 +453,14 @@ pub(crate) unsafe fn output_transform<const S2: bool>(
     }
 }
 
-/// [`conv3x3`] with the output channels split among the threads ([`run_panels`], stride 1)
-/// when `panels`, else the tiles.
+/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 or 2 and padding 1 for
+/// the `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
+/// `n x c_out x oh x ow` output `y`, by F(2x2, 3x3), with the output channels split among the
+/// threads ([`run_panels`], stride 1) when `panels`, else the tiles.
 ///
 /// # Safety
-/// As for [`conv3x3`] (with AVX2 and FMA the only condition of [`ok`] on the CPU), and
-/// stride 1 when `panels`.
+/// `plan::fits::winograd_fits` holds for `g`, and stride 1 when `panels`; AVX2 and
+/// FMA are available (and `level`'s features); `x`, `src` and `y` hold what `g` describes.
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn conv3x3_split(
     x: &[f32],
@@ -525,7 +527,8 @@ pub(crate) unsafe fn conv3x3_split(
 /// direct sums take 36.
 ///
 /// # Safety
-/// [`s2_input_gradient_ok`] holds for `g` on this CPU; the slices hold what `g` describes.
+/// `plan::fits::winograd_s2_input_fits` holds for `g`; AVX2 and FMA are available
+/// (and `level`'s features); the slices hold what `g` describes.
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn conv3x3_s2_input_gradient(
     gy: &[f32],

@@ -14,7 +14,7 @@
 //! ([`transform_kernel_s2`]): 25 products per tile where the direct convolution does 36,
 //! 1.44x fewer, with transforms of coefficients 0 and +-1 only. The input gradient of a
 //! stride-2 convolution is the transpose: per 4x4 block of the input, a 3x3 patch of the
-//! output gradient and the same 25 products ([`conv3x3_s2_input_gradient`]).
+//! output gradient and the same 25 products ([`forward::conv3x3_s2_input_gradient`]).
 //!
 //! They run on the channel-vector product's tile kernel ([`crate::shift_gemm_t`]; AVX2's, or
 //! AVX-512's where the plan names the `_avx512` form, [`tile_kernel`]) with the roles of its
@@ -28,19 +28,20 @@
 //! With too few tiles for a block of 64 per thread (the 4x5-8x10 maps at stride 1) the
 //! operands go the other way round, as in the direct product: the output channels split
 //! among the threads, `U` transformed a 64-channel panel at a time straight into the
-//! kernel's panel layout, six tiles the kernel's "pixels" ([`run_panels`]).
+//! kernel's panel layout, six tiles the kernel's "pixels" ([`forward::split_panels`]).
 //!
 //! The weight gradient is the adjoint of that: `dU[xi][o][c] = sum_t Mg[xi][o][t]
 //! V[xi][c][t]` with `Mg = A dy A^T` the transformed output gradient of each tile, and
-//! `gw = G^T dU G` per channel pair ([`conv3x3_s1_weight_gradient`]). Its 16 products per
+//! `gw = G^T dU G` per channel pair ([`weight::weight_gradient_by`]). Its 16 products per
 //! block of tiles (the tiles their depth) run, each thread into its own `dU`, on the same tile
 //! kernel up to 192 input channels (the output gradient transformed tile-major, so that its
 //! 64 channels are a panel's lanes and six input channels the kernel's "pixels"), and on
 //! `matrixmultiply` above. With few tiles (the 4x5-16x20 maps) all the tiles are transformed
 //! first and are the products' depth, so that no thread's `dU` is summed into another's: up to
 //! 224 tiles the threads split the channel groups, and each group's 16 positions go from the
-//! accumulators straight to `gw` ([`weight_gradient_fused`]); with more tiles and many channel
-//! pairs the threads split the positions of one `dU` ([`weight_gradient_by_positions`]).
+//! accumulators straight to `gw` (`weight::weight_gradient_fused`); with more tiles and
+//! many channel pairs the threads split the positions of one `dU`
+//! ([`weight::weight_gradient_by_positions`]).
 //!
 //! Only f32 on AVX2 with FMA takes this path (the geometries `plan::fits` allows). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
@@ -116,8 +117,8 @@ pub(crate) fn positions(stride: usize) -> usize {
     }
 }
 
-/// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input channel `c < c_in`
-/// of the 3x3 kernels `g[ky][kx] = w[o, 9 c + 3 ky + kx]`, with
+/// `U[xi][o][c] = (G g G^T)[xi]` (at [`u_index`]) for every output channel `o < m` and input
+/// channel `c < c_in` of the 3x3 kernels `g[ky][kx] = w[o, 9 c + 3 ky + kx]`, with
 /// `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`.
 ///
 /// Eight input channels at a time where their kernels are nine contiguous floats (row-major
@@ -695,7 +696,7 @@ pub(crate) struct Problem<'a> {
     inp: Tiling,
     /// 1 or 2.
     stride: usize,
-    /// The input gradient of a stride-2 convolution ([`conv3x3_s2_input_gradient`]): `inp`
+    /// The input gradient of a stride-2 convolution ([`forward::conv3x3_s2_input_gradient`]): `inp`
     /// is the output gradient, tiled by 4x4 blocks of the input gradient.
     transposed: bool,
     /// The transformed weights, `positions(stride) x m x c`.

@@ -6,8 +6,8 @@ use std::arch::x86_64::*;
 
 use super::*;
 
-/// [`conv3x3_s2_input_gradient`]'s `V[xi][c][t - t0] = (B^T e B)[xi]` for each tile's 3x3
-/// patch `e` of the output gradient (from row and column `2 ty`, `2 tx`), with
+/// [`super::forward::conv3x3_s2_input_gradient`]'s `V[xi][c][t - t0] = (B^T e B)[xi]` for
+/// each tile's 3x3 patch `e` of the output gradient (from row and column `2 ty`, `2 tx`), with
 /// `B^T = [[1, -1, 0], [0, 1, 0], [0, -1, 1], [1, 0, 0], [0, 1, 0]]`.
 ///
 /// # Safety
@@ -54,8 +54,8 @@ pub(crate) unsafe fn input_transform_s2t(
     }
 }
 
-/// [`conv3x3_s2_input_gradient`]'s `gx = A^T M A` for the block's tiles (from `t0`), each a
-/// 4x4 block of the NCHW `gx`, with `A^T = [[0, 0, 0, 1, 0], [1, 1, 0, 0, 0],
+/// [`super::forward::conv3x3_s2_input_gradient`]'s `gx = A^T M A` for the block's tiles (from
+/// `t0`), each a 4x4 block of the NCHW `gx`, with `A^T = [[0, 0, 0, 1, 0], [1, 1, 0, 0, 0],
 /// [0, 0, 0, 0, 1], [0, 1, 1, 0, 0]]`; `acc` holds `M[xi][og][6][NT]`.
 ///
 /// # Safety

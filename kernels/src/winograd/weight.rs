@@ -11,9 +11,9 @@ use super::*;
 
 /// `Mg[xi][o][t - t0] = (A dy A^T)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`])
 /// of the output gradient `out` (its tiling's `c` output channels, `dy` each tile's 2x2
-/// pixels, zero past the image), with `A^T` as in [`output_transform`]: the adjoint of the
-/// output transform. Position `xi` starts at `xi * plane` of `mg`, its lanes past the last
-/// tile zero.
+/// pixels, zero past the image), with `A^T` as in [`super::forward::output_transform`]: the
+/// adjoint of the output transform. Position `xi` starts at `xi * plane` of `mg`, its lanes
+/// past the last tile zero.
 ///
 /// # Safety
 /// AVX2 and FMA are available; `out` describes the output gradient, `segs` its tiles from `t0`;
@@ -410,10 +410,13 @@ pub(crate) enum Products {
     TilesOnMatmul,
 }
 
-/// [`conv3x3_s1_weight_gradient`] with its products computed as `products` says.
+/// `gw[o, c] = sum_b` the 3x3 weight gradient of `x[b, c]` and `gy[b, o]` at stride 1 and
+/// padding 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3), with its products
+/// computed as `products` says.
 ///
 /// # Safety
-/// As for [`conv3x3_s1_weight_gradient`].
+/// `plan::fits::winograd_weight_fits` holds for `g`; AVX2 and FMA are available
+/// (and `level`'s features); the slices hold what `g` describes.
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn weight_gradient_by(
     x: &[f32],
@@ -546,7 +549,7 @@ pub(crate) fn adjoint_rows(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &
     });
 }
 
-/// One thread's `dU` (`16 x m x c`, see [`conv3x3_s1_weight_gradient`]) over tiles `t0..t1`.
+/// One thread's `dU` (`16 x m x c`, see [`weight_gradient_by`]) over tiles `t0..t1`.
 ///
 /// # Safety
 /// As for [`weight_gradient_tiles_on_kernel`].
