@@ -88,6 +88,10 @@ for o in sorted(t, reverse=True):
 PY
 ceiling after
 python3 scripts/compare.py "$out/torch_kernels.jsonl" "$out/furrow_kernels.jsonl" > "$out/kernels.md"
+# The pairs statistic beside it: per row, the ratio within each round and its median.
+if [ "${KERNELS:-interleaved}" != suites ]; then
+  python3 scripts/round_ratios.py "$out" > "$out/kernel-rounds.md"
+fi
 python3 - "$out" > "$out/ceiling.md" <<'PY'
 import json, sys
 d = sys.argv[1]
