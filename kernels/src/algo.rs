@@ -134,19 +134,6 @@ impl Algo {
         self.name().starts_with("winograd")
     }
 
-    /// The tile kernel's level of a Winograd form that runs on it (AVX2 or AVX-512).
-    pub(crate) fn winograd_kernel_level(self) -> Option<Level> {
-        match self {
-            Algo::WinogradTiles(l)
-            | Algo::WinogradPanels(l)
-            | Algo::WinogradS2Input(l)
-            | Algo::WinogradFused(l)
-            | Algo::WinogradByPositions(l)
-            | Algo::WinogradTilesKernel(l) => Some(l),
-            _ => None,
-        }
-    }
-
     /// True for the plans a channel-vector forward runs (the product, Winograd, the stem).
     pub(crate) fn is_channel_vector_forward(self) -> bool {
         matches!(

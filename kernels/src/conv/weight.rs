@@ -160,13 +160,13 @@ pub(crate) fn backward_weight_by<T: Float>(
         | Algo::WinogradTilesKernel(_)
         | Algo::WinogradTilesMatmul => {
             use crate::winograd::weight::Products;
-            let products = match algo {
-                Algo::WinogradFused(_) => Products::Fused,
-                Algo::WinogradByPositions(_) => Products::ByPositions,
-                Algo::WinogradTilesKernel(_) => Products::TilesOnKernel,
-                _ => Products::TilesOnMatmul,
+            // The tile kernel's level (the matmul form runs none).
+            let (products, level) = match algo {
+                Algo::WinogradFused(l) => (Products::Fused, l),
+                Algo::WinogradByPositions(l) => (Products::ByPositions, l),
+                Algo::WinogradTilesKernel(l) => (Products::TilesOnKernel, l),
+                _ => (Products::TilesOnMatmul, Level::Avx2Fma),
             };
-            let level = algo.winograd_kernel_level().unwrap_or(Level::Avx2Fma);
             // SAFETY: the planner offers it only for f32 3x3 stride-1 padding-1 geometries
             // with AVX2 and FMA supported (and AVX-512 at that level); the slices hold what g
             // describes (checked by the caller).

@@ -4,7 +4,6 @@
 
 use crate::geom::Conv2dGeom;
 use crate::scratch;
-use crate::shift_gemm_t::kernels::{kernel_t, kernel_t_avx2};
 use crate::shift_gemm_t::WeightSrc;
 use crate::simd::Level;
 use rayon::prelude::*;
@@ -82,6 +81,7 @@ pub(crate) unsafe fn products<const NV: usize>(
     unsafe {
         let (c, m) = (pb.inp.c, pb.m);
         let (ogs, plane) = (m.div_ceil(OG), v_plane(c));
+        let kernel = tile_kernel::<NV>(pb.level);
         for xi in 0..positions(pb.stride) {
             for pc in (0..c).step_by(TKC) {
                 let kc = TKC.min(c - pc);
@@ -91,14 +91,8 @@ pub(crate) unsafe fn products<const NV: usize>(
                     // The six output channels' rows of U (the last channel repeated past m).
                     let src: [usize; OG] =
                         std::array::from_fn(|i| u_index(xi, (og * OG + i).min(m - 1), pc, m, c));
-                    let (sp, op, first) = (src.as_ptr(), offs.as_ptr(), pc == 0);
-                    let none = std::ptr::null();
-                    // The AVX2 kernel inlined here; AVX-512's a call (its own target).
-                    if pb.level == Level::Avx512 {
-                        kernel_t::<NV, false>(kc, pb.u, sp, op, none, panel, ct, first);
-                    } else {
-                        kernel_t_avx2::<NV, false>(kc, pb.u, sp, op, none, panel, ct, first);
-                    }
+                    let (sp, op, none) = (src.as_ptr(), offs.as_ptr(), std::ptr::null());
+                    kernel(kc, pb.u, sp, op, none, panel, ct, pc == 0);
                 }
             }
         }

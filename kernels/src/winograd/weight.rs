@@ -221,8 +221,8 @@ pub(crate) struct AllTiles {
     pub(crate) panel: usize,
     pub(crate) tiles: usize,
     pub(crate) c: usize,
-    /// The tile kernel's level ([`tile_kernel`]).
-    pub(crate) level: Level,
+    /// The tile kernel of the products ([`tile_kernel`], four strips).
+    pub(crate) kernel: KernelFn,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -273,7 +273,7 @@ impl AllTiles {
             panel,
             tiles,
             c,
-            level,
+            kernel: tile_kernel::<4>(level),
         }
     }
 
@@ -288,7 +288,7 @@ impl AllTiles {
             let c = self.c;
             let src: [usize; OG] =
                 std::array::from_fn(|i| xi * self.pc + (cg * OG + i).min(c - 1) * NT);
-            tile_kernel::<4>(self.level)(
+            (self.kernel)(
                 self.tiles,
                 self.v.as_ptr(),
                 src.as_ptr(),
