@@ -10,7 +10,7 @@ use crate::tensor::{Storage, Tensor};
 use furrow_kernels::Float;
 use std::cell::Cell;
 use std::collections::{HashMap, HashSet};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 
 /// A backward rule: given the gradient of the output, the op's parents and its output,
 /// the gradient for each parent (`None` where the parent gets none).
@@ -29,6 +29,22 @@ pub(crate) struct Node<T: Float> {
     pub(crate) op: &'static str,
     /// `None` once a [`grad`] with `release_graph` has run this node's backward.
     pub(crate) body: Mutex<Option<NodeBody<T>>>,
+    /// Set where the graph recomputes this node's output instead of keeping it.
+    pub(crate) remat: Option<Remat<T>>,
+}
+
+/// The forward of an op again, on its parents (all with data): the output's elements.
+pub(crate) type RematFn<T> = fn(&[Tensor<T>]) -> Result<Vec<T>>;
+
+/// How a graph gets back the output of a node it does not keep: from the caller while the
+/// caller still holds the buffer, else by running the forward again on the node's parents
+/// (themselves kept, or recomputed in turn). The LSLR fast weights are kept this way: each
+/// inner step's copy of every weight would otherwise stay alive until the outer backward.
+pub(crate) struct Remat<T: Float> {
+    /// The output's buffer, for as long as anything else holds it.
+    pub(crate) out: Weak<Storage<T>>,
+    /// Computes the output's elements from the node's parents.
+    pub(crate) forward: RematFn<T>,
 }
 
 /// What a node keeps for its backward.
@@ -38,6 +54,9 @@ pub(crate) struct NodeBody<T: Float> {
     pub(crate) backward: Box<dyn BackwardFn<T>>,
     /// The output's data, kept when the backward reads it.
     pub(crate) out: Option<Arc<Storage<T>>>,
+    /// Bit `i` set: parent `i` is read by the backward but kept as a handle, its data made
+    /// again before the backward runs ([`Remat`]).
+    pub(crate) remat_parents: u32,
 }
 
 impl<T: Float> Node<T> {
@@ -69,6 +88,11 @@ impl Keep {
     pub(crate) const ALL: Keep = Keep {
         parents: u32::MAX,
         out: true,
+    };
+    /// Every parent, not the output.
+    pub(crate) const ALL_PARENTS: Keep = Keep {
+        parents: u32::MAX,
+        out: false,
     };
     /// Nothing: the backward needs only shapes (sums, shape ops, linear maps).
     pub(crate) const NONE: Keep = Keep {
@@ -255,13 +279,18 @@ pub fn grad<T: Float>(
         }
     }
     let release = opts.release_graph && !opts.create_graph;
+    let mut remat = RematBuffers::new(&order, &leads);
+    // The rematerialized parents of the node last visited, released at the next one.
+    let mut reads: Vec<usize> = Vec::new();
     while let Some(t) = order.pop() {
+        remat.release(std::mem::take(&mut reads));
         let Some(node) = t.0.node.as_ref() else {
             continue;
         };
         if !leads.contains(&t.id()) {
             continue;
         }
+        reads = RematBuffers::reads_of(node);
         let g = if input_ids.contains(&t.id()) {
             grads.get(&t.id()).cloned()
         } else {
@@ -283,7 +312,12 @@ pub fn grad<T: Float>(
                 (Some(s), true) => t.with_storage(s.clone()),
                 _ => t.clone(),
             };
-            let pg = (b.backward)(&g, &b.parents, &out)?;
+            let pg = if b.remat_parents == 0 {
+                (b.backward)(&g, &b.parents, &out)?
+            } else {
+                let ps = remat.parents(&b.parents, b.remat_parents)?;
+                (b.backward)(&g, &ps, &out)?
+            };
             debug_assert_eq!(
                 pg.len(),
                 b.parents.len(),
@@ -325,6 +359,124 @@ pub fn grad<T: Float>(
             ))),
         })
         .collect()
+}
+
+/// The buffers one [`grad`] pass makes again ([`Remat`]). A buffer made for one node is
+/// kept for the next node that reads it only if that node comes within [`REMAT_REUSE`] nodes,
+/// else dropped and made again then: kept from first reader to last, they held two steps'
+/// fast weights at once (105 MiB of the 128x160 MAML++ peak).
+struct RematBuffers<T: Float> {
+    bufs: HashMap<usize, Arc<Storage<T>>>,
+    /// For each rematerialized tensor, the positions (in the pass, last first) of the nodes
+    /// still to read it.
+    readers: HashMap<usize, Vec<usize>>,
+}
+
+/// How many nodes ahead a rematerialized buffer's next reader may be for the buffer to be
+/// kept until then (256 of the 128x160 MAML++ pass's ~1,600: its peak as low as with none
+/// kept, and a fifth less recomputation than none; docs/engine.md).
+const REMAT_REUSE: usize = 256;
+
+impl<T: Float> RematBuffers<T> {
+    fn new(order: &[Tensor<T>], leads: &HashSet<usize>) -> Self {
+        let mut readers: HashMap<usize, Vec<usize>> = HashMap::new();
+        // Nodes run from the end of `order`: positions ascending here, so each list ends
+        // with its first reader.
+        for (pos, t) in order.iter().enumerate() {
+            if !leads.contains(&t.id()) {
+                continue;
+            }
+            if let Some(n) = t.0.node.as_ref() {
+                for id in Self::reads_of(n) {
+                    readers.entry(id).or_default().push(pos);
+                }
+            }
+        }
+        RematBuffers {
+            bufs: HashMap::new(),
+            readers,
+        }
+    }
+
+    /// The ids of the parents that `node`'s backward reads and the graph recomputes.
+    fn reads_of(node: &Node<T>) -> Vec<usize> {
+        match node.lock().as_ref() {
+            Some(b) if b.remat_parents != 0 => (b.parents.iter().enumerate())
+                .filter(|(i, _)| *i < 32 && b.remat_parents & (1 << i) != 0)
+                .map(|(_, p)| p.id())
+                .collect(),
+            _ => Vec::new(),
+        }
+    }
+
+    /// A node that read `ids` has run: a buffer stays only for a next reader within reach.
+    fn release(&mut self, ids: Vec<usize>) {
+        for id in ids {
+            let Some(list) = self.readers.get_mut(&id) else {
+                continue;
+            };
+            let this = list.pop();
+            match (this, list.last()) {
+                (Some(p), Some(&next)) if p - next <= REMAT_REUSE => {}
+                _ => {
+                    self.bufs.remove(&id);
+                }
+            }
+            if list.is_empty() {
+                self.readers.remove(&id);
+            }
+        }
+    }
+
+    /// `parents` with the data of those in `mask` made again.
+    fn parents(&mut self, parents: &[Tensor<T>], mask: u32) -> Result<Vec<Tensor<T>>> {
+        (parents.iter().enumerate())
+            .map(|(i, p)| {
+                if i < 32 && mask & (1 << i) != 0 {
+                    self.get(p, true)
+                } else {
+                    Ok(p.clone())
+                }
+            })
+            .collect()
+    }
+
+    /// `p` with its data: its own, the caller's buffer while it lives, this pass's copy, or
+    /// the forward run again (kept for the pass's other readers when `keep`; a parent made
+    /// again only to make `p` is not kept).
+    fn get(&mut self, p: &Tensor<T>, keep: bool) -> Result<Tensor<T>> {
+        if !p.is_handle() {
+            return Ok(p.clone());
+        }
+        let node = p.0.node.as_ref();
+        let Some((node, r)) = node.and_then(|n| n.remat.as_ref().map(|r| (n, r))) else {
+            return Err(Error::Autograd(format!(
+                "internal error: the graph kept no data for a tensor of shape {:?} made by {}",
+                p.shape(),
+                p.op_name().unwrap_or("a leaf")
+            )));
+        };
+        if let Some(s) = r.out.upgrade() {
+            return Ok(p.with_storage(s));
+        }
+        if let Some(s) = self.bufs.get(&p.id()) {
+            return Ok(p.with_storage(s.clone()));
+        }
+        let parents = match node.lock().as_ref() {
+            Some(b) => b.parents.clone(),
+            None => return Err(freed(node.op)),
+        };
+        let ps = (parents.iter())
+            .map(|q| self.get(q, false))
+            .collect::<Result<Vec<_>>>()?;
+        crate::profile::lap("autograd");
+        let s = Arc::new(Storage::new((r.forward)(&ps)?));
+        crate::profile::lap("rematerialize");
+        if keep {
+            self.bufs.insert(p.id(), s.clone());
+        }
+        Ok(p.with_storage(s))
+    }
 }
 
 fn freed(op: &str) -> Error {

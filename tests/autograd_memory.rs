@@ -210,3 +210,117 @@ fn second_order_batch_norm_keeps_two_activations_per_layer() {
     let mg = grad(&[lq], &[w.clone(), lr], GradOptions::default()).unwrap();
     assert!(mg.iter().all(|g| g.as_ref().unwrap().all_finite()));
 }
+
+/// A three-step LSLR inner loop with MSL (a query loss after every step), second or first
+/// order, its fast weights made by `sub_scaled` (`fused`) or by `sub` and `mul`. Returns the
+/// meta-gradient of `w` and `lr`, the bytes of fast weights the graph held before the outer
+/// backward, and whether the live buffers came back to where they started.
+fn lslr_loop(fused: bool, second_order: bool) -> (Vec<f64>, Vec<f64>, usize, bool) {
+    let start = live_buffers();
+    let (gw, glr, held) = lslr_loop_body(fused, second_order);
+    (gw, glr, held, live_buffers() == start)
+}
+
+fn lslr_loop_body(fused: bool, second_order: bool) -> (Vec<f64>, Vec<f64>, usize) {
+    let x = T::randn(&[2, 3, 6, 5], 0.0, 1.0, 3);
+    let w = T::randn(&[4, 3, 3, 3], 0.0, 0.3, 4).requires_grad_();
+    let lr = T::full(&[3], 0.1).requires_grad_();
+    let loss = |w: &T| -> Result<T> { x.conv2d(w, None, 1, 1)?.relu()?.square()?.mean_all() };
+    let mut fast = w.clone();
+    let mut total: Option<T> = None;
+    for s in 0..3 {
+        let ls = loss(&fast).unwrap();
+        let opts = GradOptions {
+            create_graph: second_order,
+            ..Default::default()
+        };
+        let g = grad(&[ls], std::slice::from_ref(&fast), opts).unwrap()[0]
+            .clone()
+            .unwrap();
+        let lr_s = lr.narrow(0, s, 1).unwrap();
+        fast = if fused {
+            fast.sub_scaled(&g, &lr_s).unwrap()
+        } else {
+            fast.sub(&g.mul(&lr_s).unwrap()).unwrap()
+        };
+        let q = loss(&fast).unwrap();
+        total = Some(match total {
+            Some(t) => t.add(&q).unwrap(),
+            None => q,
+        });
+    }
+    drop(fast);
+    let total = total.unwrap();
+    let held = furrow::graph_census(std::slice::from_ref(&total))
+        .iter()
+        .filter(|r| r.op == "sub_scaled" || r.op == "sub")
+        .map(|r| r.bytes)
+        .sum();
+    let opts = GradOptions {
+        release_graph: true,
+        ..Default::default()
+    };
+    let mg = grad(&[total], &[w.clone(), lr.clone()], opts).unwrap();
+    let (gw, glr) = (
+        mg[0].as_ref().unwrap().to_vec(),
+        mg[1].as_ref().unwrap().to_vec(),
+    );
+    (gw, glr, held)
+}
+
+#[test]
+fn lslr_fast_weights_are_recomputed_in_the_outer_backward_not_kept() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    for second_order in [true, false] {
+        let (gw, glr, held, clean) = lslr_loop(true, second_order);
+        let (rw, rlr, ref_held, ref_clean) = lslr_loop(false, second_order);
+        // Written with sub and mul, a second-order graph holds the three fast weights
+        // (4x3x3x3 f64; the inner backward's input gradients read them).
+        if second_order {
+            assert_eq!(ref_held, 3 * 108 * 8);
+        }
+        assert_eq!(
+            held, 0,
+            "sub_scaled's fast weights are kept (order 2: {second_order})"
+        );
+        assert!(clean && ref_clean, "the loop leaked buffers");
+        // x - lr g is the same arithmetic either way: equal meta-gradients.
+        for (a, b) in gw.iter().chain(&glr).zip(rw.iter().chain(&rlr)) {
+            assert!((a - b).abs() <= 1e-12 * b.abs().max(1e-3), "{a} vs {b}");
+        }
+        assert!(glr.iter().all(|v| *v != 0.0), "lr gradient {glr:?}");
+    }
+}
+
+#[test]
+fn a_fast_weight_read_far_apart_is_made_again_for_each_reader() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // Two readers of one fast weight, each under a chain of 600 ops, so that more than the
+    // reuse reach (256 nodes) lies between them: its buffer is dropped and made again.
+    let x = T::randn(&[1, 2, 5, 5], 0.0, 1.0, 7);
+    let w = T::randn(&[3, 2, 3, 3], 0.0, 0.3, 8).requires_grad_();
+    let lr = T::full(&[1], 0.2).requires_grad_();
+    let g = T::randn(&[3, 2, 3, 3], 0.0, 1.0, 9);
+    let branch = |f: &T, c: f64| -> T {
+        let mut y = x.conv2d(f, None, 1, 1).unwrap().square().unwrap();
+        for _ in 0..300 {
+            y = y.mul_scalar(c).unwrap().add_scalar(0.01).unwrap();
+        }
+        y.mean_all().unwrap()
+    };
+    let value = |fused: bool| {
+        let f = if fused {
+            w.sub_scaled(&g, &lr).unwrap()
+        } else {
+            w.sub(&g.mul(&lr).unwrap()).unwrap()
+        };
+        let l = branch(&f, 1.001).add(&branch(&f, 0.999)).unwrap();
+        drop(f);
+        let mg = grad(&[l], &[w.clone(), lr.clone()], GradOptions::default()).unwrap();
+        (mg.into_iter().flat_map(|g| g.unwrap().to_vec())).collect::<Vec<f64>>()
+    };
+    let (got, want) = (value(true), value(false));
+    for (a, b) in got.iter().zip(&want) {
+        assert!((a - b).abs() <= 1e-12 * b.abs().max(1e-3), "{a} vs {b}");
+    }
+}

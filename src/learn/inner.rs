@@ -151,6 +151,8 @@ impl InnerLoop<'_> {
                     .narrow(0, s, 1)?;
                 fast.insert(n.clone(), x.sub_scaled(&g, &lr)?);
             }
+            // The previous fast weights' buffers go now: the graph recomputes them.
+            drop(xs);
             let last = s + 1 == self.steps;
             if query_every_step || last {
                 let bn = match &mut track {

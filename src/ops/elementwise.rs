@@ -155,24 +155,46 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
-        let a = lr.data()[0];
-        let v = map2(self.data(), g.data(), |x, g| x - a * g);
-        Ok(Tensor::from_op_keep(
-            v,
-            self.shape().to_vec(),
-            "sub_scaled",
-            &[self, g, lr],
-            Keep::parents(&[1, 2]),
-            |u, ps, _| {
-                Ok(vec![
-                    want(ps, 0, || Ok(u.clone()))?,
-                    want(ps, 1, || u.mul(&ps[2].neg()?))?,
-                    want(ps, 2, || {
-                        u.mul(&ps[1])?.sum_all()?.neg()?.reshape(ps[2].shape())
-                    })?,
-                ])
-            },
-        ))
+        fn forward<T: Float>(ps: &[Tensor<T>]) -> Result<Vec<T>> {
+            let a = ps[2].data()[0];
+            Ok(map2(ps[0].data(), ps[1].data(), |x, g| x - a * g))
+        }
+        let v = forward(&[self.clone(), g.clone(), lr.clone()])?;
+        let backward = |u: &Tensor<T>, ps: &[Tensor<T>], _: &Tensor<T>| {
+            Ok(vec![
+                want(ps, 0, || Ok(u.clone()))?,
+                want(ps, 1, || u.mul(&ps[2].neg()?))?,
+                want(ps, 2, || {
+                    u.mul(&ps[1])?.sum_all()?.neg()?.reshape(ps[2].shape())
+                })?,
+            ])
+        };
+        let (shape, parents) = (self.shape().to_vec(), [self, g, lr]);
+        // The fast weights are recomputed in the outer backward rather than kept (each step's
+        // copy of every weight, 163 MiB at 128x160): from `self` when it is a leaf (the
+        // weights themselves) or recomputed in turn (the previous step's fast weights).
+        if !self.has_grad_fn() || self.is_rematerialized() {
+            let reads = Keep::parents(&[1, 2]);
+            Ok(Tensor::from_op_remat(
+                v,
+                shape,
+                "sub_scaled",
+                &parents,
+                reads,
+                backward,
+                forward,
+            ))
+        } else {
+            let keep = Keep::parents(&[1, 2]);
+            Ok(Tensor::from_op_keep(
+                v,
+                shape,
+                "sub_scaled",
+                &parents,
+                keep,
+                backward,
+            ))
+        }
     }
 
     /// `-self`.

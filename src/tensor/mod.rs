@@ -137,29 +137,91 @@ impl<T: Float> Tensor<T> {
         keep: Keep,
         backward: impl BackwardFn<T> + 'static,
     ) -> Self {
+        Self::record(storage, shape, op, parents, keep, keep, backward, None)
+    }
+
+    /// The result of an op whose output the graph does not keep ([`autograd::Remat`]): a
+    /// consumer's backward that reads it gets it from the caller while the caller still holds
+    /// it, else from `forward` run again on the parents, which the graph therefore keeps (as
+    /// data, or as handles recomputed in turn). `reads`: the parents the backward reads.
+    pub(crate) fn from_op_remat(
+        data: Vec<T>,
+        shape: Vec<usize>,
+        op: &'static str,
+        parents: &[&Tensor<T>],
+        reads: Keep,
+        backward: impl BackwardFn<T> + 'static,
+        forward: autograd::RematFn<T>,
+    ) -> Self {
+        let storage = Arc::new(Storage::new(data));
+        let keep = Keep::ALL_PARENTS;
+        Self::record(
+            storage,
+            shape,
+            op,
+            parents,
+            keep,
+            reads,
+            backward,
+            Some(forward),
+        )
+    }
+
+    /// Builds the tensor and, when grad mode is on and a parent requires grad, its node: the
+    /// parents `keep` names whole (or as handles to recompute, where they are
+    /// [`Tensor::is_rematerialized`]), the others as handles.
+    #[allow(clippy::too_many_arguments)]
+    fn record(
+        storage: Arc<Storage<T>>,
+        shape: Vec<usize>,
+        op: &'static str,
+        parents: &[&Tensor<T>],
+        keep: Keep,
+        reads: Keep,
+        backward: impl BackwardFn<T> + 'static,
+        remat: Option<autograd::RematFn<T>>,
+    ) -> Self {
         crate::profile::lap(op);
         let track = autograd::is_grad_enabled() && parents.iter().any(|p| p.requires_grad());
         let node = track.then(|| {
+            let mut remat_parents = 0u32;
+            let saved = parents
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    if !keep.parent(i) {
+                        p.handle()
+                    } else if p.is_rematerialized() {
+                        if reads.parent(i) {
+                            remat_parents |= 1 << i;
+                        }
+                        p.handle()
+                    } else {
+                        (*p).clone()
+                    }
+                })
+                .collect();
             Arc::new(Node {
                 op,
                 body: std::sync::Mutex::new(Some(NodeBody {
-                    parents: parents
-                        .iter()
-                        .enumerate()
-                        .map(|(i, p)| {
-                            if keep.parent(i) {
-                                (*p).clone()
-                            } else {
-                                p.handle()
-                            }
-                        })
-                        .collect(),
+                    parents: saved,
                     backward: Box::new(backward),
                     out: keep.out.then(|| storage.clone()),
+                    remat_parents,
                 })),
+                remat: remat.map(|forward| autograd::Remat {
+                    out: Arc::downgrade(&storage),
+                    forward,
+                }),
             })
         });
         Self::build(storage, shape, track, node)
+    }
+
+    /// True if the graph recomputes this tensor rather than keeping its data (the LSLR fast
+    /// weights, see [`Tensor::sub_scaled`]).
+    pub(crate) fn is_rematerialized(&self) -> bool {
+        self.0.node.as_ref().is_some_and(|n| n.remat.is_some())
     }
 
     /// The graph's view of this tensor without its data: same id, shape and history.
