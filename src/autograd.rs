@@ -34,12 +34,13 @@ pub(crate) struct Node<T: Float> {
 }
 
 /// The forward of an op again, on its parents (all with data): the output's elements.
-pub(crate) type RematFn<T> = fn(&[Tensor<T>]) -> Result<Vec<T>>;
+pub(crate) type RematFn<T> = Box<dyn Fn(&[Tensor<T>]) -> Result<Vec<T>> + Send + Sync>;
 
 /// How a graph gets back the output of a node it does not keep: from the caller while the
 /// caller still holds the buffer, else by running the forward again on the node's parents
-/// (themselves kept, or recomputed in turn). The LSLR fast weights are kept this way: each
-/// inner step's copy of every weight would otherwise stay alive until the outer backward.
+/// (themselves kept, or recomputed in turn). The LSLR fast weights are kept this way (each
+/// inner step's copy of every weight would otherwise stay alive until the outer backward), and
+/// the decoder's concatenations ([`Tensor::upsample_concat`]).
 pub(crate) struct Remat<T: Float> {
     /// The output's buffer, for as long as anything else holds it.
     pub(crate) out: Weak<Storage<T>>,
@@ -374,7 +375,7 @@ struct RematBuffers<T: Float> {
 
 /// How many nodes ahead a rematerialized buffer's next reader may be for the buffer to be
 /// kept until then (256 of the 128x160 MAML++ pass's ~1,600: its peak as low as with none
-/// kept, and a fifth less recomputation than none; docs/engine.md).
+/// kept, and 508 recomputations against 633 with none kept; docs/engine.md).
 const REMAT_REUSE: usize = 256;
 
 impl<T: Float> RematBuffers<T> {

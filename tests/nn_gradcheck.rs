@@ -227,6 +227,38 @@ fn bilinear_upsample_and_adjoint() {
 }
 
 #[test]
+fn upsample_concat_is_concat_of_skip_and_upsample_and_twice_differentiable() {
+    for (i, &(cs, xs, ac)) in [
+        (&[1usize, 2, 4, 6][..], &[1usize, 3, 2, 3][..], true),
+        (&[2, 1, 5, 4], &[2, 2, 3, 2], false),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let (skip, x) = (rnd(cs, 60 + i as u64), rnd(xs, 65 + i as u64));
+        let (oh, ow) = (cs[2], cs[3]);
+        let fused = skip.upsample_concat(&x, oh, ow, ac).unwrap();
+        let up = x.upsample_bilinear2d(oh, ow, ac).unwrap();
+        let plain = T::concat(&[skip.clone(), up], 1).unwrap();
+        assert_eq!(fused.shape(), plain.shape());
+        assert_eq!(fused.to_vec(), plain.to_vec());
+        // Squared: square's backward reads the output, which the graph recomputes.
+        both(
+            move |t| t[0].upsample_concat(&t[1], oh, ow, ac)?.square(),
+            &[skip, x],
+        );
+    }
+    let e = rnd(&[1, 2, 4, 6], 1)
+        .upsample_concat(&rnd(&[2, 3, 2, 3], 2), 4, 6, true)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("upsample_concat") && e.contains("[1, 2, 4, 6]") && e.contains("[2, 3, 2, 3]"),
+        "{e}"
+    );
+}
+
+#[test]
 fn a_small_conv_net_is_twice_differentiable() {
     // conv -> BN -> relu -> maxpool -> upsample -> concat skip -> conv, as in the keypoint net.
     let x = rnd(&[2, 2, 4, 4], 90);

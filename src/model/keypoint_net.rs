@@ -408,8 +408,7 @@ impl<T: Float> Forward<'_, '_, T> {
     /// `Up`: bilinear x2 (align_corners), concat [skip, upsampled], then twice conv3x3-BN-ReLU.
     fn up(&mut self, p: &str, x: &Tensor<T>, skip: &Tensor<T>) -> Result<Tensor<T>> {
         let [_, _, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
-        let u = x.upsample_bilinear2d(2 * h, 2 * w, true)?;
-        let cat = Tensor::concat(&[skip.clone(), u], 1)?;
+        let cat = skip.upsample_concat(x, 2 * h, 2 * w, true)?;
         let y = self.conv_bn_relu(&format!("{p}.conv.0"), &format!("{p}.conv.1"), &cat, 1, 1)?;
         self.conv_bn_relu(&format!("{p}.conv.3"), &format!("{p}.conv.4"), &y, 1, 1)
     }

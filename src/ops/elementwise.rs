@@ -182,7 +182,7 @@ impl<T: Float> Tensor<T> {
                 &parents,
                 reads,
                 backward,
-                forward,
+                Box::new(forward),
             ))
         } else {
             let keep = Keep::parents(&[1, 2]);
@@ -314,8 +314,10 @@ impl<T: Float> Tensor<T> {
             self.shape().to_vec(),
             "relu",
             &[self],
-            Keep::parents(&[0]),
-            |g, ps, _| Ok(vec![Some(g.relu_backward(&ps[0])?)]),
+            // The mask from the output (out > 0 exactly where x > 0): the next layer keeps
+            // the output anyway, and the input (a residual sum) need not stay alive.
+            Keep::NONE.and_out(),
+            |g, _, out| Ok(vec![Some(g.relu_backward(out)?)]),
         ))
     }
 

@@ -517,6 +517,55 @@ impl<T: Float> Tensor<T> {
         ))
     }
 
+    /// `concat([self, x upsampled to oh x ow], 1)` in one op (the U-Net's `Up` input: skip,
+    /// then the bilinear upsample), which the graph recomputes rather than keeps: its parents
+    /// are kept anyway (the skip by the encoder's next conv, `x` by its own batch norm), and
+    /// the decoder's convolutions would otherwise keep every concatenation (49 MiB of the
+    /// 128x160 MAML++ graph).
+    pub fn upsample_concat(
+        &self,
+        x: &Tensor<T>,
+        oh: usize,
+        ow: usize,
+        align_corners: bool,
+    ) -> Result<Tensor<T>> {
+        let [n, cs, sh, sw] = nchw("upsample_concat", self)?;
+        let [nx, cx, h, w] = nchw("upsample_concat", x)?;
+        if nx != n || (sh, sw) != (oh, ow) {
+            return Err(Error::shape(
+                "upsample_concat",
+                format!(
+                    "skip {:?} and x {:?} upsampled to {oh}x{ow} do not join on channels",
+                    self.shape(),
+                    x.shape()
+                ),
+            ));
+        }
+        let forward = move |ps: &[Tensor<T>]| -> Result<Vec<T>> {
+            let _off = crate::autograd::set_grad_enabled(false);
+            let u = ps[1].upsample_bilinear2d(oh, ow, align_corners)?;
+            Ok(Tensor::concat(&[ps[0].clone(), u], 1)?.to_vec())
+        };
+        let v = forward(&[self.clone(), x.clone()])?;
+        Ok(Tensor::from_op_remat(
+            v,
+            vec![n, cs + cx, oh, ow],
+            "upsample_concat",
+            &[self, x],
+            Keep::NONE,
+            move |g, ps, _| {
+                Ok(vec![
+                    want(ps, 0, || g.narrow(1, 0, cs))?,
+                    want(ps, 1, || {
+                        g.narrow(1, cs, cx)?
+                            .upsample_bilinear2d_adjoint(h, w, align_corners)
+                    })?,
+                ])
+            },
+            Box::new(forward),
+        ))
+    }
+
     /// The adjoint of [`upsample_bilinear2d`](Self::upsample_bilinear2d): `self` is `[n, c, oh, ow]`.
     pub fn upsample_bilinear2d_adjoint(
         &self,
