@@ -39,8 +39,9 @@ pub(crate) type RematFn<T> = Box<dyn Fn(&[Tensor<T>]) -> Result<Vec<T>> + Send +
 /// How a graph gets back the output of a node it does not keep: from the caller while the
 /// caller still holds the buffer, else by running the forward again on the node's parents
 /// (themselves kept, or recomputed in turn). The LSLR fast weights are kept this way (each
-/// inner step's copy of every weight would otherwise stay alive until the outer backward), and
-/// the decoder's concatenations ([`Tensor::upsample_concat`]).
+/// inner step's copy of every weight would otherwise stay alive until the outer backward), the
+/// decoder's concatenations ([`Tensor::upsample_concat`]) and the outputs of
+/// [`Tensor::batch_norm_train_relu`].
 pub(crate) struct Remat<T: Float> {
     /// The output's buffer, for as long as anything else holds it.
     pub(crate) out: Weak<Storage<T>>,
@@ -58,6 +59,8 @@ pub(crate) struct NodeBody<T: Float> {
     /// Bit `i` set: parent `i` is read by the backward but kept as a handle, its data made
     /// again before the backward runs ([`Remat`]).
     pub(crate) remat_parents: u32,
+    /// The backward reads the output, which the graph recomputes rather than keeps.
+    pub(crate) remat_out: bool,
 }
 
 impl<T: Float> Node<T> {
@@ -291,7 +294,7 @@ pub fn grad<T: Float>(
         if !leads.contains(&t.id()) {
             continue;
         }
-        reads = RematBuffers::reads_of(node);
+        reads = RematBuffers::reads_of(&t);
         let g = if input_ids.contains(&t.id()) {
             grads.get(&t.id()).cloned()
         } else {
@@ -311,6 +314,7 @@ pub fn grad<T: Float>(
             }
             let out = match (&b.out, t.is_handle()) {
                 (Some(s), true) => t.with_storage(s.clone()),
+                _ if b.remat_out => remat.output(&t, &b.parents)?,
                 _ => t.clone(),
             };
             let pg = if b.remat_parents == 0 {
@@ -387,10 +391,8 @@ impl<T: Float> RematBuffers<T> {
             if !leads.contains(&t.id()) {
                 continue;
             }
-            if let Some(n) = t.0.node.as_ref() {
-                for id in Self::reads_of(n) {
-                    readers.entry(id).or_default().push(pos);
-                }
+            for id in Self::reads_of(t) {
+                readers.entry(id).or_default().push(pos);
             }
         }
         RematBuffers {
@@ -399,12 +401,17 @@ impl<T: Float> RematBuffers<T> {
         }
     }
 
-    /// The ids of the parents that `node`'s backward reads and the graph recomputes.
-    fn reads_of(node: &Node<T>) -> Vec<usize> {
+    /// The ids of what the backward of `t`'s node reads and the graph recomputes: parents,
+    /// and `t` itself.
+    fn reads_of(t: &Tensor<T>) -> Vec<usize> {
+        let Some(node) = t.0.node.as_ref() else {
+            return Vec::new();
+        };
         match node.lock().as_ref() {
-            Some(b) if b.remat_parents != 0 => (b.parents.iter().enumerate())
+            Some(b) if b.remat_parents != 0 || b.remat_out => (b.parents.iter().enumerate())
                 .filter(|(i, _)| *i < 32 && b.remat_parents & (1 << i) != 0)
                 .map(|(_, p)| p.id())
+                .chain(b.remat_out.then(|| t.id()))
                 .collect(),
             _ => Vec::new(),
         }
@@ -457,16 +464,41 @@ impl<T: Float> RematBuffers<T> {
                 p.op_name().unwrap_or("a leaf")
             )));
         };
+        if let Some(s) = r.out.upgrade().or_else(|| self.bufs.get(&p.id()).cloned()) {
+            return Ok(p.with_storage(s));
+        }
+        let parents = match node.lock().as_ref() {
+            Some(b) => b.parents.clone(),
+            None => return Err(freed(node.op)),
+        };
+        self.make(p, r, &parents, keep)
+    }
+
+    /// The output `t` of the node whose backward is about to run, with its data, from that
+    /// node's `parents` (its body is locked by the caller).
+    fn output(&mut self, t: &Tensor<T>, parents: &[Tensor<T>]) -> Result<Tensor<T>> {
+        let r = t.0.node.as_ref().and_then(|n| n.remat.as_ref());
+        let r = r.ok_or_else(|| {
+            Error::Autograd("internal error: an output marked recomputed has no forward".into())
+        })?;
+        self.make(t, r, parents, true)
+    }
+
+    /// `p` (made by `r`'s node from `parents`) with its data: the caller's buffer while it
+    /// lives, this pass's copy, or the forward run again.
+    fn make(
+        &mut self,
+        p: &Tensor<T>,
+        r: &Remat<T>,
+        parents: &[Tensor<T>],
+        keep: bool,
+    ) -> Result<Tensor<T>> {
         if let Some(s) = r.out.upgrade() {
             return Ok(p.with_storage(s));
         }
         if let Some(s) = self.bufs.get(&p.id()) {
             return Ok(p.with_storage(s.clone()));
         }
-        let parents = match node.lock().as_ref() {
-            Some(b) => b.parents.clone(),
-            None => return Err(freed(node.op)),
-        };
         let ps = (parents.iter())
             .map(|q| self.get(q, false))
             .collect::<Result<Vec<_>>>()?;

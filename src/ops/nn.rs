@@ -269,42 +269,49 @@ impl<T: Float> Tensor<T> {
             &mut y,
         );
         let saved = Arc::new((mean.clone(), invstd.clone()));
+        let apply_stats = saved.clone();
         let stats = BnStats::new(mean.clone(), invstd);
         let op = if relu {
             "batch_norm_train_relu"
         } else {
             "batch_norm_train"
         };
-        let out = Tensor::from_op_keep(
-            y,
-            self.shape().to_vec(),
-            op,
-            &[self, gamma, beta],
-            if relu {
-                Keep::parents(&[0, 1]).and_out()
+        let backward = move |gy: &Tensor<T>, ps: &[Tensor<T>], out: &Tensor<T>| {
+            // ReLU's derivative is a constant mask (its second derivative is zero).
+            let masked;
+            let gy = if relu {
+                masked = gy.relu_backward(out)?;
+                &masked
             } else {
-                Keep::parents(&[0, 1])
-            },
-            move |gy, ps, out| {
-                // ReLU's derivative is a constant mask (its second derivative is zero).
-                let masked;
-                let gy = if relu {
-                    masked = gy.relu_backward(out)?;
-                    &masked
-                } else {
-                    gy
-                };
-                if !is_grad_enabled() {
-                    // No graph is being recorded: one fused pass for all three gradients.
-                    return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1));
-                }
-                let (x, gamma) = (&ps[0], &ps[1]);
-                let gx = want(ps, 0, || bn_input_grad(gy, x, gamma, &stats))?;
-                let gg = want(ps, 1, || bn_weight_grad(gy, x, &stats))?;
-                let gb = want(ps, 2, || gy.sum(&[0, 2, 3], false))?;
-                Ok(vec![gx, gg, gb])
-            },
-        );
+                gy
+            };
+            if !is_grad_enabled() {
+                // No graph is being recorded: one fused pass for all three gradients.
+                return Ok(bn_train_backward_fast(gy, ps, &saved.0, &saved.1));
+            }
+            let (x, gamma) = (&ps[0], &ps[1]);
+            let gx = want(ps, 0, || bn_input_grad(gy, x, gamma, &stats))?;
+            let gg = want(ps, 1, || bn_weight_grad(gy, x, &stats))?;
+            let gb = want(ps, 2, || gy.sum(&[0, 2, 3], false))?;
+            Ok(vec![gx, gg, gb])
+        };
+        let (shape, parents) = (self.shape().to_vec(), [self, gamma, beta]);
+        let out = if relu {
+            // The output (the next conv's input, and this op's ReLU mask) is recomputed from
+            // x and the batch statistics, one pass, rather than kept: 369 MiB of the 224x320
+            // MAML++ graph. x is kept anyway, for the gradients.
+            let apply = move |ps: &[Tensor<T>]| -> Result<Vec<T>> {
+                let mut y = super::zeros_vec(ps[0].numel());
+                let (mean, invstd) = (&apply_stats.0, &apply_stats.1);
+                let (g, b) = (ps[1].data(), ps[2].data());
+                batch_norm_apply(ps[0].data(), n, c, hw, mean, invstd, g, b, true, &mut y);
+                Ok(y)
+            };
+            let reads = Keep::parents(&[0, 1]).and_out();
+            Tensor::from_op_remat(y, shape, op, &parents, reads, backward, Box::new(apply))
+        } else {
+            Tensor::from_op_keep(y, shape, op, &parents, Keep::parents(&[0, 1]), backward)
+        };
         Ok((
             out,
             BatchStats {

@@ -143,7 +143,8 @@ impl<T: Float> Tensor<T> {
     /// The result of an op whose output the graph does not keep ([`autograd::Remat`]): a
     /// consumer's backward that reads it gets it from the caller while the caller still holds
     /// it, else from `forward` run again on the parents, which the graph therefore keeps (as
-    /// data, or as handles recomputed in turn). `reads`: the parents the backward reads.
+    /// data, or as handles recomputed in turn). `reads`: what the backward reads (the output
+    /// too, recomputed in the same way).
     pub(crate) fn from_op_remat(
         data: Vec<T>,
         shape: Vec<usize>,
@@ -154,7 +155,11 @@ impl<T: Float> Tensor<T> {
         forward: autograd::RematFn<T>,
     ) -> Self {
         let storage = Arc::new(Storage::new(data));
-        let keep = Keep::ALL_PARENTS;
+        let keep = if reads.out {
+            Keep::ALL_PARENTS.and_out()
+        } else {
+            Keep::ALL_PARENTS
+        };
         Self::record(
             storage,
             shape,
@@ -206,8 +211,9 @@ impl<T: Float> Tensor<T> {
                 body: std::sync::Mutex::new(Some(NodeBody {
                     parents: saved,
                     backward: Box::new(backward),
-                    out: keep.out.then(|| storage.clone()),
+                    out: (keep.out && remat.is_none()).then(|| storage.clone()),
                     remat_parents,
+                    remat_out: keep.out && remat.is_some(),
                 })),
                 remat: remat.map(|forward| autograd::Remat {
                     out: Arc::downgrade(&storage),
