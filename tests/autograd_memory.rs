@@ -204,7 +204,17 @@ fn second_order_batch_norm_keeps_two_activations_per_layer() {
     ] {
         assert!(ops.contains(&op), "{op} missing from {ops:?}");
     }
-    for op in ["add", "sub", "mul", "neg", "expand"] {
+    // Nor the batch norm's output (recomputed from the conv output when read), nor the fast
+    // weight (recomputed from w, g and lr).
+    for op in [
+        "add",
+        "sub",
+        "mul",
+        "neg",
+        "expand",
+        "batch_norm_train_relu",
+        "sub_scaled",
+    ] {
         assert!(!ops.contains(&op), "{op} is kept: {ops:?}");
     }
     let mg = grad(&[lq], &[w.clone(), lr], GradOptions::default()).unwrap();
