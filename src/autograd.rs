@@ -378,8 +378,9 @@ struct RematBuffers<T: Float> {
 }
 
 /// How many nodes ahead a rematerialized buffer's next reader may be for the buffer to be
-/// kept until then (256 of the 128x160 MAML++ pass's ~1,600: its peak as low as with none
-/// kept, and 508 recomputations against 633 with none kept; docs/engine.md).
+/// kept until then. In the 128x160 MAML++ outer pass (~1,600 nodes), 256 gave 991
+/// recomputations and the lowest peak; 64 gave 1249, 1024 gave 533 but 90 MiB more peak RSS
+/// (docs/engine.md).
 const REMAT_REUSE: usize = 256;
 
 impl<T: Float> RematBuffers<T> {
