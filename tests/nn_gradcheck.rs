@@ -348,6 +348,31 @@ fn batch_norm_third_order() {
 }
 
 #[test]
+fn recomputed_outputs_third_order() {
+    // The three ops whose outputs the graph recomputes rather than keeps, chained: a fast
+    // batch-norm scale (sub_scaled), batch norm + ReLU, then upsample_concat; each pass of
+    // the check recomputes them under create_graph.
+    let x = rnd(&[2, 2, 3, 2], 21);
+    let gm = T::randn(&[2], 1.0, 0.2, 22).requires_grad_();
+    let g = rnd(&[2], 23);
+    let lr = T::full(&[1], 0.1).requires_grad_();
+    let bt = rnd(&[2], 24);
+    let skip = rnd(&[2, 1, 6, 4], 25);
+    let w = T::randn(&[2, 3, 6, 4], 0.0, 1.0, 26);
+    gradcheck_order(
+        |t| {
+            let fast = t[1].sub_scaled(&t[2], &t[3])?;
+            let y = t[0].batch_norm_train_relu(&fast, &t[4], 1e-5)?.0;
+            t[5].upsample_concat(&y, 6, 4, true)?.mul(&t[6])
+        },
+        &[x, gm, g, lr, bt, skip, w],
+        3,
+        &CheckOptions::default(),
+    )
+    .unwrap();
+}
+
+#[test]
 fn batch_norm_input_grad_rejects_mismatched_shapes() {
     let e = T::ones(&[2, 3, 2, 2])
         .batch_norm_input_grad(&T::ones(&[2, 3, 2, 1]), &T::ones(&[3]), 1e-5)
