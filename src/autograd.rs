@@ -38,9 +38,9 @@ pub(crate) type RematFn<T> = Box<dyn Fn(&[Tensor<T>]) -> Result<Vec<T>> + Send +
 
 /// How a graph gets back the output of a node it does not keep: from the caller while the
 /// caller still holds the buffer, else by running the forward again on the node's parents
-/// (themselves kept, or recomputed in turn). The LSLR fast weights are kept this way (each
-/// inner step's copy of every weight would otherwise stay alive until the outer backward), the
-/// decoder's concatenations ([`Tensor::upsample_concat`]) and the outputs of
+/// (themselves kept, or recomputed in turn). The LSLR fast weights come back this way (each
+/// inner step's copy of every weight would otherwise stay alive until the outer backward), as
+/// do the decoder's concatenations ([`Tensor::upsample_concat`]) and the outputs of
 /// [`Tensor::batch_norm_train_relu`].
 pub(crate) struct Remat<T: Float> {
     /// The output's buffer, for as long as anything else holds it.
@@ -465,7 +465,7 @@ impl<T: Float> RematBuffers<T> {
                 p.op_name().unwrap_or("a leaf")
             )));
         };
-        if let Some(s) = r.out.upgrade().or_else(|| self.bufs.get(&p.id()).cloned()) {
+        if let Some(s) = self.held(p, r) {
             return Ok(p.with_storage(s));
         }
         let parents = match node.lock().as_ref() {
@@ -482,11 +482,19 @@ impl<T: Float> RematBuffers<T> {
         let r = r.ok_or_else(|| {
             Error::Autograd("internal error: an output marked recomputed has no forward".into())
         })?;
-        self.make(t, r, parents, true)
+        match self.held(t, r) {
+            Some(s) => Ok(t.with_storage(s)),
+            None => self.make(t, r, parents, true),
+        }
     }
 
-    /// `p` (made by `r`'s node from `parents`) with its data: the caller's buffer while it
-    /// lives, this pass's copy, or the forward run again.
+    /// `p`'s buffer without recomputing it: the caller's while it lives, or this pass's copy.
+    fn held(&self, p: &Tensor<T>, r: &Remat<T>) -> Option<Arc<Storage<T>>> {
+        r.out.upgrade().or_else(|| self.bufs.get(&p.id()).cloned())
+    }
+
+    /// `p` made again by `r`'s forward from its node's `parents` (kept for this pass's next
+    /// reader when `keep`).
     fn make(
         &mut self,
         p: &Tensor<T>,
@@ -494,12 +502,6 @@ impl<T: Float> RematBuffers<T> {
         parents: &[Tensor<T>],
         keep: bool,
     ) -> Result<Tensor<T>> {
-        if let Some(s) = r.out.upgrade() {
-            return Ok(p.with_storage(s));
-        }
-        if let Some(s) = self.bufs.get(&p.id()) {
-            return Ok(p.with_storage(s.clone()));
-        }
         let ps = (parents.iter())
             .map(|q| self.get(q, false))
             .collect::<Result<Vec<_>>>()?;

@@ -303,7 +303,7 @@ fn lslr_fast_weights_are_recomputed_in_the_outer_backward_not_kept() {
 }
 
 #[test]
-fn a_fast_weight_read_far_apart_is_made_again_for_each_reader() {
+fn a_fast_weight_whose_readers_are_far_apart_gets_the_same_gradients() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     // Two readers of one fast weight, each under a chain of 600 ops, so that more than the
     // reuse reach (256 nodes) lies between them: its buffer is dropped and made again.

@@ -170,31 +170,16 @@ impl<T: Float> Tensor<T> {
             ])
         };
         let (shape, parents) = (self.shape().to_vec(), [self, g, lr]);
+        let reads = Keep::parents(&[1, 2]);
         // The fast weights are recomputed in the outer backward rather than kept (each step's
         // copy of every weight, 163 MiB at 128x160): from `self` when it is a leaf (the
         // weights themselves) or recomputed in turn (the previous step's fast weights).
-        if !self.has_grad_fn() || self.is_rematerialized() {
-            let reads = Keep::parents(&[1, 2]);
-            Ok(Tensor::from_op_remat(
-                v,
-                shape,
-                "sub_scaled",
-                &parents,
-                reads,
-                backward,
-                Box::new(forward),
-            ))
+        Ok(if !self.has_grad_fn() || self.is_rematerialized() {
+            let forward = Box::new(forward);
+            Tensor::from_op_remat(v, shape, "sub_scaled", &parents, reads, backward, forward)
         } else {
-            let keep = Keep::parents(&[1, 2]);
-            Ok(Tensor::from_op_keep(
-                v,
-                shape,
-                "sub_scaled",
-                &parents,
-                keep,
-                backward,
-            ))
-        }
+            Tensor::from_op_keep(v, shape, "sub_scaled", &parents, reads, backward)
+        })
     }
 
     /// `-self`.

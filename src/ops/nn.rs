@@ -548,10 +548,17 @@ impl<T: Float> Tensor<T> {
                 ),
             ));
         }
+        // Image by image: the skip's planes, then x's upsampled straight after them.
+        let (a, b) = (cs * oh * ow, cx * oh * ow);
         let forward = move |ps: &[Tensor<T>]| -> Result<Vec<T>> {
-            let _off = crate::autograd::set_grad_enabled(false);
-            let u = ps[1].upsample_bilinear2d(oh, ow, align_corners)?;
-            Ok(Tensor::concat(&[ps[0].clone(), u], 1)?.to_vec())
+            let mut v = super::zeros_vec(n * (a + b));
+            let (skip, x) = (ps[0].data(), ps[1].data());
+            for (i, d) in v.chunks_mut(a + b).enumerate() {
+                d[..a].copy_from_slice(&skip[i * a..][..a]);
+                let xi = &x[i * cx * h * w..][..cx * h * w];
+                upsample_bilinear2d(xi, cx, h, w, oh, ow, align_corners, &mut d[a..]);
+            }
+            Ok(v)
         };
         let v = forward(&[self.clone(), x.clone()])?;
         Ok(Tensor::from_op_remat(

@@ -224,8 +224,8 @@ impl<T: Float> Tensor<T> {
         Self::build(storage, shape, track, node)
     }
 
-    /// True if the graph recomputes this tensor rather than keeping its data (the LSLR fast
-    /// weights, see [`Tensor::sub_scaled`]).
+    /// True if the graph recomputes this tensor rather than keeping its data (see
+    /// [`autograd::Remat`]).
     pub(crate) fn is_rematerialized(&self) -> bool {
         self.0.node.as_ref().is_some_and(|n| n.remat.is_some())
     }
