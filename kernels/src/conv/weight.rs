@@ -27,70 +27,26 @@ pub(crate) fn backward_weight_shifted<T: Float>(
     let (k, l, hw) = (g.k_len(), oh * ow, g.h * g.w);
     let nbmax = shifted_group(g);
     // The product runs transposed (see shift_rows_gemm): gwt is gw^T, [k, c_out], zeroed
-    // and accumulated into over the image groups (unused for 1x1 kernels on AVX-512, whose
-    // product writes gw directly: the first group overwrites it, later ones add).
-    let gemm_1x1 = g.kh * g.kw == 1 && level == Level::Avx512;
-    let mut gwt = crate::scratch::take_zeroed(if gemm_1x1 { 0 } else { k * g.c_out });
+    // and accumulated into over the image groups.
+    let mut gwt = crate::scratch::take_zeroed(k * g.c_out);
     let mut b0 = 0;
     while b0 < g.n {
         let nb = nbmax.min(g.n - b0);
         let sh = Shifted::new(&x[b0 * g.c_in * hw..], nb, g, level);
-        let (ic, wp) = (sh.img_cols, sh.wq);
-        // AVX-512 packs gy from a copy at the wide columns, zero at the garbage ones (so
-        // they add nothing); the other levels pack it from gy itself, with no copy.
-        let wide = level == Level::Avx512;
-        let mut gyw = crate::scratch::take(if wide { g.c_out * nb * ic } else { 0 });
-        if wide {
-            gyw.par_chunks_mut(ic).enumerate().for_each(|(p, d)| {
-                let (co, b) = (p / nb, p % nb);
-                let src = &gy[((b0 + b) * g.c_out + co) * l..][..l];
-                for (dr, sr) in d.chunks_mut(wp).zip(src.chunks_exact(ow)) {
-                    dr[..ow].copy_from_slice(sr);
-                    dr[ow..].fill(0.0);
-                }
-            });
-        }
-        if gemm_1x1 {
-            // On AVX-512, 1x1 kernels have too few rows (c_in) for the row-pointer product: a
-            // packed product with the view transposed (gathered into the panels). (On AVX2
-            // the row-pointer product, measured, see POINTWISE_S2_ROWS_MIN_PIXELS.)
-            // The first group overwrites gw (beta 0: gw is not read, whatever it holds),
-            // later ones add to it.
-            let beta = if b0 == 0 { 0.0 } else { 1.0 };
-            // SAFETY: as in forward_shifted; gw is c_out x k.
-            unsafe { gemm_view((g.c_out, nb * ic, k), &gyw, false, sh.view(true), beta, gw) };
-        } else {
-            let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
-                unreachable!()
-            };
-            use crate::gemm_avx512::rowptr::RowsA;
-            let a = if wide {
-                RowsA::Wide(gyw.as_ptr())
-            } else {
-                RowsA::Nchw {
-                    ptr: gy[b0 * g.c_out * l..].as_ptr(),
-                    ow,
-                }
-            };
-            // SAFETY: the level is supported; the view covers its k rows over nb images
-            // (see forward_shifted); gyw is c_out x nb*ic (or gy holds the nb images from
-            // b0) and gwt k x c_out.
-            unsafe {
-                crate::gemm_avx512::rowptr::shift_rows_gemm(
-                    &v,
-                    nb,
-                    a,
-                    g.c_out,
-                    gwt.as_mut_ptr(),
-                    level,
-                )
-            };
-        }
-        crate::scratch::give(gyw);
+        let crate::gemm_avx512::BSrc::Shift(v) = sh.view(false) else {
+            unreachable!()
+        };
+        use crate::gemm_avx512::rowptr::RowsA;
+        let a = RowsA {
+            ptr: gy[b0 * g.c_out * l..].as_ptr(),
+            ow,
+        };
+        // SAFETY: the level is supported; the view covers its k rows over nb images (see
+        // forward_shifted); gy holds the nb images from b0 and gwt is k x c_out.
+        unsafe {
+            crate::gemm_avx512::rowptr::shift_rows_gemm(&v, nb, a, g.c_out, gwt.as_mut_ptr(), level)
+        };
         b0 += nb;
-    }
-    if gemm_1x1 {
-        return;
     }
     // gw[co, r] = gwt[r, co], through register transposes rather than element by element
     // with strided reads.

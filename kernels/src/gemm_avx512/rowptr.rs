@@ -1,8 +1,6 @@
 //! The row-pointer product of the weight gradients: `a` read in place through row pointers
-//! (AVX-512, and an AVX2 strip kernel), `gy` packed from NCHW.
+//! (AVX-512, and an AVX2 strip kernel), `gy` packed from NCHW in 16-column strips.
 
-#[cfg(target_arch = "x86_64")]
-use crate::rows::transpose16;
 use crate::scratch;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
@@ -29,19 +27,23 @@ pub(crate) const STRIP: usize = 16;
 /// the panel (`RKC_AVX2 x 16` floats, 16 KiB) and a tile's six rows need to stay in L1.
 pub(crate) const RKC_AVX2: usize = 256;
 
-/// `c[i, 0..nr] += sum_p rows[i][p] * b[p * RN + 0..nr]` for `i < mr`: the `a` operand read
-/// straight from `RR` row pointers (unit stride along the depth), no packing.
+/// `c[i, 0..nr] += sum_p rows[i][p] * b[p, 0..nr]` for `i < mr`: the `a` operand read
+/// straight from `RR` row pointers (unit stride along the depth), no packing; `b` is a panel
+/// of [`pack_rows_b_nchw_avx2`], four 16-column strips `strip` floats apart, each `16`
+/// floats per depth step.
 ///
 /// # Safety
-/// AVX-512F is available; each of the `mr` row pointers is valid for `kc` reads, `b` for `kc x
-/// RN`, `c` for `mr x nr` at its row stride.
+/// AVX-512F is available; each of the `mr` row pointers is valid for `kc` reads, `b` for four
+/// strips of `kc x 16`, `c` for `mr x nr` at its row stride.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn kernel_rows(
     kc: usize,
     rows: &[*const f32; RR],
     b: *const f32,
+    strip: usize,
     c: *mut f32,
     ldc: usize,
     mr: usize,
@@ -53,9 +55,9 @@ pub(crate) unsafe fn kernel_rows(
         for p in 0..kc {
             let bv = [
                 _mm512_loadu_ps(b),
-                _mm512_loadu_ps(b.add(16)),
-                _mm512_loadu_ps(b.add(32)),
-                _mm512_loadu_ps(b.add(48)),
+                _mm512_loadu_ps(b.add(strip)),
+                _mm512_loadu_ps(b.add(2 * strip)),
+                _mm512_loadu_ps(b.add(3 * strip)),
             ];
             for (i, row) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*rows[i].add(p));
@@ -63,7 +65,7 @@ pub(crate) unsafe fn kernel_rows(
                     row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
                 }
             }
-            b = b.add(RN);
+            b = b.add(STRIP);
         }
         for (i, row) in acc.iter().enumerate().take(mr) {
             for (v, r) in row.iter().enumerate() {
@@ -155,31 +157,22 @@ pub(crate) unsafe fn kernel_rows_scalar(
     }
 }
 
-/// The `a` operand of [`shift_rows_gemm`]: `m` rows over the view's wide columns.
+/// The `a` operand of [`shift_rows_gemm`]: the output gradient itself, NCHW
+/// `[nimg, m, oh, ow]` (`oh = img_cols / pitch`): wide column `oy * pitch + ox` of row `i` is
+/// `(i, oy, ox)` for `ox < ow`, zero past it, so no wide copy is made.
 #[derive(Clone, Copy)]
-pub(crate) enum RowsA {
-    /// Row-major `[m, nimg * img_cols]`, zero at the garbage columns (AVX-512).
-    Wide(*const f32),
-    /// The output gradient itself, NCHW `[nimg, m, oh, ow]` (`oh = img_cols / pitch`): wide
-    /// column `oy * pitch + ox` of row `i` is `(i, oy, ox)` for `ox < ow`, zero past it, so
-    /// no wide copy is made (on AVX2 and the scalar level).
-    Nchw {
-        /// Start of the first image.
-        ptr: *const f32,
-        /// Output row length.
-        ow: usize,
-    },
+pub(crate) struct RowsA {
+    /// Start of the first image.
+    pub(crate) ptr: *const f32,
+    /// Output row length.
+    pub(crate) ow: usize,
 }
 
-// SAFETY: the pointers are only read, and callers keep the data alive for the call.
-unsafe impl Send for RowsA {}
-
-unsafe impl Sync for RowsA {}
-
-/// [`pack_rows_b_nchw`] on AVX2, with each panel's four 16-column strips one after another
-/// (`rkc x STRIP` floats each, see [`STRIP`]): eight rows by eight columns at a time through
-/// an 8x8 register transpose where all eight columns are inside an output row, column by
-/// column elsewhere (the same values), where the scalar packing's stores land 256 bytes apart.
+/// [`pack_rows_b_nchw`] on AVX2, for the AVX2 and AVX-512 row kernels, with each panel's
+/// four 16-column strips one after another (`rkc x STRIP` floats each, see [`STRIP`]): eight
+/// rows by eight columns at a time through an 8x8 register transpose where all eight columns
+/// are inside an output row, column by column elsewhere (the same values), where the scalar
+/// packing's stores land 256 bytes apart.
 ///
 /// # Safety
 /// As for [`pack_rows_b_nchw`], and AVX2 and FMA are available.
@@ -236,9 +229,9 @@ pub(crate) unsafe fn pack_rows_b_nchw_avx2(
     }
 }
 
-/// [`pack_rows_b`] in plain Rust from an NCHW image `(ptr, l, ow, pitch)` (`[m, l]`, rows of
-/// `ow`): wide columns `pc..pc + kc` (of `pitch` per output row), zero at `ox >= ow`, in
-/// panels `rkc` deep.
+/// The `b` panels of the scalar row kernel from an NCHW image `(ptr, l, ow, pitch)` (`[m, l]`,
+/// rows of `ow`): `bp[q][p][c] = a[q RN + c]` at wide column `pc + p` (of `pitch` per output
+/// row), zero at `ox >= ow` and for rows `>= m`, in panels `rkc` deep.
 ///
 /// # Safety
 /// The image holds `m` rows of `l` floats; `bp` holds the panels of `kc` wide columns.
@@ -288,8 +281,7 @@ pub(crate) unsafe fn pack_rows_b_nchw(
 ///
 /// # Safety
 /// `level` must be supported; the view must be a wide one (`row_len == pitch`) covering its
-/// rows over all `nimg` images; `a` is [`RowsA::Wide`] (`m * nimg * img_cols` elements) on
-/// AVX-512 and [`RowsA::Nchw`] (`nimg * m * oh * ow`) elsewhere; `ct` holds `rows * m`.
+/// rows over all `nimg` images; `a` holds `nimg * m * oh * ow` floats; `ct` holds `rows * m`.
 pub(crate) unsafe fn shift_rows_gemm(
     v: &ShiftView,
     nimg: usize,
@@ -322,11 +314,8 @@ pub(crate) unsafe fn shift_rows_gemm(
             // Accumulated into by the kernels.
             let mut partial = scratch::take_zeroed((threads - 1) * rows * m);
             let (cp, pp, vv) = (ct as usize, partial.as_mut_ptr() as usize, *v);
+            let (ap, a_ow) = (a.ptr as usize, a.ow);
             let shares = &shares;
-            assert!(
-                matches!(a, RowsA::Wide(_)) == (level == Level::Avx512),
-                "shift_rows_gemm: wide rows are for AVX-512, NCHW ones for the other levels"
-            );
             (0..threads).into_par_iter().for_each(|t| {
                 // Thread 0 accumulates into ct, the others into their partial buffers.
                 let ct = if t == 0 {
@@ -338,17 +327,14 @@ pub(crate) unsafe fn shift_rows_gemm(
                 // (the packing writes every element the kernels read).
                 let mut bp = scratch::take(m_pad * rkc);
                 for &(img, pc, kc) in &shares[t] {
-                    match a {
-                        RowsA::Wide(a) => pack_rows_b(a.add(img * ic + pc), lda, m, kc, &mut bp),
-                        RowsA::Nchw { ptr, ow } => {
-                            let l = ic / vv.pitch * ow;
-                            let src = (ptr.add(img * m * l), l, ow, vv.pitch);
-                            if level == Level::Avx2Fma {
-                                pack_rows_b_nchw_avx2(src, m, (pc, kc, rkc), &mut bp)
-                            } else {
-                                pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
-                            }
-                        }
+                    let (ptr, ow) = (ap as *const f32, a_ow);
+                    let l = ic / vv.pitch * ow;
+                    let src = (ptr.add(img * m * l), l, ow, vv.pitch);
+                    if level == Level::Scalar {
+                        pack_rows_b_nchw(src, m, (pc, kc, rkc), &mut bp)
+                    } else {
+                        // (AVX-512 implies AVX2 and FMA, see Level::on_cpu.)
+                        pack_rows_b_nchw_avx2(src, m, (pc, kc, rkc), &mut bp)
                     }
                     let base = vv.x.add(img * vv.img_stride + pc);
                     // Rows past the end repeat the last one (computed, not stored).
@@ -362,7 +348,8 @@ pub(crate) unsafe fn shift_rows_gemm(
                             Level::Avx512 => {
                                 for rg in (0..rows).step_by(RR) {
                                     let c = ct.add(rg * m + q * RN);
-                                    kernel_rows(kc, &row_ptrs(rg), b, c, m, RR.min(rows - rg), nr);
+                                    let (rp, mr) = (row_ptrs(rg), RR.min(rows - rg));
+                                    kernel_rows(kc, &rp, b, rkc * STRIP, c, m, mr, nr);
                                 }
                             }
                             _ => {
@@ -428,41 +415,4 @@ pub(crate) fn depth_shares(
             out
         })
         .collect()
-}
-
-/// `bp[q][p][c] = a[(q RN + c) * lda + p]` for `p < kc` (zero for rows `>= m`): `RN`-column
-/// panels of `a^T`, through 16x16 register transposes.
-///
-/// # Safety
-/// AVX-512F is available; `a` holds `m` rows `lda` apart of at least `kc` floats; `bp` holds
-/// the panels.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn pack_rows_b(a: *const f32, lda: usize, m: usize, kc: usize, bp: &mut [f32]) {
-    unsafe {
-        let m_pad = m.next_multiple_of(RN);
-        assert!(
-            bp.len() >= m_pad * RKC && kc <= RKC,
-            "pack_rows_b: panel too small"
-        );
-        let dst = bp.as_mut_ptr();
-        for i0 in (0..m_pad).step_by(16) {
-            let (q, c0) = (i0 / RN, i0 % RN);
-            let panel = dst.add(q * RKC * RN + c0);
-            for p0 in (0..kc).step_by(16) {
-                let w = 16.min(kc - p0);
-                let lm = ((1u32 << w) - 1) as __mmask16;
-                let mut r = [_mm512_setzero_ps(); 16];
-                for (i, ri) in r.iter_mut().enumerate() {
-                    if i0 + i < m {
-                        *ri = _mm512_maskz_loadu_ps(lm, a.add((i0 + i) * lda + p0));
-                    }
-                }
-                let r = transpose16(r);
-                for (p, rp) in r.iter().enumerate().take(w) {
-                    _mm512_storeu_ps(panel.add((p0 + p) * RN), *rp);
-                }
-            }
-        }
-    }
 }
