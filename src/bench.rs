@@ -570,6 +570,7 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
     };
     let mut times = Vec::new();
     let mut profile = Vec::new();
+    let mut convs = Vec::new();
     for it in 0..=c.iters {
         let t0 = Instant::now();
         crate::profile::reset();
@@ -602,6 +603,7 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
             times.push(t0.elapsed().as_secs_f64());
             if it == 1 {
                 profile = crate::profile::take();
+                convs = crate::profile::take_convs();
             }
         }
     }
@@ -609,6 +611,10 @@ pub fn maml_bench(c: &MamlBench) -> crate::Result<BenchRecord> {
         eprintln!(
             "FURROW_PROFILE: first timed iteration, by op (main thread wall time)\n{}",
             crate::profile::format_table(&profile)
+        );
+        eprintln!(
+            "FURROW_PROFILE: the same iteration's convolutions, by geometry (kernel calls)\n{}",
+            crate::profile::format_conv_table(&convs)
         );
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());

@@ -16,7 +16,7 @@ use crate::autograd::{is_grad_enabled, Keep};
 use crate::error::{Error, Result};
 use crate::tensor::{Storage, Tensor};
 use furrow_kernels::conv::{
-    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom,
+    conv2d_backward_input, conv2d_backward_weight, conv2d_forward, Conv2dGeom, ConvDirection,
 };
 use furrow_kernels::norm::{batch_norm_apply, batch_norm_backward, batch_norm_stats};
 use furrow_kernels::pool::{max_pool2d_forward, max_pool2d_gather, max_pool2d_scatter, Pool2dGeom};
@@ -119,13 +119,15 @@ impl<T: Float> Tensor<T> {
             ));
         }
         let mut y = super::zeros_aligned(g.y_len());
-        conv2d_forward(
-            self.data(),
-            weight.data(),
-            bias.map(|b| b.data()),
-            &g,
-            y.as_mut_slice(),
-        );
+        crate::profile::conv(&g, ConvDirection::Forward, || {
+            conv2d_forward(
+                self.data(),
+                weight.data(),
+                bias.map(|b| b.data()),
+                &g,
+                y.as_mut_slice(),
+            )
+        });
         let shape = vec![n, co, g.out_h(), g.out_w()];
         let mut parents = vec![self, weight];
         if let Some(b) = bias {
@@ -163,7 +165,9 @@ impl<T: Float> Tensor<T> {
             ));
         }
         let mut gx = super::zeros_aligned(g.x_len());
-        conv2d_backward_input(self.data(), weight.data(), g, gx.as_mut_slice());
+        crate::profile::conv(g, ConvDirection::BackwardInput, || {
+            conv2d_backward_input(self.data(), weight.data(), g, gx.as_mut_slice())
+        });
         let g = *g;
         Ok(Tensor::from_op_keeping(
             Arc::new(Storage::from_aligned(gx)),
@@ -194,7 +198,9 @@ impl<T: Float> Tensor<T> {
             ));
         }
         let mut gw = super::zeros_aligned(g.w_len());
-        conv2d_backward_weight(self.data(), gy.data(), g, gw.as_mut_slice());
+        crate::profile::conv(g, ConvDirection::BackwardWeight, || {
+            conv2d_backward_weight(self.data(), gy.data(), g, gw.as_mut_slice())
+        });
         let g = *g;
         Ok(Tensor::from_op_keeping(
             Arc::new(Storage::from_aligned(gw)),
