@@ -22,6 +22,8 @@ pub enum Algo {
     WinogradTiles(Level),
     /// Winograd F(2x2, 3x3), output channels split among the threads (stride 1).
     WinogradPanels(Level),
+    /// Winograd F(4x4, 3x3), tiles split among the threads (stride 1).
+    WinogradF4Tiles(Level),
     /// The 7x7 stride-2 stem kernel with output pixels along the vectors (AVX2).
     Stem,
     /// Input gradient: gemm `w^T gy`, then col2im.
@@ -56,7 +58,7 @@ pub enum Algo {
 
 impl Algo {
     /// Every algorithm, in the order candidates are listed.
-    pub const ALL: [Algo; 29] = [
+    pub const ALL: [Algo; 31] = [
         Algo::Im2colGemm,
         Algo::ShiftedGemm,
         Algo::ShiftedInPlace,
@@ -66,6 +68,8 @@ impl Algo {
         Algo::WinogradTiles(Level::Avx512),
         Algo::WinogradPanels(Level::Avx2Fma),
         Algo::WinogradPanels(Level::Avx512),
+        Algo::WinogradF4Tiles(Level::Avx2Fma),
+        Algo::WinogradF4Tiles(Level::Avx512),
         Algo::Stem,
         Algo::Col2im,
         Algo::Phased,
@@ -100,6 +104,8 @@ impl Algo {
             Algo::WinogradTiles(_) => "winograd_f2x2_tiles",
             Algo::WinogradPanels(Level::Avx512) => "winograd_f2x2_panels_avx512",
             Algo::WinogradPanels(_) => "winograd_f2x2_panels",
+            Algo::WinogradF4Tiles(Level::Avx512) => "winograd_f4x4_tiles_avx512",
+            Algo::WinogradF4Tiles(_) => "winograd_f4x4_tiles",
             Algo::Stem => "stem_avx2",
             Algo::Col2im => "gemm_col2im",
             Algo::Phased => "phased_shifted",
@@ -138,7 +144,11 @@ impl Algo {
     pub(crate) fn is_channel_vector_forward(self) -> bool {
         matches!(
             self,
-            Algo::ChannelVectors(_) | Algo::WinogradTiles(_) | Algo::WinogradPanels(_) | Algo::Stem
+            Algo::ChannelVectors(_)
+                | Algo::WinogradTiles(_)
+                | Algo::WinogradPanels(_)
+                | Algo::WinogradF4Tiles(_)
+                | Algo::Stem
         )
     }
 

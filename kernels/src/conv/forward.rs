@@ -41,13 +41,15 @@ pub(crate) fn forward_channel_vectors(
             return unsafe { crate::stem::conv(x, w, bias, g, y) };
         }
         #[cfg(target_arch = "x86_64")]
-        Algo::WinogradTiles(level) | Algo::WinogradPanels(level) => {
+        Algo::WinogradTiles(level) | Algo::WinogradPanels(level) | Algo::WinogradF4Tiles(level) => {
             // SAFETY: the planner offers these only for 3x3 padding-1 geometries at stride 1
-            // or 2 (panels: stride 1) with AVX2 and FMA supported, and at AVX-512 only where
-            // it is; x is n x c_in x h x w, w describes c_out x 9 c_in, y is n x c_out x oh x ow.
+            // or 2 (panels, F(4x4): stride 1) with AVX2 and FMA supported, and at AVX-512 only
+            // where it is; x is n x c_in x h x w, w describes c_out x 9 c_in, y is
+            // n x c_out x oh x ow.
             let panels = matches!(algo, Algo::WinogradPanels(_));
+            let f4 = matches!(algo, Algo::WinogradF4Tiles(_));
             return unsafe {
-                crate::winograd::forward::conv3x3_split(x, w, bias, g, y, (panels, level))
+                crate::winograd::forward::conv3x3_split(x, w, bias, g, y, (panels, f4, level))
             };
         }
         _ => unreachable!("forward_channel_vectors: {algo:?} is not a channel-vector plan"),

@@ -33,6 +33,9 @@ pub enum ConvAlgorithm {
     /// Winograd's F(2x2, 3x3): 2.25x fewer multiplications than the direct sum, so GFLOP/s
     /// computed from the direct count are effective rates, not the machine's.
     WinogradF2x2,
+    /// Winograd's F(4x4, 3x3): 4x fewer multiplications than the direct sum (effective rates,
+    /// as for F(2x2)), and a larger rounding error.
+    WinogradF4x4,
 }
 
 impl ConvAlgorithm {
@@ -41,6 +44,7 @@ impl ConvAlgorithm {
         match self {
             ConvAlgorithm::Direct => "direct",
             ConvAlgorithm::WinogradF2x2 => "winograd_f2x2_3x3",
+            ConvAlgorithm::WinogradF4x4 => "winograd_f4x4_3x3",
         }
     }
 }
@@ -48,7 +52,10 @@ impl ConvAlgorithm {
 /// The algorithm by which `conv2d_*::<T>` computes `g` in direction `dir` on this CPU (the
 /// same decisions the calls make).
 pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlgorithm {
-    if crate::plan::choose::<T>(g, dir).is_winograd() {
+    let algo = crate::plan::choose::<T>(g, dir);
+    if matches!(algo, crate::algo::Algo::WinogradF4Tiles(_)) {
+        ConvAlgorithm::WinogradF4x4
+    } else if algo.is_winograd() {
         ConvAlgorithm::WinogradF2x2
     } else {
         ConvAlgorithm::Direct

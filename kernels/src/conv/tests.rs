@@ -586,7 +586,7 @@ fn winograd_rounding_stays_near_the_direct_products() {
                 None,
                 &g,
                 &mut wino,
-                (false, Level::Avx2Fma),
+                (false, false, Level::Avx2Fma),
             )
         };
         // The direct product.

@@ -86,6 +86,9 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
                     v.push(Algo::WinogradPanels(l));
                 }
             }
+            if g.stride == 1 {
+                v.extend(winograd_levels().map(Algo::WinogradF4Tiles));
+            }
         }
         #[cfg(target_arch = "x86_64")]
         if !input && avx2 && crate::stem::ok(g, Level::Avx2Fma) {

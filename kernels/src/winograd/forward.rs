@@ -25,21 +25,22 @@ pub(crate) unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
         let (c, m) = (pb.inp.c, pb.m);
         let ogs = m.div_ceil(OG);
         let plane = v_plane(c);
-        let xis = positions(pb.stride);
+        let xis = pb.tile.positions();
         let mut v = scratch::take(xis * plane);
         let mut acc = scratch::take(xis * ogs * OG * NT);
         // The kernel's depth offsets (input channel p of a depth block's row of U).
         let offs: Vec<usize> = (0..TKC.min(c)).collect();
         let mut segs = Vec::new();
-        for b0 in (t0..t1).step_by(NT) {
-            let (t0, t1) = (b0, (b0 + NT).min(t1));
+        let block = pb.tile.block();
+        for b0 in (t0..t1).step_by(block) {
+            let (t0, t1) = (b0, (b0 + block).min(t1));
             pb.inp.segments(t0, t1, &mut segs);
-            if pb.transposed {
-                input_transform_s2t(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
-            } else if pb.stride == 2 {
-                input_transform_s2(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
-            } else {
-                input_transform(&pb.inp, &segs, t0, v.as_mut_ptr(), plane);
+            let vp = v.as_mut_ptr();
+            match pb.tile {
+                _ if pb.transposed => input_transform_s2t(&pb.inp, &segs, t0, vp, plane),
+                Tile::S2 => input_transform_s2(&pb.inp, &segs, t0, vp, plane),
+                Tile::F4 => input_transform_f4(&pb.inp, &segs, t0, vp, plane),
+                Tile::F2 => input_transform(&pb.inp, &segs, t0, vp, plane),
             }
             // Only the 16-lane strips that hold tiles: a thread's last block is often partial
             // (200 tiles a thread on the 16x20 and 32x40 maps: 64, 64, 64 and 8).
@@ -50,12 +51,12 @@ pub(crate) unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
                 3 => products::<3>(pb, vp, &offs, ap),
                 _ => products::<4>(pb, vp, &offs, ap),
             }
-            if pb.transposed {
-                output_transform_s2t(pb, &segs, t0, acc.as_ptr(), ogs);
-            } else if pb.stride == 2 {
-                output_transform::<true>(pb, &segs, t0, acc.as_ptr(), ogs);
-            } else {
-                output_transform::<false>(pb, &segs, t0, acc.as_ptr(), ogs);
+            let ap = acc.as_ptr();
+            match pb.tile {
+                _ if pb.transposed => output_transform_s2t(pb, &segs, t0, ap, ogs),
+                Tile::S2 => output_transform::<true>(pb, &segs, t0, ap, ogs),
+                Tile::F4 => output_transform_f4(pb, &segs, t0, ap, ogs),
+                Tile::F2 => output_transform::<false>(pb, &segs, t0, ap, ogs),
             }
         }
         scratch::give(v);
@@ -82,7 +83,7 @@ pub(crate) unsafe fn products<const NV: usize>(
         let (c, m) = (pb.inp.c, pb.m);
         let (ogs, plane) = (m.div_ceil(OG), v_plane(c));
         let kernel = tile_kernel::<NV>(pb.level);
-        for xi in 0..positions(pb.stride) {
+        for xi in 0..pb.tile.positions() {
             for pc in (0..c).step_by(TKC) {
                 let kc = TKC.min(c - pc);
                 let panel = v.add(xi * plane + pc * NT);
@@ -200,7 +201,7 @@ pub(crate) unsafe fn filter_panel(src: &WeightSrc, (o0, m): (usize, usize), c: u
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_panels(pb: &Problem, src: &WeightSrc, tiles: usize, (jp0, jp1): (usize, usize)) {
     unsafe {
-        debug_assert!(pb.stride == 1 && !pb.transposed);
+        debug_assert!(pb.tile == Tile::F2 && !pb.transposed);
         if tiles == 0 {
             return;
         }
@@ -447,13 +448,113 @@ pub(crate) unsafe fn output_transform<const S2: bool>(
     }
 }
 
-/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 or 2 and padding 1 for
-/// the `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
-/// `n x c_out x oh x ow` output `y`, by F(2x2, 3x3), with the output channels split among the
-/// threads ([`run_panels`], stride 1) when `panels`, else the tiles.
+/// [`output_transform`] for F(4x4, 3x3): `y = A^T M A (+ bias)` for the block's tiles (from
+/// `t0`) into the NCHW output, with `A^T = [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0],
+/// [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]]` ([`at6`]); `acc` holds `M[xi][og][6][NT]`.
+///
+/// Eight tiles at a time: each output row's 32 pixels of the eight tiles are their four
+/// columns' vectors interleaved ([`join_by4`]).
 ///
 /// # Safety
-/// `plan::fits::winograd_fits` holds for `g`, and stride 1 when `panels`; AVX2 and
+/// As for [`output_transform`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn output_transform_f4(
+    pb: &Problem,
+    segs: &[Segment],
+    t0: usize,
+    acc: *const f32,
+    ogs: usize,
+) {
+    unsafe {
+        let ((h, w), m) = (pb.out_hw, pb.m);
+        let mut row = [0.0f32; 32];
+        for o in 0..m {
+            let (og, i) = (o / OG, o % OG);
+            let bias = _mm256_set1_ps(pb.bias.map_or(0.0, |b| b[o]));
+            let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
+            let mut s = 0;
+            for t8 in (0..NT).step_by(8) {
+                let group_end = t0 + t8 + 8;
+                if s >= segs.len() || segs[s].t >= group_end {
+                    continue;
+                }
+                // A^T over each row of M, then over the rows, column by column.
+                let mut rows = [[_mm256_setzero_ps(); 4]; 6];
+                for (r, row) in rows.iter_mut().enumerate() {
+                    let p = at(6 * r, t8);
+                    let ld = |k: usize| _mm256_load_ps(p.add(k * ogs * OG * NT));
+                    *row = at6([ld(0), ld(1), ld(2), ld(3), ld(4), ld(5)]);
+                }
+                let mut y = [[_mm256_setzero_ps(); 4]; 4];
+                for dx in 0..4 {
+                    let col = at6([
+                        rows[0][dx],
+                        rows[1][dx],
+                        rows[2][dx],
+                        rows[3][dx],
+                        rows[4][dx],
+                        rows[5][dx],
+                    ]);
+                    for (dy, v) in col.into_iter().enumerate() {
+                        y[dy][dx] = _mm256_add_ps(v, bias);
+                    }
+                }
+                let out = [
+                    join_by4(y[0]),
+                    join_by4(y[1]),
+                    join_by4(y[2]),
+                    join_by4(y[3]),
+                ];
+                while s < segs.len() && segs[s].t < group_end {
+                    let Segment { t, b, ty, tx, n } = segs[s];
+                    let lane = t - (t0 + t8);
+                    let (oy, ox) = (4 * ty, 4 * tx);
+                    let plane = pb.y.add((b * m + o) * h * w);
+                    let width = (4 * n).min(w - ox);
+                    for (dy, vals) in out.iter().enumerate().take(h - oy) {
+                        let d = plane.add((oy + dy) * w + ox);
+                        if lane == 0 && width == 32 {
+                            for (q, v) in vals.iter().enumerate() {
+                                _mm256_storeu_ps(d.add(8 * q), *v);
+                            }
+                        } else {
+                            for (q, v) in vals.iter().enumerate() {
+                                _mm256_storeu_ps(row.as_mut_ptr().add(8 * q), *v);
+                            }
+                            std::ptr::copy_nonoverlapping(row.as_ptr().add(4 * lane), d, width);
+                        }
+                    }
+                    s += 1;
+                }
+            }
+        }
+    }
+}
+
+/// `A^T m` for F(4x4, 3x3) over six vectors ([`output_transform_f4`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) fn at6(m: [__m256; 6]) -> [__m256; 4] {
+    let (s12, d12) = (_mm256_add_ps(m[1], m[2]), _mm256_sub_ps(m[1], m[2]));
+    let (s34, d34) = (_mm256_add_ps(m[3], m[4]), _mm256_sub_ps(m[3], m[4]));
+    [
+        _mm256_add_ps(_mm256_add_ps(m[0], s12), s34),
+        _mm256_fmadd_ps(_mm256_set1_ps(2.0), d34, d12),
+        _mm256_fmadd_ps(_mm256_set1_ps(4.0), s34, s12),
+        _mm256_add_ps(_mm256_fmadd_ps(_mm256_set1_ps(8.0), d34, d12), m[5]),
+    ]
+}
+
+/// `y[b, o] = bias[o] + sum_c conv3x3(x[b, c], w[o, c])` at stride 1 or 2 and padding 1 for
+/// the `n x c_in x h x w` input `x` and the weights `src` (`c_out x 9 c_in`), into the
+/// `n x c_out x oh x ow` output `y`, by F(2x2, 3x3) (or F(4x4, 3x3) when `f4`, stride 1),
+/// with the output channels split among the threads ([`run_panels`], F(2x2) at stride 1)
+/// when `panels`, else the tiles.
+///
+/// # Safety
+/// `plan::fits::winograd_fits` holds for `g`, and stride 1 when `panels` or `f4`; AVX2 and
 /// FMA are available (and `level`'s features); `x`, `src` and `y` hold what `g` describes.
 #[cfg(target_arch = "x86_64")]
 pub(crate) unsafe fn conv3x3_split(
@@ -462,23 +563,29 @@ pub(crate) unsafe fn conv3x3_split(
     bias: Option<&[f32]>,
     g: &Conv2dGeom,
     y: &mut [f32],
-    (panels, level): (bool, Level),
+    (panels, f4, level): (bool, bool, Level),
 ) {
     unsafe {
         let (c, m) = (g.c_in, g.c_out);
         let out_hw = (g.out_h(), g.out_w());
+        let tile = if f4 {
+            assert_eq!(g.stride, 1, "conv3x3_split: F(4x4) is for stride 1");
+            Tile::F4
+        } else {
+            Tile::of_stride(g.stride)
+        };
         let inp = Tiling {
             x: x.as_ptr(),
             c,
             h: g.h,
             w: g.w,
-            tx: out_hw.1.div_ceil(2),
-            ty: out_hw.0.div_ceil(2),
+            tx: out_hw.1.div_ceil(tile.side()),
+            ty: out_hw.0.div_ceil(tile.side()),
         };
         let tiles = g.n * inp.tx * inp.ty;
         let mut pb = Problem {
             inp,
-            stride: g.stride,
+            tile,
             transposed: false,
             u: std::ptr::null(),
             m,
@@ -488,23 +595,36 @@ pub(crate) unsafe fn conv3x3_split(
             level,
         };
         if panels {
-            assert_eq!(g.stride, 1, "conv3x3_split: the panels are for stride 1");
+            assert_eq!(
+                tile,
+                Tile::F2,
+                "conv3x3_split: the panels are F(2x2) at stride 1"
+            );
             return split_panels(&pb, &src, tiles);
         }
-        let u = filter_transform(&src, m, c, g.stride);
+        let u = filter_transform(&src, m, c, tile);
         pb.u = u.as_ptr();
-        // Equal shares of tiles, each in blocks of up to NT (whole blocks per thread left the
-        // 14x20 maps' 350 tiles split 192 / 158).
-        let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-        (0..threads).into_par_iter().for_each(|t| {
-            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-            if t0 < t1 {
-                // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their output pixels.
-                run_tiles(&pb, (t0, t1))
-            }
-        });
+        split_tiles(&pb, tiles);
         scratch::give(u);
     }
+}
+
+/// [`run_tiles`] over `tiles` tiles in equal shares among the threads, each in blocks of up
+/// to [`NT`] (whole blocks per thread left the 14x20 maps' 350 tiles split 192 / 158).
+///
+/// # Safety
+/// As for [`run_tiles`], over all of `pb`'s tiles.
+#[cfg(target_arch = "x86_64")]
+unsafe fn split_tiles(pb: &Problem, tiles: usize) {
+    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
+    (0..threads).into_par_iter().for_each(|t| {
+        let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
+        if t0 < t1 {
+            // SAFETY: as for the function (AVX2 and FMA present); tiles t0..t1 own their
+            // output pixels.
+            unsafe { run_tiles(pb, (t0, t1)) }
+        }
+    });
 }
 
 /// `gx[b, c] = sum_o` the input gradient of the 3x3 stride-2 padding-1 convolution of
@@ -548,10 +668,10 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
             ty: g.h.div_ceil(4),
         };
         let tiles = g.n * inp.tx * inp.ty;
-        let u = filter_transform(&src, m, c, 2);
+        let u = filter_transform(&src, m, c, Tile::S2);
         let pb = Problem {
             inp,
-            stride: 2,
+            tile: Tile::S2,
             transposed: true,
             u: u.as_ptr(),
             m,
@@ -560,14 +680,7 @@ pub(crate) unsafe fn conv3x3_s2_input_gradient(
             out_hw: (g.h, g.w),
             level,
         };
-        let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-        (0..threads).into_par_iter().for_each(|t| {
-            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-            if t0 < t1 {
-                // SAFETY: ok held (AVX2 and FMA present); tiles t0..t1 own their pixels of gx.
-                run_tiles(&pb, (t0, t1))
-            }
-        });
+        split_tiles(&pb, tiles);
         scratch::give(u);
     }
 }

@@ -1,5 +1,5 @@
 //! 3x3 convolutions (padding 1; stride 1, and stride 2 for the forward and the input
-//! gradient) by Winograd's minimal filtering F(2x2, 3x3).
+//! gradient) by Winograd's minimal filtering F(2x2, 3x3), and F(4x4, 3x3) at stride 1.
 //!
 //! Each 2x2 block of output pixels (a *tile*) is `A^T [(G g G^T) . (B^T d B)] A` for the
 //! tile's 4x4 input patch `d` and each 3x3 kernel `g` (Lavin and Gray, "Fast Algorithms for
@@ -42,6 +42,10 @@
 //! accumulators straight to `gw` (`weight::weight_gradient_fused`); with more tiles and
 //! many channel pairs the threads split the positions of one `dU`
 //! ([`weight::weight_gradient_by_positions`]).
+//!
+//! Forwards and stride-1 input gradients also run by F(4x4, 3x3) ([`Tile::F4`]): 4x4 output
+//! tiles from 6x6 patches, 36 products per tile where F(2x2) takes 64 for the same 16 outputs,
+//! on the same tiles-split driver; its transforms round more (docs/kernels.md).
 //!
 //! Only f32 on AVX2 with FMA takes this path (the geometries `plan::fits` allows). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
@@ -108,12 +112,60 @@ pub(crate) fn tile_kernel<const NV: usize>(level: Level) -> KernelFn {
     }
 }
 
-/// Positions of a transformed tile at `stride` (1 or 2).
-pub(crate) fn positions(stride: usize) -> usize {
-    if stride == 2 {
-        XI2
-    } else {
-        XI
+/// Positions of a transformed F(4x4, 3x3) tile (6x6, [`transform_kernel_f4`]).
+pub(crate) const XI4: usize = 36;
+
+/// Tiles per block of F(4x4), whose `V` and accumulators are 36 / 16 of F(2x2)'s per tile (32
+/// measured slower than 64, see docs/kernels.md).
+pub(crate) const F4_BLOCK: usize = 64;
+
+/// The Winograd tile a product runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Tile {
+    /// F(2x2, 3x3) at stride 1: 16 positions.
+    F2,
+    /// The stride-2 tile (and its transpose, the stride-2 input gradient): 25 positions.
+    S2,
+    /// F(4x4, 3x3) at stride 1: 36 positions for 16 outputs, 2.25 products per output where
+    /// F(2x2) takes 4 and the direct sum 9.
+    F4,
+}
+
+impl Tile {
+    /// The forward tile at `stride` (1 or 2) of the F(2x2) forms.
+    pub(crate) fn of_stride(stride: usize) -> Tile {
+        if stride == 2 {
+            Tile::S2
+        } else {
+            Tile::F2
+        }
+    }
+
+    /// Positions of a transformed tile.
+    pub(crate) fn positions(self) -> usize {
+        match self {
+            Tile::F2 => XI,
+            Tile::S2 => XI2,
+            Tile::F4 => XI4,
+        }
+    }
+
+    /// Tiles per block of [`forward::run_tiles`] (at most [`NT`]).
+    pub(crate) fn block(self) -> usize {
+        if self == Tile::F4 {
+            F4_BLOCK
+        } else {
+            NT
+        }
+    }
+
+    /// Output rows (and columns) per tile.
+    pub(crate) fn side(self) -> usize {
+        if self == Tile::F4 {
+            4
+        } else {
+            2
+        }
     }
 }
 
@@ -132,13 +184,13 @@ pub(crate) unsafe fn filter_transform(
     src: &WeightSrc,
     m: usize,
     c_in: usize,
-    stride: usize,
+    tile: Tile,
 ) -> scratch::Buf {
-    let mut u = scratch::take(positions(stride) * m * c_in);
+    let mut u = scratch::take(tile.positions() * m * c_in);
     let up = u.as_mut_ptr() as usize;
     (0..m).into_par_iter().for_each(|o| {
         // SAFETY: as for the function; row o of each position is this task's own.
-        unsafe { filter_row(src, o, m, c_in, stride, up as *mut f32) }
+        unsafe { filter_row(src, o, m, c_in, tile, up as *mut f32) }
     });
     u
 }
@@ -155,7 +207,7 @@ pub(crate) unsafe fn filter_row(
     o: usize,
     m: usize,
     c_in: usize,
-    stride: usize,
+    tile: Tile,
     u: *mut f32,
 ) {
     unsafe {
@@ -176,38 +228,43 @@ pub(crate) unsafe fn filter_row(
         while c + 8 <= c_in {
             let Some(g) = taps8(c) else { break };
             let add = |a, b| _mm256_add_ps(a, b);
+            let sub = |a, b| _mm256_sub_ps(a, b);
             let put = |(xi, v)| _mm256_storeu_ps(u.add(u_index(xi, o, c, m, c_in)), v);
-            if stride == 2 {
-                transform_kernel_s2(&g, add)
+            match tile {
+                Tile::S2 => transform_kernel_s2(&g, add)
                     .into_iter()
                     .enumerate()
-                    .for_each(put);
-            } else {
-                transform_kernel(
-                    &g,
-                    add,
-                    |a, b| _mm256_sub_ps(a, b),
-                    |a| _mm256_mul_ps(a, half),
-                )
-                .into_iter()
-                .enumerate()
-                .for_each(put);
+                    .for_each(put),
+                Tile::F2 => transform_kernel(&g, add, sub, |a| _mm256_mul_ps(a, half))
+                    .into_iter()
+                    .enumerate()
+                    .for_each(put),
+                Tile::F4 => {
+                    transform_kernel_f4(&g, add, sub, |a, f| _mm256_mul_ps(a, _mm256_set1_ps(f)))
+                        .into_iter()
+                        .enumerate()
+                        .for_each(put)
+                }
             }
             c += 8;
         }
         for c in c..c_in {
             let g: [f32; 9] = std::array::from_fn(|t| src.at(o, 9 * c + t));
             let put = |(xi, v)| *u.add(u_index(xi, o, c, m, c_in)) = v;
-            if stride == 2 {
-                transform_kernel_s2(&g, |a, b| a + b)
+            let (add, sub) = (|a, b| a + b, |a, b| a - b);
+            match tile {
+                Tile::S2 => transform_kernel_s2(&g, add)
                     .into_iter()
                     .enumerate()
-                    .for_each(put);
-            } else {
-                transform_kernel(&g, |a, b| a + b, |a, b| a - b, |a| 0.5 * a)
+                    .for_each(put),
+                Tile::F2 => transform_kernel(&g, add, sub, |a| 0.5 * a)
                     .into_iter()
                     .enumerate()
-                    .for_each(put);
+                    .for_each(put),
+                Tile::F4 => transform_kernel_f4(&g, add, sub, |a, f| f * a)
+                    .into_iter()
+                    .enumerate()
+                    .for_each(put),
             }
         }
     }
@@ -291,6 +348,41 @@ pub(crate) fn transform_kernel_s2<V: Copy>(g: &[V; 9], add: impl Fn(V, V) -> V) 
     for r in 0..5 {
         let row = g3(cols[0][r], cols[1][r], cols[2][r]);
         out[5 * r..5 * r + 5].copy_from_slice(&row);
+    }
+    out
+}
+
+/// `G g G^T` of a 3x3 kernel (its taps row by row) for F(4x4, 3x3), over any values with an
+/// add, a subtract and a scaling, with the interpolation points 0, 1, -1, 2, -2 and infinity:
+/// `G = [[1/4, 0, 0], [-1/6, -1/6, -1/6], [-1/6, 1/6, -1/6], [1/24, 1/12, 1/6],
+/// [1/24, -1/12, 1/6], [0, 0, 1]]` (Lavin and Gray). Its coefficients are not all exact in
+/// binary, and the input transform's reach +-5, so the sums round more than F(2x2)'s.
+#[inline(always)]
+pub(crate) fn transform_kernel_f4<V: Copy>(
+    g: &[V; 9],
+    add: impl Fn(V, V) -> V,
+    sub: impl Fn(V, V) -> V,
+    scale: impl Fn(V, f32) -> V,
+) -> [V; XI4] {
+    // G applied to three values.
+    let g6 = |a: V, b: V, d: V| {
+        let ad = add(a, d);
+        let p = add(scale(a, 1.0 / 24.0), scale(d, 1.0 / 6.0));
+        let q = scale(b, 1.0 / 12.0);
+        [
+            scale(a, 0.25),
+            scale(add(ad, b), -1.0 / 6.0),
+            scale(sub(ad, b), -1.0 / 6.0),
+            add(p, q),
+            sub(p, q),
+            d,
+        ]
+    };
+    let cols: [[V; 6]; 3] = std::array::from_fn(|kx| g6(g[kx], g[3 + kx], g[6 + kx]));
+    let mut out = [g[0]; XI4];
+    for r in 0..6 {
+        let row = g6(cols[0][r], cols[1][r], cols[2][r]);
+        out[6 * r..6 * r + 6].copy_from_slice(&row);
     }
     out
 }
@@ -472,6 +564,89 @@ pub(crate) unsafe fn input_transform_s2(
         }
     }
 }
+
+/// [`input_transform`] for F(4x4, 3x3): `V[xi][c][t - t0] = (B^T d B)[xi]` for each tile's
+/// 6x6 input patch `d` (from row and column `4 ty - 1`, `4 tx - 1`), with
+/// `B^T = [[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+/// [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]]` ([`bt6`]).
+///
+/// Eight tiles at a time, as at stride 2: a patch row's 32 columns from lane 0's are four
+/// loads split into their columns modulo 4 ([`split_by4`]), the lanes' patch columns 0-3;
+/// columns 4 and 5 are columns 0 and 1 one lane on, their last lanes from two more loads.
+///
+/// # Safety
+/// As for [`input_transform`], with 36 planes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn input_transform_f4(
+    inp: &Tiling,
+    segs: &[Segment],
+    t0: usize,
+    v: *mut f32,
+    plane: usize,
+) {
+    unsafe {
+        let (c, h, w) = (inp.c, inp.h, inp.w);
+        let groups = seg_plans::<6, 6>(inp, segs, t0, (-1, 4), LOADS_F4, 34);
+        let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+        for ci in 0..c {
+            let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
+            prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
+            for (gi, plans) in groups.iter().enumerate() {
+                // Patch row a's d B, its segments' lanes blended.
+                let mut rows = [[_mm256_setzero_ps(); 6]; 6];
+                for (a, r) in rows.iter_mut().enumerate() {
+                    let d = patch_row(chan, plans, a, &LOADS_F4, |l| {
+                        let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
+                        let on = |d: __m256| _mm256_permutevar8x32_ps(d, next_lane);
+                        let d4 = _mm256_blend_ps::<0x80>(on(d0), l[4]);
+                        let d5 = _mm256_blend_ps::<0x80>(on(d1), l[5]);
+                        [d0, d1, d2, d3, d4, d5]
+                    });
+                    *r = bt6(d);
+                }
+                let dst = v.add(ci * NT + 8 * gi);
+                // B^T over the patch rows, column by column: position (j, k) is 6 j + k.
+                let [r0, r1, r2, r3, r4, r5] = rows;
+                for k in 0..6 {
+                    let col = bt6([r0[k], r1[k], r2[k], r3[k], r4[k], r5[k]]);
+                    for (j, val) in col.into_iter().enumerate() {
+                        _mm256_storeu_ps(dst.add((6 * j + k) * plane), val);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `B^T d` for F(4x4, 3x3) over six vectors ([`input_transform_f4`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) fn bt6(d: [__m256; 6]) -> [__m256; 6] {
+    let (two, four, five) = (
+        _mm256_set1_ps(2.0),
+        _mm256_set1_ps(4.0),
+        _mm256_set1_ps(5.0),
+    );
+    // d4 - 4 d2 and d3 - 4 d1; d4 - d2 and 2 (d3 - d1).
+    let t1 = _mm256_fnmadd_ps(four, d[2], d[4]);
+    let t2 = _mm256_fnmadd_ps(four, d[1], d[3]);
+    let t3 = _mm256_sub_ps(d[4], d[2]);
+    let t4 = _mm256_mul_ps(two, _mm256_sub_ps(d[3], d[1]));
+    [
+        _mm256_fmadd_ps(four, d[0], _mm256_fnmadd_ps(five, d[2], d[4])),
+        _mm256_add_ps(t1, t2),
+        _mm256_sub_ps(t1, t2),
+        _mm256_add_ps(t3, t4),
+        _mm256_sub_ps(t3, t4),
+        _mm256_fmadd_ps(four, d[1], _mm256_fnmadd_ps(five, d[3], d[5])),
+    ]
+}
+
+/// Offsets (floats from patch column 0 of lane 0) of [`input_transform_f4`]'s loads of a
+/// patch row: 32 columns, then the two after them in the last lane.
+pub(crate) const LOADS_F4: [isize; 6] = [0, 8, 16, 24, 25, 26];
 
 /// Row `r` of a tile group's transformed positions, `N` of them (`vals[k]` is position
 /// `N r + k`), stored at `dst` in planes `plane` floats apart.
@@ -694,12 +869,12 @@ pub(crate) fn split_even_odd(a: __m256, b: __m256) -> (__m256, __m256) {
 /// Everything a thread needs to run its blocks.
 pub(crate) struct Problem<'a> {
     inp: Tiling,
-    /// 1 or 2.
-    stride: usize,
+    /// The tile (stride 1: F(2x2) or F(4x4); stride 2).
+    tile: Tile,
     /// The input gradient of a stride-2 convolution ([`forward::conv3x3_s2_input_gradient`]): `inp`
     /// is the output gradient, tiled by 4x4 blocks of the input gradient.
     transposed: bool,
-    /// The transformed weights, `positions(stride) x m x c`.
+    /// The transformed weights, `tile.positions() x m x c`.
     u: *const f32,
     m: usize,
     bias: Option<&'a [f32]>,

@@ -9,6 +9,10 @@ use crate::shift_gemm_t::tests::uniform;
 use crate::simd::testing;
 use crate::simd::Level;
 
+/// How many times F(2x2)'s error bound F(4x4)'s outputs keep to (measured: see
+/// `f4_error_against_f2`).
+const F4_ERROR: f64 = 24.0;
+
 /// The 3x3 stride-1 padding-1 geometry.
 fn geom(n: usize, c_in: usize, h: usize, w: usize, c_out: usize) -> Conv2dGeom {
     Conv2dGeom {
@@ -59,8 +63,10 @@ fn check_at(level: Level, stride: usize, n: usize, c_in: usize, h: usize, w: usi
     let bias: Vec<f32> = (0..c_out).map(|_| r()).collect();
     let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
     let k = 9 * c_in;
-    let compare = |got: &[f32], want: &[f64], what: &str| {
-        let scale = (k as f64).sqrt() * 0.25;
+    // F(4x4)'s transforms round more (coefficients 1/6, 1/12, 1/24, reach +-5): its bound is
+    // F(2x2)'s times F4_ERROR.
+    let compare = |got: &[f32], want: &[f64], what: &str, f4: bool| {
+        let scale = (k as f64).sqrt() * 0.25 * if f4 { F4_ERROR } else { 1.0 };
         for (i, (&a, &b)) in got.iter().zip(want).enumerate() {
             assert!(
                 (a as f64 - b).abs() <= 1e-5 * scale.max(1.0) + 1e-5 * b.abs(),
@@ -74,17 +80,19 @@ fn check_at(level: Level, stride: usize, n: usize, c_in: usize, h: usize, w: usi
     let mut want = vec![0.0f64; g.y_len()];
     // Both splits at stride 1 (the tiles', the output channels'), whichever the gates
     // would pick for this shape on this machine.
-    let splits: &[bool] = if stride == 1 {
-        &[false, true]
+    // And F(4x4) (tiles split) at stride 1.
+    let splits: &[(bool, bool)] = if stride == 1 {
+        &[(false, false), (true, false), (false, true)]
     } else {
-        &[false]
+        &[(false, false)]
     };
-    for &panels in splits {
-        let what = |s: &str| format!("{s} (panels {panels}, {level})");
+    for &(panels, f4) in splits {
+        let what = |s: &str| format!("{s} (panels {panels}, F(4x4) {f4}, {level})");
+        let compare = |got: &[f32], want: &[f64], what: &str| compare(got, want, what, f4);
         // SAFETY: AVX2 and FMA checked above, the level by kernel_levels; the slices hold
         // what g describes.
         let run = |x: &[f32], src, bias, g: &Conv2dGeom, y: &mut [f32]| unsafe {
-            conv3x3_split(x, src, bias, g, y, (panels, level))
+            conv3x3_split(x, src, bias, g, y, (panels, f4, level))
         };
         let mut y = vec![f32::NAN; g.y_len()];
         let src = WeightSrc::Mat {
@@ -224,6 +232,49 @@ fn assert_near(got: &[f32], want: &[f64], tol: f64, what: &str) {
         assert!(
             (a as f64 - b).abs() <= tol * (1.0 + b.abs()),
             "{what}: element {i}: {a} against {b}"
+        );
+    }
+}
+
+/// Largest error against the f64 direct sum of F(2x2) and of F(4x4) (tiles split) on the
+/// net's 64->64 32x40 layer, inputs and weights in [-1, 1).
+fn f2_and_f4_errors(level: Level) -> (f64, f64) {
+    let g = geom(5, 64, 32, 40, 64);
+    let mut r = uniform(41);
+    let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
+    let wt: Vec<f32> = (0..g.w_len()).map(|_| r()).collect();
+    let mut want = vec![0.0f64; g.y_len()];
+    conv2d_forward_naive(&widen(&x), &widen(&wt), None, &g, &mut want);
+    let err = |f4: bool| {
+        let src = WeightSrc::Mat {
+            ptr: wt.as_ptr(),
+            rs: g.k_len() as isize,
+            cs: 1,
+        };
+        let mut y = vec![f32::NAN; g.y_len()];
+        // SAFETY: AVX2 and FMA checked by the caller, the level by kernel_levels; the slices
+        // hold what g describes.
+        unsafe { conv3x3_split(&x, src, None, &g, &mut y, (false, f4, level)) };
+        y.iter()
+            .zip(&want)
+            .map(|(&a, &b)| (a as f64 - b).abs())
+            .fold(0.0, f64::max)
+    };
+    (err(false), err(true))
+}
+
+#[test]
+fn f4_error_against_f2() {
+    if !testing::runs_at(Level::Avx2Fma) {
+        return;
+    }
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        let (e2, e4) = f2_and_f4_errors(level);
+        eprintln!("F(2x2) error {e2:e}, F(4x4) {e4:e} ({level})");
+        assert!(e2 > 0.0 && e2 < 3e-5, "F(2x2) error {e2:e} ({level})");
+        assert!(
+            e4 <= F4_ERROR * e2,
+            "F(4x4) error {e4:e} against F(2x2)'s {e2:e} ({level})"
         );
     }
 }
