@@ -26,6 +26,20 @@ pub(crate) fn winograd_fits(g: &Conv2dGeom) -> bool {
         && g.n * g.out_h() * g.out_w() > 0
 }
 
+/// True when F(4x4, 3x3) forwards can run on `g`: [`winograd_fits`] at stride 1, with a whole
+/// block of 64 tiles for each thread. (With fewer, its blocks' lanes are part empty: the
+/// 100-tile 16x20 layers, timed alone at 0.96-1.09x F(2x2)'s time, took 1.1-1.4x F(2x2)'s
+/// share of a MAML++ iteration.)
+pub(crate) fn winograd_f4_fits(g: &Conv2dGeom) -> bool {
+    let tiles = g.n * g.out_h().div_ceil(4) * g.out_w().div_ceil(4);
+    winograd_fits(g)
+        && g.stride == 1
+        && tiles >= WINOGRAD_BLOCK_TILES * rayon::current_num_threads().max(1)
+}
+
+/// Tiles per block of the Winograd products: the tile kernel's 64 lanes.
+const WINOGRAD_BLOCK_TILES: usize = 64;
+
 /// True when the stride-2 Winograd input gradient can run on `g` (16 input channels).
 pub(crate) fn winograd_s2_input_fits(g: &Conv2dGeom) -> bool {
     (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, 1)

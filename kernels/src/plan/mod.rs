@@ -44,7 +44,9 @@ use std::time::Instant;
 
 pub(crate) use self::builtin::builtin;
 pub use self::file::{default_plan_path, PlanFile};
-use self::fits::{has_work, winograd_fits, winograd_s2_input_fits, winograd_weight_fits};
+use self::fits::{
+    has_work, winograd_f4_fits, winograd_fits, winograd_s2_input_fits, winograd_weight_fits,
+};
 pub use crate::algo::{direction_name, Algo};
 
 /// The algorithms that can compute the f32 call `g` in direction `dir` at this run's levels
@@ -86,7 +88,7 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
                     v.push(Algo::WinogradPanels(l));
                 }
             }
-            if g.stride == 1 {
+            if winograd_f4_fits(g) {
                 v.extend(winograd_levels().map(Algo::WinogradF4Tiles));
             }
         }

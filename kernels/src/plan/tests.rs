@@ -271,11 +271,16 @@ fn every_candidate_matches_the_direct_sum_on_random_geometries() {
 }
 
 /// The same on the keypoint net's convolutions at 64x80 (batch 2, width 32) and, with
-/// more tiles for the Winograd splits, at 128x160 (batch 1, width 16).
+/// more tiles for the Winograd splits, at 128x160 (batch 1, width 16), and one 32x40 layer
+/// with enough tiles for F(4x4).
 #[test]
 fn every_candidate_matches_the_direct_sum_on_the_nets_layers() {
     let mut geoms = net(2, 64, 80, 32);
     geoms.extend(net(1, 128, 160, 16));
+    // Enough 4x4 tiles for F(4x4) (80 per image, 64 per thread; the net's layers above have
+    // <= 80 in all).
+    let n = 2 * rayon::current_num_threads().max(1);
+    geoms.push(square(n, 16, 32, 40, 16, 3, 1));
     let worst = check_candidates(&geoms, 300);
     report("the net's layers", &worst);
     #[cfg(target_arch = "x86_64")]
