@@ -28,8 +28,8 @@ pub struct BenchRecord {
     pub gflops: Option<f64>,
     /// Peak resident memory in MiB where measured.
     pub peak_rss_mib: Option<f64>,
-    /// How a conv computes (`direct` or `winograd_f2x2_3x3`, whose GFLOP/s are effective:
-    /// the direct count over the time).
+    /// How a conv computes (`direct`, or `winograd_f2x2_3x3` / `winograd_f4x4_3x3`, whose
+    /// GFLOP/s are effective: the direct count over the time).
     pub algo: Option<&'static str>,
     /// The conv's plan: the planner's algorithm (`furrow_kernels::plan::Algo::name`).
     pub plan: Option<&'static str>,

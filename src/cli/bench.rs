@@ -12,7 +12,8 @@ pub struct BenchArgs {
 #[derive(clap::Subcommand, Debug)]
 enum What {
     /// Every conv / BN / pool / upsample of the keypoint net at its real shapes, each direction
-    /// (conv rows name their algorithm, `direct` or `winograd_f2x2_3x3`, and their plan).
+    /// (conv rows name their algorithm, `direct`, `winograd_f2x2_3x3` or `winograd_f4x4_3x3`, and
+    /// their plan).
     Kernels {
         /// Input sizes HxW, comma separated.
         #[arg(long, default_value = "128x160,224x320")]
