@@ -31,9 +31,8 @@ pub(crate) unsafe fn run_tiles(pb: &Problem, (t0, t1): (usize, usize)) {
         // The kernel's depth offsets (input channel p of a depth block's row of U).
         let offs: Vec<usize> = (0..TKC.min(c)).collect();
         let mut segs = Vec::new();
-        let block = pb.tile.block();
-        for b0 in (t0..t1).step_by(block) {
-            let (t0, t1) = (b0, (b0 + block).min(t1));
+        for b0 in (t0..t1).step_by(NT) {
+            let (t0, t1) = (b0, (b0 + NT).min(t1));
             pb.inp.segments(t0, t1, &mut segs);
             let vp = v.as_mut_ptr();
             match pb.tile {
@@ -467,8 +466,7 @@ pub(crate) unsafe fn output_transform_f4(
     ogs: usize,
 ) {
     unsafe {
-        let ((h, w), m) = (pb.out_hw, pb.m);
-        let mut row = [0.0f32; 32];
+        let m = pb.m;
         for o in 0..m {
             let (og, i) = (o / OG, o % OG);
             let bias = _mm256_set1_ps(pb.bias.map_or(0.0, |b| b[o]));
@@ -506,27 +504,7 @@ pub(crate) unsafe fn output_transform_f4(
                     join_by4(y[2]),
                     join_by4(y[3]),
                 ];
-                while s < segs.len() && segs[s].t < group_end {
-                    let Segment { t, b, ty, tx, n } = segs[s];
-                    let lane = t - (t0 + t8);
-                    let (oy, ox) = (4 * ty, 4 * tx);
-                    let plane = pb.y.add((b * m + o) * h * w);
-                    let width = (4 * n).min(w - ox);
-                    for (dy, vals) in out.iter().enumerate().take(h - oy) {
-                        let d = plane.add((oy + dy) * w + ox);
-                        if lane == 0 && width == 32 {
-                            for (q, v) in vals.iter().enumerate() {
-                                _mm256_storeu_ps(d.add(8 * q), *v);
-                            }
-                        } else {
-                            for (q, v) in vals.iter().enumerate() {
-                                _mm256_storeu_ps(row.as_mut_ptr().add(8 * q), *v);
-                            }
-                            std::ptr::copy_nonoverlapping(row.as_ptr().add(4 * lane), d, width);
-                        }
-                    }
-                    s += 1;
-                }
+                store_blocks4(pb, o, (segs, &mut s), (t0, t8), &out);
             }
         }
     }

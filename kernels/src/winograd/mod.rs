@@ -115,10 +115,6 @@ pub(crate) fn tile_kernel<const NV: usize>(level: Level) -> KernelFn {
 /// Positions of a transformed F(4x4, 3x3) tile (6x6, [`transform_kernel_f4`]).
 pub(crate) const XI4: usize = 36;
 
-/// Tiles per block of F(4x4), whose `V` and accumulators are 36 / 16 of F(2x2)'s per tile (32
-/// measured slower than 64, see docs/kernels.md).
-pub(crate) const F4_BLOCK: usize = 64;
-
 /// The Winograd tile a product runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Tile {
@@ -147,15 +143,6 @@ impl Tile {
             Tile::F2 => XI,
             Tile::S2 => XI2,
             Tile::F4 => XI4,
-        }
-    }
-
-    /// Tiles per block of [`forward::run_tiles`] (at most [`NT`]).
-    pub(crate) fn block(self) -> usize {
-        if self == Tile::F4 {
-            F4_BLOCK
-        } else {
-            NT
         }
     }
 
@@ -516,9 +503,8 @@ pub(crate) unsafe fn input_transform(
 /// `B^T = [[1, 0, -1, 0, 0], [0, 0, 1, 0, 0], [0, 0, -1, 0, 1], [0, 1, 0, 0, 0],
 /// [0, 0, 0, 1, 0]]` ([`transform_kernel_s2`]).
 ///
-/// Eight tiles at a time: for each patch row, the 33 columns from lane 0's are four loads
-/// split into their columns modulo 4 ([`split_by4`]), which are the lanes' patch columns 0-3;
-/// column 4 is column 0 one lane on, its last lane from a fifth load.
+/// Eight tiles at a time: for each patch row, the 33 columns from lane 0's are five loads
+/// taken apart into the lanes' patch columns 0-4 ([`columns_by4`]).
 ///
 /// # Safety
 /// As for [`input_transform`], with 25 planes.
@@ -534,7 +520,6 @@ pub(crate) unsafe fn input_transform_s2(
     unsafe {
         let (c, h, w) = (inp.c, inp.h, inp.w);
         let groups = seg_plans::<5, 5>(inp, segs, t0, (-1, 4), LOADS_S2, 33);
-        let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
         for ci in 0..c {
             let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
             // The rows two channels ahead, into L1 (as in input_transform).
@@ -543,12 +528,8 @@ pub(crate) unsafe fn input_transform_s2(
                 // Patch row a's d B (d0 - d2, d2, d4 - d2, d1, d3 of each lane's columns
                 // d0..d4), its segments' lanes blended.
                 let row = |a: usize| {
-                    let [d0, d1, d2, d3, d4] = patch_row(chan, plans, a, &LOADS_S2, |l| {
-                        let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
-                        let d4 =
-                            _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d0, next_lane), l[4]);
-                        [d0, d1, d2, d3, d4]
-                    });
+                    let [d0, d1, d2, d3, d4] =
+                        patch_row(chan, plans, a, &LOADS_S2, |l| columns_by4(l));
                     [_mm256_sub_ps(d0, d2), d2, _mm256_sub_ps(d4, d2), d1, d3]
                 };
                 let dst = v.add(ci * NT + 8 * gi);
@@ -570,9 +551,8 @@ pub(crate) unsafe fn input_transform_s2(
 /// `B^T = [[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
 /// [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]]` ([`bt6`]).
 ///
-/// Eight tiles at a time, as at stride 2: a patch row's 32 columns from lane 0's are four
-/// loads split into their columns modulo 4 ([`split_by4`]), the lanes' patch columns 0-3;
-/// columns 4 and 5 are columns 0 and 1 one lane on, their last lanes from two more loads.
+/// Eight tiles at a time, as at stride 2: a patch row's 34 columns from lane 0's are six loads
+/// taken apart into the lanes' patch columns 0-5 ([`columns_by4`]).
 ///
 /// # Safety
 /// As for [`input_transform`], with 36 planes.
@@ -588,7 +568,6 @@ pub(crate) unsafe fn input_transform_f4(
     unsafe {
         let (c, h, w) = (inp.c, inp.h, inp.w);
         let groups = seg_plans::<6, 6>(inp, segs, t0, (-1, 4), LOADS_F4, 34);
-        let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
         for ci in 0..c {
             let chan = |img: usize| inp.x.add((img * c + ci) * h * w);
             prefetch_rows(inp, &groups, ci, &[0, 16, 32]);
@@ -596,13 +575,7 @@ pub(crate) unsafe fn input_transform_f4(
                 // Patch row a's d B, its segments' lanes blended.
                 let mut rows = [[_mm256_setzero_ps(); 6]; 6];
                 for (a, r) in rows.iter_mut().enumerate() {
-                    let d = patch_row(chan, plans, a, &LOADS_F4, |l| {
-                        let [d0, d1, d2, d3] = split_by4(l[0], l[1], l[2], l[3]);
-                        let on = |d: __m256| _mm256_permutevar8x32_ps(d, next_lane);
-                        let d4 = _mm256_blend_ps::<0x80>(on(d0), l[4]);
-                        let d5 = _mm256_blend_ps::<0x80>(on(d1), l[5]);
-                        [d0, d1, d2, d3, d4, d5]
-                    });
+                    let d = patch_row(chan, plans, a, &LOADS_F4, |l| columns_by4(l));
                     *r = bt6(d);
                 }
                 let dst = v.add(ci * NT + 8 * gi);
@@ -675,6 +648,22 @@ pub(crate) unsafe fn put_positions<const N: usize>(
 #[inline]
 pub(crate) fn sub_vectors<const N: usize>(a: [__m256; N], b: [__m256; N]) -> [__m256; N] {
     std::array::from_fn(|k| _mm256_sub_ps(a[k], b[k]))
+}
+
+/// The patch columns of eight tiles 4 columns apart from the loads of a patch row at
+/// [`LOADS_S2`] or [`LOADS_F4`]: columns 0-3 are the first 32 floats by their index modulo 4
+/// ([`split_by4`]); column `4 + j` is column `j` one lane on, its last lane from load `4 + j`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) fn columns_by4<const N: usize>(l: [__m256; N]) -> [__m256; N] {
+    let next_lane = _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0);
+    let mut d = [_mm256_setzero_ps(); N];
+    d[..4].copy_from_slice(&split_by4(l[0], l[1], l[2], l[3]));
+    for j in 4..N {
+        d[j] = _mm256_blend_ps::<0x80>(_mm256_permutevar8x32_ps(d[j - 4], next_lane), l[j]);
+    }
+    d
 }
 
 /// Offsets (floats from patch column 0 of lane 0) of [`input_transform_s2`]'s loads of a
@@ -890,6 +879,52 @@ pub(crate) struct Problem<'a> {
 unsafe impl Send for Problem<'_> {}
 
 unsafe impl Sync for Problem<'_> {}
+
+/// The 4x4 output blocks of the group of eight tiles from `t0 + t8` into output channel `o`
+/// of `pb`'s output: `out[dy]` is row `dy` of the eight blocks, 32 pixels, written for each
+/// segment of `segs` from `*s` that starts in the group (`*s` moves past them). A whole group
+/// in one segment is stored straight; other segments, and rows cut by the map's edges, go
+/// through a row buffer.
+///
+/// # Safety
+/// AVX2 and FMA are available; `segs` are the block's tiles from `t0`; `pb`'s output is what
+/// it describes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) unsafe fn store_blocks4(
+    pb: &Problem,
+    o: usize,
+    (segs, s): (&[Segment], &mut usize),
+    (t0, t8): (usize, usize),
+    out: &[[__m256; 4]; 4],
+) {
+    unsafe {
+        let ((h, w), m) = (pb.out_hw, pb.m);
+        let mut row = [0.0f32; 32];
+        while *s < segs.len() && segs[*s].t < t0 + t8 + 8 {
+            let Segment { t, b, ty, tx, n } = segs[*s];
+            let lane = t - (t0 + t8);
+            let (oy, ox) = (4 * ty, 4 * tx);
+            let plane = pb.y.add((b * m + o) * h * w);
+            let width = (4 * n).min(w - ox);
+            for (dy, vals) in out.iter().enumerate().take(h - oy) {
+                let d = plane.add((oy + dy) * w + ox);
+                if lane == 0 && width == 32 {
+                    for (q, v) in vals.iter().enumerate() {
+                        _mm256_storeu_ps(d.add(8 * q), *v);
+                    }
+                } else {
+                    for (q, v) in vals.iter().enumerate() {
+                        _mm256_storeu_ps(row.as_mut_ptr().add(8 * q), *v);
+                    }
+                    std::ptr::copy_nonoverlapping(row.as_ptr().add(4 * lane), d, width);
+                }
+            }
+            *s += 1;
+        }
+    }
+}
 
 /// The inverse of [`split_by4`]: the 32 floats with float `4 j + r` from `p[r][j]`.
 #[cfg(target_arch = "x86_64")]

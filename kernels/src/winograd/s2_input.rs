@@ -71,8 +71,7 @@ pub(crate) unsafe fn output_transform_s2t(
     ogs: usize,
 ) {
     unsafe {
-        let ((h, w), m) = (pb.out_hw, pb.m);
-        let mut rows = [[0.0f32; 32]; 4];
+        let m = pb.m;
         for o in 0..m {
             let (og, i) = (o / OG, o % OG);
             let at = |xi: usize, t8: usize| acc.add(((xi * ogs + og) * OG + i) * NT + t8);
@@ -104,32 +103,7 @@ pub(crate) unsafe fn output_transform_s2t(
                     join_by4(row(4)),
                     add(r1, row(2)),
                 ];
-                while s < segs.len() && segs[s].t < group_end {
-                    let Segment { t, b, ty, tx, n } = segs[s];
-                    let lane = t - (t0 + t8);
-                    let (oy, ox) = (4 * ty, 4 * tx);
-                    let plane = pb.y.add((b * m + o) * h * w);
-                    let width = (4 * n).min(w - ox);
-                    if lane == 0 && width == 32 && oy + 4 <= h {
-                        for (dy, r) in out.iter().enumerate() {
-                            let d = plane.add((oy + dy) * w + ox);
-                            for (q, v) in r.iter().enumerate() {
-                                _mm256_storeu_ps(d.add(8 * q), *v);
-                            }
-                        }
-                    } else {
-                        for (buf, r) in rows.iter_mut().zip(&out) {
-                            for (q, v) in r.iter().enumerate() {
-                                _mm256_storeu_ps(buf.as_mut_ptr().add(8 * q), *v);
-                            }
-                        }
-                        for (dy, r) in rows.iter().enumerate().take(h - oy) {
-                            let d = plane.add((oy + dy) * w + ox);
-                            std::ptr::copy_nonoverlapping(r.as_ptr().add(4 * lane), d, width);
-                        }
-                    }
-                    s += 1;
-                }
+                store_blocks4(pb, o, (segs, &mut s), (t0, t8), &out);
             }
         }
     }
