@@ -50,6 +50,8 @@ pub enum Algo {
     WinogradTilesKernel(Level),
     /// Winograd weight gradient, tiles split, products on `matrixmultiply`.
     WinogradTilesMatmul,
+    /// Winograd F(4x4, 3x3) weight gradient, tiles split, products on the tile kernel.
+    WinogradF4TilesKernel(Level),
     /// Portable weight gradient in pixel chunks per thread (im2col chunks, `matrixmultiply`).
     Chunked,
     /// AVX-512 weight gradient over the exact view (stride 1) or implicit im2col (strided).
@@ -58,7 +60,7 @@ pub enum Algo {
 
 impl Algo {
     /// Every algorithm, in the order candidates are listed.
-    pub const ALL: [Algo; 31] = [
+    pub const ALL: [Algo; 33] = [
         Algo::Im2colGemm,
         Algo::ShiftedGemm,
         Algo::ShiftedInPlace,
@@ -88,6 +90,8 @@ impl Algo {
         Algo::WinogradTilesKernel(Level::Avx2Fma),
         Algo::WinogradTilesKernel(Level::Avx512),
         Algo::WinogradTilesMatmul,
+        Algo::WinogradF4TilesKernel(Level::Avx2Fma),
+        Algo::WinogradF4TilesKernel(Level::Avx512),
         Algo::Chunked,
         Algo::ImplicitGemm,
     ];
@@ -124,6 +128,8 @@ impl Algo {
             Algo::WinogradTilesKernel(Level::Avx512) => "winograd_f2x2_tiles_kernel_avx512",
             Algo::WinogradTilesKernel(_) => "winograd_f2x2_tiles_kernel",
             Algo::WinogradTilesMatmul => "winograd_f2x2_tiles_matmul",
+            Algo::WinogradF4TilesKernel(Level::Avx512) => "winograd_f4x4_tiles_kernel_avx512",
+            Algo::WinogradF4TilesKernel(_) => "winograd_f4x4_tiles_kernel",
             Algo::Chunked => "chunked_im2col",
             Algo::ImplicitGemm => "implicit_gemm",
         }

@@ -53,7 +53,10 @@ impl ConvAlgorithm {
 /// same decisions the calls make).
 pub fn conv2d_algorithm<T: Float>(g: &Conv2dGeom, dir: ConvDirection) -> ConvAlgorithm {
     let algo = crate::plan::choose::<T>(g, dir);
-    if matches!(algo, crate::algo::Algo::WinogradF4Tiles(_)) {
+    if matches!(
+        algo,
+        crate::algo::Algo::WinogradF4Tiles(_) | crate::algo::Algo::WinogradF4TilesKernel(_)
+    ) {
         ConvAlgorithm::WinogradF4x4
     } else if algo.is_winograd() {
         ConvAlgorithm::WinogradF2x2

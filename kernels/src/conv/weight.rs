@@ -136,6 +136,20 @@ pub(crate) fn backward_weight_by<T: Float>(
                 )
             };
         }
+        #[cfg(target_arch = "x86_64")]
+        Algo::WinogradF4TilesKernel(level) => {
+            // SAFETY: as for the F(2x2) forms above (the planner offers it only where
+            // winograd_weight_fits holds).
+            return unsafe {
+                crate::winograd::weight_f4::weight_gradient_f4(
+                    as_f32(x),
+                    as_f32(gy),
+                    g,
+                    as_f32_mut(gw),
+                    level,
+                )
+            };
+        }
         Algo::Chunked => return backward_weight_chunked(x, gy, g, gw),
         _ => {}
     }

@@ -139,6 +139,9 @@ pub fn candidates(g: &Conv2dGeom, dir: ConvDirection) -> Vec<Algo> {
                     ]);
                 }
                 v.push(Algo::WinogradTilesMatmul);
+                if winograd_f4_fits(g) {
+                    v.extend(winograd_levels().map(Algo::WinogradF4TilesKernel));
+                }
             }
         }
     }

@@ -297,6 +297,10 @@ fn every_candidate_matches_the_direct_sum_on_the_nets_layers() {
             worst.contains_key(&Algo::WinogradF4Tiles(Level::Avx2Fma)),
             "{worst:?}"
         );
+        assert!(
+            worst.contains_key(&Algo::WinogradF4TilesKernel(Level::Avx2Fma)),
+            "{worst:?}"
+        );
     }
 }
 

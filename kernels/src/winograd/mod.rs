@@ -57,6 +57,7 @@
 pub(crate) mod forward;
 pub(crate) mod s2_input;
 pub(crate) mod weight;
+pub(crate) mod weight_f4;
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;

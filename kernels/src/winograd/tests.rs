@@ -263,6 +263,50 @@ fn f2_and_f4_errors(level: Level) -> (f64, f64) {
     (err(false), err(true))
 }
 
+/// The largest errors of the F(2x2) and F(4x4) weight gradients (tiles on the tile kernel)
+/// against the f64 direct sum on the 64->64 32x40 layer (batch 5).
+fn f2_and_f4_weight_errors(level: Level) -> (f64, f64) {
+    let g = geom(5, 64, 32, 40, 64);
+    let mut r = uniform(43);
+    let x: Vec<f32> = (0..g.x_len()).map(|_| r()).collect();
+    let gy: Vec<f32> = (0..g.y_len()).map(|_| r()).collect();
+    let mut want = vec![0.0f64; g.w_len()];
+    crate::conv::conv2d_backward_weight(&widen(&x), &widen(&gy), &g, &mut want);
+    let err = |f4: bool| {
+        let mut gw = vec![f32::NAN; g.w_len()];
+        // SAFETY: AVX2 and FMA checked by the caller, the level by kernel_levels; the slices
+        // hold what g describes.
+        unsafe {
+            if f4 {
+                super::weight_f4::weight_gradient_f4(&x, &gy, &g, &mut gw, level)
+            } else {
+                weight_gradient_by(&x, &gy, &g, &mut gw, (Products::TilesOnKernel, level))
+            }
+        };
+        gw.iter()
+            .zip(&want)
+            .map(|(&a, &b)| (a as f64 - b).abs())
+            .fold(0.0, f64::max)
+    };
+    (err(false), err(true))
+}
+
+#[test]
+fn f4_weight_gradient_error_against_f2() {
+    if !testing::runs_at(Level::Avx2Fma) {
+        return;
+    }
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        let (e2, e4) = f2_and_f4_weight_errors(level);
+        eprintln!("weight gradient: F(2x2) error {e2:e}, F(4x4) {e4:e} ({level})");
+        assert!(e2 > 0.0 && e2 < 1e-3, "F(2x2) error {e2:e} ({level})");
+        assert!(
+            e4 <= F4_ERROR * e2,
+            "F(4x4) error {e4:e} against F(2x2)'s {e2:e} ({level})"
+        );
+    }
+}
+
 #[test]
 fn f4_error_against_f2() {
     if !testing::runs_at(Level::Avx2Fma) {
@@ -350,7 +394,7 @@ fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize
     // Sums of n h w products of values in [-1, 1).
     let tol = 2e-5 * ((n * h * w) as f64).sqrt();
     // The products split by positions, and by tiles on the tile kernel and on
-    // matrixmultiply.
+    // matrixmultiply; F(4x4)'s tiles on the tile kernel, within F4_ERROR times the bound.
     for products in [
         Products::Fused,
         Products::ByPositions,
@@ -363,6 +407,13 @@ fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize
             unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, (products, level)) };
             assert_near(&gw, &want, tol, &format!("{g:?} ({products:?}, {level})"));
         }
+    }
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        let mut gw = vec![f32::NAN; g.w_len()];
+        // SAFETY: as above.
+        unsafe { super::weight_f4::weight_gradient_f4(&x, &gy, &g, &mut gw, level) };
+        let what = format!("{g:?} (F(4x4), {level})");
+        assert_near(&gw, &want, F4_ERROR * tol, &what);
     }
 }
 

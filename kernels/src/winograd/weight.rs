@@ -380,7 +380,9 @@ unsafe fn weight_gradient_fused(
                 }
                 // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
                 put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| {
-                    std::array::from_fn(|xi| acc.0[(xi * OG + i) * NT + j])
+                    transform_kernel_adjoint(&std::array::from_fn(|xi| {
+                        acc.0[(xi * OG + i) * NT + j]
+                    }))
                 });
             },
         );
@@ -485,12 +487,24 @@ pub(crate) unsafe fn weight_gradient_by(
 /// rather than the threads' separate sum, then a gather pair by pair with each of its 16
 /// reads on a line of its own.
 pub(crate) fn adjoint_blocks(parts: &[scratch::Buf], (c, m): (usize, usize), gw: &mut [f32]) {
+    adjoint_blocks_with::<XI>(parts, (c, m), gw, transform_kernel_adjoint)
+}
+
+/// [`adjoint_blocks`] for tiles of `P` positions, each pair's kernel `adjoint(dU)`.
+pub(crate) fn adjoint_blocks_with<const P: usize>(
+    parts: &[scratch::Buf],
+    (c, m): (usize, usize),
+    gw: &mut [f32],
+    adjoint: fn(&[f32; P]) -> [f32; 9],
+) {
     let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
     let gwp = gw.as_mut_ptr() as usize;
     (0..ops * cgs).into_par_iter().for_each(|blk| {
         let (op, cg) = (blk / cgs, blk % cgs);
-        let mut d = [[0.0f32; XI]; OG * NT];
-        for xi in 0..XI {
+        // On the heap: F(4x4)'s 36 positions of 384 pairs are 55 KiB.
+        #[allow(clippy::useless_vec)]
+        let mut d = vec![[0.0f32; P]; OG * NT];
+        for xi in 0..P {
             let base = du_index(xi, cg * OG, op * NT, cgs, ops);
             for part in parts {
                 let run = &part[base..base + OG * NT];
@@ -500,13 +514,17 @@ pub(crate) fn adjoint_blocks(parts: &[scratch::Buf], (c, m): (usize, usize), gw:
             }
         }
         // SAFETY: gw is m x 9c (the caller's geometry); the block is this task's own.
-        unsafe { put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| d[i * NT + j]) };
+        unsafe {
+            put_block_kernels(gwp as *mut f32, (c, m), (op, cg), |i, j| {
+                adjoint(&d[i * NT + j])
+            })
+        };
     });
 }
 
-/// `gw[o, 9 ci..9 ci + 9] = G^T dU G` for the channel pairs of one block (input channels from
-/// `6 cg`, output channels from `64 op`, cut at `c` and `m`), `du(i, j)` the 16 positions of
-/// input channel `6 cg + i` and output channel `64 op + j`.
+/// `gw[o, 9 ci..9 ci + 9] = kernel(i, j)` for the channel pairs of one block (input channels
+/// from `6 cg`, output channels from `64 op`, cut at `c` and `m`): `kernel(i, j)` is the 3x3
+/// kernel (`G^T dU G`) of input channel `6 cg + i` and output channel `64 op + j`.
 ///
 /// # Safety
 /// `gw` holds `m x 9 c` floats, and no other thread writes this block's pairs.
@@ -514,14 +532,14 @@ pub(crate) unsafe fn put_block_kernels(
     gw: *mut f32,
     (c, m): (usize, usize),
     (op, cg): (usize, usize),
-    du: impl Fn(usize, usize) -> [f32; XI],
+    kernel: impl Fn(usize, usize) -> [f32; 9],
 ) {
     unsafe {
         for i in 0..OG.min(c - cg * OG) {
             let ci = cg * OG + i;
             for j in 0..NT.min(m - op * NT) {
                 let o = op * NT + j;
-                let k = transform_kernel_adjoint(&du(i, j));
+                let k = kernel(i, j);
                 std::ptr::copy_nonoverlapping(k.as_ptr(), gw.add(o * 9 * c + 9 * ci), 9);
             }
         }
