@@ -114,6 +114,7 @@ pub(crate) fn backward_weight_by<T: Float>(
         Algo::WinogradFused(_)
         | Algo::WinogradByPositions(_)
         | Algo::WinogradTilesKernel(_)
+        | Algo::WinogradF4TilesKernel(_)
         | Algo::WinogradTilesMatmul => {
             use crate::winograd::weight::Products;
             // The tile kernel's level (the matmul form runs none).
@@ -121,6 +122,7 @@ pub(crate) fn backward_weight_by<T: Float>(
                 Algo::WinogradFused(l) => (Products::Fused, l),
                 Algo::WinogradByPositions(l) => (Products::ByPositions, l),
                 Algo::WinogradTilesKernel(l) => (Products::TilesOnKernel, l),
+                Algo::WinogradF4TilesKernel(l) => (Products::F4TilesOnKernel, l),
                 _ => (Products::TilesOnMatmul, Level::Avx2Fma),
             };
             // SAFETY: the planner offers it only for f32 3x3 stride-1 padding-1 geometries
@@ -133,20 +135,6 @@ pub(crate) fn backward_weight_by<T: Float>(
                     g,
                     as_f32_mut(gw),
                     (products, level),
-                )
-            };
-        }
-        #[cfg(target_arch = "x86_64")]
-        Algo::WinogradF4TilesKernel(level) => {
-            // SAFETY: as for the F(2x2) forms above (the planner offers it only where
-            // winograd_weight_fits holds).
-            return unsafe {
-                crate::winograd::weight_f4::weight_gradient_f4(
-                    as_f32(x),
-                    as_f32(gy),
-                    g,
-                    as_f32_mut(gw),
-                    level,
                 )
             };
         }

@@ -274,15 +274,14 @@ fn f2_and_f4_weight_errors(level: Level) -> (f64, f64) {
     crate::conv::conv2d_backward_weight(&widen(&x), &widen(&gy), &g, &mut want);
     let err = |f4: bool| {
         let mut gw = vec![f32::NAN; g.w_len()];
+        let products = if f4 {
+            Products::F4TilesOnKernel
+        } else {
+            Products::TilesOnKernel
+        };
         // SAFETY: AVX2 and FMA checked by the caller, the level by kernel_levels; the slices
         // hold what g describes.
-        unsafe {
-            if f4 {
-                super::weight_f4::weight_gradient_f4(&x, &gy, &g, &mut gw, level)
-            } else {
-                weight_gradient_by(&x, &gy, &g, &mut gw, (Products::TilesOnKernel, level))
-            }
-        };
+        unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, (products, level)) };
         gw.iter()
             .zip(&want)
             .map(|(&a, &b)| (a as f64 - b).abs())
@@ -410,8 +409,9 @@ fn check_weight_gradient(n: usize, c_in: usize, h: usize, w: usize, c_out: usize
     }
     for level in kernel_levels("the AVX-512 tile kernel") {
         let mut gw = vec![f32::NAN; g.w_len()];
+        let products = Products::F4TilesOnKernel;
         // SAFETY: as above.
-        unsafe { super::weight_f4::weight_gradient_f4(&x, &gy, &g, &mut gw, level) };
+        unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, (products, level)) };
         let what = format!("{g:?} (F(4x4), {level})");
         assert_near(&gw, &want, F4_ERROR * tol, &what);
     }

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use super::weight_f4::{output_gradient_transform_f4, transform_kernel_adjoint_f4};
 use super::*;
 
 /// `Mg[xi][o][t - t0] = (A dy A^T)[xi]` for the tiles of `segs` (from `t0`, at most [`NT`])
@@ -152,16 +153,17 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
     inp: &Tiling,
     out: &Tiling,
     (t0, t1): (usize, usize),
-    level: Level,
+    (tile, level): (Tile, Level),
 ) -> scratch::Buf {
     unsafe {
         let (c, m) = (inp.c, out.c);
         let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
         let (pc, pm) = (v_plane(c), ops * NT * NT);
-        let mut du = scratch::take(XI * cgs * ops * OG * NT);
-        let mut v = scratch::take(XI * pc);
+        let xis = tile.positions();
+        let mut du = scratch::take(xis * cgs * ops * OG * NT);
+        let mut v = scratch::take(xis * pc);
         // The panels' lanes past m stay zero.
-        let mut mg = scratch::take(XI * pm);
+        let mut mg = scratch::take(xis * pm);
         if m % NT != 0 {
             mg.fill(0.0);
         }
@@ -172,9 +174,14 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
         for b0 in (t0..t1).step_by(NT) {
             let (t0, t1) = (b0, (b0 + NT).min(t1));
             inp.segments(t0, t1, &mut segs);
-            input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
-            output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), (pm, NT * NT));
-            for xi in 0..XI {
+            if tile == Tile::F4 {
+                input_transform_f4(inp, &segs, t0, v.as_mut_ptr(), pc);
+                output_gradient_transform_f4(out, &segs, t0, mg.as_mut_ptr(), pm);
+            } else {
+                input_transform(inp, &segs, t0, v.as_mut_ptr(), pc);
+                output_gradient_transform_t(out, &segs, t0, mg.as_mut_ptr(), (pm, NT * NT));
+            }
+            for xi in 0..xis {
                 for op in 0..ops {
                     for cg in 0..cgs {
                         // The six input channels' rows of V (the last repeated past c).
@@ -410,10 +417,14 @@ pub(crate) enum Products {
     TilesOnKernel,
     /// The tiles split among the threads, on `matrixmultiply` ([`weight_gradient_tiles`]).
     TilesOnMatmul,
+    /// F(4x4, 3x3)'s tiles split among the threads, on the tile kernel
+    /// ([`weight_gradient_tiles_on_kernel`] with [`Tile::F4`]).
+    F4TilesOnKernel,
 }
 
 /// `gw[o, c] = sum_b` the 3x3 weight gradient of `x[b, c]` and `gy[b, o]` at stride 1 and
-/// padding 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3), with its products
+/// padding 1 (`gw` is `c_out x 9 c_in`, overwritten), by F(2x2, 3x3) (F(4x4, 3x3) for
+/// [`Products::F4TilesOnKernel`]), with its products
 /// computed as `products` says.
 ///
 /// # Safety
@@ -429,7 +440,12 @@ pub(crate) unsafe fn weight_gradient_by(
 ) {
     unsafe {
         let (c, m) = (g.c_in, g.c_out);
-        let (tx, ty) = (g.w.div_ceil(2), g.h.div_ceil(2));
+        let tile = if products == Products::F4TilesOnKernel {
+            Tile::F4
+        } else {
+            Tile::F2
+        };
+        let (tx, ty) = (g.w.div_ceil(tile.side()), g.h.div_ceil(tile.side()));
         let inp = Tiling {
             x: x.as_ptr(),
             c,
@@ -453,7 +469,10 @@ pub(crate) unsafe fn weight_gradient_by(
             scratch::give(du);
             return;
         }
-        let on_kernel = products == Products::TilesOnKernel;
+        let on_kernel = matches!(
+            products,
+            Products::TilesOnKernel | Products::F4TilesOnKernel
+        );
         let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
         let parts: Vec<scratch::Buf> = (0..threads)
             .into_par_iter()
@@ -462,14 +481,16 @@ pub(crate) unsafe fn weight_gradient_by(
                 // SAFETY: as for the function; each thread's dU is its own.
                 {
                     if on_kernel {
-                        weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1), level)
+                        weight_gradient_tiles_on_kernel(&inp, &out, (t0, t1), (tile, level))
                     } else {
                         weight_gradient_tiles(&inp, &out, (t0, t1), XI * m * c)
                     }
                 }
             })
             .collect();
-        if on_kernel {
+        if tile == Tile::F4 {
+            adjoint_blocks_with::<XI4>(&parts, (c, m), gw, transform_kernel_adjoint_f4);
+        } else if on_kernel {
             adjoint_blocks(&parts, (c, m), gw);
         } else {
             adjoint_rows(&parts, (c, m), gw);

@@ -1,61 +1,12 @@
-//! Winograd F(4x4, 3x3) stride-1 weight gradients: `Mg = A dy A^T` (6x6 from each 4x4 tile
-//! of `dy`), `dU[xi] += Mg[xi] V[xi]^T` on the tile kernel (the tiles split among the
-//! threads, the tiles the kernel's depth), `gw = G^T dU G`: the adjoint of the F(4x4)
-//! forward, 36 products per 16 outputs of a tile where F(2x2)'s gradient takes 64.
+//! The transforms of the Winograd F(4x4, 3x3) stride-1 weight gradient
+//! ([`super::weight::weight_gradient_by`]): `Mg = A dy A^T` (6x6 from each 4x4 tile of `dy`)
+//! and `gw = G^T dU G`, the adjoints of the F(4x4) forward's; 36 products per 16 outputs of
+//! a tile where F(2x2)'s gradient takes 64.
 
-use crate::geom::Conv2dGeom;
-use crate::scratch;
-use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::weight::{adjoint_blocks_with, du_index};
 use super::*;
-
-/// `gw[o, c] = sum_b` the 3x3 weight gradient of `x[b, c]` and `gy[b, o]` at stride 1 and
-/// padding 1 (`gw` is `c_out x 9 c_in`, overwritten) by F(4x4, 3x3): the tiles in equal
-/// shares among the threads ([`weight_gradient_tiles_f4`]), their `dU` summed into `gw`.
-///
-/// # Safety
-/// `plan::fits::winograd_weight_fits` holds for `g`; AVX2 and FMA are available (and
-/// `level`'s features); the slices hold what `g` describes.
-#[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn weight_gradient_f4(
-    x: &[f32],
-    gy: &[f32],
-    g: &Conv2dGeom,
-    gw: &mut [f32],
-    level: Level,
-) {
-    let (c, m) = (g.c_in, g.c_out);
-    let inp = Tiling {
-        x: x.as_ptr(),
-        c,
-        h: g.h,
-        w: g.w,
-        tx: g.w.div_ceil(4),
-        ty: g.h.div_ceil(4),
-    };
-    let out = Tiling {
-        x: gy.as_ptr(),
-        c: m,
-        ..inp
-    };
-    let tiles = g.n * inp.tx * inp.ty;
-    let threads = rayon::current_num_threads().max(1).min(tiles.div_ceil(NT));
-    let parts: Vec<scratch::Buf> = (0..threads)
-        .into_par_iter()
-        .map(|t| {
-            let (t0, t1) = (t * tiles / threads, (t + 1) * tiles / threads);
-            // SAFETY: as for the function; each thread's dU is its own.
-            unsafe { weight_gradient_tiles_f4(&inp, &out, (t0, t1), level) }
-        })
-        .collect();
-    adjoint_blocks_with::<XI4>(&parts, (c, m), gw, transform_kernel_adjoint_f4);
-    for part in parts {
-        scratch::give(part);
-    }
-}
 
 /// `A d` for F(4x4, 3x3) over four vectors: the adjoint of [`super::forward::at6`], with
 /// `A = [[1, 0, 0, 0], [1, 1, 1, 1], [1, -1, 1, -1], [1, 2, 4, 8], [1, -2, 4, -8],
@@ -137,7 +88,7 @@ unsafe fn output_gradient_tile_f4(
 /// tiles from `t0`; `mg` holds 36 planes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn output_gradient_transform_f4(
+pub(crate) unsafe fn output_gradient_transform_f4(
     out: &Tiling,
     segs: &[Segment],
     t0: usize,
@@ -172,72 +123,6 @@ unsafe fn output_gradient_transform_f4(
                 }
             }
         }
-    }
-}
-
-/// One thread's `dU` over tiles `t0..t1` ([`du_index`]'s layout, 36 positions): per block,
-/// `V` ([`input_transform_f4`]) and the tile-major `Mg`, then per position, per 64-channel
-/// panel of `Mg` and per 6 input channels, the tile kernel over the block's tiles.
-///
-/// # Safety
-/// AVX2 and FMA are available (and `level`'s features); `inp` and `out` describe the input
-/// and the output gradient in 4x4 tiles, `t0..t1` their tiles.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn weight_gradient_tiles_f4(
-    inp: &Tiling,
-    out: &Tiling,
-    (t0, t1): (usize, usize),
-    level: Level,
-) -> scratch::Buf {
-    unsafe {
-        let (c, m) = (inp.c, out.c);
-        let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
-        let (pc, pm) = (v_plane(c), ops * NT * NT);
-        let mut du = scratch::take(XI4 * cgs * ops * OG * NT);
-        let mut v = scratch::take(XI4 * pc);
-        // The panels' lanes past m stay zero.
-        let mut mg = scratch::take(XI4 * pm);
-        if m % NT != 0 {
-            mg.fill(0.0);
-        }
-        let offs: Vec<usize> = (0..NT).collect();
-        let kernel = tile_kernel::<4>(level);
-        let mut segs = Vec::new();
-        let mut first = true;
-        for b0 in (t0..t1).step_by(NT) {
-            let (t0, t1) = (b0, (b0 + NT).min(t1));
-            inp.segments(t0, t1, &mut segs);
-            input_transform_f4(inp, &segs, t0, v.as_mut_ptr(), pc);
-            output_gradient_transform_f4(out, &segs, t0, mg.as_mut_ptr(), pm);
-            for xi in 0..XI4 {
-                for op in 0..ops {
-                    for cg in 0..cgs {
-                        // The six input channels' rows of V (the last repeated past c).
-                        let src: [usize; OG] =
-                            std::array::from_fn(|i| xi * pc + (cg * OG + i).min(c - 1) * NT);
-                        kernel(
-                            t1 - t0,
-                            v.as_ptr(),
-                            src.as_ptr(),
-                            offs.as_ptr(),
-                            std::ptr::null(),
-                            mg.as_ptr().add(xi * pm + op * NT * NT),
-                            du.as_mut_ptr()
-                                .add(du_index(xi, cg * OG, op * NT, cgs, ops)),
-                            first,
-                        );
-                    }
-                }
-            }
-            first = false;
-        }
-        if first {
-            du.fill(0.0);
-        }
-        scratch::give(v);
-        scratch::give(mg);
-        du
     }
 }
 
