@@ -550,7 +550,19 @@ fn accumulate<T: Float>(
     g: Tensor<T>,
 ) -> Result<()> {
     let v = match grads.remove(&id) {
-        Some(prev) => prev.add(&g)?,
+        Some(mut prev) => {
+            // Without a graph to record, into the earlier sum's own buffer when nothing else
+            // holds it (no new buffer, whose pages the kernel would zero first).
+            let in_place = !g.requires_grad() && prev.shape() == g.shape();
+            match prev.unshared_data_mut().filter(|_| in_place) {
+                Some(dst) => {
+                    crate::ops::add_assign(dst, g.data());
+                    crate::profile::lap("add_assign");
+                    prev
+                }
+                None => prev.add(&g)?,
+            }
+        }
         None => g,
     };
     grads.insert(id, v);

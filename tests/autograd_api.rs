@@ -24,6 +24,41 @@ fn gradients_from_several_paths_are_summed() {
     assert_eq!(g[0].as_ref().unwrap().to_vec(), vec![7.0]);
 }
 
+/// Gradients summed over several paths without a graph are summed into the earlier sum's
+/// buffer where nothing else holds it: the sums are right, and a tensor the caller (or the
+/// graph) still holds is never written.
+#[test]
+fn summing_gradients_leaves_held_tensors_unchanged() {
+    let x = v(&[1.0, 2.0, 3.0], &[3]).requires_grad_();
+    let (a, b, c) = (
+        v(&[1.0, 10.0, 100.0], &[3]),
+        v(&[2.0, 20.0, 200.0], &[3]),
+        v(&[3.0, 30.0, 300.0], &[3]),
+    );
+    // Three paths, each giving a fresh gradient buffer: d/dx = a + b + c.
+    let y = x
+        .mul(&a)
+        .unwrap()
+        .add(&x.mul(&b).unwrap())
+        .unwrap()
+        .add(&x.mul(&c).unwrap())
+        .unwrap();
+    let seed = v(&[1.0, 1.0, 1.0], &[3]);
+    let opts = |s: &T| GradOptions {
+        grad_outputs: Some(vec![s.clone()]),
+        ..Default::default()
+    };
+    let g = grad(&[y], &[x.clone()], opts(&seed)).unwrap();
+    assert_eq!(g[0].as_ref().unwrap().to_vec(), vec![6.0, 60.0, 600.0]);
+    // x + x + x: add's backward hands the seed itself to both parents, so every sum reads
+    // the caller's seed, which must stay as it was.
+    let z = x.add(&x).unwrap().add(&x).unwrap();
+    let g = grad(&[z], &[x], opts(&seed)).unwrap();
+    assert_eq!(g[0].as_ref().unwrap().to_vec(), vec![3.0, 3.0, 3.0]);
+    assert_eq!(seed.to_vec(), vec![1.0, 1.0, 1.0]);
+    assert_eq!(a.to_vec(), vec![1.0, 10.0, 100.0]);
+}
+
 #[test]
 fn without_create_graph_gradients_are_constants() {
     let x = v(&[1.0, 2.0], &[2]).requires_grad_();

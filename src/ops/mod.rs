@@ -46,6 +46,19 @@ pub(crate) fn map2<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync + Se
     }
 }
 
+/// `dst += src` elementwise, in parallel when long.
+pub(crate) fn add_assign<T: Float>(dst: &mut [T], src: &[T]) {
+    debug_assert_eq!(dst.len(), src.len());
+    if dst.len() >= PAR_MIN {
+        dst.par_iter_mut()
+            .zip(src.par_iter())
+            .with_min_len(PAR_MIN / 4)
+            .for_each(|(d, &s)| *d = *d + s);
+    } else {
+        dst.iter_mut().zip(src).for_each(|(d, &s)| *d = *d + s);
+    }
+}
+
 /// `n` zeros on a 64-byte boundary, written in parallel: the output buffer of a convolution
 /// (its vector stores no longer split cache lines: A/B +2.6-4.1 % on seven of 69 conv rows,
 /// +-1.5 % on the rest).

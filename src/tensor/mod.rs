@@ -378,6 +378,16 @@ impl<T: Float> Tensor<T> {
         self.storage().as_slice()
     }
 
+    /// The data, writable, where nothing else can see it change: no graph, and neither this
+    /// tensor nor its buffer shared (crate use: gradients accumulated in place).
+    pub(crate) fn unshared_data_mut(&mut self) -> Option<&mut [T]> {
+        let inner = Arc::get_mut(&mut self.0)?;
+        if inner.node.is_some() || inner.requires_grad {
+            return None;
+        }
+        Some(Arc::get_mut(inner.storage.as_mut()?)?.as_mut_slice())
+    }
+
     /// The shared storage (crate use: ops that reuse a buffer).
     pub(crate) fn storage(&self) -> &Arc<Storage<T>> {
         match &self.0.storage {

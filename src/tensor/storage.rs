@@ -63,6 +63,12 @@ impl<T> Storage<T> {
     pub fn as_slice(&self) -> &[T] {
         &self.data[self.off..self.off + self.len]
     }
+
+    /// The elements, writable (crate use: a buffer no tensor shares, see
+    /// [`crate::Tensor::unshared_data_mut`]).
+    pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
+        &mut self.data[self.off..self.off + self.len]
+    }
 }
 
 impl<T> Drop for Storage<T> {
