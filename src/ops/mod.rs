@@ -53,9 +53,9 @@ pub(crate) fn add_assign<T: Float>(dst: &mut [T], src: &[T]) {
         dst.par_iter_mut()
             .zip(src.par_iter())
             .with_min_len(PAR_MIN / 4)
-            .for_each(|(d, &s)| *d = *d + s);
+            .for_each(|(d, &s)| *d += s);
     } else {
-        dst.iter_mut().zip(src).for_each(|(d, &s)| *d = *d + s);
+        dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
     }
 }
 
