@@ -126,6 +126,8 @@ fn init_writes_a_loadable_checkpoint() {
         "furrow-cli-init-{}.safetensors",
         std::process::id()
     ));
+    // A file of an earlier run whose process had this id (init refuses to overwrite).
+    let _ = std::fs::remove_file(&path);
     let out = furrow(&[
         "init",
         "--width",
@@ -147,4 +149,5 @@ fn init_writes_a_loadable_checkpoint() {
         c.params.tensors.len(),
         furrow::model::KeypointNet::new(4).param_specs().len()
     );
+    let _ = std::fs::remove_file(&path);
 }
