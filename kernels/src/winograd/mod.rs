@@ -45,7 +45,8 @@
 //!
 //! Forwards and stride-1 input gradients also run by F(4x4, 3x3) ([`Tile::F4`]): 4x4 output
 //! tiles from 6x6 patches, 36 products per tile where F(2x2) takes 64 for the same 16 outputs,
-//! on the same tiles-split driver; its transforms round more (docs/kernels.md).
+//! on the same tiles-split driver; its transforms round more (docs/kernels.md). So does the
+//! weight gradient, on the tile-split driver with F(4x4)'s adjoint transforms (`weight_f4`).
 //!
 //! Only f32 on AVX2 with FMA takes this path (the geometries `plan::fits` allows). The
 //! transforms' coefficients (0, +-1, +-1/2) are exact in binary; the adds they take round,
