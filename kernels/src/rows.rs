@@ -454,6 +454,29 @@ pub(crate) fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
     })
 }
 
+/// Each group of `rows` (8 vectors, one per channel, over 8 tiles) through [`transpose8`]:
+/// group `i`'s vector of tile `k` (over the 8 channels) stored at `dst + i plane + k step`.
+///
+/// # Safety
+/// AVX2 is available; `dst` has room for every store.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) unsafe fn put_transposed8(
+    rows: &[[__m256; 8]],
+    dst: *mut f32,
+    plane: usize,
+    step: usize,
+) {
+    unsafe {
+        for (i, r) in rows.iter().enumerate() {
+            for (k, v) in transpose8(*r).into_iter().enumerate() {
+                _mm256_storeu_ps(dst.add(i * plane + k * step), v);
+            }
+        }
+    }
+}
+
 /// Transposes a 16x16 f32 block held as 16 rows.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]

@@ -285,22 +285,15 @@ fn every_candidate_matches_the_direct_sum_on_the_nets_layers() {
     report("the net's layers", &worst);
     #[cfg(target_arch = "x86_64")]
     if testing::part_runs_at(Level::Avx2Fma, "the Winograd candidates") {
-        assert!(
-            worst.contains_key(&Algo::WinogradTiles(Level::Avx2Fma)),
-            "{worst:?}"
-        );
-        assert!(
-            worst.contains_key(&Algo::WinogradFused(Level::Avx2Fma)),
-            "{worst:?}"
-        );
-        assert!(
-            worst.contains_key(&Algo::WinogradF4Tiles(Level::Avx2Fma)),
-            "{worst:?}"
-        );
-        assert!(
-            worst.contains_key(&Algo::WinogradF4TilesKernel(Level::Avx2Fma)),
-            "{worst:?}"
-        );
+        for algo in [
+            Algo::WinogradTiles,
+            Algo::WinogradFused,
+            Algo::WinogradF4Tiles,
+            Algo::WinogradF4TilesKernel,
+        ] {
+            let algo = algo(Level::Avx2Fma);
+            assert!(worst.contains_key(&algo), "{algo} not checked: {worst:?}");
+        }
     }
 }
 

@@ -255,10 +255,7 @@ fn f2_and_f4_errors(level: Level) -> (f64, f64) {
         // SAFETY: AVX2 and FMA checked by the caller, the level by kernel_levels; the slices
         // hold what g describes.
         unsafe { conv3x3_split(&x, src, None, &g, &mut y, (false, f4, level)) };
-        y.iter()
-            .zip(&want)
-            .map(|(&a, &b)| (a as f64 - b).abs())
-            .fold(0.0, f64::max)
+        max_error(&y, &want)
     };
     (err(false), err(true))
 }
@@ -282,12 +279,34 @@ fn f2_and_f4_weight_errors(level: Level) -> (f64, f64) {
         // SAFETY: AVX2 and FMA checked by the caller, the level by kernel_levels; the slices
         // hold what g describes.
         unsafe { weight_gradient_by(&x, &gy, &g, &mut gw, (products, level)) };
-        gw.iter()
-            .zip(&want)
-            .map(|(&a, &b)| (a as f64 - b).abs())
-            .fold(0.0, f64::max)
+        max_error(&gw, &want)
     };
     (err(false), err(true))
+}
+
+/// The largest `|got - want|`.
+fn max_error(got: &[f32], want: &[f64]) -> f64 {
+    got.iter()
+        .zip(want)
+        .map(|(&a, &b)| (a as f64 - b).abs())
+        .fold(0.0, f64::max)
+}
+
+/// At each tile-kernel level, `errors`' F(2x2) error is positive and under `e2_max`, and its
+/// F(4x4) error within [`F4_ERROR`] times it.
+fn assert_f4_within_f2(what: &str, e2_max: f64, errors: fn(Level) -> (f64, f64)) {
+    for level in kernel_levels("the AVX-512 tile kernel") {
+        let (e2, e4) = errors(level);
+        eprintln!("{what}: F(2x2) error {e2:e}, F(4x4) {e4:e} ({level})");
+        assert!(
+            e2 > 0.0 && e2 < e2_max,
+            "{what}: F(2x2) error {e2:e} ({level})"
+        );
+        assert!(
+            e4 <= F4_ERROR * e2,
+            "{what}: F(4x4) error {e4:e} against F(2x2)'s {e2:e} ({level})"
+        );
+    }
 }
 
 #[test]
@@ -295,15 +314,7 @@ fn f4_weight_gradient_error_against_f2() {
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }
-    for level in kernel_levels("the AVX-512 tile kernel") {
-        let (e2, e4) = f2_and_f4_weight_errors(level);
-        eprintln!("weight gradient: F(2x2) error {e2:e}, F(4x4) {e4:e} ({level})");
-        assert!(e2 > 0.0 && e2 < 1e-3, "F(2x2) error {e2:e} ({level})");
-        assert!(
-            e4 <= F4_ERROR * e2,
-            "F(4x4) error {e4:e} against F(2x2)'s {e2:e} ({level})"
-        );
-    }
+    assert_f4_within_f2("weight gradient", 1e-3, f2_and_f4_weight_errors);
 }
 
 #[test]
@@ -311,15 +322,7 @@ fn f4_error_against_f2() {
     if !testing::runs_at(Level::Avx2Fma) {
         return;
     }
-    for level in kernel_levels("the AVX-512 tile kernel") {
-        let (e2, e4) = f2_and_f4_errors(level);
-        eprintln!("F(2x2) error {e2:e}, F(4x4) {e4:e} ({level})");
-        assert!(e2 > 0.0 && e2 < 3e-5, "F(2x2) error {e2:e} ({level})");
-        assert!(
-            e4 <= F4_ERROR * e2,
-            "F(4x4) error {e4:e} against F(2x2)'s {e2:e} ({level})"
-        );
-    }
+    assert_f4_within_f2("forward", 3e-5, f2_and_f4_errors);
 }
 
 #[test]

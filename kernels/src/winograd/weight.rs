@@ -126,12 +126,7 @@ pub(crate) unsafe fn output_gradient_transform_t(
                     }
                 }
                 let dst = mg.add((o8 / NT) * panel + 8 * gi * NT + o8 % NT);
-                for (xi, b) in buf.iter().enumerate() {
-                    let t = crate::rows::transpose8(*b);
-                    for (k, v) in t.into_iter().enumerate() {
-                        _mm256_storeu_ps(dst.add(xi * plane + k * NT), v);
-                    }
-                }
+                crate::rows::put_transposed8(&buf, dst, plane, NT);
             }
         }
     }
@@ -159,6 +154,7 @@ pub(crate) unsafe fn weight_gradient_tiles_on_kernel(
         let (c, m) = (inp.c, out.c);
         let (cgs, ops) = (c.div_ceil(OG), m.div_ceil(NT));
         let (pc, pm) = (v_plane(c), ops * NT * NT);
+        debug_assert!(tile != Tile::S2, "the weight gradients are stride 1");
         let xis = tile.positions();
         let mut du = scratch::take(xis * cgs * ops * OG * NT);
         let mut v = scratch::take(xis * pc);

@@ -115,12 +115,7 @@ pub(crate) unsafe fn output_gradient_transform_f4(
                     }
                 }
                 let dst = mg.add((o8 / NT) * NT * NT + 8 * gi * NT + o8 % NT);
-                for (xi, b) in buf.iter().enumerate() {
-                    let t = crate::rows::transpose8(*b);
-                    for (k, v) in t.into_iter().enumerate() {
-                        _mm256_storeu_ps(dst.add(xi * plane + k * NT), v);
-                    }
-                }
+                crate::rows::put_transposed8(&buf, dst, plane, NT);
             }
         }
     }
